@@ -1,0 +1,16 @@
+"""Datasets: the 7-Scenes reader, the synthetic generator, pair lists and the input pipeline."""
+
+from distillpose_jax.data.sevenscenes import (  # noqa: F401
+    SCENES,
+    DatasetError,
+    Frame,
+    Intrinsics,
+    Scene,
+    list_scenes,
+    load_color,
+    load_dataset,
+    load_depth,
+    load_scene,
+    read_pose,
+    read_split,
+)

@@ -1,0 +1,47 @@
+"""The embedded default dataset: synthetic scenes generated once into a cache folder.
+
+The cache folder is ``$DISTILLPOSE_CACHE`` or ``~/.cache/distillpose_jax``; each
+configuration gets its own sub-folder keyed by a hash of its settings. A folder is
+used only once its ``COMPLETE`` marker exists, so an interrupted generation is
+redone rather than silently read half-written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+from distillpose_jax.data.synthetic import SyntheticConfig, generate_dataset
+
+COMPLETE_MARKER = "COMPLETE"
+
+
+def cache_root() -> Path:
+    return Path(os.environ.get("DISTILLPOSE_CACHE", Path.home() / ".cache" / "distillpose_jax"))
+
+
+def synthetic_key(cfg: SyntheticConfig) -> str:
+    blob = json.dumps(dataclasses.asdict(cfg), sort_keys=True).encode()
+    return "synthetic-" + hashlib.sha1(blob).hexdigest()[:10]
+
+
+def ensure_synthetic(cfg: SyntheticConfig = SyntheticConfig(), verbose: bool = True) -> Path:
+    """Path of the synthetic dataset for ``cfg``, generating it on first use."""
+    out = cache_root() / synthetic_key(cfg)
+    if (out / COMPLETE_MARKER).is_file():
+        return out
+    if out.exists():
+        shutil.rmtree(out)  # a previous generation was interrupted
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    if verbose:
+        print(f"generating the synthetic default dataset into {out} (once)")
+    generate_dataset(tmp, cfg, verbose=verbose)
+    (tmp / COMPLETE_MARKER).write_text("ok\n")
+    tmp.rename(out)
+    return out

@@ -1,0 +1,260 @@
+"""Reader for datasets in the Microsoft 7-Scenes layout.
+
+Layout (per scene folder)::
+
+    scene/TrainSplit.txt              lines like "sequence1" -> seq-01
+    scene/TestSplit.txt
+    scene/seq-XX/frame-XXXXXX.color.png   RGB
+    scene/seq-XX/frame-XXXXXX.depth.png   uint16 millimetres, 0 and 65535 invalid
+    scene/seq-XX/frame-XXXXXX.pose.txt    4x4 camera-to-world, metres
+    scene/intrinsics.json             optional: {"fx","fy","cx","cy","width","height"}
+
+Every problem with the files raises ``DatasetError`` naming the file and the
+problem, never a bare OpenCV or numpy traceback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
+# 7-Scenes depth camera: fx = fy = 585, cx = 320, cy = 240 at 640x480.
+DEFAULT_INTRINSICS = {"fx": 585.0, "fy": 585.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480}
+DEPTH_INVALID = (0, 65535)
+ROTATION_TOLERANCE = 1e-2
+SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
+_FRAME_RE = re.compile(r"^frame-(\d+)\.color\.png$")
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing or malformed; the message names the file."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Intrinsics:
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], np.float64)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return (self.width, self.height)
+
+    def scaled(self, width: int, height: int) -> "Intrinsics":
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, int(width), int(height))
+
+
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    """One posed RGB-D frame. ``pose`` is 4x4 camera-to-world; ``t``, ``q`` derived from it."""
+
+    scene: str
+    sequence: str  # "seq-01"
+    index: int
+    color_path: str
+    depth_path: str | None
+    pose: np.ndarray
+    t: np.ndarray
+    q: np.ndarray
+
+    @property
+    def name(self) -> str:
+        """NN-Net style path relative to the scene folder: ``/seq-01/frame-000000.color.png``."""
+        return f"/{self.sequence}/frame-{self.index:06d}.color.png"
+
+
+@dataclasses.dataclass
+class Scene:
+    name: str
+    root: str
+    intrinsics: Intrinsics
+    train: list[Frame]
+    test: list[Frame]
+
+    def frames(self, split: str) -> list[Frame]:
+        if split not in SPLIT_FILES:
+            raise ValueError(f"split must be one of {tuple(SPLIT_FILES)}, got {split!r}")
+        return self.train if split == "train" else self.test
+
+    def by_name(self) -> dict[str, Frame]:
+        return {f.name: f for f in self.train + self.test}
+
+
+def poses_to_quats(poses: np.ndarray) -> np.ndarray:
+    """Canonical quaternions of a stack of poses, in one batched call."""
+    from distillpose_jax import geometry
+
+    return np.asarray(geometry.rotmat_to_quat(np.asarray(poses)[..., :3, :3]), np.float64)
+
+
+def sequence_dir_name(entry: str) -> str:
+    """``sequence1`` -> ``seq-01`` (also accepts ``seq-01`` and plain ``1``)."""
+    m = re.fullmatch(r"(?:sequence|seq-?)?0*(\d+)", entry.strip())
+    if not m:
+        raise ValueError(entry)
+    return f"seq-{int(m.group(1)):02d}"
+
+
+def read_split(path: str | os.PathLike) -> list[str]:
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: split file not found")
+    seqs = []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            seqs.append(sequence_dir_name(line))
+        except ValueError:
+            raise DatasetError(f"{path}:{lineno}: expected a line like 'sequence1', got {line.strip()!r}") from None
+    return seqs
+
+
+def read_pose(path: str | os.PathLike) -> np.ndarray:
+    """Read and validate a 4x4 camera-to-world pose file."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: pose file not found")
+    try:
+        rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+        pose = np.array([[float(v) for v in row] for row in rows], np.float64)
+    except ValueError as e:
+        raise DatasetError(f"{path}: pose file is not numeric ({e})") from None
+    if pose.shape != (4, 4):
+        raise DatasetError(f"{path}: pose must be a 4x4 matrix, got rows of lengths {[len(r) for r in rows]}")
+    if not np.all(np.isfinite(pose)):
+        raise DatasetError(f"{path}: pose has non-finite values")
+    r = pose[:3, :3]
+    err = np.abs(r.T @ r - np.eye(3)).max()
+    if err > ROTATION_TOLERANCE or np.linalg.det(r) <= 0:
+        raise DatasetError(
+            f"{path}: top-left 3x3 is not a rotation within {ROTATION_TOLERANCE} "
+            f"(max |R^T R - I| = {err:.3g}, det = {np.linalg.det(r):.3g})"
+        )
+    if np.abs(pose[3] - [0, 0, 0, 1]).max() > 1e-6:
+        raise DatasetError(f"{path}: last row must be 0 0 0 1, got {pose[3].tolist()}")
+    return pose
+
+
+def _imread(path: str | os.PathLike, flags: int) -> np.ndarray:
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: image file not found")
+    data = np.fromfile(str(path), np.uint8)
+    if data.size == 0:
+        raise DatasetError(f"{path}: image file is empty")
+    img = cv2.imdecode(data, flags)
+    if img is None:
+        raise DatasetError(f"{path}: unreadable or truncated image")
+    return img
+
+
+def load_color(path: str | os.PathLike) -> np.ndarray:
+    """RGB uint8 (H, W, 3)."""
+    import cv2
+
+    img = _imread(path, cv2.IMREAD_COLOR)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def load_depth(path: str | os.PathLike) -> np.ndarray:
+    """Depth in metres, float32 (H, W); invalid pixels (0 and 65535 in the file) are 0."""
+    import cv2
+
+    raw = _imread(path, cv2.IMREAD_UNCHANGED)
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        raise DatasetError(f"{path}: depth must be single-channel uint16 millimetres, got {raw.dtype} {raw.shape}")
+    depth = raw.astype(np.float32) / 1000.0
+    depth[np.isin(raw, DEPTH_INVALID)] = 0.0
+    return depth
+
+
+def read_intrinsics(scene_dir: str | os.PathLike, default: Intrinsics | None = None) -> Intrinsics:
+    path = Path(scene_dir) / "intrinsics.json"
+    if not path.is_file():
+        return default or Intrinsics(**DEFAULT_INTRINSICS)
+    try:
+        d = json.loads(path.read_text())
+        return Intrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
+    except (ValueError, KeyError, TypeError) as e:
+        raise DatasetError(f"{path}: expected JSON with fx, fy, cx, cy, width, height ({e!r})") from None
+
+
+def write_intrinsics(scene_dir: str | os.PathLike, intr: Intrinsics) -> None:
+    (Path(scene_dir) / "intrinsics.json").write_text(json.dumps(dataclasses.asdict(intr), indent=1) + "\n")
+
+
+def load_sequence(scene_dir: str | os.PathLike, scene: str, sequence: str) -> list[Frame]:
+    seq_dir = Path(scene_dir) / sequence
+    if not seq_dir.is_dir():
+        raise DatasetError(f"{seq_dir}: sequence listed in the split file but the folder is missing")
+    indices = sorted(int(m.group(1)) for n in os.listdir(seq_dir) if (m := _FRAME_RE.match(n)))
+    if not indices:
+        raise DatasetError(f"{seq_dir}: no frame-XXXXXX.color.png files")
+    stems = [seq_dir / f"frame-{i:06d}" for i in indices]
+    poses = np.stack([read_pose(f"{stem}.pose.txt") for stem in stems])
+    quats = poses_to_quats(poses)
+    frames = []
+    for i, stem, pose, q in zip(indices, stems, poses, quats):
+        depth = f"{stem}.depth.png"
+        frames.append(
+            Frame(
+                scene=scene,
+                sequence=sequence,
+                index=i,
+                color_path=f"{stem}.color.png",
+                depth_path=depth if os.path.isfile(depth) else None,
+                pose=pose,
+                t=pose[:3, 3].copy(),
+                q=q,
+            )
+        )
+    return frames
+
+
+def load_scene(root: str | os.PathLike, scene: str, intrinsics: Intrinsics | None = None) -> Scene:
+    """Load one scene folder ``root/scene`` (both splits)."""
+    scene_dir = Path(root) / scene
+    if not scene_dir.is_dir():
+        raise DatasetError(f"{scene_dir}: scene folder not found")
+    intr = intrinsics or read_intrinsics(scene_dir)
+    splits = {}
+    for split, fname in SPLIT_FILES.items():
+        splits[split] = [f for seq in read_split(scene_dir / fname) for f in load_sequence(scene_dir, scene, seq)]
+    return Scene(name=scene, root=str(scene_dir), intrinsics=intr, train=splits["train"], test=splits["test"])
+
+
+def list_scenes(root: str | os.PathLike) -> list[str]:
+    """Scene folders under ``root`` (those holding a TrainSplit.txt), 7-Scenes order first."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: dataset folder not found")
+    names = [p.name for p in root.iterdir() if (p / SPLIT_FILES["train"]).is_file()]
+    if not names:
+        raise DatasetError(f"{root}: no scene folders (subfolders with {SPLIT_FILES['train']}) found")
+    return sorted(names, key=lambda n: (SCENES.index(n) if n in SCENES else len(SCENES), n))
+
+
+def load_dataset(
+    root: str | os.PathLike, scenes: Iterable[str] | None = None, intrinsics: Intrinsics | None = None
+) -> dict[str, Scene]:
+    """Load several scenes (default: every scene folder under ``root``)."""
+    names: Sequence[str] = list(scenes) if scenes else list_scenes(root)
+    return {n: load_scene(root, n, intrinsics) for n in names}

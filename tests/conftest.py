@@ -1,0 +1,34 @@
+import os
+from pathlib import Path
+
+import pytest
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SEVEN_SCENES_SAMPLE = SHARED_DATA / "7scenes-sample"
+NNNET_SAMPLE = SHARED_DATA / "nnnet_pairs_sample.txt"
+
+
+@pytest.fixture(scope="session")
+def sample_root():
+    if not (SEVEN_SCENES_SAMPLE / "redkitchen" / "TrainSplit.txt").is_file():
+        pytest.skip(f"real 7-Scenes sample not found at {SEVEN_SCENES_SAMPLE} (CI has ../shared beside the checkout)")
+    return SEVEN_SCENES_SAMPLE
+
+
+@pytest.fixture(scope="session")
+def nnnet_sample():
+    if not NNNET_SAMPLE.is_file():
+        pytest.skip(f"NN-Net pair excerpt not found at {NNNET_SAMPLE}")
+    return NNNET_SAMPLE
+
+
+@pytest.fixture(scope="session")
+def tiny_synthetic(tmp_path_factory):
+    """Two small synthetic scenes (3 sequences each: 2 train, 1 test) at 80x60."""
+    from distillpose_jax.data.synthetic import SyntheticConfig, generate_dataset
+
+    cfg = SyntheticConfig(num_scenes=2, sequences_per_scene=3, n_train=2, frames_per_sequence=16,
+                          width=80, height=60, seed=3)
+    root = tmp_path_factory.mktemp("synth")
+    generate_dataset(root, cfg, verbose=False, workers=1)
+    return root

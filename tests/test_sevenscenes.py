@@ -1,0 +1,88 @@
+import shutil
+
+import numpy as np
+import pytest
+
+from distillpose_jax import geometry as G
+from distillpose_jax.data import DatasetError, load_color, load_dataset, load_depth, load_scene, read_pose
+
+
+def test_real_sample_loads(sample_root):
+    scene = load_scene(sample_root, "redkitchen")
+    assert len(scene.train) == 14 and len(scene.test) == 6
+    assert {f.sequence for f in scene.train} == {"seq-01"} and {f.sequence for f in scene.test} == {"seq-02"}
+    f = scene.train[0]
+    assert f.name == "/seq-01/frame-000000.color.png"
+    np.testing.assert_allclose(f.pose[0, 0], 0.9093129)
+    np.testing.assert_allclose(f.t, f.pose[:3, 3])
+    np.testing.assert_allclose(np.asarray(G.quat_to_rotmat(f.q)), f.pose[:3, :3], atol=2e-3)
+    assert f.q[0] >= 0
+    np.testing.assert_allclose(scene.intrinsics.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
+    rgb = load_color(f.color_path)
+    assert rgb.shape == (480, 640, 3) and rgb.dtype == np.uint8
+    depth = load_depth(f.depth_path)
+    assert depth.dtype == np.float32 and depth.shape == (480, 640)
+    assert (depth == 0).mean() > 0.05  # the 65535 holes are masked to 0
+    assert 0.3 < np.median(depth[depth > 0]) < 5.0  # metres
+
+
+@pytest.fixture
+def scene_copy(tiny_synthetic, tmp_path):
+    shutil.copytree(tiny_synthetic / "synth00", tmp_path / "synth00")
+    return tmp_path
+
+
+def test_missing_split_file(scene_copy):
+    (scene_copy / "synth00" / "TestSplit.txt").unlink()
+    with pytest.raises(DatasetError, match=r"TestSplit.txt: split file not found"):
+        load_scene(scene_copy, "synth00")
+
+
+def test_sequence_listed_but_absent(scene_copy):
+    (scene_copy / "synth00" / "TrainSplit.txt").write_text("sequence1\nsequence7\n")
+    with pytest.raises(DatasetError, match=r"seq-07: sequence listed in the split file but the folder is missing"):
+        load_scene(scene_copy, "synth00")
+
+
+def test_bad_split_line(scene_copy):
+    (scene_copy / "synth00" / "TrainSplit.txt").write_text("sequence1\nbanana\n")
+    with pytest.raises(DatasetError, match=r"TrainSplit.txt:2: expected a line like 'sequence1'"):
+        load_scene(scene_copy, "synth00")
+
+
+def test_truncated_and_missing_images(scene_copy):
+    png = scene_copy / "synth00" / "seq-01" / "frame-000000.color.png"
+    png.write_bytes(png.read_bytes()[:100])
+    with pytest.raises(DatasetError, match=r"frame-000000.color.png: unreadable or truncated image"):
+        load_color(png)
+    with pytest.raises(DatasetError, match=r"nothere.png: image file not found"):
+        load_color(scene_copy / "nothere.png")
+    with pytest.raises(DatasetError, match="must be single-channel uint16"):
+        load_depth(scene_copy / "synth00" / "seq-01" / "frame-000001.color.png")
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("1 0 0 0\n0 1 0 0\n0 0 1 0\n", r"must be a 4x4 matrix"),
+        ("1 0 0 0\n0 1 0 0\n0 0 1 nan\n0 0 0 1\n", r"non-finite"),
+        ("1 0 0 0\n0 1 0 0\n0 0 1 x\n0 0 0 1\n", r"not numeric"),
+        ("1 0.1 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n", r"not a rotation within 0.01"),
+        ("-1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n", r"not a rotation"),  # a reflection
+    ],
+)
+def test_bad_pose_files(scene_copy, text, message):
+    path = scene_copy / "synth00" / "seq-01" / "frame-000002.pose.txt"
+    path.write_text(text)
+    with pytest.raises(DatasetError, match=message) as err:
+        read_pose(path)
+    assert "frame-000002.pose.txt" in str(err.value)
+    with pytest.raises(DatasetError, match=message):
+        load_scene(scene_copy, "synth00")  # the loader reports the same file
+
+
+def test_empty_folder_is_a_clear_error(tmp_path):
+    with pytest.raises(DatasetError, match="no scene folders"):
+        load_dataset(tmp_path)
+    with pytest.raises(DatasetError, match="scene folder not found"):
+        load_scene(tmp_path, "chess")
