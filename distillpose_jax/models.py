@@ -1,0 +1,205 @@
+"""ResNet34 stage encoders and the DistillPose heads (Flax linen, explicit variables).
+
+Input contract of every model: RGB images, NHWC, values in [0, 255] (uint8 or
+float). The first operation is the ImageNet normalisation
+``(x / 255 - mean) / std`` with mean (0.485, 0.456, 0.406) and std
+(0.229, 0.224, 0.225), so callers never normalise themselves.
+
+The encoder has exactly torchvision's ``resnet34`` structure (conv1 7x7/2 with
+explicit (3, 3) padding, BN, ReLU, 3x3/2 max-pool with padding 1, layer1..layer4
+of 3/4/6/3 BasicBlocks with 1x1 downsample + BN), so ImageNet weights map one to
+one (``distillpose_jax.convert``). ``num_stages`` builds only the stages needed
+and returns the global-average-pooled feature of each built stage:
+L1..L4 = 64, 128, 256, 512-d.
+
+Siamese: both images of a pair (or all four of a quadruplet) go through the same
+encoder in one batch, so BatchNorm statistics in training mode are computed over
+all of them.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+STAGE_BLOCKS = (3, 4, 6, 3)
+STAGE_WIDTHS = (64, 128, 256, 512)
+AUX_HEADS = {"PA": 1, "PF": 2}  # predicted angular distance; predicted bilateral frustum distances
+# torchvision BatchNorm: momentum 0.1 on the new value (= Flax momentum 0.9), eps 1e-5.
+_BN = dict(momentum=0.9, epsilon=1e-5)
+
+
+def normalize_images(x: jax.Array) -> jax.Array:
+    x = x.astype(jnp.float32) / 255.0
+    return (x - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
+
+
+def max_pool_3x3_s2(x: jax.Array) -> jax.Array:
+    """torchvision's MaxPool2d(3, 2, padding=1): pad with -inf, then a VALID pool.
+
+    Explicit -inf padding (rather than ``nn.max_pool(padding=...)``) keeps the
+    graph exactly exportable to ONNX.
+    """
+    x = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    return nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
+
+
+class BasicBlock(nn.Module):
+    features: int
+    strides: int = 1
+    downsample: bool = False
+
+    def setup(self):
+        s = (self.strides, self.strides)
+        self.conv1 = nn.Conv(self.features, (3, 3), s, padding=((1, 1), (1, 1)), use_bias=False)
+        self.bn1 = nn.BatchNorm(**_BN)
+        self.conv2 = nn.Conv(self.features, (3, 3), padding=((1, 1), (1, 1)), use_bias=False)
+        self.bn2 = nn.BatchNorm(**_BN)
+        if self.downsample:
+            self.downsample_conv = nn.Conv(self.features, (1, 1), s, padding="VALID", use_bias=False)
+            self.downsample_bn = nn.BatchNorm(**_BN)
+
+    def __call__(self, x, train: bool):
+        y = nn.relu(self.bn1(self.conv1(x), use_running_average=not train))
+        y = self.bn2(self.conv2(y), use_running_average=not train)
+        if self.downsample:
+            x = self.downsample_bn(self.downsample_conv(x), use_running_average=not train)
+        return nn.relu(x + y)
+
+
+class StageEncoder(nn.Module):
+    """ResNet34 truncated after ``num_stages`` residual stages; returns [L1, ..., L_n]."""
+
+    num_stages: int = 4
+
+    def setup(self):
+        if not 1 <= self.num_stages <= 4:
+            raise ValueError(f"num_stages must be in 1..4, got {self.num_stages}")
+        self.conv1 = nn.Conv(64, (7, 7), (2, 2), padding=((3, 3), (3, 3)), use_bias=False)
+        self.bn1 = nn.BatchNorm(**_BN)
+        blocks = {}
+        for stage in range(self.num_stages):
+            width = STAGE_WIDTHS[stage]
+            for b in range(STAGE_BLOCKS[stage]):
+                first = b == 0 and stage > 0
+                blocks[f"layer{stage + 1}_{b}"] = BasicBlock(width, 2 if first else 1, first, name=f"layer{stage + 1}_{b}")
+        self.blocks = blocks
+
+    def __call__(self, images, train: bool = False) -> list[jax.Array]:
+        x = normalize_images(images)
+        x = nn.relu(self.bn1(self.conv1(x), use_running_average=not train))
+        x = max_pool_3x3_s2(x)
+        feats = []
+        for stage in range(self.num_stages):
+            for b in range(STAGE_BLOCKS[stage]):
+                x = self.blocks[f"layer{stage + 1}_{b}"](x, train)
+            feats.append(jnp.mean(x, axis=(1, 2)))
+        return feats
+
+
+class MLPHead(nn.Module):
+    """Dense(hidden) -> ReLU -> Dense(out) on the concatenation [f_a, f_b]."""
+
+    hidden: int
+    out: int
+
+    @nn.compact
+    def __call__(self, f_a, f_b):
+        x = jnp.concatenate([f_a, f_b], axis=-1)
+        return nn.Dense(self.out, name="out")(nn.relu(nn.Dense(self.hidden, name="hidden")(x)))
+
+
+def split_pose(raw: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Head output (..., 7) -> translation (..., 3) and unit quaternion (..., 4)."""
+    from distillpose_jax.geometry import quat_normalize
+
+    return raw[..., :3], quat_normalize(raw[..., 3:])
+
+
+class LayerwiseModel(nn.Module):
+    """Stages 1-4 with a relative pose head P_i on every stage (the pretraining model)."""
+
+    head_hidden: Sequence[int] = (128, 128, 128, 128)
+
+    def setup(self):
+        self.encoder = StageEncoder(4)
+        self.heads = [MLPHead(h, 7, name=f"P{i + 1}") for i, h in enumerate(self.head_hidden)]
+
+    def embed(self, images, train: bool = False):
+        return self.encoder(images, train)
+
+    def poses(self, feats_db, feats_q):
+        return [split_pose(head(a, b)) for head, a, b in zip(self.heads, feats_db, feats_q)]
+
+    def __call__(self, img_db, img_q, train: bool = False):
+        n = img_db.shape[0]
+        feats = self.embed(jnp.concatenate([img_db, img_q], 0), train)
+        f_db, f_q = [f[:n] for f in feats], [f[n:] for f in feats]
+        return {"features_db": f_db, "features_q": f_q, "poses": self.poses(f_db, f_q)}
+
+
+class DistilledModel(nn.Module):
+    """Stage 1 + P1 (+ an optional auxiliary head 'PA' or 'PF'): the fine-tuning and inference model."""
+
+    head_hidden: int = 128
+    aux: str | None = None
+    aux_hidden: int = 128
+
+    def setup(self):
+        if self.aux is not None and self.aux not in AUX_HEADS:
+            raise ValueError(f"aux head must be one of {sorted(AUX_HEADS)} or None, got {self.aux!r}")
+        self.encoder = StageEncoder(1)
+        self.P1 = MLPHead(self.head_hidden, 7)
+        if self.aux is not None:
+            self.aux_head = MLPHead(self.aux_hidden, AUX_HEADS[self.aux], name=self.aux)
+
+    def embed(self, images, train: bool = False):
+        """The 64-d retrieval descriptor L1."""
+        return self.encoder(images, train)[0]
+
+    def pose(self, f_db, f_q):
+        return split_pose(self.P1(f_db, f_q))
+
+    def predict_aux(self, f_a, f_b):
+        if self.aux is None:
+            raise ValueError("this model has no auxiliary head")
+        return self.aux_head(f_a, f_b)
+
+    def __call__(self, img_db, img_q, train: bool = False):
+        n = img_db.shape[0]
+        f = self.embed(jnp.concatenate([img_db, img_q], 0), train)
+        out = {"features_db": f[:n], "features_q": f[n:], "pose": self.pose(f[:n], f[n:])}
+        if self.aux is not None:
+            out["aux"] = self.predict_aux(f[:n], f[n:])
+        return out
+
+
+def distill_variables(layerwise_variables: dict, distilled_init: dict) -> dict:
+    """Distilled variables from layerwise ones: keep the stem, stage 1 (L1) and P1, drop the rest.
+
+    ``distilled_init`` (from ``DistilledModel.init``) supplies the freshly
+    initialised auxiliary head, if the distilled model has one.
+    """
+    out = {}
+    for col, tree in distilled_init.items():
+        src = layerwise_variables.get(col, {})
+        new = dict(tree)
+        if "encoder" in tree:
+            enc = src["encoder"]
+            missing = sorted(set(tree["encoder"]) - set(enc))
+            if missing:
+                raise KeyError(f"layerwise {col} lack encoder entries {missing}")
+            new["encoder"] = {k: enc[k] for k in tree["encoder"]}
+        if "P1" in tree:
+            new["P1"] = src["P1"]
+        out[col] = new
+    return out
+
+
+def count_params(tree) -> int:
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))
