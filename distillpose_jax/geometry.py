@@ -195,24 +195,30 @@ def scaled_intrinsics(K, from_size, to_size):
     return K * jnp.array([[sx], [sy], [1.0]], dtype=K.dtype)
 
 
-def _overlap_single(depth_a, pose_a, pose_b, K, image_size, stride):
-    depth = depth_a[::stride, ::stride]
+def overlap_from_sampled_depth(depth, pose_a, pose_b, K, image_size, stride):
+    """``frustum_overlap`` for one pair given the already subsampled depth ``depth_a[::stride, ::stride]``.
+
+    Mining keeps every frame's subsampled depth in memory and vmaps this over candidates.
+    """
     h, w = depth.shape
     vs, us = jnp.meshgrid(
         jnp.arange(h, dtype=jnp.float32) * stride, jnp.arange(w, dtype=jnp.float32) * stride, indexing="ij"
     )
     valid = jnp.isfinite(depth) & (depth > 0)
     d = jnp.where(valid, depth, 0.0)
-    pix = jnp.stack([us, vs, jnp.ones_like(us)], axis=-1)  # (h, w, 3) homogeneous pixels
-    rays = pix @ jnp.linalg.inv(K).T
-    # p_b = R_b^T (R_a d K^-1 x + t_a - t_b): the paper's equation with its missing parenthesis.
-    x_world = (rays * d[..., None]) @ pose_a[:3, :3].T + pose_a[:3, 3]
-    x_b = (x_world - pose_b[:3, 3]) @ pose_b[:3, :3]
-    z = x_b[..., 2]
-    proj = x_b @ K.T
-    safe_z = jnp.where(z > 1e-6, z, 1.0)
-    u = proj[..., 0] / safe_z
-    v = proj[..., 1] / safe_z
+    k_inv = jnp.linalg.inv(K)
+    # p_b = R_b^T (R_a d K^-1 x + t_a - t_b): the paper's equation with its missing parenthesis,
+    # folded into one 3x3 map M = R_b^T R_a and offset R_b^T (t_a - t_b) so the per-pixel work is
+    # elementwise (XLA fuses it into one loop; tiny batched matmuls were 10x slower on CPU).
+    m = pose_b[:3, :3].T @ pose_a[:3, :3]
+    off = pose_b[:3, :3].T @ (pose_a[:3, 3] - pose_b[:3, 3])
+    ray = [k_inv[i, 0] * us + k_inv[i, 1] * vs + k_inv[i, 2] for i in range(3)]
+    x_b = [d * (m[i, 0] * ray[0] + m[i, 1] * ray[1] + m[i, 2] * ray[2]) + off[i] for i in range(3)]
+    proj = [K[i, 0] * x_b[0] + K[i, 1] * x_b[1] + K[i, 2] * x_b[2] for i in range(3)]
+    z = x_b[2]
+    safe = jnp.where(z > 1e-6, proj[2], 1.0)
+    u = proj[0] / safe
+    v = proj[1] / safe
     width, height = image_size
     # Pixel j covers [j - 0.5, j + 0.5): inside means landing on one of b's pixels.
     inside = (z > 1e-6) & (u >= -0.5) & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5) & valid
@@ -236,7 +242,8 @@ def frustum_overlap(depth_a, pose_a, pose_b, K, image_size, stride: int = 8):
     pose_b = jnp.asarray(pose_b, jnp.float32)
     K = jnp.asarray(K, jnp.float32)
     image_size = (int(image_size[0]), int(image_size[1]))
-    fn = lambda d, pa, pb: _overlap_single(d, pa, pb, K, image_size, int(stride))  # noqa: E731
+    stride = int(stride)
+    fn = lambda d, pa, pb: overlap_from_sampled_depth(d[::stride, ::stride], pa, pb, K, image_size, stride)  # noqa: E731
     batch = jnp.broadcast_shapes(depth_a.shape[:-2], pose_a.shape[:-2], pose_b.shape[:-2])
     if not batch:
         return fn(depth_a, pose_a, pose_b)

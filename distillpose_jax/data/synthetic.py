@@ -191,7 +191,7 @@ def make_layout(rng: np.random.Generator) -> RoomLayout:
         maxs.append(lo + ext)
     box_min, box_max = np.array(mins), np.array(maxs)
     textures = np.stack([_make_texture(rng) for _ in range(6 + 6 * len(mins))])
-    margin = 1.5
+    margin = 1.0
     free_min = np.array([margin, margin, 1.1])
     free_max = np.array([size[0] - margin, size[1] - margin, 1.7])
     light = np.array([size[0] / 2, size[1] / 2, size[2] - 0.05])
@@ -216,9 +216,16 @@ def make_trajectory(rng: np.random.Generator, layout: RoomLayout, num_frames: in
     pos = centre + half * _smooth_noise(rng, n, 3, (1 / 600, 1 / 350, 1 / 200))
     yaw_rate = np.radians(rng.uniform(6, 12)) / 30 * rng.choice([-1, 1])
     yaw = rng.uniform(0, 2 * np.pi) + yaw_rate * np.arange(n) + 0.3 * _smooth_noise(rng, n, 1, (1 / 500, 1 / 260))[:, 0]
-    pitch = np.radians(15) * _smooth_noise(rng, n, 1, (1 / 500, 1 / 300))[:, 0] - np.radians(5)
     roll = np.radians(6) * _smooth_noise(rng, n, 1, (1 / 450, 1 / 190))[:, 0]
-    fwd = np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)], -1)
+    # Gaze: the camera looks at a point that circles the room near its walls and furniture, so
+    # one surface is seen from many positions and angles (as when someone inspects a scene);
+    # this is what yields CamNet 'medium' pairs (overlapping views, more than 60 degrees apart).
+    room_c = layout.size / 2
+    reach = 0.8 * (layout.size[:2] / 2)
+    height = 0.5 + (layout.size[2] - 1.0) * (0.5 + 0.5 * _smooth_noise(rng, n, 1, (1 / 700, 1 / 330))[:, 0])
+    target = np.stack([room_c[0] + reach[0] * np.cos(yaw), room_c[1] + reach[1] * np.sin(yaw), height], -1)
+    fwd = target - pos
+    fwd /= np.linalg.norm(fwd, axis=-1, keepdims=True)
     right = np.cross(fwd, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right, axis=-1, keepdims=True)
     down = np.cross(fwd, right)

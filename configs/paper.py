@@ -1,0 +1,23 @@
+"""The paper's setup on the real 7-Scenes (a GPU job).
+
+Run: bin/train --config configs/paper.py --data /path/to/7scenes --stage pretrain --init imagenet=resnet34.npz
+     bin/train --config configs/paper.py --data /path/to/7scenes --stage finetune --aux PA --homoscedastic
+
+Pretraining: NN-Net pairs, Adam, lr 1e-4, batch 128, 300 epochs, 224x224.
+Fine-tuning: CamNet quadruplets, SGD (momentum 0.9, not given in the paper), lr 1e-4, batch 128, 75 epochs.
+"""
+
+import dataclasses
+
+from distillpose_jax.config import Config, DataConfig, OptimConfig, RunConfig
+
+
+def get_config() -> Config:
+    cfg = Config()
+    return dataclasses.replace(
+        cfg,
+        data=DataConfig(image_size=224),
+        pretrain=OptimConfig(optimizer="adam", lr=1e-4, batch_size=128, epochs=300),
+        finetune=OptimConfig(optimizer="sgd", lr=1e-4, momentum=0.9, batch_size=128, epochs=75),
+        run=RunConfig(log_every=100, checkpoint_every=2000),
+    )

@@ -1,0 +1,215 @@
+"""Generate training pairs from poses and depth: NN-Net pairs and CamNet quadruplets.
+
+Both work per scene on its training frames. Every frame's depth is loaded once,
+subsampled on the mining stride and kept in memory; bilateral frustum overlaps
+theta(a->c), theta(c->a) between a chunk of anchors and their candidates are one
+jitted, vmapped call (fixed shapes, so it compiles once per scene size).
+
+A dataset without depth can still get pose-based NN-Net pairs: every pixel is
+then given ``assumed_depth_m`` (a fronto-parallel plane), which turns the
+frustum overlap into a pure view-cone overlap. CamNet quadruplets need real depth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from distillpose_jax import geometry as G
+from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets, pair_labels
+from distillpose_jax.data.sevenscenes import DatasetError, Scene, load_depth
+
+
+
+@dataclasses.dataclass(frozen=True)
+class NNNetPairConfig:
+    pairs_per_frame: int = 4
+    candidates: int = 200  # random partners examined per frame
+    min_overlap: float = 0.2  # both directions at least this ("sufficiently overlapping fields of view")
+    max_overlap: float = 0.85  # and not both above this: near-duplicates collapse the model to 'no motion'
+    min_translation_m: float = 0.1  # a pair closer than this ...
+    min_rotation_deg: float = 5.0  # ... and with less rotation than this is a near-duplicate
+    stride: int = 8
+    seed: int = 0
+    assumed_depth_m: float = 2.0  # only for datasets without depth
+
+
+@dataclasses.dataclass(frozen=True)
+class CamNetConfig:
+    candidates: int = 100
+    easy_min_overlap: float = 0.4
+    easy_max_rotation_deg: float = 30.0
+    medium_min_overlap: float = 0.3
+    medium_min_rotation_deg: float = 60.0
+    hard_min_overlap: float = 0.05
+    hard_max_overlap: float = 0.25
+    stride: int = 8
+    seed: int = 0
+
+
+def scene_depths(scene: Scene, stride: int, assumed_depth_m: float | None = None, progress: bool = True) -> np.ndarray:
+    """Subsampled depth (N, h, w) of the scene's training frames (metres, 0 = invalid)."""
+    from tqdm.auto import tqdm
+
+    intr = scene.intrinsics
+    shape = (len(range(0, intr.height, stride)), len(range(0, intr.width, stride)))
+    frames = scene.train
+    if any(f.depth_path is None for f in frames):
+        if assumed_depth_m is None:
+            missing = next(f for f in frames if f.depth_path is None)
+            raise DatasetError(
+                f"{scene.root}: frame {missing.name} has no depth.png; CamNet quadruplets need depth "
+                "(NN-Net pairs can be made from poses alone: --kind nnnet)"
+            )
+        return np.full((len(frames),) + shape, assumed_depth_m, np.float32)
+    out = np.empty((len(frames),) + shape, np.float32)
+    for i, f in enumerate(tqdm(frames, desc=f"{scene.name}: loading depth", unit="frame", disable=not progress,
+                               file=sys.stderr)):
+        d = load_depth(f.depth_path)
+        if d.shape != (intr.height, intr.width):
+            raise DatasetError(f"{f.depth_path}: depth is {d.shape[1]}x{d.shape[0]}, intrinsics say {intr.width}x{intr.height}")
+        out[i] = d[::stride, ::stride]
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("image_size", "stride"))
+def bilateral_overlaps(depth_a, pose_a, depth_c, pose_c, K, image_size, stride):
+    """theta(a->c), theta(c->a) for anchors (A, h, w)/(A, 4, 4) and candidates (A, C, h, w)/(A, C, 4, 4)."""
+
+    def one(d_a, p_a, d_c, p_c):
+        fwd = G.overlap_from_sampled_depth(d_a, p_a, p_c, K, image_size, stride)
+        bwd = G.overlap_from_sampled_depth(d_c, p_c, p_a, K, image_size, stride)
+        return fwd, bwd
+
+    per_candidate = jax.vmap(one, in_axes=(None, None, 0, 0))
+    return jax.vmap(per_candidate)(depth_a, pose_a, depth_c, pose_c)
+
+
+def _candidate_stats(scene: Scene, depths: np.ndarray, rng: np.random.Generator, n_candidates: int, stride: int,
+                     progress: bool, chunk: int = 16):
+    """For every training frame, random candidates and their (theta1, theta2, rotation, translation)."""
+    from tqdm.auto import tqdm
+
+    n = len(scene.train)
+    if n < 2:
+        raise DatasetError(f"{scene.root}: needs at least 2 training frames to make pairs, has {n}")
+    c = min(n_candidates, n - 1)
+    cand = np.empty((n, c), np.int64)
+    for i in range(n):
+        others = rng.choice(n - 1, c, replace=False)
+        cand[i] = others + (others >= i)  # skip i itself
+    poses = np.stack([f.pose for f in scene.train]).astype(np.float32)
+    quats = np.stack([f.q for f in scene.train])
+    K = jnp.asarray(scene.intrinsics.K, jnp.float32)
+    size = scene.intrinsics.image_size
+    th1 = np.empty((n, c), np.float32)
+    th2 = np.empty((n, c), np.float32)
+    for start in tqdm(range(0, n, chunk), desc=f"{scene.name}: frustum overlaps", unit="chunk",
+                      disable=not progress, file=sys.stderr):
+        idx = np.arange(start, min(start + chunk, n))
+        pad = np.concatenate([idx, np.full(chunk - len(idx), idx[-1])])  # fixed shape: one compilation
+        a, b = bilateral_overlaps(depths[pad], poses[pad], depths[cand[pad]], poses[cand[pad]], K, size, stride)
+        th1[idx], th2[idx] = np.asarray(a)[: len(idx)], np.asarray(b)[: len(idx)]
+    rot = np.asarray(G.rotation_error_deg(quats[:, None], quats[cand]))
+    trans = np.linalg.norm(poses[:, None, :3, 3] - poses[cand][..., :3, 3], axis=-1)
+    return cand, th1, th2, rot, trans
+
+
+def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairConfig(), progress: bool = True) -> PairList:
+    """NN-Net-style pairs: per training frame, partners with sufficiently overlapping views.
+
+    Valid partners overlap at least ``min_overlap`` in both directions, not both
+    above ``max_overlap``, and are not near-duplicates (closer than
+    ``min_translation_m`` *and* less rotated than ``min_rotation_deg``). Among the
+    valid ones, partners are drawn with weights inverse to the density of their
+    (translation, rotation) bin, so the relative-pose distribution is broad.
+    The frame itself is the query (img2), the partner the database image (img1).
+    """
+    rng = np.random.default_rng(cfg.seed)
+    db, query, names = [], [], []
+    db_frames, q_frames, overlaps = [], [], []
+    for name, scene in scenes.items():
+        has_depth = all(f.depth_path is not None for f in scene.train)
+        depths = scene_depths(scene, cfg.stride, None if has_depth else cfg.assumed_depth_m, progress)
+        if not has_depth and progress:
+            print(f"{scene.name}: no depth, pose-based overlaps with an assumed depth of {cfg.assumed_depth_m} m", file=sys.stderr)
+        cand, th1, th2, rot, trans = _candidate_stats(scene, depths, rng, cfg.candidates, cfg.stride, progress)
+        lo = np.minimum(th1, th2)
+        hi = np.maximum(th1, th2)
+        dup = (trans < cfg.min_translation_m) & (rot < cfg.min_rotation_deg)
+        valid = (lo >= cfg.min_overlap) & (hi <= cfg.max_overlap) & ~dup
+        # Inverse-density weights over a 2D histogram of (|t|, rotation) among valid candidates.
+        t_bins = np.quantile(trans[valid], np.linspace(0, 1, 6)[1:-1]) if valid.any() else np.zeros(4)
+        r_bins = np.quantile(rot[valid], np.linspace(0, 1, 6)[1:-1]) if valid.any() else np.zeros(4)
+        cell = np.digitize(trans, t_bins) * 5 + np.digitize(rot, r_bins)
+        counts = np.bincount(cell[valid], minlength=25).astype(np.float64)
+        for i, f in enumerate(scene.train):
+            ok = np.nonzero(valid[i])[0]
+            if len(ok) == 0:
+                continue
+            w = 1.0 / counts[cell[i, ok]]
+            pick = rng.choice(ok, min(cfg.pairs_per_frame, len(ok)), replace=False, p=w / w.sum())
+            for j in pick:
+                partner = scene.train[cand[i, j]]
+                db.append(partner.name)
+                query.append(f.name)
+                names.append(name)
+                db_frames.append(partner)
+                q_frames.append(f)
+                overlaps.append(lo[i, j])
+    if not db:
+        raise DatasetError("no valid NN-Net pairs: every candidate failed the overlap/duplicate criteria (check the thresholds)")
+    t, q = pair_labels(db_frames, q_frames)
+    return PairList(db, query, names, t, q, np.asarray(overlaps, np.float64))
+
+
+def mine_camnet_quadruplets(scenes: dict[str, Scene], cfg: CamNetConfig = CamNetConfig(), progress: bool = True):
+    """CamNet quadruplets; returns (Quadruplets, skipped): skipped maps scene -> {'anchors': skipped anchors, kind: anchors lacking it}.
+
+    Per anchor, ``cfg.candidates`` random training frames of the same scene are
+    checked; one partner of each kind is drawn at random among the valid ones:
+    easy: both overlaps > easy_min_overlap and rotation < easy_max_rotation_deg;
+    medium: both > medium_min_overlap and rotation > medium_min_rotation_deg;
+    hard: both overlaps in (hard_min_overlap, hard_max_overlap).
+    Anchors lacking any kind are skipped and counted, never filled in.
+    """
+    rng = np.random.default_rng(cfg.seed)
+    out = Quadruplets([], [], {k: [] for k in KINDS}, {k: [] for k in KINDS}, {k: [] for k in KINDS}, {k: [] for k in KINDS})
+    skipped: dict[str, dict[str, int]] = {}
+    for name, scene in scenes.items():
+        depths = scene_depths(scene, cfg.stride, None, progress)
+        cand, th1, th2, rot, _ = _candidate_stats(scene, depths, rng, cfg.candidates, cfg.stride, progress)
+        lo, hi = np.minimum(th1, th2), np.maximum(th1, th2)
+        masks = {
+            "easy": (lo > cfg.easy_min_overlap) & (rot < cfg.easy_max_rotation_deg),
+            "medium": (lo > cfg.medium_min_overlap) & (rot > cfg.medium_min_rotation_deg),
+            "hard": (lo > cfg.hard_min_overlap) & (hi < cfg.hard_max_overlap),
+        }
+        skipped[name] = {"anchors": 0, **{k: 0 for k in KINDS}}
+        for i, f in enumerate(scene.train):
+            choice = {}
+            for k in KINDS:
+                ok = np.nonzero(masks[k][i])[0]
+                if len(ok):
+                    choice[k] = rng.choice(ok)
+                else:
+                    skipped[name][k] += 1
+            if len(choice) < len(KINDS):
+                skipped[name]["anchors"] += 1
+                continue
+            out.scenes.append(name)
+            out.anchor.append(f.name)
+            for k, j in choice.items():
+                out.partner[k].append(scene.train[cand[i, j]].name)
+                out.theta1[k].append(th1[i, j])
+                out.theta2[k].append(th2[i, j])
+                out.rotation_deg[k].append(rot[i, j])
+    for d in (out.theta1, out.theta2, out.rotation_deg):
+        for k in KINDS:
+            d[k] = np.asarray(d[k], np.float64)
+    return out, skipped
