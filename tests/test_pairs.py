@@ -1,0 +1,210 @@
+import numpy as np
+import pytest
+
+from distillpose_jax import geometry as G
+from distillpose_jax.data import DatasetError, load_dataset, load_scene
+from distillpose_jax.data import mining, pairs as P
+from distillpose_jax.data.pipeline import EpochSampler, ImageStore, PairSource, QuadSource, augment_images, padded_batches
+
+TINY_CAMNET = mining.CamNetConfig(candidates=31, easy_min_overlap=0.3, medium_min_overlap=0.15,
+                                  medium_min_rotation_deg=15.0, hard_min_overlap=0.01, hard_max_overlap=0.3, stride=4)
+
+
+def test_released_format_round_trips_exactly(nnnet_sample, tmp_path):
+    lst = P.read_nnnet_pairs(nnnet_sample)
+    assert len(lst) == 298
+    assert lst.db[0] == "/seq-03/frame-000204.color.png" and lst.scenes[0] == "stairs"
+    out = tmp_path / "pairs.txt"
+    P.write_nnnet_pairs(out, lst)
+    assert out.read_text() == nnnet_sample.read_text()
+    assert not P.scene_mapping_path(out).exists()  # 7-Scenes ids need no mapping file
+    # The released list's relative poses are broad (the issue quotes a median |t| of about 0.96 m).
+    assert 0.5 < np.median(np.linalg.norm(lst.t, axis=1)) < 1.5
+
+
+def test_custom_scene_mapping_round_trip(tmp_path):
+    lst = P.PairList(["/seq-01/frame-000001.color.png"], ["/seq-01/frame-000002.color.png"], ["myroom"],
+                     np.array([[0.1, 0.2, 0.3]]), np.array([[1.0, 0, 0, 0]]))
+    out = tmp_path / "p.txt"
+    P.write_nnnet_pairs(out, lst)
+    assert out.read_text().split()[2] == "0"
+    assert P.read_nnnet_pairs(out).scenes == ["myroom"]
+
+
+@pytest.mark.parametrize("line, message", [
+    ("/a /b 0 1 2 3 1 0 0", r"p.txt:2: expected 10 columns"),
+    ("/a /b 0 1 2 x 1 0 0 0", r"p.txt:2: scene id and pose columns must be numeric"),
+    ("/a /b 0 1 2 3 1 1 0 0", r"p.txt:2: quaternion norm is 1.414214, not unit"),
+    ("/a /b 9 1 2 3 1 0 0 0", r"p.txt:2: scene id 9 outside the mapping 0..6"),
+])
+def test_malformed_pair_lines(tmp_path, line, message):
+    path = tmp_path / "p.txt"
+    path.write_text("/a /b 0 1 2 3 1 0 0 0\n" + line + "\n")
+    with pytest.raises(DatasetError, match=message):
+        P.read_nnnet_pairs(path)
+
+
+def test_released_labels_match_the_geometry_module(nnnet_sample, sample_root):
+    """The convention check: released labels are t_q - t_db and q_db^-1 q_q (on the frames we have)."""
+    scene = load_scene(sample_root, "redkitchen")
+    lst = P.read_nnnet_pairs(nnnet_sample)
+    with pytest.raises(DatasetError, match="names scene 'stairs', not in the dataset"):
+        P.check_pairs_against(lst, {"redkitchen": scene}, nnnet_sample)
+    # Our own labels for sample frames obey the same definition as the released list.
+    a, b = scene.train[0], scene.train[5]
+    t, q = P.pair_labels([a], [b])
+    np.testing.assert_allclose(t[0], b.t - a.t, atol=1e-6)
+    np.testing.assert_allclose(G.quat_to_rotmat(q[0]), a.pose[:3, :3].T @ b.pose[:3, :3], atol=2e-3)
+    assert q[0, 0] >= 0
+
+
+def test_pair_list_naming_a_missing_frame(tiny_synthetic):
+    scenes = load_dataset(tiny_synthetic)
+    lst = P.PairList(["/seq-01/frame-000001.color.png"], ["/seq-09/frame-000002.color.png"], ["synth00"],
+                     np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
+    with pytest.raises(DatasetError, match=r"pair 1 names frame synth00/seq-09/frame-000002.color.png"):
+        P.check_pairs_against(lst, scenes, "x.txt")
+
+
+def test_generated_nnnet_pairs(tiny_synthetic, tmp_path):
+    scenes = load_dataset(tiny_synthetic)
+    cfg = mining.NNNetPairConfig(pairs_per_frame=3, candidates=31, min_overlap=0.1, stride=4)
+    lst = mining.make_nnnet_pairs(scenes, cfg, progress=False)
+    assert len(lst) > 50
+    train_names = {s: {f.name for f in sc.train} for s, sc in scenes.items()}
+    by = {s: sc.by_name() for s, sc in scenes.items()}
+    for s, a, b in zip(lst.scenes, lst.db, lst.query):
+        assert a in train_names[s] and b in train_names[s] and a != b
+    assert np.all(lst.overlap >= cfg.min_overlap)
+    # Labels agree with the geometry module, and the file round-trips to 1e-6.
+    fa = [by[s][a] for s, a in zip(lst.scenes, lst.db)]
+    fb = [by[s][b] for s, b in zip(lst.scenes, lst.query)]
+    np.testing.assert_allclose(lst.t, np.stack([f.t for f in fb]) - np.stack([f.t for f in fa]), atol=1e-5)
+    out = tmp_path / "gen.txt"
+    P.write_nnnet_pairs(out, lst)
+    back = P.read_nnnet_pairs(out)
+    assert P.scene_mapping_path(out).is_file() and back.scenes == lst.scenes
+    np.testing.assert_allclose(back.t, lst.t, atol=1e-6)
+    # No near-duplicates: every pair moves or turns.
+    rot = np.degrees(2 * np.arccos(np.clip(np.abs(lst.q[:, 0]), 0, 1)))
+    assert not np.any((np.linalg.norm(lst.t, axis=1) < cfg.min_translation_m) & (rot < cfg.min_rotation_deg))
+
+
+def test_quadruplet_thresholds_and_round_trip(tiny_synthetic, tmp_path):
+    scenes = load_dataset(tiny_synthetic)
+    quads, skipped = mining.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)
+    assert len(quads) > 10
+    c = TINY_CAMNET
+    lo = {k: np.minimum(quads.theta1[k], quads.theta2[k]) for k in P.KINDS}
+    hi = {k: np.maximum(quads.theta1[k], quads.theta2[k]) for k in P.KINDS}
+    assert np.all(lo["easy"] > c.easy_min_overlap) and np.all(quads.rotation_deg["easy"] < c.easy_max_rotation_deg)
+    assert np.all(lo["medium"] > c.medium_min_overlap) and np.all(quads.rotation_deg["medium"] > c.medium_min_rotation_deg)
+    assert np.all(lo["hard"] > c.hard_min_overlap) and np.all(hi["hard"] < c.hard_max_overlap)
+    # Stored statistics agree with a fresh computation from the frames.
+    by = {s: sc.by_name() for s, sc in scenes.items()}
+    from distillpose_jax.data import load_depth
+    for i in range(0, len(quads), 7):
+        a, e = by[quads.scenes[i]][quads.anchor[i]], by[quads.scenes[i]][quads.partner["hard"][i]]
+        intr = scenes[quads.scenes[i]].intrinsics
+        th1 = float(G.frustum_overlap(load_depth(a.depth_path), a.pose, e.pose, intr.K, intr.image_size, c.stride))
+        np.testing.assert_allclose(th1, quads.theta1["hard"][i], atol=1e-6)
+        np.testing.assert_allclose(float(G.rotation_error_deg(a.q, e.q)), quads.rotation_deg["hard"][i], atol=1e-3)
+    # Every anchor is accounted for: kept or reported as skipped.
+    assert len(quads) + sum(s["anchors"] for s in skipped.values()) == sum(len(s.train) for s in scenes.values())
+    out = tmp_path / "q.txt"
+    P.write_quadruplets(out, quads)
+    back = P.read_quadruplets(out)
+    assert back.anchor == quads.anchor and back.partner == quads.partner
+    np.testing.assert_allclose(back.theta2["medium"], quads.theta2["medium"], atol=1e-6)
+
+
+def test_camnet_needs_depth_nnnet_does_not(tiny_synthetic, tmp_path):
+    import shutil
+
+    shutil.copytree(tiny_synthetic / "synth00", tmp_path / "synth00")
+    for p in (tmp_path / "synth00").glob("seq-*/*.depth.png"):
+        p.unlink()
+    scenes = load_dataset(tmp_path)
+    with pytest.raises(DatasetError, match="CamNet quadruplets need depth"):
+        mining.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)
+    lst = mining.make_nnnet_pairs(scenes, mining.NNNetPairConfig(candidates=20, min_overlap=0.1, stride=4), progress=False)
+    assert len(lst) > 0
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tiny_synthetic, tmp_path_factory):
+    scenes = load_dataset(tiny_synthetic)
+    return scenes, ImageStore(scenes, 32, cache_dir=tmp_path_factory.mktemp("imgcache"), progress=False)
+
+
+def test_image_store_caches_resized_images(tiny_store):
+    scenes, store = tiny_store
+    f = scenes["synth01"].test[3]
+    img = store.images[store.frames_rows([f])[0]]
+    assert img.shape == (32, 32, 3) and img.dtype == np.uint8
+    import cv2
+    from distillpose_jax.data import load_color
+    np.testing.assert_array_equal(img, cv2.resize(load_color(f.color_path), (32, 32), interpolation=cv2.INTER_AREA))
+    again = ImageStore(scenes, 32, cache_dir=store.path.parent, progress=False)
+    assert again.path == store.path  # reused, not rebuilt
+
+
+@pytest.mark.parametrize("frame", ["world", "camera"])
+def test_swap_augmentation_inverts_labels(tiny_store, frame):
+    scenes, store = tiny_store
+    lst = mining.make_nnnet_pairs(scenes, mining.NNNetPairConfig(candidates=20, min_overlap=0.1, stride=4), progress=False)
+    src = PairSource.from_pairs(store, lst, scenes, frame=frame, swap=True, seed=3)
+    idx = np.arange(len(src))
+    b = src.batch(idx, epoch=0)
+    flipped = np.any(b["img_db"] != store.images[src.db_rows], axis=(1, 2, 3))
+    assert 0 < flipped.sum() < len(idx)
+    # Whatever the swap did, each label is exactly the relative pose of the images as presented.
+    frames = {r: f for sc in scenes.values() for f in sc.train + sc.test for r in store.frames_rows([f])}
+    rows_db = np.where(flipped, src.q_rows, src.db_rows)
+    rows_q = np.where(flipped, src.db_rows, src.q_rows)
+    for i in range(0, len(idx), 5):
+        a, c = frames[rows_db[i]], frames[rows_q[i]]
+        t, q = G.relative_pose(a.t, a.q, c.t, c.q, frame=frame)
+        np.testing.assert_allclose(b["t"][i], t, atol=1e-4)
+        assert float(G.rotation_error_deg(b["q"][i], q)) < 0.05
+
+
+def test_quad_source_labels(tiny_store):
+    scenes, store = tiny_store
+    quads, _ = mining.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)
+    src = QuadSource.from_quadruplets(store, quads, scenes, swap=False)
+    b = src.batch(np.arange(4), 0)
+    assert b["images"].shape == (4, 4, 32, 32, 3)
+    by = {s: sc.by_name() for s, sc in scenes.items()}
+    a, m = by[quads.scenes[1]][quads.anchor[1]], by[quads.scenes[1]][quads.partner["medium"][1]]
+    np.testing.assert_allclose(b["alpha"][1, 1], float(G.angular_distance(a.q, m.q)), atol=1e-6)
+    np.testing.assert_allclose(b["d1"][1, 1], 1 - quads.theta1["medium"][1], atol=1e-6)
+    np.testing.assert_allclose(b["t"][1, 1], m.t - a.t, atol=1e-5)
+
+
+def test_sampler_is_reproducible_and_resumable():
+    s = EpochSampler(103, 10, seed=5)
+    assert s.steps_per_epoch == 10
+    epoch0 = np.concatenate([s.indices(0, k) for k in range(10)])
+    assert len(set(epoch0)) == 100  # no repeats inside an epoch; the tail of 3 is dropped
+    assert not np.array_equal(s.indices(1, 0), s.indices(0, 0))
+    # Resuming at global step 23 = epoch 2, step 3 gives exactly the batch an uninterrupted run sees.
+    assert s.position(23) == (2, 3)
+    np.testing.assert_array_equal(EpochSampler(103, 10, seed=5).indices(*s.position(23)), s.indices(2, 3))
+    batches = list(padded_batches(7, 3))
+    assert [m.sum() for _, m in batches] == [3, 3, 1]
+
+
+def test_augmentation_is_deterministic_and_bounded():
+    imgs = np.random.default_rng(0).integers(0, 256, (3, 2, 16, 16, 3)).astype(np.uint8)
+    seeds = np.array([1, 2, 3], np.uint32)
+    a = np.asarray(augment_images(seeds, imgs))
+    b = np.asarray(augment_images(seeds, imgs))
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == imgs.shape and a.min() >= 0 and a.max() <= 255
+    c = np.asarray(augment_images(np.array([1, 2, 4], np.uint32), imgs))
+    np.testing.assert_array_equal(a[:2], c[:2])
+    assert not np.allclose(a[2], c[2])
+    assert not np.allclose(a[0, 0], a[0, 1])  # each image of an example gets its own draw
+    same = np.asarray(augment_images(seeds, imgs, jitter=0.0, blur_prob=0.0))
+    np.testing.assert_allclose(same, imgs, atol=1e-3)  # no-op settings leave images untouched
