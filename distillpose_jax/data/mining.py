@@ -52,13 +52,14 @@ class CamNetConfig:
     seed: int = 0
 
 
-def scene_depths(scene: Scene, stride: int, assumed_depth_m: float | None = None, progress: bool = True) -> np.ndarray:
-    """Subsampled depth (N, h, w) of the scene's training frames (metres, 0 = invalid)."""
+def scene_depths(scene: Scene, stride: int, assumed_depth_m: float | None = None, progress: bool = True,
+                 frames=None) -> np.ndarray:
+    """Subsampled depth (N, h, w) of the scene's training frames (or ``frames``), metres, 0 = invalid."""
     from tqdm.auto import tqdm
 
     intr = scene.intrinsics
     shape = (len(range(0, intr.height, stride)), len(range(0, intr.width, stride)))
-    frames = scene.train
+    frames = scene.train if frames is None else frames
     if any(f.depth_path is None for f in frames):
         if assumed_depth_m is None:
             missing = next(f for f in frames if f.depth_path is None)
@@ -91,20 +92,33 @@ def bilateral_overlaps(depth_a, pose_a, depth_c, pose_c, K, image_size, stride):
 
 
 def _candidate_stats(scene: Scene, depths: np.ndarray, rng: np.random.Generator, n_candidates: int, stride: int,
-                     progress: bool, chunk: int = 16):
-    """For every training frame, random candidates and their (theta1, theta2, rotation, translation)."""
+                     progress: bool, anchors=None, anchor_depths=None, chunk: int = 16):
+    """For every anchor, random training-frame candidates and their (theta1, theta2, rotation, translation).
+
+    Anchors default to the training frames themselves (a frame is never its own
+    candidate); validation uses test frames as anchors against training candidates.
+    """
     from tqdm.auto import tqdm
 
-    n = len(scene.train)
-    if n < 2:
-        raise DatasetError(f"{scene.root}: needs at least 2 training frames to make pairs, has {n}")
-    c = min(n_candidates, n - 1)
+    train = scene.train
+    self_pairs = anchors is None
+    if self_pairs:
+        anchors, anchor_depths = train, depths
+    n_train, n = len(train), len(anchors)
+    if n_train < 2:
+        raise DatasetError(f"{scene.root}: needs at least 2 training frames to make pairs, has {n_train}")
+    c = min(n_candidates, n_train - 1 if self_pairs else n_train)
     cand = np.empty((n, c), np.int64)
     for i in range(n):
-        others = rng.choice(n - 1, c, replace=False)
-        cand[i] = others + (others >= i)  # skip i itself
-    poses = np.stack([f.pose for f in scene.train]).astype(np.float32)
-    quats = np.stack([f.q for f in scene.train])
+        if self_pairs:
+            others = rng.choice(n_train - 1, c, replace=False)
+            cand[i] = others + (others >= i)  # skip i itself
+        else:
+            cand[i] = rng.choice(n_train, c, replace=False)
+    poses = np.stack([f.pose for f in train]).astype(np.float32)
+    quats = np.stack([f.q for f in train])
+    a_poses = np.stack([f.pose for f in anchors]).astype(np.float32)
+    a_quats = np.stack([f.q for f in anchors])
     K = jnp.asarray(scene.intrinsics.K, jnp.float32)
     size = scene.intrinsics.image_size
     th1 = np.empty((n, c), np.float32)
@@ -113,14 +127,15 @@ def _candidate_stats(scene: Scene, depths: np.ndarray, rng: np.random.Generator,
                       disable=not progress, file=sys.stderr):
         idx = np.arange(start, min(start + chunk, n))
         pad = np.concatenate([idx, np.full(chunk - len(idx), idx[-1])])  # fixed shape: one compilation
-        a, b = bilateral_overlaps(depths[pad], poses[pad], depths[cand[pad]], poses[cand[pad]], K, size, stride)
+        a, b = bilateral_overlaps(anchor_depths[pad], a_poses[pad], depths[cand[pad]], poses[cand[pad]], K, size, stride)
         th1[idx], th2[idx] = np.asarray(a)[: len(idx)], np.asarray(b)[: len(idx)]
-    rot = np.asarray(G.rotation_error_deg(quats[:, None], quats[cand]))
-    trans = np.linalg.norm(poses[:, None, :3, 3] - poses[cand][..., :3, 3], axis=-1)
+    rot = np.asarray(G.rotation_error_deg(a_quats[:, None], quats[cand]))
+    trans = np.linalg.norm(a_poses[:, None, :3, 3] - poses[cand][..., :3, 3], axis=-1)
     return cand, th1, th2, rot, trans
 
 
-def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairConfig(), progress: bool = True) -> PairList:
+def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairConfig(), progress: bool = True,
+                     query_split: str = "train") -> PairList:
     """NN-Net-style pairs: per training frame, partners with sufficiently overlapping views.
 
     Valid partners overlap at least ``min_overlap`` in both directions, not both
@@ -129,6 +144,8 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
     valid ones, partners are drawn with weights inverse to the density of their
     (translation, rotation) bin, so the relative-pose distribution is broad.
     The frame itself is the query (img2), the partner the database image (img1).
+    ``query_split="test"`` makes held-out validation pairs: test frames as queries,
+    training frames as database images.
     """
     rng = np.random.default_rng(cfg.seed)
     db, query, names = [], [], []
@@ -138,7 +155,14 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
         depths = scene_depths(scene, cfg.stride, None if has_depth else cfg.assumed_depth_m, progress)
         if not has_depth and progress:
             print(f"{scene.name}: no depth, pose-based overlaps with an assumed depth of {cfg.assumed_depth_m} m", file=sys.stderr)
-        cand, th1, th2, rot, trans = _candidate_stats(scene, depths, rng, cfg.candidates, cfg.stride, progress)
+        anchors = scene.frames(query_split)
+        anchor_depths = None
+        if query_split != "train":
+            anchor_depths = scene_depths(scene, cfg.stride, None if has_depth else cfg.assumed_depth_m, progress,
+                                         frames=anchors)
+        cand, th1, th2, rot, trans = _candidate_stats(scene, depths, rng, cfg.candidates, cfg.stride, progress,
+                                                      anchors=None if query_split == "train" else anchors,
+                                                      anchor_depths=anchor_depths)
         lo = np.minimum(th1, th2)
         hi = np.maximum(th1, th2)
         dup = (trans < cfg.min_translation_m) & (rot < cfg.min_rotation_deg)
@@ -148,7 +172,7 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
         r_bins = np.quantile(rot[valid], np.linspace(0, 1, 6)[1:-1]) if valid.any() else np.zeros(4)
         cell = np.digitize(trans, t_bins) * 5 + np.digitize(rot, r_bins)
         counts = np.bincount(cell[valid], minlength=25).astype(np.float64)
-        for i, f in enumerate(scene.train):
+        for i, f in enumerate(anchors):
             ok = np.nonzero(valid[i])[0]
             if len(ok) == 0:
                 continue

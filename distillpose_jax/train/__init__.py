@@ -1,0 +1,1 @@
+"""Training: pure steps (``steps``), the driver with checkpoints and resume (``loop``)."""

@@ -1,0 +1,174 @@
+"""Pure train and eval steps: ``(state, batch) -> (state, metrics)``; static settings bound with partial.
+
+Batches (see ``data.pipeline``):
+* pairs: ``img_db, img_q`` (B, S, S, 3) uint8, ``t`` (B, 3), ``q`` (B, 4), ``seed`` (B,), ``mask`` (B,)
+* quadruplets: ``images`` (B, 4, S, S, 3) (anchor, easy, medium, hard), ``t`` (B, 3, 3), ``q`` (B, 3, 4),
+  ``alpha``, ``d1``, ``d2`` (B, 3) per partner, ``swap`` (B,), ``seed``, ``mask``
+
+Parameters are ``{'model': ..., ['log_vars': {'pose', 'aux'}]}``: the homoscedastic
+log-variances live beside the model's weights, are trained with them, never get
+weight decay, and are reported in the metrics.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax.training import train_state
+
+from distillpose_jax import geometry as G
+from distillpose_jax import losses as L
+from distillpose_jax.data.pipeline import augment_images
+
+PAIR_AUX = {"PA": (0, 1), "EA": (0, 1), "PF": (0, 1, 2), "EF": (0, 1, 2)}  # partner columns: easy, medium, hard
+
+
+class TrainState(train_state.TrainState):
+    batch_stats: Any = None
+
+
+def make_optimizer(opt_cfg, has_log_vars: bool = False) -> optax.GradientTransformation:
+    """Adam or SGD (with momentum), optional warm-up, clipping and decoupled weight decay (not on log-variances)."""
+    lr = opt_cfg.lr
+    if opt_cfg.warmup_steps:
+        lr = optax.linear_schedule(0.0, opt_cfg.lr, opt_cfg.warmup_steps)
+    parts = []
+    if opt_cfg.grad_clip:
+        parts.append(optax.clip_by_global_norm(opt_cfg.grad_clip))
+    if opt_cfg.weight_decay:
+        mask = lambda p: {k: jax.tree_util.tree_map(lambda _: k != "log_vars", v) for k, v in p.items()}  # noqa: E731
+        parts.append(optax.add_decayed_weights(opt_cfg.weight_decay, mask=mask))
+    if opt_cfg.optimizer == "adam":
+        parts.append(optax.adam(lr))
+    else:
+        parts.append(optax.sgd(lr, momentum=opt_cfg.momentum or None))
+    return optax.chain(*parts)
+
+
+def _augment(batch_images, seeds, augment_cfg, salt: int):
+    if augment_cfg is None:
+        return batch_images.astype(jnp.float32)
+    return augment_images(seeds, batch_images, augment_cfg.color_jitter, augment_cfg.blur_prob, salt)
+
+
+# ------------------------------------------------------------------ pretraining (layerwise)
+
+def pretrain_loss(params, batch_stats, batch, *, model, beta, augment_cfg, train: bool = True):
+    imgs = _augment(jnp.stack([batch["img_db"], batch["img_q"]], 1), batch["seed"], augment_cfg if train else None, 1)
+    variables = {"params": params["model"], "batch_stats": batch_stats}
+    if train:
+        out, upd = model.apply(variables, imgs[:, 0], imgs[:, 1], train=True, mutable=["batch_stats"])
+        new_stats = upd["batch_stats"]
+    else:
+        out, new_stats = model.apply(variables, imgs[:, 0], imgs[:, 1], train=False), batch_stats
+    per_head = [L.pose_loss(t, q, batch["t"], batch["q"], beta, batch["mask"]) for t, q in out["poses"]]
+    loss = sum(per_head)
+    metrics = {"loss": loss, **{f"loss_P{i + 1}": v for i, v in enumerate(per_head)}}
+    return loss, (new_stats, metrics, out)
+
+
+def pretrain_step(state: TrainState, batch, *, model, beta: float, augment_cfg):
+    grad_fn = jax.value_and_grad(pretrain_loss, has_aux=True)
+    (_, (stats, metrics, _)), grads = grad_fn(state.params, state.batch_stats, batch, model=model, beta=beta,
+                                               augment_cfg=augment_cfg)
+    state = state.apply_gradients(grads=grads, batch_stats=stats)
+    metrics["grad_norm"] = optax.global_norm(grads)
+    return state, metrics
+
+
+def pose_errors(t_hat, q_hat, t, q):
+    """Retrieval-free errors of a relative pose: metres and degrees (= absolute errors after composing)."""
+    return G.translation_error(t_hat, t), G.rotation_error_deg(q_hat, q)
+
+
+def pretrain_eval_step(state: TrainState, batch, *, model):
+    """Per-example errors of every head (masked rows carry mask = 0)."""
+    variables = {"params": state.params["model"], "batch_stats": state.batch_stats}
+    out = model.apply(variables, batch["img_db"], batch["img_q"], train=False)
+    errs = {}
+    for i, (t_hat, q_hat) in enumerate(out["poses"]):
+        errs[f"P{i + 1}_t"], errs[f"P{i + 1}_r"] = pose_errors(t_hat, q_hat, batch["t"], batch["q"])
+    errs["mask"] = batch["mask"]
+    return errs
+
+
+# ------------------------------------------------------------------ fine-tuning (distilled + auxiliary)
+
+def finetune_loss(params, batch_stats, batch, *, model, aux: str | None, homoscedastic: bool, beta: float,
+                  margin: float, aux_weight: float, augment_cfg):
+    """L_PL on the easy pair, plus the auxiliary loss on the pairs the paper names, combined plainly or with H."""
+    imgs = _augment(batch["images"], batch["seed"], augment_cfg, 2)
+    b = imgs.shape[0]
+    variables = {"params": params["model"], "batch_stats": batch_stats}
+    feats, upd = model.apply(variables, imgs.reshape((-1,) + imgs.shape[2:]), train=True,
+                             method=type(model).embed, mutable=["batch_stats"])
+    f = feats.reshape(b, 4, -1)
+    fa, partners = f[:, 0], f[:, 1:]
+    mask = batch["mask"]
+    swap = batch["swap"][:, None]
+    f_db = jnp.where(swap, partners[:, 0], fa)
+    f_q = jnp.where(swap, fa, partners[:, 0])
+    pmodel = {"params": params["model"]}
+    t_hat, q_hat = model.apply(pmodel, f_db, f_q, method=type(model).pose)
+    l_pose = L.pose_loss(t_hat, q_hat, batch["t"][:, 0], batch["q"][:, 0], beta, mask)
+    metrics = {"loss_PL": l_pose}
+    l_aux = jnp.zeros(())
+    if aux in ("PA", "PF"):
+        cols = PAIR_AUX[aux]
+        preds = [model.apply(pmodel, fa, partners[:, j], method=type(model).predict_aux) for j in cols]
+        if aux == "PA":
+            l_aux = sum(L.predicted_angle_loss(p[:, 0], batch["alpha"][:, j], mask) for p, j in zip(preds, cols)) / len(cols)
+        else:
+            l_aux = sum(L.predicted_frustum_loss(p, batch["d1"][:, j], batch["d2"][:, j], mask)
+                        for p, j in zip(preds, cols)) / len(cols)
+    elif aux == "EA":
+        cols = PAIR_AUX[aux]
+        l_aux = sum(L.enforced_angle_loss(fa, partners[:, j], batch["alpha"][:, j], mask) for j in cols) / len(cols)
+    elif aux == "EF":
+        cols = PAIR_AUX[aux]
+        l_aux = sum(L.enforced_frustum_loss(fa, partners[:, j], batch["d1"][:, j], batch["d2"][:, j], mask)
+                    for j in cols) / len(cols)
+    elif aux == "ATL":
+        l_aux = L.triplet_loss(fa, partners[:, 0], partners[:, 1], margin, mask)
+    elif aux == "FTL":
+        l_aux = L.triplet_loss(fa, partners[:, 0], partners[:, 2], margin, mask)
+    if aux is None:
+        loss = l_pose
+    elif homoscedastic:
+        lv = params["log_vars"]
+        loss = L.homoscedastic([l_pose, l_aux], [lv["pose"], lv["aux"]])
+        metrics.update(log_var_pose=lv["pose"], log_var_aux=lv["aux"])
+    else:
+        loss = l_pose + aux_weight * l_aux
+    if aux is not None:
+        metrics[f"loss_{aux}"] = l_aux
+    metrics["loss"] = loss
+    return loss, (upd["batch_stats"], metrics)
+
+
+def finetune_step(state: TrainState, batch, **kw):
+    grad_fn = jax.value_and_grad(finetune_loss, has_aux=True)
+    (_, (stats, metrics)), grads = grad_fn(state.params, state.batch_stats, batch, **kw)
+    state = state.apply_gradients(grads=grads, batch_stats=stats)
+    metrics["grad_norm"] = optax.global_norm(grads)
+    return state, metrics
+
+
+def distilled_eval_step(state: TrainState, batch, *, model):
+    """Errors of P1 of the distilled model on held-out pairs (same batch format as pretraining)."""
+    variables = {"params": state.params["model"], "batch_stats": state.batch_stats}
+    out = model.apply(variables, batch["img_db"], batch["img_q"], train=False)
+    t_hat, q_hat = out["pose"]
+    e_t, e_r = pose_errors(t_hat, q_hat, batch["t"], batch["q"])
+    return {"P1_t": e_t, "P1_r": e_r, "mask": batch["mask"]}
+
+
+def sum_metrics(acc, metrics):
+    """Device-side accumulation between log steps (no host transfer)."""
+    if acc is None:
+        return jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), dict(metrics, count=jnp.ones(())))
+    return jax.tree_util.tree_map(lambda a, m: a + m, acc, dict(metrics, count=jnp.ones(())))
+
