@@ -83,7 +83,7 @@ def check_workdir(workdir: Path, info: dict) -> None:
                 raise WorkdirError(
                     f"{workdir} holds a run with {key}={old.get(key)!r}, this command asks for {key}={info.get(key)!r}; "
                     "use another --workdir (or delete that one)")
-        a, b = _flat(old["config"]), _flat(info["config"])
+        a, b = _flat(old["config"]), _flat(json.loads(json.dumps(info["config"])))  # tuples read back as lists
         diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUME_TOLERANT)
         if diff:
             details = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diff)

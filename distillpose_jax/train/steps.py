@@ -75,7 +75,7 @@ def pretrain_step(state: TrainState, batch, *, model, beta: float, augment_cfg):
     (_, (stats, metrics, _)), grads = grad_fn(state.params, state.batch_stats, batch, model=model, beta=beta,
                                                augment_cfg=augment_cfg)
     state = state.apply_gradients(grads=grads, batch_stats=stats)
-    metrics["grad_norm"] = optax.global_norm(grads)
+    metrics["grad_norm"] = optax.tree.norm(grads)
     return state, metrics
 
 
@@ -153,7 +153,7 @@ def finetune_step(state: TrainState, batch, **kw):
     grad_fn = jax.value_and_grad(finetune_loss, has_aux=True)
     (_, (stats, metrics)), grads = grad_fn(state.params, state.batch_stats, batch, **kw)
     state = state.apply_gradients(grads=grads, batch_stats=stats)
-    metrics["grad_norm"] = optax.global_norm(grads)
+    metrics["grad_norm"] = optax.tree.norm(grads)
     return state, metrics
 
 
