@@ -186,6 +186,7 @@ FOUR_DEVICES = textwrap.dedent("""
     # SGD, not Adam: Adam divides by sqrt(v) and so amplifies float reassociation noise in tiny gradients.
     step = functools.partial(S.pretrain_step, model=model, beta=1.0, augment_cfg=None)
     results = []
+    p0 = jax.device_get(init().params)
     for devices in (jax.devices()[:1], jax.devices()):
         mesh = parallel.make_mesh(devices)
         rep, data = parallel.replicated(mesh), parallel.batch_sharded(mesh)
@@ -197,8 +198,12 @@ FOUR_DEVICES = textwrap.dedent("""
         results.append((jax.device_get(state.params), jax.device_get(state.batch_stats), float(m["loss"])))
     (p1, b1, l1), (p4, b4, l4) = results
     np.testing.assert_allclose(l1, l4, rtol=1e-5)  # per-device BatchNorm (2 pairs each) would differ by far more
-    for a, b in zip(jax.tree_util.tree_leaves((p1, b1)), jax.tree_util.tree_leaves((p4, b4))):
-        np.testing.assert_allclose(a, b, rtol=1e-3, atol=2e-4)  # float reassociation of the sharded sums
+    # The sharded update equals the single-device one to 1% of the update itself, leaf by leaf
+    # (the rest is float reassociation of the sharded sums).
+    for a0, a, b in zip(jax.tree_util.tree_leaves(p0), jax.tree_util.tree_leaves(p1), jax.tree_util.tree_leaves(p4)):
+        assert np.linalg.norm(a - b) <= 1e-2 * np.linalg.norm(a - a0) + 1e-7, (np.linalg.norm(a - b), np.linalg.norm(a - a0))
+    for a, b in zip(jax.tree_util.tree_leaves(b1), jax.tree_util.tree_leaves(b4)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)  # running BatchNorm statistics
     print("OK", l1, l4)
 """)
 
