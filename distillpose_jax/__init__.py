@@ -1,3 +1,25 @@
-"""DistillPose in JAX/Flax: lightweight camera localization with auxiliary learning."""
+"""DistillPose in JAX/Flax: lightweight camera localization with auxiliary learning.
+
+    from distillpose_jax import localize, Database, load_model
+"""
 
 __version__ = "0.1.0"
+
+_LAZY = {
+    "localize": "distillpose_jax.localization",
+    "localize_batch": "distillpose_jax.localization",
+    "Database": "distillpose_jax.localization",
+    "load_model": "distillpose_jax.localization",
+    "build_database": "distillpose_jax.localization",
+}
+
+
+def __getattr__(name):  # lazy, so `import distillpose_jax.data` does not pull in the models
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'distillpose_jax' has no attribute {name!r}")
+
+
+__all__ = list(_LAZY)

@@ -49,7 +49,7 @@ def main(argv=None) -> None:
         workdir = Path(args.workdir) if args.workdir else loop.default_workdir("pretrain")
         out = loop.run_pretrain(cfg, workdir, args.data, init, progress)
     elif args.stage == "distill":
-        from distillpose_jax.localize import save_variables
+        from distillpose_jax.localization import save_variables
 
         from_dir = Path(args.from_dir) if args.from_dir else loop.find_latest_pretrain()
         workdir = Path(args.workdir) if args.workdir else Path("runs") / "distilled"

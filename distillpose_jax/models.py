@@ -136,6 +136,13 @@ class LayerwiseModel(nn.Module):
     def poses(self, feats_db, feats_q):
         return [split_pose(head(a, b)) for head, a, b in zip(self.heads, feats_db, feats_q)]
 
+    def embed_at(self, images, layer: int):
+        """The descriptor L_layer (64, 128, 256 or 512-d), building only the stages it needs."""
+        return self.encoder(images, False)[layer - 1]
+
+    def pose_at(self, f_db, f_q, layer: int):
+        return split_pose(self.heads[layer - 1](f_db, f_q))
+
     def __call__(self, img_db, img_q, train: bool = False):
         n = img_db.shape[0]
         feats = self.embed(jnp.concatenate([img_db, img_q], 0), train)
@@ -164,6 +171,16 @@ class DistilledModel(nn.Module):
 
     def pose(self, f_db, f_q):
         return split_pose(self.P1(f_db, f_q))
+
+    def embed_at(self, images, layer: int = 1):
+        if layer != 1:
+            raise ValueError(f"the distilled model has only stage 1, asked for layer {layer}")
+        return self.embed(images, False)
+
+    def pose_at(self, f_db, f_q, layer: int = 1):
+        if layer != 1:
+            raise ValueError(f"the distilled model has only P1, asked for layer {layer}")
+        return self.pose(f_db, f_q)
 
     def predict_aux(self, f_a, f_b):
         if self.aux is None:

@@ -32,3 +32,32 @@ def tiny_synthetic(tmp_path_factory):
     root = tmp_path_factory.mktemp("synth")
     generate_dataset(root, cfg, verbose=False, workers=1)
     return root
+
+
+@pytest.fixture(scope="session")
+def tiny_cfg(tmp_path_factory):
+    """configs/tiny.py with the synthetic data cached in a temporary folder."""
+    from distillpose_jax.config import load_config
+
+    os.environ["DISTILLPOSE_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    return load_config(str(Path(__file__).resolve().parents[1] / "configs" / "tiny.py"))
+
+
+@pytest.fixture(scope="session")
+def pretrained(tiny_cfg, tmp_path_factory):
+    """A tiny pretrain workdir (one epoch of configs/tiny.py)."""
+    from distillpose_jax.train import loop
+
+    wd = tmp_path_factory.mktemp("runs") / "pretrain"
+    loop.run_pretrain(tiny_cfg, wd, progress=False)
+    return wd
+
+
+@pytest.fixture(scope="session")
+def finetuned(tiny_cfg, pretrained):
+    """A tiny 'L1 (PL+PA+H)' workdir fine-tuned from ``pretrained``."""
+    from distillpose_jax.train import loop
+
+    wd = pretrained.parent / "finetune-PL+PA+H"
+    loop.run_finetune(tiny_cfg, wd, pretrained, "PA", True, progress=False)
+    return wd

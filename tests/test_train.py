@@ -16,24 +16,10 @@ from distillpose_jax.train import loop
 from distillpose_jax.train import steps as S
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = str(ROOT / "configs" / "tiny.py")
-
-
-@pytest.fixture(scope="module")
-def tiny_cfg(tmp_path_factory):
-    os.environ["DISTILLPOSE_CACHE"] = str(tmp_path_factory.mktemp("cache"))
-    return load_config(TINY)
-
-
-@pytest.fixture(scope="module")
-def pretrained(tiny_cfg, tmp_path_factory):
-    wd = tmp_path_factory.mktemp("runs") / "pretrain"
-    out = loop.run_pretrain(tiny_cfg, wd, progress=False)
-    assert out["step"] == loop.checkpoint_manager(wd, read_only=True).latest_step()
-    return wd
 
 
 def test_pretrain_writes_the_workdir(pretrained, tiny_cfg):
+    assert loop.checkpoint_manager(pretrained, read_only=True).latest_step() == 24  # 96 pairs / batch 4
     run = json.loads((pretrained / "run.json").read_text())
     assert run["stage"] == "pretrain" and run["config"]["data"]["image_size"] == 32
     lines = [json.loads(line) for line in (pretrained / "metrics.jsonl").read_text().splitlines()]

@@ -1,0 +1,246 @@
+"""Evaluation in the paper's protocol: per scene, test frames query a database of the scene's training frames.
+
+For every row (a fine-tuned workdir, a pretrained head L1..L4, the NN-Net
+baseline, the thumbnail floor) and scene this reports the median translation (m)
+and rotation (deg) error of the retrieved neighbour ('Information Retrieval',
+the paper's first table) and of the final pose ('Pose Regression', the second),
+their average over scenes (mean of medians), and the fraction of queries within
+5 cm / 5 deg, 10 cm / 10 deg and 25 cm / 10 deg.
+
+JSON schema (``--json FILE``)::
+
+    {"dataset": str, "scenes": [str], "rows": [
+      {"name": str, "kind": str, "workdir": str,
+       "scenes": {scene: {"retrieval": {"t_median_m", "r_median_deg"},
+                          "regression": {"t_median_m", "r_median_deg"},
+                          "thresholds": {"5cm_5deg", "10cm_10deg", "25cm_10deg"}, "queries": int}},
+       "average": {same keys, means over scenes}}]}
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from distillpose_jax import geometry as G
+from distillpose_jax.data.sevenscenes import SCENES, Frame, Scene, load_color
+from distillpose_jax.paper_tables import paper_value
+
+THRESHOLDS = {"5cm_5deg": (0.05, 5.0), "10cm_10deg": (0.10, 10.0), "25cm_10deg": (0.25, 10.0)}
+THUMB_SIZE = (32, 24)
+
+
+@dataclasses.dataclass
+class RowResult:
+    name: str
+    kind: str
+    workdir: str
+    scenes: dict  # scene -> metrics
+    raw: dict  # scene -> per-query arrays (for plots)
+
+    def average(self) -> dict:
+        names = list(self.scenes)
+        avg = {}
+        for part in ("retrieval", "regression"):
+            avg[part] = {k: float(np.mean([self.scenes[s][part][k] for s in names])) for k in ("t_median_m", "r_median_deg")}
+        avg["thresholds"] = {k: float(np.mean([self.scenes[s]["thresholds"][k] for s in names])) for k in THRESHOLDS}
+        avg["queries"] = int(sum(self.scenes[s]["queries"] for s in names))
+        return avg
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "kind": self.kind, "workdir": self.workdir, "scenes": self.scenes,
+                "average": self.average()}
+
+
+def scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat) -> tuple[dict, dict]:
+    e_rt = np.asarray(G.translation_error(t_nn, t_true))
+    e_rr = np.asarray(G.rotation_error_deg(q_nn, q_true))
+    e_t = np.asarray(G.translation_error(t_hat, t_true))
+    e_r = np.asarray(G.rotation_error_deg(q_hat, q_true))
+    metrics = {
+        "retrieval": {"t_median_m": float(np.median(e_rt)), "r_median_deg": float(np.median(e_rr))},
+        "regression": {"t_median_m": float(np.median(e_t)), "r_median_deg": float(np.median(e_r))},
+        "thresholds": {k: float(np.mean((e_t <= a) & (e_r <= b))) for k, (a, b) in THRESHOLDS.items()},
+        "queries": int(len(e_t)),
+    }
+    raw = {"e_t": e_t, "e_r": e_r, "e_rt": e_rt, "e_rr": e_rr, "t_true": np.asarray(t_true), "t_nn": np.asarray(t_nn),
+           "t_hat": np.asarray(t_hat)}
+    return metrics, raw
+
+
+def _load_images(frames: Sequence[Frame], size: int) -> np.ndarray:
+    import cv2
+
+    return np.stack([cv2.resize(load_color(f.color_path), (size, size), interpolation=cv2.INTER_AREA) for f in frames])
+
+
+def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose", batch_size: int = 32,
+                   progress: bool = True, name: str | None = None) -> RowResult:
+    """One row: for each scene build the database from its training frames and localize its test frames."""
+    from tqdm.auto import tqdm
+
+    from distillpose_jax.localization import build_database, localize_batch
+
+    per_scene, raw = {}, {}
+    for sname, scene in scenes.items():
+        if not scene.test:
+            continue
+        db = build_database(model, scene.train, batch_size=batch_size, progress=False)
+        imgs = _load_images(scene.test, model.image_size)
+        outs = []
+        for start in tqdm(range(0, len(imgs), batch_size), desc=f"{name or model.name}: {sname}", unit="batch",
+                          disable=not progress, file=sys.stderr, leave=False):
+            chunk = imgs[start : start + batch_size]
+            n = len(chunk)
+            if n < batch_size:  # fixed shape, one compilation
+                chunk = np.concatenate([chunk, np.repeat(chunk[-1:], batch_size - n, 0)])
+            p = localize_batch(chunk, db, method=method)
+            outs.append((p.t[:n], p.q[:n], p.neighbour_t[:n], p.neighbour_q[:n]))
+        t_hat, q_hat, t_nn, q_nn = (np.concatenate(x) for x in zip(*outs))
+        t_true = np.stack([f.t for f in scene.test])
+        q_true = np.stack([f.q for f in scene.test])
+        per_scene[sname], raw[sname] = scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat)
+    kind = "nnnet" if method == "nnnet" else model.kind
+    return RowResult(name or model.name, kind, model.workdir, per_scene, raw)
+
+
+def thumbnail(images: np.ndarray) -> np.ndarray:
+    """Normalised tiny grey image: 32x24 grey, zero mean, unit norm."""
+    import cv2
+
+    out = []
+    for im in images:
+        g = cv2.resize(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), THUMB_SIZE, interpolation=cv2.INTER_AREA).astype(np.float32)
+        g = g.reshape(-1) - g.mean()
+        out.append(g / max(np.linalg.norm(g), 1e-6))
+    return np.stack(out)
+
+
+def evaluate_thumbnail(scenes: dict[str, Scene], size: int = 64) -> RowResult:
+    """The sanity floor: nearest database frame by thumbnail, its pose taken as the answer."""
+    per_scene, raw = {}, {}
+    for sname, scene in scenes.items():
+        if not scene.test:
+            continue
+        d = thumbnail(_load_images(scene.train, size))
+        qd = thumbnail(_load_images(scene.test, size))
+        idx = np.argmin(np.sum(qd**2, 1)[:, None] - 2 * qd @ d.T + np.sum(d**2, 1)[None], axis=1)
+        t_db = np.stack([f.t for f in scene.train])[idx]
+        q_db = np.stack([f.q for f in scene.train])[idx]
+        t_true = np.stack([f.t for f in scene.test])
+        q_true = np.stack([f.q for f in scene.test])
+        per_scene[sname], raw[sname] = scene_metrics(t_true, q_true, t_db, q_db, t_db, q_db)
+    return RowResult("Thumbnail (floor)", "thumbnail", "", per_scene, raw)
+
+
+# ------------------------------------------------------------------ reporting
+
+def _cell(v: dict) -> str:
+    return f"{v['t_median_m']:.2f}m, {v['r_median_deg']:.2f}°"
+
+
+def markdown_tables(rows: list[RowResult], with_paper: bool) -> str:
+    scenes = list(rows[0].scenes) if rows else []
+    out = []
+    for part, title in (("retrieval", "Information Retrieval Median Localization Error"),
+                        ("regression", "Pose Regression Median Localization Error")):
+        header = ["Row"] + scenes + ["Average"] + (["Paper average"] if with_paper else [])
+        out.append(f"**{title}**\n")
+        out.append("| " + " | ".join(header) + " |")
+        out.append("|" + "---|" * len(header))
+        for r in rows:
+            cells = [r.name] + [_cell(r.scenes[s][part]) for s in scenes] + [_cell(r.average()[part])]
+            if with_paper:
+                pv = paper_value(part, r.name.replace("NN-Net (ours)", "NN-Net"), "average")
+                cells.append(f"{pv[0]:.2f}m, {pv[1]:.2f}°" if pv else "-")
+            out.append("| " + " | ".join(cells) + " |")
+        out.append("")
+    th = ["Row"] + [k.replace("_", " / ") for k in THRESHOLDS]
+    out.append("**Pose regression: fraction of queries within thresholds (mean over scenes)**\n")
+    out.append("| " + " | ".join(th) + " |")
+    out.append("|" + "---|" * len(th))
+    for r in rows:
+        a = r.average()["thresholds"]
+        out.append("| " + " | ".join([r.name] + [f"{100 * a[k]:.1f}%" for k in THRESHOLDS]) + " |")
+    return "\n".join(out) + "\n"
+
+
+def plot_cdfs(rows: list[RowResult], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for r in rows:
+        e_t = np.concatenate([v["e_t"] for v in r.raw.values()])
+        e_r = np.concatenate([v["e_r"] for v in r.raw.values()])
+        for ax, e in zip(axes, (e_t, e_r)):
+            s = np.sort(e)
+            ax.plot(s, np.arange(1, len(s) + 1) / len(s), label=r.name)
+    axes[0].set_xlabel("translation error (m)")
+    axes[1].set_xlabel("rotation error (deg)")
+    for ax in axes:
+        ax.set_ylabel("fraction of queries")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7)
+    fig.suptitle("Pose regression error CDFs")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_trajectories(row: RowResult, scenes: dict[str, Scene], out_dir: Path) -> list[Path]:
+    """Top-down view per scene (the two main axes of the training camera centres)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for sname, raw in row.raw.items():
+        train = np.stack([f.t for f in scenes[sname].train])
+        mean = train.mean(0)
+        _, _, vt = np.linalg.svd(train - mean, full_matrices=False)
+        proj = lambda x: (x - mean) @ vt[:2].T  # noqa: E731
+        fig, ax = plt.subplots(figsize=(6, 5))
+        ax.plot(*proj(train).T, ".", color="0.8", ms=2, label="database (train)")
+        ax.plot(*proj(raw["t_true"]).T, "-", color="k", lw=1, label="ground truth (test)")
+        ax.plot(*proj(raw["t_nn"]).T, "x", color="tab:orange", ms=3, label="retrieved neighbour")
+        ax.plot(*proj(raw["t_hat"]).T, ".", color="tab:blue", ms=3, label=f"predicted ({row.name})")
+        ax.set_aspect("equal")
+        ax.legend(fontsize=7)
+        ax.set_title(f"{sname}: top-down trajectory")
+        fig.tight_layout()
+        p = out_dir / f"trajectory_{sname}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def is_seven_scenes(scenes: dict[str, Scene]) -> bool:
+    return bool(scenes) and set(scenes) <= set(SCENES)
+
+
+def run_evaluation(rows_spec: list[tuple[str, Callable[[], RowResult]]], scenes: dict[str, Scene], root: str,
+                   json_path: str | None = None, plot_dir: str | None = None) -> tuple[str, list[RowResult]]:
+    rows = [fn() for _, fn in rows_spec]
+    md = markdown_tables(rows, with_paper=is_seven_scenes(scenes))
+    if json_path:
+        doc = {"dataset": str(root), "scenes": list(rows[0].scenes) if rows else [], "rows": [r.to_json() for r in rows]}
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(doc, indent=1) + "\n")
+    if plot_dir:
+        d = Path(plot_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        plot_cdfs(rows, d / "error_cdf.png")
+        learned = [r for r in rows if r.kind == "distilled"] or [r for r in rows if r.kind != "thumbnail"] or rows
+        plot_trajectories(learned[0], scenes, d)
+    return md, rows

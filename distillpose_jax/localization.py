@@ -1,0 +1,365 @@
+"""Localization: load a trained model, build a descriptor database, and localize queries.
+
+Notebook use::
+
+    from distillpose_jax import localize, Database, load_model
+    model = load_model("runs/finetune-PL+PA+H")
+    db = Database.load("redkitchen.db.npz", model)      # or build_database(model, frames)
+    pose = localize(rgb_uint8_image, db)                # pose.t, pose.q, pose.index, pose.name, pose.distance
+
+``localize`` is one jitted function per (model, database shape): encode the
+query, L2 nearest neighbour over the database descriptors (matrix-product form
+with precomputed norms), the relative pose head on [f_db, f_q], and composition
+with the neighbour's absolute pose. ``method='nnnet'`` runs NN-Net's inference
+instead (k = 5 neighbours and pose filtering, ``distillpose_jax.nnnet``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from distillpose_jax import geometry as G
+from distillpose_jax.config import Config, from_dict, to_dict
+from distillpose_jax.models import DistilledModel, LayerwiseModel
+
+DB_FORMAT = "distillpose-db-v1"
+
+
+class LocalizeError(ValueError):
+    """Bad query, database or model combination; the message says which and why."""
+
+
+# ------------------------------------------------------------------ models
+
+@dataclasses.dataclass
+class LoadedModel:
+    """A trained model ready for inference, at one layer (1 for distilled models)."""
+
+    model: Any
+    variables: dict
+    image_size: int
+    frame: str
+    layer: int
+    kind: str  # "distilled" or "layerwise"
+    name: str
+    workdir: str = ""
+    _fingerprint: str | None = None
+
+    @property
+    def descriptor_dim(self) -> int:
+        return (64, 128, 256, 512)[self.layer - 1]
+
+    @property
+    def fingerprint(self) -> str:
+        """Hash of the weights and the layer: a database is only valid for the model that made it."""
+        if self._fingerprint is None:
+            h = hashlib.sha1(f"{self.kind}:{self.layer}:{self.image_size}:{self.frame}".encode())
+            for leaf in jax.tree_util.tree_leaves(self.variables):
+                h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+            self._fingerprint = h.hexdigest()[:16]
+        return self._fingerprint
+
+    def at_layer(self, layer: int) -> "LoadedModel":
+        if self.kind == "distilled" and layer != 1:
+            raise LocalizeError(f"{self.name}: a distilled model has only layer 1")
+        if not 1 <= layer <= 4:
+            raise LocalizeError(f"layer must be in 1..4, got {layer}")
+        return dataclasses.replace(self, layer=layer, name=self.name.replace(f"L{self.layer}", f"L{layer}"),
+                                   _fingerprint=None)
+
+    # jitted pieces, cached per (model, layer)
+    def embed(self, images) -> jax.Array:
+        return _embed_fn(self.model, self.layer)(self.variables, images)
+
+    def relative(self, f_db, f_q):
+        return _relative_fn(self.model, self.layer)(self.variables, f_db, f_q)
+
+
+@functools.lru_cache(maxsize=None)
+def _embed_fn(model, layer):
+    return jax.jit(lambda v, x: model.apply(v, x, layer, method=type(model).embed_at))
+
+
+@functools.lru_cache(maxsize=None)
+def _relative_fn(model, layer):
+    return jax.jit(lambda v, a, b: model.apply(v, a, b, layer, method=type(model).pose_at))
+
+
+def save_variables(workdir: str | Path, variables: dict, cfg: Config, source: str = "", aux: str | None = None) -> None:
+    """Store distilled variables as a loadable workdir (``bin/train --stage distill``)."""
+    from distillpose_jax.train.loop import checkpoint_manager
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    info = {"stage": "distilled", "aux": aux, "homoscedastic": False, "config": to_dict(cfg), "source": source,
+            "name": "L1 (distilled)"}
+    (workdir / "run.json").write_text(json.dumps(info, indent=1) + "\n")
+    mgr = checkpoint_manager(workdir)
+    import orbax.checkpoint as ocp
+
+    state = {"params": {"model": variables["params"]}, "batch_stats": variables["batch_stats"]}
+    mgr.save(0, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                        meta=ocp.args.JsonSave({"stage": "distilled", "step": 0})), force=True)
+    mgr.wait_until_finished()
+    mgr.close()
+
+
+def load_model(workdir: str | Path, layer: int | None = None) -> LoadedModel:
+    """Load the latest checkpoint of a workdir (pretrain, distilled or finetune) for inference."""
+    from distillpose_jax.train.loop import distilled_model, restore_raw
+
+    workdir = Path(workdir)
+    run_file = workdir / "run.json"
+    if not run_file.is_file():
+        raise LocalizeError(f"{workdir}: not a training workdir (no run.json)")
+    info = json.loads(run_file.read_text())
+    cfg = from_dict(Config, info["config"])
+    raw, _ = restore_raw(workdir)
+    variables = {"params": raw["params"]["model"], "batch_stats": raw["batch_stats"]}
+    if info["stage"] == "pretrain":
+        model = LayerwiseModel(head_hidden=(cfg.model.head_hidden,) * 4)
+        kind, layer = "layerwise", layer or 1
+        name = f"L{layer} (PL)"
+    else:
+        model = distilled_model(cfg, info.get("aux"))
+        kind = "distilled"
+        if layer not in (None, 1):
+            raise LocalizeError(f"{workdir}: a distilled model has only layer 1")
+        layer = 1
+        name = info.get("name", "L1")
+    variables = jax.tree_util.tree_map(jnp.asarray, variables)
+    return LoadedModel(model, variables, cfg.data.image_size, cfg.data.frame, layer, kind, name, str(workdir))
+
+
+# ------------------------------------------------------------------ images
+
+def preprocess(images, size: int) -> np.ndarray:
+    """uint8 RGB (H, W, 3) or (B, H, W, 3) of any size -> resized (B, size, size, 3) uint8, as in training.
+
+    A float array already at (.., size, size, 3) with values in [0, 255] is taken as preprocessed.
+    """
+    import cv2
+
+    arr = np.asarray(images)
+    if arr.ndim not in (3, 4):
+        raise LocalizeError(f"a query must be an RGB image (H, W, 3) or a stack (B, H, W, 3), got shape {arr.shape}")
+    if arr.shape[-1] != 3:
+        raise LocalizeError(f"a query must have 3 (RGB) channels, got {arr.shape[-1]} (shape {arr.shape})")
+    batch = arr if arr.ndim == 4 else arr[None]
+    if batch.shape[0] == 0:
+        raise LocalizeError("empty batch of queries")
+    if arr.dtype == np.uint8:
+        if batch.shape[1:3] == (size, size):
+            return batch
+        return np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in batch])
+    if np.issubdtype(arr.dtype, np.floating):
+        if batch.shape[1:3] != (size, size):
+            raise LocalizeError(f"a float query is taken as preprocessed and must be {size}x{size}, got {batch.shape[1:3]}; "
+                                "pass uint8 RGB to have it resized")
+        if not np.all(np.isfinite(batch)):
+            raise LocalizeError("query has non-finite values")
+        return batch.astype(np.float32)
+    raise LocalizeError(f"a query must be uint8 RGB (or float32 in [0, 255], preprocessed), got dtype {arr.dtype}")
+
+
+# ------------------------------------------------------------------ database
+
+@dataclasses.dataclass
+class Database:
+    """Reference frames: descriptors (N, D), absolute poses (t, q), names, scene, and the model fingerprint."""
+
+    descriptors: np.ndarray
+    t: np.ndarray
+    q: np.ndarray
+    names: list[str]
+    scene: str
+    fingerprint: str
+    layer: int = 1
+    model: LoadedModel | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"format": DB_FORMAT, "scene": self.scene, "fingerprint": self.fingerprint, "layer": self.layer,
+                "names": list(self.names)}
+        with open(path, "wb") as f:
+            np.savez(f, descriptors=self.descriptors.astype(np.float32), t=self.t.astype(np.float64),
+                     q=self.q.astype(np.float64), meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, model: LoadedModel | None = None) -> "Database":
+        path = Path(path)
+        if not path.is_file():
+            raise LocalizeError(f"{path}: database file not found")
+        try:
+            with np.load(path) as z:
+                meta = json.loads(z["meta"].tobytes().decode())
+                desc, t, q = z["descriptors"], z["t"], z["q"]
+        except (KeyError, ValueError, OSError) as e:
+            raise LocalizeError(f"{path}: not a distillpose database ({e})") from None
+        if meta.get("format") != DB_FORMAT:
+            raise LocalizeError(f"{path}: unknown database format {meta.get('format')!r}")
+        n = len(meta["names"])
+        if desc.ndim != 2 or desc.shape[0] != n or t.shape != (n, 3) or q.shape != (n, 4):
+            raise LocalizeError(f"{path}: inconsistent shapes: descriptors {desc.shape}, t {t.shape}, q {q.shape}, {n} names")
+        if not (np.all(np.isfinite(desc)) and np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
+            raise LocalizeError(f"{path}: database has non-finite descriptors or poses")
+        db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1))
+        if model is not None:
+            db.attach(model, where=str(path))
+        return db
+
+    def attach(self, model: LoadedModel, where: str = "database") -> "Database":
+        if self.descriptors.shape[1] != model.descriptor_dim:
+            raise LocalizeError(f"{where}: descriptors are {self.descriptors.shape[1]}-d, the model's layer "
+                                f"{model.layer} gives {model.descriptor_dim}-d")
+        if self.fingerprint != model.fingerprint:
+            raise LocalizeError(f"{where}: built by model {self.fingerprint}, but the model in use is "
+                                f"{model.fingerprint} ({model.name}); rebuild it with bin/build-db")
+        self.model = model
+        return self
+
+
+def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequence[str] | None = None,
+                   scene: str = "", batch_size: int = 64, progress: bool = True) -> Database:
+    """Encode reference frames (``Frame`` objects, or uint8 images with ``poses`` = (t, q)) in batches.
+
+    Batches are sharded across all devices.
+    """
+    from tqdm.auto import tqdm
+
+    from distillpose_jax import parallel
+    from distillpose_jax.data.sevenscenes import Frame, load_color
+
+    items = list(frames_or_images) if not isinstance(frames_or_images, np.ndarray) else frames_or_images
+    if len(items) == 0:
+        raise LocalizeError("cannot build a database from no frames")
+    is_frames = isinstance(items[0], Frame)
+    if is_frames:
+        t = np.stack([f.t for f in items])
+        q = np.stack([f.q for f in items])
+        names = [f.name for f in items]
+        scene = scene or items[0].scene
+    else:
+        if poses is None:
+            raise LocalizeError("images need poses=(t (N, 3), q (N, 4))")
+        t, q = (np.asarray(a, np.float64) for a in poses)
+        names = list(names) if names is not None else [str(i) for i in range(len(items))]
+    mesh = parallel.make_mesh()
+    n_dev = mesh.devices.size
+    batch_size = max(n_dev, batch_size // n_dev * n_dev)
+    sharding = parallel.batch_sharded(mesh)
+    out = []
+    for start in tqdm(range(0, len(items), batch_size), desc=f"building database{' ' + scene if scene else ''}",
+                      unit="batch", disable=not progress, file=sys.stderr):
+        chunk = items[start : start + batch_size]
+        imgs = np.stack([load_color(f.color_path) for f in chunk]) if is_frames else np.asarray(chunk)
+        imgs = preprocess(imgs, model.image_size)
+        n = len(imgs)
+        if n < batch_size:  # pad to a fixed shape: one compilation
+            imgs = np.concatenate([imgs, np.repeat(imgs[-1:], batch_size - n, 0)])
+        out.append(np.asarray(model.embed(jax.device_put(imgs, sharding)))[:n])
+    return Database(np.concatenate(out).astype(np.float32), t, q, list(names), scene, model.fingerprint, model.layer, model)
+
+
+# ------------------------------------------------------------------ localize
+
+@dataclasses.dataclass
+class Pose:
+    """Result of ``localize``: absolute pose, and the neighbour it came from. Arrays are batched for stacks."""
+
+    t: np.ndarray
+    q: np.ndarray
+    index: np.ndarray
+    name: Any
+    distance: np.ndarray
+    neighbour_t: np.ndarray
+    neighbour_q: np.ndarray
+
+    def matrix(self) -> np.ndarray:
+        return np.asarray(G.tq_to_pose(self.t, self.q))
+
+
+def nearest_neighbours(f_q, desc, desc_sq_norms, k: int = 1):
+    """Exact L2 k-NN in matrix-product form: ||f - d||^2 = ||f||^2 - 2 f.d + ||d||^2."""
+    d2 = jnp.sum(f_q * f_q, -1, keepdims=True) - 2.0 * f_q @ desc.T + desc_sq_norms[None]
+    if k == 1:
+        idx = jnp.argmin(d2, axis=-1)[:, None]
+    else:
+        idx = jax.lax.top_k(-d2, k)[1]
+    dist = jnp.sqrt(jnp.maximum(jnp.take_along_axis(d2, idx, -1), 0.0))
+    return idx, dist
+
+
+@functools.lru_cache(maxsize=None)
+def _localize_fn(model, layer: int, frame: str):
+    def fn(variables, images, desc, desc_sq, db_t, db_q):
+        f_q = model.apply(variables, images, layer, method=type(model).embed_at)
+        idx, dist = nearest_neighbours(f_q, desc, desc_sq, 1)
+        idx, dist = idx[:, 0], dist[:, 0]
+        t_rel, q_rel = model.apply(variables, desc[idx], f_q, layer, method=type(model).pose_at)
+        t, q = G.compose_pose(db_t[idx], db_q[idx], t_rel, q_rel, frame=frame)
+        return t, q, idx, dist
+
+    return jax.jit(fn)
+
+
+def _db_arrays(db: Database):
+    cache = getattr(db, "_device_arrays", None)
+    if cache is None:
+        desc = jnp.asarray(db.descriptors, jnp.float32)
+        cache = (desc, jnp.sum(desc * desc, -1), jnp.asarray(db.t, jnp.float32), jnp.asarray(db.q, jnp.float32))
+        object.__setattr__(db, "_device_arrays", cache)
+    return cache
+
+
+def localize(query, db: Database, method: str = "distillpose", model: LoadedModel | None = None) -> Pose:
+    """Absolute camera pose of one query (H, W, 3) or a stack (B, H, W, 3) against ``db``.
+
+    ``method='distillpose'`` (default): one neighbour, P_layer, no filtering.
+    ``method='nnnet'``: NN-Net's 5 neighbours and pose filtering (use a layer-4 database of a pretrained model).
+    """
+    model = model or db.model
+    if model is None:
+        raise LocalizeError("the database has no model attached: Database.load(path, model) or build_database(model, ...)")
+    if len(db) == 0:
+        raise LocalizeError("the database is empty")
+    if db.model is not model:
+        db.attach(model)
+    single = np.asarray(query).ndim == 3
+    imgs = preprocess(query, model.image_size)
+    if method == "nnnet":
+        from distillpose_jax.nnnet import localize_nnnet
+
+        out = localize_nnnet(imgs, db, model)
+    elif method == "distillpose":
+        fn = _localize_fn(model.model, model.layer, model.frame)
+        t, q, idx, dist = (np.asarray(a) for a in fn(model.variables, imgs, *_db_arrays(db)))
+        out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx])
+    else:
+        raise LocalizeError(f"method must be 'distillpose' or 'nnnet', got {method!r}")
+    if single:
+        out = Pose(out.t[0], out.q[0], out.index[0], out.name[0], out.distance[0], out.neighbour_t[0], out.neighbour_q[0])
+    return out
+
+
+def localize_batch(queries, db: Database, method: str = "distillpose", model: LoadedModel | None = None) -> Pose:
+    """``localize`` on a stack (B, H, W, 3); always returns batched arrays."""
+    q = np.asarray(queries)
+    if q.ndim != 4:
+        raise LocalizeError(f"localize_batch takes a stack (B, H, W, 3), got shape {q.shape}")
+    return localize(q, db, method, model)
