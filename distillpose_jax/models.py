@@ -49,6 +49,37 @@ def max_pool_3x3_s2(x: jax.Array) -> jax.Array:
     return nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
 
 
+class Conv(nn.Module):
+    """Bias-free 2D convolution, NHWC/HWIO, explicit padding, like torchvision's ``Conv2d(bias=False)``.
+
+    Parameter ``kernel`` (kh, kw, in, out), initialised like torchvision (He normal,
+    fan-out). XLA:CPU lowers a stride-1 3x3 convolution on maps of 2x2 or smaller
+    to a path about 70x slower than the equivalent patch matmul (532 ms against
+    7.7 ms for 64x2x2x512 here), which is what stage 4 sees at 64x64 inputs; those
+    cases are computed as that matmul, which is the same arithmetic.
+    """
+
+    features: int
+    kernel_size: tuple[int, int]
+    strides: tuple[int, int] = (1, 1)
+    padding: tuple[tuple[int, int], tuple[int, int]] = ((0, 0), (0, 0))
+
+    @nn.compact
+    def __call__(self, x):
+        kh, kw = self.kernel_size
+        init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+        kernel = self.param("kernel", init, (kh, kw, x.shape[-1], self.features))
+        h, w = x.shape[1:3]
+        if self.strides == (1, 1) and h * w <= 4 and (kh, kw) != (1, 1):
+            (pt, pb), (pl, pr) = self.padding
+            xp = jnp.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
+            oh, ow = xp.shape[1] - kh + 1, xp.shape[2] - kw + 1
+            cols = jnp.stack([xp[:, i : i + oh, j : j + ow] for i in range(kh) for j in range(kw)], axis=3)
+            return jnp.einsum("nhwkc,kco->nhwo", cols, kernel.reshape(kh * kw, x.shape[-1], self.features))
+        return jax.lax.conv_general_dilated(x, kernel.astype(x.dtype), self.strides, self.padding,
+                                            dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
 class BasicBlock(nn.Module):
     features: int
     strides: int = 1
@@ -56,12 +87,12 @@ class BasicBlock(nn.Module):
 
     def setup(self):
         s = (self.strides, self.strides)
-        self.conv1 = nn.Conv(self.features, (3, 3), s, padding=((1, 1), (1, 1)), use_bias=False)
+        self.conv1 = Conv(self.features, (3, 3), s, padding=((1, 1), (1, 1)))
         self.bn1 = nn.BatchNorm(**_BN)
-        self.conv2 = nn.Conv(self.features, (3, 3), padding=((1, 1), (1, 1)), use_bias=False)
+        self.conv2 = Conv(self.features, (3, 3), padding=((1, 1), (1, 1)))
         self.bn2 = nn.BatchNorm(**_BN)
         if self.downsample:
-            self.downsample_conv = nn.Conv(self.features, (1, 1), s, padding="VALID", use_bias=False)
+            self.downsample_conv = Conv(self.features, (1, 1), s)
             self.downsample_bn = nn.BatchNorm(**_BN)
 
     def __call__(self, x, train: bool):
@@ -80,7 +111,7 @@ class StageEncoder(nn.Module):
     def setup(self):
         if not 1 <= self.num_stages <= 4:
             raise ValueError(f"num_stages must be in 1..4, got {self.num_stages}")
-        self.conv1 = nn.Conv(64, (7, 7), (2, 2), padding=((3, 3), (3, 3)), use_bias=False)
+        self.conv1 = Conv(64, (7, 7), (2, 2), padding=((3, 3), (3, 3)))
         self.bn1 = nn.BatchNorm(**_BN)
         blocks = {}
         for stage in range(self.num_stages):

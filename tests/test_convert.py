@@ -85,7 +85,8 @@ def test_flax_features_equal_torch(torch_model, tmp_path, fmt):
     else:
         _write_safetensors(path, {k: v.numpy() for k, v in sd.items() if v.dtype == torch.float32})
     variables = load_imagenet_encoder(path, num_stages=4)
-    imgs = np.random.default_rng(0).integers(0, 256, (2, 96, 96, 3)).astype(np.uint8)
+    # 64x64 inputs give 2x2 maps in stage 4, which the encoder computes as a patch matmul: covered here too.
+    imgs = np.random.default_rng(0).integers(0, 256, (2, 64, 64, 3)).astype(np.uint8)
     feats = StageEncoder(4).apply(variables, jnp.asarray(imgs))
     mean, std = _mean_std()
     x = torch.tensor(((imgs.transpose(0, 3, 1, 2) / 255.0 - mean) / std).astype(np.float32))
