@@ -305,6 +305,36 @@ def nearest_neighbours(f_q, desc, desc_sq_norms, k: int = 1):
     return idx, dist
 
 
+@functools.partial(jax.jit, static_argnames=("chunk",))
+def nearest_neighbours_chunked(f_q, desc, desc_sq_norms, chunk: int = 65536):
+    """Exact 1-NN over a large database in chunks of ``chunk`` rows, so memory stays at (queries, chunk).
+
+    Returns (index (Q,), distance (Q,)). The scan keeps the running best distance and index.
+    """
+    n = desc.shape[0]
+    if n <= chunk:
+        idx, dist = nearest_neighbours(f_q, desc, desc_sq_norms, 1)
+        return idx[:, 0], dist[:, 0]
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+    desc = jnp.pad(desc, ((0, pad), (0, 0))).reshape(n_chunks, chunk, -1)
+    sq = jnp.pad(desc_sq_norms, (0, pad), constant_values=jnp.inf).reshape(n_chunks, chunk)
+    f_sq = jnp.sum(f_q * f_q, -1)
+
+    def body(carry, xs):
+        best_d, best_i = carry
+        d, s, k = xs
+        d2 = f_sq[:, None] - 2.0 * f_q @ d.T + s[None]
+        i = jnp.argmin(d2, -1)
+        v = jnp.take_along_axis(d2, i[:, None], -1)[:, 0]
+        better = v < best_d
+        return (jnp.where(better, v, best_d), jnp.where(better, i + k * chunk, best_i)), None
+
+    init = (jnp.full(f_q.shape[:1], jnp.inf), jnp.zeros(f_q.shape[:1], jnp.int32))
+    (best_d, best_i), _ = jax.lax.scan(body, init, (desc, sq, jnp.arange(n_chunks)))
+    return best_i, jnp.sqrt(jnp.maximum(best_d, 0.0))
+
+
 @functools.lru_cache(maxsize=None)
 def _localize_fn(model, layer: int, frame: str):
     def fn(variables, images, desc, desc_sq, db_t, db_q):

@@ -171,3 +171,18 @@ def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
         np.testing.assert_allclose(row["average"]["regression"]["t_median_m"],
                                    np.mean([s["regression"]["t_median_m"] for s in row["scenes"].values()]))
     assert (tmp_path / "plots" / "error_cdf.png").is_file() and (tmp_path / "plots" / "trajectory_synth00.png").is_file()
+
+
+def test_chunked_search_equals_the_plain_one():
+    from distillpose_jax.localization import nearest_neighbours, nearest_neighbours_chunked
+
+    rng = np.random.default_rng(0)
+    desc = jnp.asarray(rng.normal(size=(1000, 64)), jnp.float32)
+    sq = jnp.sum(desc * desc, -1)
+    q = jnp.asarray(rng.normal(size=(7, 64)), jnp.float32)
+    i_ref, d_ref = nearest_neighbours(q, desc, sq, 1)
+    i, d = nearest_neighbours_chunked(q, desc, sq, chunk=96)  # 11 chunks, the last one padded
+    np.testing.assert_array_equal(np.asarray(i), np.asarray(i_ref)[:, 0])
+    np.testing.assert_allclose(np.asarray(d), np.asarray(d_ref)[:, 0], rtol=1e-4)
+    brute = np.argmin(((np.asarray(q)[:, None] - np.asarray(desc)[None]) ** 2).sum(-1), 1)
+    np.testing.assert_array_equal(np.asarray(i), brute)

@@ -59,8 +59,11 @@ def default_workdir(stage: str, aux: str | None = None, homoscedastic: bool = Fa
 
 
 def run_name(aux: str | None, homoscedastic: bool) -> str:
-    """The paper's row name, e.g. 'L1 (PL+PA+H)'."""
-    return "L1 (PL" + (f"+{aux}" if aux else "") + ("+H" if homoscedastic else "") + ")"
+    """The paper's row name, e.g. 'L1 (PL+PA+H)'; plain PL fine-tuning is 'L1 (PL, fine-tuned)' (the paper's
+    'L1 (PL)' row is the pretrained model's first head)."""
+    if aux is None:
+        return "L1 (PL, fine-tuned)"
+    return "L1 (PL" + f"+{aux}" + ("+H" if homoscedastic else "") + ")"
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
