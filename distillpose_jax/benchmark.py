@@ -147,7 +147,7 @@ def training_throughput(cfg) -> dict:
           "q": jnp.tile(jnp.array([1.0, 0, 0, 0]), (b, 3, 1)), "alpha": jnp.zeros((b, 3)), "d1": jnp.zeros((b, 3)),
           "d2": jnp.zeros((b, 3)), "swap": jnp.zeros(b, bool), "seed": jnp.arange(b, dtype=jnp.uint32), "mask": jnp.ones(b)}
     dv = dm.init(jax.random.key(0), x, x)
-    fst = S.TrainState.create(apply_fn=dm.apply, params={"model": dv["params"], "log_vars": {"pose": 0.0, "aux": 0.0}},
+    fst = S.TrainState.create(apply_fn=dm.apply, params={"model": dv["params"], "log_vars": {"pose": jnp.zeros(()), "aux": jnp.zeros(())}},
                               batch_stats=dv["batch_stats"], tx=S.make_optimizer(OptimConfig(optimizer="sgd")))
     fstep = jax.jit(functools.partial(S.finetune_step, model=dm, aux="PA", homoscedastic=True, beta=1.0, margin=0.5,
                                       aux_weight=1.0, augment_cfg=cfg.augment))
