@@ -82,7 +82,15 @@ def localize_latency(size: int = 224, n_db: int = 10_000) -> dict:
         m = _random_model(kind, size)
         db = _random_db(m, n_db)
         out[name + "_ms"] = 1000 * _median_time(lambda: localize(img, db, method=method).t, repeats=10)
+        if name == "distillpose":
+            try:
+                localize(img, db, backend="onnx")
+                out["distillpose_onnx_encoder_ms"] = 1000 * _median_time(lambda: localize(img, db, backend="onnx").t, repeats=10)
+            except ImportError as e:
+                out["distillpose_onnx_encoder_ms"] = f"skipped: {e}"
     out["speedup"] = out["nnnet_ms"] / out["distillpose_ms"]
+    if isinstance(out.get("distillpose_onnx_encoder_ms"), float):
+        out["speedup_onnx_encoder"] = out["nnnet_ms"] / out["distillpose_onnx_encoder_ms"]
     return out
 
 
@@ -94,9 +102,20 @@ def encoder_throughput(size: int = 224, peak: float | None = None) -> dict:
     res = {"encoder_ms_batch1": 1000 * t1, "encoder_gflops": gflops}
     if peak:
         res["fraction_of_matmul_peak"] = gflops / peak
+    try:
+        sess = m.onnx_encoder()
+        xf = np.asarray(x1, np.float32)
+        t_ort = _median_time(lambda: sess.run(None, {"images": xf})[0], repeats=10)
+        res["encoder_onnxruntime_ms_batch1"] = 1000 * t_ort
+        res["encoder_onnxruntime_gflops"] = L1_GFLOP_224 * (size / 224) ** 2 / t_ort
+        if peak:
+            res["onnxruntime_fraction_of_matmul_peak"] = res["encoder_onnxruntime_gflops"] / peak
+    except ImportError as e:
+        res["encoder_onnxruntime_ms_batch1"] = f"skipped: {e}"
     for bs in (8, 32):
         xb = jnp.asarray(np.random.default_rng(0).integers(0, 256, (bs, size, size, 3)), jnp.uint8)
-        res[f"db_build_images_per_s_batch{bs}"] = bs / _median_time(lambda: m.embed(xb), repeats=3)
+        res[f"db_build_images_per_s_batch{bs}_batched"] = bs / _median_time(lambda: m.embed(xb), repeats=3)
+        res[f"db_build_images_per_s_batch{bs}_mapped"] = bs / _median_time(lambda: m.embed_many(xb), repeats=3)
     return res
 
 

@@ -81,6 +81,39 @@ class LoadedModel:
     def embed(self, images) -> jax.Array:
         return _embed_fn(self.model, self.layer)(self.variables, images)
 
+    def embed_many(self, images) -> jax.Array:
+        """Descriptors of a large batch: on CPU one image at a time under ``lax.map`` (XLA:CPU runs a
+        batched convolution on one core; mapping single images was measured 1.5x faster here), batched
+        elsewhere. Identical results."""
+        if jax.default_backend() == "cpu":
+            return _embed_map_fn(self.model, self.layer)(self.variables, images)
+        return self.embed(images)
+
+    def onnx_encoder(self):
+        """An ONNX Runtime session of this model's encoder (exported once per fingerprint into the cache).
+
+        Needs jax2onnx and onnxruntime (the ``export`` extra). Outputs match JAX within 1e-4 (tested).
+        """
+        if getattr(self, "_ort", None) is None:
+            import onnxruntime as ort
+
+            from distillpose_jax.data.defaults import cache_root
+
+            path = cache_root() / "onnx" / f"{self.fingerprint}-L{self.layer}.onnx"
+            if not path.is_file():
+                from jax2onnx import to_onnx
+
+                path.parent.mkdir(parents=True, exist_ok=True)
+                m, v, layer = self.model, self.variables, self.layer
+                tmp = path.with_suffix(".partial.onnx")
+                to_onnx(lambda x: m.apply(v, x, layer, method=type(m).embed_at), [("B", self.image_size, self.image_size, 3)],
+                        return_mode="file", output_path=str(tmp), input_names=["images"], output_names=["descriptor"])
+                tmp.rename(path)
+            opts = ort.SessionOptions()
+            opts.log_severity_level = 3
+            object.__setattr__(self, "_ort", ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"]))
+        return self._ort
+
     def relative(self, f_db, f_q):
         return _relative_fn(self.model, self.layer)(self.variables, f_db, f_q)
 
@@ -88,6 +121,12 @@ class LoadedModel:
 @functools.lru_cache(maxsize=None)
 def _embed_fn(model, layer):
     return jax.jit(lambda v, x: model.apply(v, x, layer, method=type(model).embed_at))
+
+
+@functools.lru_cache(maxsize=None)
+def _embed_map_fn(model, layer):
+    one = lambda v, im: model.apply(v, im[None], layer, method=type(model).embed_at)[0]  # noqa: E731
+    return jax.jit(lambda v, x: jax.lax.map(lambda im: one(v, im), x))
 
 
 @functools.lru_cache(maxsize=None)
@@ -272,7 +311,7 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
         n = len(imgs)
         if n < batch_size:  # pad to a fixed shape: one compilation
             imgs = np.concatenate([imgs, np.repeat(imgs[-1:], batch_size - n, 0)])
-        out.append(np.asarray(model.embed(jax.device_put(imgs, sharding)))[:n])
+        out.append(np.asarray(model.embed_many(jax.device_put(imgs, sharding)))[:n])
     return Database(np.concatenate(out).astype(np.float32), t, q, list(names), scene, model.fingerprint, model.layer, model)
 
 
@@ -336,9 +375,9 @@ def nearest_neighbours_chunked(f_q, desc, desc_sq_norms, chunk: int = 65536):
 
 
 @functools.lru_cache(maxsize=None)
-def _localize_fn(model, layer: int, frame: str):
+def _localize_fn(model, layer: int, frame: str, encode: bool = True):
     def fn(variables, images, desc, desc_sq, db_t, db_q):
-        f_q = model.apply(variables, images, layer, method=type(model).embed_at)
+        f_q = model.apply(variables, images, layer, method=type(model).embed_at) if encode else images
         idx, dist = nearest_neighbours(f_q, desc, desc_sq, 1)
         idx, dist = idx[:, 0], dist[:, 0]
         t_rel, q_rel = model.apply(variables, desc[idx], f_q, layer, method=type(model).pose_at)
@@ -357,11 +396,14 @@ def _db_arrays(db: Database):
     return cache
 
 
-def localize(query, db: Database, method: str = "distillpose", model: LoadedModel | None = None) -> Pose:
+def localize(query, db: Database, method: str = "distillpose", model: LoadedModel | None = None,
+             backend: str = "jax") -> Pose:
     """Absolute camera pose of one query (H, W, 3) or a stack (B, H, W, 3) against ``db``.
 
     ``method='distillpose'`` (default): one neighbour, P_layer, no filtering.
     ``method='nnnet'``: NN-Net's 5 neighbours and pose filtering (use a layer-4 database of a pretrained model).
+    ``backend='onnx'`` runs the encoder with ONNX Runtime (faster on CPU, see the benchmark) and the
+    search, head and composition in JAX; ``'jax'`` (default) is the reference.
     """
     model = model or db.model
     if model is None:
@@ -377,8 +419,12 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
 
         out = localize_nnnet(imgs, db, model)
     elif method == "distillpose":
-        fn = _localize_fn(model.model, model.layer, model.frame)
-        t, q, idx, dist = (np.asarray(a) for a in fn(model.variables, imgs, *_db_arrays(db)))
+        if backend not in ("jax", "onnx"):
+            raise LocalizeError(f"backend must be 'jax' or 'onnx', got {backend!r}")
+        encode = backend == "jax"
+        fn = _localize_fn(model.model, model.layer, model.frame, encode)
+        x = imgs if encode else model.onnx_encoder().run(None, {"images": np.asarray(imgs, np.float32)})[0]
+        t, q, idx, dist = (np.asarray(a) for a in fn(model.variables, x, *_db_arrays(db)))
         out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx])
     else:
         raise LocalizeError(f"method must be 'distillpose' or 'nnnet', got {method!r}")

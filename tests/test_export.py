@@ -29,3 +29,24 @@ def test_export_round_trip_random_and_real_images(finetuned, tmp_path, sample_ro
     assert name == ref.name
     np.testing.assert_allclose(t, ref.t, atol=1e-4)
     np.testing.assert_allclose(np.abs(q @ ref.q), 1.0, atol=1e-5)
+
+
+def test_onnx_backend_of_localize_matches_jax(finetuned, tmp_path, monkeypatch):
+    from distillpose_jax import build_database, load_model, localize
+    from distillpose_jax.data.resolve import load_scenes
+
+    import json
+
+    from distillpose_jax.config import Config, from_dict
+
+    cfg = from_dict(Config, json.loads((finetuned / "run.json").read_text())["config"])
+    scene = load_scenes(cfg.data)[1]["synth00"]
+    monkeypatch.setenv("DISTILLPOSE_CACHE", str(tmp_path))  # export the encoder afresh
+    model = load_model(finetuned)
+    db = build_database(model, scene.train, progress=False, batch_size=8)
+    from distillpose_jax.data import load_color
+    q = np.stack([load_color(f.color_path) for f in scene.test[:4]])
+    ref, got = localize(q, db), localize(q, db, backend="onnx")
+    np.testing.assert_array_equal(got.index, ref.index)
+    np.testing.assert_allclose(got.t, ref.t, atol=1e-4)
+    np.testing.assert_allclose(got.q, ref.q, atol=1e-4)
