@@ -63,6 +63,17 @@ def test_distilled_start_equals_pretrained_stage1(pretrained, tiny_cfg):
     assert "layer2_0" not in v["params"]["encoder"] and "PA" in v["params"]
 
 
+def test_distill_stage_is_a_loadable_workdir(pretrained, tiny_cfg, tmp_path):
+    from distillpose_jax.localization import load_model, save_variables
+
+    save_variables(tmp_path / "distilled", loop.distill(pretrained, tiny_cfg), tiny_cfg, source=str(pretrained))
+    m = load_model(tmp_path / "distilled")
+    raw, _ = loop.restore_raw(pretrained)
+    assert m.kind == "distilled" and m.descriptor_dim == 64
+    np.testing.assert_array_equal(m.variables["params"]["P1"]["hidden"]["kernel"],
+                                  raw["params"]["model"]["P1"]["hidden"]["kernel"])
+
+
 def test_loss_decreases_on_a_fixed_batch():
     from distillpose_jax.config import OptimConfig
     from distillpose_jax.models import LayerwiseModel

@@ -359,6 +359,12 @@ def distill(from_dir: str | Path, cfg: Config, aux: str | None = None, seed: int
     raw, meta = restore_raw(Path(from_dir))
     if meta.get("stage") != "pretrain":
         raise WorkdirError(f"{from_dir} holds a {meta.get('stage')} checkpoint, not a pretrain one")
+    run_file = Path(from_dir) / "run.json"
+    if run_file.is_file():  # the head widths are the pretrained model's, whatever the current config says
+        from distillpose_jax.config import from_dict
+
+        pre_cfg = from_dict(Config, json.loads(run_file.read_text())["config"])
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, head_hidden=pre_cfg.model.head_hidden))
     pre = {"params": raw["params"]["model"], "batch_stats": raw["batch_stats"]}
     model = distilled_model(cfg, aux)
     x = jnp.zeros((1, cfg.data.image_size, cfg.data.image_size, 3), jnp.uint8)
