@@ -74,9 +74,9 @@ def scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat) -> tuple[dict, dict]
 
 
 def _load_images(frames: Sequence[Frame], size: int) -> np.ndarray:
-    import cv2
+    from distillpose_jax.data.pipeline import resize_for_network
 
-    return np.stack([cv2.resize(load_color(f.color_path), (size, size), interpolation=cv2.INTER_AREA) for f in frames])
+    return np.stack([resize_for_network(load_color(f.color_path), size) for f in frames])
 
 
 def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose", batch_size: int = 32,

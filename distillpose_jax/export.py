@@ -74,8 +74,7 @@ def verify(out: Path, imgs: np.ndarray, enc_ref, head_ref) -> dict:
 
 
 def main(argv=None) -> None:
-    import cv2
-
+    from distillpose_jax.data.pipeline import resize_for_network
     from distillpose_jax.localization import load_model
 
     ap = argparse.ArgumentParser(prog="export", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -86,7 +85,7 @@ def main(argv=None) -> None:
     model = load_model(args.workdir)
     from distillpose_jax.data.sevenscenes import load_color
 
-    real = [cv2.resize(load_color(p), (model.image_size,) * 2, interpolation=cv2.INTER_AREA) for p in args.check_images]
+    real = [resize_for_network(load_color(p), model.image_size) for p in args.check_images]
     meta = export(model, args.out, np.stack(real) if real else None)
     print(f"wrote {args.out}/encoder.onnx, head.onnx, model.json; max |ONNX - JAX| = {meta['max_abs_diff']} "
           f"on {meta['checked_images']} images")

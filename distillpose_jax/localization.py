@@ -30,7 +30,7 @@ import numpy as np
 
 from distillpose_jax import geometry as G
 from distillpose_jax.config import Config, from_dict, to_dict
-from distillpose_jax.models import DistilledModel, LayerwiseModel
+from distillpose_jax.models import LayerwiseModel
 
 DB_FORMAT = "distillpose-db-v1"
 
@@ -69,21 +69,13 @@ class LoadedModel:
             self._fingerprint = h.hexdigest()[:16]
         return self._fingerprint
 
-    def at_layer(self, layer: int) -> "LoadedModel":
-        if self.kind == "distilled" and layer != 1:
-            raise LocalizeError(f"{self.name}: a distilled model has only layer 1")
-        if not 1 <= layer <= 4:
-            raise LocalizeError(f"layer must be in 1..4, got {layer}")
-        return dataclasses.replace(self, layer=layer, name=self.name.replace(f"L{self.layer}", f"L{layer}"),
-                                   _fingerprint=None)
-
     # jitted pieces, cached per (model, layer)
     def embed(self, images) -> jax.Array:
         return _embed_fn(self.model, self.layer)(self.variables, images)
 
     def embed_many(self, images) -> jax.Array:
         """Descriptors of a large batch: on CPU one image at a time under ``lax.map`` (XLA:CPU runs a
-        batched convolution on one core; mapping single images was measured 1.5x faster here), batched
+        batched convolution on one core; mapping single images measured 69 against 36 images/s here), batched
         elsewhere. Identical results."""
         if jax.default_backend() == "cpu":
             return _embed_map_fn(self.model, self.layer)(self.variables, images)
@@ -187,7 +179,7 @@ def preprocess(images, size: int) -> np.ndarray:
 
     A float array already at (.., size, size, 3) with values in [0, 255] is taken as preprocessed.
     """
-    import cv2
+    from distillpose_jax.data.pipeline import resize_for_network
 
     arr = np.asarray(images)
     if arr.ndim not in (3, 4):
@@ -200,7 +192,7 @@ def preprocess(images, size: int) -> np.ndarray:
     if arr.dtype == np.uint8:
         if batch.shape[1:3] == (size, size):
             return batch
-        return np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in batch])
+        return np.stack([resize_for_network(im, size) for im in batch])
     if np.issubdtype(arr.dtype, np.floating):
         if batch.shape[1:3] != (size, size):
             raise LocalizeError(f"a float query is taken as preprocessed and must be {size}x{size}, got {batch.shape[1:3]}; "

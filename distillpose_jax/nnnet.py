@@ -90,11 +90,11 @@ def filter_rotation(qs: np.ndarray, thr_deg: float = ROTATION_INLIER_DEG):
 
 def filter_poses(db_t, db_q, t_rel, q_rel):
     """NN-Net's pose from k neighbours' poses and relative predictions (world frame); see the module doc."""
-    t_fallback, q_fallback = (np.asarray(a) for a in G.compose_pose(db_t[0], db_q[0], t_rel[0], q_rel[0]))
-    q_hyp = np.asarray(G.compose_pose(db_t, db_q, t_rel, q_rel)[1])
+    # Every neighbour's composed pose: the rotation hypotheses, and the nearest one as the fallback.
+    t_hyp, q_hyp = (np.asarray(a) for a in G.compose_pose(db_t, db_q, t_rel, q_rel))
     t, _ = filter_translation(db_t, t_rel)
     q, _ = filter_rotation(q_hyp)
-    return (t_fallback if t is None else t), (q_fallback if q is None else q)
+    return (t_hyp[0] if t is None else t), (q_hyp[0] if q is None else q)
 
 
 def localize_nnnet(images: np.ndarray, db, model, k: int = K_NEIGHBOURS):

@@ -1,6 +1,5 @@
 """ImageNet weight import, proven on a randomly initialised PyTorch ResNet34 with torchvision's names."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

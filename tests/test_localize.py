@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from distillpose_jax import Database, build_database, load_model, localize, localize_batch
 from distillpose_jax import geometry as G
-from distillpose_jax.data import load_color, load_dataset
+from distillpose_jax.data import load_color
 from distillpose_jax.localization import LocalizeError, preprocess
 from distillpose_jax.nnnet import filter_poses, filter_rotation, filter_translation
 

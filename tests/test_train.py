@@ -1,4 +1,3 @@
-import dataclasses
 import json
 import os
 import subprocess
@@ -11,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from distillpose_jax.config import AUX_CHOICES, ConfigError, apply_overrides, load_config
+from distillpose_jax.config import AUX_CHOICES, ConfigError, apply_overrides
 from distillpose_jax.train import loop
 from distillpose_jax.train import steps as S
 

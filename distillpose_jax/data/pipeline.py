@@ -38,6 +38,13 @@ from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets
 from distillpose_jax.data.sevenscenes import DatasetError, Frame, Scene, load_color
 
 
+def resize_for_network(rgb: np.ndarray, size: int) -> np.ndarray:
+    """The network's input contract: RGB uint8 resized to (size, size) with INTER_AREA (as cached for training)."""
+    import cv2
+
+    return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
+
+
 def _frame_key(f: Frame) -> str:
     return f"{f.scene}{f.name}"
 
@@ -63,7 +70,6 @@ class ImageStore:
         self.images = np.memmap(self.path, np.uint8, "r", shape=shape)
 
     def _build(self, frames: Sequence[Frame], shape, progress: bool) -> None:
-        import cv2
         from tqdm.auto import tqdm
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -71,7 +77,7 @@ class ImageStore:
         arr = np.memmap(tmp, np.uint8, "w+", shape=shape)
         for i, f in enumerate(tqdm(frames, desc=f"caching images at {self.size}x{self.size}", unit="img",
                                    disable=not progress, file=sys.stderr)):
-            arr[i] = cv2.resize(load_color(f.color_path), (self.size, self.size), interpolation=cv2.INTER_AREA)
+            arr[i] = resize_for_network(load_color(f.color_path), self.size)
         arr.flush()
         del arr
         tmp.rename(self.path)  # only a complete file is ever used
@@ -173,26 +179,28 @@ class QuadSource:
     def from_quadruplets(cls, store: ImageStore, quads: Quadruplets, scenes: dict[str, Scene], frame: str = "world",
                          swap: bool = True, seed: int = 0, where: str = "quadruplet list") -> "QuadSource":
         by = {s: sc.by_name() for s, sc in scenes.items()}
+
+        def frames(names):
+            try:
+                return [by[s][n] for s, n in zip(quads.scenes, names)]
+            except KeyError as e:
+                raise DatasetError(f"{where}: names {e.args[0]!r}, which is not in the dataset") from None
+
         n = len(quads)
         rows = np.zeros((n, 4), np.int64)
         t = np.zeros((n, 3, 3), np.float32)
         q = np.zeros((n, 3, 4), np.float32)
         alpha = np.zeros((n, 3), np.float32)
-        try:
-            anchors = [by[s][a] for s, a in zip(quads.scenes, quads.anchor)]
-        except KeyError as e:
-            raise DatasetError(f"{where}: names {e.args[0]!r}, which is not in the dataset") from None
-        rows[:, 0] = store.frames_rows(anchors) if n else rows[:, 0]
-        for j, k in enumerate(KINDS):
-            try:
-                partners = [by[s][p] for s, p in zip(quads.scenes, quads.partner[k])]
-            except KeyError as e:
-                raise DatasetError(f"{where}: names {e.args[0]!r}, which is not in the dataset") from None
-            if not n:
-                continue
-            rows[:, 1 + j] = store.frames_rows(partners)
+        anchors = frames(quads.anchor)
+        partners = {k: frames(quads.partner[k]) for k in KINDS}
+        if n:
+            rows[:, 0] = store.frames_rows(anchors)
             ta, qa = np.stack([f.t for f in anchors]), np.stack([f.q for f in anchors])
-            tp, qp = np.stack([f.t for f in partners]), np.stack([f.q for f in partners])
+        for j, k in enumerate(KINDS):
+            if not n:
+                break
+            rows[:, 1 + j] = store.frames_rows(partners[k])
+            tp, qp = np.stack([f.t for f in partners[k]]), np.stack([f.q for f in partners[k]])
             tr, qr = G.relative_pose(ta, qa, tp, qp, frame=frame)
             t[:, j], q[:, j] = np.asarray(tr), np.asarray(qr)
             alpha[:, j] = np.asarray(G.angular_distance(qa, qp))

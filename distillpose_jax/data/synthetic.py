@@ -25,7 +25,6 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 

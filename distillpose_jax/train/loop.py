@@ -104,6 +104,13 @@ def checkpoint_manager(workdir: Path, keep: int = 3, read_only: bool = False) ->
     return ocp.CheckpointManager(Path(workdir).resolve() / "checkpoints", options=options, item_names=("state", "meta"))
 
 
+def _latest_step(workdir: Path) -> int | None:
+    mgr = checkpoint_manager(workdir, read_only=True)
+    step = mgr.latest_step()
+    mgr.close()
+    return step
+
+
 def restore_raw(workdir: Path, step: int | None = None) -> tuple[dict, dict]:
     """The latest (or given) checkpoint of a workdir as plain arrays, without knowing its structure."""
     mgr = checkpoint_manager(workdir, read_only=True)
@@ -196,7 +203,7 @@ class Trainer:
         tb = SummaryWriter(self.workdir / "tb") if jax.process_index() == 0 else None
         acc, last_log_t, last_log_step = None, time.perf_counter(), step
         start_t, start_step = time.perf_counter(), step
-        ran = 0
+        ran, val = 0, None
         try:
             while step < total:
                 epoch, in_epoch = self.sampler.position(step)
@@ -253,7 +260,8 @@ class Trainer:
         mgr.close()
         if tb:
             tb.close()
-        return {"state": state, "step": step, "val": self.validate(state), "interrupted": False}
+        # The last epoch's validation is the final one; a resumed, already finished run computes it afresh.
+        return {"state": state, "step": step, "val": val if val is not None else self.validate(state), "interrupted": False}
 
 
 # ------------------------------------------------------------------ data preparation
@@ -394,7 +402,7 @@ def run_finetune(cfg: Config, workdir: str | Path, from_dir: str | Path | None =
     has_lv = homoscedastic
     tx = S.make_optimizer(cfg.finetune, has_lv)
     start_vars = None
-    if not (workdir / "checkpoints").is_dir() or checkpoint_manager(workdir, read_only=True).latest_step() is None:
+    if not (workdir / "checkpoints").is_dir() or _latest_step(workdir) is None:
         start_vars = distill(from_dir, cfg, aux, cfg.run.seed)
 
     def init_state():
