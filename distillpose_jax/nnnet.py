@@ -28,73 +28,114 @@ TRANSLATION_INLIER_DEG = 10.0
 ROTATION_INLIER_DEG = 20.0
 
 
-def _midpoint(c1, d1, c2, d2, eps: float = 1e-6):
-    """Midpoint of the shortest segment between lines c1 + s d1 and c2 + u d2 (None when parallel)."""
+def _pair_indices(k: int) -> tuple[np.ndarray, np.ndarray]:
+    i, j = zip(*itertools.combinations(range(k), 2)) if k > 1 else ((), ())
+    return np.asarray(i, int), np.asarray(j, int)
+
+
+def _unit(v):
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+def filter_translation_batch(centres: np.ndarray, t_rel: np.ndarray, thr_deg: float = TRANSLATION_INLIER_DEG,
+                             eps: float = 1e-6):
+    """Camera centres from (B, k, 3) neighbour centres and world-frame relative translations, all queries at once.
+
+    Every pair (i, j) of rays c + s d gives the midpoint of their shortest segment as a hypothesis
+    (pairs with a^2-normalised determinant below ``eps``, i.e. near-parallel rays, give none); a
+    hypothesis h counts neighbour m as an inlier when d_m is within ``thr_deg`` (sign-agnostic) of
+    h - c_m; the hypotheses with the most inliers are averaged. Returns (centres (B, 3), inliers (B,),
+    ok (B,)): ``ok`` is False where no hypothesis has two or more inliers (the caller falls back).
+    """
+    centres, t_rel = np.asarray(centres, np.float64), np.asarray(t_rel, np.float64)
+    I, J = _pair_indices(centres.shape[1])
+    b = centres.shape[0]
+    if len(I) == 0:
+        return np.zeros((b, 3)), np.zeros(b, int), np.zeros(b, bool)
+    dirs = _unit(t_rel)
+    c1, d1, c2, d2 = centres[:, I], dirs[:, I], centres[:, J], dirs[:, J]  # (B, P, 3)
     w = c1 - c2
-    a, b, c = d1 @ d1, d1 @ d2, d2 @ d2
-    d, e = d1 @ w, d2 @ w
-    den = a * c - b * b
-    if den < eps:
-        return None
-    s = (b * e - c * d) / den
-    u = (a * e - b * d) / den
-    return 0.5 * ((c1 + s * d1) + (c2 + u * d2))
-
-
-def _angle_deg(u, v):
-    cos = abs(float(u @ v)) / max(np.linalg.norm(u) * np.linalg.norm(v), 1e-12)
-    return float(np.degrees(np.arccos(min(cos, 1.0))))
+    a, bb, c = (np.sum(x * y, -1) for x, y in ((d1, d1), (d1, d2), (d2, d2)))
+    d, e = np.sum(d1 * w, -1), np.sum(d2 * w, -1)
+    den = a * c - bb * bb
+    valid = den >= eps
+    den = np.where(valid, den, 1.0)
+    s = (bb * e - c * d) / den
+    u = (a * e - bb * d) / den
+    hyp = 0.5 * ((c1 + s[..., None] * d1) + (c2 + u[..., None] * d2))  # (B, P, 3)
+    to_h = hyp[:, :, None, :] - centres[:, None, :, :]  # (B, P, k, 3)
+    cos = np.abs(np.sum(dirs[:, None] * to_h, -1)) / np.maximum(
+        np.linalg.norm(dirs, axis=-1)[:, None] * np.linalg.norm(to_h, axis=-1), 1e-12)
+    inliers = np.degrees(np.arccos(np.minimum(cos, 1.0))) < thr_deg
+    counts = np.where(valid, inliers.sum(-1), 0)  # (B, P)
+    best = counts.max(-1)
+    chosen = (counts == best[:, None]) & valid
+    t = np.sum(hyp * chosen[..., None], 1) / np.maximum(chosen.sum(-1, keepdims=True), 1)
+    ok = best >= 2
+    return t, np.where(ok, best, 0), ok
 
 
 def filter_translation(centres: np.ndarray, t_rel: np.ndarray, thr_deg: float = TRANSLATION_INLIER_DEG):
-    """Camera centre from k neighbour centres (k, 3) and their world-frame relative translations (k, 3).
+    """One query: camera centre from k neighbour centres (k, 3) and their relative translations (k, 3).
 
     Returns (centre or None when degenerate, number of inliers).
     """
-    dirs = t_rel / np.maximum(np.linalg.norm(t_rel, axis=-1, keepdims=True), 1e-12)
-    hyps, counts = [], []
-    for i, j in itertools.combinations(range(len(centres)), 2):
-        h = _midpoint(centres[i], dirs[i], centres[j], dirs[j])
-        if h is None:
-            continue
-        n = sum(_angle_deg(dirs[m], h - centres[m]) < thr_deg for m in range(len(centres)))
-        hyps.append(h)
-        counts.append(n)
-    if not hyps or max(counts) < 2:
-        return None, 0
-    best = max(counts)
-    return np.mean([h for h, n in zip(hyps, counts) if n == best], axis=0), best
+    t, n, ok = filter_translation_batch(np.asarray(centres)[None], np.asarray(t_rel)[None], thr_deg)
+    return (t[0] if ok[0] else None), int(n[0])
 
 
-def average_quaternions(qs: np.ndarray) -> np.ndarray:
-    """Mean rotation of nearby unit quaternions: align signs to the first, average, normalise."""
+def average_quaternions(qs: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Mean rotation of nearby unit quaternions (..., k, 4): align signs to the first member, average, normalise.
+
+    ``weights`` (..., k) in {0, 1} selects the members; the first member is the first with weight 1.
+    """
     qs = np.asarray(qs, np.float64)
-    signs = np.where(qs @ qs[0] < 0, -1.0, 1.0)[:, None]
-    m = np.sum(qs * signs, 0)
-    m /= np.linalg.norm(m)
-    return m if m[0] >= 0 else -m
+    w = np.ones(qs.shape[:-1]) if weights is None else np.asarray(weights, np.float64)
+    ref = np.take_along_axis(qs, np.argmax(w > 0, -1)[..., None, None], -2)  # (..., 1, 4)
+    signs = np.where(np.sum(qs * ref, -1) < 0, -1.0, 1.0)
+    m = np.sum(qs * (signs * w)[..., None], -2)
+    m = m / np.linalg.norm(m, axis=-1, keepdims=True)
+    return np.where(m[..., :1] < 0, -m, m)
+
+
+def filter_rotation_batch(qs: np.ndarray, thr_deg: float = ROTATION_INLIER_DEG):
+    """Rotations from (B, k, 4) absolute rotation hypotheses: the mean of the largest consensus.
+
+    Each hypothesis is itself a rotation; its inliers are the hypotheses within ``thr_deg`` of it, and
+    the inlier sets of all max-consensus hypotheses are averaged. Returns (q (B, 4), inliers (B,), ok (B,)).
+    """
+    qs = np.asarray(qs, np.float64)
+    dot = np.abs(np.einsum("bic,bjc->bij", qs, qs))
+    err = np.degrees(2.0 * np.arccos(np.minimum(dot, 1.0)))
+    inliers = err < thr_deg
+    counts = inliers.sum(-1)  # (B, k)
+    best = counts.max(-1)
+    members = counts == best[:, None]
+    ok = best >= 2
+    return average_quaternions(qs, members), np.where(ok, best, 1), ok
 
 
 def filter_rotation(qs: np.ndarray, thr_deg: float = ROTATION_INLIER_DEG):
-    """Rotation from k absolute rotation hypotheses (k, 4): mean of the largest consensus."""
-    err = np.asarray(G.rotation_error_deg(qs[:, None], qs[None]))
-    inliers = err < thr_deg
-    counts = inliers.sum(1)
-    best = counts.max()
-    if best < 2:
-        return None, 1
-    # Average the inlier sets of all max-consensus hypotheses (each hypothesis is itself a rotation).
-    members = np.nonzero(counts == best)[0]
-    return average_quaternions(qs[members]), int(best)
+    """One query: rotation from k absolute rotation hypotheses (k, 4); (None, 1) without consensus."""
+    q, n, ok = filter_rotation_batch(np.asarray(qs)[None], thr_deg)
+    return (q[0] if ok[0] else None), int(n[0])
+
+
+def filter_poses_batch(db_t, db_q, t_rel, q_rel):
+    """NN-Net's poses from (B, k, .) neighbour poses and relative predictions (world frame), vectorised.
+
+    Without consensus a query falls back to its nearest neighbour's composed pose (as DistillPose).
+    """
+    t_hyp, q_hyp = (np.asarray(a) for a in G.compose_pose(db_t, db_q, t_rel, q_rel))
+    t, _, ok_t = filter_translation_batch(db_t, t_rel)
+    q, _, ok_q = filter_rotation_batch(q_hyp)
+    return np.where(ok_t[:, None], t, t_hyp[:, 0]), np.where(ok_q[:, None], q, q_hyp[:, 0])
 
 
 def filter_poses(db_t, db_q, t_rel, q_rel):
-    """NN-Net's pose from k neighbours' poses and relative predictions (world frame); see the module doc."""
-    # Every neighbour's composed pose: the rotation hypotheses, and the nearest one as the fallback.
-    t_hyp, q_hyp = (np.asarray(a) for a in G.compose_pose(db_t, db_q, t_rel, q_rel))
-    t, _ = filter_translation(db_t, t_rel)
-    q, _ = filter_rotation(q_hyp)
-    return (t_hyp[0] if t is None else t), (q_hyp[0] if q is None else q)
+    """One query's NN-Net pose from k neighbours' poses and relative predictions; see the module doc."""
+    t, q = filter_poses_batch(*(np.asarray(a)[None] for a in (db_t, db_q, t_rel, q_rel)))
+    return t[0], q[0]
 
 
 def localize_nnnet(images: np.ndarray, db, model, k: int = K_NEIGHBOURS):
@@ -112,10 +153,6 @@ def localize_nnnet(images: np.ndarray, db, model, k: int = K_NEIGHBOURS):
     b = len(images)
     f_db = desc[jnp.asarray(idx.reshape(-1))]
     t_rel, q_rel = (np.asarray(a).reshape(b, k, -1) for a in model.relative(f_db, jnp.repeat(f_q, k, axis=0)))
-    ts, qs = [], []
-    for i in range(b):
-        t, q = filter_poses(db.t[idx[i]], db.q[idx[i]], t_rel[i], q_rel[i])
-        ts.append(t)
-        qs.append(q)
+    t, q = filter_poses_batch(db.t[idx], db.q[idx], t_rel, q_rel)
     first = idx[:, 0]
-    return Pose(np.stack(ts), np.stack(qs), first, [db.names[j] for j in first], dist[:, 0], db.t[first], db.q[first])
+    return Pose(t.astype(np.float32), q.astype(np.float32), first, [db.names[j] for j in first], dist[:, 0], db.t[first], db.q[first])

@@ -1,8 +1,10 @@
+import itertools
 import json
 import subprocess
 import sys
 from pathlib import Path
 
+import chex
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ from distillpose_jax import Database, build_database, load_model, localize, loca
 from distillpose_jax import geometry as G
 from distillpose_jax.data import load_color
 from distillpose_jax.localization import LocalizeError, preprocess
-from distillpose_jax.nnnet import filter_poses, filter_rotation, filter_translation
+from distillpose_jax.nnnet import filter_poses, filter_poses_batch, filter_rotation, filter_translation
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -143,6 +145,59 @@ def test_nnnet_parallel_rays_fall_back_to_the_nearest_neighbour():
     assert t is None
     t, q_out = filter_poses(centres, q, t_rel, q)
     np.testing.assert_allclose(t, centres[0] + t_rel[0])
+
+
+def _reference_filter_poses(db_t, db_q, t_rel, q_rel, thr_t=10.0, thr_r=20.0):
+    """NN-Net's filtering written plainly, one query, loops over ray pairs and neighbours."""
+    t_hyp, q_hyp = (np.asarray(a, np.float64) for a in G.compose_pose(db_t, db_q, t_rel, q_rel))
+    dirs = [d / max(np.linalg.norm(d), 1e-12) for d in np.asarray(t_rel, np.float64)]
+    hyps = []
+    for i, j in itertools.combinations(range(len(db_t)), 2):
+        c1, d1, c2, d2 = db_t[i], dirs[i], db_t[j], dirs[j]
+        w = c1 - c2
+        a, b, c, d, e = d1 @ d1, d1 @ d2, d2 @ d2, d1 @ w, d2 @ w
+        den = a * c - b * b
+        if den < 1e-6:
+            continue
+        h = 0.5 * ((c1 + (b * e - c * d) / den * d1) + (c2 + (a * e - b * d) / den * d2))
+        n = 0
+        for m in range(len(db_t)):
+            v = h - db_t[m]
+            cos = abs(dirs[m] @ v) / max(np.linalg.norm(dirs[m]) * np.linalg.norm(v), 1e-12)
+            n += np.degrees(np.arccos(min(cos, 1.0))) < thr_t
+        hyps.append((h, n))
+    best = max([n for _, n in hyps], default=0)
+    t = np.mean([h for h, n in hyps if n == best], 0) if best >= 2 else t_hyp[0]
+    counts = [sum(float(G.rotation_error_deg(qa, qb)) < thr_r for qb in q_hyp) for qa in q_hyp]
+    if max(counts) >= 2:
+        members = [q for q, n in zip(q_hyp, counts) if n == max(counts)]
+        sel = np.stack([qq if qq @ members[0] >= 0 else -qq for qq in members]).sum(0)
+        q = sel / np.linalg.norm(sel)
+        q = q if q[0] >= 0 else -q
+    else:
+        q = q_hyp[0]
+    return t, q
+
+
+def test_nnnet_vectorised_filter_equals_the_plain_loops():
+    rng = np.random.default_rng(11)
+    cases = []
+    for seed in range(40):
+        t_q, q_q, centres, q_db, t_rel, q_rel = _neighbours(seed=seed)
+        noise = rng.normal(size=t_rel.shape) * rng.choice([0.0, 0.05, 0.5])  # exact, noisy, mostly outliers
+        q_noise = Rotation.from_rotvec(rng.normal(size=(5, 3)) * rng.choice([0.0, 0.1, 0.6])).as_quat()[:, [3, 0, 1, 2]]
+        cases.append((centres, q_db, t_rel + noise, np.asarray(G.quat_mul(q_rel, q_noise))))
+    centres = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0], [4.0, 0, 0]])
+    cases.append((centres, np.tile([[1.0, 0, 0, 0]], (5, 1)), np.tile([[1.0, 0, 0]], (5, 1)),
+                  Rotation.random(5, random_state=1).as_quat()[:, [3, 0, 1, 2]]))  # parallel rays, no consensus
+    db_t, db_q, t_rel, q_rel = (np.stack(x) for x in zip(*cases))
+    t_b, q_b = filter_poses_batch(db_t, db_q, t_rel, q_rel)
+    chex.assert_shape([t_b, q_b], [(len(cases), 3), (len(cases), 4)])
+    for i, case in enumerate(cases):
+        t_ref, q_ref = _reference_filter_poses(*case)
+        np.testing.assert_allclose(t_b[i], t_ref, atol=1e-6, err_msg=f"case {i}")
+        np.testing.assert_allclose(q_b[i], q_ref, atol=1e-6, err_msg=f"case {i}")  # both canonical (w >= 0)
+        np.testing.assert_allclose(filter_poses(*case)[0], t_ref, atol=1e-6)
 
 
 def test_nnnet_method_runs_through_localize(pretrained, scene):
