@@ -74,6 +74,7 @@ def _random_db(model, n: int):
 
 
 def localize_latency(size: int = 224, n_db: int = 10_000) -> dict:
+    """Per-query latency of both methods with both encoder backends; ratios like for like (same backend)."""
     from distillpose_jax.localization import localize
 
     img = np.random.default_rng(0).integers(0, 256, (size, size, 3)).astype(np.uint8)
@@ -82,15 +83,16 @@ def localize_latency(size: int = 224, n_db: int = 10_000) -> dict:
         m = _random_model(kind, size)
         db = _random_db(m, n_db)
         out[name + "_ms"] = 1000 * _median_time(lambda: localize(img, db, method=method).t, repeats=10)
-        if name == "distillpose":
-            try:
-                localize(img, db, backend="onnx")
-                out["distillpose_onnx_encoder_ms"] = 1000 * _median_time(lambda: localize(img, db, backend="onnx").t, repeats=10)
-            except ImportError as e:
-                out["distillpose_onnx_encoder_ms"] = f"skipped: {e}"
+        try:
+            localize(img, db, method=method, backend="onnx")
+            out[name + "_onnx_encoder_ms"] = 1000 * _median_time(
+                lambda: localize(img, db, method=method, backend="onnx").t, repeats=10)
+        except ImportError as e:
+            out[name + "_onnx_encoder_ms"] = f"skipped: {e}"
     out["speedup"] = out["nnnet_ms"] / out["distillpose_ms"]
     if isinstance(out.get("distillpose_onnx_encoder_ms"), float):
-        out["speedup_onnx_encoder"] = out["nnnet_ms"] / out["distillpose_onnx_encoder_ms"]
+        out["speedup_onnx_encoder"] = out["nnnet_onnx_encoder_ms"] / out["distillpose_onnx_encoder_ms"]
+        out["speedup_best_vs_best"] = min(out["nnnet_ms"], out["nnnet_onnx_encoder_ms"]) / out["distillpose_onnx_encoder_ms"]
     return out
 
 

@@ -336,33 +336,57 @@ def nearest_neighbours(f_q, desc, desc_sq_norms, k: int = 1):
     return idx, dist
 
 
-@functools.partial(jax.jit, static_argnames=("chunk",))
-def nearest_neighbours_chunked(f_q, desc, desc_sq_norms, chunk: int = 65536):
-    """Exact 1-NN over a large database in chunks of ``chunk`` rows, so memory stays at (queries, chunk).
+SEARCH_BLOCK_ENTRIES = 1 << 24  # query x database distances held at once (64 MiB of float32)
 
-    Returns (index (Q,), distance (Q,)). The scan keeps the running best distance and index.
+
+def search_chunk(num_queries: int, block_entries: int = SEARCH_BLOCK_ENTRIES, min_chunk: int = 4096) -> int:
+    """Database rows per block so that (queries, rows) distances stay within ``block_entries``.
+
+    Measured here (2 CPU cores, N = 1e6, 64-d): 1,000 queries take 2.35 s in 16k-row blocks against
+    6.5 s as one (1000, N) product; one query takes 16-20 ms at any block size from 4k rows to all of N.
     """
+    return max(min_chunk, block_entries // max(int(num_queries), 1))
+
+
+def nearest_neighbours_chunked(f_q, desc, desc_sq_norms, chunk: int | None = None):
+    """Exact 1-NN over a large database in blocks of ``chunk`` rows, so memory stays at (queries, chunk).
+
+    ``chunk`` defaults to ``search_chunk(len(f_q))``. Returns (index (Q,), distance (Q,)); ties go to the
+    lowest index, as with a single argmin.
+    """
+    return _nearest_chunked(f_q, desc, desc_sq_norms, chunk or search_chunk(f_q.shape[0]))
+
+
+@functools.partial(jax.jit, static_argnames=("chunk",))
+def _nearest_chunked(f_q, desc, desc_sq_norms, chunk: int):
     n = desc.shape[0]
     if n <= chunk:
         idx, dist = nearest_neighbours(f_q, desc, desc_sq_norms, 1)
         return idx[:, 0], dist[:, 0]
-    n_chunks = -(-n // chunk)
-    pad = n_chunks * chunk - n
-    desc = jnp.pad(desc, ((0, pad), (0, 0))).reshape(n_chunks, chunk, -1)
-    sq = jnp.pad(desc_sq_norms, (0, pad), constant_values=jnp.inf).reshape(n_chunks, chunk)
     f_sq = jnp.sum(f_q * f_q, -1)
 
-    def body(carry, xs):
+    def update(carry, d, s, offset):
         best_d, best_i = carry
-        d, s, k = xs
         d2 = f_sq[:, None] - 2.0 * f_q @ d.T + s[None]
         i = jnp.argmin(d2, -1)
         v = jnp.take_along_axis(d2, i[:, None], -1)[:, 0]
-        better = v < best_d
-        return (jnp.where(better, v, best_d), jnp.where(better, i + k * chunk, best_i)), None
+        better = v < best_d  # strict: an earlier block keeps a tie
+        return jnp.where(better, v, best_d), jnp.where(better, i + offset, best_i)
 
-    init = (jnp.full(f_q.shape[:1], jnp.inf), jnp.zeros(f_q.shape[:1], jnp.int32))
-    (best_d, best_i), _ = jax.lax.scan(body, init, (desc, sq, jnp.arange(n_chunks)))
+    # Slices in place: padding the database to whole blocks copied all of it on every call (one query
+    # over 1e6 entries took 87 ms that way, 16 ms this way).
+    def block(k, carry):
+        start = k * chunk
+        return update(carry, jax.lax.dynamic_slice_in_dim(desc, start, chunk),
+                      jax.lax.dynamic_slice_in_dim(desc_sq_norms, start, chunk), start)
+
+    n_full = n // chunk
+    carry = (jnp.full(f_q.shape[:1], jnp.inf), jnp.zeros(f_q.shape[:1], jnp.int32))
+    carry = jax.lax.fori_loop(0, n_full, block, carry)
+    if n > n_full * chunk:
+        start = n_full * chunk
+        carry = update(carry, desc[start:], desc_sq_norms[start:], start)
+    best_d, best_i = carry
     return best_i, jnp.sqrt(jnp.maximum(best_d, 0.0))
 
 
@@ -395,7 +419,7 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
     ``method='distillpose'`` (default): one neighbour, P_layer, no filtering.
     ``method='nnnet'``: NN-Net's 5 neighbours and pose filtering (use a layer-4 database of a pretrained model).
     ``backend='onnx'`` runs the encoder with ONNX Runtime (faster on CPU, see the benchmark) and the
-    search, head and composition in JAX; ``'jax'`` (default) is the reference.
+    search, head and composition in JAX (for either method); ``'jax'`` (default) is the reference.
     """
     model = model or db.model
     if model is None:
@@ -406,13 +430,13 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
         db.attach(model)
     single = np.asarray(query).ndim == 3
     imgs = preprocess(query, model.image_size)
+    if backend not in ("jax", "onnx"):
+        raise LocalizeError(f"backend must be 'jax' or 'onnx', got {backend!r}")
     if method == "nnnet":
         from distillpose_jax.nnnet import localize_nnnet
 
-        out = localize_nnnet(imgs, db, model)
+        out = localize_nnnet(imgs, db, model, backend=backend)
     elif method == "distillpose":
-        if backend not in ("jax", "onnx"):
-            raise LocalizeError(f"backend must be 'jax' or 'onnx', got {backend!r}")
         encode = backend == "jax"
         fn = _localize_fn(model.model, model.layer, model.frame, encode)
         x = imgs if encode else model.onnx_encoder().run(None, {"images": np.asarray(imgs, np.float32)})[0]

@@ -138,8 +138,11 @@ def filter_poses(db_t, db_q, t_rel, q_rel):
     return t[0], q[0]
 
 
-def localize_nnnet(images: np.ndarray, db, model, k: int = K_NEIGHBOURS):
-    """Batched NN-Net localisation; ``model`` is a layerwise model at layer 4 (its descriptors fill ``db``)."""
+def localize_nnnet(images: np.ndarray, db, model, k: int = K_NEIGHBOURS, backend: str = "jax"):
+    """Batched NN-Net localisation; ``model`` is a layerwise model at layer 4 (its descriptors fill ``db``).
+
+    ``backend='onnx'`` computes the query descriptors with ONNX Runtime, as DistillPose's fast path does.
+    """
     import jax.numpy as jnp
 
     from distillpose_jax.localization import LocalizeError, Pose, _db_arrays, nearest_neighbours
@@ -148,7 +151,10 @@ def localize_nnnet(images: np.ndarray, db, model, k: int = K_NEIGHBOURS):
         raise LocalizeError("NN-Net's filtering triangulates world-frame directions: use a world-frame model")
     k = min(k, len(db))
     desc, desc_sq, _, _ = _db_arrays(db)
-    f_q = model.embed(images)
+    if backend == "onnx":
+        f_q = jnp.asarray(model.onnx_encoder().run(None, {"images": np.asarray(images, np.float32)})[0])
+    else:
+        f_q = model.embed(images)
     idx, dist = (np.asarray(a) for a in nearest_neighbours(f_q, desc, desc_sq, k))
     b = len(images)
     f_db = desc[jnp.asarray(idx.reshape(-1))]

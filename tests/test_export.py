@@ -50,3 +50,25 @@ def test_onnx_backend_of_localize_matches_jax(finetuned, tmp_path, monkeypatch):
     np.testing.assert_array_equal(got.index, ref.index)
     np.testing.assert_allclose(got.t, ref.t, atol=1e-4)
     np.testing.assert_allclose(got.q, ref.q, atol=1e-4)
+
+
+def test_onnx_backend_of_nnnet_matches_jax(pretrained, tmp_path, monkeypatch):
+    """The NN-Net baseline's ORT path (layer-4 encoder exported) gives the JAX answer: the benchmark compares both."""
+    import json
+
+    from distillpose_jax import build_database, load_model, localize
+    from distillpose_jax.config import Config, from_dict
+    from distillpose_jax.data import load_color
+    from distillpose_jax.data.resolve import load_scenes
+
+    cfg = from_dict(Config, json.loads((pretrained / "run.json").read_text())["config"])
+    scene = load_scenes(cfg.data)[1]["synth00"]
+    monkeypatch.setenv("DISTILLPOSE_CACHE", str(tmp_path))
+    model = load_model(pretrained, layer=4)
+    db = build_database(model, scene.train, progress=False, batch_size=8)
+    q = np.stack([load_color(f.color_path) for f in scene.test[:4]])
+    ref, got = localize(q, db, method="nnnet"), localize(q, db, method="nnnet", backend="onnx")
+    np.testing.assert_array_equal(got.index, ref.index)
+    # Triangulating near-parallel rays amplifies the ~1e-6 descriptor differences (seen: 1e-4 on a 9.9 m centre).
+    np.testing.assert_allclose(got.t, ref.t, atol=1e-3)
+    np.testing.assert_allclose(np.abs(np.sum(got.q * ref.q, -1)), 1.0, atol=1e-5)

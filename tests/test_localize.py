@@ -236,8 +236,12 @@ def test_chunked_search_equals_the_plain_one():
     sq = jnp.sum(desc * desc, -1)
     q = jnp.asarray(rng.normal(size=(7, 64)), jnp.float32)
     i_ref, d_ref = nearest_neighbours(q, desc, sq, 1)
-    i, d = nearest_neighbours_chunked(q, desc, sq, chunk=96)  # 11 chunks, the last one padded
+    for chunk in (96, 100, 4096, None):  # 10 blocks + a remainder, 10 whole blocks, one block, the default
+        i, d = nearest_neighbours_chunked(q, desc, sq, chunk=chunk)
+        np.testing.assert_array_equal(np.asarray(i), np.asarray(i_ref)[:, 0])
+        np.testing.assert_allclose(np.asarray(d), np.asarray(d_ref)[:, 0], rtol=1e-4)
+    tied = jnp.concatenate([desc, desc])  # every entry twice: the first copy must win, as with argmin
+    i, _ = nearest_neighbours_chunked(q, tied, jnp.concatenate([sq, sq]), chunk=96)
     np.testing.assert_array_equal(np.asarray(i), np.asarray(i_ref)[:, 0])
-    np.testing.assert_allclose(np.asarray(d), np.asarray(d_ref)[:, 0], rtol=1e-4)
     brute = np.argmin(((np.asarray(q)[:, None] - np.asarray(desc)[None]) ** 2).sum(-1), 1)
     np.testing.assert_array_equal(np.asarray(i), brute)
