@@ -239,6 +239,8 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="benchmark", description=__doc__)
     ap.add_argument("--json", help="write all figures here")
     ap.add_argument("--skip", default="", help="comma-separated sections to skip: latency,encoder,search,train,pipeline,mining")
+    ap.add_argument("--xla-flags", action="store_true",
+                    help="also time the L1 encoder under alternative XLA:CPU flag sets (a fresh process each, ~2 min)")
     args = ap.parse_args(argv)
     skip = set(args.skip.split(","))
     cfg = load_config()
@@ -252,6 +254,10 @@ def main(argv=None) -> None:
         if name not in skip:
             res[name] = fn()
             print(f"{name}: " + json.dumps(res[name]), flush=True)
+    if args.xla_flags:
+        from distillpose_jax.benchmark_xla import xla_flag_study
+
+        res["xla_flags"] = xla_flag_study()
     print(json.dumps(res, indent=1))
     if args.json:
         with open(args.json, "w") as f:

@@ -1,0 +1,86 @@
+"""XLA:CPU settings for the L1 encoder (``bin/benchmark --xla-flags``): each flag set in a fresh process.
+
+Every run embeds the same random 224x224 image with the same random weights, reports the median
+latency, the GFLOP/s against a 4096^2 matmul measured in that process, and the largest difference
+from the default flags' descriptor relative to its largest entry, so a faster but different lowering shows.
+'im2col' keeps the default flags and computes every convolution as one patch matmul.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+FLAG_SETS = {
+    "default": "",
+    "oneDNN thunks": "--xla_cpu_use_onednn=true",
+    "oneDNN + dot/eltwise fusions": "--xla_cpu_use_onednn=true --xla_cpu_experimental_onednn_fusion_type=dot,eltwise",
+    "XNNPACK graph fusion (greedy)": "--xla_cpu_experimental_xnn_graph_fusion_mode=XNN_GRAPH_FUSION_MODE_GREEDY",
+    "XNN fusions dot/eltwise/reduce": "--xla_cpu_experimental_xnn_fusion_type=dot,eltwise,reduce",
+    "YNN fusions dot/eltwise/reduce": "--xla_cpu_experimental_ynn_fusion_type=dot,eltwise,reduce",
+    "XNNPACK off": "--xla_cpu_use_xnnpack=false",
+    "fast math": "--xla_cpu_enable_fast_math=true",
+    "512-bit vectors": "--xla_cpu_prefer_vector_width=512",
+    "single-threaded Eigen": "--xla_cpu_multi_thread_eigen=false",
+    "im2col": "",
+}
+
+_CHILD = r'''
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+import distillpose_jax.models as M
+from distillpose_jax.benchmark import L1_GFLOP_224, _median_time, _random_model, matmul_peak
+
+if sys.argv[1] == "im2col":
+    class PatchConv(M.Conv):
+        @M.nn.compact
+        def __call__(self, x):
+            kh, kw = self.kernel_size
+            kernel = self.param("kernel", M.nn.initializers.variance_scaling(2.0, "fan_out", "normal"),
+                                (kh, kw, x.shape[-1], self.features))
+            (pt, pb), (pl, pr) = self.padding
+            xp = jnp.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
+            sh, sw = self.strides
+            oh, ow = (xp.shape[1] - kh) // sh + 1, (xp.shape[2] - kw) // sw + 1
+            cols = jnp.concatenate([xp[:, i : i + sh * (oh - 1) + 1 : sh, j : j + sw * (ow - 1) + 1 : sw]
+                                    for i in range(kh) for j in range(kw)], axis=-1)
+            y = cols.reshape(-1, kh * kw * x.shape[-1]) @ kernel.reshape(-1, self.features)
+            return y.reshape(x.shape[0], oh, ow, self.features)
+    M.Conv = PatchConv
+m = _random_model("distilled", 224)
+x = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, 224, 224, 3)), jnp.uint8)
+t = _median_time(lambda: m.embed(x), repeats=30, warmup=3)
+np.save(sys.argv[2], np.asarray(m.embed(x)))
+print(json.dumps({"ms": 1000 * t, "gflops": L1_GFLOP_224 / t, "peak_gflops": matmul_peak()}))
+'''
+
+
+def xla_flag_study(flag_sets: dict[str, str] = FLAG_SETS) -> dict:
+    repo = str(Path(__file__).resolve().parents[1])
+    out: dict[str, dict | str] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        ref = None
+        for name, flags in flag_sets.items():
+            path = os.path.join(tmp, f"{len(out)}.npy")
+            env = dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=repo + os.pathsep + os.environ.get("PYTHONPATH", ""))
+            p = subprocess.run([sys.executable, "-c", _CHILD, "im2col" if name == "im2col" else "conv", path],
+                               env=env, capture_output=True, text=True)
+            if p.returncode:
+                out[name] = "failed: " + (p.stderr.strip().splitlines() or ["?"])[-1][:200]
+                continue
+            r = json.loads(p.stdout.strip().splitlines()[-1])
+            desc = np.load(path)
+            ref = desc if ref is None else ref
+            r["fraction_of_peak"] = r["gflops"] / r["peak_gflops"]
+            r["max_rel_diff_vs_default"] = float(np.max(np.abs(desc - ref)) / np.max(np.abs(ref)))
+            r["flags"] = flags
+            out[name] = r
+            print(f"xla {name}: {r['ms']:.2f} ms, {100 * r['fraction_of_peak']:.0f} % of peak, "
+                  f"rel. diff {r['max_rel_diff_vs_default']:.1e}", file=sys.stderr, flush=True)
+    return out
