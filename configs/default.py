@@ -1,7 +1,11 @@
-"""CPU-sized default on the synthetic scenes (what runs when no --config is given).
+"""CPU-sized default on the synthetic scenes (what runs when no --config is given; `bin/reproduce --quick`).
 
 Run: bin/train --stage pretrain
      bin/train --stage finetune --aux PA --homoscedastic
+
+Sized so that `bin/reproduce --quick` (pretraining, eleven fine-tuned variants, seventeen evaluated rows)
+takes about 20 minutes on 2 CPU cores: 32x32 inputs (4x cheaper per step than 64x64, and measured to learn
+as fast per step), 2 pretraining epochs over ~15,700 NN-Net pairs, 1 fine-tuning epoch per variant.
 """
 
 import dataclasses
@@ -14,12 +18,14 @@ def get_config() -> Config:
     cfg = Config()
     return dataclasses.replace(
         cfg,
-        data=DataConfig(image_size=64),
-        nnnet=NNNetPairConfig(pairs_per_frame=2),
+        data=DataConfig(image_size=32),
+        # Both overlaps >= 0.45 (NN-Net's "sufficiently overlapping"): closer pairs, closer to what retrieval
+        # returns at test time; measured better than 0.2 for the final pose. Stride 4 at 160x120 frames.
+        nnnet=NNNetPairConfig(pairs_per_frame=2, min_overlap=0.45, stride=4),
         # The synthetic trajectories give few pairs that overlap by > 30 % and are rotated by
         # > 60 degrees (CamNet 'medium'); 40 degrees keeps most anchors. configs/paper.py keeps 60.
-        camnet=CamNetConfig(candidates=150, medium_min_rotation_deg=40.0),
-        pretrain=OptimConfig(optimizer="adam", lr=3e-4, batch_size=32, epochs=3),
-        finetune=OptimConfig(optimizer="sgd", lr=1e-3, momentum=0.9, batch_size=16, epochs=2),
-        run=RunConfig(log_every=20, checkpoint_every=200),
+        camnet=CamNetConfig(candidates=150, medium_min_rotation_deg=40.0, stride=4),
+        pretrain=OptimConfig(optimizer="adam", lr=1e-3, batch_size=32, epochs=2),
+        finetune=OptimConfig(optimizer="sgd", lr=1e-3, momentum=0.9, batch_size=16, epochs=1),
+        run=RunConfig(log_every=50, checkpoint_every=250),
     )

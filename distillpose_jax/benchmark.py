@@ -114,10 +114,24 @@ def encoder_throughput(size: int = 224, peak: float | None = None) -> dict:
             res["onnxruntime_fraction_of_matmul_peak"] = res["encoder_onnxruntime_gflops"] / peak
     except ImportError as e:
         res["encoder_onnxruntime_ms_batch1"] = f"skipped: {e}"
-    for bs in (8, 32):
-        xb = jnp.asarray(np.random.default_rng(0).integers(0, 256, (bs, size, size, 3)), jnp.uint8)
-        res[f"db_build_images_per_s_batch{bs}_batched"] = bs / _median_time(lambda: m.embed(xb), repeats=3)
-        res[f"db_build_images_per_s_batch{bs}_mapped"] = bs / _median_time(lambda: m.embed_many(xb), repeats=3)
+    res.update(db_build_throughput())
+    return res
+
+
+def db_build_throughput(bs: int = 32) -> dict:
+    """Images/s encoding a batch at once or image by image under ``lax.map``: what ``embed_many`` chooses from."""
+    from distillpose_jax.localization import _embed_map_fn
+
+    res = {}
+    for kind in ("distilled", "layerwise"):
+        for size in (32, 224):
+            m = _random_model(kind, size)
+            xb = jnp.asarray(np.random.default_rng(0).integers(0, 256, (bs, size, size, 3)), jnp.uint8)
+            mapped = _embed_map_fn(m.model, m.layer)
+            key = f"db_build_images_per_s {kind} L{m.layer} {size}x{size} batch{bs}"
+            res[key + " batched"] = bs / _median_time(lambda: m.embed(xb), repeats=3)
+            res[key + " mapped"] = bs / _median_time(lambda: mapped(m.variables, xb), repeats=3)
+            res[key + " embed_many uses"] = "mapped" if m.maps_single_images else "batched"
     return res
 
 
@@ -133,6 +147,37 @@ def nn_search() -> dict:
             q = jnp.asarray(rng.normal(size=(nq, 64)), jnp.float32)
             out[f"N={n:.0e} queries={nq} ms"] = 1000 * _median_time(lambda: nearest_neighbours_chunked(q, desc, sq)[0],
                                                                     repeats=3, warmup=1)
+    out["selection, N=1e6, one query, ms"] = _selection_methods(desc, sq, jnp.asarray(rng.normal(size=(1, 64)), jnp.float32))
+    return out
+
+
+def _selection_methods(desc, sq, q) -> dict:
+    """Exact 1-NN selections over one distance row: which reduction is fastest (all must agree)."""
+    def d2(q, d, s):
+        return jnp.sum(q * q, -1, keepdims=True) - 2.0 * q @ d.T + s[None]
+
+    def two_level(q, d, s, width=1000):
+        x = d2(q, d, s)
+        pad = (-x.shape[1]) % width
+        x = jnp.pad(x, ((0, 0), (0, pad)), constant_values=jnp.inf).reshape(x.shape[0], -1, width)
+        blk = jnp.argmin(jnp.min(x, -1), -1)
+        return blk * width + jnp.argmin(jnp.take_along_axis(x, blk[:, None, None], 1)[:, 0], -1)
+
+    fns = {"distances only": d2,
+           "argmin": lambda q, d, s: jnp.argmin(d2(q, d, s), -1),
+           "top_k(k=1)": lambda q, d, s: jax.lax.top_k(-d2(q, d, s), 1)[1][:, 0],
+           "min, then first index equal to it": lambda q, d, s: jnp.argmax(
+               (lambda x: x == jnp.min(x, -1, keepdims=True))(d2(q, d, s)), -1),
+           "two-level argmin (blocks of 1000)": two_level}
+    out, ref = {}, None
+    for name, f in fns.items():
+        f = jax.jit(f)
+        out[name] = 1000 * _median_time(lambda: f(q, desc, sq), repeats=5, warmup=1)
+        if name != "distances only":
+            idx = np.asarray(f(q, desc, sq))
+            ref = idx if ref is None else ref
+            if not np.array_equal(idx, ref):
+                out[name] = f"disagrees with argmin: {idx} vs {ref}"
     return out
 
 

@@ -43,18 +43,21 @@ def evaluate_main(argv=None) -> None:
     if first is None:
         raise SystemExit("evaluate: give --finetune WORKDIR ... and/or --pretrain WORKDIR")
     root, scenes = _scenes_for(first, args.data, args.scenes)
+    from distillpose_jax.data.pipeline import ImageStore
+
+    store = ImageStore(scenes, load_model(first).image_size)  # decoded once, shared by every row
     rows = []
     if args.pretrain:
         if not args.no_nnnet:
             rows.append(("nnnet", lambda: evaluate_model(load_model(args.pretrain, 4), scenes, "nnnet", args.batch_size,
-                                                          name="NN-Net (ours)")))
+                                                          name="NN-Net (ours)", store=store)))
         for layer in [int(x) for x in args.layer.split(",") if x]:
             rows.append((f"L{layer}", lambda layer=layer: evaluate_model(load_model(args.pretrain, layer), scenes,
-                                                                        batch_size=args.batch_size)))
+                                                                        batch_size=args.batch_size, store=store)))
     for wd in args.finetune:
-        rows.append((wd, lambda wd=wd: evaluate_model(load_model(wd), scenes, batch_size=args.batch_size)))
+        rows.append((wd, lambda wd=wd: evaluate_model(load_model(wd), scenes, batch_size=args.batch_size, store=store)))
     if not args.no_thumbnail:
-        rows.append(("thumb", lambda: evaluate_thumbnail(scenes)))
+        rows.append(("thumb", lambda: evaluate_thumbnail(scenes, store.size, store)))
     md, _ = run_evaluation(rows, scenes, str(root), args.json, args.plots)
     print(md)
     if args.json:

@@ -73,15 +73,22 @@ def scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat) -> tuple[dict, dict]
     return metrics, raw
 
 
-def _load_images(frames: Sequence[Frame], size: int) -> np.ndarray:
+def _load_images(frames: Sequence[Frame], size: int, store=None) -> np.ndarray:
+    """Network-size uint8 images; from ``store`` (the training's memory-mapped ImageStore) when it has that size."""
+    if store is not None and store.size == size:
+        return np.asarray(store.images[store.frames_rows(frames)])
     from distillpose_jax.data.pipeline import resize_for_network
 
     return np.stack([resize_for_network(load_color(f.color_path), size) for f in frames])
 
 
 def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose", batch_size: int = 32,
-                   progress: bool = True, name: str | None = None) -> RowResult:
-    """One row: for each scene build the database from its training frames and localize its test frames."""
+                   progress: bool = True, name: str | None = None, store=None) -> RowResult:
+    """One row: for each scene build the database from its training frames and localize its test frames.
+
+    ``store``: an ``ImageStore`` of these scenes; rows then read its memmap instead of decoding every PNG
+    again (the same resize, so the same pixels).
+    """
     from tqdm.auto import tqdm
 
     from distillpose_jax.localization import build_database, localize_batch
@@ -90,8 +97,13 @@ def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose",
     for sname, scene in scenes.items():
         if not scene.test:
             continue
-        db = build_database(model, scene.train, batch_size=batch_size, progress=False)
-        imgs = _load_images(scene.test, model.image_size)
+        if store is not None and store.size == model.image_size:
+            db = build_database(model, _load_images(scene.train, model.image_size, store),
+                                poses=(np.stack([f.t for f in scene.train]), np.stack([f.q for f in scene.train])),
+                                names=[f.name for f in scene.train], batch_size=batch_size, progress=False, scene=sname)
+        else:
+            db = build_database(model, scene.train, batch_size=batch_size, progress=False)
+        imgs = _load_images(scene.test, model.image_size, store)
         outs = []
         for start in tqdm(range(0, len(imgs), batch_size), desc=f"{name or model.name}: {sname}", unit="batch",
                           disable=not progress, file=sys.stderr, leave=False):
@@ -121,14 +133,14 @@ def thumbnail(images: np.ndarray) -> np.ndarray:
     return np.stack(out)
 
 
-def evaluate_thumbnail(scenes: dict[str, Scene], size: int = 64) -> RowResult:
+def evaluate_thumbnail(scenes: dict[str, Scene], size: int = 64, store=None) -> RowResult:
     """The sanity floor: nearest database frame by thumbnail, its pose taken as the answer."""
     per_scene, raw = {}, {}
     for sname, scene in scenes.items():
         if not scene.test:
             continue
-        d = thumbnail(_load_images(scene.train, size))
-        qd = thumbnail(_load_images(scene.test, size))
+        d = thumbnail(_load_images(scene.train, size, store))
+        qd = thumbnail(_load_images(scene.test, size, store))
         idx = np.argmin(np.sum(qd**2, 1)[:, None] - 2 * qd @ d.T + np.sum(d**2, 1)[None], axis=1)
         t_db = np.stack([f.t for f in scene.train])[idx]
         q_db = np.stack([f.q for f in scene.train])[idx]
@@ -176,20 +188,25 @@ def plot_cdfs(rows: list[RowResult], path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for r in rows:
-        e_t = np.concatenate([v["e_t"] for v in r.raw.values()])
-        e_r = np.concatenate([v["e_r"] for v in r.raw.values()])
-        for ax, e in zip(axes, (e_t, e_r)):
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    colours = plt.get_cmap("tab20").colors  # 17 rows in the full study: the default cycle repeats after 10
+    pooled = [[], []]
+    for i, r in enumerate(rows):
+        errs = [np.concatenate([v[k] for v in r.raw.values()]) for k in ("e_t", "e_r")]
+        for ax, e, acc in zip(axes, errs, pooled):
             s = np.sort(e)
-            ax.plot(s, np.arange(1, len(s) + 1) / len(s), label=r.name)
+            acc.append(s)
+            ax.plot(s, np.arange(1, len(s) + 1) / len(s), label=r.name, color=colours[i % 20],
+                    linestyle=("-", "--", ":")[(i // 20) % 3])
+    for ax, acc in zip(axes, pooled):  # a few huge outliers (NN-Net) would squash every curve to the left
+        ax.set_xlim(0, float(np.quantile(np.concatenate(acc), 0.98)) * 1.05 if acc else 1.0)
     axes[0].set_xlabel("translation error (m)")
     axes[1].set_xlabel("rotation error (deg)")
     for ax in axes:
         ax.set_ylabel("fraction of queries")
         ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=7)
-    fig.suptitle("Pose regression error CDFs")
+    axes[1].legend(fontsize=7, loc="lower right")
+    fig.suptitle("Pose regression error CDFs (x axis to the 98th percentile of all rows)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

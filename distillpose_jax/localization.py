@@ -73,11 +73,19 @@ class LoadedModel:
     def embed(self, images) -> jax.Array:
         return _embed_fn(self.model, self.layer)(self.variables, images)
 
+    @property
+    def maps_single_images(self) -> bool:
+        """Whether ``embed_many`` maps single images under ``lax.map`` rather than running the batch.
+
+        Measured with ``bin/benchmark`` (2 CPU cores, batch 32): only the stage-1 encoder on large maps
+        gains (224x224: 89 against 36 images/s, XLA:CPU running that batched convolution on one core);
+        at 32x32 and for the full ResNet34 the batch is faster (32x32 layerwise: 406 against 96 images/s).
+        """
+        return jax.default_backend() == "cpu" and self.layer == 1 and self.image_size >= 128
+
     def embed_many(self, images) -> jax.Array:
-        """Descriptors of a large batch: on CPU one image at a time under ``lax.map`` (XLA:CPU runs a
-        batched convolution on one core; mapping single images measured 69 against 36 images/s here), batched
-        elsewhere. Identical results."""
-        if jax.default_backend() == "cpu":
+        """Descriptors of a large batch, batched or image by image (see ``maps_single_images``); identical results."""
+        if self.maps_single_images:
             return _embed_map_fn(self.model, self.layer)(self.variables, images)
         return self.embed(images)
 

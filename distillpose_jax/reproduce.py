@@ -23,6 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def main(argv=None) -> None:
     from distillpose_jax.config import apply_overrides, load_config
+    from distillpose_jax.data.pipeline import ImageStore
     from distillpose_jax.data.resolve import load_scenes
     from distillpose_jax.evaluate import evaluate_model, evaluate_thumbnail, run_evaluation
     from distillpose_jax.localization import load_model
@@ -62,10 +63,11 @@ def main(argv=None) -> None:
         wd = loop.default_workdir("finetune", aux, h, root=str(out))
         timed(f"finetune {loop.run_name(aux, h)}", lambda wd=wd, aux=aux, h=h: loop.run_finetune(cfg, wd, pre, aux, h, args.data))
         ft_dirs.append(wd)
-    rows = [("nnnet", lambda: evaluate_model(load_model(pre, 4), scenes, "nnnet", name="NN-Net (ours)"))]
-    rows += [(f"L{l}", lambda l=l: evaluate_model(load_model(pre, l), scenes)) for l in (4, 3, 2, 1)]
-    rows += [(str(wd), lambda wd=wd: evaluate_model(load_model(wd), scenes)) for wd in ft_dirs]
-    rows.append(("thumb", lambda: evaluate_thumbnail(scenes, cfg.data.image_size)))
+    store = ImageStore(scenes, cfg.data.image_size, progress=False)  # the training's image cache, shared by every row
+    rows = [("nnnet", lambda: evaluate_model(load_model(pre, 4), scenes, "nnnet", name="NN-Net (ours)", store=store))]
+    rows += [(f"L{l}", lambda l=l: evaluate_model(load_model(pre, l), scenes, store=store)) for l in (4, 3, 2, 1)]
+    rows += [(str(wd), lambda wd=wd: evaluate_model(load_model(wd), scenes, store=store)) for wd in ft_dirs]
+    rows.append(("thumb", lambda: evaluate_thumbnail(scenes, cfg.data.image_size, store)))
     md, results = timed("evaluate", lambda: run_evaluation(rows, scenes, str(root), str(out / "results.json"), str(out / "plots")))
     label = "synthetic data" if not (args.data or cfg.data.root) else f"data: {root}"
     (out / "tables.md").write_text(f"Results on {label} (config {Path(cfg_path).name}).\n\n{md}")

@@ -245,3 +245,12 @@ def test_chunked_search_equals_the_plain_one():
     np.testing.assert_array_equal(np.asarray(i), np.asarray(i_ref)[:, 0])
     brute = np.argmin(((np.asarray(q)[:, None] - np.asarray(desc)[None]) ** 2).sum(-1), 1)
     np.testing.assert_array_equal(np.asarray(i), brute)
+
+
+def test_embed_many_maps_only_the_stage1_encoder_on_large_inputs_with_equal_results():
+    from distillpose_jax.benchmark import _random_model
+
+    big, small, deep = _random_model("distilled", 128), _random_model("distilled", 32), _random_model("layerwise", 32)
+    assert big.maps_single_images and not small.maps_single_images and not deep.maps_single_images
+    x = jnp.asarray(np.random.default_rng(0).integers(0, 256, (3, 128, 128, 3)), jnp.uint8)
+    np.testing.assert_allclose(np.asarray(big.embed_many(x)), np.asarray(big.embed(x)), rtol=1e-5, atol=1e-6)

@@ -41,12 +41,14 @@ class SyntheticConfig:
     """What ``bin/make-synthetic`` writes. The defaults are the quick-start set."""
 
     num_scenes: int = 4
-    sequences_per_scene: int = 4
-    n_train: int = 3  # first n_train sequences are training, the rest test
+    # 20 training sequences of 100 frames per scene: 7-Scenes has 1,000-7,000 training frames per scene,
+    # and with 300 the relative-pose heads overfitted (measured; see the README's results section).
+    sequences_per_scene: int = 21
+    n_train: int = 20  # first n_train sequences are training, the rest test
     frames_per_sequence: int = 100
     frame_stride: int = 10  # write every 10th frame of the 30 Hz trajectory
-    width: int = 320
-    height: int = 240
+    width: int = 160  # the quick schedule feeds the network 32x32; 640x480 is what 7-Scenes has
+    height: int = 120
     seed: int = 0
     max_depth_m: float = 4.5
     hole_fraction: float = 0.02
