@@ -208,3 +208,11 @@ def test_augmentation_is_deterministic_and_bounded():
     assert not np.allclose(a[0, 0], a[0, 1])  # each image of an example gets its own draw
     same = np.asarray(augment_images(seeds, imgs, jitter=0.0, blur_prob=0.0))
     np.testing.assert_allclose(same, imgs, atol=1e-3)  # no-op settings leave images untouched
+
+
+def test_sampler_refuses_fewer_examples_than_one_batch():
+    from distillpose_jax.data import DatasetError
+
+    with pytest.raises(DatasetError, match="28 training examples are fewer than one batch of 32.*batch_size"):
+        EpochSampler(28, 32)
+    assert EpochSampler(32, 32).steps_per_epoch == 1

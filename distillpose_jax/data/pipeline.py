@@ -235,13 +235,16 @@ class EpochSampler:
     batch_size: int
     seed: int = 0
 
+    def __post_init__(self):
+        if self.n < self.batch_size:  # an epoch of zero steps: fail before any training or checkpointing
+            raise DatasetError(f"{self.n} training examples are fewer than one batch of {self.batch_size}: lower "
+                               "the batch size (--set pretrain.batch_size=N or --set finetune.batch_size=N) or add data")
+
     @property
     def steps_per_epoch(self) -> int:
         return self.n // self.batch_size
 
     def indices(self, epoch: int, step: int) -> np.ndarray:
-        if self.steps_per_epoch == 0:
-            raise DatasetError(f"{self.n} training examples are fewer than one batch of {self.batch_size}")
         perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
         return perm[step * self.batch_size : (step + 1) * self.batch_size]
 
