@@ -92,7 +92,8 @@ def localize_latency(size: int = 224, n_db: int = 10_000) -> dict:
     out["speedup"] = out["nnnet_ms"] / out["distillpose_ms"]
     if isinstance(out.get("distillpose_onnx_encoder_ms"), float):
         out["speedup_onnx_encoder"] = out["nnnet_onnx_encoder_ms"] / out["distillpose_onnx_encoder_ms"]
-        out["speedup_best_vs_best"] = min(out["nnnet_ms"], out["nnnet_onnx_encoder_ms"]) / out["distillpose_onnx_encoder_ms"]
+        out["speedup_best_vs_best"] = (min(out["nnnet_ms"], out["nnnet_onnx_encoder_ms"])
+                                       / min(out["distillpose_ms"], out["distillpose_onnx_encoder_ms"]))
     return out
 
 
@@ -153,8 +154,7 @@ def nn_search() -> dict:
 
 def _selection_methods(desc, sq, q) -> dict:
     """Exact 1-NN selections over one distance row: which reduction is fastest (all must agree)."""
-    def d2(q, d, s):
-        return jnp.sum(q * q, -1, keepdims=True) - 2.0 * q @ d.T + s[None]
+    from distillpose_jax.localization import squared_distances as d2
 
     def two_level(q, d, s, width=1000):
         x = d2(q, d, s)

@@ -37,21 +37,10 @@ import jax, jax.numpy as jnp, numpy as np
 import distillpose_jax.models as M
 from distillpose_jax.benchmark import L1_GFLOP_224, _median_time, _random_model, matmul_peak
 
-if sys.argv[1] == "im2col":
+if sys.argv[1] == "im2col":  # the encoder's own patch-matmul lowering, for every convolution
     class PatchConv(M.Conv):
-        @M.nn.compact
-        def __call__(self, x):
-            kh, kw = self.kernel_size
-            kernel = self.param("kernel", M.nn.initializers.variance_scaling(2.0, "fan_out", "normal"),
-                                (kh, kw, x.shape[-1], self.features))
-            (pt, pb), (pl, pr) = self.padding
-            xp = jnp.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
-            sh, sw = self.strides
-            oh, ow = (xp.shape[1] - kh) // sh + 1, (xp.shape[2] - kw) // sw + 1
-            cols = jnp.concatenate([xp[:, i : i + sh * (oh - 1) + 1 : sh, j : j + sw * (ow - 1) + 1 : sw]
-                                    for i in range(kh) for j in range(kw)], axis=-1)
-            y = cols.reshape(-1, kh * kw * x.shape[-1]) @ kernel.reshape(-1, self.features)
-            return y.reshape(x.shape[0], oh, ow, self.features)
+        def uses_patch_matmul(self, x):
+            return True
     M.Conv = PatchConv
 m = _random_model("distilled", 224)
 x = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, 224, 224, 3)), jnp.uint8)

@@ -20,7 +20,7 @@ def _scenes_for(workdir: str, data: str | None, scenes: str | None = None):
         import dataclasses
 
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, scenes=tuple(scenes.split(","))))
-    return load_scenes(cfg.data, data)
+    return (*load_scenes(cfg.data, data), cfg)
 
 
 def evaluate_main(argv=None) -> None:
@@ -42,10 +42,10 @@ def evaluate_main(argv=None) -> None:
     first = (args.finetune or [args.pretrain] or [None])[0]
     if first is None:
         raise SystemExit("evaluate: give --finetune WORKDIR ... and/or --pretrain WORKDIR")
-    root, scenes = _scenes_for(first, args.data, args.scenes)
+    root, scenes, cfg = _scenes_for(first, args.data, args.scenes)
     from distillpose_jax.data.pipeline import ImageStore
 
-    store = ImageStore(scenes, load_model(first).image_size)  # decoded once, shared by every row
+    store = ImageStore(scenes, cfg.data.image_size)  # decoded once, shared by every row
     rows = []
     if args.pretrain:
         if not args.no_nnnet:
@@ -77,7 +77,7 @@ def build_db_main(argv=None) -> None:
     ap.add_argument("--batch-size", type=int, default=64)
     args = ap.parse_args(argv)
     model = load_model(args.workdir, args.layer)
-    _, scenes = _scenes_for(args.workdir, args.data, args.scene)
+    _, scenes, _ = _scenes_for(args.workdir, args.data, args.scene)
     db = build_database(model, scenes[args.scene].frames(args.split), scene=args.scene, batch_size=args.batch_size)
     db.save(args.out)
     print(f"wrote {args.out}: {len(db)} frames, {db.descriptors.shape[1]}-d descriptors, model {db.fingerprint}")

@@ -97,12 +97,7 @@ def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose",
     for sname, scene in scenes.items():
         if not scene.test:
             continue
-        if store is not None and store.size == model.image_size:
-            db = build_database(model, _load_images(scene.train, model.image_size, store),
-                                poses=(np.stack([f.t for f in scene.train]), np.stack([f.q for f in scene.train])),
-                                names=[f.name for f in scene.train], batch_size=batch_size, progress=False, scene=sname)
-        else:
-            db = build_database(model, scene.train, batch_size=batch_size, progress=False)
+        db = build_database(model, scene.train, batch_size=batch_size, progress=False, store=store)
         imgs = _load_images(scene.test, model.image_size, store)
         outs = []
         for start in tqdm(range(0, len(imgs), batch_size), desc=f"{name or model.name}: {sname}", unit="batch",

@@ -114,6 +114,10 @@ class LoadedModel:
             object.__setattr__(self, "_ort", ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"]))
         return self._ort
 
+    def embed_onnx(self, images) -> np.ndarray:
+        """Descriptors computed by the ONNX Runtime session (``onnx_encoder``) of preprocessed images."""
+        return self.onnx_encoder().run(None, {"images": np.asarray(images, np.float32)})[0]
+
     def relative(self, f_db, f_q):
         return _relative_fn(self.model, self.layer)(self.variables, f_db, f_q)
 
@@ -274,10 +278,11 @@ class Database:
 
 
 def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequence[str] | None = None,
-                   scene: str = "", batch_size: int = 64, progress: bool = True) -> Database:
+                   scene: str = "", batch_size: int = 64, progress: bool = True, store=None) -> Database:
     """Encode reference frames (``Frame`` objects, or uint8 images with ``poses`` = (t, q)) in batches.
 
-    Batches are sharded across all devices.
+    Batches are sharded across all devices. ``store``: an ``ImageStore`` holding the frames at the model's
+    input size; frames are then read from its memmap instead of decoding their PNGs (same resize, same pixels).
     """
     from tqdm.auto import tqdm
 
@@ -302,11 +307,15 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
     n_dev = mesh.devices.size
     batch_size = max(n_dev, batch_size // n_dev * n_dev)
     sharding = parallel.batch_sharded(mesh)
+    from_store = is_frames and store is not None and store.size == model.image_size
     out = []
     for start in tqdm(range(0, len(items), batch_size), desc=f"building database{' ' + scene if scene else ''}",
                       unit="batch", disable=not progress, file=sys.stderr):
         chunk = items[start : start + batch_size]
-        imgs = np.stack([load_color(f.color_path) for f in chunk]) if is_frames else np.asarray(chunk)
+        if from_store:
+            imgs = np.asarray(store.images[store.frames_rows(chunk)])
+        else:
+            imgs = np.stack([load_color(f.color_path) for f in chunk]) if is_frames else np.asarray(chunk)
         imgs = preprocess(imgs, model.image_size)
         n = len(imgs)
         if n < batch_size:  # pad to a fixed shape: one compilation
@@ -333,9 +342,15 @@ class Pose:
         return np.asarray(G.tq_to_pose(self.t, self.q))
 
 
+def squared_distances(f_q, desc, desc_sq_norms, f_sq=None):
+    """(Q, N) squared L2 distances in matrix-product form: ||f - d||^2 = ||f||^2 - 2 f.d + ||d||^2."""
+    f_sq = jnp.sum(f_q * f_q, -1) if f_sq is None else f_sq
+    return f_sq[:, None] - 2.0 * f_q @ desc.T + desc_sq_norms[None]
+
+
 def nearest_neighbours(f_q, desc, desc_sq_norms, k: int = 1):
-    """Exact L2 k-NN in matrix-product form: ||f - d||^2 = ||f||^2 - 2 f.d + ||d||^2."""
-    d2 = jnp.sum(f_q * f_q, -1, keepdims=True) - 2.0 * f_q @ desc.T + desc_sq_norms[None]
+    """Exact L2 k-NN over ``squared_distances``."""
+    d2 = squared_distances(f_q, desc, desc_sq_norms)
     if k == 1:
         idx = jnp.argmin(d2, axis=-1)[:, None]
     else:
@@ -375,7 +390,7 @@ def _nearest_chunked(f_q, desc, desc_sq_norms, chunk: int):
 
     def update(carry, d, s, offset):
         best_d, best_i = carry
-        d2 = f_sq[:, None] - 2.0 * f_q @ d.T + s[None]
+        d2 = squared_distances(f_q, d, s, f_sq)
         i = jnp.argmin(d2, -1)
         v = jnp.take_along_axis(d2, i[:, None], -1)[:, 0]
         better = v < best_d  # strict: an earlier block keeps a tie
@@ -447,7 +462,7 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
     elif method == "distillpose":
         encode = backend == "jax"
         fn = _localize_fn(model.model, model.layer, model.frame, encode)
-        x = imgs if encode else model.onnx_encoder().run(None, {"images": np.asarray(imgs, np.float32)})[0]
+        x = imgs if encode else model.embed_onnx(imgs)
         t, q, idx, dist = (np.asarray(a) for a in fn(model.variables, x, *_db_arrays(db)))
         out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx])
     else:

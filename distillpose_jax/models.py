@@ -64,20 +64,31 @@ class Conv(nn.Module):
     strides: tuple[int, int] = (1, 1)
     padding: tuple[tuple[int, int], tuple[int, int]] = ((0, 0), (0, 0))
 
+    def uses_patch_matmul(self, x) -> bool:
+        h, w = x.shape[1:3]
+        return self.strides == (1, 1) and h * w <= 4 and tuple(self.kernel_size) != (1, 1)
+
     @nn.compact
     def __call__(self, x):
         kh, kw = self.kernel_size
         init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
         kernel = self.param("kernel", init, (kh, kw, x.shape[-1], self.features))
-        h, w = x.shape[1:3]
-        if self.strides == (1, 1) and h * w <= 4 and (kh, kw) != (1, 1):
-            (pt, pb), (pl, pr) = self.padding
-            xp = jnp.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
-            oh, ow = xp.shape[1] - kh + 1, xp.shape[2] - kw + 1
-            cols = jnp.stack([xp[:, i : i + oh, j : j + ow] for i in range(kh) for j in range(kw)], axis=3)
-            return jnp.einsum("nhwkc,kco->nhwo", cols, kernel.reshape(kh * kw, x.shape[-1], self.features))
+        if self.uses_patch_matmul(x):
+            return patch_matmul_conv(x, kernel, self.strides, self.padding)
         return jax.lax.conv_general_dilated(x, kernel.astype(x.dtype), self.strides, self.padding,
                                             dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def patch_matmul_conv(x, kernel, strides, padding):
+    """The convolution as one matmul over (kh * kw * in) patches: the same arithmetic as the conv."""
+    kh, kw, cin, cout = kernel.shape
+    (pt, pb), (pl, pr) = padding
+    sh, sw = strides
+    xp = jnp.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
+    oh, ow = (xp.shape[1] - kh) // sh + 1, (xp.shape[2] - kw) // sw + 1
+    cols = jnp.stack([xp[:, i : i + sh * (oh - 1) + 1 : sh, j : j + sw * (ow - 1) + 1 : sw]
+                      for i in range(kh) for j in range(kw)], axis=3)
+    return jnp.einsum("nhwkc,kco->nhwo", cols, kernel.reshape(kh * kw, cin, cout))
 
 
 class BasicBlock(nn.Module):

@@ -42,7 +42,8 @@ def filter_translation_batch(centres: np.ndarray, t_rel: np.ndarray, thr_deg: fl
     """Camera centres from (B, k, 3) neighbour centres and world-frame relative translations, all queries at once.
 
     Every pair (i, j) of rays c + s d gives the midpoint of their shortest segment as a hypothesis
-    (pairs with a^2-normalised determinant below ``eps``, i.e. near-parallel rays, give none); a
+    (pairs whose determinant a c - b^2, sin^2 of the angle between the unit directions, is below
+    ``eps``, i.e. near-parallel rays, give none); a
     hypothesis h counts neighbour m as an inlier when d_m is within ``thr_deg`` (sign-agnostic) of
     h - c_m; the hypotheses with the most inliers are averaged. Returns (centres (B, 3), inliers (B,),
     ok (B,)): ``ok`` is False where no hypothesis has two or more inliers (the caller falls back).
@@ -105,9 +106,7 @@ def filter_rotation_batch(qs: np.ndarray, thr_deg: float = ROTATION_INLIER_DEG):
     the inlier sets of all max-consensus hypotheses are averaged. Returns (q (B, 4), inliers (B,), ok (B,)).
     """
     qs = np.asarray(qs, np.float64)
-    dot = np.abs(np.einsum("bic,bjc->bij", qs, qs))
-    err = np.degrees(2.0 * np.arccos(np.minimum(dot, 1.0)))
-    inliers = err < thr_deg
+    inliers = np.asarray(G.rotation_error_deg(qs[:, :, None], qs[:, None])) < thr_deg
     counts = inliers.sum(-1)  # (B, k)
     best = counts.max(-1)
     members = counts == best[:, None]
@@ -152,7 +151,7 @@ def localize_nnnet(images: np.ndarray, db, model, k: int = K_NEIGHBOURS, backend
     k = min(k, len(db))
     desc, desc_sq, _, _ = _db_arrays(db)
     if backend == "onnx":
-        f_q = jnp.asarray(model.onnx_encoder().run(None, {"images": np.asarray(images, np.float32)})[0])
+        f_q = jnp.asarray(model.embed_onnx(images))
     else:
         f_q = model.embed(images)
     idx, dist = (np.asarray(a) for a in nearest_neighbours(f_q, desc, desc_sq, k))
