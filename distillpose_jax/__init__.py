@@ -6,11 +6,11 @@
 __version__ = "0.1.0"
 
 _LAZY = {
-    "localize": "distillpose_jax.localization",
-    "localize_batch": "distillpose_jax.localization",
-    "Database": "distillpose_jax.localization",
-    "load_model": "distillpose_jax.localization",
-    "build_database": "distillpose_jax.localization",
+    "localize": "distillpose_jax.inference",
+    "localize_batch": "distillpose_jax.inference",
+    "Database": "distillpose_jax.inference",
+    "load_model": "distillpose_jax.inference",
+    "build_database": "distillpose_jax.inference",
 }
 
 

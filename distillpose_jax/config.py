@@ -1,24 +1,29 @@
 """Run configuration: nested dataclasses, Python config files and ``--set key=value`` overrides.
 
-A config file in ``configs/`` defines ``get_config() -> Config``; variants import
-the default and override fields with ``dataclasses.replace`` or ``override``.
-Unknown keys and badly typed values are rejected with the list of valid choices.
+All of a run's identity lives here (data root, auxiliary loss, homoscedastic
+weighting, encoder initialisation): command-line flags are shorthands for
+fields, and a workdir's ``run.json`` records the resolved config.
+
+A config file defines ``get_config() -> Config``; the shipped ones are package data
+(``distillpose_jax/configs/``, also reachable as ``configs/`` in a checkout) and are
+found by name (``--config paper``) or path. Variants import the default and override
+fields with ``dataclasses.replace``. Unknown keys and badly typed values are rejected
+with the list of valid choices.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib.util
-import json
 import typing
 from pathlib import Path
 
+from distillpose_jax.auxiliary import AUX_NAMES
 from distillpose_jax.data.mining import CamNetConfig, NNNetPairConfig
 from distillpose_jax.data.synthetic import SyntheticConfig
 
-AUX_CHOICES = ("PA", "PF", "EA", "EF", "ATL", "FTL")
-STAGES = ("pretrain", "finetune")
 OPTIMIZERS = ("adam", "sgd")
+PACKAGE_CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +48,13 @@ class AugmentConfig:
 class ModelConfig:
     head_hidden: int = 128  # width of the hidden layer of every pose head P_i
     aux_hidden: int = 128  # width of the hidden layer of the PA / PF heads
+    init: str = ""  # pretraining encoder initialisation: "" (random) or "imagenet=PATH" (torchvision resnet34 weights)
+
+
+@dataclasses.dataclass(frozen=True)
+class AuxConfig:
+    name: str = ""  # fine-tuning's auxiliary loss: "" (plain L_PL) or one of auxiliary.AUX_NAMES
+    homoscedastic: bool = False  # learnable log-variance weighting of L_PL and the auxiliary loss
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,7 +97,17 @@ class Config:
     loss: LossConfig = LossConfig()
     pretrain: OptimConfig = OptimConfig()
     finetune: OptimConfig = OptimConfig(optimizer="sgd", epochs=75)
+    aux: AuxConfig = AuxConfig()
     run: RunConfig = RunConfig()
+
+
+# The config groups (or single keys) that each stage reads: a workdir's identity is these, and only these,
+# so changing a fine-tuning setting never invalidates a pretraining workdir.
+STAGE_KEYS = {
+    "pretrain": ("data", "nnnet", "augment", "model.head_hidden", "model.init", "loss.beta", "pretrain", "run"),
+    "finetune": ("data", "nnnet", "camnet", "augment", "model.head_hidden", "model.aux_hidden", "loss", "finetune",
+                 "aux", "run"),
+}
 
 
 class ConfigError(ValueError):
@@ -155,41 +177,47 @@ def validate(cfg: Config) -> Config:
             raise ConfigError(f"{name}.optimizer must be one of {OPTIMIZERS}, got {o.optimizer!r}")
         if o.batch_size < 1 or o.epochs < 1 or o.lr <= 0:
             raise ConfigError(f"{name}: batch_size and epochs must be >= 1 and lr > 0")
+    if cfg.aux.name and cfg.aux.name not in AUX_NAMES:
+        raise ConfigError(f"aux.name (--aux) must be one of {', '.join(AUX_NAMES)} (or empty for plain PL), got {cfg.aux.name!r}")
+    if cfg.aux.homoscedastic and not cfg.aux.name:
+        raise ConfigError("aux.homoscedastic (--homoscedastic) weighs the pose loss against an auxiliary loss: it needs --aux")
+    if cfg.model.init:
+        kind, eq, path = cfg.model.init.partition("=")
+        if kind != "imagenet" or not eq or not path:
+            raise ConfigError(f"model.init (--init) expects imagenet=PATH, got {cfg.model.init!r}")
     if cfg.data.image_size < 32:
         raise ConfigError(f"data.image_size must be >= 32 (the encoder downsamples by 4 before stage 1), got {cfg.data.image_size}")
     return cfg
 
 
+def resolve_config_path(name: str | None) -> Path:
+    """A config file: an existing path, or the name of a shipped config ('default', 'paper', 'tiny[.py]')."""
+    if name is None:
+        return PACKAGE_CONFIGS / "default.py"
+    p = Path(name)
+    if p.is_file():
+        return p
+    shipped = PACKAGE_CONFIGS / (p.name if p.suffix == ".py" else p.name + ".py")
+    if p.parent == Path(".") or p.parent.name == "configs":
+        if shipped.is_file():
+            return shipped
+    names = ", ".join(sorted(f.stem for f in PACKAGE_CONFIGS.glob("*.py") if f.stem != "__init__"))
+    raise ConfigError(f"{name}: config file not found (shipped configs: {names})")
+
+
 def load_config(path: str | None = None) -> Config:
-    """``get_config()`` of a Python config file (default: ``configs/default.py`` of this checkout, else built-in)."""
-    if path is None:
-        default = Path(__file__).resolve().parents[1] / "configs" / "default.py"
-        if not default.is_file():
-            return Config()
-        path = str(default)
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"{path}: config file not found")
+    """``get_config()`` of a config file (default: the shipped ``configs/default.py``)."""
+    p = resolve_config_path(path)
     spec = importlib.util.spec_from_file_location(f"distillpose_config_{p.stem}", p)
     mod = importlib.util.module_from_spec(spec)
-    import sys
-
-    sys.path.insert(0, str(p.parent))
-    try:
-        spec.loader.exec_module(mod)
-    finally:
-        sys.path.remove(str(p.parent))
+    spec.loader.exec_module(mod)
     if not hasattr(mod, "get_config"):
-        raise ConfigError(f"{path}: a config file must define get_config()")
+        raise ConfigError(f"{p}: a config file must define get_config()")
     return validate(mod.get_config())
 
 
 def to_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
-
-
-def to_json(cfg) -> str:
-    return json.dumps(to_dict(cfg), indent=1, sort_keys=True)
 
 
 def from_dict(cls, d: dict):

@@ -24,11 +24,6 @@ import jax.numpy as jnp
 
 FRAMES = ("world", "camera")
 
-# 7-Scenes depth camera intrinsics (fx = fy = 585, cx = 320, cy = 240) at 640x480.
-SEVEN_SCENES_K = ((585.0, 0.0, 320.0), (0.0, 585.0, 240.0), (0.0, 0.0, 1.0))
-SEVEN_SCENES_IMAGE_SIZE = (640, 480)  # (width, height)
-
-
 def quat_mul(a, b):
     """Hamilton product ``a b`` of (..., 4) quaternions (w, x, y, z)."""
     aw, ax, ay, az = jnp.moveaxis(jnp.asarray(a), -1, 0)
@@ -185,14 +180,6 @@ def tq_to_pose(t, q):
     top = jnp.concatenate([r, t[..., :, None]], axis=-1)
     bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], dtype=top.dtype), top.shape[:-2] + (1, 4))
     return jnp.concatenate([top, bottom], axis=-2)
-
-
-def scaled_intrinsics(K, from_size, to_size):
-    """Scale a 3x3 intrinsics matrix from image size (w, h) to (w', h')."""
-    K = jnp.asarray(K, dtype=jnp.float32)
-    sx = to_size[0] / from_size[0]
-    sy = to_size[1] / from_size[1]
-    return K * jnp.array([[sx], [sy], [1.0]], dtype=K.dtype)
 
 
 def overlap_from_sampled_depth(depth, pose_a, pose_b, K, image_size, stride):

@@ -44,11 +44,6 @@ def pose_loss(t_hat, q_hat, t, q, beta: float = 1.0, mask=None):
     return masked_mean(per, mask)
 
 
-def layerwise_pose_loss(poses, t, q, beta: float = 1.0, mask=None):
-    """L_PL = sum_{i=1..4} L_PL(P_i): ``poses`` is a list of (t_hat, q_hat), one per stage."""
-    return sum(pose_loss(t_hat, q_hat, t, q, beta, mask) for t_hat, q_hat in poses)
-
-
 def predicted_angle_loss(alpha_hat, alpha, mask=None):
     """L_PA = || alpha_hat - alpha ||_1, alpha = 2 acos(|q_a . q_b|) / pi."""
     return masked_mean(jnp.abs(alpha_hat.reshape(alpha.shape) - alpha), mask)

@@ -25,11 +25,12 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from distillpose_jax.auxiliary import get as get_aux
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 STAGE_BLOCKS = (3, 4, 6, 3)
 STAGE_WIDTHS = (64, 128, 256, 512)
-AUX_HEADS = {"PA": 1, "PF": 2}  # predicted angular distance; predicted bilateral frustum distances
 # torchvision BatchNorm: momentum 0.1 on the new value (= Flax momentum 0.9), eps 1e-5.
 _BN = dict(momentum=0.9, epsilon=1e-5)
 
@@ -54,9 +55,9 @@ class Conv(nn.Module):
 
     Parameter ``kernel`` (kh, kw, in, out), initialised like torchvision (He normal,
     fan-out). XLA:CPU lowers a stride-1 3x3 convolution on maps of 2x2 or smaller
-    to a path about 70x slower than the equivalent patch matmul (532 ms against
-    7.7 ms for 64x2x2x512 here), which is what stage 4 sees at 64x64 inputs; those
-    cases are computed as that matmul, which is the same arithmetic.
+    to a path far slower than the equivalent patch matmul (docs/benchmarks.md), which
+    is what stage 4 sees at 64x64 inputs; on CPU those cases are computed as that
+    matmul, which is the same arithmetic.
     """
 
     features: int
@@ -66,7 +67,8 @@ class Conv(nn.Module):
 
     def uses_patch_matmul(self, x) -> bool:
         h, w = x.shape[1:3]
-        return self.strides == (1, 1) and h * w <= 4 and tuple(self.kernel_size) != (1, 1)
+        return (self.strides == (1, 1) and h * w <= 4 and tuple(self.kernel_size) != (1, 1)
+                and jax.default_backend() == "cpu")
 
     @nn.compact
     def __call__(self, x):
@@ -193,19 +195,20 @@ class LayerwiseModel(nn.Module):
 
 
 class DistilledModel(nn.Module):
-    """Stage 1 + P1 (+ an optional auxiliary head 'PA' or 'PF'): the fine-tuning and inference model."""
+    """Stage 1 + P1 (+ the head of an auxiliary loss that has one, 'PA' or 'PF'): fine-tuning and inference."""
 
     head_hidden: int = 128
     aux: str | None = None
     aux_hidden: int = 128
 
     def setup(self):
-        if self.aux is not None and self.aux not in AUX_HEADS:
-            raise ValueError(f"aux head must be one of {sorted(AUX_HEADS)} or None, got {self.aux!r}")
+        outputs = get_aux(self.aux).head_outputs if self.aux is not None else 0
+        if self.aux is not None and not outputs:
+            raise ValueError(f"auxiliary loss {self.aux!r} has no head; build the model with aux=None")
         self.encoder = StageEncoder(1)
         self.P1 = MLPHead(self.head_hidden, 7)
         if self.aux is not None:
-            self.aux_head = MLPHead(self.aux_hidden, AUX_HEADS[self.aux], name=self.aux)
+            self.aux_head = MLPHead(self.aux_hidden, outputs, name=self.aux)
 
     def embed(self, images, train: bool = False):
         """The 64-d retrieval descriptor L1."""

@@ -3,7 +3,8 @@ from pathlib import Path
 
 import pytest
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = ROOT.parent / "shared" / "data"
 SEVEN_SCENES_SAMPLE = SHARED_DATA / "7scenes-sample"
 NNNET_SAMPLE = SHARED_DATA / "nnnet_pairs_sample.txt"
 
@@ -40,24 +41,25 @@ def tiny_cfg(tmp_path_factory):
     from distillpose_jax.config import load_config
 
     os.environ["DISTILLPOSE_CACHE"] = str(tmp_path_factory.mktemp("cache"))
-    return load_config(str(Path(__file__).resolve().parents[1] / "configs" / "tiny.py"))
+    return load_config("tiny")
 
 
 @pytest.fixture(scope="session")
 def pretrained(tiny_cfg, tmp_path_factory):
     """A tiny pretrain workdir (one epoch of configs/tiny.py)."""
-    from distillpose_jax.train import loop
+    from distillpose_jax.train import run_pretrain
 
     wd = tmp_path_factory.mktemp("runs") / "pretrain"
-    loop.run_pretrain(tiny_cfg, wd, progress=False)
+    run_pretrain(tiny_cfg, wd, progress=False)
     return wd
 
 
 @pytest.fixture(scope="session")
 def finetuned(tiny_cfg, pretrained):
     """A tiny 'L1 (PL+PA+H)' workdir fine-tuned from ``pretrained``."""
-    from distillpose_jax.train import loop
+    from distillpose_jax.config import apply_overrides
+    from distillpose_jax.train import run_finetune
 
     wd = pretrained.parent / "finetune-PL+PA+H"
-    loop.run_finetune(tiny_cfg, wd, pretrained, "PA", True, progress=False)
+    run_finetune(apply_overrides(tiny_cfg, ["aux.name=PA", "aux.homoscedastic=true"]), wd, pretrained, progress=False)
     return wd

@@ -22,6 +22,7 @@ import numpy as np
 
 from distillpose_jax import geometry as G
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets, pair_labels
+from distillpose_jax.data.pipeline import pad_rows
 from distillpose_jax.data.sevenscenes import DatasetError, Scene, load_depth
 
 
@@ -126,7 +127,7 @@ def _candidate_stats(scene: Scene, depths: np.ndarray, rng: np.random.Generator,
     for start in tqdm(range(0, n, chunk), desc=f"{scene.name}: frustum overlaps", unit="chunk",
                       disable=not progress, file=sys.stderr):
         idx = np.arange(start, min(start + chunk, n))
-        pad = np.concatenate([idx, np.full(chunk - len(idx), idx[-1])])  # fixed shape: one compilation
+        pad = pad_rows(idx, chunk)  # fixed shape: one compilation
         a, b = bilateral_overlaps(anchor_depths[pad], a_poses[pad], depths[cand[pad]], poses[cand[pad]], K, size, stride)
         th1[idx], th2[idx] = np.asarray(a)[: len(idx)], np.asarray(b)[: len(idx)]
     rot = np.asarray(G.rotation_error_deg(a_quats[:, None], quats[cand]))

@@ -103,10 +103,9 @@ def write_nnnet_pairs(path: str | os.PathLike, pairs: PairList, scene_names: Seq
         side.unlink()
 
 
-def check_pairs_against(pairs: PairList, scenes: dict[str, Scene], path: str | os.PathLike = "pair list",
-                        split: str = "train") -> None:
+def check_pairs_against(pairs: PairList, scenes: dict[str, Scene], path: str | os.PathLike = "pair list") -> None:
     """Every named frame must exist in the dataset (error names file, line and frame)."""
-    names = {n: {f.name for f in sc.frames(split)} | {f.name for f in sc.train + sc.test} for n, sc in scenes.items()}
+    names = {n: {f.name for f in sc.train + sc.test} for n, sc in scenes.items()}
     for i, (a, b, s) in enumerate(zip(pairs.db, pairs.query, pairs.scenes)):
         if s not in names:
             raise DatasetError(f"{path}: pair {i + 1} names scene {s!r}, not in the dataset ({', '.join(names)})")

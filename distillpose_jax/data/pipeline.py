@@ -15,9 +15,9 @@
   (seed, epoch, index): the host only gathers uint8 rows.
 
 Why not grain: the source is already random-access (a memmap), the sampler is
-the two lines of ``EpochSampler``, and gathering a batch is a memcpy that
-``bin/benchmark`` measures far above the train step's rate on this machine, so
-worker processes would add start-up cost and nothing else.
+the two lines of ``EpochSampler``, and gathering a batch is a memcpy far above the
+train step's rate (``bin/benchmark``, docs/benchmarks.md), so worker processes would
+add start-up cost and nothing else.
 """
 
 from __future__ import annotations
@@ -253,13 +253,27 @@ class EpochSampler:
         return divmod(global_step, self.steps_per_epoch)
 
 
+def network_images(frames: Sequence[Frame], size: int, store: "ImageStore | None" = None) -> np.ndarray:
+    """(N, size, size, 3) uint8 network inputs of ``frames``: from ``store`` (the training's memory-mapped
+    cache) when it holds that size, else decoded and resized exactly as the cache does."""
+    if store is not None and store.size == size:
+        return np.asarray(store.images[store.frames_rows(frames)])
+    return np.stack([resize_for_network(load_color(f.color_path), size) for f in frames])
+
+
+def pad_rows(x: np.ndarray, n: int) -> np.ndarray:
+    """``x`` with its last row repeated up to ``n`` rows: every batch gets one fixed shape (one compilation)."""
+    x = np.asarray(x)
+    return x if len(x) >= n else np.concatenate([x, np.repeat(x[-1:], n - len(x), 0)])
+
+
 def padded_batches(n: int, batch_size: int):
     """Eval batches covering 0..n-1 once: (indices padded by repetition, mask of real entries)."""
     for start in range(0, n, batch_size):
         idx = np.arange(start, min(start + batch_size, n))
         mask = np.ones(batch_size, np.float32)
         mask[len(idx):] = 0
-        yield np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])]), mask
+        yield pad_rows(idx, batch_size), mask
 
 
 # ------------------------------------------------------------------ on-device augmentation

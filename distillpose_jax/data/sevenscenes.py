@@ -25,8 +25,6 @@ from typing import Iterable, Sequence
 import numpy as np
 
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
-# 7-Scenes depth camera: fx = fy = 585, cx = 320, cy = 240 at 640x480.
-DEFAULT_INTRINSICS = {"fx": 585.0, "fy": 585.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480}
 DEPTH_INVALID = (0, 65535)
 ROTATION_TOLERANCE = 1e-2
 SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
@@ -57,6 +55,10 @@ class Intrinsics:
     def scaled(self, width: int, height: int) -> "Intrinsics":
         sx, sy = width / self.width, height / self.height
         return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, int(width), int(height))
+
+
+# The 7-Scenes depth camera: fx = fy = 585, cx = 320, cy = 240 at 640x480 (the one place these numbers live).
+SEVEN_SCENES_INTRINSICS = Intrinsics(585.0, 585.0, 320.0, 240.0, 640, 480)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,7 +191,7 @@ def load_depth(path: str | os.PathLike) -> np.ndarray:
 def read_intrinsics(scene_dir: str | os.PathLike, default: Intrinsics | None = None) -> Intrinsics:
     path = Path(scene_dir) / "intrinsics.json"
     if not path.is_file():
-        return default or Intrinsics(**DEFAULT_INTRINSICS)
+        return default or SEVEN_SCENES_INTRINSICS
     try:
         d = json.loads(path.read_text())
         return Intrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from distillpose_jax.data.sevenscenes import Intrinsics, write_intrinsics
+from distillpose_jax.data.sevenscenes import SEVEN_SCENES_INTRINSICS, Intrinsics, write_intrinsics
 
 # Face ids: room faces 0..5 = (-x, +x, -y, +y, floor, ceiling); object faces follow.
 _AXIS_NORMALS = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]], np.float64)
@@ -42,7 +42,7 @@ class SyntheticConfig:
 
     num_scenes: int = 4
     # 20 training sequences of 100 frames per scene: 7-Scenes has 1,000-7,000 training frames per scene,
-    # and with 300 the relative-pose heads overfitted (measured; see the README's results section).
+    # and with 300 the relative-pose heads overfitted (docs/results.md).
     sequences_per_scene: int = 21
     n_train: int = 20  # first n_train sequences are training, the rest test
     frames_per_sequence: int = 100
@@ -56,7 +56,7 @@ class SyntheticConfig:
     @property
     def intrinsics(self) -> Intrinsics:
         # 7-Scenes depth intrinsics scaled to the configured image size.
-        return Intrinsics(585.0, 585.0, 320.0, 240.0, 640, 480).scaled(self.width, self.height)
+        return SEVEN_SCENES_INTRINSICS.scaled(self.width, self.height)
 
 
 @dataclasses.dataclass

@@ -20,11 +20,9 @@ import optax
 from flax.training import train_state
 
 from distillpose_jax import geometry as G
+from distillpose_jax import auxiliary
 from distillpose_jax import losses as L
 from distillpose_jax.data.pipeline import augment_images
-
-PAIR_AUX = {"PA": (0, 1), "EA": (0, 1), "PF": (0, 1, 2), "EF": (0, 1, 2)}  # partner columns: easy, medium, hard
-
 
 class TrainState(train_state.TrainState):
     batch_stats: Any = None
@@ -99,7 +97,10 @@ def pretrain_eval_step(state: TrainState, batch, *, model):
 
 def finetune_loss(params, batch_stats, batch, *, model, aux: str | None, homoscedastic: bool, beta: float,
                   margin: float, aux_weight: float, augment_cfg):
-    """L_PL on the easy pair, plus the auxiliary loss on the pairs the paper names, combined plainly or with H."""
+    """L_PL on the easy pair, plus the auxiliary loss on the pairs the paper names, combined plainly or with H.
+
+    Plain: L = L_PL + w L_aux. Homoscedastic (H): L = L_PL exp(-s_p) + s_p + L_aux exp(-s_a) + s_a.
+    """
     imgs = _augment(batch["images"], batch["seed"], augment_cfg, 2)
     b = imgs.shape[0]
     variables = {"params": params["model"], "batch_stats": batch_stats}
@@ -116,25 +117,11 @@ def finetune_loss(params, batch_stats, batch, *, model, aux: str | None, homosce
     l_pose = L.pose_loss(t_hat, q_hat, batch["t"][:, 0], batch["q"][:, 0], beta, mask)
     metrics = {"loss_PL": l_pose}
     l_aux = jnp.zeros(())
-    if aux in ("PA", "PF"):
-        cols = PAIR_AUX[aux]
-        preds = [model.apply(pmodel, fa, partners[:, j], method=type(model).predict_aux) for j in cols]
-        if aux == "PA":
-            l_aux = sum(L.predicted_angle_loss(p[:, 0], batch["alpha"][:, j], mask) for p, j in zip(preds, cols)) / len(cols)
-        else:
-            l_aux = sum(L.predicted_frustum_loss(p, batch["d1"][:, j], batch["d2"][:, j], mask)
-                        for p, j in zip(preds, cols)) / len(cols)
-    elif aux == "EA":
-        cols = PAIR_AUX[aux]
-        l_aux = sum(L.enforced_angle_loss(fa, partners[:, j], batch["alpha"][:, j], mask) for j in cols) / len(cols)
-    elif aux == "EF":
-        cols = PAIR_AUX[aux]
-        l_aux = sum(L.enforced_frustum_loss(fa, partners[:, j], batch["d1"][:, j], batch["d2"][:, j], mask)
-                    for j in cols) / len(cols)
-    elif aux == "ATL":
-        l_aux = L.triplet_loss(fa, partners[:, 0], partners[:, 1], margin, mask)
-    elif aux == "FTL":
-        l_aux = L.triplet_loss(fa, partners[:, 0], partners[:, 2], margin, mask)
+    if aux is not None:
+        spec = auxiliary.get(aux)
+        preds = ([model.apply(pmodel, fa, partners[:, j], method=type(model).predict_aux) for j in spec.partners]
+                 if spec.head_outputs else None)
+        l_aux = auxiliary.aux_loss(aux, fa, partners, preds, batch, margin, mask)
     if aux is None:
         loss = l_pose
     elif homoscedastic:

@@ -1,0 +1,28 @@
+"""``bin/build-db``: encode a scene's frames into a localization database."""
+
+from __future__ import annotations
+
+import argparse
+
+from distillpose_jax.cli.common import command, scenes_for
+from distillpose_jax.inference import build_database, load_model
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="build-db", description="Encode a scene's frames into a localization database.")
+    ap.add_argument("--workdir", required=True, help="trained model (finetune, distilled or pretrain workdir)")
+    ap.add_argument("--scene", required=True)
+    ap.add_argument("--split", default="train", choices=("train", "test"))
+    ap.add_argument("--data", help="dataset folder (default: the one the model was trained on)")
+    ap.add_argument("--layer", type=int, help="layer of a pretrained model (1-4; NN-Net uses 4)")
+    ap.add_argument("--out", required=True, help="database file (.npz)")
+    ap.add_argument("--batch-size", type=int, default=64)
+    args = ap.parse_args(argv)
+    model = load_model(args.workdir, args.layer)
+    _, scenes, _ = scenes_for(args.workdir, args.data, args.scene)
+    db = build_database(model, scenes[args.scene].frames(args.split), scene=args.scene, batch_size=args.batch_size)
+    db.save(args.out)
+    print(f"wrote {args.out}: {len(db)} frames, {db.descriptors.shape[1]}-d descriptors, model {db.fingerprint}")
+
+
+cli = command(main)

@@ -1,0 +1,63 @@
+"""Shared command-line behaviour: user errors print one clear line instead of a traceback."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+from distillpose_jax.checkpoint import read_run
+from distillpose_jax.config import Config, ConfigError, apply_overrides, load_config
+from distillpose_jax.convert import WeightImportError
+from distillpose_jax.data.resolve import load_scenes
+from distillpose_jax.data.sevenscenes import DatasetError
+from distillpose_jax.inference import LocalizeError
+
+USER_ERRORS = (DatasetError, ConfigError, WeightImportError, LocalizeError)
+
+
+def run(main, argv=None) -> None:
+    """Call ``main(argv)``; a user error prints ``error: <message>`` and exits 2, Ctrl-C exits 130."""
+    try:
+        main(argv)
+    except USER_ERRORS as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        sys.exit(130)
+
+
+def command(main):
+    """The console-script entry point of a ``main(argv)``: ``[project.scripts]`` and ``bin/*`` call it."""
+    return lambda argv=None: run(main, argv)
+
+
+def add_config_flags(ap: argparse.ArgumentParser, data: bool = True) -> None:
+    """``--config``, ``--set`` (and ``--data``): every command builds its Config the same way."""
+    ap.add_argument("--config", help="config file, or a shipped config by name: default, paper, tiny (default: default)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field (repeatable)")
+    if data:
+        ap.add_argument("--data", help="dataset root in the 7-Scenes layout (sets data.root; default: the synthetic default)")
+
+
+def config_from_flags(args, shorthands: dict | None = None) -> Config:
+    """The config file, then the flags that are shorthands for fields (``shorthands``, ``--data``), then ``--set``."""
+    sets = [f"{k}={v}" for k, v in (shorthands or {}).items()]
+    if getattr(args, "data", None):
+        sets.append(f"data.root={Path(args.data).resolve()}")
+    return apply_overrides(load_config(args.config), sets + list(args.set))
+
+
+def scenes_for(workdir: str, data: str | None = None, scenes: str | None = None):
+    """(root, scenes, cfg) of the data a workdir was trained on (or of ``data``); ``scenes`` a comma list."""
+    _, cfg = read_run(workdir)
+    changes = {}
+    if data:
+        changes["root"] = str(Path(data).resolve())
+    if scenes:
+        changes["scenes"] = tuple(scenes.split(","))
+    if changes:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **changes))
+    return (*load_scenes(cfg.data), cfg)

@@ -1,0 +1,51 @@
+"""``bin/evaluate``: the paper's two tables for trained workdirs."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from distillpose_jax.cli.common import command, scenes_for
+from distillpose_jax.data.pipeline import ImageStore
+from distillpose_jax.eval.evaluate import evaluate_model, evaluate_thumbnail, run_evaluation
+from distillpose_jax.inference import load_model
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="evaluate", description="The paper's two tables for trained models.")
+    ap.add_argument("--finetune", nargs="*", default=[], metavar="WORKDIR", help="fine-tuned (or distilled) workdirs: rows 'L1 (PL+...)'")
+    ap.add_argument("--pretrain", metavar="WORKDIR", help="pretrained layerwise workdir: rows 'L4..L1 (PL)' and the NN-Net baseline")
+    ap.add_argument("--layer", default="4,3,2,1", help="pretrained heads to evaluate (default 4,3,2,1)")
+    ap.add_argument("--no-nnnet", action="store_true", help="skip the NN-Net baseline row")
+    ap.add_argument("--no-thumbnail", action="store_true", help="skip the thumbnail floor row")
+    ap.add_argument("--data", help="dataset in the 7-Scenes layout (default: the one the first model was trained on)")
+    ap.add_argument("--scenes", help="comma-separated subset of scenes")
+    ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--plots", help="folder for error CDFs and top-down trajectories (PNG)")
+    ap.add_argument("--batch-size", type=int, default=32)
+    args = ap.parse_args(argv)
+    first = (args.finetune or [args.pretrain] or [None])[0]
+    if first is None:
+        raise SystemExit("evaluate: give --finetune WORKDIR ... and/or --pretrain WORKDIR")
+    root, scenes, cfg = scenes_for(first, args.data, args.scenes)
+
+    store = ImageStore(scenes, cfg.data.image_size)  # decoded once, shared by every row
+    rows = []
+    if args.pretrain:
+        if not args.no_nnnet:
+            rows.append(("nnnet", lambda: evaluate_model(load_model(args.pretrain, 4), scenes, "nnnet", args.batch_size,
+                                                          name="NN-Net (ours)", store=store)))
+        for layer in [int(x) for x in args.layer.split(",") if x]:
+            rows.append((f"L{layer}", lambda layer=layer: evaluate_model(load_model(args.pretrain, layer), scenes,
+                                                                        batch_size=args.batch_size, store=store)))
+    for wd in args.finetune:
+        rows.append((wd, lambda wd=wd: evaluate_model(load_model(wd), scenes, batch_size=args.batch_size, store=store)))
+    if not args.no_thumbnail:
+        rows.append(("thumb", lambda: evaluate_thumbnail(scenes, store.size, store)))
+    md, _ = run_evaluation(rows, scenes, str(root), args.json, args.plots)
+    print(md)
+    if args.json:
+        print(f"wrote {args.json}", file=sys.stderr)
+
+
+cli = command(main)

@@ -1,0 +1,62 @@
+"""``bin/make-pairs``: NN-Net pairs or CamNet quadruplets for a dataset in the 7-Scenes layout."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from distillpose_jax.cli.common import add_config_flags, command, config_from_flags
+from distillpose_jax.data import mining, pairs as P, stats
+from distillpose_jax.data.resolve import load_scenes
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="make-pairs", description=__doc__)
+    ap.add_argument("--kind", choices=("nnnet", "camnet"), required=True)
+    ap.add_argument("--out", help="output list (default: ./nnnet_pairs.txt or ./camnet_quadruplets.txt)")
+    ap.add_argument("--read", help="read and check an existing list instead of generating one")
+    add_config_flags(ap)  # thresholds live in the nnnet / camnet groups, e.g. --set camnet.candidates=200
+    ap.add_argument("--plot", action="store_true", help="write the distribution histograms as PNG beside the list")
+    args = ap.parse_args(argv)
+    cfg = config_from_flags(args)
+    root, scenes = load_scenes(cfg.data)
+    out = Path(args.out or f"{'nnnet_pairs' if args.kind == 'nnnet' else 'camnet_quadruplets'}.txt")
+    start = time.perf_counter()
+    if args.kind == "nnnet":
+        if args.read:
+            lst = P.read_nnnet_pairs(args.read)
+            P.check_pairs_against(lst, scenes, args.read)
+            overlaps = stats.pair_overlaps(lst, scenes) if args.plot else None
+            src = args.read
+        else:
+            lst = mining.make_nnnet_pairs(scenes, cfg.nnnet)
+            P.write_nnnet_pairs(out, lst)
+            overlaps, src = lst.overlap, out
+            print(f"wrote {len(lst)} NN-Net pairs to {out} in {time.perf_counter() - start:.1f} s")
+        columns = stats.nnnet_columns(lst, scenes, overlaps)
+        title = f"NN-Net pairs distribution ({src})"
+    else:
+        if args.read:
+            quads = P.read_quadruplets(args.read)
+            src = args.read
+        else:
+            quads, skipped = mining.mine_camnet_quadruplets(scenes, cfg.camnet)
+            P.write_quadruplets(out, quads)
+            src = out
+            print(f"wrote {len(quads)} CamNet quadruplets to {out} in {time.perf_counter() - start:.1f} s")
+            for name, sk in skipped.items():
+                if sk["anchors"]:
+                    print(f"  {name}: skipped {sk['anchors']} of {len(scenes[name].train)} anchors "
+                          f"(no easy partner: {sk['easy']}, no medium: {sk['medium']}, no hard: {sk['hard']})", file=sys.stderr)
+        columns = stats.quadruplet_columns(quads, scenes)
+        title = f"Quadruplets distribution ({src})"
+    print(stats.summary_table(columns))
+    if args.plot:
+        png = Path(str(src) + ".png")
+        stats.plot_distributions(columns, png, title)
+        print(f"wrote {png}")
+
+
+cli = command(main)

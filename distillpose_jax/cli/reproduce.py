@@ -1,0 +1,92 @@
+"""``bin/reproduce``: the whole study with one command, resumable.
+
+data -> NN-Net pairs and CamNet quadruplets -> layerwise pretraining -> distillation and fine-tuning of
+every variant of the paper's tables -> evaluation of every row (L4..L1 (PL), the NN-Net baseline, the
+thumbnail floor, all fine-tuned variants) -> both tables (Markdown and JSON) and plots in ``--out``.
+
+Each training stage lives in its own workdir under ``--out`` and resumes from its checkpoints, so a
+finished stage costs only a check and an interrupted run continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+from distillpose_jax.checkpoint import default_workdir, run_name, variant
+from distillpose_jax.cli.common import add_config_flags, command, config_from_flags
+from distillpose_jax.config import AuxConfig, Config, ConfigError
+from distillpose_jax.data.pipeline import ImageStore
+from distillpose_jax.data.resolve import load_scenes
+from distillpose_jax.eval.evaluate import evaluate_model, evaluate_thumbnail, run_evaluation
+from distillpose_jax.inference import load_model
+from distillpose_jax.train import run_finetune, run_pretrain
+
+# The paper's fine-tuned rows: plain PL, then every auxiliary loss with and without H (ATL, FTL without).
+VARIANTS = [AuxConfig()] + [AuxConfig(a, h) for a in ("EA", "EF", "PA", "PF") for h in (False, True)] + \
+    [AuxConfig("ATL"), AuxConfig("FTL")]
+
+
+def select_variants(spec: str | None) -> list[AuxConfig]:
+    """``--variants PL,PA+H,ATL`` (with or without the 'PL+' prefix) -> their AuxConfigs, in the paper's order."""
+    if not spec:
+        return VARIANTS
+    wanted = {w.strip() for w in spec.split(",") if w.strip()}
+    names = {variant(Config(aux=v)): v for v in VARIANTS}
+    unknown = sorted(w for w in wanted if w not in names and "PL+" + w not in names)
+    if unknown:
+        raise ConfigError(f"--variants: unknown {', '.join(unknown)}; choose from {', '.join(names)}")
+    return [v for n, v in names.items() if n in wanted or n.removeprefix("PL+") in wanted]
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="out/reproduce", help="where workdirs, tables and plots go")
+    ap.add_argument("--quick", action="store_true", help="CPU-sized schedule (config 'default'); else config 'paper'")
+    add_config_flags(ap)
+    ap.add_argument("--variants", help="comma-separated subset, e.g. PL,PA+H,ATL (default: all eleven)")
+    args = ap.parse_args(argv)
+    args.config = args.config or ("default" if args.quick else "paper")
+    cfg = config_from_flags(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    variants = select_variants(args.variants)
+    timings: dict[str, float] = {}
+
+    def timed(name, fn):
+        t = time.perf_counter()
+        print(f"== {name}", file=sys.stderr)
+        result = fn()
+        timings[name] = round(time.perf_counter() - t, 1)
+        return result
+
+    root, scenes = timed("data", lambda: load_scenes(cfg.data))
+    pre = out / "pretrain"
+    timed("pretrain", lambda: run_pretrain(cfg, pre))
+    ft_dirs = []
+    for v in variants:
+        vcfg = dataclasses.replace(cfg, aux=v)
+        wd = default_workdir("finetune", vcfg, root=str(out))
+        timed(f"finetune {run_name(vcfg)}", lambda wd=wd, vcfg=vcfg: run_finetune(vcfg, wd, pre))
+        ft_dirs.append(wd)
+    store = ImageStore(scenes, cfg.data.image_size, progress=False)  # the training's image cache, shared by every row
+    rows = [("nnnet", lambda: evaluate_model(load_model(pre, 4), scenes, "nnnet", name="NN-Net (ours)", store=store))]
+    rows += [(f"L{l}", lambda l=l: evaluate_model(load_model(pre, l), scenes, store=store)) for l in (4, 3, 2, 1)]
+    rows += [(str(wd), lambda wd=wd: evaluate_model(load_model(wd), scenes, store=store)) for wd in ft_dirs]
+    rows.append(("thumb", lambda: evaluate_thumbnail(scenes, cfg.data.image_size, store)))
+    md, results = timed("evaluate", lambda: run_evaluation(rows, scenes, str(root), str(out / "results.json"), str(out / "plots")))
+    label = "synthetic data" if not cfg.data.root else f"data: {root}"
+    (out / "tables.md").write_text(f"Results on {label} (config {args.config}).\n\n{md}")
+    summary = {"config": args.config, "data": str(root), "timings_s": timings, "tables": str(out / "tables.md"),
+               "json": str(out / "results.json"), "plots": str(out / "plots"), "workdirs": [str(pre)] + [str(w) for w in ft_dirs]}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    print(md)
+    print("stage timings (s): " + ", ".join(f"{k} {v}" for k, v in timings.items()))
+    print(f"results: {out / 'tables.md'}, {out / 'results.json'}, plots in {out / 'plots'}")
+
+
+cli = command(main)

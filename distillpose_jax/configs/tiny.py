@@ -1,0 +1,26 @@
+"""Tiny variant for tests: a few dozen 80x60 frames, 32x32 inputs, a handful of steps.
+
+Run: bin/train --config configs/tiny.py --stage pretrain --workdir /tmp/tiny
+"""
+
+import dataclasses
+
+from distillpose_jax.config import DataConfig, OptimConfig, RunConfig
+from distillpose_jax.configs.default import get_config as default_config
+from distillpose_jax.data.mining import CamNetConfig, NNNetPairConfig
+from distillpose_jax.data.synthetic import SyntheticConfig
+
+
+def get_config():
+    cfg = default_config()
+    return dataclasses.replace(
+        cfg,
+        data=DataConfig(image_size=32, synthetic=SyntheticConfig(num_scenes=2, sequences_per_scene=3, n_train=2,
+                                                                  frames_per_sequence=12, width=80, height=60, seed=1)),
+        nnnet=NNNetPairConfig(pairs_per_frame=2, candidates=23, min_overlap=0.1, stride=4),
+        camnet=CamNetConfig(candidates=23, easy_min_overlap=0.3, medium_min_overlap=0.15, medium_min_rotation_deg=15.0,
+                            hard_min_overlap=0.01, hard_max_overlap=0.3, stride=4),
+        pretrain=OptimConfig(optimizer="adam", lr=1e-3, batch_size=4, epochs=1),
+        finetune=OptimConfig(optimizer="sgd", lr=1e-3, batch_size=4, epochs=1),
+        run=RunConfig(log_every=2, checkpoint_every=3, keep_checkpoints=2, eval_pairs=8),
+    )

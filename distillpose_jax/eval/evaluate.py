@@ -1,0 +1,158 @@
+"""Evaluation in the paper's protocol: per scene, test frames query a database of the scene's training frames.
+
+For every row (a fine-tuned workdir, a pretrained head L1..L4, the NN-Net
+baseline, the thumbnail floor) and scene this reports the median translation (m)
+and rotation (deg) error of the retrieved neighbour ('Information Retrieval',
+the paper's first table) and of the final pose ('Pose Regression', the second),
+their average over scenes (mean of medians), and the fraction of queries within
+5 cm / 5 deg, 10 cm / 10 deg and 25 cm / 10 deg.
+
+JSON schema (``--json FILE``)::
+
+    {"dataset": str, "scenes": [str], "rows": [
+      {"name": str, "kind": str, "workdir": str,
+       "scenes": {scene: {"retrieval": {"t_median_m", "r_median_deg"},
+                          "regression": {"t_median_m", "r_median_deg"},
+                          "thresholds": {"5cm_5deg", "10cm_10deg", "25cm_10deg"}, "queries": int}},
+       "average": {same keys, means over scenes}}]}
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+import jax.numpy as jnp
+import numpy as np
+
+from distillpose_jax import geometry as G
+from distillpose_jax.data.pipeline import network_images, pad_rows
+from distillpose_jax.data.sevenscenes import SCENES, Scene
+from distillpose_jax.eval.plots import plot_cdfs, plot_trajectories
+from distillpose_jax.eval.tables import THRESHOLDS, markdown_tables
+from distillpose_jax.inference import build_database, localize_batch
+from distillpose_jax.inference.search import nearest_neighbours
+
+THUMB_SIZE = (32, 24)
+
+
+@dataclasses.dataclass
+class RowResult:
+    name: str
+    kind: str
+    workdir: str
+    scenes: dict  # scene -> metrics
+    raw: dict  # scene -> per-query arrays (for plots)
+
+    def average(self) -> dict:
+        names = list(self.scenes)
+        avg = {}
+        for part in ("retrieval", "regression"):
+            avg[part] = {k: float(np.mean([self.scenes[s][part][k] for s in names])) for k in ("t_median_m", "r_median_deg")}
+        avg["thresholds"] = {k: float(np.mean([self.scenes[s]["thresholds"][k] for s in names])) for k in THRESHOLDS}
+        avg["queries"] = int(sum(self.scenes[s]["queries"] for s in names))
+        return avg
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "kind": self.kind, "workdir": self.workdir, "scenes": self.scenes,
+                "average": self.average()}
+
+
+def scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat) -> tuple[dict, dict]:
+    e_rt = np.asarray(G.translation_error(t_nn, t_true))
+    e_rr = np.asarray(G.rotation_error_deg(q_nn, q_true))
+    e_t = np.asarray(G.translation_error(t_hat, t_true))
+    e_r = np.asarray(G.rotation_error_deg(q_hat, q_true))
+    metrics = {
+        "retrieval": {"t_median_m": float(np.median(e_rt)), "r_median_deg": float(np.median(e_rr))},
+        "regression": {"t_median_m": float(np.median(e_t)), "r_median_deg": float(np.median(e_r))},
+        "thresholds": {k: float(np.mean((e_t <= a) & (e_r <= b))) for k, (a, b) in THRESHOLDS.items()},
+        "queries": int(len(e_t)),
+    }
+    raw = {"e_t": e_t, "e_r": e_r, "e_rt": e_rt, "e_rr": e_rr, "t_true": np.asarray(t_true), "t_nn": np.asarray(t_nn),
+           "t_hat": np.asarray(t_hat)}
+    return metrics, raw
+
+
+def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose", batch_size: int = 32,
+                   progress: bool = True, name: str | None = None, store=None) -> RowResult:
+    """One row: for each scene build the database from its training frames and localize its test frames.
+
+    ``store``: an ``ImageStore`` of these scenes; rows then read its memmap instead of decoding every PNG
+    again (the same resize, so the same pixels).
+    """
+    from tqdm.auto import tqdm
+
+    per_scene, raw = {}, {}
+    for sname, scene in scenes.items():
+        if not scene.test:
+            continue
+        db = build_database(model, scene.train, batch_size=batch_size, progress=False, store=store)
+        imgs = network_images(scene.test, model.image_size, store)
+        outs = []
+        for start in tqdm(range(0, len(imgs), batch_size), desc=f"{name or model.name}: {sname}", unit="batch",
+                          disable=not progress, file=sys.stderr, leave=False):
+            chunk = imgs[start : start + batch_size]
+            n = len(chunk)
+            chunk = pad_rows(chunk, batch_size)
+            p = localize_batch(chunk, db, method=method)
+            outs.append((p.t[:n], p.q[:n], p.neighbour_t[:n], p.neighbour_q[:n]))
+        t_hat, q_hat, t_nn, q_nn = (np.concatenate(x) for x in zip(*outs))
+        t_true = np.stack([f.t for f in scene.test])
+        q_true = np.stack([f.q for f in scene.test])
+        per_scene[sname], raw[sname] = scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat)
+    kind = "nnnet" if method == "nnnet" else model.kind
+    return RowResult(name or model.name, kind, model.workdir, per_scene, raw)
+
+
+def thumbnail(images: np.ndarray) -> np.ndarray:
+    """Normalised tiny grey image: 32x24 grey, zero mean, unit norm."""
+    import cv2
+
+    out = []
+    for im in images:
+        g = cv2.resize(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), THUMB_SIZE, interpolation=cv2.INTER_AREA).astype(np.float32)
+        g = g.reshape(-1) - g.mean()
+        out.append(g / max(np.linalg.norm(g), 1e-6))
+    return np.stack(out)
+
+
+def evaluate_thumbnail(scenes: dict[str, Scene], size: int = 64, store=None) -> RowResult:
+    """The sanity floor: nearest database frame by thumbnail, its pose taken as the answer."""
+    per_scene, raw = {}, {}
+    for sname, scene in scenes.items():
+        if not scene.test:
+            continue
+        d = thumbnail(network_images(scene.train, size, store))
+        qd = thumbnail(network_images(scene.test, size, store))
+        idx = np.asarray(nearest_neighbours(jnp.asarray(qd), jnp.asarray(d), jnp.sum(jnp.asarray(d) ** 2, -1))[0])[:, 0]
+        t_db = np.stack([f.t for f in scene.train])[idx]
+        q_db = np.stack([f.q for f in scene.train])[idx]
+        t_true = np.stack([f.t for f in scene.test])
+        q_true = np.stack([f.q for f in scene.test])
+        per_scene[sname], raw[sname] = scene_metrics(t_true, q_true, t_db, q_db, t_db, q_db)
+    return RowResult("Thumbnail (floor)", "thumbnail", "", per_scene, raw)
+
+
+def is_seven_scenes(scenes: dict[str, Scene]) -> bool:
+    return bool(scenes) and set(scenes) <= set(SCENES)
+
+
+def run_evaluation(rows_spec: list[tuple[str, Callable[[], RowResult]]], scenes: dict[str, Scene], root: str,
+                   json_path: str | None = None, plot_dir: str | None = None) -> tuple[str, list[RowResult]]:
+    rows = [fn() for _, fn in rows_spec]
+    md = markdown_tables(rows, with_paper=is_seven_scenes(scenes))
+    if json_path:
+        doc = {"dataset": str(root), "scenes": list(rows[0].scenes) if rows else [], "rows": [r.to_json() for r in rows]}
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(doc, indent=1) + "\n")
+    if plot_dir:
+        d = Path(plot_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        plot_cdfs(rows, d / "error_cdf.png")
+        learned = [r for r in rows if r.kind == "distilled"] or [r for r in rows if r.kind != "thumbnail"] or rows
+        plot_trajectories(learned[0], scenes, d)
+    return md, rows

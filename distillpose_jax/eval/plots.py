@@ -1,0 +1,69 @@
+"""Plots of an evaluation: error CDFs of every row, top-down trajectories. matplotlib is imported lazily."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from distillpose_jax.data.sevenscenes import Scene
+
+
+def plot_cdfs(rows: list[RowResult], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    colours = plt.get_cmap("tab20").colors  # 17 rows in the full study: the default cycle repeats after 10
+    pooled = [[], []]
+    for i, r in enumerate(rows):
+        errs = [np.concatenate([v[k] for v in r.raw.values()]) for k in ("e_t", "e_r")]
+        for ax, e, acc in zip(axes, errs, pooled):
+            s = np.sort(e)
+            acc.append(s)
+            ax.plot(s, np.arange(1, len(s) + 1) / len(s), label=r.name, color=colours[i % 20],
+                    linestyle=("-", "--", ":")[(i // 20) % 3])
+    for ax, acc in zip(axes, pooled):  # a few huge outliers (NN-Net) would squash every curve to the left
+        ax.set_xlim(0, float(np.quantile(np.concatenate(acc), 0.98)) * 1.05 if acc else 1.0)
+    axes[0].set_xlabel("translation error (m)")
+    axes[1].set_xlabel("rotation error (deg)")
+    for ax in axes:
+        ax.set_ylabel("fraction of queries")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7, loc="lower right")
+    fig.suptitle("Pose regression error CDFs (x axis to the 98th percentile of all rows)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_trajectories(row: RowResult, scenes: dict[str, Scene], out_dir: Path) -> list[Path]:
+    """Top-down view per scene (the two main axes of the training camera centres)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for sname, raw in row.raw.items():
+        train = np.stack([f.t for f in scenes[sname].train])
+        mean = train.mean(0)
+        _, _, vt = np.linalg.svd(train - mean, full_matrices=False)
+        proj = lambda x: (x - mean) @ vt[:2].T  # noqa: E731
+        fig, ax = plt.subplots(figsize=(6, 5))
+        ax.plot(*proj(train).T, ".", color="0.8", ms=2, label="database (train)")
+        ax.plot(*proj(raw["t_true"]).T, "-", color="k", lw=1, label="ground truth (test)")
+        ax.plot(*proj(raw["t_nn"]).T, "x", color="tab:orange", ms=3, label="retrieved neighbour")
+        ax.plot(*proj(raw["t_hat"]).T, ".", color="tab:blue", ms=3, label=f"predicted ({row.name})")
+        ax.set_aspect("equal")
+        ax.legend(fontsize=7)
+        ax.set_title(f"{sname}: top-down trajectory")
+        fig.tight_layout()
+        p = out_dir / f"trajectory_{sname}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths

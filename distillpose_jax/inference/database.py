@@ -1,0 +1,149 @@
+"""Localization databases: descriptors and absolute poses of reference frames, stored as one ``.npz``."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from distillpose_jax import geometry as G
+from distillpose_jax import parallel
+from distillpose_jax.data.pipeline import network_images, pad_rows
+from distillpose_jax.data.sevenscenes import Frame
+from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
+
+DB_FORMAT = "distillpose-db-v1"
+
+
+@dataclasses.dataclass
+class Pose:
+    """Result of ``localize``: absolute pose, and the neighbour it came from. Arrays are batched for stacks."""
+
+    t: np.ndarray
+    q: np.ndarray
+    index: np.ndarray
+    name: Any
+    distance: np.ndarray
+    neighbour_t: np.ndarray
+    neighbour_q: np.ndarray
+
+    def matrix(self) -> np.ndarray:
+        return np.asarray(G.tq_to_pose(self.t, self.q))
+
+
+
+@dataclasses.dataclass
+class Database:
+    """Reference frames: descriptors (N, D), absolute poses (t, q), names, scene, and the model fingerprint."""
+
+    descriptors: np.ndarray
+    t: np.ndarray
+    q: np.ndarray
+    names: list[str]
+    scene: str
+    fingerprint: str
+    layer: int = 1
+    model: LoadedModel | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"format": DB_FORMAT, "scene": self.scene, "fingerprint": self.fingerprint, "layer": self.layer,
+                "names": list(self.names)}
+        with open(path, "wb") as f:
+            np.savez(f, descriptors=self.descriptors.astype(np.float32), t=self.t.astype(np.float64),
+                     q=self.q.astype(np.float64), meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, model: LoadedModel | None = None) -> "Database":
+        path = Path(path)
+        if not path.is_file():
+            raise LocalizeError(f"{path}: database file not found")
+        try:
+            with np.load(path) as z:
+                meta = json.loads(z["meta"].tobytes().decode())
+                desc, t, q = z["descriptors"], z["t"], z["q"]
+        except (KeyError, ValueError, OSError) as e:
+            raise LocalizeError(f"{path}: not a distillpose database ({e})") from None
+        if meta.get("format") != DB_FORMAT:
+            raise LocalizeError(f"{path}: unknown database format {meta.get('format')!r}")
+        n = len(meta["names"])
+        if desc.ndim != 2 or desc.shape[0] != n or t.shape != (n, 3) or q.shape != (n, 4):
+            raise LocalizeError(f"{path}: inconsistent shapes: descriptors {desc.shape}, t {t.shape}, q {q.shape}, {n} names")
+        if not (np.all(np.isfinite(desc)) and np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
+            raise LocalizeError(f"{path}: database has non-finite descriptors or poses")
+        db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1))
+        if model is not None:
+            db.attach(model, where=str(path))
+        return db
+
+    def attach(self, model: LoadedModel, where: str = "database") -> "Database":
+        if self.descriptors.shape[1] != model.descriptor_dim:
+            raise LocalizeError(f"{where}: descriptors are {self.descriptors.shape[1]}-d, the model's layer "
+                                f"{model.layer} gives {model.descriptor_dim}-d")
+        if self.fingerprint != model.fingerprint:
+            raise LocalizeError(f"{where}: built by model {self.fingerprint}, but the model in use is "
+                                f"{model.fingerprint} ({model.name}); rebuild it with bin/build-db")
+        self.model = model
+        return self
+
+
+def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequence[str] | None = None,
+                   scene: str = "", batch_size: int = 64, progress: bool = True, store=None) -> Database:
+    """Encode reference frames (``Frame`` objects, or uint8 images with ``poses`` = (t, q)) in batches.
+
+    Batches are sharded across all devices. ``store``: an ``ImageStore`` holding the frames at the model's
+    input size; frames are then read from its memmap instead of decoding their PNGs (same resize, same pixels).
+    """
+    from tqdm.auto import tqdm
+
+    items = list(frames_or_images) if not isinstance(frames_or_images, np.ndarray) else frames_or_images
+    if len(items) == 0:
+        raise LocalizeError("cannot build a database from no frames")
+    is_frames = isinstance(items[0], Frame)
+    if is_frames:
+        t = np.stack([f.t for f in items])
+        q = np.stack([f.q for f in items])
+        names = [f.name for f in items]
+        scene = scene or items[0].scene
+    else:
+        if poses is None:
+            raise LocalizeError("images need poses=(t (N, 3), q (N, 4))")
+        t, q = (np.asarray(a, np.float64) for a in poses)
+        names = list(names) if names is not None else [str(i) for i in range(len(items))]
+    mesh = parallel.make_mesh()
+    n_dev = mesh.devices.size
+    batch_size = max(n_dev, batch_size // n_dev * n_dev)
+    sharding = parallel.batch_sharded(mesh)
+    out = []
+    for start in tqdm(range(0, len(items), batch_size), desc=f"building database{' ' + scene if scene else ''}",
+                      unit="batch", disable=not progress, file=sys.stderr):
+        chunk = items[start : start + batch_size]
+        imgs = network_images(chunk, model.image_size, store) if is_frames else np.asarray(chunk)
+        imgs = preprocess(imgs, model.image_size)
+        n = len(imgs)
+        imgs = pad_rows(imgs, batch_size)
+        out.append(np.asarray(model.embed_many(jax.device_put(imgs, sharding)))[:n])
+    return Database(np.concatenate(out).astype(np.float32), t, q, list(names), scene, model.fingerprint, model.layer, model)
+
+
+
+def device_arrays(db: Database):
+    """(descriptors, their squared norms, t, q) as device arrays, computed once per database."""
+    cache = getattr(db, "_device_arrays", None)
+    if cache is None:
+        desc = jnp.asarray(db.descriptors, jnp.float32)
+        cache = (desc, jnp.sum(desc * desc, -1), jnp.asarray(db.t, jnp.float32), jnp.asarray(db.q, jnp.float32))
+        object.__setattr__(db, "_device_arrays", cache)
+    return cache
+

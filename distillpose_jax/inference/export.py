@@ -1,0 +1,72 @@
+"""``bin/export``: the distilled encoder and P1 as ONNX, verified with ONNX Runtime.
+
+Writes into ``--out``:
+
+* ``encoder.onnx``: float32 NHWC images (B, S, S, 3) with values in [0, 255] -> (B, 64) descriptors
+  (the ImageNet normalisation is inside the graph);
+* ``head.onnx``: (f_db (B, 64), f_q (B, 64)) -> (t_rel (B, 3), q_rel (B, 4), unit);
+* ``model.json``: image size, relative-pose frame, model fingerprint, and the measured max |ONNX - JAX|.
+
+On a device with only onnxruntime and numpy, ``distillpose_jax/inference/onnx_localize.py`` (stdlib + numpy +
+onnxruntime, copy it next to the models) localizes a query against a database ``.npz`` from
+``bin/build-db``.
+
+The encoder's max-pool is written as -inf padding + a VALID pool because exporters have been seen to drop
+``nn.max_pool``'s padding silently; the round trip here compares outputs, since a silent mismatch is exactly
+the failure to catch.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+TOLERANCE = 1e-4
+
+
+def export(model, out_dir: str | Path, check_images: np.ndarray | None = None) -> dict:
+    import jax.numpy as jnp
+    from jax2onnx import to_onnx
+
+    if model.kind != "distilled":
+        raise ValueError(f"{model.name}: export takes a distilled / fine-tuned workdir (stage 1 + P1)")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    s = model.image_size
+    m, v = model.model, model.variables
+    enc = lambda images: m.apply(v, images, 1, method=type(m).embed_at)  # noqa: E731
+    head = lambda f_db, f_q: m.apply(v, f_db, f_q, 1, method=type(m).pose_at)  # noqa: E731
+    to_onnx(enc, [("B", s, s, 3)], return_mode="file", output_path=str(out / "encoder.onnx"),
+            input_names=["images"], output_names=["descriptor"])
+    to_onnx(head, [("B", 64), ("B", 64)], return_mode="file", output_path=str(out / "head.onnx"),
+            input_names=["f_db", "f_q"], output_names=["t_rel", "q_rel"])
+    rng = np.random.default_rng(0)
+    imgs = rng.integers(0, 256, (4, s, s, 3)).astype(np.float32)
+    if check_images is not None:
+        imgs = np.concatenate([imgs, np.asarray(check_images, np.float32)])
+    errs = verify(out, imgs, lambda x: np.asarray(enc(jnp.asarray(x))), lambda a, b: [np.asarray(t) for t in head(a, b)])
+    meta = {"image_size": s, "frame": model.frame, "fingerprint": model.fingerprint, "name": model.name,
+            "max_abs_diff": errs, "checked_images": int(len(imgs)), "input": "float32 NHWC RGB in [0, 255]"}
+    (out / "model.json").write_text(json.dumps(meta, indent=1) + "\n")
+    return meta
+
+
+def verify(out: Path, imgs: np.ndarray, enc_ref, head_ref) -> dict:
+    """Max |ONNX Runtime - JAX| of both graphs; raises when above the tolerance."""
+    import onnxruntime as ort
+
+    enc = ort.InferenceSession(str(out / "encoder.onnx"), providers=["CPUExecutionProvider"])
+    head = ort.InferenceSession(str(out / "head.onnx"), providers=["CPUExecutionProvider"])
+    f_onnx = enc.run(None, {"images": imgs})[0]
+    f_ref = enc_ref(imgs)
+    f_db, f_q = f_ref[::-1].copy(), f_ref.copy()
+    t_onnx, q_onnx = head.run(None, {"f_db": f_db, "f_q": f_q})
+    t_ref, q_ref = head_ref(f_db, f_q)
+    errs = {"encoder": float(np.abs(f_onnx - f_ref).max()), "head_t": float(np.abs(t_onnx - t_ref).max()),
+            "head_q": float(np.abs(q_onnx - q_ref).max())}
+    bad = {k: e for k, e in errs.items() if not e <= TOLERANCE}
+    if bad:
+        raise RuntimeError(f"ONNX export does not match JAX within {TOLERANCE}: {bad}")
+    return errs

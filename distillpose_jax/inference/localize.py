@@ -1,0 +1,76 @@
+"""``localize(query, db)``: the DistillPose pipeline (and NN-Net's) on one image or a stack.
+
+One jitted function per (model, database shape): encode the query, L2 nearest
+neighbour over the database descriptors (matrix-product form with precomputed
+norms), the relative pose head on [f_db, f_q], and composition with the
+neighbour's absolute pose (paper: t = t_db + t_rel, q = q_db q_rel).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+
+from distillpose_jax import geometry as G
+from distillpose_jax.inference.database import Database, Pose, device_arrays
+from distillpose_jax.inference.nnnet import localize_nnnet
+from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
+from distillpose_jax.inference.search import nearest_neighbours
+
+
+@functools.lru_cache(maxsize=None)
+def _localize_fn(model, layer: int, frame: str, encode: bool = True):
+    def fn(variables, images, desc, desc_sq, db_t, db_q):
+        f_q = model.apply(variables, images, layer, method=type(model).embed_at) if encode else images
+        idx, dist = nearest_neighbours(f_q, desc, desc_sq, 1)
+        idx, dist = idx[:, 0], dist[:, 0]
+        t_rel, q_rel = model.apply(variables, desc[idx], f_q, layer, method=type(model).pose_at)
+        t, q = G.compose_pose(db_t[idx], db_q[idx], t_rel, q_rel, frame=frame)
+        return t, q, idx, dist
+
+    return jax.jit(fn)
+
+
+def localize(query, db: Database, method: str = "distillpose", model: LoadedModel | None = None,
+             backend: str = "jax") -> Pose:
+    """Absolute camera pose of one query (H, W, 3) or a stack (B, H, W, 3) against ``db``.
+
+    ``method='distillpose'`` (default): one neighbour, P_layer, no filtering.
+    ``method='nnnet'``: NN-Net's 5 neighbours and pose filtering (use a layer-4 database of a pretrained model).
+    ``backend='onnx'`` runs the encoder with ONNX Runtime (faster on CPU, see the benchmark) and the
+    search, head and composition in JAX (for either method); ``'jax'`` (default) is the reference.
+    """
+    model = model or db.model
+    if model is None:
+        raise LocalizeError("the database has no model attached: Database.load(path, model) or build_database(model, ...)")
+    if len(db) == 0:
+        raise LocalizeError("the database is empty")
+    if db.model is not model:
+        db.attach(model)
+    single = np.asarray(query).ndim == 3
+    imgs = preprocess(query, model.image_size)
+    if backend not in ("jax", "onnx"):
+        raise LocalizeError(f"backend must be 'jax' or 'onnx', got {backend!r}")
+    if method == "nnnet":
+        out = localize_nnnet(imgs, db, model, backend=backend)
+    elif method == "distillpose":
+        encode = backend == "jax"
+        fn = _localize_fn(model.model, model.layer, model.frame, encode)
+        x = imgs if encode else model.embed_onnx(imgs)
+        t, q, idx, dist = (np.asarray(a) for a in fn(model.variables, x, *device_arrays(db)))
+        out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx])
+    else:
+        raise LocalizeError(f"method must be 'distillpose' or 'nnnet', got {method!r}")
+    if single:
+        out = Pose(out.t[0], out.q[0], out.index[0], out.name[0], out.distance[0], out.neighbour_t[0], out.neighbour_q[0])
+    return out
+
+
+def localize_batch(queries, db: Database, method: str = "distillpose", model: LoadedModel | None = None) -> Pose:
+    """``localize`` on a stack (B, H, W, 3); always returns batched arrays."""
+    q = np.asarray(queries)
+    if q.ndim != 4:
+        raise LocalizeError(f"localize_batch takes a stack (B, H, W, 3), got shape {q.shape}")
+    return localize(q, db, method, model)

@@ -1,0 +1,170 @@
+"""The training stages: layerwise pretraining, distillation, auxiliary fine-tuning.
+
+``run_pretrain`` trains the ``LayerwiseModel`` on NN-Net pairs; ``run_finetune``
+distills a pretrain checkpoint (stage 1 + P1) into a ``DistilledModel`` and fine-
+tunes it on CamNet quadruplets with an optional auxiliary loss. Each writes the
+workdir described in ``distillpose_jax.checkpoint`` and skips finished work.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from distillpose_jax.checkpoint import (WorkdirError, check_workdir, distilled_model, find_latest_pretrain,
+                                        latest_step, layerwise_model, read_run, restore_raw, run_name)
+from distillpose_jax.config import Config, ConfigError, to_dict
+from distillpose_jax.convert import load_imagenet_encoder, replace_encoder
+from distillpose_jax.data import mining, pairs as P
+from distillpose_jax.data.pipeline import EpochSampler, ImageStore, PairSource, QuadSource
+from distillpose_jax.data.resolve import load_scenes
+from distillpose_jax.models import distill_variables
+from distillpose_jax.train import steps as S
+from distillpose_jax.train.trainer import Trainer
+
+
+# ------------------------------------------------------------------ data preparation
+
+def _val_pairs(cfg: Config, workdir: Path, scenes, progress: bool, reuse_from: Path | None = None) -> P.PairList:
+    """Held-out pairs (test frames as queries, training frames as database), made once per workdir."""
+    for d in ([reuse_from] if reuse_from else []) + [workdir]:
+        if (d / "val_pairs.txt").is_file():
+            return P.read_nnnet_pairs(d / "val_pairs.txt")
+    val_cfg = dataclasses.replace(cfg.nnnet, pairs_per_frame=1, seed=cfg.nnnet.seed + 1)
+    val = mining.make_nnnet_pairs(scenes, val_cfg, progress, query_split="test")
+    P.write_nnnet_pairs(workdir / "val_pairs.txt", val)
+    return val
+
+
+def _pairs(cfg: Config, workdir: Path, scenes, progress: bool) -> tuple[P.PairList, P.PairList]:
+    train_file = workdir / "nnnet_pairs.txt"
+    if cfg.data.nnnet_pairs:
+        train = P.read_nnnet_pairs(cfg.data.nnnet_pairs)
+        P.check_pairs_against(train, scenes, cfg.data.nnnet_pairs)
+    elif train_file.is_file():
+        train = P.read_nnnet_pairs(train_file)
+    else:
+        train = mining.make_nnnet_pairs(scenes, cfg.nnnet, progress)
+        P.write_nnnet_pairs(train_file, train)
+    return train, _val_pairs(cfg, workdir, scenes, progress)
+
+
+def _quadruplets(cfg: Config, workdir: Path, scenes, progress: bool) -> P.Quadruplets:
+    path = workdir / "camnet_quadruplets.txt"
+    if cfg.data.quadruplets:
+        return P.read_quadruplets(cfg.data.quadruplets)
+    if path.is_file():
+        return P.read_quadruplets(path)
+    quads, skipped = mining.mine_camnet_quadruplets(scenes, cfg.camnet, progress)
+    for name, sk in skipped.items():
+        if sk["anchors"] and progress:
+            print(f"{name}: skipped {sk['anchors']} anchors without a valid partner of every kind "
+                  f"(easy {sk['easy']}, medium {sk['medium']}, hard {sk['hard']})", file=sys.stderr)
+    if len(quads) == 0:
+        raise ConfigError("no CamNet quadruplet could be mined with the camnet.* thresholds; relax them with --set")
+    P.write_quadruplets(path, quads)
+    return quads
+
+
+# ------------------------------------------------------------------ stages
+
+def _info(stage: str, cfg: Config, **extra) -> dict:
+    return {"stage": stage, "config": to_dict(cfg), **extra}
+
+
+def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_after: int | None = None) -> dict:
+    """Layerwise pretraining (stages 1-4, heads P1..P4, L_PL summed over the heads) on NN-Net pairs."""
+    workdir = Path(workdir)
+    info = _info("pretrain", cfg)
+    check_workdir(workdir, info)
+    root, scenes = load_scenes(cfg.data, verbose=progress)
+    store = ImageStore(scenes, cfg.data.image_size, progress=progress)
+    train_pairs, val_pairs = _pairs(cfg, workdir, scenes, progress)
+    aug = cfg.augment
+    source = PairSource.from_pairs(store, train_pairs, scenes, cfg.data.frame, aug.swap, cfg.run.seed)
+    val = PairSource.from_pairs(store, val_pairs, scenes, cfg.data.frame, False, cfg.run.seed)
+    model = layerwise_model(cfg)
+    tx = S.make_optimizer(cfg.pretrain)
+    s = cfg.data.image_size
+    encoder_init = None
+    if cfg.model.init:
+        encoder_init = load_imagenet_encoder(cfg.model.init.partition("=")[2], num_stages=4)
+
+    def init_state():
+        x = jnp.zeros((1, s, s, 3), jnp.uint8)
+        v = model.init(jax.random.key(cfg.run.seed), x, x)
+        if encoder_init is not None:
+            v = replace_encoder(v, encoder_init)
+        return S.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, tx=tx,
+                                   batch_stats=v["batch_stats"])
+
+    trainer = Trainer(
+        workdir=workdir, cfg=cfg, opt_cfg=cfg.pretrain, info=info,
+        sampler=EpochSampler(len(source), cfg.pretrain.batch_size, cfg.run.seed), source=source, val_source=val,
+        init_state_fn=init_state, items="pairs",
+        step_fn=functools.partial(S.pretrain_step, model=model, beta=cfg.loss.beta, augment_cfg=aug),
+        eval_fn=functools.partial(S.pretrain_eval_step, model=model), progress=progress)
+    return trainer.run(stop_after)
+
+
+def distill(from_dir: str | Path, cfg: Config, seed: int = 0) -> dict:
+    """Distilled variables (stage 1 + P1, plus a fresh aux head) from a pretrain workdir's latest checkpoint."""
+    raw, meta = restore_raw(Path(from_dir))
+    if meta.get("stage") != "pretrain":
+        raise WorkdirError(f"{from_dir} holds a {meta.get('stage')} checkpoint, not a pretrain one")
+    if (Path(from_dir) / "run.json").is_file():  # the head widths are the pretrained model's, whatever the config says
+        _, pre_cfg = read_run(from_dir)
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, head_hidden=pre_cfg.model.head_hidden))
+    pre = {"params": raw["params"]["model"], "batch_stats": raw["batch_stats"]}
+    model = distilled_model(cfg)
+    x = jnp.zeros((1, cfg.data.image_size, cfg.data.image_size, 3), jnp.uint8)
+    init = model.init(jax.random.key(seed), x, x)
+    return distill_variables(pre, init)
+
+
+def run_finetune(cfg: Config, workdir: str | Path, from_dir: str | Path | None = None, progress: bool = True,
+                 stop_after: int | None = None) -> dict:
+    """Distil ``from_dir`` (stage 1 + P1) and fine-tune it on CamNet quadruplets with ``cfg.aux``."""
+    workdir = Path(workdir)
+    from_dir = Path(from_dir) if from_dir else find_latest_pretrain(workdir.parent)
+    info = _info("finetune", cfg, source=str(from_dir), name=run_name(cfg))
+    check_workdir(workdir, info)
+    root, scenes = load_scenes(cfg.data, verbose=progress)
+    store = ImageStore(scenes, cfg.data.image_size, progress=progress)
+    quads = _quadruplets(cfg, workdir, scenes, progress)
+    val_pairs = _val_pairs(cfg, workdir, scenes, progress, reuse_from=Path(from_dir))
+    aug = cfg.augment
+    source = QuadSource.from_quadruplets(store, quads, scenes, cfg.data.frame, aug.swap, cfg.run.seed)
+    val = PairSource.from_pairs(store, val_pairs, scenes, cfg.data.frame, False, cfg.run.seed)
+    model = distilled_model(cfg)
+    aux, has_lv = cfg.aux.name or None, cfg.aux.homoscedastic
+    tx = S.make_optimizer(cfg.finetune, has_lv)
+    start_vars = None
+    if not (workdir / "checkpoints").is_dir() or latest_step(workdir) is None:
+        start_vars = distill(from_dir, cfg, cfg.run.seed)
+
+    def init_state():
+        if start_vars is None:  # resuming: only the shapes matter, the checkpoint supplies the values
+            x = jnp.zeros((1, cfg.data.image_size, cfg.data.image_size, 3), jnp.uint8)
+            v = model.init(jax.random.key(0), x, x)
+        else:
+            v = start_vars
+        params = {"model": v["params"]}
+        if has_lv:
+            params["log_vars"] = {"pose": jnp.asarray(cfg.loss.init_log_var_pose, jnp.float32),
+                                  "aux": jnp.asarray(cfg.loss.init_log_var_aux, jnp.float32)}
+        return S.TrainState.create(apply_fn=model.apply, params=params, tx=tx, batch_stats=v["batch_stats"])
+
+    step = functools.partial(S.finetune_step, model=model, aux=aux, homoscedastic=has_lv, beta=cfg.loss.beta,
+                             margin=cfg.loss.margin, aux_weight=cfg.loss.aux_weight, augment_cfg=aug)
+    trainer = Trainer(
+        workdir=workdir, cfg=cfg, opt_cfg=cfg.finetune, info=info,
+        sampler=EpochSampler(len(source), cfg.finetune.batch_size, cfg.run.seed), source=source, val_source=val,
+        init_state_fn=init_state, items="quadruplets", step_fn=step,
+        eval_fn=functools.partial(S.distilled_eval_step, model=model), progress=progress)
+    return trainer.run(stop_after)

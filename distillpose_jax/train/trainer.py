@@ -1,0 +1,172 @@
+"""The training loop: sharded state, the jitted step, logging, validation, checkpoints, resume.
+
+Re-running the same command in the same workdir resumes from the latest
+checkpoint; all randomness is a function of (seed, epoch, index), so a resumed
+run ends with exactly the parameters of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from distillpose_jax import parallel
+from distillpose_jax.checkpoint import checkpoint_manager, flat_dict, save_checkpoint
+from distillpose_jax.config import Config
+from distillpose_jax.data.pipeline import EpochSampler, PairSource, padded_batches
+from distillpose_jax.train import steps as S
+from distillpose_jax.train.tensorboard import SummaryWriter
+
+
+class TrainingDivergedError(RuntimeError):
+    pass
+
+
+
+def _median_report(errs: list[dict]) -> dict:
+    cat = {k: np.concatenate([np.asarray(e[k]) for e in errs]) for k in errs[0]}
+    m = cat.pop("mask") > 0
+    return {k: float(np.median(v[m])) for k, v in cat.items()}
+
+
+class Trainer:
+    """Shared loop for both stages."""
+
+    def __init__(self, *, workdir: Path, cfg: Config, opt_cfg, info: dict, sampler: EpochSampler, source,
+                 val_source: PairSource | None, init_state_fn, step_fn, eval_fn, items: str, progress: bool = True):
+        self.workdir, self.cfg, self.opt_cfg, self.info = Path(workdir), cfg, opt_cfg, info
+        self.sampler, self.source, self.val_source = sampler, source, val_source
+        self.items, self.progress = items, progress
+        self.mesh = parallel.make_mesh()
+        parallel.check_batch_size(opt_cfg.batch_size, self.mesh, f"{info['stage']}.batch_size")
+        rep, data = parallel.replicated(self.mesh), parallel.batch_sharded(self.mesh)
+        # Shapes first, then one jitted init straight into the replicated layout.
+        abstract = jax.eval_shape(init_state_fn)
+        self.state_sharding = jax.tree_util.tree_map(lambda _: rep, abstract)
+        self.abstract_state = jax.tree_util.tree_map(
+            lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, self.state_sharding)
+        self._init = jax.jit(init_state_fn, out_shardings=self.state_sharding)
+        self.step_fn = jax.jit(step_fn, in_shardings=(self.state_sharding, data), out_shardings=(self.state_sharding, rep),
+                               donate_argnums=0)
+        self.eval_fn = jax.jit(eval_fn, in_shardings=(self.state_sharding, data), out_shardings=rep)
+        self.acc_fn = jax.jit(S.sum_metrics)
+
+    # ---------------------------------------------------------------- helpers
+    def _batch(self, indices, epoch):
+        local = self.source.batch(indices[parallel.local_slice(len(indices))], epoch)
+        return parallel.shard_batch(local, self.mesh)
+
+    def validate(self, state) -> dict:
+        if self.val_source is None or len(self.val_source) == 0:
+            return {}
+        n = min(len(self.val_source), self.cfg.run.eval_pairs)
+        errs = []
+        for idx, mask in padded_batches(n, self.opt_cfg.batch_size):
+            b = self.val_source.batch(idx, epoch=0)
+            b["mask"] = mask
+            sl = parallel.local_slice(len(idx))
+            errs.append(jax.device_get(self.eval_fn(state, parallel.shard_batch({k: v[sl] for k, v in b.items()}, self.mesh))))
+        return _median_report(errs)
+
+    def _log(self, record: dict, tb: SummaryWriter | None) -> None:
+        with open(self.workdir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+        if tb is not None:
+            scalars = {k: v for k, v in flat_dict(record).items() if isinstance(v, (int, float)) and k not in ("step", "epoch")}
+            tb.scalars(record["step"], scalars)
+
+    def _save(self, mgr, state, step: int, extra: dict) -> None:
+        epoch, in_epoch = self.sampler.position(step)
+        meta = {"step": step, "epoch": epoch, "step_in_epoch": in_epoch, **self.info_meta(), **extra}
+        save_checkpoint(mgr, step, state, meta)
+
+    def info_meta(self) -> dict:
+        aux = self.cfg.aux
+        return {"stage": self.info["stage"], "aux": aux.name or None, "homoscedastic": aux.homoscedastic}
+
+    # ---------------------------------------------------------------- the loop
+    def run(self, stop_after: int | None = None) -> dict:
+        from tqdm.auto import tqdm
+
+        mgr = checkpoint_manager(self.workdir, self.cfg.run.keep_checkpoints)
+        latest = mgr.latest_step()
+        if latest is not None:
+            restored = mgr.restore(latest, args=ocp.args.Composite(state=ocp.args.StandardRestore(self.abstract_state),
+                                                                   meta=ocp.args.JsonRestore()))
+            state = restored["state"]
+            if self.progress:
+                print(f"resuming {self.workdir} from step {latest}", file=sys.stderr)
+        else:
+            state = self._init()
+        step = int(jax.device_get(state.step))
+        spe = self.sampler.steps_per_epoch
+        total = self.opt_cfg.epochs * spe
+        tb = SummaryWriter(self.workdir / "tb") if jax.process_index() == 0 else None
+        acc, last_log_t, last_log_step = None, time.perf_counter(), step
+        start_t, start_step = time.perf_counter(), step
+        ran, val = 0, None
+        try:
+            while step < total:
+                epoch, in_epoch = self.sampler.position(step)
+                bar = tqdm(total=spe, initial=in_epoch, desc=f"{self.info['stage']} epoch {epoch + 1}/{self.opt_cfg.epochs}",
+                           unit="step", disable=not self.progress, file=sys.stderr, leave=False)
+                while in_epoch < spe:
+                    batch = self._batch(self.sampler.indices(epoch, in_epoch), epoch)
+                    state, metrics = self.step_fn(state, batch)
+                    acc = self.acc_fn(acc, metrics)
+                    step += 1
+                    in_epoch += 1
+                    ran += 1
+                    bar.update(1)
+                    at_log = step % self.cfg.run.log_every == 0 or in_epoch == spe
+                    at_ckpt = step % self.cfg.run.checkpoint_every == 0 or in_epoch == spe
+                    if at_log or at_ckpt:
+                        host = jax.device_get(acc)
+                        count = float(host.pop("count"))
+                        means = {k: float(v) / count for k, v in host.items()}
+                        if not all(math.isfinite(v) for v in means.values()):
+                            raise TrainingDivergedError(
+                                f"non-finite loss or gradient by step {step} (epoch {epoch + 1}): {means}; "
+                                f"the last good checkpoint (step {mgr.latest_step()}) is intact")
+                        now = time.perf_counter()
+                        rate = (step - last_log_step) * self.opt_cfg.batch_size / max(now - last_log_t, 1e-9)
+                        last_log_t, last_log_step, acc = now, step, None
+                        self._log({"step": step, "epoch": epoch + 1, f"{self.items}_per_s": rate, **means}, tb)
+                        bar.set_postfix(loss=f"{means['loss']:.4f}", **{f"{self.items}/s": f"{rate:.1f}"})
+                        if at_ckpt:
+                            self._save(mgr, state, step, {})
+                    if stop_after is not None and ran >= stop_after:
+                        break
+                bar.close()
+                if stop_after is not None and ran >= stop_after:  # a planned stop (tests, time budgets)
+                    if step > (mgr.latest_step() or 0):
+                        self._save(mgr, state, step, {"interrupted": True})
+                    return {"state": state, "step": step, "interrupted": True}
+                val = self.validate(state)
+                elapsed = time.perf_counter() - start_t
+                eta = elapsed / max(step - start_step, 1) * (total - step)
+                self._log({"step": step, "epoch": epoch + 1, "val": val}, tb)
+                if self.progress:
+                    heads = sorted({k.split("_")[0] for k in val})
+                    summary = "  ".join(f"{h} {val[h + '_t']:.3f} m {val[h + '_r']:.2f} deg" for h in heads)
+                    print(f"[{self.info['stage']}] epoch {epoch + 1}/{self.opt_cfg.epochs} step {step}  "
+                          f"val median: {summary}  elapsed {elapsed:.0f} s  ETA {eta:.0f} s", file=sys.stderr)
+            if step > (mgr.latest_step() or -1):
+                self._save(mgr, state, step, {})
+        except KeyboardInterrupt:
+            if step > (mgr.latest_step() or 0):
+                self._save(mgr, state, step, {"interrupted": True})
+            raise
+        finally:
+            mgr.close()
+            if tb:
+                tb.close()
+        # The last epoch's validation is the final one; a resumed, already finished run computes it afresh.
+        return {"state": state, "step": step, "val": val if val is not None else self.validate(state), "interrupted": False}

@@ -1,0 +1,73 @@
+"""The command-line tools as a user runs them (subprocesses, tiny sizes)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def run(args, tmp_path, **kw):
+    env = dict(os.environ, DISTILLPOSE_CACHE=str(tmp_path / "cache"))
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=900, **kw)
+
+
+def test_make_synthetic_and_make_pairs(tmp_path):
+    r = run([str(ROOT / "bin" / "make-synthetic"), "--out", "synth", "--num-scenes", "1", "--sequences-per-scene", "2",
+             "--n-train", "1", "--frames-per-sequence", "20", "--width", "80", "--height", "60", "--workers", "1"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "synth00" in r.stdout and (tmp_path / "synth" / "synth00" / "TrainSplit.txt").is_file()
+    r = run([str(ROOT / "bin" / "make-pairs"), "--kind", "camnet", "--data", "synth", "--out", "q.txt", "--plot",
+             "--config", "tiny", "--set", "camnet.candidates=19"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "median" in r.stdout and (tmp_path / "q.txt").is_file() and (tmp_path / "q.txt.png").is_file()
+    r = run([str(ROOT / "bin" / "make-pairs"), "--kind", "nnnet", "--data", "synth", "--out", "p.txt",
+             "--config", "tiny"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "NN-Net pairs" in r.stdout and len((tmp_path / "p.txt").read_text().splitlines()) > 5
+
+
+def test_make_pairs_reports_a_bad_list_cleanly(tmp_path, sample_root):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("/seq-01/frame-000000.color.png /seq-01/frame-000001.color.png 5 0 0 0 1 0 0\n")
+    r = run([str(ROOT / "bin" / "make-pairs"), "--kind", "nnnet", "--data", str(sample_root), "--read", str(bad)], tmp_path)
+    assert r.returncode == 2
+    assert r.stderr.strip().endswith("bad.txt:1: expected 10 columns (img1 img2 scene_id t_x t_y t_z q_w q_x q_y q_z), got 9")
+
+
+def test_real_sample_pairs_and_quadruplets(tmp_path, sample_root):
+    """Every generator runs on the real 7-Scenes frames (14 training frames: small, but real)."""
+    r = run([str(ROOT / "bin" / "make-pairs"), "--kind", "nnnet", "--data", str(sample_root), "--out", "p.txt",
+             "--set", "nnnet.min_overlap=0.05"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    lines = (tmp_path / "p.txt").read_text().splitlines()
+    assert lines and all(line.split()[2] == "5" for line in lines)  # redkitchen keeps its 7-Scenes id
+    r = run([str(ROOT / "bin" / "make-pairs"), "--kind", "camnet", "--data", str(sample_root), "--out", "q.txt",
+             "--set", "camnet.medium_min_rotation_deg=10", "--set", "camnet.medium_min_overlap=0.1",
+             "--set", "camnet.hard_min_overlap=0.0"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    quads = (tmp_path / "q.txt").read_text().splitlines()
+    assert [q for q in quads if not q.startswith("#")] and "CamNet quadruplets" in r.stdout
+
+
+@pytest.mark.slow
+def test_reproduce_reduced_end_to_end(tmp_path):
+    r = run([str(ROOT / "bin" / "reproduce"), "--config", "tiny", "--out", "rep",
+             "--variants", "PL,PA+H"], tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    doc = json.loads((tmp_path / "rep" / "results.json").read_text())
+    names = [row["name"] for row in doc["rows"]]
+    assert names == ["NN-Net (ours)", "L4 (PL)", "L3 (PL)", "L2 (PL)", "L1 (PL)", "L1 (PL, fine-tuned)", "L1 (PL+PA+H)", "Thumbnail (floor)"]
+    summary = json.loads((tmp_path / "rep" / "summary.json").read_text())
+    assert set(summary["timings_s"]) >= {"data", "pretrain", "finetune L1 (PL+PA+H)", "evaluate"}
+    assert "Pose Regression" in (tmp_path / "rep" / "tables.md").read_text()
+    # A second run reuses every finished stage.
+    r2 = run([str(ROOT / "bin" / "reproduce"), "--config", "tiny", "--out", "rep",
+              "--variants", "PL,PA+H"], tmp_path)
+    assert r2.returncode == 0 and "resuming" in r2.stderr

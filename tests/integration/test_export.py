@@ -1,0 +1,66 @@
+"""ONNX export and the ONNX Runtime backends give the JAX answers (trained tiny models)."""
+
+import cv2
+import numpy as np
+import pytest
+
+from distillpose_jax import build_database, load_model, localize
+from distillpose_jax.checkpoint import read_run
+from distillpose_jax.data import load_color, load_scene
+from distillpose_jax.data.resolve import load_scenes
+
+pytest.importorskip("jax2onnx", reason="ONNX export needs jax2onnx (in the test extra)")
+pytest.importorskip("onnxruntime", reason="ONNX verification needs onnxruntime (in the test extra)")
+pytestmark = pytest.mark.slow
+
+
+def test_export_round_trip_random_and_real_images(finetuned, tmp_path, sample_root):
+    from distillpose_jax.inference.export import export
+    from distillpose_jax.inference.onnx_localize import OnnxLocalizer
+
+    model = load_model(finetuned)
+    real = load_scene(sample_root, "redkitchen").train[:3]
+    imgs = np.stack([cv2.resize(load_color(f.color_path), (model.image_size,) * 2, interpolation=cv2.INTER_AREA)
+                     for f in real])
+    meta = export(model, tmp_path / "onnx", imgs)
+    assert meta["checked_images"] == 7 and all(e <= 1e-4 for e in meta["max_abs_diff"].values())
+    # The numpy + onnxruntime localizer gives the JAX answer.
+    db = build_database(model, real, progress=False, batch_size=4)
+    db.save(tmp_path / "db.npz")
+    loc = OnnxLocalizer(tmp_path / "onnx", tmp_path / "db.npz")
+    query = load_color(load_scene(sample_root, "redkitchen").test[0].color_path)
+    t, q, name = loc(query)
+    ref = localize(query, db)
+    assert name == ref.name
+    np.testing.assert_allclose(t, ref.t, atol=1e-4)
+    np.testing.assert_allclose(np.abs(q @ ref.q), 1.0, atol=1e-5)
+
+
+def _scene_and_queries(workdir):
+    _, cfg = read_run(workdir)
+    scene = load_scenes(cfg.data)[1]["synth00"]
+    return scene, np.stack([load_color(f.color_path) for f in scene.test[:4]])
+
+
+def test_onnx_backend_of_localize_matches_jax(finetuned, tmp_path, monkeypatch):
+    scene, q = _scene_and_queries(finetuned)
+    monkeypatch.setenv("DISTILLPOSE_CACHE", str(tmp_path))  # export the encoder afresh
+    model = load_model(finetuned)
+    db = build_database(model, scene.train, progress=False, batch_size=8)
+    ref, got = localize(q, db), localize(q, db, backend="onnx")
+    np.testing.assert_array_equal(got.index, ref.index)
+    np.testing.assert_allclose(got.t, ref.t, atol=1e-4)
+    np.testing.assert_allclose(got.q, ref.q, atol=1e-4)
+
+
+def test_onnx_backend_of_nnnet_matches_jax(pretrained, tmp_path, monkeypatch):
+    """The NN-Net baseline's ORT path (layer-4 encoder exported) gives the JAX answer: the benchmark compares both."""
+    scene, q = _scene_and_queries(pretrained)
+    monkeypatch.setenv("DISTILLPOSE_CACHE", str(tmp_path))
+    model = load_model(pretrained, layer=4)
+    db = build_database(model, scene.train, progress=False, batch_size=8)
+    ref, got = localize(q, db, method="nnnet"), localize(q, db, method="nnnet", backend="onnx")
+    np.testing.assert_array_equal(got.index, ref.index)
+    # Triangulating near-parallel rays amplifies the ~1e-6 descriptor differences (seen: 1e-4 on a 9.9 m centre).
+    np.testing.assert_allclose(got.t, ref.t, atol=1e-3)
+    np.testing.assert_allclose(np.abs(np.sum(got.q * ref.q, -1)), 1.0, atol=1e-5)

@@ -1,0 +1,81 @@
+"""Localization and evaluation with trained tiny models (session fixtures train them once)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from distillpose_jax import build_database, load_model, localize, localize_batch
+from distillpose_jax import geometry as G
+from distillpose_jax.data import load_color
+from reference import slow_localize
+
+ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def scene(tiny_cfg, finetuned):
+    from distillpose_jax.data.resolve import load_scenes
+
+    _, scenes = load_scenes(tiny_cfg.data)
+    return scenes["synth00"]
+
+
+@pytest.fixture(scope="module")
+def model(finetuned):
+    return load_model(finetuned)
+
+
+@pytest.fixture(scope="module")
+def db(model, scene):
+    return build_database(model, scene.train, progress=False, batch_size=8)
+
+
+def test_localize_matches_the_slow_reference(model, db, scene):
+    assert db.descriptors.shape == (len(scene.train), 64)
+    imgs = [load_color(f.color_path) for f in scene.test[:5]]
+    batched = localize_batch(np.stack(imgs), db)
+    for i, img in enumerate(imgs):
+        t, q, idx, dist = slow_localize(model, db, img)
+        single = localize(img, db)
+        for p, j in ((single, None), (batched, i)):
+            pick = (lambda a: a) if j is None else (lambda a, j=j: a[j])
+            assert int(pick(p.index)) == idx and pick(p.name) == db.names[idx]
+            np.testing.assert_allclose(pick(p.distance), dist, rtol=1e-4, atol=1e-4)
+            np.testing.assert_allclose(pick(p.t), t, atol=1e-4)
+            assert float(G.rotation_error_deg(pick(p.q), q)) < 0.05
+    assert single.t.shape == (3,) and batched.t.shape == (5, 3)
+
+
+def test_nnnet_method_runs_through_localize(pretrained, scene):
+    m4 = load_model(pretrained, layer=4)
+    db4 = build_database(m4, scene.train, progress=False, batch_size=8)
+    p = localize(load_color(scene.test[0].color_path), db4, method="nnnet")
+    assert p.t.shape == (3,) and np.all(np.isfinite(p.t)) and abs(np.linalg.norm(p.q) - 1) < 1e-5
+
+
+def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
+    out = tmp_path / "eval.json"
+    r = subprocess.run([sys.executable, str(ROOT / "bin" / "evaluate"), "--pretrain", str(pretrained), "--layer", "1,4",
+                        "--finetune", str(finetuned), "--json", str(out), "--plots", str(tmp_path / "plots")],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "Information Retrieval Median Localization Error" in r.stdout and "| L1 (PL+PA+H) |" in r.stdout
+    doc = json.loads(out.read_text())
+    names = [row["name"] for row in doc["rows"]]
+    assert names == ["NN-Net (ours)", "L1 (PL)", "L4 (PL)", "L1 (PL+PA+H)", "Thumbnail (floor)"]
+    for row in doc["rows"]:
+        assert set(row["scenes"]) == set(doc["scenes"]) == {"synth00", "synth01"}
+        for s in row["scenes"].values():
+            for part in ("retrieval", "regression"):
+                assert set(s[part]) == {"t_median_m", "r_median_deg"} and all(np.isfinite(list(s[part].values())))
+            assert set(s["thresholds"]) == {"5cm_5deg", "10cm_10deg", "25cm_10deg"}
+        np.testing.assert_allclose(row["average"]["regression"]["t_median_m"],
+                                   np.mean([s["regression"]["t_median_m"] for s in row["scenes"].values()]))
+    assert (tmp_path / "plots" / "error_cdf.png").is_file() and (tmp_path / "plots" / "trajectory_synth00.png").is_file()
+
+

@@ -1,0 +1,133 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from distillpose_jax import checkpoint
+from distillpose_jax.auxiliary import AUX_NAMES
+from distillpose_jax.config import ConfigError, apply_overrides
+from distillpose_jax.train import TrainingDivergedError, distill, run_finetune, run_pretrain
+from distillpose_jax.train import steps as S
+
+ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.slow
+
+
+def test_pretrain_writes_the_workdir(pretrained, tiny_cfg):
+    assert checkpoint.checkpoint_manager(pretrained, read_only=True).latest_step() == 24  # 96 pairs / batch 4
+    run = json.loads((pretrained / "run.json").read_text())
+    assert run["stage"] == "pretrain" and run["config"]["data"]["image_size"] == 32
+    lines = [json.loads(line) for line in (pretrained / "metrics.jsonl").read_text().splitlines()]
+    assert any("val" in r and "P4_t" in r["val"] for r in lines)
+    assert all(np.isfinite(r["loss"]) for r in lines if "loss" in r)
+    from distillpose_jax.train.tensorboard import read_scalars
+    (event,) = list((pretrained / "tb").glob("events.out.tfevents.*"))
+    tags = {tag for _, tag, _ in read_scalars(event)}
+    assert {"loss", "loss_P1", "pairs_per_s", "val.P1_t"} <= tags
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("aux", [None] + list(AUX_NAMES))
+@pytest.mark.parametrize("homoscedastic", [False, True])
+def test_finetune_every_variant_end_to_end(pretrained, tiny_cfg, aux, homoscedastic, tmp_path):
+    if homoscedastic and aux is None:
+        with pytest.raises(ConfigError, match="needs --aux"):
+            apply_overrides(tiny_cfg, ["aux.homoscedastic=true"])
+        return
+    cfg = apply_overrides(tiny_cfg, [f"aux.name={aux or ''}", f"aux.homoscedastic={homoscedastic}"])
+    out = run_finetune(cfg, tmp_path / "ft", pretrained, progress=False)
+    params = out["state"].params
+    assert ("log_vars" in params) == homoscedastic
+    head = {"PA": "PA", "PF": "PF"}.get(aux)
+    assert (head in params["model"]) if head else set(params["model"]) == {"encoder", "P1"}
+    recs = [json.loads(line) for line in (tmp_path / "ft" / "metrics.jsonl").read_text().splitlines()]
+    last = [r for r in recs if "loss" in r][-1]
+    assert np.isfinite(last["loss"]) and np.isfinite(out["val"]["P1_t"])
+    if aux:
+        assert f"loss_{aux}" in last
+    if homoscedastic:
+        assert "log_var_pose" in last and last["log_var_pose"] != 0.0  # learnt, and logged
+
+
+def test_distilled_start_equals_pretrained_stage1(pretrained, tiny_cfg):
+    raw, meta = checkpoint.restore_raw(pretrained)
+    v = distill(pretrained, apply_overrides(tiny_cfg, ["aux.name=PA"]))
+    np.testing.assert_array_equal(v["params"]["P1"]["out"]["kernel"], raw["params"]["model"]["P1"]["out"]["kernel"])
+    np.testing.assert_array_equal(v["batch_stats"]["encoder"]["layer1_2"]["bn2"]["var"],
+                                  raw["batch_stats"]["encoder"]["layer1_2"]["bn2"]["var"])
+    assert "layer2_0" not in v["params"]["encoder"] and "PA" in v["params"]
+
+
+def test_distill_stage_is_a_loadable_workdir(pretrained, tiny_cfg, tmp_path):
+    from distillpose_jax.inference import load_model
+
+    checkpoint.save_variables(tmp_path / "distilled", distill(pretrained, tiny_cfg), tiny_cfg, source=str(pretrained))
+    m = load_model(tmp_path / "distilled")
+    raw, _ = checkpoint.restore_raw(pretrained)
+    assert m.kind == "distilled" and m.descriptor_dim == 64
+    np.testing.assert_array_equal(m.variables["params"]["P1"]["hidden"]["kernel"],
+                                  raw["params"]["model"]["P1"]["hidden"]["kernel"])
+
+
+def test_resume_equals_uninterrupted(tiny_cfg, tmp_path):
+    cfg = apply_overrides(tiny_cfg, ["run.checkpoint_every=1000"])
+    full = run_pretrain(cfg, tmp_path / "a", progress=False)
+    part = run_pretrain(cfg, tmp_path / "b", progress=False, stop_after=7)  # stopped after 7 steps
+    assert part["interrupted"] and part["step"] == 7
+    resumed = run_pretrain(cfg, tmp_path / "b", progress=False)
+    assert resumed["step"] == full["step"] > 7
+    chex_equal = jax.tree_util.tree_map(lambda a, b: np.array_equal(np.asarray(a), np.asarray(b)),
+                                        full["state"].params, resumed["state"].params)
+    assert all(jax.tree_util.tree_leaves(chex_equal))
+    for a, b in zip(jax.tree_util.tree_leaves(full["state"].opt_state), jax.tree_util.tree_leaves(resumed["state"].opt_state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_nan_stops_with_the_step_and_keeps_the_last_checkpoint(tiny_cfg, tmp_path, monkeypatch):
+    from distillpose_jax.data import pipeline
+
+    cfg = apply_overrides(tiny_cfg, ["run.log_every=1", "run.checkpoint_every=2"])
+    original = pipeline.PairSource.batch
+    calls = {"n": 0}
+
+    def poisoned(self, indices, epoch):
+        b = original(self, indices, epoch)
+        calls["n"] += 1
+        if calls["n"] == 5:
+            b["t"] = b["t"] * np.nan
+        return b
+
+    monkeypatch.setattr(pipeline.PairSource, "batch", poisoned)
+    with pytest.raises(TrainingDivergedError, match=r"by step 5 .*last good checkpoint \(step 4\) is intact"):
+        run_pretrain(cfg, tmp_path / "nan", progress=False)
+    raw, meta = checkpoint.restore_raw(tmp_path / "nan")
+    assert meta["step"] == 4
+    assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(raw["params"]))
+
+
+def test_workdir_refuses_another_stage_or_config(tiny_cfg, pretrained, tmp_path):
+    # A workdir of another stage, or trained with another config, is refused.
+    with pytest.raises(checkpoint.WorkdirError, match="stage='pretrain'"):
+        run_finetune(apply_overrides(tiny_cfg, ["aux.name=PA"]), pretrained, pretrained, progress=False)
+    with pytest.raises(checkpoint.WorkdirError, match=r"different config \(pretrain.lr: 0.001 -> 0.5\)"):
+        run_pretrain(apply_overrides(tiny_cfg, ["pretrain.lr=0.5"]), pretrained, progress=False)
+    # Settings pretraining never reads do not make its workdir incompatible.
+    out = run_pretrain(apply_overrides(tiny_cfg, ["camnet.medium_min_rotation_deg=7", "finetune.lr=0.3"]), pretrained,
+                       progress=False)
+    assert out["step"] == 24
+
+
+def test_cli_rejects_bad_combinations(tmp_path):
+    env = dict(os.environ, DISTILLPOSE_CACHE=str(tmp_path))
+    r = subprocess.run([sys.executable, str(ROOT / "bin" / "train"), "--stage", "pretrain", "--aux", "PA"],
+                       capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert r.returncode == 2 and "error: --aux and --homoscedastic belong to --stage finetune" in r.stderr
+    r = subprocess.run([sys.executable, str(ROOT / "bin" / "train"), "--stage", "finetune", "--aux", "QQ"],
+                       capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert r.returncode == 2 and "'PA', 'PF', 'EA', 'EF', 'ATL', 'FTL'" in r.stderr

@@ -1,0 +1,55 @@
+"""Config files, overrides, validation, the aux registry and the per-stage workdir identity."""
+
+import dataclasses
+
+import pytest
+
+from distillpose_jax import auxiliary, checkpoint
+from distillpose_jax.config import Config, ConfigError, apply_overrides, load_config, resolve_config_path, to_dict
+
+
+def test_shipped_configs_load_by_name_and_path():
+    default = load_config()
+    assert load_config("default") == default == load_config(str(resolve_config_path("default.py")))
+    assert default.data.image_size == 32 and default != Config()  # the shipped default, never the bare dataclass
+    assert load_config("paper").data.image_size == 224
+    assert load_config("configs/tiny.py") == load_config("tiny")
+    with pytest.raises(ConfigError, match=r"nope.py: config file not found \(shipped configs: default, paper, tiny\)"):
+        load_config("nope.py")
+
+
+def test_overrides_and_validation():
+    cfg = load_config("tiny")
+    with pytest.raises(ConfigError, match=r"unknown config key 'pretrain.lrr'; valid keys here: pretrain.optimizer"):
+        apply_overrides(cfg, ["pretrain.lrr=1"])
+    with pytest.raises(ConfigError, match="expected int"):
+        apply_overrides(cfg, ["pretrain.batch_size=many"])
+    with pytest.raises(ConfigError, match="optimizer must be one of"):
+        apply_overrides(cfg, ["finetune.optimizer=lamb"])
+    with pytest.raises(ConfigError, match=r"aux.name \(--aux\) must be one of PA, PF, EA, EF, ATL, FTL"):
+        apply_overrides(cfg, ["aux.name=XX"])
+    with pytest.raises(ConfigError, match="needs --aux"):
+        apply_overrides(cfg, ["aux.homoscedastic=true"])
+    with pytest.raises(ConfigError, match=r"model.init \(--init\) expects imagenet=PATH"):
+        apply_overrides(cfg, ["model.init=resnet.pth"])
+    assert apply_overrides(cfg, ["aux.name=PA", "aux.homoscedastic=yes"]).aux.homoscedastic is True
+
+
+def test_registry_drives_heads_and_partners():
+    assert auxiliary.AUX_NAMES == ("PA", "PF", "EA", "EF", "ATL", "FTL")
+    assert {n: a.head_outputs for n, a in auxiliary.AUX_LOSSES.items() if a.head_outputs} == {"PA": 1, "PF": 2}
+    assert auxiliary.get("FTL").partners == (0, 2) and auxiliary.get("PF").partners == (0, 1, 2)
+    cfg = apply_overrides(load_config("tiny"), ["aux.name=EA"])
+    assert checkpoint.distilled_model(cfg).aux is None  # EA acts on descriptors: no head
+    assert checkpoint.distilled_model(apply_overrides(cfg, ["aux.name=PF"])).aux == "PF"
+    assert checkpoint.run_name(apply_overrides(cfg, ["aux.homoscedastic=true"])) == "L1 (PL+EA+H)"
+    assert checkpoint.run_name(dataclasses.replace(cfg, aux=Config().aux)) == "L1 (PL, fine-tuned)"
+
+
+def test_stage_identity_holds_only_what_the_stage_reads():
+    cfg = load_config("tiny")
+    other = apply_overrides(cfg, ["camnet.medium_min_rotation_deg=20", "finetune.lr=0.5", "aux.name=PA"])
+    assert checkpoint.identity("pretrain", to_dict(cfg)) == checkpoint.identity("pretrain", to_dict(other))
+    assert checkpoint.identity("finetune", to_dict(cfg)) != checkpoint.identity("finetune", to_dict(other))
+    moved = apply_overrides(cfg, ["data.root=/elsewhere"])
+    assert checkpoint.identity("pretrain", to_dict(cfg)) != checkpoint.identity("pretrain", to_dict(moved))

@@ -1,0 +1,127 @@
+"""Pure steps: the loss falls on a fixed batch, jit equals eager, and the sharded step equals one device."""
+
+import functools
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from distillpose_jax.config import OptimConfig
+from distillpose_jax.models import DistilledModel, LayerwiseModel
+from distillpose_jax.train import steps as S
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _pair_batch(n=4, size=32, seed=0):
+    rng = np.random.default_rng(seed)
+    return {"img_db": jnp.asarray(rng.integers(0, 256, (n, size, size, 3)), jnp.uint8),
+            "img_q": jnp.asarray(rng.integers(0, 256, (n, size, size, 3)), jnp.uint8),
+            "t": jnp.asarray(rng.normal(size=(n, 3)), jnp.float32),
+            "q": jnp.asarray([[1.0, 0, 0, 0]] * n, jnp.float32), "seed": jnp.arange(n, dtype=jnp.uint32),
+            "mask": jnp.ones(n)}
+
+
+def test_loss_decreases_on_a_fixed_batch():
+    model = LayerwiseModel()
+    batch = _pair_batch()
+    x = batch["img_db"][:1]
+    v = model.init(jax.random.key(0), x, x)
+    state = S.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
+                                tx=S.make_optimizer(OptimConfig(lr=1e-3)))
+    step = jax.jit(lambda s, b: S.pretrain_step(s, b, model=model, beta=1.0, augment_cfg=None))
+    losses = []
+    for _ in range(30):
+        state, m = step(state, batch)
+        losses.append(float(m["loss"]))
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+
+
+class FinetuneStepJit(chex.TestCase):
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_finetune_loss_jit_and_eager_agree_for_every_aux(self):
+        from distillpose_jax.auxiliary import AUX_NAMES, get
+
+        rng = np.random.default_rng(2)
+        b = 2
+        batch = {"images": jnp.asarray(rng.integers(0, 256, (b, 4, 32, 32, 3)), jnp.uint8),
+                 "t": jnp.asarray(rng.normal(size=(b, 3, 3)), jnp.float32),
+                 "q": jnp.asarray(np.tile([1.0, 0, 0, 0], (b, 3, 1)), jnp.float32),
+                 "alpha": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
+                 "d1": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
+                 "d2": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
+                 "swap": jnp.asarray([False, True]), "seed": jnp.arange(b, dtype=jnp.uint32), "mask": jnp.ones(b)}
+        for aux in AUX_NAMES:
+            model = DistilledModel(aux=aux if get(aux).head_outputs else None)
+            x = jnp.zeros((1, 32, 32, 3), jnp.uint8)
+            v = model.init(jax.random.key(0), x, x)
+            params = {"model": v["params"]}
+            kw = dict(model=model, aux=aux, homoscedastic=False, beta=1.0, margin=0.5, aux_weight=1.0, augment_cfg=None)
+            fn = self.variant(functools.partial(S.finetune_loss, **kw))
+            loss, (_, metrics) = fn(params, v["batch_stats"], batch)
+            with jax.disable_jit():
+                ref, (_, ref_m) = S.finetune_loss(params, v["batch_stats"], batch, **kw)
+            np.testing.assert_allclose(float(loss), float(ref), rtol=1e-4)
+            np.testing.assert_allclose(float(metrics[f"loss_{aux}"]), float(ref_m[f"loss_{aux}"]), rtol=1e-4)
+            assert float(metrics[f"loss_{aux}"]) >= 0.0
+
+
+FOUR_DEVICES = textwrap.dedent("""
+    import os
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    import functools, json, sys
+    import jax, jax.numpy as jnp, numpy as np
+    from distillpose_jax import parallel
+    from distillpose_jax.config import OptimConfig
+    from distillpose_jax.models import LayerwiseModel
+    from distillpose_jax.train import steps as S
+    assert jax.device_count() == 4, jax.devices()
+    model = LayerwiseModel()
+    rng = np.random.default_rng(0)
+    batch = {"img_db": rng.integers(0, 256, (8, 32, 32, 3)).astype(np.uint8),
+             "img_q": rng.integers(0, 256, (8, 32, 32, 3)).astype(np.uint8),
+             "t": rng.normal(size=(8, 3)).astype(np.float32), "q": np.tile([[1.0, 0, 0, 0]], (8, 1)).astype(np.float32),
+             "seed": np.arange(8, dtype=np.uint32), "mask": np.ones(8, np.float32)}
+    x = jnp.zeros((1, 32, 32, 3), jnp.uint8)
+    def init():
+        v = model.init(jax.random.key(0), x, x)
+        return S.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
+                                   tx=S.make_optimizer(OptimConfig(optimizer="sgd", lr=1e-2, momentum=0.0)))
+    # SGD, not Adam: Adam divides by sqrt(v) and so amplifies float reassociation noise in tiny gradients.
+    step = functools.partial(S.pretrain_step, model=model, beta=1.0, augment_cfg=None)
+    results = []
+    p0 = jax.device_get(init().params)
+    for devices in (jax.devices()[:1], jax.devices()):
+        mesh = parallel.make_mesh(devices)
+        rep, data = parallel.replicated(mesh), parallel.batch_sharded(mesh)
+        state = jax.jit(init, out_shardings=rep)()
+        sb = parallel.shard_batch(batch, mesh)
+        assert len(sb["img_db"].sharding.device_set) == len(devices)
+        fn = jax.jit(step, in_shardings=(rep, data), out_shardings=(rep, rep))
+        state, m = fn(state, sb)  # the loss of this step is the forward pass: BatchNorm over all 8 pairs
+        results.append((jax.device_get(state.params), jax.device_get(state.batch_stats), float(m["loss"])))
+    (p1, b1, l1), (p4, b4, l4) = results
+    np.testing.assert_allclose(l1, l4, rtol=1e-5)  # per-device BatchNorm (2 pairs each) would differ by far more
+    # The sharded update equals the single-device one to 1% of the update itself, leaf by leaf
+    # (the rest is float reassociation of the sharded sums).
+    for a0, a, b in zip(jax.tree_util.tree_leaves(p0), jax.tree_util.tree_leaves(p1), jax.tree_util.tree_leaves(p4)):
+        assert np.linalg.norm(a - b) <= 1e-2 * np.linalg.norm(a - a0) + 1e-7, (np.linalg.norm(a - b), np.linalg.norm(a - a0))
+    for a, b in zip(jax.tree_util.tree_leaves(b1), jax.tree_util.tree_leaves(b4)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)  # running BatchNorm statistics
+    print("OK", l1, l4)
+""")
+
+
+@pytest.mark.slow
+def test_sharded_step_on_four_devices_equals_single_device():
+    r = subprocess.run([sys.executable, "-c", FOUR_DEVICES], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.startswith("OK")

@@ -1,0 +1,297 @@
+"""``bin/benchmark``: the paper's lightness claims, measured on this machine, side by side in one process.
+
+All timings are medians over repeated runs after a warm-up (compilation excluded).
+Weights are random: the timings do not depend on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from distillpose_jax import parallel
+from distillpose_jax.cli.common import command
+from distillpose_jax.config import OptimConfig, load_config
+from distillpose_jax.data.mining import bilateral_overlaps
+from distillpose_jax.data.pipeline import EpochSampler, PairSource
+from distillpose_jax.data.sevenscenes import SEVEN_SCENES_INTRINSICS
+from distillpose_jax.inference import Database, localize
+from distillpose_jax.inference.model import embed_map_fn, random_model
+from distillpose_jax.inference.search import nearest_neighbours_chunked, squared_distances
+from distillpose_jax.models import DistilledModel, LayerwiseModel, count_params
+from distillpose_jax.train import steps as S
+
+# FLOPs (multiply + add) of the L1 encoder at 224x224: conv1 112^2*64*7*7*3*2 + 6 convs 56^2*64*64*9*2 (+ 1x1-free stage 1).
+L1_GFLOP_224 = (112 * 112 * 64 * 7 * 7 * 3 * 2 + 6 * 56 * 56 * 64 * 64 * 9 * 2) / 1e9
+
+
+def median_time(fn, repeats: int = 10, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        jax.block_until_ready(fn())
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '')} x{jax.device_count()} ({platform.processor() or platform.machine()})"
+
+
+def matmul_peak(n: int = 4096) -> float:
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    f = jax.jit(lambda a: a @ a)
+    return 2 * n**3 / median_time(lambda: f(a), repeats=5) / 1e9
+
+
+def param_counts() -> dict:
+    x = jnp.zeros((1, 64, 64, 3), jnp.uint8)
+    d = jax.eval_shape(lambda: DistilledModel().init(jax.random.key(0), x, x))["params"]
+    l = jax.eval_shape(lambda: LayerwiseModel().init(jax.random.key(0), x, x))["params"]
+    return {"distilled_encoder": count_params(d["encoder"]), "P1": count_params(d["P1"]),
+            "distilled_total": count_params(d), "layerwise_total": count_params(l),
+            "layerwise_encoder": count_params(l["encoder"]), "descriptor_dims": {"distillpose": 64, "nnnet": 512}}
+
+
+def random_db(model, n: int):
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return Database(rng.normal(size=(n, model.descriptor_dim)).astype(np.float32), rng.normal(size=(n, 3)), q,
+                    [str(i) for i in range(n)], "bench", model.fingerprint, model.layer, model)
+
+
+def localize_latency(size: int = 224, n_db: int = 10_000) -> dict:
+    """Per-query latency of both methods with both encoder backends; ratios like for like (same backend)."""
+    img = np.random.default_rng(0).integers(0, 256, (size, size, 3)).astype(np.uint8)
+    out = {}
+    for name, kind, method in (("distillpose", "distilled", "distillpose"), ("nnnet", "layerwise", "nnnet")):
+        m = random_model(kind, size)
+        db = random_db(m, n_db)
+        out[name + "_ms"] = 1000 * median_time(lambda: localize(img, db, method=method).t, repeats=10)
+        try:
+            localize(img, db, method=method, backend="onnx")
+            out[name + "_onnx_encoder_ms"] = 1000 * median_time(
+                lambda: localize(img, db, method=method, backend="onnx").t, repeats=10)
+        except ImportError as e:
+            out[name + "_onnx_encoder_ms"] = f"skipped: {e}"
+    out["speedup"] = out["nnnet_ms"] / out["distillpose_ms"]
+    if isinstance(out.get("distillpose_onnx_encoder_ms"), float):
+        out["speedup_onnx_encoder"] = out["nnnet_onnx_encoder_ms"] / out["distillpose_onnx_encoder_ms"]
+        out["speedup_best_vs_best"] = (min(out["nnnet_ms"], out["nnnet_onnx_encoder_ms"])
+                                       / min(out["distillpose_ms"], out["distillpose_onnx_encoder_ms"]))
+    return out
+
+
+def encoder_throughput(size: int = 224, peak: float | None = None) -> dict:
+    m = random_model("distilled", size)
+    x1 = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, size, size, 3)), jnp.uint8)
+    t1 = median_time(lambda: m.embed(x1), repeats=10)
+    gflops = L1_GFLOP_224 * (size / 224) ** 2 / t1
+    res = {"encoder_ms_batch1": 1000 * t1, "encoder_gflops": gflops}
+    if peak:
+        res["fraction_of_matmul_peak"] = gflops / peak
+    try:
+        sess = m.onnx_encoder()
+        xf = np.asarray(x1, np.float32)
+        t_ort = median_time(lambda: sess.run(None, {"images": xf})[0], repeats=10)
+        res["encoder_onnxruntime_ms_batch1"] = 1000 * t_ort
+        res["encoder_onnxruntime_gflops"] = L1_GFLOP_224 * (size / 224) ** 2 / t_ort
+        if peak:
+            res["onnxruntime_fraction_of_matmul_peak"] = res["encoder_onnxruntime_gflops"] / peak
+    except ImportError as e:
+        res["encoder_onnxruntime_ms_batch1"] = f"skipped: {e}"
+    res.update(db_build_throughput())
+    return res
+
+
+def db_build_throughput(bs: int = 32) -> dict:
+    """Images/s encoding a batch at once or image by image under ``lax.map``: what ``embed_many`` chooses from."""
+    res = {}
+    for kind in ("distilled", "layerwise"):
+        for size in (32, 224):
+            m = random_model(kind, size)
+            xb = jnp.asarray(np.random.default_rng(0).integers(0, 256, (bs, size, size, 3)), jnp.uint8)
+            mapped = embed_map_fn(m.model, m.layer)
+            key = f"db_build_images_per_s {kind} L{m.layer} {size}x{size} batch{bs}"
+            res[key + " batched"] = bs / median_time(lambda: m.embed(xb), repeats=3)
+            res[key + " mapped"] = bs / median_time(lambda: mapped(m.variables, xb), repeats=3)
+            res[key + " embed_many uses"] = "mapped" if m.maps_single_images else "batched"
+    return res
+
+
+def nn_search() -> dict:
+
+    out = {}
+    rng = np.random.default_rng(0)
+    for n in (1_000, 10_000, 100_000, 1_000_000):
+        desc = jnp.asarray(rng.normal(size=(n, 64)), jnp.float32)
+        sq = jnp.sum(desc * desc, -1)
+        for nq in (1, 1000):
+            q = jnp.asarray(rng.normal(size=(nq, 64)), jnp.float32)
+            out[f"N={n:.0e} queries={nq} ms"] = 1000 * median_time(lambda: nearest_neighbours_chunked(q, desc, sq)[0],
+                                                                    repeats=3, warmup=1)
+    out["selection, N=1e6, one query, ms"] = _selection_methods(desc, sq, jnp.asarray(rng.normal(size=(1, 64)), jnp.float32))
+    return out
+
+
+def _selection_methods(desc, sq, q) -> dict:
+    """Exact 1-NN selections over one distance row: which reduction is fastest (all must agree)."""
+    d2 = squared_distances
+
+    def two_level(q, d, s, width=1000):
+        x = d2(q, d, s)
+        pad = (-x.shape[1]) % width
+        x = jnp.pad(x, ((0, 0), (0, pad)), constant_values=jnp.inf).reshape(x.shape[0], -1, width)
+        blk = jnp.argmin(jnp.min(x, -1), -1)
+        return blk * width + jnp.argmin(jnp.take_along_axis(x, blk[:, None, None], 1)[:, 0], -1)
+
+    fns = {"distances only": d2,
+           "argmin": lambda q, d, s: jnp.argmin(d2(q, d, s), -1),
+           "top_k(k=1)": lambda q, d, s: jax.lax.top_k(-d2(q, d, s), 1)[1][:, 0],
+           "min, then first index equal to it": lambda q, d, s: jnp.argmax(
+               (lambda x: x == jnp.min(x, -1, keepdims=True))(d2(q, d, s)), -1),
+           "two-level argmin (blocks of 1000)": two_level}
+    out, ref = {}, None
+    for name, f in fns.items():
+        f = jax.jit(f)
+        out[name] = 1000 * median_time(lambda: f(q, desc, sq), repeats=5, warmup=1)
+        if name != "distances only":
+            idx = np.asarray(f(q, desc, sq))
+            ref = idx if ref is None else ref
+            if not np.array_equal(idx, ref):
+                out[name] = f"disagrees with argmin: {idx} vs {ref}"
+    return out
+
+
+def training_throughput(cfg) -> dict:
+
+    s = cfg.data.image_size
+    rng = np.random.default_rng(0)
+    out = {}
+    b = cfg.pretrain.batch_size
+    model = LayerwiseModel()
+    batch = {"img_db": jnp.asarray(rng.integers(0, 256, (b, s, s, 3)), jnp.uint8),
+             "img_q": jnp.asarray(rng.integers(0, 256, (b, s, s, 3)), jnp.uint8),
+             "t": jnp.zeros((b, 3)), "q": jnp.tile(jnp.array([[1.0, 0, 0, 0]]), (b, 1)),
+             "seed": jnp.arange(b, dtype=jnp.uint32), "mask": jnp.ones(b)}
+    x = batch["img_db"][:1]
+    v = model.init(jax.random.key(0), x, x)
+    st = S.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
+                             tx=S.make_optimizer(OptimConfig()))
+    step = jax.jit(functools.partial(S.pretrain_step, model=model, beta=1.0, augment_cfg=cfg.augment))
+    state = [st]
+
+    def run_pre():
+        state[0], m = step(state[0], batch)
+        return m["loss"]
+
+    out[f"pretrain_pairs_per_s (batch {b}, {s}x{s})"] = b / median_time(run_pre, repeats=3, warmup=1)
+    b = cfg.finetune.batch_size
+    dm = DistilledModel(aux="PA")
+    qb = {"images": jnp.asarray(rng.integers(0, 256, (b, 4, s, s, 3)), jnp.uint8), "t": jnp.zeros((b, 3, 3)),
+          "q": jnp.tile(jnp.array([1.0, 0, 0, 0]), (b, 3, 1)), "alpha": jnp.zeros((b, 3)), "d1": jnp.zeros((b, 3)),
+          "d2": jnp.zeros((b, 3)), "swap": jnp.zeros(b, bool), "seed": jnp.arange(b, dtype=jnp.uint32), "mask": jnp.ones(b)}
+    dv = dm.init(jax.random.key(0), x, x)
+    fst = S.TrainState.create(apply_fn=dm.apply, params={"model": dv["params"], "log_vars": {"pose": jnp.zeros(()), "aux": jnp.zeros(())}},
+                              batch_stats=dv["batch_stats"], tx=S.make_optimizer(OptimConfig(optimizer="sgd")))
+    fstep = jax.jit(functools.partial(S.finetune_step, model=dm, aux="PA", homoscedastic=True, beta=1.0, margin=0.5,
+                                      aux_weight=1.0, augment_cfg=cfg.augment))
+    fstate = [fst]
+
+    def run_ft():
+        fstate[0], m = fstep(fstate[0], qb)
+        return m["loss"]
+
+    out[f"finetune_quadruplets_per_s (batch {b}, {s}x{s})"] = b / median_time(run_ft, repeats=3, warmup=1)
+    return out
+
+
+def pipeline_throughput(cfg, n_pairs: int = 2048) -> dict:
+    """Pairs/s of the input pipeline alone (memmap gather + labels + swap + device transfer)."""
+    import tempfile
+
+
+    s = cfg.data.image_size
+    with tempfile.TemporaryDirectory() as d:
+        n_img = 1000
+        path = f"{d}/img.u8"
+        arr = np.memmap(path, np.uint8, "w+", shape=(n_img, s, s, 3))
+        arr[:] = np.random.default_rng(0).integers(0, 256, arr.shape)
+        arr.flush()
+
+        class Store:
+            images = np.memmap(path, np.uint8, "r", shape=(n_img, s, s, 3))
+
+        rng = np.random.default_rng(1)
+        q = np.tile([1.0, 0, 0, 0], (n_pairs, 1)).astype(np.float32)
+        src = PairSource(Store(), rng.integers(0, n_img, n_pairs), rng.integers(0, n_img, n_pairs),
+                         rng.normal(size=(n_pairs, 3)).astype(np.float32), q)
+        sampler = EpochSampler(n_pairs, cfg.pretrain.batch_size)
+        mesh = parallel.make_mesh()
+        t = time.perf_counter()
+        for step in range(sampler.steps_per_epoch):
+            b = parallel.shard_batch(src.batch(sampler.indices(0, step), 0), mesh)
+        jax.block_until_ready(b)
+        return {"pipeline_pairs_per_s": sampler.steps_per_epoch * cfg.pretrain.batch_size / (time.perf_counter() - t)}
+
+
+def mining_throughput(n_frames: int = 1000, candidates: int = 100) -> dict:
+    """Bilateral overlaps of a 1000-frame 640x480 scene against 100 candidates each (stride 8)."""
+
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 4.0, (n_frames, 60, 80)).astype(np.float32)
+    poses = np.tile(np.eye(4, dtype=np.float32), (n_frames, 1, 1))
+    poses[:, :3, 3] = rng.normal(size=(n_frames, 3)) * 0.5
+    cand = rng.integers(0, n_frames, (n_frames, candidates))
+    K = jnp.asarray(SEVEN_SCENES_INTRINSICS.K, jnp.float32)
+    chunk = 16
+    f = lambda a: bilateral_overlaps(depth[a], poses[a], depth[cand[a]], poses[cand[a]], K, (640, 480), 8)  # noqa: E731
+    jax.block_until_ready(f(np.arange(chunk)))
+    t = time.perf_counter()
+    for start in range(0, n_frames, chunk):
+        idx = np.arange(start, start + chunk) % n_frames
+        jax.block_until_ready(f(idx))
+    return {"mining_1000_frames_100_candidates_s": time.perf_counter() - t}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="benchmark", description=__doc__)
+    ap.add_argument("--json", help="write all figures here")
+    ap.add_argument("--skip", default="", help="comma-separated sections to skip: latency,encoder,search,train,pipeline,mining")
+    ap.add_argument("--xla-flags", action="store_true",
+                    help="also time the L1 encoder under alternative XLA:CPU flag sets (a fresh process each, ~2 min)")
+    args = ap.parse_args(argv)
+    skip = set(args.skip.split(","))
+    cfg = load_config()
+    res = {"device": device_name(), "jax": jax.__version__}
+    res["params"] = param_counts()
+    res["matmul_peak_gflops"] = matmul_peak()
+    sections = [("latency", lambda: localize_latency()), ("encoder", lambda: encoder_throughput(peak=res["matmul_peak_gflops"])),
+                ("search", nn_search), ("train", lambda: training_throughput(cfg)), ("pipeline", lambda: pipeline_throughput(cfg)),
+                ("mining", mining_throughput)]
+    for name, fn in sections:
+        if name not in skip:
+            res[name] = fn()
+            print(f"{name}: " + json.dumps(res[name]), flush=True)
+    if args.xla_flags:
+        from tools.benchmark_xla import xla_flag_study  # imports this module
+
+        res["xla_flags"] = xla_flag_study()
+    print(json.dumps(res, indent=1))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=1)
+
+
+cli = command(main)
