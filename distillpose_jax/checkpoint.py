@@ -24,7 +24,9 @@ from distillpose_jax.config import STAGE_KEYS, Config, ConfigError, from_dict, t
 from distillpose_jax.auxiliary import get as get_aux
 from distillpose_jax.models import DistilledModel, LayerwiseModel
 
-RESUME_TOLERANT = {"run.log_every", "run.checkpoint_every", "run.keep_checkpoints", "pretrain.epochs", "finetune.epochs"}
+# May change between resumes: logging and checkpoint intervals, and the schedule's length (to train longer).
+RESUME_TOLERANT = {"run.log_every", "run.checkpoint_every", "run.keep_checkpoints", "run.eval_every",
+                   "pretrain.steps", "finetune.steps", "pretrain.time_budget_s", "finetune.time_budget_s"}
 
 
 class WorkdirError(ConfigError):
@@ -74,8 +76,9 @@ def check_workdir(workdir: Path, info: dict) -> None:
     can change after pretraining without invalidating it.
     """
     run_file = workdir / "run.json"
-    if run_file.is_file():
-        old = json.loads(run_file.read_text())
+    # A workdir without a checkpoint has trained nothing: a corrected command may take it over.
+    if run_file.is_file() and (workdir / "checkpoints").is_dir() and latest_step(workdir) is not None:
+        old, _ = read_run(workdir)
         if old.get("stage") != info["stage"]:
             raise WorkdirError(
                 f"{workdir} holds a run with stage={old.get('stage')!r}, this command asks for stage={info['stage']!r}; "
@@ -86,9 +89,53 @@ def check_workdir(workdir: Path, info: dict) -> None:
             details = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diff)
             raise WorkdirError(f"{workdir} was trained with a different config ({details}); "
                                "resume with the same config or use another --workdir")
+        was, now = old.get("data", {}), info.get("data", {})
+        if was.get("fingerprint") and now.get("fingerprint") and was["fingerprint"] != now["fingerprint"]:
+            raise WorkdirError(f"{workdir} was trained on {was.get('root')} (data fingerprint {was['fingerprint']}); "
+                               f"{now.get('root')} has fingerprint {now['fingerprint']} (other frames or poses); "
+                               "resume on the same data or use another --workdir")
     workdir.mkdir(parents=True, exist_ok=True)
     run_file.write_text(json.dumps(info, indent=1) + "\n")
     (workdir / "config.json").write_text(json.dumps(info["config"], indent=1, sort_keys=True) + "\n")
+
+
+class WorkdirLock:
+    """An exclusive lock on a workdir for the life of a training run (``with WorkdirLock(workdir):``).
+
+    ``flock`` on ``workdir/.lock``: the kernel releases it when the process ends, however it ends, so a lock
+    left by a killed run never blocks the next one; the file names the holder's pid for the message.
+    """
+
+    def __init__(self, workdir: str | Path):
+        self.path = Path(workdir) / ".lock"
+        self.file = None
+
+    def __enter__(self):
+        import fcntl
+        import os
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.file = open(self.path, "a+")
+        try:
+            fcntl.flock(self.file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.file.seek(0)
+            holder = self.file.read().strip() or "?"
+            self.file.close()
+            raise WorkdirError(f"{self.path.parent}: another run (pid {holder}) is training in this workdir; "
+                               "wait for it or use another --workdir") from None
+        self.file.seek(0)
+        self.file.truncate()
+        self.file.write(f"{os.getpid()}\n")
+        self.file.flush()
+        return self
+
+    def __exit__(self, *exc):
+        import fcntl
+
+        fcntl.flock(self.file, fcntl.LOCK_UN)
+        self.file.close()
+        return False
 
 
 def checkpoint_manager(workdir: Path, keep: int = 3, read_only: bool = False) -> ocp.CheckpointManager:
@@ -105,16 +152,68 @@ def latest_step(workdir: Path) -> int | None:
     return step
 
 
-def restore_raw(workdir: Path, step: int | None = None) -> tuple[dict, dict]:
-    """The latest (or given) checkpoint of a workdir as plain arrays, without knowing its structure."""
-    mgr = checkpoint_manager(workdir, read_only=True)
-    step = mgr.latest_step() if step is None else step
-    if step is None:
-        raise WorkdirError(f"{workdir}: no checkpoint found (train it first)")
-    out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
-    mgr.close()
-    return out["state"], out["meta"]
+def tree_checksum(tree) -> str:
+    """SHA-256 over the ``params`` and ``batch_stats`` leaves, keyed by their paths (so a TrainState and the
+    plain dict it restores to agree): stored with every checkpoint, checked on restore."""
+    import hashlib
 
+    import jax
+    import numpy as np
+
+    def key(entry):
+        for attr in ("key", "name", "idx"):
+            if hasattr(entry, attr):
+                return str(getattr(entry, attr))
+        return str(entry)
+
+    parts = {name: (tree[name] if isinstance(tree, dict) else getattr(tree, name)) for name in ("params", "batch_stats")}
+    leaves = jax.tree_util.tree_flatten_with_path(jax.device_get(parts))[0]
+    h = hashlib.sha256()
+    for path, leaf in sorted(leaves, key=lambda kv: "/".join(key(e) for e in kv[0])):
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update("/".join(key(e) for e in path).encode() + str(a.dtype).encode() + str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def restore_intact(mgr: ocp.CheckpointManager, workdir: Path, abstract_state=None, warn=print) -> tuple[int | None, object, dict]:
+    """(step, state, meta) of the newest checkpoint that restores and matches its checksum, else (None, None, {}).
+
+    A damaged checkpoint (missing or truncated files, a bit flip caught by the checksum) is skipped with one
+    line naming its step; older ones are tried in turn, so training and inference fall back instead of
+    failing or, worse, going on with corrupt weights.
+    """
+    for step in sorted(mgr.all_steps(), reverse=True):
+        try:
+            state_args = ocp.args.StandardRestore(abstract_state) if abstract_state is not None else ocp.args.StandardRestore()
+            out = mgr.restore(step, args=ocp.args.Composite(state=state_args, meta=ocp.args.JsonRestore()))
+            meta = dict(out["meta"] or {})
+            want = meta.get("checksum")
+            if want and tree_checksum(out["state"]) != want:
+                raise ValueError("checksum mismatch (the stored arrays changed after they were written)")
+            return step, out["state"], meta
+        except Exception as e:  # noqa: BLE001 - any failure to read one checkpoint means: try the previous one
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
+            warn(f"warning: {workdir}: checkpoint step {step} is damaged ({type(e).__name__}: {first}); "
+                 "trying the previous one")
+    return None, None, {}
+
+
+def restore_raw(workdir: Path, step: int | None = None) -> tuple[dict, dict]:
+    """The newest intact checkpoint of a workdir as plain arrays, without knowing its structure."""
+    import sys
+
+    mgr = checkpoint_manager(workdir, read_only=True)
+    try:
+        if step is not None:
+            out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
+            return out["state"], out["meta"]
+        found, state, meta = restore_intact(mgr, workdir, warn=lambda m: print(m, file=sys.stderr))
+    finally:
+        mgr.close()
+    if found is None:
+        raise WorkdirError(f"{workdir}: no intact checkpoint found (train it first)")
+    return state, meta
 
 
 def read_run(workdir: str | Path) -> tuple[dict, Config]:
@@ -122,12 +221,16 @@ def read_run(workdir: str | Path) -> tuple[dict, Config]:
     run_file = Path(workdir) / "run.json"
     if not run_file.is_file():
         raise WorkdirError(f"{workdir}: not a training workdir (no run.json)")
-    info = json.loads(run_file.read_text())
-    return info, from_dict(Config, info["config"])
+    try:
+        info = json.loads(run_file.read_text())
+        return info, from_dict(Config, info["config"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise WorkdirError(f"{run_file}: unreadable ({type(e).__name__}: {e}); the workdir's record is damaged") from None
 
 
 def save_checkpoint(mgr: ocp.CheckpointManager, step: int, state, meta: dict) -> None:
-    """One synchronous save of a train state (or plain variables tree) and its JSON meta."""
+    """One synchronous save of a train state (or plain variables tree) and its JSON meta with the checksum."""
+    meta = {**meta, "checksum": tree_checksum(state)}
     mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)), force=True)
     mgr.wait_until_finished()
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import math
 import typing
 from pathlib import Path
 
@@ -64,7 +65,10 @@ class OptimConfig:
     momentum: float = 0.9  # SGD only (the paper does not give it; 0.9 is the usual choice)
     weight_decay: float = 0.0  # decoupled; never applied to the homoscedastic log-variances
     batch_size: int = 128
-    epochs: int = 300
+    steps: int = 100_000  # optimizer steps: the schedule's length, whatever the size of the data
+    time_budget_s: float = 0.0  # stop (with a checkpoint) once this much wall clock has passed; 0 = no budget
+    schedule: str = "constant"  # learning rate after warm-up: "constant" or "cosine" (to lr * final_lr_fraction)
+    final_lr_fraction: float = 0.01
     warmup_steps: int = 0
     grad_clip: float = 0.0  # global-norm clipping; 0 = off
 
@@ -83,7 +87,8 @@ class RunConfig:
     log_every: int = 50  # steps between metric fetches (metrics stay on device in between)
     checkpoint_every: int = 500  # steps between checkpoints (plus one at every epoch end)
     keep_checkpoints: int = 3
-    eval_pairs: int = 256  # held-out pairs for the per-epoch validation line
+    eval_pairs: int = 256  # held-out pairs for the validation lines
+    eval_every: int = 0  # steps between validation lines; 0 = eight per run
     seed: int = 0
 
 
@@ -96,7 +101,7 @@ class Config:
     model: ModelConfig = ModelConfig()
     loss: LossConfig = LossConfig()
     pretrain: OptimConfig = OptimConfig()
-    finetune: OptimConfig = OptimConfig(optimizer="sgd", epochs=75)
+    finetune: OptimConfig = OptimConfig(optimizer="sgd", steps=20_000)
     aux: AuxConfig = AuxConfig()
     run: RunConfig = RunConfig()
 
@@ -175,8 +180,16 @@ def validate(cfg: Config) -> Config:
         o = getattr(cfg, name)
         if o.optimizer not in OPTIMIZERS:
             raise ConfigError(f"{name}.optimizer must be one of {OPTIMIZERS}, got {o.optimizer!r}")
-        if o.batch_size < 1 or o.epochs < 1 or o.lr <= 0:
-            raise ConfigError(f"{name}: batch_size and epochs must be >= 1 and lr > 0")
+        if o.batch_size < 1 or o.steps < 1:
+            raise ConfigError(f"{name}.batch_size and {name}.steps must be >= 1, got {o.batch_size} and {o.steps}")
+        for field in ("lr", "momentum", "weight_decay", "grad_clip", "time_budget_s", "final_lr_fraction"):
+            v = getattr(o, field)
+            if not math.isfinite(v) or v < 0 or (field == "lr" and v == 0):
+                raise ConfigError(f"{name}.{field} must be a finite number {'> 0' if field == 'lr' else '>= 0'}, got {v}")
+        if o.warmup_steps < 0:
+            raise ConfigError(f"{name}.warmup_steps must be >= 0, got {o.warmup_steps}")
+        if o.schedule not in ("constant", "cosine"):
+            raise ConfigError(f"{name}.schedule must be 'constant' or 'cosine', got {o.schedule!r}")
     if cfg.aux.name and cfg.aux.name not in AUX_NAMES:
         raise ConfigError(f"aux.name (--aux) must be one of {', '.join(AUX_NAMES)} (or empty for plain PL), got {cfg.aux.name!r}")
     if cfg.aux.homoscedastic and not cfg.aux.name:
@@ -185,6 +198,16 @@ def validate(cfg: Config) -> Config:
         kind, eq, path = cfg.model.init.partition("=")
         if kind != "imagenet" or not eq or not path:
             raise ConfigError(f"model.init (--init) expects imagenet=PATH, got {cfg.model.init!r}")
+    r = cfg.run
+    for field in ("log_every", "checkpoint_every", "keep_checkpoints", "eval_pairs"):
+        if getattr(r, field) < 1:
+            raise ConfigError(f"run.{field} must be >= 1, got {getattr(r, field)}"
+                              + (" (0 would delete every checkpoint)" if field == "keep_checkpoints" else ""))
+    if r.eval_every < 0 or r.seed < 0:
+        raise ConfigError(f"run.eval_every and run.seed must be >= 0, got {r.eval_every} and {r.seed}")
+    for field in ("beta", "margin", "aux_weight", "init_log_var_pose", "init_log_var_aux"):
+        if not math.isfinite(getattr(cfg.loss, field)):
+            raise ConfigError(f"loss.{field} must be finite, got {getattr(cfg.loss, field)}")
     if cfg.data.image_size < 32:
         raise ConfigError(f"data.image_size must be >= 32 (the encoder downsamples by 4 before stage 1), got {cfg.data.image_size}")
     return cfg

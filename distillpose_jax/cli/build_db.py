@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from distillpose_jax.cli.common import command, scenes_for
+from distillpose_jax.cli.common import check_output_file, command, scenes_for
 from distillpose_jax.inference import build_database, load_model
 
 
@@ -18,6 +18,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", required=True, help="database file (.npz)")
     ap.add_argument("--batch-size", type=int, default=64)
     args = ap.parse_args(argv)
+    check_output_file(args.out, "--out")
     model = load_model(args.workdir, args.layer)
     _, scenes, _ = scenes_for(args.workdir, args.data, args.scene)
     db = build_database(model, scenes[args.scene].frames(args.split), scene=args.scene, batch_size=args.batch_size)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
+import signal
 import sys
 from pathlib import Path
 
@@ -11,7 +13,7 @@ from distillpose_jax.checkpoint import read_run
 from distillpose_jax.config import Config, ConfigError, apply_overrides, load_config
 from distillpose_jax.convert import WeightImportError
 from distillpose_jax.data.resolve import load_scenes
-from distillpose_jax.data.sevenscenes import DatasetError
+from distillpose_jax.data.sevenscenes import DatasetError, data_fingerprint
 from distillpose_jax.inference import LocalizeError
 
 USER_ERRORS = (DatasetError, ConfigError, WeightImportError, LocalizeError)
@@ -19,19 +21,44 @@ USER_ERRORS = (DatasetError, ConfigError, WeightImportError, LocalizeError)
 
 def run(main, argv=None) -> None:
     """Call ``main(argv)``; a user error prints ``error: <message>`` and exits 2, Ctrl-C exits 130."""
+    # SIGTERM (a scheduler's preemption) ends a run like Ctrl-C: training writes its checkpoint first.
+    previous = signal.signal(signal.SIGTERM, _sigterm)
     try:
         main(argv)
     except USER_ERRORS as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    except OSError as e:
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EROFS):
+            raise
+        print(f"error: {e.filename or ''}: {e.strerror}" + (" (the disk is full; free space and re-run to resume)"
+              if e.errno in (errno.ENOSPC, errno.EDQUOT) else ""), file=sys.stderr)
+        sys.exit(2)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         sys.exit(130)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _sigterm(signum, frame):
+    raise KeyboardInterrupt
 
 
 def command(main):
     """The console-script entry point of a ``main(argv)``: ``[project.scripts]`` and ``bin/*`` call it."""
     return lambda argv=None: run(main, argv)
+
+
+def check_output_file(path: str | None, flag: str) -> None:
+    """Refuse, before any work, an output file that names a folder or sits in a missing folder's place."""
+    if not path:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{p}: {flag} names a folder; give a file name")
+    if p.parent.exists() and not p.parent.is_dir():
+        raise ConfigError(f"{p.parent}: {flag}'s folder is a file")
 
 
 def add_config_flags(ap: argparse.ArgumentParser, data: bool = True) -> None:
@@ -52,7 +79,7 @@ def config_from_flags(args, shorthands: dict | None = None) -> Config:
 
 def scenes_for(workdir: str, data: str | None = None, scenes: str | None = None):
     """(root, scenes, cfg) of the data a workdir was trained on (or of ``data``); ``scenes`` a comma list."""
-    _, cfg = read_run(workdir)
+    info, cfg = read_run(workdir)
     changes = {}
     if data:
         changes["root"] = str(Path(data).resolve())
@@ -60,4 +87,13 @@ def scenes_for(workdir: str, data: str | None = None, scenes: str | None = None)
         changes["scenes"] = tuple(scenes.split(","))
     if changes:
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **changes))
-    return (*load_scenes(cfg.data), cfg)
+    root, loaded = load_scenes(cfg.data)
+    trained = info.get("data", {})
+    fp = data_fingerprint(loaded) if not scenes else None
+    if data:
+        print(f"data: {root} (given with --data)", file=sys.stderr)
+    else:
+        note = "" if fp is None or not trained.get("fingerprint") or fp == trained["fingerprint"] else \
+            f"; WARNING: its frames or poses changed since training (fingerprint {trained['fingerprint']} -> {fp})"
+        print(f"data: {root} (the data {workdir} was trained on{note})", file=sys.stderr)
+    return root, loaded, cfg

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from distillpose_jax.cli.common import command, scenes_for
+from distillpose_jax.cli.common import check_output_file, command, scenes_for
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.eval.evaluate import evaluate_model, evaluate_thumbnail, run_evaluation
 from distillpose_jax.inference import load_model
@@ -24,6 +24,7 @@ def main(argv=None) -> None:
     ap.add_argument("--plots", help="folder for error CDFs and top-down trajectories (PNG)")
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
+    check_output_file(args.json, "--json")
     first = (args.finetune or [args.pretrain] or [None])[0]
     if first is None:
         raise SystemExit("evaluate: give --finetune WORKDIR ... and/or --pretrain WORKDIR")

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from distillpose_jax.cli.common import command
-from distillpose_jax.data.sevenscenes import load_color
-from distillpose_jax.inference import Database, load_model, localize
+from distillpose_jax.cli.common import check_output_file, command
+from distillpose_jax.data.sevenscenes import DatasetError, load_color
+from distillpose_jax.inference import Database, LocalizeError, load_model, localize
 
 
 def main(argv=None) -> None:
@@ -23,11 +24,28 @@ def main(argv=None) -> None:
     ap.add_argument("--pose-dir", help="write one 7-Scenes-style NAME.pose.txt (4x4 camera-to-world) per image here")
     ap.add_argument("images", nargs="+")
     args = ap.parse_args(argv)
+    check_output_file(args.json, "--json")
+    pose_names = {}
+    if args.pose_dir:
+        if Path(args.pose_dir).exists() and not Path(args.pose_dir).is_dir():
+            raise LocalizeError(f"{args.pose_dir}: --pose-dir must be a folder")
+        for path in args.images:
+            name = pose_file_name(path)
+            if name in pose_names and pose_names[name] != path:
+                raise LocalizeError(f"{pose_names[name]} and {path} would both write {name} in --pose-dir; "
+                                    "localize them in separate runs (or with separate --pose-dir)")
+            pose_names[name] = path
     model = load_model(args.workdir, args.layer or (4 if args.method == "nnnet" else None))
     db = Database.load(args.db, model)
-    results = []
+    results, failed = [], 0
     for path in args.images:
-        p = localize(load_color(path), db, method=args.method)
+        try:
+            p = localize(load_color(path), db, method=args.method)
+        except (DatasetError, LocalizeError) as e:  # one bad image never discards the others' poses
+            failed += 1
+            print(f"error: {e}", file=sys.stderr)
+            results.append({"image": path, "error": str(e)})
+            continue
         pose = p.matrix()
         results.append({"image": path, "t": p.t.tolist(), "q": p.q.tolist(), "pose": pose.tolist(),
                         "neighbour": p.name, "neighbour_index": int(p.index), "distance": float(p.distance)})
@@ -36,10 +54,17 @@ def main(argv=None) -> None:
         if args.pose_dir:
             out = Path(args.pose_dir)
             out.mkdir(parents=True, exist_ok=True)
-            name = Path(path).name.replace(".color.png", "").rsplit(".", 1)[0]
-            np.savetxt(out / f"{name}.pose.txt", pose, fmt="%.18e")
+            np.savetxt(out / pose_file_name(path), pose, fmt="%.18e")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
+    if failed:
+        raise LocalizeError(f"{failed} of {len(args.images)} images could not be localized (see above); "
+                            "the others' poses were written")
+
+
+def pose_file_name(image_path: str) -> str:
+    """``frame-000001.color.png`` -> ``frame-000001.pose.txt`` (7-Scenes naming)."""
+    return Path(image_path).name.replace(".color.png", "").rsplit(".", 1)[0] + ".pose.txt"
 
 
 cli = command(main)

@@ -42,14 +42,12 @@ def main(argv=None) -> None:
             quads = P.read_quadruplets(args.read)
             src = args.read
         else:
-            quads, skipped = mining.mine_camnet_quadruplets(scenes, cfg.camnet)
+            quads, report = mining.mine_camnet_quadruplets(scenes, cfg.camnet)
             P.write_quadruplets(out, quads)
             src = out
             print(f"wrote {len(quads)} CamNet quadruplets to {out} in {time.perf_counter() - start:.1f} s")
-            for name, sk in skipped.items():
-                if sk["anchors"]:
-                    print(f"  {name}: skipped {sk['anchors']} of {len(scenes[name].train)} anchors "
-                          f"(no easy partner: {sk['easy']}, no medium: {sk['medium']}, no hard: {sk['hard']})", file=sys.stderr)
+            for line in mining.camnet_report(report, scenes):
+                print("  " + line, file=sys.stderr)
         columns = stats.quadruplet_columns(quads, scenes)
         title = f"Quadruplets distribution ({src})"
     print(stats.summary_table(columns))

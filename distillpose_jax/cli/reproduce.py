@@ -46,11 +46,13 @@ def select_variants(spec: str | None) -> list[AuxConfig]:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="out/reproduce", help="where workdirs, tables and plots go")
-    ap.add_argument("--quick", action="store_true", help="CPU-sized schedule (config 'default'); else config 'paper'")
+    ap.add_argument("--quick", action="store_true",
+                    help="CPU-sized schedule: config 'real' with --data, 'default' on the synthetic default; else 'paper'")
     add_config_flags(ap)
     ap.add_argument("--variants", help="comma-separated subset, e.g. PL,PA+H,ATL (default: all eleven)")
     args = ap.parse_args(argv)
-    args.config = args.config or ("default" if args.quick else "paper")
+    args.config = args.config or (("real" if args.data else "default") if args.quick else "paper")
+    print(f"config: {args.config}", file=sys.stderr)
     cfg = config_from_flags(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -65,6 +67,9 @@ def main(argv=None) -> None:
         return result
 
     root, scenes = timed("data", lambda: load_scenes(cfg.data))
+    print(f"plan: pretraining {cfg.pretrain.steps} steps, then {len(variants)} fine-tuned variant(s) of "
+          f"{cfg.finetune.steps} steps each, then {5 + len(variants) + 1} evaluated rows; every stage prints its ETA "
+          "once it is running", file=sys.stderr)
     pre = out / "pretrain"
     timed("pretrain", lambda: run_pretrain(cfg, pre))
     ft_dirs = []
@@ -74,7 +79,9 @@ def main(argv=None) -> None:
         timed(f"finetune {run_name(vcfg)}", lambda wd=wd, vcfg=vcfg: run_finetune(vcfg, wd, pre))
         ft_dirs.append(wd)
     store = ImageStore(scenes, cfg.data.image_size, progress=False)  # the training's image cache, shared by every row
-    rows = [("nnnet", lambda: evaluate_model(load_model(pre, 4), scenes, "nnnet", name="NN-Net (ours)", store=store))]
+    rows = []
+    if cfg.data.frame == "world":  # NN-Net's filtering triangulates world-frame directions
+        rows.append(("nnnet", lambda: evaluate_model(load_model(pre, 4), scenes, "nnnet", name="NN-Net (ours)", store=store)))
     rows += [(f"L{l}", lambda l=l: evaluate_model(load_model(pre, l), scenes, store=store)) for l in (4, 3, 2, 1)]
     rows += [(str(wd), lambda wd=wd: evaluate_model(load_model(wd), scenes, store=store)) for wd in ft_dirs]
     rows.append(("thumb", lambda: evaluate_thumbnail(scenes, cfg.data.image_size, store)))

@@ -5,7 +5,8 @@ Run: bin/train --stage pretrain
 
 Sized so that `bin/reproduce --quick` (pretraining, eleven fine-tuned variants, seventeen evaluated rows)
 takes about 20 minutes on 2 CPU cores: 32x32 inputs (4x cheaper per step than 64x64, and measured to learn
-as fast per step), 2 pretraining epochs over ~15,700 NN-Net pairs, 1 fine-tuning epoch per variant.
+as fast per step), 980 pretraining steps (2 passes over ~15,700 NN-Net pairs), 400 fine-tuning steps per variant.
+Schedules count optimizer steps, so a small scene trains as long as a large one.
 """
 
 import dataclasses
@@ -25,7 +26,7 @@ def get_config() -> Config:
         # The synthetic trajectories give few pairs that overlap by > 30 % and are rotated by
         # > 60 degrees (CamNet 'medium'); 40 degrees keeps most anchors. configs/paper.py keeps 60.
         camnet=CamNetConfig(candidates=150, medium_min_rotation_deg=40.0, stride=4),
-        pretrain=OptimConfig(optimizer="adam", lr=1e-3, batch_size=32, epochs=2),
-        finetune=OptimConfig(optimizer="sgd", lr=1e-3, momentum=0.9, batch_size=16, epochs=1),
+        pretrain=OptimConfig(optimizer="adam", lr=1e-3, batch_size=32, steps=980),
+        finetune=OptimConfig(optimizer="sgd", lr=1e-3, momentum=0.9, batch_size=16, steps=400),
         run=RunConfig(log_every=50, checkpoint_every=250),
     )

@@ -5,6 +5,9 @@ Run: bin/train --config configs/paper.py --data /path/to/7scenes --stage pretrai
 
 Pretraining: NN-Net pairs, Adam, lr 1e-4, batch 128, 300 epochs, 224x224.
 Fine-tuning: CamNet quadruplets, SGD (momentum 0.9, not given in the paper), lr 1e-4, batch 128, 75 epochs.
+In steps (schedules count steps here): 7-Scenes has 26,000 training frames; 4 NN-Net pairs per frame at batch
+128 are 815 steps per pass, so 300 epochs = 244,000 steps; one quadruplet per frame at batch 128 is 203 steps
+per pass, so 75 epochs = 15,200 steps.
 """
 
 import dataclasses
@@ -17,7 +20,7 @@ def get_config() -> Config:
     return dataclasses.replace(
         cfg,
         data=DataConfig(image_size=224),
-        pretrain=OptimConfig(optimizer="adam", lr=1e-4, batch_size=128, epochs=300),
-        finetune=OptimConfig(optimizer="sgd", lr=1e-4, momentum=0.9, batch_size=128, epochs=75),
+        pretrain=OptimConfig(optimizer="adam", lr=1e-4, batch_size=128, steps=244_000),
+        finetune=OptimConfig(optimizer="sgd", lr=1e-4, momentum=0.9, batch_size=128, steps=15_200),
         run=RunConfig(log_every=100, checkpoint_every=2000),
     )

@@ -20,7 +20,7 @@ def get_config():
         nnnet=NNNetPairConfig(pairs_per_frame=2, candidates=23, min_overlap=0.1, stride=4),
         camnet=CamNetConfig(candidates=23, easy_min_overlap=0.3, medium_min_overlap=0.15, medium_min_rotation_deg=15.0,
                             hard_min_overlap=0.01, hard_max_overlap=0.3, stride=4),
-        pretrain=OptimConfig(optimizer="adam", lr=1e-3, batch_size=4, epochs=1),
-        finetune=OptimConfig(optimizer="sgd", lr=1e-3, batch_size=4, epochs=1),
+        pretrain=OptimConfig(optimizer="adam", lr=1e-3, batch_size=4, steps=24),
+        finetune=OptimConfig(optimizer="sgd", lr=1e-3, batch_size=4, steps=8),
         run=RunConfig(log_every=2, checkpoint_every=3, keep_checkpoints=2, eval_pairs=8),
     )

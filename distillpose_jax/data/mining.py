@@ -51,6 +51,13 @@ class CamNetConfig:
     hard_max_overlap: float = 0.25
     stride: int = 8
     seed: int = 0
+    # Handheld footage rarely holds pairs that overlap by > 30 % and are rotated by > 60 deg. With ``adapt``,
+    # a scene where fewer than ``min_anchor_fraction`` of the anchors have a medium partner gets the medium
+    # rotation threshold lowered (never below ``min_medium_rotation_deg``) to the value where that fraction
+    # does, and the easy rotation ceiling lowered with it so that easy stays less rotated than medium.
+    adapt: bool = True
+    min_anchor_fraction: float = 0.5
+    min_medium_rotation_deg: float = 10.0
 
 
 def scene_depths(scene: Scene, stride: int, assumed_depth_m: float | None = None, progress: bool = True,
@@ -193,8 +200,43 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
     return PairList(db, query, names, t, q, np.asarray(overlaps, np.float64))
 
 
+def adapted_thresholds(lo: np.ndarray, rot: np.ndarray, cfg: CamNetConfig) -> tuple[float, float]:
+    """(medium_min_rotation_deg, easy_max_rotation_deg) for one scene's candidate overlaps / rotations (anchors, candidates).
+
+    Anchor i has a medium partner at threshold r iff m_i > r, m_i its largest rotation among candidates
+    overlapping by more than ``medium_min_overlap``; the threshold is the configured one when at least
+    ``min_anchor_fraction`` of the anchors pass it, else the (1 - fraction) quantile of m, floored.
+    """
+    medium, easy = cfg.medium_min_rotation_deg, cfg.easy_max_rotation_deg
+    if not cfg.adapt:
+        return medium, easy
+    m = np.max(np.where(lo > cfg.medium_min_overlap, rot, -np.inf), axis=1)
+    if np.mean(m > medium) >= cfg.min_anchor_fraction:
+        return medium, easy
+    finite = m[np.isfinite(m)]
+    r = float(np.quantile(np.concatenate([finite, np.full(len(m) - len(finite), -1.0)]), 1.0 - cfg.min_anchor_fraction))
+    r = float(np.clip(np.floor(r * 10.0 - 1e-9) / 10.0, cfg.min_medium_rotation_deg, medium))
+    return r, min(easy, r)
+
+
+def camnet_report(report: dict, scenes: dict[str, Scene]) -> list[str]:
+    """One line per scene: anchors kept, anchors lacking each kind, and thresholds adapted to the scene."""
+    lines = []
+    for name, r in report.items():
+        line = (f"{name}: {r['total'] - r['anchors']} of {r['total']} anchors have every kind "
+                f"(lacking easy {r['easy']}, medium {r['medium']}, hard {r['hard']})")
+        if r["adapted"]:
+            line += (f"; medium rotation threshold adapted {r['configured_medium_min_rotation_deg']:g} -> "
+                     f"{r['medium_min_rotation_deg']:g} deg and easy ceiling -> {r['easy_max_rotation_deg']:g} deg "
+                     f"(at {r['configured_medium_min_rotation_deg']:g} deg only {r['medium_at_configured']} anchors had a "
+                     "medium partner; camnet.adapt=false keeps the configured values)")
+        lines.append(line)
+    return lines
+
+
 def mine_camnet_quadruplets(scenes: dict[str, Scene], cfg: CamNetConfig = CamNetConfig(), progress: bool = True):
-    """CamNet quadruplets; returns (Quadruplets, skipped): skipped maps scene -> {'anchors': skipped anchors, kind: anchors lacking it}.
+    """CamNet quadruplets; returns (Quadruplets, report): report maps scene -> {'anchors': skipped anchors, 'total',
+    kind: anchors lacking it, the effective rotation thresholds and whether they were adapted}.
 
     Per anchor, ``cfg.candidates`` random training frames of the same scene are
     checked; one partner of each kind is drawn at random among the valid ones:
@@ -210,12 +252,18 @@ def mine_camnet_quadruplets(scenes: dict[str, Scene], cfg: CamNetConfig = CamNet
         depths = scene_depths(scene, cfg.stride, None, progress)
         cand, th1, th2, rot, _ = _candidate_stats(scene, depths, rng, cfg.candidates, cfg.stride, progress)
         lo, hi = np.minimum(th1, th2), np.maximum(th1, th2)
+        medium_rot, easy_rot = adapted_thresholds(lo, rot, cfg)
         masks = {
-            "easy": (lo > cfg.easy_min_overlap) & (rot < cfg.easy_max_rotation_deg),
-            "medium": (lo > cfg.medium_min_overlap) & (rot > cfg.medium_min_rotation_deg),
+            "easy": (lo > cfg.easy_min_overlap) & (rot < easy_rot),
+            "medium": (lo > cfg.medium_min_overlap) & (rot > medium_rot),
             "hard": (lo > cfg.hard_min_overlap) & (hi < cfg.hard_max_overlap),
         }
-        skipped[name] = {"anchors": 0, **{k: 0 for k in KINDS}}
+        at_configured = int(np.sum(np.any((lo > cfg.medium_min_overlap) & (rot > cfg.medium_min_rotation_deg), axis=1)))
+        skipped[name] = {"anchors": 0, **{k: 0 for k in KINDS}, "total": len(scene.train),
+                         "adapted": medium_rot != cfg.medium_min_rotation_deg or easy_rot != cfg.easy_max_rotation_deg,
+                         "medium_min_rotation_deg": medium_rot, "easy_max_rotation_deg": easy_rot,
+                         "configured_medium_min_rotation_deg": cfg.medium_min_rotation_deg,
+                         "medium_at_configured": at_configured}
         for i, f in enumerate(scene.train):
             choice = {}
             for k in KINDS:

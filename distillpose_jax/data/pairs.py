@@ -48,6 +48,25 @@ def scene_mapping_path(path: str | os.PathLike) -> Path:
     return Path(str(path) + ".scenes.json")
 
 
+def read_text(path: Path) -> str:
+    """A list file as text: UTF-8 (a byte-order mark is dropped); anything else is an error naming the file."""
+    try:
+        return path.read_bytes().decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise DatasetError(f"{path}: not UTF-8 text (byte {e.start}: {e.reason})") from None
+
+
+def read_scene_mapping(path: Path) -> list[str]:
+    """``{"scenes": [...]}`` beside a pair list; a malformed file is an error naming it."""
+    try:
+        names = json.loads(read_text(path))["scenes"]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise DatasetError(f"{path}: expected JSON {{\"scenes\": [names]}} ({type(e).__name__}: {e})") from None
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise DatasetError(f"{path}: \"scenes\" must be a list of scene names")
+    return names
+
+
 def read_nnnet_pairs(path: str | os.PathLike, scene_names: Sequence[str] | None = None) -> PairList:
     """Read a pair list; every malformed line is an error naming the file and line."""
     path = Path(path)
@@ -55,9 +74,9 @@ def read_nnnet_pairs(path: str | os.PathLike, scene_names: Sequence[str] | None 
         raise DatasetError(f"{path}: pair list not found")
     if scene_names is None:
         side = scene_mapping_path(path)
-        scene_names = json.loads(side.read_text())["scenes"] if side.is_file() else SCENES
+        scene_names = read_scene_mapping(side) if side.is_file() else SCENES
     db, query, scenes, ts, qs = [], [], [], [], []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(path).splitlines(), 1):
         cols = line.split()
         if not cols or cols[0].startswith("#"):
             continue
@@ -159,7 +178,7 @@ def read_quadruplets(path: str | os.PathLike) -> Quadruplets:
     if not path.is_file():
         raise DatasetError(f"{path}: quadruplet list not found")
     q = Quadruplets([], [], {k: [] for k in KINDS}, {k: [] for k in KINDS}, {k: [] for k in KINDS}, {k: [] for k in KINDS})
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(path).splitlines(), 1):
         cols = line.split()
         if not cols or cols[0].startswith("#"):
             continue

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -45,6 +46,14 @@ def resize_for_network(rgb: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
 
 
+def _file_stamp(path) -> str:
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read the colour image ({e.strerror})") from None
+    return f"{st.st_size}:{st.st_mtime_ns}"
+
+
 def _frame_key(f: Frame) -> str:
     return f"{f.scene}{f.name}"
 
@@ -61,10 +70,19 @@ class ImageStore:
         self.size = int(size)
         self.keys = [_frame_key(f) for f in frames]
         self.index = {k: i for i, k in enumerate(self.keys)}
-        ident = json.dumps([str(Path(sc.root).resolve()) for sc in scenes.values()] + self.keys + [self.size]).encode()
+        # Keyed by the files' sizes and modification times too: a regenerated or corrected PNG is decoded
+        # again instead of being served stale from the cache.
+        stats = [_file_stamp(f.color_path) for f in frames]
+        ident = json.dumps([str(Path(sc.root).resolve()) for sc in scenes.values()] + self.keys + stats
+                           + [self.size]).encode()
         folder = Path(cache_dir) if cache_dir else cache_root() / "images"
         self.path = folder / f"{hashlib.sha1(ident).hexdigest()[:16]}-{self.size}.u8"
         shape = (len(frames), self.size, self.size, 3)
+        expected = int(np.prod(shape))
+        if self.path.is_file() and self.path.stat().st_size != expected:  # truncated or foreign: rebuild
+            print(f"warning: {self.path}: image cache has {self.path.stat().st_size} bytes, expected {expected}; "
+                  "rebuilding it", file=sys.stderr)
+            self.path.unlink()
         if not self.path.is_file():
             self._build(frames, shape, progress)
         self.images = np.memmap(self.path, np.uint8, "r", shape=shape)

@@ -16,6 +16,7 @@ problem, never a bare OpenCV or numpy traceback.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import re
@@ -194,9 +195,14 @@ def read_intrinsics(scene_dir: str | os.PathLike, default: Intrinsics | None = N
         return default or SEVEN_SCENES_INTRINSICS
     try:
         d = json.loads(path.read_text())
-        return Intrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
+        intr = Intrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
     except (ValueError, KeyError, TypeError) as e:
         raise DatasetError(f"{path}: expected JSON with fx, fy, cx, cy, width, height ({e!r})") from None
+    values = (intr.fx, intr.fy, intr.cx, intr.cy)
+    if not all(np.isfinite(values)) or intr.fx <= 0 or intr.fy <= 0 or intr.width <= 0 or intr.height <= 0:
+        raise DatasetError(f"{path}: fx, fy, width and height must be positive and all values finite, got "
+                           f"fx={intr.fx:g} fy={intr.fy:g} cx={intr.cx:g} cy={intr.cy:g} {intr.width}x{intr.height}")
+    return intr
 
 
 def write_intrinsics(scene_dir: str | os.PathLike, intr: Intrinsics) -> None:
@@ -249,9 +255,26 @@ def list_scenes(root: str | os.PathLike) -> list[str]:
     if not root.is_dir():
         raise DatasetError(f"{root}: dataset folder not found")
     names = [p.name for p in root.iterdir() if (p / SPLIT_FILES["train"]).is_file()]
+    for p in sorted(root.iterdir()):  # a scene-like folder without its split is an error, never silently skipped
+        if p.is_dir() and p.name not in names and any(p.glob("seq-*")):
+            raise DatasetError(f"{p}: has sequence folders but no {SPLIT_FILES['train']}; add the split files "
+                               "or move the folder out of the dataset root")
     if not names:
         raise DatasetError(f"{root}: no scene folders (subfolders with {SPLIT_FILES['train']}) found")
     return sorted(names, key=lambda n: (SCENES.index(n) if n in SCENES else len(SCENES), n))
+
+
+def data_fingerprint(scenes: dict[str, "Scene"]) -> str:
+    """Hash of the scenes, their train/test frame names and poses: what a workdir was trained on."""
+    h = hashlib.sha1()
+    for name in sorted(scenes):
+        sc = scenes[name]
+        for split, frames in (("train", sc.train), ("test", sc.test)):
+            h.update(f"{name}/{split}/{len(frames)}".encode())
+            for f in frames:
+                h.update(f.name.encode())
+                h.update(np.ascontiguousarray(np.round(np.asarray(f.pose, np.float64), 9)).tobytes())
+    return h.hexdigest()[:16]
 
 
 def load_dataset(

@@ -31,12 +31,28 @@ import numpy as np
 from distillpose_jax import geometry as G
 from distillpose_jax.data.pipeline import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import SCENES, Scene
-from distillpose_jax.eval.plots import plot_cdfs, plot_trajectories
+from distillpose_jax.eval.plots import plot_cdfs, plot_head_scatter, plot_trajectories
 from distillpose_jax.eval.tables import THRESHOLDS, markdown_tables
 from distillpose_jax.inference import build_database, localize_batch
 from distillpose_jax.inference.search import nearest_neighbours
 
 THUMB_SIZE = (32, 24)
+# One score for 'closer': metres over 0.1 m plus degrees over 10 deg (as the dev scene's reference figures).
+SCORE_M, SCORE_DEG = 0.1, 10.0
+HEAD_GAIN_KEYS = ("better_fraction", "t_better_fraction", "r_better_fraction", "median_delta_t_m", "median_delta_r_deg")
+
+
+def head_gain(e_rt, e_rr, e_t, e_r) -> dict:
+    """What the relative-pose head does to the retrieved neighbour's pose, per query.
+
+    better_fraction: queries whose regressed pose scores better than the neighbour's (t / 0.1 m + r / 10 deg);
+    t_ / r_better_fraction: strictly smaller translation / rotation error; median_delta_*: median of
+    (regression error - retrieval error), negative when the head helps.
+    """
+    e_rt, e_rr, e_t, e_r = (np.asarray(x, np.float64) for x in (e_rt, e_rr, e_t, e_r))
+    return {"better_fraction": float(np.mean(e_t / SCORE_M + e_r / SCORE_DEG < e_rt / SCORE_M + e_rr / SCORE_DEG)),
+            "t_better_fraction": float(np.mean(e_t < e_rt)), "r_better_fraction": float(np.mean(e_r < e_rr)),
+            "median_delta_t_m": float(np.median(e_t - e_rt)), "median_delta_r_deg": float(np.median(e_r - e_rr))}
 
 
 @dataclasses.dataclass
@@ -53,6 +69,7 @@ class RowResult:
         for part in ("retrieval", "regression"):
             avg[part] = {k: float(np.mean([self.scenes[s][part][k] for s in names])) for k in ("t_median_m", "r_median_deg")}
         avg["thresholds"] = {k: float(np.mean([self.scenes[s]["thresholds"][k] for s in names])) for k in THRESHOLDS}
+        avg["head_gain"] = {k: float(np.mean([self.scenes[s]["head_gain"][k] for s in names])) for k in HEAD_GAIN_KEYS}
         avg["queries"] = int(sum(self.scenes[s]["queries"] for s in names))
         return avg
 
@@ -70,6 +87,8 @@ def scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat) -> tuple[dict, dict]
         "retrieval": {"t_median_m": float(np.median(e_rt)), "r_median_deg": float(np.median(e_rr))},
         "regression": {"t_median_m": float(np.median(e_t)), "r_median_deg": float(np.median(e_r))},
         "thresholds": {k: float(np.mean((e_t <= a) & (e_r <= b))) for k, (a, b) in THRESHOLDS.items()},
+        "retrieval_thresholds": {k: float(np.mean((e_rt <= a) & (e_rr <= b))) for k, (a, b) in THRESHOLDS.items()},
+        "head_gain": head_gain(e_rt, e_rr, e_t, e_r),
         "queries": int(len(e_t)),
     }
     raw = {"e_t": e_t, "e_r": e_r, "e_rt": e_rt, "e_rr": e_rr, "t_true": np.asarray(t_true), "t_nn": np.asarray(t_nn),
@@ -153,6 +172,7 @@ def run_evaluation(rows_spec: list[tuple[str, Callable[[], RowResult]]], scenes:
         d = Path(plot_dir)
         d.mkdir(parents=True, exist_ok=True)
         plot_cdfs(rows, d / "error_cdf.png")
+        plot_head_scatter(rows, d / "head_scatter.png")
         learned = [r for r in rows if r.kind == "distilled"] or [r for r in rows if r.kind != "thumbnail"] or rows
         plot_trajectories(learned[0], scenes, d)
     return md, rows

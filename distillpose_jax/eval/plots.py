@@ -67,3 +67,38 @@ def plot_trajectories(row: RowResult, scenes: dict[str, Scene], out_dir: Path) -
         plt.close(fig)
         paths.append(p)
     return paths
+
+
+def plot_head_scatter(rows: list, path: Path) -> Path:
+    """Per query, retrieval error (x) against regression error (y), translation and rotation; below the
+    diagonal the head improved on its neighbour. One colour per row (rows whose head is the identity skipped)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.5))
+    colours = plt.get_cmap("tab20").colors
+    shown = [r for r in rows if r.kind != "thumbnail"]
+    for i, r in enumerate(shown):
+        for ax, (x, y) in zip(axes, (("e_rt", "e_t"), ("e_rr", "e_r"))):
+            xs = np.concatenate([v[x] for v in r.raw.values()])
+            ys = np.concatenate([v[y] for v in r.raw.values()])
+            ax.scatter(xs, ys, s=6, alpha=0.6, color=colours[i % 20], label=r.name)
+    for ax, unit in zip(axes, ("m", "deg")):
+        lim = ax.get_xlim()[1], ax.get_ylim()[1]
+        top = max(lim)
+        ax.plot([0, top], [0, top], color="k", lw=0.8)
+        ax.set_xlim(0, top)
+        ax.set_ylim(0, top)
+        ax.set_xlabel(f"retrieved neighbour's error ({unit})")
+        ax.set_ylabel(f"regressed pose's error ({unit})")
+        ax.grid(alpha=0.3)
+    axes[0].set_title("translation")
+    axes[1].set_title("rotation")
+    axes[1].legend(fontsize=7, loc="upper left", markerscale=2)
+    fig.suptitle("Head gain per query: below the diagonal the head improved on its neighbour")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

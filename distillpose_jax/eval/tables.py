@@ -34,4 +34,12 @@ def markdown_tables(rows: list[RowResult], with_paper: bool) -> str:
     for r in rows:
         a = r.average()["thresholds"]
         out.append("| " + " | ".join([r.name] + [f"{100 * a[k]:.1f}%" for k in THRESHOLDS]) + " |")
+    out.append("")
+    out.append("**Head gain: what the relative-pose head does to the retrieved neighbour's pose (mean over scenes)**\n")
+    out.append("| Row | better (t/0.1 m + r/10°) | t better | r better | median Δt | median Δr |")
+    out.append("|---|---|---|---|---|---|")
+    for r in rows:
+        g = r.average()["head_gain"]
+        out.append(f"| {r.name} | {100 * g['better_fraction']:.0f}% | {100 * g['t_better_fraction']:.0f}% | "
+                   f"{100 * g['r_better_fraction']:.0f}% | {g['median_delta_t_m']:+.3f} m | {g['median_delta_r_deg']:+.2f}° |")
     return "\n".join(out) + "\n"

@@ -70,18 +70,29 @@ class Database:
         if not path.is_file():
             raise LocalizeError(f"{path}: database file not found")
         try:
-            with np.load(path) as z:
+            z = np.load(path)
+            if not hasattr(z, "files"):
+                raise ValueError("a single array (.npy), not an .npz archive")
+            with z:
                 meta = json.loads(z["meta"].tobytes().decode())
                 desc, t, q = z["descriptors"], z["t"], z["q"]
-        except (KeyError, ValueError, OSError) as e:
-            raise LocalizeError(f"{path}: not a distillpose database ({e})") from None
-        if meta.get("format") != DB_FORMAT:
-            raise LocalizeError(f"{path}: unknown database format {meta.get('format')!r}")
+        except Exception as e:  # noqa: BLE001 - zip, pickle and JSON errors all mean: not a database
+            first = (str(e).splitlines() or [type(e).__name__])[0][:120]
+            raise LocalizeError(f"{path}: not a distillpose database ({type(e).__name__}: {first})") from None
+        if not isinstance(meta, dict) or meta.get("format") != DB_FORMAT:
+            raise LocalizeError(f"{path}: unknown database format {meta.get('format') if isinstance(meta, dict) else meta!r}")
+        missing = [k for k in ("names", "scene", "fingerprint") if k not in meta]
+        if missing:
+            raise LocalizeError(f"{path}: database meta lacks {', '.join(missing)}")
         n = len(meta["names"])
         if desc.ndim != 2 or desc.shape[0] != n or t.shape != (n, 3) or q.shape != (n, 4):
             raise LocalizeError(f"{path}: inconsistent shapes: descriptors {desc.shape}, t {t.shape}, q {q.shape}, {n} names")
         if not (np.all(np.isfinite(desc)) and np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
             raise LocalizeError(f"{path}: database has non-finite descriptors or poses")
+        norms = np.linalg.norm(q, axis=1)
+        if n and np.max(np.abs(norms - 1.0)) > 1e-3:
+            bad = int(np.argmax(np.abs(norms - 1.0)))
+            raise LocalizeError(f"{path}: quaternion of entry {bad} ({meta['names'][bad]}) has norm {norms[bad]:.4g}, not 1")
         db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1))
         if model is not None:
             db.attach(model, where=str(path))

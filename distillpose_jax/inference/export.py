@@ -21,6 +21,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from distillpose_jax.inference.model import LocalizeError
+
 import numpy as np
 
 TOLERANCE = 1e-4
@@ -31,8 +33,11 @@ def export(model, out_dir: str | Path, check_images: np.ndarray | None = None) -
     from jax2onnx import to_onnx
 
     if model.kind != "distilled":
-        raise ValueError(f"{model.name}: export takes a distilled / fine-tuned workdir (stage 1 + P1)")
+        raise LocalizeError(f"{model.workdir}: export takes a distilled or fine-tuned workdir (stage 1 + P1), "
+                            f"this is a {model.kind} one ({model.name})")
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise LocalizeError(f"{out}: exists and is not a folder; --out names the folder to write the ONNX files into")
     out.mkdir(parents=True, exist_ok=True)
     s = model.image_size
     m, v = model.model, model.variables

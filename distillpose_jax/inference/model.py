@@ -129,6 +129,8 @@ def load_model(workdir: str | Path, layer: int | None = None) -> LoadedModel:
     workdir = Path(workdir)
     if not (workdir / "run.json").is_file():
         raise LocalizeError(f"{workdir}: not a training workdir (no run.json)")
+    if layer is not None and layer not in (1, 2, 3, 4):
+        raise LocalizeError(f"{workdir}: layer must be 1, 2, 3 or 4, got {layer}")
     info, cfg = checkpoint.read_run(workdir)
     raw, _ = checkpoint.restore_raw(workdir)
     variables = {"params": raw["params"]["model"], "batch_stats": raw["batch_stats"]}
@@ -168,6 +170,8 @@ def preprocess(images, size: int) -> np.ndarray:
     batch = arr if arr.ndim == 4 else arr[None]
     if batch.shape[0] == 0:
         raise LocalizeError("empty batch of queries")
+    if batch.shape[1] == 0 or batch.shape[2] == 0:
+        raise LocalizeError(f"a query image has no pixels (shape {arr.shape})")
     if arr.dtype == np.uint8:
         if batch.shape[1:3] == (size, size):
             return batch
@@ -178,6 +182,9 @@ def preprocess(images, size: int) -> np.ndarray:
                                 "pass uint8 RGB to have it resized")
         if not np.all(np.isfinite(batch)):
             raise LocalizeError("query has non-finite values")
+        if batch.size and float(batch.max()) <= 1.0 and float(batch.min()) >= 0.0:
+            raise LocalizeError("a float query with values in [0, 1] looks like scaled RGB; models take [0, 255] "
+                                "(multiply by 255, or pass uint8)")
         return batch.astype(np.float32)
     raise LocalizeError(f"a query must be uint8 RGB (or float32 in [0, 255], preprocessed), got dtype {arr.dtype}")
 

@@ -10,19 +10,21 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
-from distillpose_jax.checkpoint import (WorkdirError, check_workdir, distilled_model, find_latest_pretrain,
+from distillpose_jax.checkpoint import (WorkdirError, WorkdirLock, check_workdir, distilled_model, find_latest_pretrain,
                                         latest_step, layerwise_model, read_run, restore_raw, run_name)
 from distillpose_jax.config import Config, ConfigError, to_dict
 from distillpose_jax.convert import load_imagenet_encoder, replace_encoder
 from distillpose_jax.data import mining, pairs as P
 from distillpose_jax.data.pipeline import EpochSampler, ImageStore, PairSource, QuadSource
 from distillpose_jax.data.resolve import load_scenes
+from distillpose_jax.data.sevenscenes import data_fingerprint
 from distillpose_jax.models import distill_variables
 from distillpose_jax.train import steps as S
 from distillpose_jax.train.trainer import Trainer
@@ -60,14 +62,14 @@ def _quadruplets(cfg: Config, workdir: Path, scenes, progress: bool) -> P.Quadru
         return P.read_quadruplets(cfg.data.quadruplets)
     if path.is_file():
         return P.read_quadruplets(path)
-    quads, skipped = mining.mine_camnet_quadruplets(scenes, cfg.camnet, progress)
-    for name, sk in skipped.items():
-        if sk["anchors"] and progress:
-            print(f"{name}: skipped {sk['anchors']} anchors without a valid partner of every kind "
-                  f"(easy {sk['easy']}, medium {sk['medium']}, hard {sk['hard']})", file=sys.stderr)
+    quads, report = mining.mine_camnet_quadruplets(scenes, cfg.camnet, progress)
+    if progress:
+        for line in mining.camnet_report(report, scenes):
+            print(line, file=sys.stderr)
     if len(quads) == 0:
         raise ConfigError("no CamNet quadruplet could be mined with the camnet.* thresholds; relax them with --set")
     P.write_quadruplets(path, quads)
+    (workdir / "camnet_thresholds.json").write_text(json.dumps(report, indent=1) + "\n")
     return quads
 
 
@@ -81,8 +83,9 @@ def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_a
     """Layerwise pretraining (stages 1-4, heads P1..P4, L_PL summed over the heads) on NN-Net pairs."""
     workdir = Path(workdir)
     info = _info("pretrain", cfg)
-    check_workdir(workdir, info)
     root, scenes = load_scenes(cfg.data, verbose=progress)
+    info["data"] = {"root": str(root), "fingerprint": data_fingerprint(scenes)}
+    check_workdir(workdir, info)
     store = ImageStore(scenes, cfg.data.image_size, progress=progress)
     train_pairs, val_pairs = _pairs(cfg, workdir, scenes, progress)
     aug = cfg.augment
@@ -109,7 +112,8 @@ def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_a
         init_state_fn=init_state, items="pairs",
         step_fn=functools.partial(S.pretrain_step, model=model, beta=cfg.loss.beta, augment_cfg=aug),
         eval_fn=functools.partial(S.pretrain_eval_step, model=model), progress=progress)
-    return trainer.run(stop_after)
+    with WorkdirLock(workdir):
+        return trainer.run(stop_after)
 
 
 def distill(from_dir: str | Path, cfg: Config, seed: int = 0) -> dict:
@@ -133,8 +137,9 @@ def run_finetune(cfg: Config, workdir: str | Path, from_dir: str | Path | None =
     workdir = Path(workdir)
     from_dir = Path(from_dir) if from_dir else find_latest_pretrain(workdir.parent)
     info = _info("finetune", cfg, source=str(from_dir), name=run_name(cfg))
-    check_workdir(workdir, info)
     root, scenes = load_scenes(cfg.data, verbose=progress)
+    info["data"] = {"root": str(root), "fingerprint": data_fingerprint(scenes)}
+    check_workdir(workdir, info)
     store = ImageStore(scenes, cfg.data.image_size, progress=progress)
     quads = _quadruplets(cfg, workdir, scenes, progress)
     val_pairs = _val_pairs(cfg, workdir, scenes, progress, reuse_from=Path(from_dir))
@@ -167,4 +172,5 @@ def run_finetune(cfg: Config, workdir: str | Path, from_dir: str | Path | None =
         sampler=EpochSampler(len(source), cfg.finetune.batch_size, cfg.run.seed), source=source, val_source=val,
         init_state_fn=init_state, items="quadruplets", step_fn=step,
         eval_fn=functools.partial(S.distilled_eval_step, model=model), progress=progress)
-    return trainer.run(stop_after)
+    with WorkdirLock(workdir):
+        return trainer.run(stop_after)

@@ -29,9 +29,13 @@ class TrainState(train_state.TrainState):
 
 
 def make_optimizer(opt_cfg, has_log_vars: bool = False) -> optax.GradientTransformation:
-    """Adam or SGD (with momentum), optional warm-up, clipping and decoupled weight decay (not on log-variances)."""
+    """Adam or SGD (with momentum), optional warm-up and cosine decay, clipping, and decoupled weight decay (not on
+    the log-variances)."""
     lr = opt_cfg.lr
-    if opt_cfg.warmup_steps:
+    if opt_cfg.schedule == "cosine":
+        lr = optax.warmup_cosine_decay_schedule(0.0, opt_cfg.lr, max(opt_cfg.warmup_steps, 1), max(opt_cfg.steps, 2),
+                                                end_value=opt_cfg.lr * opt_cfg.final_lr_fraction)
+    elif opt_cfg.warmup_steps:
         lr = optax.linear_schedule(0.0, opt_cfg.lr, opt_cfg.warmup_steps)
     parts = []
     if opt_cfg.grad_clip:

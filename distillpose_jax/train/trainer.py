@@ -15,10 +15,9 @@ from pathlib import Path
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
 from distillpose_jax import parallel
-from distillpose_jax.checkpoint import checkpoint_manager, flat_dict, save_checkpoint
+from distillpose_jax.checkpoint import WorkdirError, checkpoint_manager, flat_dict, restore_intact, save_checkpoint
 from distillpose_jax.config import Config
 from distillpose_jax.data.pipeline import EpochSampler, PairSource, padded_batches
 from distillpose_jax.train import steps as S
@@ -92,81 +91,111 @@ class Trainer:
         return {"stage": self.info["stage"], "aux": aux.name or None, "homoscedastic": aux.homoscedastic}
 
     # ---------------------------------------------------------------- the loop
+    def _say(self, msg: str) -> None:
+        if self.progress:
+            print(f"[{self.info['stage']}] {msg}", file=sys.stderr, flush=True)
+
+    def _report_val(self, state, step: int, total: int, start_t: float, start_step: int, tb) -> dict:
+        val = self.validate(state)
+        elapsed = time.perf_counter() - start_t
+        eta = elapsed / max(step - start_step, 1) * (total - step)
+        epoch = self.sampler.position(step)[0]
+        self._log({"step": step, "epoch": epoch + 1, "val": val}, tb)
+        heads = sorted({k.split("_")[0] for k in val})
+        summary = "  ".join(f"{h} {val[h + '_t']:.3f} m {val[h + '_r']:.2f} deg" for h in heads)
+        self._say(f"step {step}/{total}  val median: {summary}  elapsed {elapsed:.0f} s  ETA {eta:.0f} s")
+        return val
+
     def run(self, stop_after: int | None = None) -> dict:
+        """Train to ``opt_cfg.steps`` (or until ``opt_cfg.time_budget_s``), resuming from the latest checkpoint.
+
+        ``stop_after`` ends this call after that many steps with a checkpoint, as an interruption would.
+        """
         from tqdm.auto import tqdm
 
         mgr = checkpoint_manager(self.workdir, self.cfg.run.keep_checkpoints)
-        latest = mgr.latest_step()
+        latest, state, _ = restore_intact(mgr, self.workdir, self.abstract_state,
+                                          warn=lambda m: print(m, file=sys.stderr, flush=True))
         if latest is not None:
-            restored = mgr.restore(latest, args=ocp.args.Composite(state=ocp.args.StandardRestore(self.abstract_state),
-                                                                   meta=ocp.args.JsonRestore()))
-            state = restored["state"]
-            if self.progress:
-                print(f"resuming {self.workdir} from step {latest}", file=sys.stderr)
+            self._say(f"resuming {self.workdir} from step {latest}")
+            for bad in [s for s in mgr.all_steps() if s > latest]:
+                mgr.delete(bad)  # damaged: the next save at that step must not collide with it
+        elif mgr.all_steps():
+            raise WorkdirError(f"{self.workdir}: every checkpoint is damaged; move the workdir away to start afresh")
         else:
             state = self._init()
         step = int(jax.device_get(state.step))
+        total = self.opt_cfg.steps
         spe = self.sampler.steps_per_epoch
-        total = self.opt_cfg.epochs * spe
+        self._say(f"{total} steps planned (batch {self.opt_cfg.batch_size}, {len(self.source)} {self.items}, "
+                  f"{spe} steps per pass = {total / spe:.1f} passes)" + (f"; {total - step} to go" if step else "")
+                  + (f"; time budget {self.opt_cfg.time_budget_s:.0f} s" if self.opt_cfg.time_budget_s else ""))
         tb = SummaryWriter(self.workdir / "tb") if jax.process_index() == 0 else None
         acc, last_log_t, last_log_step = None, time.perf_counter(), step
         start_t, start_step = time.perf_counter(), step
-        ran, val = 0, None
+        ran, val, stopped, warm_t = 0, None, None, time.perf_counter()
+        eval_every = self.cfg.run.eval_every or max(total // 8, 1)
+        bar = tqdm(total=total, initial=step, desc=self.info["stage"], unit="step", disable=not self.progress,
+                   file=sys.stderr, leave=False)
         try:
             while step < total:
                 epoch, in_epoch = self.sampler.position(step)
-                bar = tqdm(total=spe, initial=in_epoch, desc=f"{self.info['stage']} epoch {epoch + 1}/{self.opt_cfg.epochs}",
-                           unit="step", disable=not self.progress, file=sys.stderr, leave=False)
-                while in_epoch < spe:
-                    batch = self._batch(self.sampler.indices(epoch, in_epoch), epoch)
-                    state, metrics = self.step_fn(state, batch)
-                    acc = self.acc_fn(acc, metrics)
-                    step += 1
-                    in_epoch += 1
-                    ran += 1
-                    bar.update(1)
-                    at_log = step % self.cfg.run.log_every == 0 or in_epoch == spe
-                    at_ckpt = step % self.cfg.run.checkpoint_every == 0 or in_epoch == spe
-                    if at_log or at_ckpt:
-                        host = jax.device_get(acc)
-                        count = float(host.pop("count"))
-                        means = {k: float(v) / count for k, v in host.items()}
-                        if not all(math.isfinite(v) for v in means.values()):
-                            raise TrainingDivergedError(
-                                f"non-finite loss or gradient by step {step} (epoch {epoch + 1}): {means}; "
-                                f"the last good checkpoint (step {mgr.latest_step()}) is intact")
-                        now = time.perf_counter()
-                        rate = (step - last_log_step) * self.opt_cfg.batch_size / max(now - last_log_t, 1e-9)
-                        last_log_t, last_log_step, acc = now, step, None
-                        self._log({"step": step, "epoch": epoch + 1, f"{self.items}_per_s": rate, **means}, tb)
-                        bar.set_postfix(loss=f"{means['loss']:.4f}", **{f"{self.items}/s": f"{rate:.1f}"})
-                        if at_ckpt:
-                            self._save(mgr, state, step, {})
-                    if stop_after is not None and ran >= stop_after:
-                        break
-                bar.close()
-                if stop_after is not None and ran >= stop_after:  # a planned stop (tests, time budgets)
+                batch = self._batch(self.sampler.indices(epoch, in_epoch), epoch)
+                state, metrics = self.step_fn(state, batch)
+                acc = self.acc_fn(acc, metrics)
+                step += 1
+                ran += 1
+                bar.update(1)
+                if ran in (2, 12):  # the first step compiles: time steps 3-12 for the first ETA worth printing
+                    jax.block_until_ready(state)
+                    if ran == 2:
+                        warm_t = time.perf_counter()
+                    else:
+                        per = (time.perf_counter() - warm_t) / 10
+                        self._say(f"{per:.3f} s/step (steps 3-12): ETA {per * (total - step):.0f} s for the "
+                                  f"remaining {total - step} steps, plus validation")
+                at_log = step % self.cfg.run.log_every == 0 or step == total
+                at_ckpt = step % self.cfg.run.checkpoint_every == 0 or step == total
+                if at_log or at_ckpt:
+                    host = jax.device_get(acc)
+                    count = float(host.pop("count"))
+                    means = {k: float(v) / count for k, v in host.items()}
+                    if not all(math.isfinite(v) for v in means.values()):
+                        raise TrainingDivergedError(
+                            f"non-finite loss or gradient by step {step}: {means}; "
+                            f"the last good checkpoint (step {mgr.latest_step()}) is intact")
+                    now = time.perf_counter()
+                    rate = (step - last_log_step) * self.opt_cfg.batch_size / max(now - last_log_t, 1e-9)
+                    last_log_t, last_log_step, acc = now, step, None
+                    self._log({"step": step, "epoch": epoch + 1, f"{self.items}_per_s": rate, **means}, tb)
+                    bar.set_postfix(loss=f"{means['loss']:.4f}", **{f"{self.items}/s": f"{rate:.1f}"})
+                    if at_ckpt:
+                        self._save(mgr, state, step, {})
+                if step % eval_every == 0 and step < total:
+                    val = self._report_val(state, step, total, start_t, start_step, tb)
+                if stop_after is not None and ran >= stop_after:
+                    stopped = "stop_after"
+                elif self.opt_cfg.time_budget_s and time.perf_counter() - start_t > self.opt_cfg.time_budget_s:
+                    stopped = "time_budget"
+                if stopped:
                     if step > (mgr.latest_step() or 0):
                         self._save(mgr, state, step, {"interrupted": True})
-                    return {"state": state, "step": step, "interrupted": True}
-                val = self.validate(state)
-                elapsed = time.perf_counter() - start_t
-                eta = elapsed / max(step - start_step, 1) * (total - step)
-                self._log({"step": step, "epoch": epoch + 1, "val": val}, tb)
-                if self.progress:
-                    heads = sorted({k.split("_")[0] for k in val})
-                    summary = "  ".join(f"{h} {val[h + '_t']:.3f} m {val[h + '_r']:.2f} deg" for h in heads)
-                    print(f"[{self.info['stage']}] epoch {epoch + 1}/{self.opt_cfg.epochs} step {step}  "
-                          f"val median: {summary}  elapsed {elapsed:.0f} s  ETA {eta:.0f} s", file=sys.stderr)
+                    break
+            bar.close()
+            if stopped == "stop_after":
+                return {"state": state, "step": step, "interrupted": True}
+            if stopped == "time_budget":
+                self._say(f"time budget of {self.opt_cfg.time_budget_s:.0f} s reached at step {step} of {total}")
             if step > (mgr.latest_step() or -1):
                 self._save(mgr, state, step, {})
+            val = self._report_val(state, step, max(total, step), start_t, start_step, tb)
         except KeyboardInterrupt:
             if step > (mgr.latest_step() or 0):
                 self._save(mgr, state, step, {"interrupted": True})
             raise
         finally:
+            bar.close()
             mgr.close()
             if tb:
                 tb.close()
-        # The last epoch's validation is the final one; a resumed, already finished run computes it afresh.
-        return {"state": state, "step": step, "val": val if val is not None else self.validate(state), "interrupted": False}
+        return {"state": state, "step": step, "val": val, "interrupted": False, "stopped": stopped}

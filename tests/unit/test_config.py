@@ -14,7 +14,7 @@ def test_shipped_configs_load_by_name_and_path():
     assert default.data.image_size == 32 and default != Config()  # the shipped default, never the bare dataclass
     assert load_config("paper").data.image_size == 224
     assert load_config("configs/tiny.py") == load_config("tiny")
-    with pytest.raises(ConfigError, match=r"nope.py: config file not found \(shipped configs: default, paper, tiny\)"):
+    with pytest.raises(ConfigError, match=r"nope.py: config file not found \(shipped configs: default, paper, real, tiny\)"):
         load_config("nope.py")
 
 

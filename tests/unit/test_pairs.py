@@ -216,3 +216,19 @@ def test_sampler_refuses_fewer_examples_than_one_batch():
     with pytest.raises(DatasetError, match="28 training examples are fewer than one batch of 32.*batch_size"):
         EpochSampler(28, 32)
     assert EpochSampler(32, 32).steps_per_epoch == 1
+
+
+def test_camnet_thresholds_adapt_to_a_scene_without_medium_partners():
+    from distillpose_jax.data.mining import CamNetConfig, adapted_thresholds
+
+    rng = np.random.default_rng(0)
+    lo = rng.uniform(0.3, 0.9, (200, 50))
+    rot = rng.uniform(0, 30, (200, 50))  # handheld: nothing rotated by 40 deg or more
+    cfg = CamNetConfig(medium_min_rotation_deg=40.0)
+    medium, easy = adapted_thresholds(lo, rot, cfg)
+    m = np.max(np.where(lo > cfg.medium_min_overlap, rot, -np.inf), 1)
+    assert np.mean(m > medium) >= cfg.min_anchor_fraction and medium < 40.0 and easy == min(30.0, medium)
+    assert medium >= cfg.min_medium_rotation_deg
+    # Enough medium partners: the configured thresholds stand; adapt=False always keeps them.
+    assert adapted_thresholds(lo, rot + 40, cfg) == (40.0, 30.0)
+    assert adapted_thresholds(lo, rot, CamNetConfig(medium_min_rotation_deg=40.0, adapt=False)) == (40.0, 30.0)

@@ -1,0 +1,170 @@
+"""A hostile or careless user: each bad input class gets one line `error: ...`, exit status 2, nothing lost."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from distillpose_jax import build_database, load_model
+from distillpose_jax.checkpoint import restore_raw
+from distillpose_jax.config import apply_overrides
+from distillpose_jax.inference import LocalizeError
+from distillpose_jax.train import run_pretrain
+
+ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.slow
+
+
+def cli(args, cwd, env_cache=None, **kw):
+    env = dict(os.environ)
+    if env_cache:
+        env["DISTILLPOSE_CACHE"] = str(env_cache)
+    return subprocess.run([sys.executable, str(ROOT / "bin" / args[0]), *args[1:]], capture_output=True, text=True,
+                          cwd=cwd, env=env, timeout=600, **kw)
+
+
+def one_error_line(r, expected: str):
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error: ")]
+    assert errors == [f"error: {expected}"], r.stderr[-2000:]
+    assert "Traceback" not in r.stderr
+
+
+def test_bad_settings_and_files_for_train(tmp_path, tiny_cfg):
+    r = cli(["train", "--stage", "pretrain", "--config", "tiny", "--set", "run.keep_checkpoints=0"], tmp_path)
+    one_error_line(r, "run.keep_checkpoints must be >= 1, got 0 (0 would delete every checkpoint)")
+    r = cli(["train", "--stage", "pretrain", "--config", "tiny", "--set", "pretrain.lr=nan"], tmp_path)
+    one_error_line(r, "pretrain.lr must be a finite number > 0, got nan")
+    (tmp_path / "wd").mkdir()
+    (tmp_path / "wd" / "run.json").write_text('{"stage": "pretr')  # truncated record
+    r = cli(["evaluate", "--pretrain", "wd"], tmp_path)
+    one_error_line(r, f"wd/run.json: unreadable (JSONDecodeError: Unterminated string starting at: line 1 column 11 "
+                      "(char 10)); the workdir's record is damaged")
+    r = cli(["evaluate", "--pretrain", "missing"], tmp_path)
+    one_error_line(r, "missing: not a training workdir (no run.json)")
+
+
+def test_bad_databases_and_queries(finetuned, pretrained, tmp_path):
+    model = load_model(finetuned)
+    np.save(tmp_path / "x.npy", np.zeros(3))
+    (tmp_path / "trunc.npz").write_bytes(b"PK\x03\x04garbage")
+    for name, msg in (("x.npy", "not a distillpose database (ValueError: a single array (.npy), not an .npz archive)"),
+                      ("trunc.npz", "not a distillpose database (BadZipFile: File is not a zip file)")):
+        with pytest.raises(LocalizeError) as e:
+            from distillpose_jax import Database
+
+            Database.load(tmp_path / name, model)
+        assert str(e.value) == f"{tmp_path / name}: {msg}"
+    rng = np.random.default_rng(0)
+    db = build_database(model, rng.integers(0, 256, (4, 32, 32, 3)).astype(np.uint8),
+                        poses=(np.zeros((4, 3)), np.tile([1.0, 0, 0, 0], (4, 1))), progress=False, batch_size=4)
+    db.q[2] = 0.0
+    db.save(tmp_path / "zeroq.npz")
+    from distillpose_jax import Database
+
+    with pytest.raises(LocalizeError, match=r"quaternion of entry 2 \(2\) has norm 0, not 1"):
+        Database.load(tmp_path / "zeroq.npz", model)
+    from distillpose_jax import localize
+
+    db.q[2] = [1.0, 0, 0, 0]
+    with pytest.raises(LocalizeError, match=r"no pixels"):
+        localize(np.zeros((0, 0, 3), np.uint8), db)
+    with pytest.raises(LocalizeError, match=r"values in \[0, 1\] looks like scaled RGB"):
+        localize(rng.uniform(0, 1, (32, 32, 3)).astype(np.float32), db)
+    with pytest.raises(LocalizeError, match="layer must be 1, 2, 3 or 4, got 7"):
+        load_model(pretrained, 7)
+    r = cli(["export", "--workdir", str(pretrained), "--out", str(tmp_path / "onnx")], tmp_path)
+    one_error_line(r, f"{pretrained}: export takes a distilled or fine-tuned workdir (stage 1 + P1), this is a "
+                      "layerwise one (L1 (PL))")
+
+
+def test_localize_keeps_good_images_and_refuses_colliding_pose_files(finetuned, tmp_path, tiny_cfg):
+    from distillpose_jax.checkpoint import read_run
+    from distillpose_jax.data.resolve import load_scenes
+
+    _, cfg = read_run(finetuned)
+    scene = load_scenes(cfg.data)[1]["synth00"]
+    db = build_database(load_model(finetuned), scene.train, progress=False, batch_size=8)
+    db.save(tmp_path / "db.npz")
+    good = [str(f.color_path) for f in scene.test[:2]]
+    (tmp_path / "bad.color.png").write_bytes(b"not a png")
+    r = cli(["localize", "--workdir", str(finetuned), "--db", "db.npz", "--json", "out.json", good[0],
+             "bad.color.png", good[1]], tmp_path)
+    assert r.returncode == 2 and "error: 1 of 3 images could not be localized (see above); the others' poses were written" in r.stderr
+    out = json.loads((tmp_path / "out.json").read_text())
+    assert [("error" in o) for o in out] == [False, True, False] and out[0]["image"] == good[0]
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    for d in ("a", "b"):
+        shutil.copy(good[0], tmp_path / d / "frame.color.png")
+    r = cli(["localize", "--workdir", str(finetuned), "--db", "db.npz", "--pose-dir", "poses", "a/frame.color.png",
+             "b/frame.color.png"], tmp_path)
+    one_error_line(r, "a/frame.color.png and b/frame.color.png would both write frame.pose.txt in --pose-dir; "
+                      "localize them in separate runs (or with separate --pose-dir)")
+    assert not (tmp_path / "poses").exists()
+    r = cli(["localize", "--workdir", str(finetuned), "--db", "db.npz", "--json", "a", good[0]], tmp_path)
+    one_error_line(r, "a: --json names a folder; give a file name")
+
+
+def test_damaged_latest_checkpoint_falls_back_with_a_warning(tiny_cfg, tmp_path):
+    cfg = apply_overrides(tiny_cfg, ["run.checkpoint_every=8", "run.keep_checkpoints=3"])
+    run_pretrain(cfg, tmp_path / "wd", progress=False)
+    steps = sorted(int(p.name) for p in (tmp_path / "wd" / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps == [8, 16, 24]
+    for f in (tmp_path / "wd" / "checkpoints" / "24" / "state").rglob("*"):  # a bit flip in every data file
+        if f.is_file() and "d" in f.parent.name:
+            b = bytearray(f.read_bytes())
+            b[len(b) // 2] ^= 0x01
+            f.write_bytes(bytes(b))
+    shutil.rmtree(tmp_path / "wd" / "checkpoints" / "16" / "state")  # and the one before deleted
+    r = cli(["train", "--stage", "pretrain", "--config", "tiny", "--workdir", "wd", "--quiet",
+             "--set", "run.checkpoint_every=8", "--set", "run.keep_checkpoints=3"], tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    warnings = [line for line in r.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 2 and "checkpoint step 24 is damaged" in warnings[0] and "step 16" in warnings[1]
+    assert "resuming" not in r.stderr or "from step 8" in r.stderr
+    raw, meta = restore_raw(tmp_path / "wd")
+    assert meta["step"] == 24 and all(np.all(np.isfinite(x)) for x in __import__("jax").tree_util.tree_leaves(raw["params"]))
+
+
+def test_sigterm_checkpoints_and_a_second_run_is_locked_out(tiny_cfg, tmp_path):
+    args = [sys.executable, str(ROOT / "bin" / "train"), "--stage", "pretrain", "--config", "tiny", "--workdir", "wd",
+            "--quiet", "--set", "pretrain.steps=100000", "--set", "run.checkpoint_every=100000"]
+    p = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and not (tmp_path / "wd" / "metrics.jsonl").is_file():
+            time.sleep(1)
+        second = subprocess.run(args, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        assert second.returncode == 2 and "another run (pid" in second.stderr and "is training in this workdir" in second.stderr
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=300)
+    finally:
+        p.kill()
+    assert p.returncode == 130 and "interrupted" in err
+    steps = [int(d.name) for d in (tmp_path / "wd" / "checkpoints").iterdir() if d.name.isdigit()]
+    assert steps and max(steps) > 0  # the interrupted step was checkpointed although checkpoint_every is huge
+
+
+def test_resume_on_changed_data_is_refused(tiny_cfg, tmp_path, tiny_synthetic):
+    data = tmp_path / "data"
+    shutil.copytree(tiny_synthetic, data)
+    cfg = apply_overrides(tiny_cfg, ["pretrain.steps=2", f"data.root={data}", "nnnet.candidates=15"])
+    run_pretrain(cfg, tmp_path / "wd", progress=False)
+    run = json.loads((tmp_path / "wd" / "run.json").read_text())
+    assert run["config"]["data"]["root"] == str(data) and len(run["data"]["fingerprint"]) == 16
+    pose = next(data.glob("synth00/seq-01/*.pose.txt"))
+    m = np.loadtxt(pose)
+    m[0, 3] += 0.5
+    np.savetxt(pose, m)
+    from distillpose_jax.checkpoint import WorkdirError
+
+    with pytest.raises(WorkdirError, match=r"was trained on .* \(data fingerprint [0-9a-f]+\); .* has fingerprint"):
+        run_pretrain(cfg, tmp_path / "wd", progress=False)

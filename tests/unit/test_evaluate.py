@@ -1,0 +1,28 @@
+"""Evaluation metrics: the head gain and the tables that report it."""
+
+import numpy as np
+
+from distillpose_jax.eval.evaluate import RowResult, head_gain, scene_metrics
+from distillpose_jax.eval.tables import markdown_tables
+
+
+def test_head_gain_by_hand():
+    e_rt, e_rr = np.array([0.2, 0.2, 0.2, 0.2]), np.array([5.0, 5.0, 5.0, 5.0])
+    e_t, e_r = np.array([0.1, 0.3, 0.2, 0.15]), np.array([5.0, 4.0, 6.0, 9.0])
+    g = head_gain(e_rt, e_rr, e_t, e_r)
+    # scores (t/0.1 + r/10): retrieval 2.5 each; regression 1.5, 3.4, 2.6, 2.4 -> two better
+    assert g["better_fraction"] == 0.5
+    assert g["t_better_fraction"] == 0.5 and g["r_better_fraction"] == 0.25
+    np.testing.assert_allclose(g["median_delta_t_m"], np.median([-0.1, 0.1, 0.0, -0.05]))
+    np.testing.assert_allclose(g["median_delta_r_deg"], np.median([0.0, -1.0, 1.0, 4.0]))
+    same = head_gain(e_rt, e_rr, e_rt, e_rr)  # the identity head (thumbnail row) never counts as better
+    assert same["better_fraction"] == 0.0 and same["median_delta_t_m"] == 0.0
+
+
+def test_head_gain_reaches_the_tables():
+    t = np.zeros((3, 3))
+    q = np.tile([1.0, 0, 0, 0], (3, 1))
+    m, raw = scene_metrics(t, q, t + [0.2, 0, 0], q, t + [0.1, 0, 0], q)
+    assert m["head_gain"]["better_fraction"] == 1.0 and m["retrieval_thresholds"]["25cm_10deg"] == 1.0
+    md = markdown_tables([RowResult("L1 (PL+PA+H)", "distilled", "", {"s": m}, {"s": raw})], with_paper=False)
+    assert "**Head gain" in md and "| L1 (PL+PA+H) | 100% | 100% | 0% | -0.100 m | +0.00° |" in md

@@ -1,0 +1,57 @@
+"""Hostile and careless inputs: one clear message per class, nothing on disk lost (issue: reliability)."""
+
+import numpy as np
+import pytest
+
+from distillpose_jax.checkpoint import WorkdirError, WorkdirLock
+from distillpose_jax.config import ConfigError, apply_overrides, load_config
+from distillpose_jax.data import DatasetError, load_dataset
+from distillpose_jax.data.sevenscenes import data_fingerprint
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("run.keep_checkpoints=0", "run.keep_checkpoints must be >= 1, got 0 (0 would delete every checkpoint)"),
+    ("run.keep_checkpoints=-2", "run.keep_checkpoints must be >= 1, got -2 (0 would delete every checkpoint)"),
+    ("run.checkpoint_every=0", "run.checkpoint_every must be >= 1, got 0"),
+    ("run.log_every=0", "run.log_every must be >= 1, got 0"),
+    ("run.eval_pairs=0", "run.eval_pairs must be >= 1, got 0"),
+    ("run.seed=-1", "run.eval_every and run.seed must be >= 0, got 0 and -1"),
+    ("pretrain.lr=nan", "pretrain.lr must be a finite number > 0, got nan"),
+    ("finetune.lr=0", "finetune.lr must be a finite number > 0, got 0.0"),
+    ("finetune.steps=0", "finetune.batch_size and finetune.steps must be >= 1, got 16 and 0"),
+    ("loss.beta=inf", "loss.beta must be finite, got inf"),
+])
+def test_bad_run_settings_are_refused_with_one_line(setting, message):
+    with pytest.raises(ConfigError) as e:
+        apply_overrides(load_config(), [setting])
+    assert str(e.value) == message
+
+
+def test_scene_folder_without_split_is_an_error_not_skipped(tmp_path):
+    for name in ("a", "b"):
+        (tmp_path / name / "seq-01").mkdir(parents=True)
+    (tmp_path / "a" / "TrainSplit.txt").write_text("sequence1\n")
+    (tmp_path / "a" / "TestSplit.txt").write_text("")
+    with pytest.raises(DatasetError, match=r"b: has sequence folders but no TrainSplit.txt"):
+        load_dataset(tmp_path)
+
+
+def test_workdir_lock_is_exclusive_and_released(tmp_path):
+    with WorkdirLock(tmp_path / "wd"):
+        with pytest.raises(WorkdirError, match=r"another run \(pid \d+\) is training in this workdir"):
+            with WorkdirLock(tmp_path / "wd"):
+                pass
+    with WorkdirLock(tmp_path / "wd"):  # released on exit
+        pass
+
+
+def test_data_fingerprint_sees_poses_and_frames(tiny_synthetic):
+    scenes = load_dataset(tiny_synthetic)
+    fp = data_fingerprint(scenes)
+    assert fp == data_fingerprint(load_dataset(tiny_synthetic))
+    f = scenes["synth00"].train[0]
+    moved = f.pose.copy()
+    moved[0, 3] += 0.01
+    object.__setattr__(f, "pose", moved)
+    assert data_fingerprint(scenes) != fp
+    assert data_fingerprint({"synth00": scenes["synth00"]}) != data_fingerprint(load_dataset(tiny_synthetic))
