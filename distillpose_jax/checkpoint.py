@@ -15,13 +15,19 @@ inference never imports the training code.
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import json
+import os
+import sys
 from pathlib import Path
 
+import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
-from distillpose_jax.config import STAGE_KEYS, Config, ConfigError, from_dict, to_dict
 from distillpose_jax.auxiliary import get as get_aux
+from distillpose_jax.config import STAGE_KEYS, Config, ConfigError, from_dict, to_dict
 from distillpose_jax.models import DistilledModel, LayerwiseModel
 
 # May change between resumes: logging and checkpoint intervals, and the schedule's length (to train longer).
@@ -111,9 +117,6 @@ class WorkdirLock:
         self.file = None
 
     def __enter__(self):
-        import fcntl
-        import os
-
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.file = open(self.path, "a+")
         try:
@@ -131,8 +134,6 @@ class WorkdirLock:
         return self
 
     def __exit__(self, *exc):
-        import fcntl
-
         fcntl.flock(self.file, fcntl.LOCK_UN)
         self.file.close()
         return False
@@ -155,11 +156,6 @@ def latest_step(workdir: Path) -> int | None:
 def tree_checksum(tree) -> str:
     """SHA-256 over the ``params`` and ``batch_stats`` leaves, keyed by their paths (so a TrainState and the
     plain dict it restores to agree): stored with every checkpoint, checked on restore."""
-    import hashlib
-
-    import jax
-    import numpy as np
-
     def key(entry):
         for attr in ("key", "name", "idx"):
             if hasattr(entry, attr):
@@ -201,8 +197,6 @@ def restore_intact(mgr: ocp.CheckpointManager, workdir: Path, abstract_state=Non
 
 def restore_raw(workdir: Path, step: int | None = None) -> tuple[dict, dict]:
     """The newest intact checkpoint of a workdir as plain arrays, without knowing its structure."""
-    import sys
-
     mgr = checkpoint_manager(workdir, read_only=True)
     try:
         if step is not None:

@@ -71,6 +71,7 @@ class OptimConfig:
     final_lr_fraction: float = 0.01
     warmup_steps: int = 0
     grad_clip: float = 0.0  # global-norm clipping; 0 = off
+    freeze_batchnorm: bool = False  # fine-tuning only: BatchNorm in inference mode with the pretrained statistics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,6 +191,8 @@ def validate(cfg: Config) -> Config:
             raise ConfigError(f"{name}.warmup_steps must be >= 0, got {o.warmup_steps}")
         if o.schedule not in ("constant", "cosine"):
             raise ConfigError(f"{name}.schedule must be 'constant' or 'cosine', got {o.schedule!r}")
+    if cfg.pretrain.freeze_batchnorm:
+        raise ConfigError("pretrain.freeze_batchnorm: BatchNorm can only be frozen when fine-tuning (finetune.freeze_batchnorm)")
     if cfg.aux.name and cfg.aux.name not in AUX_NAMES:
         raise ConfigError(f"aux.name (--aux) must be one of {', '.join(AUX_NAMES)} (or empty for plain PL), got {cfg.aux.name!r}")
     if cfg.aux.homoscedastic and not cfg.aux.name:

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from distillpose_jax.auxiliary import get as get_aux
+from distillpose_jax.geometry import quat_normalize
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -160,8 +161,6 @@ class MLPHead(nn.Module):
 
 def split_pose(raw: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Head output (..., 7) -> translation (..., 3) and unit quaternion (..., 4)."""
-    from distillpose_jax.geometry import quat_normalize
-
     return raw[..., :3], quat_normalize(raw[..., 3:])
 
 

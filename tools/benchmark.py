@@ -10,6 +10,7 @@ import argparse
 import functools
 import json
 import platform
+import tempfile
 import time
 
 import jax
@@ -219,9 +220,6 @@ def training_throughput(cfg) -> dict:
 
 def pipeline_throughput(cfg, n_pairs: int = 2048) -> dict:
     """Pairs/s of the input pipeline alone (memmap gather + labels + swap + device transfer)."""
-    import tempfile
-
-
     s = cfg.data.image_size
     with tempfile.TemporaryDirectory() as d:
         n_img = 1000

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from distillpose_jax.cli.common import check_output_file, command, scenes_for
+from distillpose_jax.config import ConfigError
 from distillpose_jax.inference import build_database, load_model
 
 
@@ -19,8 +20,10 @@ def main(argv=None) -> None:
     ap.add_argument("--batch-size", type=int, default=64)
     args = ap.parse_args(argv)
     check_output_file(args.out, "--out")
+    _, scenes, _ = scenes_for(args.workdir, args.data, args.scene)  # first line: which data
+    if args.scene not in scenes:
+        raise ConfigError(f"--scene {args.scene!r} is not in the data ({', '.join(scenes)})")
     model = load_model(args.workdir, args.layer)
-    _, scenes, _ = scenes_for(args.workdir, args.data, args.scene)
     db = build_database(model, scenes[args.scene].frames(args.split), scene=args.scene, batch_size=args.batch_size)
     db.save(args.out)
     print(f"wrote {args.out}: {len(db)} frames, {db.descriptors.shape[1]}-d descriptors, model {db.fingerprint}")

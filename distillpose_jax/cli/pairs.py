@@ -8,7 +8,8 @@ import time
 from pathlib import Path
 
 from distillpose_jax.cli.common import add_config_flags, command, config_from_flags
-from distillpose_jax.data import mining, pairs as P, stats
+from distillpose_jax.data import mining, stats
+from distillpose_jax.data import pairs as P
 from distillpose_jax.data.resolve import load_scenes
 
 
@@ -40,6 +41,7 @@ def main(argv=None) -> None:
     else:
         if args.read:
             quads = P.read_quadruplets(args.read)
+            P.check_quadruplets_against(quads, scenes, args.read)
             src = args.read
         else:
             quads, report = mining.mine_camnet_quadruplets(scenes, cfg.camnet)

@@ -5,12 +5,12 @@ Run: bin/reproduce --quick --data DIR            (--quick with --data picks this
      bin/train --config real --data DIR --stage finetune --aux PA --homoscedastic
 
 Found by measurement on the real RedKitchen development scene (600 database frames, 100 queries); the
-ablation with every command, step count, time and median is in docs/results.md. What differs from the
+ablation with its commands, step counts, times and medians is in docs/results.md. What differs from the
 synthetic default, and why:
-* schedules in steps with a cosine decay: the held-out medians of a constant learning rate swing by a
-  degree from one evaluation to the next, so the final weights were a lottery;
-* more NN-Net pairs per frame: a small scene otherwise repeats the same pairs dozens of times;
-* fine-tuning at the paper's learning rate (1e-4): at 1e-3 the head lost the pretrained rotation accuracy.
+* a cosine decay: with a constant learning rate the held-out medians swing by a degree or more from one
+  validation to the next, so the final weights depend on where the schedule happens to stop;
+* more NN-Net pairs per frame (8): a small scene otherwise repeats the same pairs dozens of times;
+* fine-tuning at the paper's learning rate (1e-4): at the default's 1e-3 the head lost most of its gain.
 """
 
 import dataclasses

@@ -19,12 +19,12 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from distillpose_jax import geometry as G
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets, pair_labels
 from distillpose_jax.data.pipeline import pad_rows
 from distillpose_jax.data.sevenscenes import DatasetError, Scene, load_depth
-
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,8 +63,6 @@ class CamNetConfig:
 def scene_depths(scene: Scene, stride: int, assumed_depth_m: float | None = None, progress: bool = True,
                  frames=None) -> np.ndarray:
     """Subsampled depth (N, h, w) of the scene's training frames (or ``frames``), metres, 0 = invalid."""
-    from tqdm.auto import tqdm
-
     intr = scene.intrinsics
     shape = (len(range(0, intr.height, stride)), len(range(0, intr.width, stride)))
     frames = scene.train if frames is None else frames
@@ -106,8 +104,6 @@ def _candidate_stats(scene: Scene, depths: np.ndarray, rng: np.random.Generator,
     Anchors default to the training frames themselves (a frame is never its own
     candidate); validation uses test frames as anchors against training candidates.
     """
-    from tqdm.auto import tqdm
-
     train = scene.train
     self_pairs = anchors is None
     if self_pairs:

@@ -23,6 +23,7 @@ from typing import Sequence
 import numpy as np
 
 from distillpose_jax.data.sevenscenes import SCENES, DatasetError, Scene
+from distillpose_jax.geometry import relative_pose, rotation_error_deg
 
 UNIT_TOLERANCE = 1e-3
 KINDS = ("easy", "medium", "hard")
@@ -122,21 +123,57 @@ def write_nnnet_pairs(path: str | os.PathLike, pairs: PairList, scene_names: Seq
         side.unlink()
 
 
-def check_pairs_against(pairs: PairList, scenes: dict[str, Scene], path: str | os.PathLike = "pair list") -> None:
-    """Every named frame must exist in the dataset (error names file, line and frame)."""
-    names = {n: {f.name for f in sc.train + sc.test} for n, sc in scenes.items()}
+LABEL_TOLERANCE_M, LABEL_TOLERANCE_DEG = 1e-3, 0.1  # the released lists print six decimals
+
+
+def check_pairs_against(pairs: PairList, scenes: dict[str, Scene], path: str | os.PathLike = "pair list",
+                        train_only: bool = False) -> None:
+    """Every named frame exists (``train_only``: is a training frame) and every label matches the poses.
+
+    A list whose translations are sign-flipped, or whose img1 / img2 are swapped, fails here on its first bad
+    pair (file, pair number, frames, label against the poses) instead of training on wrong labels.
+    """
+    split = "training" if train_only else "dataset"
+    by = {n: {f.name: f for f in (sc.train if train_only else sc.train + sc.test)} for n, sc in scenes.items()}
+    frames_db, frames_q = [], []
     for i, (a, b, s) in enumerate(zip(pairs.db, pairs.query, pairs.scenes)):
-        if s not in names:
-            raise DatasetError(f"{path}: pair {i + 1} names scene {s!r}, not in the dataset ({', '.join(names)})")
+        if s not in by:
+            raise DatasetError(f"{path}: pair {i + 1} names scene {s!r}, not in the dataset ({', '.join(by)})")
         for img in (a, b):
-            if img not in names[s]:
-                raise DatasetError(f"{path}: pair {i + 1} names frame {s}{img}, which is not in the dataset")
+            if img not in by[s]:
+                raise DatasetError(f"{path}: pair {i + 1} names frame {s}{img}, which is not a {split} frame")
+        frames_db.append(by[s][a])
+        frames_q.append(by[s][b])
+    if not frames_db:
+        return
+    t, q = pair_labels(frames_db, frames_q)
+    dt = np.linalg.norm(t - pairs.t, axis=1)
+    dr = np.asarray(rotation_error_deg(q, pairs.q))
+    bad = np.nonzero((dt > LABEL_TOLERANCE_M) | (dr > LABEL_TOLERANCE_DEG))[0]
+    if len(bad):
+        i = int(bad[0])
+        raise DatasetError(
+            f"{path}: pair {i + 1} ({pairs.scenes[i]}{pairs.db[i]} -> {pairs.query[i]}) has label t = "
+            f"{np.round(pairs.t[i], 4).tolist()}, the poses give {np.round(t[i], 4).tolist()} ({dt[i]:.3f} m, "
+            f"{dr[i]:.2f} deg apart; {len(bad)} of {len(pairs)} pairs disagree): expected t = t_query - t_db and "
+            "q = q_db^-1 q_query with img1 the database image")
+
+
+def check_quadruplets_against(quads: "Quadruplets", scenes: dict[str, Scene], path: str | os.PathLike = "quadruplet list",
+                               train_only: bool = False) -> None:
+    """Every anchor and partner names a frame of the dataset (``train_only``: a training frame)."""
+    split = "training" if train_only else "dataset"
+    names = {n: {f.name for f in (sc.train if train_only else sc.train + sc.test)} for n, sc in scenes.items()}
+    for i, s in enumerate(quads.scenes):
+        if s not in names:
+            raise DatasetError(f"{path}: quadruplet {i + 1} names scene {s!r}, not in the dataset ({', '.join(names)})")
+        for kind, name in [("anchor", quads.anchor[i])] + [(k, quads.partner[k][i]) for k in KINDS]:
+            if name not in names[s]:
+                raise DatasetError(f"{path}: quadruplet {i + 1} names {kind} frame {s}{name}, which is not a {split} frame")
 
 
 def pair_labels(db_frames, q_frames, frame: str = "world") -> tuple[np.ndarray, np.ndarray]:
     """(t_rel, q_rel) of frame pairs, from the geometry module."""
-    from distillpose_jax.geometry import relative_pose
-
     t_db = np.stack([f.t for f in db_frames])
     q_db = np.stack([f.q for f in db_frames])
     t_q = np.stack([f.t for f in q_frames])

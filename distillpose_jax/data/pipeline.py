@@ -30,19 +30,20 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from distillpose_jax import geometry as G
-from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets
+from distillpose_jax.data.defaults import cache_root
+from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets, pair_labels
 from distillpose_jax.data.sevenscenes import DatasetError, Frame, Scene, load_color
 
 
 def resize_for_network(rgb: np.ndarray, size: int) -> np.ndarray:
     """The network's input contract: RGB uint8 resized to (size, size) with INTER_AREA (as cached for training)."""
-    import cv2
-
     return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
 
 
@@ -62,8 +63,6 @@ class ImageStore:
     """uint8 (N, S, S, 3) images of a dataset at one size, memory-mapped from the cache."""
 
     def __init__(self, scenes: dict[str, Scene], size: int, cache_dir: str | Path | None = None, progress: bool = True):
-        from distillpose_jax.data.defaults import cache_root
-
         frames = [f for sc in scenes.values() for f in sc.train + sc.test]
         if not frames:
             raise DatasetError("no frames to cache")
@@ -88,8 +87,6 @@ class ImageStore:
         self.images = np.memmap(self.path, np.uint8, "r", shape=shape)
 
     def _build(self, frames: Sequence[Frame], shape, progress: bool) -> None:
-        from tqdm.auto import tqdm
-
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".partial")
         arr = np.memmap(tmp, np.uint8, "w+", shape=shape)
@@ -139,8 +136,6 @@ class PairSource:
     @classmethod
     def from_pairs(cls, store: ImageStore, pairs: PairList, scenes: dict[str, Scene], frame: str = "world",
                    swap: bool = True, seed: int = 0, where: str = "pair list") -> "PairSource":
-        from distillpose_jax.data.pairs import pair_labels
-
         db = store.rows(pairs.scenes, pairs.db, where)
         qr = store.rows(pairs.scenes, pairs.query, where)
         t, q = pairs.t, pairs.q

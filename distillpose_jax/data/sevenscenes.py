@@ -23,7 +23,10 @@ import re
 from pathlib import Path
 from typing import Iterable, Sequence
 
+import cv2
 import numpy as np
+
+from distillpose_jax import geometry
 
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 DEPTH_INVALID = (0, 65535)
@@ -100,8 +103,6 @@ class Scene:
 
 def poses_to_quats(poses: np.ndarray) -> np.ndarray:
     """Canonical quaternions of a stack of poses, in one batched call."""
-    from distillpose_jax import geometry
-
     return np.asarray(geometry.rotmat_to_quat(np.asarray(poses)[..., :3, :3]), np.float64)
 
 
@@ -155,8 +156,6 @@ def read_pose(path: str | os.PathLike) -> np.ndarray:
 
 
 def _imread(path: str | os.PathLike, flags: int) -> np.ndarray:
-    import cv2
-
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: image file not found")
@@ -171,16 +170,12 @@ def _imread(path: str | os.PathLike, flags: int) -> np.ndarray:
 
 def load_color(path: str | os.PathLike) -> np.ndarray:
     """RGB uint8 (H, W, 3)."""
-    import cv2
-
     img = _imread(path, cv2.IMREAD_COLOR)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def load_depth(path: str | os.PathLike) -> np.ndarray:
     """Depth in metres, float32 (H, W); invalid pixels (0 and 65535 in the file) are 0."""
-    import cv2
-
     raw = _imread(path, cv2.IMREAD_UNCHANGED)
     if raw.dtype != np.uint16 or raw.ndim != 2:
         raise DatasetError(f"{path}: depth must be single-channel uint16 millimetres, got {raw.dtype} {raw.shape}")

@@ -8,7 +8,7 @@ import numpy as np
 
 from distillpose_jax import geometry as G
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets
-from distillpose_jax.data.sevenscenes import Scene
+from distillpose_jax.data.sevenscenes import Scene, load_depth
 
 
 def _frames(scenes: dict[str, Scene]):
@@ -83,8 +83,6 @@ def plot_distributions(columns: dict[str, dict[str, np.ndarray]], path: str | Pa
 
 def pair_overlaps(pairs: PairList, scenes: dict[str, Scene], stride: int = 8) -> np.ndarray | None:
     """min(theta1, theta2) for each pair, when all frames have depth (for plotting NN-Net lists)."""
-    from distillpose_jax.data.sevenscenes import load_depth
-
     frames = _frames(scenes)
     out = np.empty(len(pairs))
     cache: dict = {}

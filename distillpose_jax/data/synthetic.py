@@ -23,10 +23,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
+import os
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm.auto import tqdm
 
 from distillpose_jax.data.sevenscenes import SEVEN_SCENES_INTRINSICS, Intrinsics, write_intrinsics
 
@@ -133,8 +137,6 @@ class RoomLayout:
 
 def _make_texture(rng: np.random.Generator, size: int = TEXTURE_SIZE) -> np.ndarray:
     """A random texture: coloured noise at several scales plus shapes (posters, tiles, stripes)."""
-    import cv2
-
     base = rng.uniform(40, 220, 3)
     img = np.empty((size, size, 3), np.float32)
     img[:] = base
@@ -252,8 +254,6 @@ def _face_uv(points: np.ndarray, face: np.ndarray) -> np.ndarray:
 def render(layout: RoomLayout, pose: np.ndarray, intr: Intrinsics, rng: np.random.Generator | None = None,
            max_depth_m: float = 4.5, hole_fraction: float = 0.02):
     """Render (RGB uint8 (H, W, 3), depth uint16 mm (H, W), noise-free z-depth float (H, W))."""
-    import cv2
-
     w, h = intr.width, intr.height
     vs, us = np.mgrid[:h, :w].astype(np.float64)
     rays_cam = np.stack([(us - intr.cx) / intr.fx, (vs - intr.cy) / intr.fy, np.ones_like(us)], -1).reshape(-1, 3)
@@ -295,8 +295,6 @@ def _scene_layout(cfg: SyntheticConfig, k: int) -> RoomLayout:
 
 def _write_sequence(args) -> int:
     """Render and write one sequence (a worker task; deterministic in (seed, scene, sequence))."""
-    import cv2
-
     cfg, out, k, seq = args
     layout = _scene_layout(cfg, k)
     rng = np.random.default_rng([cfg.seed, k, seq])
@@ -334,11 +332,6 @@ def generate_dataset(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), 
     Sequences are rendered in parallel worker processes (default: one per core);
     the output does not depend on the number of workers.
     """
-    import multiprocessing
-    import os
-
-    from tqdm.auto import tqdm
-
     if not 1 <= cfg.n_train < cfg.sequences_per_scene:
         raise ValueError(f"need 1 <= n_train < sequences_per_scene, got {cfg.n_train} and {cfg.sequences_per_scene}")
     out = Path(out)

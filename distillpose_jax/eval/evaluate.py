@@ -23,10 +23,12 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable
 
+import cv2
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from distillpose_jax import geometry as G
 from distillpose_jax.data.pipeline import network_images, pad_rows
@@ -103,8 +105,6 @@ def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose",
     ``store``: an ``ImageStore`` of these scenes; rows then read its memmap instead of decoding every PNG
     again (the same resize, so the same pixels).
     """
-    from tqdm.auto import tqdm
-
     per_scene, raw = {}, {}
     for sname, scene in scenes.items():
         if not scene.test:
@@ -123,14 +123,13 @@ def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose",
         t_true = np.stack([f.t for f in scene.test])
         q_true = np.stack([f.q for f in scene.test])
         per_scene[sname], raw[sname] = scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat)
+        raw[sname]["sequence"] = np.array([f.sequence for f in scene.test])
     kind = "nnnet" if method == "nnnet" else model.kind
     return RowResult(name or model.name, kind, model.workdir, per_scene, raw)
 
 
 def thumbnail(images: np.ndarray) -> np.ndarray:
     """Normalised tiny grey image: 32x24 grey, zero mean, unit norm."""
-    import cv2
-
     out = []
     for im in images:
         g = cv2.resize(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), THUMB_SIZE, interpolation=cv2.INTER_AREA).astype(np.float32)
@@ -153,6 +152,7 @@ def evaluate_thumbnail(scenes: dict[str, Scene], size: int = 64, store=None) -> 
         t_true = np.stack([f.t for f in scene.test])
         q_true = np.stack([f.q for f in scene.test])
         per_scene[sname], raw[sname] = scene_metrics(t_true, q_true, t_db, q_db, t_db, q_db)
+        raw[sname]["sequence"] = np.array([f.sequence for f in scene.test])
     return RowResult("Thumbnail (floor)", "thumbnail", "", per_scene, raw)
 
 

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from distillpose_jax.data.sevenscenes import Scene
+
+if TYPE_CHECKING:  # the row type lives in evaluate, which imports this module
+    from distillpose_jax.eval.evaluate import RowResult
 
 
 def plot_cdfs(rows: list[RowResult], path: Path) -> Path:
@@ -55,7 +59,10 @@ def plot_trajectories(row: RowResult, scenes: dict[str, Scene], out_dir: Path) -
         proj = lambda x: (x - mean) @ vt[:2].T  # noqa: E731
         fig, ax = plt.subplots(figsize=(6, 5))
         ax.plot(*proj(train).T, ".", color="0.8", ms=2, label="database (train)")
-        ax.plot(*proj(raw["t_true"]).T, "-", color="k", lw=1, label="ground truth (test)")
+        seqs = raw.get("sequence", np.zeros(len(raw["t_true"]), int))
+        for k, seq in enumerate(dict.fromkeys(seqs.tolist())):  # one line per test sequence, never joined across
+            ax.plot(*proj(raw["t_true"][seqs == seq]).T, "-", color="k", lw=1,
+                    label="ground truth (test sequences)" if k == 0 else None)
         ax.plot(*proj(raw["t_nn"]).T, "x", color="tab:orange", ms=3, label="retrieved neighbour")
         ax.plot(*proj(raw["t_hat"]).T, ".", color="tab:blue", ms=3, label=f"predicted ({row.name})")
         ax.set_aspect("equal")

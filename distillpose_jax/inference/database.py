@@ -11,6 +11,7 @@ from typing import Any, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from distillpose_jax import geometry as G
 from distillpose_jax import parallel
@@ -116,8 +117,6 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
     Batches are sharded across all devices. ``store``: an ``ImageStore`` holding the frames at the model's
     input size; frames are then read from its memmap instead of decoding their PNGs (same resize, same pixels).
     """
-    from tqdm.auto import tqdm
-
     items = list(frames_or_images) if not isinstance(frames_or_images, np.ndarray) else frames_or_images
     if len(items) == 0:
         raise LocalizeError("cannot build a database from no frames")

@@ -21,11 +21,27 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from distillpose_jax.inference.model import LocalizeError
-
 import numpy as np
 
+from distillpose_jax.inference.model import LocalizeError
+
 TOLERANCE = 1e-4
+
+
+def clean_onnx(path: str | Path) -> None:
+    """Drop the exporter's intermediate shape annotations (``value_info``) and check the model fully.
+
+    jax2onnx annotates some NHWC intermediates with NCHW shapes, which ONNX Runtime reports on every session
+    ("Error merging shape info"); the graph itself is right, and without the annotations the checker's own
+    shape inference passes (``onnx.checker.check_model(full_check=True)``).
+    """
+    import onnx
+
+    path = Path(path)
+    m = onnx.load(str(path))
+    m.graph.ClearField("value_info")
+    onnx.checker.check_model(m, full_check=True)
+    onnx.save(m, str(path))
 
 
 def export(model, out_dir: str | Path, check_images: np.ndarray | None = None) -> dict:
@@ -47,6 +63,8 @@ def export(model, out_dir: str | Path, check_images: np.ndarray | None = None) -
             input_names=["images"], output_names=["descriptor"])
     to_onnx(head, [("B", 64), ("B", 64)], return_mode="file", output_path=str(out / "head.onnx"),
             input_names=["f_db", "f_q"], output_names=["t_rel", "q_rel"])
+    clean_onnx(out / "encoder.onnx")
+    clean_onnx(out / "head.onnx")
     rng = np.random.default_rng(0)
     imgs = rng.integers(0, 256, (4, s, s, 3)).astype(np.float32)
     if check_images is not None:

@@ -15,8 +15,8 @@ import numpy as np
 
 from distillpose_jax import geometry as G
 from distillpose_jax.inference.database import Database, Pose, device_arrays
-from distillpose_jax.inference.nnnet import localize_nnnet
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
+from distillpose_jax.inference.nnnet import localize_nnnet
 from distillpose_jax.inference.search import nearest_neighbours
 
 

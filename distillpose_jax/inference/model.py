@@ -90,10 +90,19 @@ class LoadedModel:
 
                 path.parent.mkdir(parents=True, exist_ok=True)
                 m, v, layer = self.model, self.variables, self.layer
-                tmp = path.with_suffix(".partial.onnx")
+                # Written under its final name in a side folder, then moved: a large model's external weights
+                # file is referenced by name from the .onnx, so it must never be renamed.
+                tmp_dir = path.parent / (path.stem + ".partial")
+                tmp = tmp_dir / path.name
+                tmp_dir.mkdir(parents=True, exist_ok=True)
                 to_onnx(lambda x: m.apply(v, x, layer, method=type(m).embed_at), [("B", self.image_size, self.image_size, 3)],
                         return_mode="file", output_path=str(tmp), input_names=["images"], output_names=["descriptor"])
-                tmp.rename(path)
+                from distillpose_jax.inference.export import clean_onnx  # export imports this module
+
+                clean_onnx(tmp)
+                for f in sorted(tmp_dir.iterdir(), key=lambda f: f.name == path.name):  # the .onnx itself last
+                    f.rename(path.parent / f.name)
+                tmp_dir.rmdir()
             opts = ort.SessionOptions()
             opts.log_severity_level = 3
             object.__setattr__(self, "_ort", ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"]))

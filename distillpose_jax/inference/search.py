@@ -7,6 +7,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
+
 def squared_distances(f_q, desc, desc_sq_norms, f_sq=None):
     """(Q, N) squared L2 distances in matrix-product form: ||f - d||^2 = ||f||^2 - 2 f.d + ||d||^2."""
     f_sq = jnp.sum(f_q * f_q, -1) if f_sq is None else f_sq

@@ -17,18 +17,28 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from distillpose_jax.checkpoint import (WorkdirError, WorkdirLock, check_workdir, distilled_model, find_latest_pretrain,
-                                        latest_step, layerwise_model, read_run, restore_raw, run_name)
+from distillpose_jax.checkpoint import (
+    WorkdirError,
+    WorkdirLock,
+    check_workdir,
+    distilled_model,
+    find_latest_pretrain,
+    latest_step,
+    layerwise_model,
+    read_run,
+    restore_raw,
+    run_name,
+)
 from distillpose_jax.config import Config, ConfigError, to_dict
 from distillpose_jax.convert import load_imagenet_encoder, replace_encoder
-from distillpose_jax.data import mining, pairs as P
+from distillpose_jax.data import mining
+from distillpose_jax.data import pairs as P
 from distillpose_jax.data.pipeline import EpochSampler, ImageStore, PairSource, QuadSource
 from distillpose_jax.data.resolve import load_scenes
 from distillpose_jax.data.sevenscenes import data_fingerprint
 from distillpose_jax.models import distill_variables
 from distillpose_jax.train import steps as S
 from distillpose_jax.train.trainer import Trainer
-
 
 # ------------------------------------------------------------------ data preparation
 
@@ -47,7 +57,7 @@ def _pairs(cfg: Config, workdir: Path, scenes, progress: bool) -> tuple[P.PairLi
     train_file = workdir / "nnnet_pairs.txt"
     if cfg.data.nnnet_pairs:
         train = P.read_nnnet_pairs(cfg.data.nnnet_pairs)
-        P.check_pairs_against(train, scenes, cfg.data.nnnet_pairs)
+        P.check_pairs_against(train, scenes, cfg.data.nnnet_pairs, train_only=True)
     elif train_file.is_file():
         train = P.read_nnnet_pairs(train_file)
     else:
@@ -59,7 +69,9 @@ def _pairs(cfg: Config, workdir: Path, scenes, progress: bool) -> tuple[P.PairLi
 def _quadruplets(cfg: Config, workdir: Path, scenes, progress: bool) -> P.Quadruplets:
     path = workdir / "camnet_quadruplets.txt"
     if cfg.data.quadruplets:
-        return P.read_quadruplets(cfg.data.quadruplets)
+        quads = P.read_quadruplets(cfg.data.quadruplets)
+        P.check_quadruplets_against(quads, scenes, cfg.data.quadruplets, train_only=True)
+        return quads
     if path.is_file():
         return P.read_quadruplets(path)
     quads, report = mining.mine_camnet_quadruplets(scenes, cfg.camnet, progress)
@@ -166,7 +178,8 @@ def run_finetune(cfg: Config, workdir: str | Path, from_dir: str | Path | None =
         return S.TrainState.create(apply_fn=model.apply, params=params, tx=tx, batch_stats=v["batch_stats"])
 
     step = functools.partial(S.finetune_step, model=model, aux=aux, homoscedastic=has_lv, beta=cfg.loss.beta,
-                             margin=cfg.loss.margin, aux_weight=cfg.loss.aux_weight, augment_cfg=aug)
+                             margin=cfg.loss.margin, aux_weight=cfg.loss.aux_weight, augment_cfg=aug,
+                             freeze_batchnorm=cfg.finetune.freeze_batchnorm)
     trainer = Trainer(
         workdir=workdir, cfg=cfg, opt_cfg=cfg.finetune, info=info,
         sampler=EpochSampler(len(source), cfg.finetune.batch_size, cfg.run.seed), source=source, val_source=val,

@@ -19,10 +19,11 @@ import jax.numpy as jnp
 import optax
 from flax.training import train_state
 
-from distillpose_jax import geometry as G
 from distillpose_jax import auxiliary
+from distillpose_jax import geometry as G
 from distillpose_jax import losses as L
 from distillpose_jax.data.pipeline import augment_images
+
 
 class TrainState(train_state.TrainState):
     batch_stats: Any = None
@@ -100,7 +101,7 @@ def pretrain_eval_step(state: TrainState, batch, *, model):
 # ------------------------------------------------------------------ fine-tuning (distilled + auxiliary)
 
 def finetune_loss(params, batch_stats, batch, *, model, aux: str | None, homoscedastic: bool, beta: float,
-                  margin: float, aux_weight: float, augment_cfg):
+                  margin: float, aux_weight: float, augment_cfg, freeze_batchnorm: bool = False):
     """L_PL on the easy pair, plus the auxiliary loss on the pairs the paper names, combined plainly or with H.
 
     Plain: L = L_PL + w L_aux. Homoscedastic (H): L = L_PL exp(-s_p) + s_p + L_aux exp(-s_a) + s_a.
@@ -108,8 +109,11 @@ def finetune_loss(params, batch_stats, batch, *, model, aux: str | None, homosce
     imgs = _augment(batch["images"], batch["seed"], augment_cfg, 2)
     b = imgs.shape[0]
     variables = {"params": params["model"], "batch_stats": batch_stats}
-    feats, upd = model.apply(variables, imgs.reshape((-1,) + imgs.shape[2:]), train=True,
-                             method=type(model).embed, mutable=["batch_stats"])
+    flat = imgs.reshape((-1,) + imgs.shape[2:])
+    if freeze_batchnorm:  # normalise with the pretrained running statistics and keep them as they are
+        feats, upd = model.apply(variables, flat, train=False, method=type(model).embed), {"batch_stats": batch_stats}
+    else:
+        feats, upd = model.apply(variables, flat, train=True, method=type(model).embed, mutable=["batch_stats"])
     f = feats.reshape(b, 4, -1)
     fa, partners = f[:, 0], f[:, 1:]
     mask = batch["mask"]

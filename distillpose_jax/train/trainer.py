@@ -15,6 +15,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from tqdm.auto import tqdm
 
 from distillpose_jax import parallel
 from distillpose_jax.checkpoint import WorkdirError, checkpoint_manager, flat_dict, restore_intact, save_checkpoint
@@ -111,8 +112,6 @@ class Trainer:
 
         ``stop_after`` ends this call after that many steps with a checkpoint, as an interruption would.
         """
-        from tqdm.auto import tqdm
-
         mgr = checkpoint_manager(self.workdir, self.cfg.run.keep_checkpoints)
         latest, state, _ = restore_intact(mgr, self.workdir, self.abstract_state,
                                           warn=lambda m: print(m, file=sys.stderr, flush=True))

@@ -45,7 +45,7 @@ def test_bad_settings_and_files_for_train(tmp_path, tiny_cfg):
     (tmp_path / "wd").mkdir()
     (tmp_path / "wd" / "run.json").write_text('{"stage": "pretr')  # truncated record
     r = cli(["evaluate", "--pretrain", "wd"], tmp_path)
-    one_error_line(r, f"wd/run.json: unreadable (JSONDecodeError: Unterminated string starting at: line 1 column 11 "
+    one_error_line(r, "wd/run.json: unreadable (JSONDecodeError: Unterminated string starting at: line 1 column 11 "
                       "(char 10)); the workdir's record is damaged")
     r = cli(["evaluate", "--pretrain", "missing"], tmp_path)
     one_error_line(r, "missing: not a training workdir (no run.json)")

@@ -7,11 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from reference import assert_localize_matches_reference
 
-from distillpose_jax import build_database, load_model, localize, localize_batch
-from distillpose_jax import geometry as G
+from distillpose_jax import build_database, load_model, localize
 from distillpose_jax.data import load_color
-from reference import slow_localize
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow
@@ -37,17 +36,7 @@ def db(model, scene):
 
 def test_localize_matches_the_slow_reference(model, db, scene):
     assert db.descriptors.shape == (len(scene.train), 64)
-    imgs = [load_color(f.color_path) for f in scene.test[:5]]
-    batched = localize_batch(np.stack(imgs), db)
-    for i, img in enumerate(imgs):
-        t, q, idx, dist = slow_localize(model, db, img)
-        single = localize(img, db)
-        for p, j in ((single, None), (batched, i)):
-            pick = (lambda a: a) if j is None else (lambda a, j=j: a[j])
-            assert int(pick(p.index)) == idx and pick(p.name) == db.names[idx]
-            np.testing.assert_allclose(pick(p.distance), dist, rtol=1e-4, atol=1e-4)
-            np.testing.assert_allclose(pick(p.t), t, atol=1e-4)
-            assert float(G.rotation_error_deg(pick(p.q), q)) < 0.05
+    single, batched = assert_localize_matches_reference(model, db, [load_color(f.color_path) for f in scene.test[:5]])
     assert single.t.shape == (3,) and batched.t.shape == (5, 3)
 
 

@@ -5,7 +5,6 @@ import sys
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -13,7 +12,6 @@ from distillpose_jax import checkpoint
 from distillpose_jax.auxiliary import AUX_NAMES
 from distillpose_jax.config import ConfigError, apply_overrides
 from distillpose_jax.train import TrainingDivergedError, distill, run_finetune, run_pretrain
-from distillpose_jax.train import steps as S
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow
@@ -92,7 +90,7 @@ def test_resume_equals_uninterrupted(tiny_cfg, tmp_path):
 def test_nan_stops_with_the_step_and_keeps_the_last_checkpoint(tiny_cfg, tmp_path, monkeypatch):
     from distillpose_jax.data import pipeline
 
-    cfg = apply_overrides(tiny_cfg, ["run.log_every=1", "run.checkpoint_every=2"])
+    cfg = apply_overrides(tiny_cfg, ["run.log_every=1", "run.checkpoint_every=2", "run.eval_every=1000"])  # no mid-run validation batches
     original = pipeline.PairSource.batch
     calls = {"n": 0}
 
@@ -104,7 +102,7 @@ def test_nan_stops_with_the_step_and_keeps_the_last_checkpoint(tiny_cfg, tmp_pat
         return b
 
     monkeypatch.setattr(pipeline.PairSource, "batch", poisoned)
-    with pytest.raises(TrainingDivergedError, match=r"by step 5 .*last good checkpoint \(step 4\) is intact"):
+    with pytest.raises(TrainingDivergedError, match=r"by step 5: .*the last good checkpoint \(step 4\) is intact"):
         run_pretrain(cfg, tmp_path / "nan", progress=False)
     raw, meta = checkpoint.restore_raw(tmp_path / "nan")
     assert meta["step"] == 4

@@ -6,15 +6,15 @@ import chex
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from reference import assert_localize_matches_reference
 from scipy.spatial.transform import Rotation
 
-from distillpose_jax import Database, build_database, localize, localize_batch
+from distillpose_jax import Database, build_database, localize
 from distillpose_jax import geometry as G
 from distillpose_jax.inference import LocalizeError
 from distillpose_jax.inference.model import random_model
 from distillpose_jax.inference.nnnet import filter_poses, filter_poses_batch, filter_rotation, filter_translation
 from distillpose_jax.inference.search import nearest_neighbours, nearest_neighbours_chunked
-from reference import slow_localize
 
 
 @pytest.fixture(scope="module")
@@ -37,17 +37,7 @@ def db(model, images):
 
 
 def test_localize_matches_the_slow_reference(model, db, images):
-    imgs = images[32:37]
-    batched = localize_batch(imgs, db)
-    for i, img in enumerate(imgs):
-        t, q, idx, dist = slow_localize(model, db, img)
-        single = localize(img, db)
-        for p, j in ((single, None), (batched, i)):
-            pick = (lambda a: a) if j is None else (lambda a, j=j: a[j])
-            assert int(pick(p.index)) == idx and pick(p.name) == db.names[idx]
-            np.testing.assert_allclose(pick(p.distance), dist, rtol=1e-4, atol=1e-4)
-            np.testing.assert_allclose(pick(p.t), t, atol=1e-4)
-            assert float(G.rotation_error_deg(pick(p.q), q)) < 0.05
+    single, batched = assert_localize_matches_reference(model, db, list(images[32:37]))
     chex.assert_shape([single.t, batched.t, batched.q], [(3,), (5, 3), (5, 4)])
 
 

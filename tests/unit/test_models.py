@@ -4,8 +4,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from distillpose_jax.models import (DistilledModel, LayerwiseModel, StageEncoder, count_params, distill_variables,
-                                    max_pool_3x3_s2, normalize_images)
+from distillpose_jax.models import (
+    DistilledModel,
+    LayerwiseModel,
+    StageEncoder,
+    count_params,
+    distill_variables,
+    max_pool_3x3_s2,
+    normalize_images,
+)
 
 
 def images(n, size=32, seed=0):

@@ -2,9 +2,16 @@ import numpy as np
 import pytest
 
 from distillpose_jax import geometry as G
-from distillpose_jax.data import DatasetError, load_dataset, load_scene
-from distillpose_jax.data import mining, pairs as P
-from distillpose_jax.data.pipeline import EpochSampler, ImageStore, PairSource, QuadSource, augment_images, padded_batches
+from distillpose_jax.data import DatasetError, load_dataset, load_scene, mining
+from distillpose_jax.data import pairs as P
+from distillpose_jax.data.pipeline import (
+    EpochSampler,
+    ImageStore,
+    PairSource,
+    QuadSource,
+    augment_images,
+    padded_batches,
+)
 
 TINY_CAMNET = mining.CamNetConfig(candidates=31, easy_min_overlap=0.3, medium_min_overlap=0.15,
                                   medium_min_rotation_deg=15.0, hard_min_overlap=0.01, hard_max_overlap=0.3, stride=4)
@@ -143,6 +150,7 @@ def test_image_store_caches_resized_images(tiny_store):
     img = store.images[store.frames_rows([f])[0]]
     assert img.shape == (32, 32, 3) and img.dtype == np.uint8
     import cv2
+
     from distillpose_jax.data import load_color
     np.testing.assert_array_equal(img, cv2.resize(load_color(f.color_path), (32, 32), interpolation=cv2.INTER_AREA))
     again = ImageStore(scenes, 32, cache_dir=store.path.parent, progress=False)
@@ -232,3 +240,36 @@ def test_camnet_thresholds_adapt_to_a_scene_without_medium_partners():
     # Enough medium partners: the configured thresholds stand; adapt=False always keeps them.
     assert adapted_thresholds(lo, rot + 40, cfg) == (40.0, 30.0)
     assert adapted_thresholds(lo, rot, CamNetConfig(medium_min_rotation_deg=40.0, adapt=False)) == (40.0, 30.0)
+
+
+def test_pair_list_labels_are_checked_against_the_poses(tiny_synthetic):
+    scenes = load_dataset(tiny_synthetic)
+    train, test = scenes["synth00"].train, scenes["synth00"].test
+    a, b = train[0], train[3]
+    t, q = P.pair_labels([a, b], [b, a])
+    good = P.PairList([a.name, b.name], [b.name, a.name], ["synth00"] * 2, t, q)
+    P.check_pairs_against(good, scenes, "ok.txt", train_only=True)
+    flipped = P.PairList(good.db, good.query, good.scenes, -t, q)
+    with pytest.raises(DatasetError, match=r"flipped.txt: pair 1 \(synth00/seq-01/frame-000000.color.png -> .*\) has label "
+                                           r"t = .*2 of 2 pairs disagree\): expected t = t_query - t_db"):
+        P.check_pairs_against(flipped, scenes, "flipped.txt")
+    swapped = P.PairList(good.query, good.db, good.scenes, t, q)  # img1 / img2 exchanged, labels kept
+    with pytest.raises(DatasetError, match="swapped.txt: pair 1 "):
+        P.check_pairs_against(swapped, scenes, "swapped.txt")
+    on_test = P.PairList([a.name], [test[0].name], ["synth00"], *P.pair_labels([a], [test[0]]))
+    P.check_pairs_against(on_test, scenes, "x.txt")  # fine for --read statistics
+    with pytest.raises(DatasetError, match=r"names frame synth00/seq-03/frame-000000.color.png, which is not a training frame"):
+        P.check_pairs_against(on_test, scenes, "train.txt", train_only=True)
+
+
+def test_quadruplet_list_naming_a_missing_frame(tiny_synthetic, tmp_path):
+    scenes = load_dataset(tiny_synthetic)
+    quads, _ = mining.mine_camnet_quadruplets({"synth00": scenes["synth00"]}, mining.CamNetConfig(
+        candidates=20, easy_min_overlap=0.1, medium_min_overlap=0.05, medium_min_rotation_deg=1.0, hard_min_overlap=0.0,
+        hard_max_overlap=0.9, stride=4), progress=False)
+    assert len(quads)
+    P.check_quadruplets_against(quads, scenes, "q.txt", train_only=True)
+    quads.partner["hard"][0] = "/seq-07/frame-000009.color.png"
+    with pytest.raises(DatasetError, match=r"q.txt: quadruplet 1 names hard frame synth00/seq-07/frame-000009.color.png, "
+                                           r"which is not a training frame"):
+        P.check_quadruplets_against(quads, scenes, "q.txt", train_only=True)

@@ -1,6 +1,5 @@
 """Hostile and careless inputs: one clear message per class, nothing on disk lost (issue: reliability)."""
 
-import numpy as np
 import pytest
 
 from distillpose_jax.checkpoint import WorkdirError, WorkdirLock
