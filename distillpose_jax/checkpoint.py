@@ -2,11 +2,13 @@
 
 A training workdir holds::
 
-    run.json               stage, row name, source workdir and the full resolved config
+    run.json               stage, row name, source workdir, data (root, fingerprint), the full resolved config
     config.json            the resolved config alone (human-readable)
     nnnet_pairs.txt / val_pairs.txt / camnet_quadruplets.txt   the data it trained on
-    checkpoints/<step>/    Orbax: TrainState + data position (epoch, step) + meta
-    metrics.jsonl          one JSON object per log step and per epoch
+    camnet_thresholds.json the effective CamNet thresholds per scene (fine-tuning)
+    checkpoints/<step>/    Orbax: TrainState + data position (epoch, step) + meta with the weights' checksum
+    .lock                  held (flock) by the process that trains in the workdir
+    metrics.jsonl          one JSON object per log step and per validation
     tb/                    TensorBoard scalars
 
 Both training (writing) and inference (reading) go through this module, so
