@@ -1,0 +1,46 @@
+"""``bin/import-scene``: a capture (TUM RGB-D sequence, nerfstudio dataset) -> one scene in the 7-Scenes layout."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from distillpose_jax.cli.common import command
+from distillpose_jax.config import ConfigError
+from distillpose_jax.data.importers import IMPORTERS, TUM_DEFAULT_INTRINSICS
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="import-scene", description=__doc__)
+    ap.add_argument("--from", dest="fmt", required=True, choices=sorted(IMPORTERS))
+    ap.add_argument("src", help="TUM sequence folder, or nerfstudio folder / transforms.json")
+    ap.add_argument("--out", required=True, help="ROOT/SCENE to write (then train with --data ROOT)")
+    ap.add_argument("--test-every", type=int, default=10, help="every N-th frame (capture order) becomes a query")
+    ap.add_argument("--max-difference", type=float, default=0.02, help="TUM: timestamp tolerance in seconds")
+    ap.add_argument("--intrinsics", help="TUM: fx,fy,cx,cy (default: the benchmark's 525,525,319.5,239.5)")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError(f"{out}: exists and is not empty; import into a new folder")
+    kw = {"test_every": args.test_every}
+    if args.fmt == "tum":
+        kw["max_difference"] = args.max_difference
+        if args.intrinsics:
+            try:
+                vals = tuple(float(v) for v in args.intrinsics.split(","))
+            except ValueError:
+                vals = ()
+            if len(vals) != 4:
+                raise ConfigError(f"--intrinsics expects fx,fy,cx,cy, got {args.intrinsics!r}")
+            kw["intrinsics"] = vals
+        else:
+            kw["intrinsics"] = TUM_DEFAULT_INTRINSICS
+    report = IMPORTERS[args.fmt](args.src, out, **kw)
+    print(f"wrote {out}: {report['frames']} frames ({report['train']} train in seq-01, {report['test']} test in seq-02)")
+    print(f"convention: {report['convention']}")
+    for line in report["skipped"]:
+        print(f"skipped {line}")
+    print(f"next: bin/reproduce --quick --data {out.parent}")
+
+
+cli = command(main)

@@ -1,0 +1,207 @@
+"""Capture formats -> the 7-Scenes layout: TUM RGB-D sequences and nerfstudio ``transforms.json``.
+
+Each importer writes ``OUT/seq-01`` (training frames) and ``OUT/seq-02`` (test frames, every ``test_every``-th
+frame in capture order), ``TrainSplit.txt`` / ``TestSplit.txt``, ``intrinsics.json``, and per frame
+``frame-XXXXXX.color.png``, ``frame-XXXXXX.depth.png`` (uint16 millimetres, 65535 = no depth) where the source
+has depth, and ``frame-XXXXXX.pose.txt`` (4x4 camera-to-world, metres, OpenCV axes). It returns a report of what
+it converted, the convention change it applied and every frame it skipped with the reason.
+
+* TUM RGB-D (``rgb.txt``, ``depth.txt``, ``groundtruth.txt`` with ``timestamp tx ty tz qx qy qz qw``; depth
+  PNGs at 5000 per metre): colour, depth and ground truth are associated by timestamp as the benchmark's
+  ``associate.py`` does (candidate pairs within ``max_difference`` seconds, matched greedily by smallest
+  difference, each entry used once). TUM's ground truth is already camera-to-world with OpenCV camera axes;
+  only the quaternion order changes (x y z w -> w x y z).
+* nerfstudio: ``transforms.json`` with camera-to-world matrices in OpenGL axes (x right, y up, z backwards)
+  -> OpenCV (x right, y down, z forward): ``c2w_cv = c2w_gl @ diag(1, -1, -1, 1)``. Intrinsics ``fl_x fl_y cx cy
+  w h`` (global or per frame; per-frame values must agree). Depth (``depth_file_path``) is read as uint16 in
+  ``depth_unit_scale_factor`` metres per unit (nerfstudio's default 1e-3).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics, write_intrinsics
+
+TUM_DEPTH_PER_METRE = 5000.0
+TUM_DEFAULT_INTRINSICS = (525.0, 525.0, 319.5, 239.5)  # the TUM benchmark's ROS default; fr1/2/3 differ slightly
+OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def quat_to_rotmat64(q: np.ndarray) -> np.ndarray:
+    """``geometry.quat_to_rotmat`` in float64 numpy: file conversion keeps every digit the source has."""
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _read_tum_list(path: Path, columns: int) -> list[tuple[float, list[str]]]:
+    if not path.is_file():
+        raise DatasetError(f"{path}: not found (a TUM RGB-D sequence has rgb.txt, depth.txt and groundtruth.txt)")
+    out = []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        cols = line.split()
+        if not cols or cols[0].startswith("#"):
+            continue
+        if len(cols) != columns:
+            raise DatasetError(f"{path}:{lineno}: expected {columns} columns, got {len(cols)}")
+        try:
+            out.append((float(cols[0]), cols[1:]))
+        except ValueError:
+            raise DatasetError(f"{path}:{lineno}: timestamp {cols[0]!r} is not a number") from None
+    return out
+
+
+def associate(first: list[float], second: list[float], max_difference: float) -> list[tuple[int, int]]:
+    """Index pairs (i, j), each index used once, matched greedily by smallest |t_i - t_j| <= max_difference
+    (the rule of the TUM benchmark's associate.py); returned in the order of ``first``."""
+    a, b = np.asarray(first, np.float64), np.asarray(second, np.float64)
+    if not len(a) or not len(b):
+        return []
+    diff = np.abs(a[:, None] - b[None])
+    ii, jj = np.nonzero(diff <= max_difference)
+    order = np.argsort(diff[ii, jj], kind="stable")
+    used_a, used_b, pairs = set(), set(), []
+    for k in order:
+        i, j = int(ii[k]), int(jj[k])
+        if i not in used_a and j not in used_b:
+            used_a.add(i)
+            used_b.add(j)
+            pairs.append((i, j))
+    return sorted(pairs)
+
+
+def _write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, depth_mm: np.ndarray | None) -> None:
+    stem = seq_dir / f"frame-{index:06d}"
+    img = cv2.imread(str(color_src), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DatasetError(f"{color_src}: unreadable colour image")
+    if color_src.suffix.lower() == ".png":
+        shutil.copyfile(color_src, str(stem) + ".color.png")
+    else:
+        cv2.imwrite(str(stem) + ".color.png", img)
+    if depth_mm is not None:
+        d = depth_mm.copy()
+        d[d == 0] = 65535
+        cv2.imwrite(str(stem) + ".depth.png", d)
+    np.savetxt(str(stem) + ".pose.txt", pose, fmt="%.12e")
+
+
+def _write_scene(out: Path, frames: list[tuple[Path, np.ndarray, np.ndarray | None]], intr: Intrinsics,
+                 test_every: int) -> dict:
+    if test_every < 2:
+        raise DatasetError(f"--test-every must be >= 2 (every N-th frame becomes a query), got {test_every}")
+    if not frames:
+        raise DatasetError(f"{out}: no frame to write")
+    seqs = {"seq-01": [], "seq-02": []}
+    for k, fr in enumerate(frames):
+        seqs["seq-02" if k % test_every == test_every - 1 else "seq-01"].append(fr)
+    for name, items in seqs.items():
+        d = out / name
+        d.mkdir(parents=True, exist_ok=True)
+        for i, (color, pose, depth) in enumerate(items):
+            _write_frame(d, i, color, pose, depth)
+    (out / "TrainSplit.txt").write_text("sequence1\n")
+    (out / "TestSplit.txt").write_text("sequence2\n")
+    write_intrinsics(out, intr)
+    return {"train": len(seqs["seq-01"]), "test": len(seqs["seq-02"])}
+
+
+def import_tum(src: str | Path, out: str | Path, test_every: int = 10, max_difference: float = 0.02,
+               intrinsics: tuple[float, float, float, float] = TUM_DEFAULT_INTRINSICS) -> dict:
+    """A TUM RGB-D sequence folder -> ``out`` in the 7-Scenes layout; returns the report."""
+    src, out = Path(src), Path(out)
+    rgb = _read_tum_list(src / "rgb.txt", 2)
+    depth = _read_tum_list(src / "depth.txt", 2)
+    gt = _read_tum_list(src / "groundtruth.txt", 8)
+    rd = associate([t for t, _ in rgb], [t for t, _ in depth], max_difference)
+    if not rd:
+        raise DatasetError(f"{src}: no colour image has a depth image within {max_difference} s "
+                           "(timestamps of rgb.txt and depth.txt do not match)")
+    rg = dict(associate([t for t, _ in rgb], [t for t, _ in gt], max_difference))
+    skipped, frames = [], []
+    matched_rgb = {i for i, _ in rd}
+    skipped += [f"{rgb[i][1][0]}: no depth within {max_difference} s" for i in range(len(rgb)) if i not in matched_rgb]
+    for i, j in rd:
+        name = rgb[i][1][0]
+        if i not in rg:
+            skipped.append(f"{name}: no ground-truth pose within {max_difference} s")
+            continue
+        tx, ty, tz, qx, qy, qz, qw = (float(v) for v in gt[rg[i]][1])
+        q = np.array([qw, qx, qy, qz])
+        if not np.isfinite(q).all() or abs(np.linalg.norm(q) - 1.0) > 1e-3:
+            skipped.append(f"{name}: ground-truth quaternion is not unit ({np.linalg.norm(q):.4g})")
+            continue
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = quat_to_rotmat64(q / np.linalg.norm(q)), (tx, ty, tz)
+        color = src / name
+        dpath = src / depth[j][1][0]
+        for f, what in ((color, "rgb.txt"), (dpath, "depth.txt")):
+            if not f.is_file():
+                raise DatasetError(f"{f}: named in {what} but not found")
+        raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.dtype != np.uint16:
+            raise DatasetError(f"{dpath}: depth must be a 16-bit PNG (TUM: 5000 per metre)")
+        mm = np.round(raw.astype(np.float64) * (1000.0 / TUM_DEPTH_PER_METRE)).astype(np.uint16)
+        frames.append((color, pose, mm))
+    if not frames:
+        raise DatasetError(f"{src}: no frame has colour, depth and a ground-truth pose; skipped: {skipped[:3]}")
+    h, w = cv2.imread(str(frames[0][0]), cv2.IMREAD_UNCHANGED).shape[:2]
+    fx, fy, cx, cy = intrinsics
+    counts = _write_scene(out, frames, Intrinsics(fx, fy, cx, cy, w, h), test_every)
+    return {"format": "tum", "frames": len(frames), **counts, "skipped": skipped,
+            "convention": "TUM ground truth is camera-to-world in OpenCV axes already; quaternion reordered "
+                          "(qx qy qz qw -> w x y z), depth rescaled from 5000/m to millimetres"}
+
+
+def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10) -> dict:
+    """A nerfstudio dataset (``transforms.json`` + images) -> ``out`` in the 7-Scenes layout; returns the report."""
+    src, out = Path(src), Path(out)
+    tf = src / "transforms.json" if src.is_dir() else src
+    root = tf.parent
+    if not tf.is_file():
+        raise DatasetError(f"{tf}: not found (a nerfstudio dataset has transforms.json)")
+    try:
+        meta = json.loads(tf.read_text())
+        entries = meta["frames"]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise DatasetError(f"{tf}: expected JSON with a 'frames' list ({type(e).__name__}: {e})") from None
+    scale = float(meta.get("depth_unit_scale_factor", 1e-3))
+    frames, skipped, intr = [], [], None
+    for k, fr in enumerate(entries):
+        try:
+            vals = [float(fr.get(key, meta.get(key))) for key in ("fl_x", "fl_y", "cx", "cy", "w", "h")]
+        except TypeError:
+            raise DatasetError(f"{tf}: frame {k} lacks fl_x, fl_y, cx, cy, w or h (per frame or global)") from None
+        this = Intrinsics(vals[0], vals[1], vals[2], vals[3], int(vals[4]), int(vals[5]))
+        if intr is not None and this != intr:
+            raise DatasetError(f"{tf}: frame {k} has other intrinsics than frame 0 (one camera per scene)")
+        intr = this
+        c2w = np.asarray(fr.get("transform_matrix"), np.float64)
+        if c2w.shape != (4, 4) or not np.isfinite(c2w).all():
+            raise DatasetError(f"{tf}: frame {k} transform_matrix must be a finite 4x4 matrix")
+        color = root / fr["file_path"]
+        if not color.is_file():
+            raise DatasetError(f"{color}: named in {tf.name} (frame {k}) but not found")
+        depth = None
+        if fr.get("depth_file_path"):
+            dpath = root / fr["depth_file_path"]
+            raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
+            if raw is None or raw.dtype != np.uint16:
+                raise DatasetError(f"{dpath}: depth must be a 16-bit PNG")
+            depth = np.round(raw.astype(np.float64) * scale * 1000.0).astype(np.uint16)
+        frames.append((color, c2w @ OPENGL_TO_OPENCV, depth))
+    if not frames:
+        raise DatasetError(f"{tf}: no frame could be imported; skipped: {skipped[:3]}")
+    counts = _write_scene(out, frames, intr, test_every)
+    return {"format": "nerfstudio", "frames": len(frames), **counts, "skipped": skipped,
+            "convention": "camera-to-world OpenGL axes -> OpenCV (c2w @ diag(1, -1, -1, 1)); depth to millimetres"}
+
+
+IMPORTERS = {"tum": import_tum, "nerfstudio": import_nerfstudio}
