@@ -167,9 +167,10 @@ def tree_checksum(tree) -> str:
     parts = {name: (tree[name] if isinstance(tree, dict) else getattr(tree, name)) for name in ("params", "batch_stats")}
     leaves = jax.tree_util.tree_flatten_with_path(jax.device_get(parts))[0]
     h = hashlib.sha256()
-    for path, leaf in sorted(leaves, key=lambda kv: "/".join(key(e) for e in kv[0])):
+    named = [("/".join(key(e) for e in path), leaf) for path, leaf in leaves]
+    for name, leaf in sorted(named, key=lambda kv: kv[0]):
         a = np.ascontiguousarray(np.asarray(leaf))
-        h.update("/".join(key(e) for e in path).encode() + str(a.dtype).encode() + str(a.shape).encode())
+        h.update(name.encode() + str(a.dtype).encode() + str(a.shape).encode())
         h.update(a.tobytes())
     return h.hexdigest()
 
@@ -181,9 +182,9 @@ def restore_intact(mgr: ocp.CheckpointManager, workdir: Path, abstract_state=Non
     line naming its step; older ones are tried in turn, so training and inference fall back instead of
     failing or, worse, going on with corrupt weights.
     """
+    state_args = ocp.args.StandardRestore(abstract_state) if abstract_state is not None else ocp.args.StandardRestore()
     for step in sorted(mgr.all_steps(), reverse=True):
         try:
-            state_args = ocp.args.StandardRestore(abstract_state) if abstract_state is not None else ocp.args.StandardRestore()
             out = mgr.restore(step, args=ocp.args.Composite(state=state_args, meta=ocp.args.JsonRestore()))
             meta = dict(out["meta"] or {})
             want = meta.get("checksum")
@@ -197,13 +198,10 @@ def restore_intact(mgr: ocp.CheckpointManager, workdir: Path, abstract_state=Non
     return None, None, {}
 
 
-def restore_raw(workdir: Path, step: int | None = None) -> tuple[dict, dict]:
+def restore_raw(workdir: Path) -> tuple[dict, dict]:
     """The newest intact checkpoint of a workdir as plain arrays, without knowing its structure."""
     mgr = checkpoint_manager(workdir, read_only=True)
     try:
-        if step is not None:
-            out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
-            return out["state"], out["meta"]
         found, state, meta = restore_intact(mgr, workdir, warn=lambda m: print(m, file=sys.stderr))
     finally:
         mgr.close()

@@ -48,7 +48,7 @@ def main(argv=None) -> None:
             P.write_quadruplets(out, quads)
             src = out
             print(f"wrote {len(quads)} CamNet quadruplets to {out} in {time.perf_counter() - start:.1f} s")
-            for line in mining.camnet_report(report, scenes):
+            for line in mining.camnet_report(report):
                 print("  " + line, file=sys.stderr)
         columns = stats.quadruplet_columns(quads, scenes)
         title = f"Quadruplets distribution ({src})"

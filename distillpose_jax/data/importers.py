@@ -24,21 +24,15 @@ import shutil
 from pathlib import Path
 
 import cv2
+import jax
 import numpy as np
 
+from distillpose_jax import geometry as G
 from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics, write_intrinsics
 
 TUM_DEPTH_PER_METRE = 5000.0
 TUM_DEFAULT_INTRINSICS = (525.0, 525.0, 319.5, 239.5)  # the TUM benchmark's ROS default; fr1/2/3 differ slightly
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
-
-
-def quat_to_rotmat64(q: np.ndarray) -> np.ndarray:
-    """``geometry.quat_to_rotmat`` in float64 numpy: file conversion keeps every digit the source has."""
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _read_tum_list(path: Path, columns: int) -> list[tuple[float, list[str]]]:
@@ -139,7 +133,9 @@ def import_tum(src: str | Path, out: str | Path, test_every: int = 10, max_diffe
             skipped.append(f"{name}: ground-truth quaternion is not unit ({np.linalg.norm(q):.4g})")
             continue
         pose = np.eye(4)
-        pose[:3, :3], pose[:3, 3] = quat_to_rotmat64(q / np.linalg.norm(q)), (tx, ty, tz)
+        with jax.enable_x64(True):  # file conversion keeps every digit the source has
+            pose[:3, :3] = np.asarray(G.quat_to_rotmat(q / np.linalg.norm(q)))
+        pose[:3, 3] = (tx, ty, tz)
         color = src / name
         dpath = src / depth[j][1][0]
         for f, what in ((color, "rgb.txt"), (dpath, "depth.txt")):

@@ -209,13 +209,12 @@ def adapted_thresholds(lo: np.ndarray, rot: np.ndarray, cfg: CamNetConfig) -> tu
     m = np.max(np.where(lo > cfg.medium_min_overlap, rot, -np.inf), axis=1)
     if np.mean(m > medium) >= cfg.min_anchor_fraction:
         return medium, easy
-    finite = m[np.isfinite(m)]
-    r = float(np.quantile(np.concatenate([finite, np.full(len(m) - len(finite), -1.0)]), 1.0 - cfg.min_anchor_fraction))
+    r = float(np.quantile(np.where(np.isfinite(m), m, -1.0), 1.0 - cfg.min_anchor_fraction))  # -1: no candidate
     r = float(np.clip(np.floor(r * 10.0 - 1e-9) / 10.0, cfg.min_medium_rotation_deg, medium))
     return r, min(easy, r)
 
 
-def camnet_report(report: dict, scenes: dict[str, Scene]) -> list[str]:
+def camnet_report(report: dict) -> list[str]:
     """One line per scene: anchors kept, anchors lacking each kind, and thresholds adapted to the scene."""
     lines = []
     for name, r in report.items():

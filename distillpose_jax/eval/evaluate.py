@@ -146,7 +146,8 @@ def evaluate_thumbnail(scenes: dict[str, Scene], size: int = 64, store=None) -> 
             continue
         d = thumbnail(network_images(scene.train, size, store))
         qd = thumbnail(network_images(scene.test, size, store))
-        idx = np.asarray(nearest_neighbours(jnp.asarray(qd), jnp.asarray(d), jnp.sum(jnp.asarray(d) ** 2, -1))[0])[:, 0]
+        d = jnp.asarray(d)
+        idx = np.asarray(nearest_neighbours(jnp.asarray(qd), d, jnp.sum(d * d, -1))[0])[:, 0]
         t_db = np.stack([f.t for f in scene.train])[idx]
         q_db = np.stack([f.q for f in scene.train])[idx]
         t_true = np.stack([f.t for f in scene.test])

@@ -76,7 +76,7 @@ def _quadruplets(cfg: Config, workdir: Path, scenes, progress: bool) -> P.Quadru
         return P.read_quadruplets(path)
     quads, report = mining.mine_camnet_quadruplets(scenes, cfg.camnet, progress)
     if progress:
-        for line in mining.camnet_report(report, scenes):
+        for line in mining.camnet_report(report):
             print(line, file=sys.stderr)
     if len(quads) == 0:
         raise ConfigError("no CamNet quadruplet could be mined with the camnet.* thresholds; relax them with --set")

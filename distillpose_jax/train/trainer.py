@@ -87,6 +87,11 @@ class Trainer:
         meta = {"step": step, "epoch": epoch, "step_in_epoch": in_epoch, **self.info_meta(), **extra}
         save_checkpoint(mgr, step, state, meta)
 
+    def _save_new(self, mgr, state, step: int, extra: dict) -> None:
+        """Save unless a checkpoint of this step (or a later one) exists already."""
+        if step > (mgr.latest_step() or 0):
+            self._save(mgr, state, step, extra)
+
     def info_meta(self) -> dict:
         aux = self.cfg.aux
         return {"stage": self.info["stage"], "aux": aux.name or None, "homoscedastic": aux.homoscedastic}
@@ -177,20 +182,16 @@ class Trainer:
                 elif self.opt_cfg.time_budget_s and time.perf_counter() - start_t > self.opt_cfg.time_budget_s:
                     stopped = "time_budget"
                 if stopped:
-                    if step > (mgr.latest_step() or 0):
-                        self._save(mgr, state, step, {"interrupted": True})
+                    self._save_new(mgr, state, step, {"interrupted": True})
                     break
-            bar.close()
             if stopped == "stop_after":
                 return {"state": state, "step": step, "interrupted": True}
             if stopped == "time_budget":
                 self._say(f"time budget of {self.opt_cfg.time_budget_s:.0f} s reached at step {step} of {total}")
-            if step > (mgr.latest_step() or -1):
-                self._save(mgr, state, step, {})
-            val = self._report_val(state, step, max(total, step), start_t, start_step, tb)
+            self._save_new(mgr, state, step, {})
+            val = self._report_val(state, step, total, start_t, start_step, tb)
         except KeyboardInterrupt:
-            if step > (mgr.latest_step() or 0):
-                self._save(mgr, state, step, {"interrupted": True})
+            self._save_new(mgr, state, step, {"interrupted": True})
             raise
         finally:
             bar.close()
