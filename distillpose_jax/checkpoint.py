@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -86,12 +87,13 @@ def check_workdir(workdir: Path, info: dict) -> None:
     run_file = workdir / "run.json"
     # A workdir without a checkpoint has trained nothing: a corrected command may take it over.
     if run_file.is_file() and (workdir / "checkpoints").is_dir() and latest_step(workdir) is not None:
-        old, _ = read_run(workdir)
+        old, old_cfg = read_run(workdir)
         if old.get("stage") != info["stage"]:
             raise WorkdirError(
                 f"{workdir} holds a run with stage={old.get('stage')!r}, this command asks for stage={info['stage']!r}; "
                 "use another --workdir (or delete that one)")
-        a, b = identity(info["stage"], old["config"]), identity(info["stage"], info["config"])
+        # through Config, so a field added since that run compares as its default
+        a, b = identity(info["stage"], to_dict(old_cfg)), identity(info["stage"], info["config"])
         diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
         if diff:
             details = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diff)
@@ -241,14 +243,16 @@ def save_variables(workdir: str | Path, variables: dict, cfg: Config, source: st
     mgr.close()
 
 
-def layerwise_model(cfg: Config) -> LayerwiseModel:
-    return LayerwiseModel(head_hidden=(cfg.model.head_hidden,) * 4)
+def layerwise_model(cfg: Config, precision: str = "float32") -> LayerwiseModel:
+    """The pretraining model; ``precision`` (an ``OptimConfig.precision``) is its encoder's compute dtype."""
+    return LayerwiseModel(head_hidden=(cfg.model.head_hidden,) * 4, dtype=jnp.dtype(precision))
 
 
-def distilled_model(cfg: Config) -> DistilledModel:
+def distilled_model(cfg: Config, precision: str = "float32") -> DistilledModel:
     """Stage 1 + P1, plus the auxiliary head when ``cfg.aux.name`` is a loss with one (PA, PF)."""
     head = cfg.aux.name if cfg.aux.name and get_aux(cfg.aux.name).head_outputs else None
-    return DistilledModel(head_hidden=cfg.model.head_hidden, aux=head, aux_hidden=cfg.model.aux_hidden)
+    return DistilledModel(head_hidden=cfg.model.head_hidden, aux=head, aux_hidden=cfg.model.aux_hidden,
+                          dtype=jnp.dtype(precision))
 
 
 def find_latest_pretrain(root: str | Path = "runs") -> Path:

@@ -36,6 +36,9 @@ class DataConfig:
     frame: str = "world"  # relative translation frame: "world" (paper) or "camera"
     nnnet_pairs: str = ""  # an existing NN-Net list to train on; "" = generate from the data
     quadruplets: str = ""  # an existing CamNet list; "" = generate
+    # The last fraction of every training sequence is held out of training (pairs, quadruplets) and is the
+    # validation queries, so validation (and seed selection) never sees test frames; 0 = validate on test frames.
+    holdout_fraction: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +61,9 @@ class AuxConfig:
     homoscedastic: bool = False  # learnable log-variance weighting of L_PL and the auxiliary loss
 
 
+PRECISIONS = ("float32", "bfloat16")
+
+
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
     optimizer: str = "adam"
@@ -72,6 +78,7 @@ class OptimConfig:
     warmup_steps: int = 0
     grad_clip: float = 0.0  # global-norm clipping; 0 = off
     freeze_batchnorm: bool = False  # fine-tuning only: BatchNorm in inference mode with the pretrained statistics
+    precision: str = "float32"  # encoder compute dtype: "float32" or "bfloat16" (mixed: float32 weights, BN, heads)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +98,9 @@ class RunConfig:
     eval_pairs: int = 256  # held-out pairs for the validation lines
     eval_every: int = 0  # steps between validation lines; 0 = eight per run
     seed: int = 0
+    # bin/reproduce: pretrain seeds run.seed .. run.seed + n - 1 and fine-tune the one whose P1 scores best on the
+    # validation pairs (t / 0.1 m + r / 10 deg); > 1 needs data.holdout_fraction > 0.
+    pretrain_seeds: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,10 +119,12 @@ class Config:
 
 # The config groups (or single keys) that each stage reads: a workdir's identity is these, and only these,
 # so changing a fine-tuning setting never invalidates a pretraining workdir.
+# run.pretrain_seeds is the study's choice (bin/reproduce), not a workdir's: each seed's workdir is a plain run.
+_RUN_KEYS = tuple(f"run.{f.name}" for f in dataclasses.fields(RunConfig) if f.name != "pretrain_seeds")
 STAGE_KEYS = {
-    "pretrain": ("data", "nnnet", "augment", "model.head_hidden", "model.init", "loss.beta", "pretrain", "run"),
+    "pretrain": ("data", "nnnet", "augment", "model.head_hidden", "model.init", "loss.beta", "pretrain") + _RUN_KEYS,
     "finetune": ("data", "nnnet", "camnet", "augment", "model.head_hidden", "model.aux_hidden", "loss", "finetune",
-                 "aux", "run"),
+                 "aux") + _RUN_KEYS,
 }
 
 
@@ -191,6 +203,8 @@ def validate(cfg: Config) -> Config:
             raise ConfigError(f"{name}.warmup_steps must be >= 0, got {o.warmup_steps}")
         if o.schedule not in ("constant", "cosine"):
             raise ConfigError(f"{name}.schedule must be 'constant' or 'cosine', got {o.schedule!r}")
+        if o.precision not in PRECISIONS:
+            raise ConfigError(f"{name}.precision must be one of {', '.join(PRECISIONS)}, got {o.precision!r}")
     if cfg.pretrain.freeze_batchnorm:
         raise ConfigError("pretrain.freeze_batchnorm: BatchNorm can only be frozen when fine-tuning (finetune.freeze_batchnorm)")
     if cfg.aux.name and cfg.aux.name not in AUX_NAMES:
@@ -211,9 +225,20 @@ def validate(cfg: Config) -> Config:
     for field in ("beta", "margin", "aux_weight", "init_log_var_pose", "init_log_var_aux"):
         if not math.isfinite(getattr(cfg.loss, field)):
             raise ConfigError(f"loss.{field} must be finite, got {getattr(cfg.loss, field)}")
+    if r.pretrain_seeds < 1:
+        raise ConfigError(f"run.pretrain_seeds must be >= 1, got {r.pretrain_seeds}")
+    if not 0.0 <= cfg.data.holdout_fraction < 0.5:
+        raise ConfigError(f"data.holdout_fraction must be in [0, 0.5), got {cfg.data.holdout_fraction}")
+    if r.pretrain_seeds > 1 and cfg.data.holdout_fraction == 0:
+        raise ConfigError("run.pretrain_seeds > 1 selects a seed on the validation pairs; with data.holdout_fraction=0 "
+                          "those are test frames, so set data.holdout_fraction (e.g. 0.1) to select on training frames")
     if cfg.data.image_size < 32:
         raise ConfigError(f"data.image_size must be >= 32 (the encoder downsamples by 4 before stage 1), got {cfg.data.image_size}")
     return cfg
+
+
+def shipped_config_names() -> list[str]:
+    return sorted(f.stem for f in PACKAGE_CONFIGS.glob("*.py") if f.stem != "__init__")
 
 
 def resolve_config_path(name: str | None) -> Path:
@@ -227,7 +252,7 @@ def resolve_config_path(name: str | None) -> Path:
     if p.parent == Path(".") or p.parent.name == "configs":
         if shipped.is_file():
             return shipped
-    names = ", ".join(sorted(f.stem for f in PACKAGE_CONFIGS.glob("*.py") if f.stem != "__init__"))
+    names = ", ".join(shipped_config_names())
     raise ConfigError(f"{name}: config file not found (shipped configs: {names})")
 
 

@@ -15,11 +15,17 @@ L1..L4 = 64, 128, 256, 512-d.
 Siamese: both images of a pair (or all four of a quadruplet) go through the same
 encoder in one batch, so BatchNorm statistics in training mode are computed over
 all of them.
+
+``dtype`` (encoders and the two models): the computation dtype of the encoder.
+``jnp.bfloat16`` is mixed precision: parameters and BatchNorm statistics stay
+float32 (BatchNorm reduces in float32), convolutions run in bfloat16, and the pooled
+descriptors and every head are float32 again, so the pose outputs and the losses
+never see bfloat16 rounding. Inference always builds float32 models.
 """
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
@@ -98,16 +104,18 @@ class BasicBlock(nn.Module):
     features: int
     strides: int = 1
     downsample: bool = False
+    dtype: Any = jnp.float32
 
     def setup(self):
         s = (self.strides, self.strides)
+        bn = dict(_BN, dtype=self.dtype)
         self.conv1 = Conv(self.features, (3, 3), s, padding=((1, 1), (1, 1)))
-        self.bn1 = nn.BatchNorm(**_BN)
+        self.bn1 = nn.BatchNorm(**bn)
         self.conv2 = Conv(self.features, (3, 3), padding=((1, 1), (1, 1)))
-        self.bn2 = nn.BatchNorm(**_BN)
+        self.bn2 = nn.BatchNorm(**bn)
         if self.downsample:
             self.downsample_conv = Conv(self.features, (1, 1), s)
-            self.downsample_bn = nn.BatchNorm(**_BN)
+            self.downsample_bn = nn.BatchNorm(**bn)
 
     def __call__(self, x, train: bool):
         y = nn.relu(self.bn1(self.conv1(x), use_running_average=not train))
@@ -121,29 +129,31 @@ class StageEncoder(nn.Module):
     """ResNet34 truncated after ``num_stages`` residual stages; returns [L1, ..., L_n]."""
 
     num_stages: int = 4
+    dtype: Any = jnp.float32
 
     def setup(self):
         if not 1 <= self.num_stages <= 4:
             raise ValueError(f"num_stages must be in 1..4, got {self.num_stages}")
         self.conv1 = Conv(64, (7, 7), (2, 2), padding=((3, 3), (3, 3)))
-        self.bn1 = nn.BatchNorm(**_BN)
+        self.bn1 = nn.BatchNorm(**_BN, dtype=self.dtype)
         blocks = {}
         for stage in range(self.num_stages):
             width = STAGE_WIDTHS[stage]
             for b in range(STAGE_BLOCKS[stage]):
                 first = b == 0 and stage > 0
-                blocks[f"layer{stage + 1}_{b}"] = BasicBlock(width, 2 if first else 1, first, name=f"layer{stage + 1}_{b}")
+                blocks[f"layer{stage + 1}_{b}"] = BasicBlock(width, 2 if first else 1, first, self.dtype,
+                                                             name=f"layer{stage + 1}_{b}")
         self.blocks = blocks
 
     def __call__(self, images, train: bool = False) -> list[jax.Array]:
-        x = normalize_images(images)
+        x = normalize_images(images).astype(self.dtype)
         x = nn.relu(self.bn1(self.conv1(x), use_running_average=not train))
         x = max_pool_3x3_s2(x)
         feats = []
         for stage in range(self.num_stages):
             for b in range(STAGE_BLOCKS[stage]):
                 x = self.blocks[f"layer{stage + 1}_{b}"](x, train)
-            feats.append(jnp.mean(x, axis=(1, 2)))
+            feats.append(jnp.mean(x.astype(jnp.float32), axis=(1, 2)))
         return feats
 
 
@@ -168,9 +178,10 @@ class LayerwiseModel(nn.Module):
     """Stages 1-4 with a relative pose head P_i on every stage (the pretraining model)."""
 
     head_hidden: Sequence[int] = (128, 128, 128, 128)
+    dtype: Any = jnp.float32
 
     def setup(self):
-        self.encoder = StageEncoder(4)
+        self.encoder = StageEncoder(4, self.dtype)
         self.heads = [MLPHead(h, 7, name=f"P{i + 1}") for i, h in enumerate(self.head_hidden)]
 
     def embed(self, images, train: bool = False):
@@ -199,12 +210,13 @@ class DistilledModel(nn.Module):
     head_hidden: int = 128
     aux: str | None = None
     aux_hidden: int = 128
+    dtype: Any = jnp.float32
 
     def setup(self):
         outputs = get_aux(self.aux).head_outputs if self.aux is not None else 0
         if self.aux is not None and not outputs:
             raise ValueError(f"auxiliary loss {self.aux!r} has no head; build the model with aux=None")
-        self.encoder = StageEncoder(1)
+        self.encoder = StageEncoder(1, self.dtype)
         self.P1 = MLPHead(self.head_hidden, 7)
         if self.aux is not None:
             self.aux_head = MLPHead(self.aux_hidden, outputs, name=self.aux)

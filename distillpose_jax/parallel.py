@@ -31,6 +31,15 @@ def make_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices if devices is not None else jax.devices()), (DATA_AXIS,))
 
 
+def describe_devices(devices=None) -> str:
+    """One line for the start of a run: backend, device kind and count, and device memory where reported."""
+    devices = devices if devices is not None else jax.devices()
+    d = devices[0]
+    line = f"{d.platform} {getattr(d, 'device_kind', '')} x{len(devices)}"
+    limit = (d.memory_stats() or {}).get("bytes_limit") if hasattr(d, "memory_stats") else None
+    return line + (f", {limit / 2**30:.1f} GiB each" if limit else "")
+
+
 def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
 

@@ -175,13 +175,13 @@ def _selection_methods(desc, sq, q) -> dict:
     return out
 
 
-def training_throughput(cfg) -> dict:
-
-    s = cfg.data.image_size
+def train_step_rates(pre_batch: int, ft_batch: int, size: int, precision: str = "float32", augment_cfg=None) -> dict:
+    """Pretraining pairs/s (full ResNet34 + 4 heads) and fine-tuning quadruplets/s (L1 + P1 + PA, homoscedastic)."""
     rng = np.random.default_rng(0)
+    dtype = jnp.dtype(precision)
     out = {}
-    b = cfg.pretrain.batch_size
-    model = LayerwiseModel()
+    b, s = pre_batch, size
+    model = LayerwiseModel(dtype=dtype)
     batch = {"img_db": jnp.asarray(rng.integers(0, 256, (b, s, s, 3)), jnp.uint8),
              "img_q": jnp.asarray(rng.integers(0, 256, (b, s, s, 3)), jnp.uint8),
              "t": jnp.zeros((b, 3)), "q": jnp.tile(jnp.array([[1.0, 0, 0, 0]]), (b, 1)),
@@ -190,16 +190,16 @@ def training_throughput(cfg) -> dict:
     v = model.init(jax.random.key(0), x, x)
     st = S.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
                              tx=S.make_optimizer(OptimConfig()))
-    step = jax.jit(functools.partial(S.pretrain_step, model=model, beta=1.0, augment_cfg=cfg.augment))
+    step = jax.jit(functools.partial(S.pretrain_step, model=model, beta=1.0, augment_cfg=augment_cfg))
     state = [st]
 
     def run_pre():
         state[0], m = step(state[0], batch)
         return m["loss"]
 
-    out[f"pretrain_pairs_per_s (batch {b}, {s}x{s})"] = b / median_time(run_pre, repeats=3, warmup=1)
-    b = cfg.finetune.batch_size
-    dm = DistilledModel(aux="PA")
+    out[f"pretrain_pairs_per_s (batch {b}, {s}x{s}, {precision})"] = b / median_time(run_pre, repeats=3, warmup=1)
+    b = ft_batch
+    dm = DistilledModel(aux="PA", dtype=dtype)
     qb = {"images": jnp.asarray(rng.integers(0, 256, (b, 4, s, s, 3)), jnp.uint8), "t": jnp.zeros((b, 3, 3)),
           "q": jnp.tile(jnp.array([1.0, 0, 0, 0]), (b, 3, 1)), "alpha": jnp.zeros((b, 3)), "d1": jnp.zeros((b, 3)),
           "d2": jnp.zeros((b, 3)), "swap": jnp.zeros(b, bool), "seed": jnp.arange(b, dtype=jnp.uint32), "mask": jnp.ones(b)}
@@ -207,14 +207,59 @@ def training_throughput(cfg) -> dict:
     fst = S.TrainState.create(apply_fn=dm.apply, params={"model": dv["params"], "log_vars": {"pose": jnp.zeros(()), "aux": jnp.zeros(())}},
                               batch_stats=dv["batch_stats"], tx=S.make_optimizer(OptimConfig(optimizer="sgd")))
     fstep = jax.jit(functools.partial(S.finetune_step, model=dm, aux="PA", homoscedastic=True, beta=1.0, margin=0.5,
-                                      aux_weight=1.0, augment_cfg=cfg.augment))
+                                      aux_weight=1.0, augment_cfg=augment_cfg))
     fstate = [fst]
 
     def run_ft():
         fstate[0], m = fstep(fstate[0], qb)
         return m["loss"]
 
-    out[f"finetune_quadruplets_per_s (batch {b}, {s}x{s})"] = b / median_time(run_ft, repeats=3, warmup=1)
+    out[f"finetune_quadruplets_per_s (batch {b}, {s}x{s}, {precision})"] = b / median_time(run_ft, repeats=3, warmup=1)
+    return out
+
+
+def training_throughput(cfg) -> dict:
+    """The default config's batches and size, float32 and bfloat16 mixed precision."""
+    out = {}
+    for precision in ("float32", "bfloat16"):
+        out.update(train_step_rates(cfg.pretrain.batch_size, cfg.finetune.batch_size, cfg.data.image_size, precision,
+                                    cfg.augment))
+    return out
+
+
+def peak_memory_gb() -> float | str:
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats["peak_bytes_in_use"] / 2**30 if "peak_bytes_in_use" in stats else "not reported by this backend"
+
+
+def gpu_section(force: bool = False, size: int | None = None, pre_batch: int | None = None,
+                ft_batch: int | None = None, n_db: int = 10_000, encoder_batch: int = 256) -> dict:
+    """The paper-scale figures on an accelerator: localize at batch 1, encoder throughput, training at the
+    paper's batch (128) and size (224x224) in float32 and bfloat16, peak device memory.
+
+    ``force`` and the sizes exist for the test, which runs the same code small on CPU.
+    """
+    if jax.default_backend() == "cpu" and not force:
+        return {"skipped": "no GPU: jax.default_backend() is 'cpu' (install the [cuda] extra on a GPU machine)"}
+    paper = load_config("paper")
+    size = size or paper.data.image_size
+    pre_batch, ft_batch = pre_batch or paper.pretrain.batch_size, ft_batch or paper.finetune.batch_size
+    out = {"device": device_name()}
+    img = np.random.default_rng(0).integers(0, 256, (size, size, 3)).astype(np.uint8)
+    for name, kind, method in (("distillpose", "distilled", "distillpose"), ("nnnet", "layerwise", "nnnet")):
+        m = random_model(kind, size)
+        db = random_db(m, n_db)
+        out[f"localize_{name}_ms_batch1"] = 1000 * median_time(lambda: localize(img, db, method=method).t, repeats=20)
+    out["localize_speedup"] = out["localize_nnnet_ms_batch1"] / out["localize_distillpose_ms_batch1"]
+    m = random_model("distilled", size)
+    xb = jnp.asarray(np.random.default_rng(0).integers(0, 256, (encoder_batch, size, size, 3)), jnp.uint8)
+    out[f"encoder_images_per_s (batch {encoder_batch})"] = encoder_batch / median_time(lambda: m.embed_many(xb), repeats=5)
+    for precision in ("float32", "bfloat16"):
+        try:
+            out.update(train_step_rates(pre_batch, ft_batch, size, precision, paper.augment))
+        except Exception as e:  # out of memory on a small card: report it, keep the other figures
+            out[f"train {precision}"] = f"failed: {type(e).__name__}: {str(e).splitlines()[0]}"
+        out[f"peak_memory_gb after {precision} training"] = peak_memory_gb()
     return out
 
 
@@ -263,23 +308,34 @@ def mining_throughput(n_frames: int = 1000, candidates: int = 100) -> dict:
     return {"mining_1000_frames_100_candidates_s": time.perf_counter() - t}
 
 
+SECTIONS = ("latency", "encoder", "search", "train", "pipeline", "mining", "gpu")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="benchmark", description=__doc__)
     ap.add_argument("--json", help="write all figures here")
-    ap.add_argument("--skip", default="", help="comma-separated sections to skip: latency,encoder,search,train,pipeline,mining")
+    ap.add_argument("--skip", default="", help="comma-separated sections to skip: " + ",".join(SECTIONS))
+    ap.add_argument("--section", default="", help="run only these comma-separated sections (gpu: the paper-scale "
+                    "figures; runs by itself whenever a GPU is the default backend)")
     ap.add_argument("--xla-flags", action="store_true",
                     help="also time the L1 encoder under alternative XLA:CPU flag sets (a fresh process each, ~2 min)")
     args = ap.parse_args(argv)
     skip = set(args.skip.split(","))
+    only = set(filter(None, args.section.split(",")))
+    unknown = (only | skip) - set(SECTIONS) - {""}
+    if unknown:
+        raise SystemExit(f"error: unknown section(s) {', '.join(sorted(unknown))}; the sections are {', '.join(SECTIONS)}")
+    if not only:
+        only = set(SECTIONS) - ({"gpu"} if jax.default_backend() == "cpu" else set())
     cfg = load_config()
     res = {"device": device_name(), "jax": jax.__version__}
     res["params"] = param_counts()
     res["matmul_peak_gflops"] = matmul_peak()
     sections = [("latency", lambda: localize_latency()), ("encoder", lambda: encoder_throughput(peak=res["matmul_peak_gflops"])),
                 ("search", nn_search), ("train", lambda: training_throughput(cfg)), ("pipeline", lambda: pipeline_throughput(cfg)),
-                ("mining", mining_throughput)]
+                ("mining", mining_throughput), ("gpu", gpu_section)]
     for name, fn in sections:
-        if name not in skip:
+        if name in only and name not in skip:
             res[name] = fn()
             print(f"{name}: " + json.dumps(res[name]), flush=True)
     if args.xla_flags:

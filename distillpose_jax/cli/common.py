@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from distillpose_jax.checkpoint import read_run
-from distillpose_jax.config import Config, ConfigError, apply_overrides, load_config
+from distillpose_jax.config import Config, ConfigError, apply_overrides, load_config, shipped_config_names
 from distillpose_jax.convert import WeightImportError
 from distillpose_jax.data.resolve import load_scenes
 from distillpose_jax.data.sevenscenes import DatasetError, data_fingerprint
@@ -63,7 +63,8 @@ def check_output_file(path: str | None, flag: str) -> None:
 
 def add_config_flags(ap: argparse.ArgumentParser, data: bool = True) -> None:
     """``--config``, ``--set`` (and ``--data``): every command builds its Config the same way."""
-    ap.add_argument("--config", help="config file, or a shipped config by name: default, paper, tiny (default: default)")
+    ap.add_argument("--config", help="config file, or a shipped config by name: " + ", ".join(shipped_config_names())
+                    + " (default: default)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field (repeatable)")
     if data:
         ap.add_argument("--data", help="dataset root in the 7-Scenes layout (sets data.root; default: the synthetic default)")

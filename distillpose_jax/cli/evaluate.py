@@ -22,6 +22,7 @@ def main(argv=None) -> None:
     ap.add_argument("--scenes", help="comma-separated subset of scenes")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--plots", help="folder for error CDFs and top-down trajectories (PNG)")
+    ap.add_argument("--tensorboard", metavar="DIR", help="also write the figures (and the plots, with --plots) as TensorBoard events here")
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
@@ -43,7 +44,7 @@ def main(argv=None) -> None:
         rows.append((wd, lambda wd=wd: evaluate_model(load_model(wd), scenes, batch_size=args.batch_size, store=store)))
     if not args.no_thumbnail:
         rows.append(("thumb", lambda: evaluate_thumbnail(scenes, store.size, store)))
-    md, _ = run_evaluation(rows, scenes, str(root), args.json, args.plots)
+    md, _ = run_evaluation(rows, scenes, str(root), args.json, args.plots, args.tensorboard)
     print(md)
     if args.json:
         print(f"wrote {args.json}", file=sys.stderr)

@@ -24,7 +24,7 @@ from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.data.resolve import load_scenes
 from distillpose_jax.eval.evaluate import evaluate_model, evaluate_thumbnail, run_evaluation
 from distillpose_jax.inference import load_model
-from distillpose_jax.train import run_finetune, run_pretrain
+from distillpose_jax.train import run_finetune, run_pretrain, select_pretrain
 
 # The paper's fine-tuned rows: plain PL, then every auxiliary loss with and without H (ATL, FTL without).
 VARIANTS = [AuxConfig()] + [AuxConfig(a, h) for a in ("EA", "EF", "PA", "PF") for h in (False, True)] + \
@@ -41,6 +41,28 @@ def select_variants(spec: str | None) -> list[AuxConfig]:
     if unknown:
         raise ConfigError(f"--variants: unknown {', '.join(unknown)}; choose from {', '.join(names)}")
     return [v for n, v in names.items() if n in wanted or n.removeprefix("PL+") in wanted]
+
+
+def pretrain_stage(cfg: Config, out: Path, timed) -> Path:
+    """``out/pretrain``; with ``run.pretrain_seeds = n > 1``, ``out/pretrain-seed{s}`` for n seeds and the one
+    whose P1 scores best on the held-out validation pairs (``out/pretrain_selection.json`` has every score)."""
+    n = cfg.run.pretrain_seeds
+    if n == 1:
+        timed("pretrain", lambda: run_pretrain(cfg, out / "pretrain"))
+        return out / "pretrain"
+    dirs = []
+    for seed in range(cfg.run.seed, cfg.run.seed + n):
+        scfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, seed=seed, pretrain_seeds=1))
+        dirs.append(out / f"pretrain-seed{seed}")
+        timed(f"pretrain seed {seed}", lambda scfg=scfg, wd=dirs[-1]: run_pretrain(scfg, wd))
+    best, scores = select_pretrain(dirs)
+    (out / "pretrain_selection.json").write_text(json.dumps({"selected": str(best), "by": "P1 validation score "
+                                                             "t/0.1m + r/10deg, lower is better", "runs": scores},
+                                                            indent=1) + "\n")
+    print("pretraining seeds, P1 on the held-out validation pairs: " + "; ".join(
+        f"{Path(s['workdir']).name} {s['t_median_m']:.3f} m {s['r_median_deg']:.2f} deg (score {s['score']:.2f})"
+        for s in scores) + f"; fine-tuning from {best.name}", file=sys.stderr)
+    return best
 
 
 def main(argv=None) -> None:
@@ -67,11 +89,11 @@ def main(argv=None) -> None:
         return result
 
     root, scenes = timed("data", lambda: load_scenes(cfg.data))
-    print(f"plan: pretraining {cfg.pretrain.steps} steps, then {len(variants)} fine-tuned variant(s) of "
+    seeds = f" x {cfg.run.pretrain_seeds} seeds" if cfg.run.pretrain_seeds > 1 else ""
+    print(f"plan: pretraining {cfg.pretrain.steps} steps{seeds}, then {len(variants)} fine-tuned variant(s) of "
           f"{cfg.finetune.steps} steps each, then {5 + len(variants) + 1} evaluated rows; every stage prints its ETA "
           "once it is running", file=sys.stderr)
-    pre = out / "pretrain"
-    timed("pretrain", lambda: run_pretrain(cfg, pre))
+    pre = pretrain_stage(cfg, out, timed)
     ft_dirs = []
     for v in variants:
         vcfg = dataclasses.replace(cfg, aux=v)
@@ -85,11 +107,13 @@ def main(argv=None) -> None:
     rows += [(f"L{l}", lambda l=l: evaluate_model(load_model(pre, l), scenes, store=store)) for l in (4, 3, 2, 1)]
     rows += [(str(wd), lambda wd=wd: evaluate_model(load_model(wd), scenes, store=store)) for wd in ft_dirs]
     rows.append(("thumb", lambda: evaluate_thumbnail(scenes, cfg.data.image_size, store)))
-    md, results = timed("evaluate", lambda: run_evaluation(rows, scenes, str(root), str(out / "results.json"), str(out / "plots")))
+    md, results = timed("evaluate", lambda: run_evaluation(rows, scenes, str(root), str(out / "results.json"), str(out / "plots"),
+                                                                 str(out / "tb")))
     label = "synthetic data" if not cfg.data.root else f"data: {root}"
     (out / "tables.md").write_text(f"Results on {label} (config {args.config}).\n\n{md}")
     summary = {"config": args.config, "data": str(root), "timings_s": timings, "tables": str(out / "tables.md"),
-               "json": str(out / "results.json"), "plots": str(out / "plots"), "workdirs": [str(pre)] + [str(w) for w in ft_dirs]}
+               "json": str(out / "results.json"), "plots": str(out / "plots"), "workdirs": [str(pre)] + [str(w) for w in ft_dirs],
+               "pretrain_selection": str(out / "pretrain_selection.json") if cfg.run.pretrain_seeds > 1 else None}
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(md)
     print("stage timings (s): " + ", ".join(f"{k} {v}" for k, v in timings.items()))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from pathlib import Path
 
 from distillpose_jax.data.defaults import ensure_synthetic
@@ -18,3 +20,23 @@ def resolve_data_root(data_cfg, verbose: bool = True) -> Path:
 def load_scenes(data_cfg, verbose: bool = True) -> tuple[Path, dict[str, Scene]]:
     root = resolve_data_root(data_cfg, verbose)
     return root, load_dataset(root, data_cfg.scenes or None)
+
+
+def holdout_view(scenes: dict[str, Scene], fraction: float) -> dict[str, Scene]:
+    """The scenes as training sees them with ``data.holdout_fraction``: ``train`` keeps all but the last
+    ``ceil(fraction * n)`` frames of every training sequence, ``test`` is those held-out frames (the validation
+    queries). The real test frames are not in the view at all. ``fraction == 0`` returns ``scenes`` unchanged
+    (validation then uses the test split, which is fine for watching a run but not for choosing between runs).
+    """
+    if fraction <= 0:
+        return scenes
+    out = {}
+    for name, sc in scenes.items():
+        keep, held = [], []
+        for seq in dict.fromkeys(f.sequence for f in sc.train):
+            frames = sorted((f for f in sc.train if f.sequence == seq), key=lambda f: f.index)
+            n_held = min(math.ceil(fraction * len(frames)), len(frames) - 1)
+            keep += frames[: len(frames) - n_held]
+            held += frames[len(frames) - n_held :]
+        out[name] = dataclasses.replace(sc, train=keep, test=held)
+    return out

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import sys
 from pathlib import Path
 from typing import Callable
@@ -28,6 +29,7 @@ from typing import Callable
 import cv2
 import jax.numpy as jnp
 import numpy as np
+from tensorboardX import SummaryWriter
 from tqdm.auto import tqdm
 
 from distillpose_jax import geometry as G
@@ -39,8 +41,6 @@ from distillpose_jax.inference import build_database, localize_batch
 from distillpose_jax.inference.search import nearest_neighbours
 
 THUMB_SIZE = (32, 24)
-# One score for 'closer': metres over 0.1 m plus degrees over 10 deg (as the dev scene's reference figures).
-SCORE_M, SCORE_DEG = 0.1, 10.0
 HEAD_GAIN_KEYS = ("better_fraction", "t_better_fraction", "r_better_fraction", "median_delta_t_m", "median_delta_r_deg")
 
 
@@ -52,7 +52,7 @@ def head_gain(e_rt, e_rr, e_t, e_r) -> dict:
     (regression error - retrieval error), negative when the head helps.
     """
     e_rt, e_rr, e_t, e_r = (np.asarray(x, np.float64) for x in (e_rt, e_rr, e_t, e_r))
-    return {"better_fraction": float(np.mean(e_t / SCORE_M + e_r / SCORE_DEG < e_rt / SCORE_M + e_rr / SCORE_DEG)),
+    return {"better_fraction": float(np.mean(G.pose_score(e_t, e_r) < G.pose_score(e_rt, e_rr))),
             "t_better_fraction": float(np.mean(e_t < e_rt)), "r_better_fraction": float(np.mean(e_r < e_rr)),
             "median_delta_t_m": float(np.median(e_t - e_rt)), "median_delta_r_deg": float(np.median(e_r - e_rr))}
 
@@ -161,8 +161,33 @@ def is_seven_scenes(scenes: dict[str, Scene]) -> bool:
     return bool(scenes) and set(scenes) <= set(SCENES)
 
 
+def row_tag(name: str) -> str:
+    """A row's TensorBoard tag prefix: 'L1 (PL+PA+H)' -> 'L1_PL_PA_H' (tags allow only word characters, - . /)."""
+    return re.sub(r"[^\w.-]+", "_", name).strip("_")
+
+
+def write_tensorboard(rows: list[RowResult], tb_dir: str | Path, plot_dir: str | Path | None = None, step: int = 0) -> None:
+    """Every row's averaged medians, threshold fractions and head gain as scalars (tags ``row_tag(name)/...``),
+    and the plots as images (``plots/<file stem>``)."""
+    with SummaryWriter(str(tb_dir)) as w:
+        for r in rows:
+            a, tag = r.average(), row_tag(r.name)
+            for part in ("retrieval", "regression"):
+                w.add_scalar(f"{tag}/{part}_t_median_m", a[part]["t_median_m"], step)
+                w.add_scalar(f"{tag}/{part}_r_median_deg", a[part]["r_median_deg"], step)
+            for k, v in a["thresholds"].items():
+                w.add_scalar(f"{tag}/within_{k}", v, step)
+            for k, v in a["head_gain"].items():
+                w.add_scalar(f"{tag}/head_gain/{k}", v, step)
+        for png in sorted(Path(plot_dir).glob("*.png")) if plot_dir else []:
+            img = cv2.imread(str(png), cv2.IMREAD_COLOR)
+            w.add_image(f"plots/{png.stem}", img[..., ::-1].copy(), step, dataformats="HWC")
+
+
 def run_evaluation(rows_spec: list[tuple[str, Callable[[], RowResult]]], scenes: dict[str, Scene], root: str,
-                   json_path: str | None = None, plot_dir: str | None = None) -> tuple[str, list[RowResult]]:
+                   json_path: str | None = None, plot_dir: str | None = None,
+                   tb_dir: str | None = None) -> tuple[str, list[RowResult]]:
+    """Evaluate every row; write the Markdown tables (returned), the JSON, the plots and TensorBoard events."""
     rows = [fn() for _, fn in rows_spec]
     md = markdown_tables(rows, with_paper=is_seven_scenes(scenes))
     if json_path:
@@ -176,4 +201,6 @@ def run_evaluation(rows_spec: list[tuple[str, Callable[[], RowResult]]], scenes:
         plot_head_scatter(rows, d / "head_scatter.png")
         learned = [r for r in rows if r.kind == "distilled"] or [r for r in rows if r.kind != "thumbnail"] or rows
         plot_trajectories(learned[0], scenes, d)
+    if tb_dir:
+        write_tensorboard(rows, tb_dir, plot_dir)
     return md, rows

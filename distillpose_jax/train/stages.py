@@ -29,12 +29,13 @@ from distillpose_jax.checkpoint import (
     restore_raw,
     run_name,
 )
+from distillpose_jax import geometry as G
 from distillpose_jax.config import Config, ConfigError, to_dict
 from distillpose_jax.convert import load_imagenet_encoder, replace_encoder
 from distillpose_jax.data import mining
 from distillpose_jax.data import pairs as P
 from distillpose_jax.data.pipeline import EpochSampler, ImageStore, PairSource, QuadSource
-from distillpose_jax.data.resolve import load_scenes
+from distillpose_jax.data.resolve import holdout_view, load_scenes
 from distillpose_jax.data.sevenscenes import data_fingerprint
 from distillpose_jax.models import distill_variables
 from distillpose_jax.train import steps as S
@@ -43,7 +44,8 @@ from distillpose_jax.train.trainer import Trainer
 # ------------------------------------------------------------------ data preparation
 
 def _val_pairs(cfg: Config, workdir: Path, scenes, progress: bool, reuse_from: Path | None = None) -> P.PairList:
-    """Held-out pairs (test frames as queries, training frames as database), made once per workdir."""
+    """Validation pairs (the view's test frames as queries, its training frames as database), made once per
+    workdir: real test frames, or with ``data.holdout_fraction`` the held-out ends of the training sequences."""
     for d in ([reuse_from] if reuse_from else []) + [workdir]:
         if (d / "val_pairs.txt").is_file():
             return P.read_nnnet_pairs(d / "val_pairs.txt")
@@ -95,15 +97,16 @@ def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_a
     """Layerwise pretraining (stages 1-4, heads P1..P4, L_PL summed over the heads) on NN-Net pairs."""
     workdir = Path(workdir)
     info = _info("pretrain", cfg)
-    root, scenes = load_scenes(cfg.data, verbose=progress)
-    info["data"] = {"root": str(root), "fingerprint": data_fingerprint(scenes)}
+    root, all_scenes = load_scenes(cfg.data, verbose=progress)
+    info["data"] = {"root": str(root), "fingerprint": data_fingerprint(all_scenes)}
     check_workdir(workdir, info)
-    store = ImageStore(scenes, cfg.data.image_size, progress=progress)
+    store = ImageStore(all_scenes, cfg.data.image_size, progress=progress)
+    scenes = holdout_view(all_scenes, cfg.data.holdout_fraction)
     train_pairs, val_pairs = _pairs(cfg, workdir, scenes, progress)
     aug = cfg.augment
     source = PairSource.from_pairs(store, train_pairs, scenes, cfg.data.frame, aug.swap, cfg.run.seed)
     val = PairSource.from_pairs(store, val_pairs, scenes, cfg.data.frame, False, cfg.run.seed)
-    model = layerwise_model(cfg)
+    model = layerwise_model(cfg, cfg.pretrain.precision)
     tx = S.make_optimizer(cfg.pretrain)
     s = cfg.data.image_size
     encoder_init = None
@@ -149,16 +152,17 @@ def run_finetune(cfg: Config, workdir: str | Path, from_dir: str | Path | None =
     workdir = Path(workdir)
     from_dir = Path(from_dir) if from_dir else find_latest_pretrain(workdir.parent)
     info = _info("finetune", cfg, source=str(from_dir), name=run_name(cfg))
-    root, scenes = load_scenes(cfg.data, verbose=progress)
-    info["data"] = {"root": str(root), "fingerprint": data_fingerprint(scenes)}
+    root, all_scenes = load_scenes(cfg.data, verbose=progress)
+    info["data"] = {"root": str(root), "fingerprint": data_fingerprint(all_scenes)}
     check_workdir(workdir, info)
-    store = ImageStore(scenes, cfg.data.image_size, progress=progress)
+    store = ImageStore(all_scenes, cfg.data.image_size, progress=progress)
+    scenes = holdout_view(all_scenes, cfg.data.holdout_fraction)
     quads = _quadruplets(cfg, workdir, scenes, progress)
     val_pairs = _val_pairs(cfg, workdir, scenes, progress, reuse_from=Path(from_dir))
     aug = cfg.augment
     source = QuadSource.from_quadruplets(store, quads, scenes, cfg.data.frame, aug.swap, cfg.run.seed)
     val = PairSource.from_pairs(store, val_pairs, scenes, cfg.data.frame, False, cfg.run.seed)
-    model = distilled_model(cfg)
+    model = distilled_model(cfg, cfg.finetune.precision)
     aux, has_lv = cfg.aux.name or None, cfg.aux.homoscedastic
     tx = S.make_optimizer(cfg.finetune, has_lv)
     start_vars = None
@@ -187,3 +191,20 @@ def run_finetune(cfg: Config, workdir: str | Path, from_dir: str | Path | None =
         eval_fn=functools.partial(S.distilled_eval_step, model=model), progress=progress)
     with WorkdirLock(workdir):
         return trainer.run(stop_after)
+
+
+def validation_score(workdir: str | Path, head: str = "P1") -> dict:
+    """The last validation line of a workdir (``metrics.jsonl``) for one head, with its ``geometry.pose_score``."""
+    path = Path(workdir) / "metrics.jsonl"
+    vals = [r["val"] for r in map(json.loads, path.read_text().splitlines()) if "val" in r] if path.is_file() else []
+    if not vals or f"{head}_t" not in vals[-1]:
+        raise WorkdirError(f"{workdir}: no validation line for {head} in metrics.jsonl (has it finished training?)")
+    t, r = vals[-1][f"{head}_t"], vals[-1][f"{head}_r"]
+    return {"workdir": str(workdir), "t_median_m": t, "r_median_deg": r, "score": float(G.pose_score(t, r))}
+
+
+def select_pretrain(workdirs: list[str | Path]) -> tuple[Path, list[dict]]:
+    """The pretraining run whose P1 (the head that distillation keeps) scores best on its validation pairs."""
+    scores = [validation_score(wd, "P1") for wd in workdirs]
+    best = min(scores, key=lambda s: s["score"])
+    return Path(best["workdir"]), scores

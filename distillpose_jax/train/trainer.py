@@ -15,6 +15,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from tensorboardX import SummaryWriter
 from tqdm.auto import tqdm
 
 from distillpose_jax import parallel
@@ -22,7 +23,6 @@ from distillpose_jax.checkpoint import WorkdirError, checkpoint_manager, flat_di
 from distillpose_jax.config import Config
 from distillpose_jax.data.pipeline import EpochSampler, PairSource, padded_batches
 from distillpose_jax.train import steps as S
-from distillpose_jax.train.tensorboard import SummaryWriter
 
 
 class TrainingDivergedError(RuntimeError):
@@ -80,7 +80,9 @@ class Trainer:
             f.write(json.dumps(record) + "\n")
         if tb is not None:
             scalars = {k: v for k, v in flat_dict(record).items() if isinstance(v, (int, float)) and k not in ("step", "epoch")}
-            tb.scalars(record["step"], scalars)
+            for tag, v in scalars.items():
+                tb.add_scalar(tag, v, record["step"])
+            tb.flush()
 
     def _save(self, mgr, state, step: int, extra: dict) -> None:
         epoch, in_epoch = self.sampler.position(step)
@@ -131,10 +133,11 @@ class Trainer:
         step = int(jax.device_get(state.step))
         total = self.opt_cfg.steps
         spe = self.sampler.steps_per_epoch
+        self._say(f"device: {parallel.describe_devices(list(self.mesh.devices.flat))}; precision {self.opt_cfg.precision}")
         self._say(f"{total} steps planned (batch {self.opt_cfg.batch_size}, {len(self.source)} {self.items}, "
                   f"{spe} steps per pass = {total / spe:.1f} passes)" + (f"; {total - step} to go" if step else "")
                   + (f"; time budget {self.opt_cfg.time_budget_s:.0f} s" if self.opt_cfg.time_budget_s else ""))
-        tb = SummaryWriter(self.workdir / "tb") if jax.process_index() == 0 else None
+        tb = SummaryWriter(str(self.workdir / "tb")) if jax.process_index() == 0 else None
         acc, last_log_t, last_log_step = None, time.perf_counter(), step
         start_t, start_step = time.perf_counter(), step
         ran, val, stopped, warm_t = 0, None, None, time.perf_counter()

@@ -15,3 +15,20 @@ def test_xla_flag_study_reports_time_and_difference_and_failures():
     # The patch-matmul lowering is the same arithmetic in another order: close, not bitwise.
     assert res["im2col"]["max_rel_diff_vs_reference"] < 1e-5
     assert isinstance(res["bogus"], str) and res["bogus"].startswith("failed")
+
+
+def test_gpu_section_skips_on_cpu_and_runs_small_when_forced():
+    import jax
+
+    from tools.benchmark import gpu_section, main
+
+    if jax.default_backend() == "cpu":
+        assert gpu_section()["skipped"].startswith("no GPU")
+    res = gpu_section(force=True, size=32, pre_batch=4, ft_batch=2, n_db=64, encoder_batch=8)
+    assert res["localize_distillpose_ms_batch1"] > 0 and res["localize_nnnet_ms_batch1"] > 0
+    for precision in ("float32", "bfloat16"):
+        assert res[f"pretrain_pairs_per_s (batch 4, 32x32, {precision})"] > 0
+        assert res[f"finetune_quadruplets_per_s (batch 2, 32x32, {precision})"] > 0
+        assert f"peak_memory_gb after {precision} training" in res
+    with pytest.raises(SystemExit, match="unknown section"):
+        main(["--section", "nope"])

@@ -50,8 +50,8 @@ def test_nnnet_method_runs_through_localize(pretrained, scene):
 def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
     out = tmp_path / "eval.json"
     r = subprocess.run([sys.executable, str(ROOT / "bin" / "evaluate"), "--pretrain", str(pretrained), "--layer", "1,4",
-                        "--finetune", str(finetuned), "--json", str(out), "--plots", str(tmp_path / "plots")],
-                       capture_output=True, text=True, timeout=900)
+                        "--finetune", str(finetuned), "--json", str(out), "--plots", str(tmp_path / "plots"),
+                        "--tensorboard", str(tmp_path / "tb")], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "Information Retrieval Median Localization Error" in r.stdout and "| L1 (PL+PA+H) |" in r.stdout
     doc = json.loads(out.read_text())
@@ -66,5 +66,19 @@ def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
         np.testing.assert_allclose(row["average"]["regression"]["t_median_m"],
                                    np.mean([s["regression"]["t_median_m"] for s in row["scenes"].values()]))
     assert (tmp_path / "plots" / "error_cdf.png").is_file() and (tmp_path / "plots" / "trajectory_synth00.png").is_file()
+    # TensorBoard's own reader sees the same figures and every plot as an image
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(tmp_path / "tb"), size_guidance={"images": 0})
+    events.Reload()
+    tags = events.Tags()
+    l1 = next(row for row in doc["rows"] if row["name"] == "L1 (PL+PA+H)")
+    (ev,) = events.Scalars("L1_PL_PA_H/regression_t_median_m")
+    np.testing.assert_allclose(ev.value, l1["average"]["regression"]["t_median_m"], rtol=1e-6)
+    (ev,) = events.Scalars("L1_PL_PA_H/head_gain/better_fraction")
+    np.testing.assert_allclose(ev.value, l1["average"]["head_gain"]["better_fraction"], rtol=1e-6)
+    assert {"plots/error_cdf", "plots/head_scatter", "plots/trajectory_synth00"} <= set(tags["images"])
+    (img,) = events.Images("plots/error_cdf")
+    assert img.width > 100 and img.height > 100
 
 

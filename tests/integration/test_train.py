@@ -24,10 +24,16 @@ def test_pretrain_writes_the_workdir(pretrained, tiny_cfg):
     lines = [json.loads(line) for line in (pretrained / "metrics.jsonl").read_text().splitlines()]
     assert any("val" in r and "P4_t" in r["val"] for r in lines)
     assert all(np.isfinite(r["loss"]) for r in lines if "loss" in r)
-    from distillpose_jax.train.tensorboard import read_scalars
-    (event,) = list((pretrained / "tb").glob("events.out.tfevents.*"))
-    tags = {tag for _, tag, _ in read_scalars(event)}
-    assert {"loss", "loss_P1", "pairs_per_s", "val.P1_t"} <= tags
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (_,) = list((pretrained / "tb").glob("events.out.tfevents.*"))
+    events = EventAccumulator(str(pretrained / "tb"))  # TensorBoard's own reader
+    events.Reload()
+    assert {"loss", "loss_P1", "pairs_per_s", "val.P1_t"} <= set(events.Tags()["scalars"])
+    loss_steps = [e.step for e in events.Scalars("loss")]
+    assert loss_steps == sorted(loss_steps) and loss_steps[-1] <= 24
+    logged = [r for r in lines if "loss" in r]
+    np.testing.assert_allclose([e.value for e in events.Scalars("loss")], [r["loss"] for r in logged], rtol=1e-6)
 
 
 @pytest.mark.slow

@@ -53,3 +53,36 @@ def test_stage_identity_holds_only_what_the_stage_reads():
     assert checkpoint.identity("finetune", to_dict(cfg)) != checkpoint.identity("finetune", to_dict(other))
     moved = apply_overrides(cfg, ["data.root=/elsewhere"])
     assert checkpoint.identity("pretrain", to_dict(cfg)) != checkpoint.identity("pretrain", to_dict(moved))
+    seeds = apply_overrides(cfg, ["data.holdout_fraction=0.1"])
+    assert checkpoint.identity("pretrain", to_dict(seeds)) != checkpoint.identity("pretrain", to_dict(cfg))
+    # the study's seed count is not a workdir's identity: each seed's workdir is a plain run
+    many = apply_overrides(seeds, ["run.pretrain_seeds=3"])
+    assert checkpoint.identity("pretrain", to_dict(many)) == checkpoint.identity("pretrain", to_dict(seeds))
+
+
+def test_a_workdir_from_before_a_new_field_still_resumes(tmp_path):
+    """run.json written before a config field existed compares as that field's default, not as a change."""
+    import json
+
+    cfg = load_config("tiny")
+    info = {"stage": "pretrain", "config": to_dict(cfg)}
+    old = json.loads(json.dumps(info))
+    del old["config"]["data"]["holdout_fraction"], old["config"]["pretrain"]["precision"]
+    (tmp_path / "checkpoints" / "5").mkdir(parents=True)
+    (tmp_path / "run.json").write_text(json.dumps(old))
+    checkpoint.check_workdir(tmp_path, info)  # no error
+    changed = {"stage": "pretrain", "config": to_dict(apply_overrides(cfg, ["pretrain.precision=bfloat16"]))}
+    with pytest.raises(checkpoint.WorkdirError, match=r"pretrain.precision: 'float32' -> 'bfloat16'"):
+        checkpoint.check_workdir(tmp_path, changed)
+
+
+def test_seed_selection_needs_held_out_training_frames():
+    cfg = load_config("tiny")
+    with pytest.raises(ConfigError, match=r"^run.pretrain_seeds > 1 selects a seed on the validation pairs; with "
+                                          r"data.holdout_fraction=0 those are test frames"):
+        apply_overrides(cfg, ["run.pretrain_seeds=2"])
+    with pytest.raises(ConfigError, match=r"^data.holdout_fraction must be in \[0, 0.5\), got 0.5$"):
+        apply_overrides(cfg, ["data.holdout_fraction=0.5"])
+    with pytest.raises(ConfigError, match=r"^run.pretrain_seeds must be >= 1, got 0$"):
+        apply_overrides(cfg, ["run.pretrain_seeds=0"])
+    assert apply_overrides(cfg, ["data.holdout_fraction=0.1", "run.pretrain_seeds=2"]).run.pretrain_seeds == 2

@@ -97,6 +97,29 @@ def test_generated_nnnet_pairs(tiny_synthetic, tmp_path):
     assert not np.any((np.linalg.norm(lst.t, axis=1) < cfg.min_translation_m) & (rot < cfg.min_rotation_deg))
 
 
+def test_holdout_view_keeps_test_frames_out_of_training_and_validation(tiny_synthetic):
+    from distillpose_jax.data.resolve import holdout_view
+
+    scenes = load_dataset(tiny_synthetic)
+    assert holdout_view(scenes, 0.0) is scenes
+    view = holdout_view(scenes, 0.25)
+    for name, sc in scenes.items():
+        v = view[name]
+        test_names = {f.name for f in sc.test}
+        assert not test_names & {f.name for f in v.train + v.test}  # real queries never seen
+        assert {f.name for f in v.train} | {f.name for f in v.test} == {f.name for f in sc.train}
+        for seq in {f.sequence for f in sc.train}:
+            idx = sorted(f.index for f in sc.train if f.sequence == seq)
+            held = sorted(f.index for f in v.test if f.sequence == seq)
+            assert held == idx[len(idx) - int(np.ceil(0.25 * len(idx))):]  # the last quarter of each sequence
+    cfg = mining.NNNetPairConfig(pairs_per_frame=1, candidates=31, min_overlap=0.1, stride=4)
+    val = mining.make_nnnet_pairs(view, cfg, progress=False, query_split="test")
+    train = mining.make_nnnet_pairs(view, cfg, progress=False)
+    held = {(n, f.name) for n, sc in view.items() for f in sc.test}
+    assert len(val) and all((s, q) in held and (s, d) not in held for s, d, q in zip(val.scenes, val.db, val.query))
+    assert not any((s, a) in held or (s, b) in held for s, a, b in zip(train.scenes, train.db, train.query))
+
+
 def test_quadruplet_thresholds_and_round_trip(tiny_synthetic, tmp_path):
     scenes = load_dataset(tiny_synthetic)
     quads, skipped = mining.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)

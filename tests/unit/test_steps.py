@@ -44,6 +44,38 @@ def test_loss_decreases_on_a_fixed_batch():
 
 
 
+def test_bfloat16_mixed_precision_keeps_float32_weights_and_finite_losses():
+    """pretrain.precision='bfloat16': same variables, float32 params / BN statistics / heads, loss near float32's."""
+    batch = _pair_batch()
+    x = batch["img_db"][:1]
+    f32, bf16 = LayerwiseModel(), LayerwiseModel(dtype=jnp.bfloat16)
+    v = f32.init(jax.random.key(0), x, x)
+    chex.assert_trees_all_equal_shapes_and_dtypes(v, bf16.init(jax.random.key(0), x, x))
+    out = bf16.apply(v, batch["img_db"], batch["img_q"])
+    for f in out["features_db"]:
+        chex.assert_type(f, jnp.float32)
+    chex.assert_shape([t for t, _ in out["poses"]], (4, 3))
+    chex.assert_type([q for _, q in out["poses"]], jnp.float32)
+    losses = {}
+    for name, model in (("f32", f32), ("bf16", bf16)):
+        state = S.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
+                                    tx=S.make_optimizer(OptimConfig(lr=1e-3)))
+        state, m = jax.jit(lambda s, b, model=model: S.pretrain_step(s, b, model=model, beta=1.0, augment_cfg=None))(
+            state, batch)
+        chex.assert_trees_all_equal_dtypes(state.params, {"model": v["params"]})  # float32 master weights
+        chex.assert_trees_all_equal_dtypes(state.batch_stats, v["batch_stats"])
+        chex.assert_tree_all_finite((state.params, state.batch_stats, m["loss"]))
+        losses[name] = float(m["loss"])
+    np.testing.assert_allclose(losses["bf16"], losses["f32"], rtol=5e-2)
+
+
+def test_precision_is_validated():
+    from distillpose_jax.config import ConfigError, apply_overrides, load_config
+
+    assert apply_overrides(load_config("tiny"), ["finetune.precision=bfloat16"]).finetune.precision == "bfloat16"
+    with pytest.raises(ConfigError, match=r"^pretrain.precision must be one of float32, bfloat16, got 'float16'$"):
+        apply_overrides(load_config("tiny"), ["pretrain.precision=float16"])
+
 
 class FinetuneStepJit(chex.TestCase):
     @chex.variants(with_jit=True, without_jit=True)
