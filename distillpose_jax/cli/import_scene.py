@@ -1,4 +1,5 @@
-"""``bin/import-scene``: a capture (TUM RGB-D sequence, nerfstudio dataset) -> one scene in the 7-Scenes layout."""
+"""``bin/import-scene``: a capture (TUM RGB-D sequence, nerfstudio dataset, COLMAP model) -> one scene in the
+7-Scenes layout."""
 
 from __future__ import annotations
 
@@ -13,11 +14,13 @@ from distillpose_jax.data.importers import IMPORTERS, TUM_DEFAULT_INTRINSICS
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="import-scene", description=__doc__)
     ap.add_argument("--from", dest="fmt", required=True, choices=sorted(IMPORTERS))
-    ap.add_argument("src", help="TUM sequence folder, or nerfstudio folder / transforms.json")
+    ap.add_argument("src", help="TUM sequence folder, nerfstudio folder / transforms.json, or COLMAP model folder (sparse/0)")
     ap.add_argument("--out", required=True, help="ROOT/SCENE to write (then train with --data ROOT)")
     ap.add_argument("--test-every", type=int, default=10, help="every N-th frame (capture order) becomes a query")
     ap.add_argument("--max-difference", type=float, default=0.02, help="TUM: timestamp tolerance in seconds")
     ap.add_argument("--intrinsics", help="TUM: fx,fy,cx,cy (default: the benchmark's 525,525,319.5,239.5)")
+    ap.add_argument("--images", help="COLMAP: the image folder (default: MODEL/../../images)")
+    ap.add_argument("--scale", type=float, default=1.0, help="COLMAP: metres per model unit (default 1)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
@@ -35,6 +38,8 @@ def main(argv=None) -> None:
             kw["intrinsics"] = vals
         else:
             kw["intrinsics"] = TUM_DEFAULT_INTRINSICS
+    if args.fmt == "colmap":
+        kw.update(images=args.images, scale=args.scale)
     report = IMPORTERS[args.fmt](args.src, out, **kw)
     print(f"wrote {out}: {report['frames']} frames ({report['train']} train in seq-01, {report['test']} test in seq-02)")
     print(f"convention: {report['convention']}")

@@ -1,4 +1,4 @@
-"""Capture formats -> the 7-Scenes layout: TUM RGB-D sequences and nerfstudio ``transforms.json``.
+"""Capture formats -> the 7-Scenes layout: TUM RGB-D sequences, nerfstudio ``transforms.json``, COLMAP models.
 
 Each importer writes ``OUT/seq-01`` (training frames) and ``OUT/seq-02`` (test frames, every ``test_every``-th
 frame in capture order), ``TrainSplit.txt`` / ``TestSplit.txt``, ``intrinsics.json``, and per frame
@@ -15,6 +15,17 @@ it converted, the convention change it applied and every frame it skipped with t
   -> OpenCV (x right, y down, z forward): ``c2w_cv = c2w_gl @ diag(1, -1, -1, 1)``. Intrinsics ``fl_x fl_y cx cy
   w h`` (global or per frame; per-frame values must agree). Depth (``depth_file_path``) is read as uint16 in
   ``depth_unit_scale_factor`` metres per unit (nerfstudio's default 1e-3).
+* COLMAP: a sparse model (``cameras``, ``images``, ``points3D``, ``.txt`` or ``.bin``; read with pycolmap) and
+  its image folder. COLMAP stores world-to-camera poses (``QW QX QY QZ TX TY TZ``); they are inverted, and
+  multiplied by ``scale`` (metres per model unit: an SfM model's scale is arbitrary unless it was
+  georegistered). COLMAP's pixel centres are at +0.5 (its principal point is measured from the image corner),
+  so ``cx, cy`` lose 0.5. Only undistorted models (PINHOLE, SIMPLE_PINHOLE, one camera) are accepted: run
+  ``colmap image_undistorter`` first. There is no depth; each frame gets a sparse depth map instead, the
+  camera-frame depth of every 3D point the image observes at the pixel where it observes it, and
+  ``intrinsics.json`` says ``"depth": "sparse"``. Frustum overlaps for mining are then the fraction of image
+  a's observed points that project inside image b (the depth formula evaluated at those points only), which
+  is what a dense depth map gives at its sampled pixels, restricted to textured, triangulated places: it ignores
+  walls without features and counts a point that is occluded in b as visible.
 """
 
 from __future__ import annotations
@@ -88,7 +99,7 @@ def _write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, d
 
 
 def _write_scene(out: Path, frames: list[tuple[Path, np.ndarray, np.ndarray | None]], intr: Intrinsics,
-                 test_every: int) -> dict:
+                 test_every: int, sparse_depth: bool = False) -> dict:
     if test_every < 2:
         raise DatasetError(f"--test-every must be >= 2 (every N-th frame becomes a query), got {test_every}")
     if not frames:
@@ -103,7 +114,7 @@ def _write_scene(out: Path, frames: list[tuple[Path, np.ndarray, np.ndarray | No
             _write_frame(d, i, color, pose, depth)
     (out / "TrainSplit.txt").write_text("sequence1\n")
     (out / "TestSplit.txt").write_text("sequence2\n")
-    write_intrinsics(out, intr)
+    write_intrinsics(out, intr, sparse_depth)
     return {"train": len(seqs["seq-01"]), "test": len(seqs["seq-02"])}
 
 
@@ -200,4 +211,79 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10) ->
             "convention": "camera-to-world OpenGL axes -> OpenCV (c2w @ diag(1, -1, -1, 1)); depth to millimetres"}
 
 
-IMPORTERS = {"tum": import_tum, "nerfstudio": import_nerfstudio}
+COLMAP_PINHOLE = {"PINHOLE": lambda p: (p[0], p[1], p[2], p[3]), "SIMPLE_PINHOLE": lambda p: (p[0], p[0], p[1], p[2])}
+
+
+def import_colmap(src: str | Path, out: str | Path, test_every: int = 10, images: str | Path | None = None,
+                  scale: float = 1.0) -> dict:
+    """A COLMAP sparse model folder -> ``out`` in the 7-Scenes layout with sparse depth; returns the report.
+
+    ``images``: the image folder the model's image names are relative to (default: ``src/../../images``,
+    COLMAP's ``project/sparse/0`` + ``project/images``). Frames are written in image-name order.
+    """
+    import pycolmap  # the maintained reader of both model formats; only this importer needs it
+
+    src, out = Path(src), Path(out)
+    if not src.is_dir():
+        raise DatasetError(f"{src}: not a folder (a COLMAP model folder has cameras, images and points3D .txt or .bin)")
+    found = [n for n in ("cameras", "images", "points3D") if (src / f"{n}.bin").is_file() or (src / f"{n}.txt").is_file()]
+    if len(found) < 3:
+        missing = sorted({"cameras", "images", "points3D"} - set(found))
+        raise DatasetError(f"{src}: {', '.join(m + '.bin/.txt' for m in missing)} not found (a COLMAP sparse model)")
+    if not (np.isfinite(scale) and scale > 0):
+        raise DatasetError(f"--scale must be a positive number of metres per model unit, got {scale}")
+    try:
+        rec = pycolmap.Reconstruction(str(src))
+    except Exception as e:  # pycolmap raises plain RuntimeError / ValueError on malformed files
+        raise DatasetError(f"{src}: pycolmap could not read the model ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+    img_dir = Path(images) if images else src.parent.parent / "images"
+    if not img_dir.is_dir():
+        raise DatasetError(f"{img_dir}: image folder not found (pass --images DIR)")
+    cams = {cid: cam for cid, cam in rec.cameras.items()}
+    if not cams:
+        raise DatasetError(f"{src}: the model has no camera")
+    intr = None
+    for cid, cam in cams.items():
+        if cam.model_name not in COLMAP_PINHOLE:
+            raise DatasetError(f"{src}: camera {cid} is {cam.model_name}; only undistorted PINHOLE / SIMPLE_PINHOLE "
+                               "models can be imported (run colmap image_undistorter first)")
+        fx, fy, cx, cy = (float(v) for v in COLMAP_PINHOLE[cam.model_name](cam.params))
+        this = Intrinsics(fx, fy, cx - 0.5, cy - 0.5, int(cam.width), int(cam.height))
+        if intr is not None and this != intr:
+            raise DatasetError(f"{src}: cameras differ ({intr} vs {this}); one camera per scene")
+        intr = this
+    points = {pid: np.asarray(p.xyz, np.float64) for pid, p in rec.points3D.items()}
+    frames, skipped, n_obs = [], [], []
+    for img in sorted(rec.images.values(), key=lambda im: im.name):
+        if not img.has_pose:
+            skipped.append(f"{img.name}: not registered in the model (no pose)")
+            continue
+        color = img_dir / img.name
+        if not color.is_file():
+            raise DatasetError(f"{color}: named in {src / 'images'} but not found in the image folder")
+        cw = np.asarray(img.cam_from_world().matrix(), np.float64)  # 3x4 world -> camera
+        r_cw, t_cw = cw[:, :3], cw[:, 3]
+        pose = np.eye(4)
+        pose[:3, :3] = r_cw.T
+        pose[:3, 3] = -r_cw.T @ t_cw * scale
+        depth = np.zeros((intr.height, intr.width), np.float64)
+        obs = [(p2.xy, points[p2.point3D_id]) for p2 in img.points2D if p2.has_point3D() and p2.point3D_id in points]
+        for xy, xyz in obs:
+            z = (r_cw[2] @ xyz + t_cw[2]) * scale
+            u, v = int(np.floor(xy[0])), int(np.floor(xy[1]))  # COLMAP: pixel (u, v) covers [u, u + 1)
+            if z > 0 and 0 <= u < intr.width and 0 <= v < intr.height:
+                mm = z * 1000.0
+                if mm < 65535 and (depth[v, u] == 0 or mm < depth[v, u]):
+                    depth[v, u] = mm
+        n_obs.append(int(np.count_nonzero(depth)))
+        frames.append((color, pose, np.round(depth).astype(np.uint16)))
+    if not frames:
+        raise DatasetError(f"{src}: no registered image; skipped: {skipped[:3]}")
+    counts = _write_scene(out, frames, intr, test_every, sparse_depth=True)
+    return {"format": "colmap", "frames": len(frames), **counts, "skipped": skipped,
+            "convention": f"COLMAP world-to-camera inverted to camera-to-world, times scale {scale:g} m per unit; "
+                          "cx, cy - 0.5 (COLMAP pixel centres at +0.5); sparse depth from the observed 3D points "
+                          f"(median {int(np.median(n_obs))} per frame)"}
+
+
+IMPORTERS = {"tum": import_tum, "nerfstudio": import_nerfstudio, "colmap": import_colmap}

@@ -80,8 +80,21 @@ def scene_depths(scene: Scene, stride: int, assumed_depth_m: float | None = None
         d = load_depth(f.depth_path)
         if d.shape != (intr.height, intr.width):
             raise DatasetError(f"{f.depth_path}: depth is {d.shape[1]}x{d.shape[0]}, intrinsics say {intr.width}x{intr.height}")
-        out[i] = d[::stride, ::stride]
+        out[i] = pool_sparse_depth(d, stride) if scene.sparse_depth else d[::stride, ::stride]
     return out
+
+
+def pool_sparse_depth(depth: np.ndarray, stride: int) -> np.ndarray:
+    """Subsample a sparse depth map (values at a few pixels, 0 elsewhere) by cells of ``stride``: each cell
+    keeps its nearest valid value, so an observed point is never lost between the sampled pixels. The
+    overlap then projects it from the cell's sampled pixel, at most ``stride`` pixels from where it was seen."""
+    h, w = depth.shape
+    hh, ww = len(range(0, h, stride)), len(range(0, w, stride))
+    padded = np.zeros((hh * stride, ww * stride), np.float32)
+    padded[:h, :w] = np.where(np.isfinite(depth) & (depth > 0), depth, 0)
+    cells = padded.reshape(hh, stride, ww, stride).transpose(0, 2, 1, 3).reshape(hh, ww, -1)
+    near = np.where(cells > 0, cells, np.inf).min(-1)
+    return np.where(np.isfinite(near), near, 0).astype(np.float32)
 
 
 @functools.partial(jax.jit, static_argnames=("image_size", "stride"))

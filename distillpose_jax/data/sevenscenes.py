@@ -7,7 +7,11 @@ Layout (per scene folder)::
     scene/seq-XX/frame-XXXXXX.color.png   RGB
     scene/seq-XX/frame-XXXXXX.depth.png   uint16 millimetres, 0 and 65535 invalid
     scene/seq-XX/frame-XXXXXX.pose.txt    4x4 camera-to-world, metres
-    scene/intrinsics.json             optional: {"fx","fy","cx","cy","width","height"}
+    scene/intrinsics.json             optional: {"fx","fy","cx","cy","width","height"[, "depth": "sparse"]}
+
+``"depth": "sparse"`` marks depth maps that hold values only at a few pixels (the observed 3D points of a
+COLMAP model, written by ``bin/import-scene --from colmap``); mining then pools each sampling cell instead
+of reading one pixel of it.
 
 Every problem with the files raises ``DatasetError`` naming the file and the
 problem, never a bare OpenCV or numpy traceback.
@@ -91,6 +95,7 @@ class Scene:
     intrinsics: Intrinsics
     train: list[Frame]
     test: list[Frame]
+    sparse_depth: bool = False  # depth only at the observed points of a sparse model (intrinsics.json "depth")
 
     def frames(self, split: str) -> list[Frame]:
         if split not in SPLIT_FILES:
@@ -200,8 +205,20 @@ def read_intrinsics(scene_dir: str | os.PathLike, default: Intrinsics | None = N
     return intr
 
 
-def write_intrinsics(scene_dir: str | os.PathLike, intr: Intrinsics) -> None:
-    (Path(scene_dir) / "intrinsics.json").write_text(json.dumps(dataclasses.asdict(intr), indent=1) + "\n")
+def write_intrinsics(scene_dir: str | os.PathLike, intr: Intrinsics, sparse_depth: bool = False) -> None:
+    d = dataclasses.asdict(intr) | ({"depth": "sparse"} if sparse_depth else {})
+    (Path(scene_dir) / "intrinsics.json").write_text(json.dumps(d, indent=1) + "\n")
+
+
+def read_depth_kind(scene_dir: str | os.PathLike) -> bool:
+    """Whether ``intrinsics.json`` marks the scene's depth as sparse (``"depth": "sparse"``)."""
+    path = Path(scene_dir) / "intrinsics.json"
+    if not path.is_file():
+        return False
+    kind = json.loads(path.read_text()).get("depth", "dense")
+    if kind not in ("dense", "sparse"):
+        raise DatasetError(f"{path}: \"depth\" must be \"dense\" or \"sparse\", got {kind!r}")
+    return kind == "sparse"
 
 
 def load_sequence(scene_dir: str | os.PathLike, scene: str, sequence: str) -> list[Frame]:
@@ -241,7 +258,8 @@ def load_scene(root: str | os.PathLike, scene: str, intrinsics: Intrinsics | Non
     splits = {}
     for split, fname in SPLIT_FILES.items():
         splits[split] = [f for seq in read_split(scene_dir / fname) for f in load_sequence(scene_dir, scene, seq)]
-    return Scene(name=scene, root=str(scene_dir), intrinsics=intr, train=splits["train"], test=splits["test"])
+    return Scene(name=scene, root=str(scene_dir), intrinsics=intr, train=splits["train"], test=splits["test"],
+                 sparse_depth=read_depth_kind(scene_dir))
 
 
 def list_scenes(root: str | os.PathLike) -> list[str]:

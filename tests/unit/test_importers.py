@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from distillpose_jax.data import DatasetError, load_dataset, load_depth, load_scene
-from distillpose_jax.data.importers import OPENGL_TO_OPENCV, associate, import_nerfstudio, import_tum
+from distillpose_jax.data.importers import OPENGL_TO_OPENCV, associate, import_colmap, import_nerfstudio, import_tum
 from distillpose_jax.geometry import rotmat_to_quat
 
 
@@ -101,3 +101,95 @@ def test_nerfstudio_round_trip_and_bad_inputs(tiny_synthetic, tmp_path):
     (tmp_path / "ns" / "transforms.json").write_text("{}")
     with pytest.raises(DatasetError, match=r"transforms.json: expected JSON with a 'frames' list"):
         import_nerfstudio(tmp_path / "ns", tmp_path / "o2")
+
+
+def _write_colmap(scene, frames, d, binary=False, every=7, model="PINHOLE"):
+    """The generator's frames as a COLMAP model written by pycolmap: one 3D point per sampled pixel with depth,
+    observed by its own image at that pixel (COLMAP pixel centres at +0.5)."""
+    pycolmap = pytest.importorskip("pycolmap")
+    (d / "images").mkdir(parents=True)
+    (d / "sparse" / "0").mkdir(parents=True)
+    i = scene.intrinsics
+    params = [i.fx, i.fy, i.cx + 0.5, i.cy + 0.5] if model == "PINHOLE" else [i.fx, i.cx + 0.5, i.cy + 0.5, 0.01]
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(camera_id=1, model=model, width=i.width, height=i.height,
+                                                    params=np.array(params)))
+    k_inv = np.linalg.inv(i.K)
+    observed = []
+    for k, f in enumerate(frames):
+        name = f"{k:04d}.png"
+        shutil.copyfile(f.color_path, d / "images" / name)
+        depth = load_depth(f.depth_path)
+        vs, us = np.mgrid[0 : i.height : every, 0 : i.width : every]
+        keep = depth[vs, us] > 0
+        us, vs = us[keep], vs[keep]
+        pts = [pycolmap.Point2D(np.array([u + 0.5, v + 0.5])) for u, v in zip(us, vs)]
+        w2c = np.linalg.inv(f.pose)
+        img = pycolmap.Image(name=name, points2D=pycolmap.Point2DList(pts), camera_id=1, image_id=k + 1)
+        rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(w2c[:3, :4]))
+        for j, (u, v) in enumerate(zip(us, vs)):
+            x_cam = depth[v, u] * (k_inv @ [u, v, 1.0])
+            xyz = f.pose[:3, :3] @ x_cam + f.pose[:3, 3]
+            pid = rec.add_point3D(xyz, pycolmap.Track())
+            rec.add_observation(pid, pycolmap.TrackElement(k + 1, j))
+        observed.append((us, vs, depth[vs, us]))
+    (rec.write_binary if binary else rec.write_text)(str(d / "sparse" / "0"))
+    return observed
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_colmap_round_trip_with_sparse_depth(tiny_synthetic, tmp_path, binary):
+    from distillpose_jax.data import mining
+    from distillpose_jax.geometry import overlap_from_sampled_depth
+
+    scene, frames = _frames(tiny_synthetic)
+    observed = _write_colmap(scene, frames, tmp_path / "proj", binary)
+    report = import_colmap(tmp_path / "proj" / "sparse" / "0", tmp_path / "root" / "mine", test_every=4)
+    assert report["frames"] == len(frames) and not report["skipped"] and "inverted" in report["convention"]
+    back = load_scene(tmp_path / "root", "mine")
+    assert back.sparse_depth and back.intrinsics == scene.intrinsics
+    src = [k for k in range(len(frames)) if k % 4 != 3] + [k for k in range(len(frames)) if k % 4 == 3]
+    for k, b in zip(src, back.train + back.test):  # image-name order = capture order
+        np.testing.assert_allclose(b.pose, frames[k].pose, atol=1e-6)
+        us, vs, z = observed[k]
+        d = load_depth(b.depth_path)
+        np.testing.assert_allclose(d[vs, us], z, atol=1e-3)  # the observed points' depth, to the millimetre
+        assert np.count_nonzero(d) == len(us)
+    # Mining pools sparse cells: overlaps from the points agree with the dense depth they were sampled from.
+    a, c = back.train[0], back.train[3]
+    K = back.intrinsics.K
+    sparse = mining.pool_sparse_depth(load_depth(a.depth_path), 8)
+    dense = load_depth(frames[src[0]].depth_path)[::8, ::8]
+    o_sparse = float(overlap_from_sampled_depth(sparse, a.pose, c.pose, K, back.intrinsics.image_size, 8))
+    o_dense = float(overlap_from_sampled_depth(dense, a.pose, c.pose, K, back.intrinsics.image_size, 8))
+    assert abs(o_sparse - o_dense) < 0.1, (o_sparse, o_dense)
+
+
+def test_pool_sparse_depth_keeps_every_isolated_point():
+    from distillpose_jax.data.mining import pool_sparse_depth
+
+    d = np.zeros((20, 30), np.float32)
+    d[3, 5], d[3, 6], d[17, 29] = 2.0, 1.5, 4.0  # two in one cell: the nearer is kept
+    out = pool_sparse_depth(d, 8)
+    assert out.shape == (3, 4) and out[0, 0] == 1.5 and out[2, 3] == 4.0 and np.count_nonzero(out) == 2
+
+
+def test_colmap_bad_inputs(tiny_synthetic, tmp_path):
+    scene, frames = _frames(tiny_synthetic)
+    _write_colmap(scene, frames[:4], tmp_path / "proj")
+    model = tmp_path / "proj" / "sparse" / "0"
+    with pytest.raises(DatasetError, match=r"nopts: points3D.bin/.txt not found \(a COLMAP sparse model\)$"):
+        shutil.copytree(model, tmp_path / "nopts")
+        (tmp_path / "nopts" / "points3D.txt").unlink()
+        import_colmap(tmp_path / "nopts", tmp_path / "o1", images=tmp_path / "proj" / "images")
+    with pytest.raises(DatasetError, match=r"--scale must be a positive number of metres per model unit, got -1"):
+        import_colmap(model, tmp_path / "o2", scale=-1)
+    (tmp_path / "proj" / "images" / "0002.png").unlink()
+    with pytest.raises(DatasetError, match=r"images/0002.png: named in .*images but not found in the image folder$"):
+        import_colmap(model, tmp_path / "o3")
+    _write_colmap(scene, frames[:2], tmp_path / "radial", model="SIMPLE_RADIAL")
+    with pytest.raises(DatasetError, match=r"camera 1 is SIMPLE_RADIAL; only undistorted PINHOLE / SIMPLE_PINHOLE "
+                                           r"models can be imported \(run colmap image_undistorter first\)$"):
+        import_colmap(tmp_path / "radial" / "sparse" / "0", tmp_path / "o4")
+    with pytest.raises(DatasetError, match=r"nowhere: image folder not found \(pass --images DIR\)$"):
+        import_colmap(model, tmp_path / "o5", images=tmp_path / "nowhere")
