@@ -48,12 +48,14 @@ def normalize_images(x: jax.Array) -> jax.Array:
 
 
 def max_pool_3x3_s2(x: jax.Array) -> jax.Array:
-    """torchvision's MaxPool2d(3, 2, padding=1): pad with -inf, then a VALID pool.
+    """torchvision's MaxPool2d(3, 2, padding=1) on a non-negative input (it follows a ReLU): pad, then VALID.
 
-    Explicit -inf padding (rather than ``nn.max_pool(padding=...)``) keeps the
-    graph exactly exportable to ONNX.
+    torchvision pads with -inf; on a ReLU output every window holds a real value >= 0, so padding with 0
+    gives the same maximum. Explicit padding (rather than ``nn.max_pool(padding=...)``) keeps the graph
+    exactly exportable to ONNX, and a finite pad value keeps it quantizable (an int8 calibration of a
+    tensor holding -inf has an infinite range).
     """
-    x = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    x = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=0.0)
     return nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
 
 

@@ -263,6 +263,65 @@ def gpu_section(force: bool = False, size: int | None = None, pre_batch: int | N
     return out
 
 
+def int8_study(workdir: str, data: str | None = None, calibration: int = 200) -> dict:
+    """The int8 encoder (``bin/export --int8``) against float32 on a trained model's own scene: same neighbour,
+    final pose medians, descriptor error, ONNX Runtime latency at batch 1 and 32, all measured here."""
+    import onnxruntime as ort
+
+    from distillpose_jax import geometry as G
+    from distillpose_jax.cli.common import scenes_for
+    from distillpose_jax.data.pipeline import ImageStore, network_images
+    from distillpose_jax.inference import load_model
+    from distillpose_jax.inference.export import export, quantize_encoder
+
+    model = load_model(workdir)
+    _, scenes, _ = scenes_for(workdir, data)
+    out = {}
+    with tempfile.TemporaryDirectory() as d:
+        export(model, d)
+        for name, sc in scenes.items():
+            if not sc.test:
+                continue
+            store = ImageStore({name: sc}, model.image_size, progress=False)
+            db_x = network_images(sc.train, model.image_size, store).astype(np.float32)
+            q_x = network_images(sc.test, model.image_size, store).astype(np.float32)
+            pick = np.linspace(0, len(db_x) - 1, min(calibration, len(db_x))).round().astype(int)
+            info = quantize_encoder(d, db_x[pick])
+            opts = ort.SessionOptions()
+            opts.log_severity_level = 3
+            sess = {k: ort.InferenceSession(f"{d}/{f}", opts, providers=["CPUExecutionProvider"])
+                    for k, f in (("float32", "encoder.onnx"), ("int8", "encoder.int8.onnx"))}
+            enc = {k: (lambda x, s=s_: np.concatenate([s.run(None, {"images": x[i : i + 64]})[0]
+                                                        for i in range(0, len(x), 64)])) for k, s_ in sess.items()}
+            desc = {k: (enc[k](db_x), enc[k](q_x)) for k in sess}
+            t_db, q_db = np.stack([f.t for f in sc.train]), np.stack([f.q for f in sc.train])
+            t_true, q_true = np.stack([f.t for f in sc.test]), np.stack([f.q for f in sc.test])
+
+            def pipeline(db_desc, q_desc):
+                idx = np.argmin(np.sum(db_desc**2, 1)[None] - 2 * q_desc @ db_desc.T, 1)
+                t_rel, q_rel = (np.asarray(a) for a in model.relative(db_desc[idx], q_desc))
+                t, q = (np.asarray(a) for a in G.compose_pose(t_db[idx], q_db[idx], t_rel, q_rel, frame=model.frame))
+                return idx, float(np.median(np.asarray(G.translation_error(t, t_true)))), \
+                    float(np.median(np.asarray(G.rotation_error_deg(q, q_true))))
+
+            ref_idx, ref_t, ref_r = pipeline(*desc["float32"])
+            res = {"queries": int(len(q_x)), "descriptor": info, "float32": {"t_median_m": ref_t, "r_median_deg": ref_r}}
+            for label, (dbd, qd) in (("int8 queries, float32 database", (desc["float32"][0], desc["int8"][1])),
+                                     ("int8 queries and database", desc["int8"])):
+                idx, t, r = pipeline(dbd, qd)
+                res[label] = {"same_neighbour_fraction": float(np.mean(idx == ref_idx)), "t_median_m": t,
+                              "r_median_deg": r, "t_median_change": t / ref_t - 1, "r_median_change": r / ref_r - 1}
+            for k, s_ in sess.items():
+                x1, x32 = q_x[:1], q_x[:32]
+                res[f"{k}_ms_batch1"] = 1000 * median_time(lambda s_=s_, x1=x1: s_.run(None, {"images": x1})[0], repeats=50)
+                res[f"{k}_images_per_s_batch32"] = len(x32) / median_time(
+                    lambda s_=s_, x32=x32: s_.run(None, {"images": x32})[0], repeats=10)
+            res["int8_speedup_batch1"] = res["float32_ms_batch1"] / res["int8_ms_batch1"]
+            res["int8_speedup_batch32"] = res["int8_images_per_s_batch32"] / res["float32_images_per_s_batch32"]
+            out[name] = res
+    return out
+
+
 def pipeline_throughput(cfg, n_pairs: int = 2048) -> dict:
     """Pairs/s of the input pipeline alone (memmap gather + labels + swap + device transfer)."""
     s = cfg.data.image_size
@@ -308,7 +367,7 @@ def mining_throughput(n_frames: int = 1000, candidates: int = 100) -> dict:
     return {"mining_1000_frames_100_candidates_s": time.perf_counter() - t}
 
 
-SECTIONS = ("latency", "encoder", "search", "train", "pipeline", "mining", "gpu")
+SECTIONS = ("latency", "encoder", "search", "train", "pipeline", "mining", "gpu", "int8")
 
 
 def main(argv=None) -> None:
@@ -317,6 +376,8 @@ def main(argv=None) -> None:
     ap.add_argument("--skip", default="", help="comma-separated sections to skip: " + ",".join(SECTIONS))
     ap.add_argument("--section", default="", help="run only these comma-separated sections (gpu: the paper-scale "
                     "figures; runs by itself whenever a GPU is the default backend)")
+    ap.add_argument("--workdir", help="section int8: a fine-tuned workdir whose scene the int8 encoder is measured on")
+    ap.add_argument("--data", help="section int8: the dataset (default: the one the workdir was trained on)")
     ap.add_argument("--xla-flags", action="store_true",
                     help="also time the L1 encoder under alternative XLA:CPU flag sets (a fresh process each, ~2 min)")
     args = ap.parse_args(argv)
@@ -326,14 +387,17 @@ def main(argv=None) -> None:
     if unknown:
         raise SystemExit(f"error: unknown section(s) {', '.join(sorted(unknown))}; the sections are {', '.join(SECTIONS)}")
     if not only:
-        only = set(SECTIONS) - ({"gpu"} if jax.default_backend() == "cpu" else set())
+        only = set(SECTIONS) - ({"gpu"} if jax.default_backend() == "cpu" else set()) - ({"int8"} if not args.workdir else set())
+    if "int8" in only and not args.workdir:
+        raise SystemExit("error: section int8 needs --workdir (a fine-tuned workdir and its scene)")
     cfg = load_config()
     res = {"device": device_name(), "jax": jax.__version__}
     res["params"] = param_counts()
     res["matmul_peak_gflops"] = matmul_peak()
     sections = [("latency", lambda: localize_latency()), ("encoder", lambda: encoder_throughput(peak=res["matmul_peak_gflops"])),
                 ("search", nn_search), ("train", lambda: training_throughput(cfg)), ("pipeline", lambda: pipeline_throughput(cfg)),
-                ("mining", mining_throughput), ("gpu", gpu_section)]
+                ("mining", mining_throughput), ("gpu", gpu_section),
+                ("int8", lambda: int8_study(args.workdir, args.data))]
     for name, fn in sections:
         if name in only and name not in skip:
             res[name] = fn()

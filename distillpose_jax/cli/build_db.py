@@ -18,13 +18,16 @@ def main(argv=None) -> None:
     ap.add_argument("--layer", type=int, help="layer of a pretrained model (1-4; NN-Net uses 4)")
     ap.add_argument("--out", required=True, help="database file (.npz)")
     ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--encoder", default="jax", help="jax (default), onnx (ONNX Runtime float32), or an exported "
+                    "encoder file such as EXPORT/encoder.int8.onnx (the database of an int8 deployment)")
     args = ap.parse_args(argv)
     check_output_file(args.out, "--out")
     _, scenes, _ = scenes_for(args.workdir, args.data, args.scene)  # first line: which data
     if args.scene not in scenes:
         raise ConfigError(f"--scene {args.scene!r} is not in the data ({', '.join(scenes)})")
     model = load_model(args.workdir, args.layer)
-    db = build_database(model, scenes[args.scene].frames(args.split), scene=args.scene, batch_size=args.batch_size)
+    db = build_database(model, scenes[args.scene].frames(args.split), scene=args.scene, batch_size=args.batch_size,
+                        encoder=args.encoder)
     db.save(args.out)
     print(f"wrote {args.out}: {len(db)} frames, {db.descriptors.shape[1]}-d descriptors, model {db.fingerprint}")
 

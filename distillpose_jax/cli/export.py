@@ -6,12 +6,13 @@ import argparse
 
 import numpy as np
 
-from distillpose_jax.cli.common import command
-from distillpose_jax.data.pipeline import resize_for_network
+from distillpose_jax.cli.common import command, scenes_for
+from distillpose_jax.config import ConfigError
+from distillpose_jax.data.pipeline import network_images, resize_for_network
 from distillpose_jax.data.sevenscenes import load_color
 from distillpose_jax.inference import load_model
 from distillpose_jax.inference.export import __doc__ as export_doc
-from distillpose_jax.inference.export import export
+from distillpose_jax.inference.export import export, quantize_encoder
 
 
 def main(argv=None) -> None:
@@ -19,12 +20,29 @@ def main(argv=None) -> None:
     ap.add_argument("--workdir", required=True, help="fine-tuned or distilled workdir")
     ap.add_argument("--out", required=True)
     ap.add_argument("--check-images", nargs="*", default=[], help="real images to compare on as well")
+    ap.add_argument("--int8", action="store_true", help="also write encoder.int8.onnx, calibrated on database images")
+    ap.add_argument("--calibration", type=int, default=200,
+                    help="--int8: how many training (database) frames to calibrate on, spread evenly (default 200)")
+    ap.add_argument("--data", help="--int8: dataset to calibrate on (default: the one the model was trained on)")
+    ap.add_argument("--scenes", help="--int8: comma-separated subset of scenes")
     args = ap.parse_args(argv)
     model = load_model(args.workdir)
     real = [resize_for_network(load_color(p), model.image_size) for p in args.check_images]
     meta = export(model, args.out, np.stack(real) if real else None)
     print(f"wrote {args.out}/encoder.onnx, head.onnx, model.json; max |ONNX - JAX| = {meta['max_abs_diff']} "
           f"on {meta['checked_images']} images")
+    if args.int8:
+        _, scenes, _ = scenes_for(args.workdir, args.data, args.scenes)
+        frames = [f for sc in scenes.values() for f in sc.train]
+        if args.calibration < 1 or not frames:
+            raise ConfigError(f"--calibration must be >= 1 and the data must have training frames, got "
+                              f"{args.calibration} and {len(frames)} frames")
+        pick = np.linspace(0, len(frames) - 1, min(args.calibration, len(frames))).round().astype(int)
+        calib = network_images([frames[i] for i in pick], model.image_size)
+        info = quantize_encoder(args.out, calib)
+        print(f"wrote {args.out}/encoder.int8.onnx: calibrated on {info['calibration_images']} database images; "
+              f"descriptor error vs float32 median {info['descriptor_rel_err_median']:.2%}, "
+              f"max {info['descriptor_rel_err_max']:.2%}")
 
 
 cli = command(main)

@@ -111,11 +111,15 @@ class Database:
 
 
 def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequence[str] | None = None,
-                   scene: str = "", batch_size: int = 64, progress: bool = True, store=None) -> Database:
+                   scene: str = "", batch_size: int = 64, progress: bool = True, store=None,
+                   encoder: str = "jax") -> Database:
     """Encode reference frames (``Frame`` objects, or uint8 images with ``poses`` = (t, q)) in batches.
 
     Batches are sharded across all devices. ``store``: an ``ImageStore`` holding the frames at the model's
     input size; frames are then read from its memmap instead of decoding their PNGs (same resize, same pixels).
+    ``encoder``: ``"jax"`` (the reference), ``"onnx"`` (ONNX Runtime, float32), or the path of an exported
+    ONNX encoder of this model, e.g. ``encoder.int8.onnx``: a database for int8 queries should be built by
+    the int8 encoder too (docs/benchmarks.md measures why).
     """
     items = list(frames_or_images) if not isinstance(frames_or_images, np.ndarray) else frames_or_images
     if len(items) == 0:
@@ -135,6 +139,11 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
     n_dev = mesh.devices.size
     batch_size = max(n_dev, batch_size // n_dev * n_dev)
     sharding = parallel.batch_sharded(mesh)
+    embed = lambda x: np.asarray(model.embed_many(jax.device_put(x, sharding)))  # noqa: E731
+    if encoder == "onnx":
+        embed = model.embed_onnx
+    elif encoder != "jax":
+        embed = onnx_file_encoder(encoder)
     out = []
     for start in tqdm(range(0, len(items), batch_size), desc=f"building database{' ' + scene if scene else ''}",
                       unit="batch", disable=not progress, file=sys.stderr):
@@ -143,9 +152,21 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
         imgs = preprocess(imgs, model.image_size)
         n = len(imgs)
         imgs = pad_rows(imgs, batch_size)
-        out.append(np.asarray(model.embed_many(jax.device_put(imgs, sharding)))[:n])
+        out.append(np.asarray(embed(imgs))[:n])
     return Database(np.concatenate(out).astype(np.float32), t, q, list(names), scene, model.fingerprint, model.layer, model)
 
+
+
+def onnx_file_encoder(path: str | Path):
+    """images (B, S, S, 3) -> descriptors with an exported encoder file (``bin/export``, float32 or int8)."""
+    import onnxruntime as ort
+
+    if not Path(path).is_file():
+        raise LocalizeError(f"{path}: encoder file not found (bin/export --int8 writes encoder.int8.onnx)")
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    return lambda x: sess.run(None, {"images": np.asarray(x, np.float32)})[0]
 
 
 def device_arrays(db: Database):

@@ -5,13 +5,16 @@ Writes into ``--out``:
 * ``encoder.onnx``: float32 NHWC images (B, S, S, 3) with values in [0, 255] -> (B, 64) descriptors
   (the ImageNet normalisation is inside the graph);
 * ``head.onnx``: (f_db (B, 64), f_q (B, 64)) -> (t_rel (B, 3), q_rel (B, 4), unit);
-* ``model.json``: image size, relative-pose frame, model fingerprint, and the measured max |ONNX - JAX|.
+* ``model.json``: image size, relative-pose frame, model fingerprint, and the measured max |ONNX - JAX|;
+* with ``--int8``: ``encoder.int8.onnx``, the encoder statically quantized by ONNX Runtime (QDQ, int8
+  per-channel weights, uint8 activations) with ranges calibrated on the scene's own database images, and
+  its measured descriptor error against float32 in ``model.json``.
 
 On a device with only onnxruntime and numpy, ``distillpose_jax/inference/onnx_localize.py`` (stdlib + numpy +
 onnxruntime, copy it next to the models) localizes a query against a database ``.npz`` from
 ``bin/build-db``.
 
-The encoder's max-pool is written as -inf padding + a VALID pool because exporters have been seen to drop
+The encoder's max-pool is written as explicit (zero) padding + a VALID pool because exporters have been seen to drop
 ``nn.max_pool``'s padding silently; the round trip here compares outputs, since a silent mismatch is exactly
 the failure to catch.
 """
@@ -74,6 +77,55 @@ def export(model, out_dir: str | Path, check_images: np.ndarray | None = None) -
             "max_abs_diff": errs, "checked_images": int(len(imgs)), "input": "float32 NHWC RGB in [0, 255]"}
     (out / "model.json").write_text(json.dumps(meta, indent=1) + "\n")
     return meta
+
+
+def quantize_encoder(out_dir: str | Path, calibration: np.ndarray, batch_size: int = 16) -> dict:
+    """``encoder.int8.onnx`` from ``encoder.onnx``: ONNX Runtime's pre-processing (shape inference, graph
+    optimisation), then static QDQ quantization calibrated (min-max) on ``calibration`` (N, S, S, 3) images.
+
+    Returns the descriptor error on the calibration images, max and median over images of
+    ``|f_int8 - f_fp32| / |f_fp32|``, also written into ``model.json``.
+    """
+    import onnxruntime as ort
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    out = Path(out_dir)
+    x = np.asarray(calibration, np.float32)
+    if x.ndim != 4 or not len(x):
+        raise LocalizeError(f"int8 calibration needs a stack of images (N, S, S, 3), got shape {x.shape}")
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.batches = iter([{"images": x[i : i + batch_size]} for i in range(0, len(x), batch_size)])
+
+        def get_next(self):
+            return next(self.batches, None)
+
+    pre = out / "encoder.pre.onnx"
+    quant_pre_process(str(out / "encoder.onnx"), str(pre))
+    try:
+        quantize_static(str(pre), str(out / "encoder.int8.onnx"), Reader(), quant_format=QuantFormat.QDQ,
+                        per_channel=True, weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8)
+    finally:
+        pre.unlink(missing_ok=True)
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    f32 = ort.InferenceSession(str(out / "encoder.onnx"), opts, providers=["CPUExecutionProvider"])
+    i8 = ort.InferenceSession(str(out / "encoder.int8.onnx"), opts, providers=["CPUExecutionProvider"])
+    a = np.concatenate([f32.run(None, {"images": x[i : i + 64]})[0] for i in range(0, len(x), 64)])
+    b = np.concatenate([i8.run(None, {"images": x[i : i + 64]})[0] for i in range(0, len(x), 64)])
+    if not np.isfinite(b).all():
+        raise RuntimeError("the int8 encoder returns non-finite descriptors; calibrate on real images of the scene")
+    rel = np.linalg.norm(b - a, axis=1) / np.maximum(np.linalg.norm(a, axis=1), 1e-12)
+    info = {"calibration_images": int(len(x)), "descriptor_rel_err_max": float(rel.max()),
+            "descriptor_rel_err_median": float(np.median(rel)), "format": "QDQ, int8 per-channel weights, uint8 activations"}
+    meta_path = out / "model.json"
+    if meta_path.is_file():
+        meta = json.loads(meta_path.read_text())
+        meta["int8"] = info
+        meta_path.write_text(json.dumps(meta, indent=1) + "\n")
+    return info
 
 
 def verify(out: Path, imgs: np.ndarray, enc_ref, head_ref) -> dict:

@@ -1,6 +1,7 @@
 """Localize with only numpy and onnxruntime (no JAX): copy this file next to an ``bin/export`` folder.
 
     python onnx_localize.py EXPORT_DIR DB.npz image.png      # needs opencv-python-headless for reading images
+    python onnx_localize.py --int8 EXPORT_DIR DB.npz image.png   # the int8 encoder (bin/export --int8)
 
 Same pipeline as ``distillpose_jax.localize``: resize (INTER_AREA) to the model size, encode, L2 nearest
 neighbour over the database descriptors, the head on [f_db, f_q], compose with the neighbour's pose
@@ -32,12 +33,12 @@ def rotate(q, v):
 
 
 class OnnxLocalizer:
-    def __init__(self, export_dir: str | Path, db_path: str | Path):
+    def __init__(self, export_dir: str | Path, db_path: str | Path, encoder: str = "encoder.onnx"):
         import onnxruntime as ort
 
         d = Path(export_dir)
         self.meta = json.loads((d / "model.json").read_text())
-        self.enc = ort.InferenceSession(str(d / "encoder.onnx"), providers=["CPUExecutionProvider"])
+        self.enc = ort.InferenceSession(str(d / encoder), providers=["CPUExecutionProvider"])
         self.head = ort.InferenceSession(str(d / "head.onnx"), providers=["CPUExecutionProvider"])
         with np.load(db_path) as z:
             db_meta = json.loads(z["meta"].tobytes().decode())
@@ -63,7 +64,10 @@ class OnnxLocalizer:
 if __name__ == "__main__":
     import cv2
 
-    loc = OnnxLocalizer(sys.argv[1], sys.argv[2])
-    for path in sys.argv[3:]:
+    args = sys.argv[1:]
+    int8 = "--int8" in args
+    args = [a for a in args if a != "--int8"]
+    loc = OnnxLocalizer(args[0], args[1], "encoder.int8.onnx" if int8 else "encoder.onnx")
+    for path in args[2:]:
         t, q, name = loc(cv2.cvtColor(cv2.imread(path), cv2.COLOR_BGR2RGB))
         print(f"{path}: t = {np.round(t, 4).tolist()} q = {np.round(q, 4).tolist()} (neighbour {name})")

@@ -64,3 +64,36 @@ def test_onnx_backend_of_nnnet_matches_jax(pretrained, tmp_path, monkeypatch):
     # Triangulating near-parallel rays amplifies the ~1e-6 descriptor differences (seen: 1e-4 on a 9.9 m centre).
     np.testing.assert_allclose(got.t, ref.t, atol=1e-3)
     np.testing.assert_allclose(np.abs(np.sum(got.q * ref.q, -1)), 1.0, atol=1e-5)
+
+
+def test_int8_export_calibrates_on_the_scene_and_serves_both_paths(finetuned, tmp_path):
+    """bin/export --int8 writes a finite int8 encoder close to float32; an int8 database and onnx_localize --int8."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from distillpose_jax.inference.onnx_localize import OnnxLocalizer
+
+    root = Path(__file__).resolve().parents[2]
+    out = tmp_path / "onnx"
+    r = subprocess.run([sys.executable, str(root / "bin" / "export"), "--workdir", str(finetuned), "--out", str(out),
+                        "--int8", "--calibration", "16"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "encoder.int8.onnx: calibrated on 16 database images" in r.stdout
+    info = json.loads((out / "model.json").read_text())["int8"]
+    assert info["calibration_images"] == 16 and info["descriptor_rel_err_median"] < 0.1
+    scene, queries = _scene_and_queries(finetuned)
+    model = load_model(finetuned)
+    db8 = build_database(model, scene.train, progress=False, encoder=str(out / "encoder.int8.onnx"))
+    db32 = build_database(model, scene.train, progress=False, encoder="onnx")
+    ref = build_database(model, scene.train, progress=False)
+    np.testing.assert_allclose(db32.descriptors, ref.descriptors, atol=1e-4)  # ONNX Runtime float32 = JAX
+    assert np.isfinite(db8.descriptors).all()
+    rel = np.linalg.norm(db8.descriptors - ref.descriptors, axis=1) / np.linalg.norm(ref.descriptors, axis=1)
+    assert np.median(rel) < 0.1
+    db8.save(tmp_path / "db8.npz")
+    t, q, name = OnnxLocalizer(out, tmp_path / "db8.npz", "encoder.int8.onnx")(queries[0])
+    assert np.isfinite(t).all() and abs(np.linalg.norm(q) - 1) < 1e-5 and name in db8.names
+    with pytest.raises(Exception, match="encoder file not found"):
+        build_database(model, scene.train, progress=False, encoder=str(tmp_path / "nope.onnx"))

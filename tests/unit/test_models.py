@@ -44,10 +44,12 @@ def test_stem_spatial_sizes_match_torchvision():
     # 224 -> conv1 112 -> maxpool 56 (torchvision), which 'SAME' padding would also give but asymmetrically.
     x = jnp.zeros((1, 112, 112, 8))
     assert max_pool_3x3_s2(x).shape == (1, 56, 56, 8)
-    x = jnp.arange(1 * 5 * 5 * 1, dtype=jnp.float32).reshape(1, 5, 5, 1) - 100.0
-    y = max_pool_3x3_s2(x)
-    # Window centred on (0, 0) covers rows/cols -1..1: padding never wins, even for negative inputs.
-    assert float(y[0, 0, 0, 0]) == float(x[0, 1, 1, 0])
+    # On a ReLU output (>= 0, zeros included) the zero padding gives torchvision's -inf-padded maximum.
+    x = jax.nn.relu(jax.random.normal(jax.random.key(3), (2, 7, 6, 3)))
+    ref = np.pad(np.asarray(x), ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-np.inf)
+    ref = np.stack([np.stack([ref[:, 2 * i : 2 * i + 3, 2 * j : 2 * j + 3].max((1, 2)) for j in range(3)], 1)
+                    for i in range(4)], 1)
+    np.testing.assert_array_equal(np.asarray(max_pool_3x3_s2(x)), ref)
 
 
 def test_layerwise_and_distilled_outputs():
