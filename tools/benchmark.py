@@ -49,10 +49,62 @@ def device_name() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', '')} x{jax.device_count()} ({platform.processor() or platform.machine()})"
 
 
-def matmul_peak(n: int = 4096) -> float:
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+def jax_matmul_gflops(n: int = 4096, dtype=jnp.float32) -> float:
+    """jax.jit's square GEMM rate (what the XLA flag study compares each flag set with)."""
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32).astype(dtype)
     f = jax.jit(lambda a: a @ a)
     return 2 * n**3 / median_time(lambda: f(a), repeats=5) / 1e9
+
+
+def _ort_matmul(n: int, a_type: int, b_type: int, op: str = "MatMul"):
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    out_type = TensorProto.INT32 if op == "MatMulInteger" else a_type
+    g = helper.make_graph([helper.make_node(op, ["A", "B"], ["C"])], "gemm",
+                          [helper.make_tensor_value_info("A", a_type, [n, n]), helper.make_tensor_value_info("B", b_type, [n, n])],
+                          [helper.make_tensor_value_info("C", out_type, [n, n])])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = min(m.ir_version, 9)
+    onnx.checker.check_model(m)
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    return ort.InferenceSession(m.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+
+
+def gemm_peaks(n: int = 4096) -> dict:
+    """Square GEMM rates in the same process: float32 from numpy (its BLAS), jax.jit and ONNX Runtime; the peak
+    every fraction in this report is taken against is the best of the three. bfloat16 (jax, torch when
+    installed) and int8 (ONNX Runtime MatMulInteger, uint8 x int8 -> int32) show what the low-precision units
+    reach here. GFLOP/s (GOP/s for int8) = 2 n^3 / time."""
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((n, n), dtype=np.float32)
+    rate = lambda t: 2 * n**3 / t / 1e9  # noqa: E731
+    out = {"n": n, "float32": {}, "bfloat16": {}, "int8": {}}
+    out["float32"]["numpy"] = rate(median_time(lambda: a @ a, repeats=5))
+    out["float32"]["jax"] = jax_matmul_gflops(n)
+    out["bfloat16"]["jax"] = jax_matmul_gflops(n, jnp.bfloat16)
+    try:
+        from onnx import TensorProto
+
+        sess = _ort_matmul(n, TensorProto.FLOAT, TensorProto.FLOAT)
+        out["float32"]["onnxruntime"] = rate(median_time(lambda: sess.run(None, {"A": a, "B": a})[0], repeats=5))
+        s8 = _ort_matmul(n, TensorProto.UINT8, TensorProto.INT8, "MatMulInteger")
+        au, bs = rng.integers(0, 256, (n, n), dtype=np.uint8), rng.integers(-128, 128, (n, n), dtype=np.int8)
+        out["int8"]["onnxruntime"] = rate(median_time(lambda: s8.run(None, {"A": au, "B": bs})[0], repeats=5))
+    except ImportError as e:
+        out["float32"]["onnxruntime"] = f"skipped: {e}"
+    try:
+        import torch
+
+        tb = torch.from_numpy(a).to(torch.bfloat16)
+        out["bfloat16"]["torch"] = rate(median_time(lambda: tb @ tb, repeats=5))
+    except ImportError:
+        out["bfloat16"]["torch"] = "skipped: torch not installed"
+    best = max((v, k) for k, v in out["float32"].items() if isinstance(v, float))
+    out["peak_gflops"], out["peak_from"] = best
+    return out
 
 
 def param_counts() -> dict:
@@ -101,7 +153,7 @@ def encoder_throughput(size: int = 224, peak: float | None = None) -> dict:
     gflops = L1_GFLOP_224 * (size / 224) ** 2 / t1
     res = {"encoder_ms_batch1": 1000 * t1, "encoder_gflops": gflops}
     if peak:
-        res["fraction_of_matmul_peak"] = gflops / peak
+        res["fraction_of_peak"] = gflops / peak
     try:
         sess = m.onnx_encoder()
         xf = np.asarray(x1, np.float32)
@@ -109,7 +161,7 @@ def encoder_throughput(size: int = 224, peak: float | None = None) -> dict:
         res["encoder_onnxruntime_ms_batch1"] = 1000 * t_ort
         res["encoder_onnxruntime_gflops"] = L1_GFLOP_224 * (size / 224) ** 2 / t_ort
         if peak:
-            res["onnxruntime_fraction_of_matmul_peak"] = res["encoder_onnxruntime_gflops"] / peak
+            res["onnxruntime_fraction_of_peak"] = res["encoder_onnxruntime_gflops"] / peak
     except ImportError as e:
         res["encoder_onnxruntime_ms_batch1"] = f"skipped: {e}"
     res.update(db_build_throughput())
@@ -393,8 +445,10 @@ def main(argv=None) -> None:
     cfg = load_config()
     res = {"device": device_name(), "jax": jax.__version__}
     res["params"] = param_counts()
-    res["matmul_peak_gflops"] = matmul_peak()
-    sections = [("latency", lambda: localize_latency()), ("encoder", lambda: encoder_throughput(peak=res["matmul_peak_gflops"])),
+    res["gemm"] = gemm_peaks()
+    print("gemm: " + json.dumps(res["gemm"]), flush=True)
+    peak = res["gemm"]["peak_gflops"]
+    sections = [("latency", lambda: localize_latency()), ("encoder", lambda: encoder_throughput(peak=peak)),
                 ("search", nn_search), ("train", lambda: training_throughput(cfg)), ("pipeline", lambda: pipeline_throughput(cfg)),
                 ("mining", mining_throughput), ("gpu", gpu_section),
                 ("int8", lambda: int8_study(args.workdir, args.data))]

@@ -35,7 +35,7 @@ _CHILD = r'''
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
 import distillpose_jax.models as M
-from tools.benchmark import L1_GFLOP_224, median_time, matmul_peak
+from tools.benchmark import L1_GFLOP_224, median_time, jax_matmul_gflops
 from distillpose_jax.inference.model import random_model
 
 if sys.argv[1] == "im2col":  # the encoder's own patch-matmul lowering, for every convolution
@@ -47,7 +47,7 @@ m = random_model("distilled", 224)
 x = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, 224, 224, 3)), jnp.uint8)
 t = median_time(lambda: m.embed(x), repeats=30, warmup=3)
 np.save(sys.argv[2], np.asarray(m.embed(x)))
-print(json.dumps({"ms": 1000 * t, "gflops": L1_GFLOP_224 / t, "peak_gflops": matmul_peak()}))
+print(json.dumps({"ms": 1000 * t, "gflops": L1_GFLOP_224 / t, "peak_gflops": jax_matmul_gflops()}))
 '''
 
 

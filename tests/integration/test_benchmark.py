@@ -32,3 +32,13 @@ def test_gpu_section_skips_on_cpu_and_runs_small_when_forced():
         assert f"peak_memory_gb after {precision} training" in res
     with pytest.raises(SystemExit, match="unknown section"):
         main(["--section", "nope"])
+
+
+def test_gemm_peak_is_the_best_of_the_float32_backends():
+    from tools.benchmark import gemm_peaks
+
+    res = gemm_peaks(256)
+    rates = {k: v for k, v in res["float32"].items() if isinstance(v, float)}
+    assert {"numpy", "jax", "onnxruntime"} <= set(rates) and all(v > 0 for v in rates.values())
+    assert res["peak_gflops"] == max(rates.values()) and res["peak_from"] in rates
+    assert res["bfloat16"]["jax"] > 0 and res["int8"]["onnxruntime"] > 0
