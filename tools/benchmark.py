@@ -138,6 +138,21 @@ def localize_latency(size: int = 224, n_db: int = 10_000) -> dict:
                 lambda: localize(img, db, method=method, backend="onnx").t, repeats=10)
         except ImportError as e:
             out[name + "_onnx_encoder_ms"] = f"skipped: {e}"
+    # What localize adds to its encoder (search, head, composition, transfers, dispatch), same backend.
+    m = random_model("distilled", size)
+    db = random_db(m, n_db)
+    stack = np.random.default_rng(1).integers(0, 256, (8, size, size, 3)).astype(np.uint8)
+    for label, x in (("batch1", img[None]), ("stack8", stack)):
+        xj = jnp.asarray(x)
+        enc = median_time(lambda xj=xj: m.embed(xj), repeats=10)
+        out[f"distillpose_jax_{label}_localize_over_encoder"] = median_time(lambda x=x: localize(x, db).t, repeats=10) / enc
+        try:
+            sess, xf = m.onnx_encoder(), x.astype(np.float32)
+            enc = median_time(lambda sess=sess, xf=xf: sess.run(None, {"images": xf})[0], repeats=10)
+            out[f"distillpose_onnx_{label}_localize_over_encoder"] = median_time(
+                lambda x=x: localize(x, db, backend="onnx").t, repeats=10) / enc
+        except ImportError:
+            pass
     out["speedup"] = out["nnnet_ms"] / out["distillpose_ms"]
     if isinstance(out.get("distillpose_onnx_encoder_ms"), float):
         out["speedup_onnx_encoder"] = out["nnnet_onnx_encoder_ms"] / out["distillpose_onnx_encoder_ms"]
@@ -271,11 +286,21 @@ def train_step_rates(pre_batch: int, ft_batch: int, size: int, precision: str = 
 
 
 def training_throughput(cfg) -> dict:
-    """The default config's batches and size, float32 and bfloat16 mixed precision."""
+    """The default config's batches, float32 and bfloat16 mixed precision, at 32x32 and 64x64; with torch
+    installed, the same pretraining step in PyTorch eager (channels-last, Adam) beside ours."""
     out = {}
-    for precision in ("float32", "bfloat16"):
-        out.update(train_step_rates(cfg.pretrain.batch_size, cfg.finetune.batch_size, cfg.data.image_size, precision,
-                                    cfg.augment))
+    b = cfg.pretrain.batch_size
+    for size in sorted({cfg.data.image_size, 64}):
+        for precision in ("float32", "bfloat16"):
+            out.update(train_step_rates(b, cfg.finetune.batch_size, size, precision, cfg.augment))
+        try:
+            from tools.torch_reference import pretrain_step_rate
+        except ImportError:
+            out["torch"] = "skipped: torch not installed"
+            continue
+        key = f"torch_eager_channels_last_pretrain_pairs_per_s (batch {b}, {size}x{size})"
+        out[key] = pretrain_step_rate(b, size, median_time)
+        out[f"ours_over_torch_pretrain ({size}x{size})"] = out[f"pretrain_pairs_per_s (batch {b}, {size}x{size}, float32)"] / out[key]
     return out
 
 

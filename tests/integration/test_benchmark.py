@@ -42,3 +42,15 @@ def test_gemm_peak_is_the_best_of_the_float32_backends():
     assert {"numpy", "jax", "onnxruntime"} <= set(rates) and all(v > 0 for v in rates.values())
     assert res["peak_gflops"] == max(rates.values()) and res["peak_from"] in rates
     assert res["bfloat16"]["jax"] > 0 and res["int8"]["onnxruntime"] > 0
+
+
+def test_torch_training_peer_runs_when_torch_is_installed():
+    pytest.importorskip("torch", reason="torch is an optional extra (CI installs torch==2.13.0)")
+    from tools.benchmark import median_time
+    from tools.torch_reference import TorchLayerwise, pretrain_step_rate
+
+    import torch
+
+    outs = TorchLayerwise()(torch.rand(2, 3, 32, 32), torch.rand(2, 3, 32, 32))
+    assert [tuple(o.shape) for o in outs] == [(2, 7)] * 4
+    assert pretrain_step_rate(2, 32, median_time) > 0

@@ -9,49 +9,7 @@ from distillpose_jax.models import StageEncoder
 
 torch = pytest.importorskip("torch", reason="torch is an optional extra (CI installs torch==2.13.0)")
 nn = torch.nn
-
-
-class BasicBlock(nn.Module):
-    def __init__(self, cin, cout, stride):
-        super().__init__()
-        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
-        self.bn1 = nn.BatchNorm2d(cout)
-        self.relu = nn.ReLU(inplace=True)
-        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
-        self.bn2 = nn.BatchNorm2d(cout)
-        self.downsample = None
-        if stride != 1 or cin != cout:
-            self.downsample = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
-
-    def forward(self, x):
-        idt = x if self.downsample is None else self.downsample(x)
-        y = self.relu(self.bn1(self.conv1(x)))
-        return self.relu(self.bn2(self.conv2(y)) + idt)
-
-
-class TorchResNet34(nn.Module):
-    """torchvision.models.resnet34, same module names, returning the pooled L1..L4."""
-
-    def __init__(self):
-        super().__init__()
-        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
-        self.relu = nn.ReLU(inplace=True)
-        self.maxpool = nn.MaxPool2d(3, 2, 1)
-        cin = 64
-        for i, (n, w) in enumerate(zip((3, 4, 6, 3), (64, 128, 256, 512))):
-            blocks = [BasicBlock(cin if b == 0 else w, w, 2 if (b == 0 and i > 0) else 1) for b in range(n)]
-            setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
-            cin = w
-        self.fc = nn.Linear(512, 1000)
-
-    def forward(self, x):
-        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
-        feats = []
-        for i in range(1, 5):
-            x = getattr(self, f"layer{i}")(x)
-            feats.append(x.mean(dim=(2, 3)))
-        return feats
+from tools.torch_reference import TorchResNet34  # noqa: E402
 
 
 @pytest.fixture(scope="module")
