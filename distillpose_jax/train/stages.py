@@ -94,8 +94,14 @@ def _info(stage: str, cfg: Config, **extra) -> dict:
 
 
 def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_after: int | None = None) -> dict:
-    """Layerwise pretraining (stages 1-4, heads P1..P4, L_PL summed over the heads) on NN-Net pairs."""
-    workdir = Path(workdir)
+    """Layerwise pretraining (stages 1-4, heads P1..P4, L_PL summed over the heads) on NN-Net pairs.
+
+    The workdir is locked before anything in it is checked or written (a second run on it fails at once)."""
+    with WorkdirLock(workdir):
+        return _pretrain(cfg, Path(workdir), progress, stop_after)
+
+
+def _pretrain(cfg: Config, workdir: Path, progress: bool, stop_after: int | None) -> dict:
     info = _info("pretrain", cfg)
     root, all_scenes = load_scenes(cfg.data, verbose=progress)
     info["data"] = {"root": str(root), "fingerprint": data_fingerprint(all_scenes)}
@@ -127,8 +133,7 @@ def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_a
         init_state_fn=init_state, items="pairs",
         step_fn=functools.partial(S.pretrain_step, model=model, beta=cfg.loss.beta, augment_cfg=aug),
         eval_fn=functools.partial(S.pretrain_eval_step, model=model), progress=progress)
-    with WorkdirLock(workdir):
-        return trainer.run(stop_after)
+    return trainer.run(stop_after)
 
 
 def distill(from_dir: str | Path, cfg: Config, seed: int = 0) -> dict:
@@ -148,8 +153,13 @@ def distill(from_dir: str | Path, cfg: Config, seed: int = 0) -> dict:
 
 def run_finetune(cfg: Config, workdir: str | Path, from_dir: str | Path | None = None, progress: bool = True,
                  stop_after: int | None = None) -> dict:
-    """Distil ``from_dir`` (stage 1 + P1) and fine-tune it on CamNet quadruplets with ``cfg.aux``."""
-    workdir = Path(workdir)
+    """Distil ``from_dir`` (stage 1 + P1) and fine-tune it on CamNet quadruplets with ``cfg.aux``; the workdir
+    is locked first, as for pretraining."""
+    with WorkdirLock(workdir):
+        return _finetune(cfg, Path(workdir), from_dir, progress, stop_after)
+
+
+def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress: bool, stop_after: int | None) -> dict:
     from_dir = Path(from_dir) if from_dir else find_latest_pretrain(workdir.parent)
     info = _info("finetune", cfg, source=str(from_dir), name=run_name(cfg))
     root, all_scenes = load_scenes(cfg.data, verbose=progress)
@@ -189,8 +199,7 @@ def run_finetune(cfg: Config, workdir: str | Path, from_dir: str | Path | None =
         sampler=EpochSampler(len(source), cfg.finetune.batch_size, cfg.run.seed), source=source, val_source=val,
         init_state_fn=init_state, items="quadruplets", step_fn=step,
         eval_fn=functools.partial(S.distilled_eval_step, model=model), progress=progress)
-    with WorkdirLock(workdir):
-        return trainer.run(stop_after)
+    return trainer.run(stop_after)
 
 
 def validation_score(workdir: str | Path, head: str = "P1") -> dict:
