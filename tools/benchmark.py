@@ -179,11 +179,11 @@ def encoder_throughput(size: int = 224, peak: float | None = None) -> dict:
             res["onnxruntime_fraction_of_peak"] = res["encoder_onnxruntime_gflops"] / peak
     except ImportError as e:
         res["encoder_onnxruntime_ms_batch1"] = f"skipped: {e}"
-    res.update(db_build_throughput())
+    res.update(db_build_throughput(peak=peak))
     return res
 
 
-def db_build_throughput(bs: int = 32) -> dict:
+def db_build_throughput(bs: int = 32, peak: float | None = None) -> dict:
     """Images/s encoding a batch at once or image by image under ``lax.map``: what ``embed_many`` chooses from."""
     res = {}
     for kind in ("distilled", "layerwise"):
@@ -195,6 +195,15 @@ def db_build_throughput(bs: int = 32) -> dict:
             res[key + " batched"] = bs / median_time(lambda: m.embed(xb), repeats=3)
             res[key + " mapped"] = bs / median_time(lambda: mapped(m.variables, xb), repeats=3)
             res[key + " embed_many uses"] = "mapped" if m.maps_single_images else "batched"
+            if kind == "distilled":  # build_database(..., encoder="onnx"), bin/build-db --encoder onnx
+                try:
+                    sess, xf = m.onnx_encoder(), np.asarray(xb, np.float32)
+                    t = median_time(lambda sess=sess, xf=xf: sess.run(None, {"images": xf})[0], repeats=3)
+                    res[key + " onnxruntime batched"] = bs / t
+                    if peak:
+                        res[key + " onnxruntime batched fraction_of_peak"] = bs * L1_GFLOP_224 * (size / 224) ** 2 / t / peak
+                except ImportError:
+                    pass
     return res
 
 
