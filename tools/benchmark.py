@@ -319,7 +319,8 @@ def peak_memory_gb() -> float | str:
 
 
 def gpu_section(force: bool = False, size: int | None = None, pre_batch: int | None = None,
-                ft_batch: int | None = None, n_db: int = 10_000, encoder_batch: int = 256) -> dict:
+                ft_batch: int | None = None, n_db: int = 10_000, encoder_batch: int = 256,
+                precisions: tuple[str, ...] = ("float32", "bfloat16")) -> dict:
     """The paper-scale figures on an accelerator: localize at batch 1, encoder throughput, training at the
     paper's batch (128) and size (224x224) in float32 and bfloat16, peak device memory.
 
@@ -340,7 +341,7 @@ def gpu_section(force: bool = False, size: int | None = None, pre_batch: int | N
     m = random_model("distilled", size)
     xb = jnp.asarray(np.random.default_rng(0).integers(0, 256, (encoder_batch, size, size, 3)), jnp.uint8)
     out[f"encoder_images_per_s (batch {encoder_batch})"] = encoder_batch / median_time(lambda: m.embed_many(xb), repeats=5)
-    for precision in ("float32", "bfloat16"):
+    for precision in precisions:
         try:
             out.update(train_step_rates(pre_batch, ft_batch, size, precision, paper.augment))
         except Exception as e:  # out of memory on a small card: report it, keep the other figures

@@ -24,9 +24,10 @@ def test_gpu_section_skips_on_cpu_and_runs_small_when_forced():
 
     if jax.default_backend() == "cpu":
         assert gpu_section()["skipped"].startswith("no GPU")
-    res = gpu_section(force=True, size=32, pre_batch=4, ft_batch=2, n_db=64, encoder_batch=8)
+    # bfloat16 only: the float32 step rates are the CPU train section's code path
+    res = gpu_section(force=True, size=32, pre_batch=4, ft_batch=2, n_db=64, encoder_batch=8, precisions=("bfloat16",))
     assert res["localize_distillpose_ms_batch1"] > 0 and res["localize_nnnet_ms_batch1"] > 0
-    for precision in ("float32", "bfloat16"):
+    for precision in ("bfloat16",):
         assert res[f"pretrain_pairs_per_s (batch 4, 32x32, {precision})"] > 0
         assert res[f"finetune_quadruplets_per_s (batch 2, 32x32, {precision})"] > 0
         assert f"peak_memory_gb after {precision} training" in res

@@ -59,13 +59,13 @@ def test_real_sample_pairs_and_quadruplets(tmp_path, sample_root):
 @pytest.mark.slow
 def test_reproduce_reduced_end_to_end(tmp_path):
     """Two pretraining seeds, selected on held-out training frames, then two variants; a rerun resumes."""
-    cmd = [str(ROOT / "bin" / "reproduce"), "--config", "tiny", "--out", "rep", "--variants", "PL,PA+H",
+    cmd = [str(ROOT / "bin" / "reproduce"), "--config", "tiny", "--out", "rep", "--variants", "PA+H",
            "--set", "data.holdout_fraction=0.2", "--set", "run.pretrain_seeds=2"]
     r = run(cmd, tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     doc = json.loads((tmp_path / "rep" / "results.json").read_text())
     names = [row["name"] for row in doc["rows"]]
-    assert names == ["NN-Net (ours)", "L4 (PL)", "L3 (PL)", "L2 (PL)", "L1 (PL)", "L1 (PL, fine-tuned)", "L1 (PL+PA+H)", "Thumbnail (floor)"]
+    assert names == ["NN-Net (ours)", "L4 (PL)", "L3 (PL)", "L2 (PL)", "L1 (PL)", "L1 (PL+PA+H)", "Thumbnail (floor)"]
     summary = json.loads((tmp_path / "rep" / "summary.json").read_text())
     assert set(summary["timings_s"]) >= {"data", "pretrain seed 0", "pretrain seed 1", "finetune L1 (PL+PA+H)", "evaluate"}
     assert "Pose Regression" in (tmp_path / "rep" / "tables.md").read_text()

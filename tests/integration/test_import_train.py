@@ -3,6 +3,7 @@
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from distillpose_jax.config import apply_overrides
@@ -34,3 +35,12 @@ def test_imported_scene_pretrains_and_finetunes(fmt, tiny_synthetic, tiny_cfg, t
     if fmt != "nerfstudio":  # nerfstudio carries no depth here; COLMAP's sparse depth gives CamNet its overlaps
         ft = run_finetune(apply_overrides(cfg, ["aux.name=PA"]), tmp_path / "ft", tmp_path / "pre", progress=False)
         assert ft["step"] == 2
+    # and evaluates like any scene: the rows of the tables, finite medians
+    from distillpose_jax.data.resolve import load_scenes
+    from distillpose_jax.eval.evaluate import evaluate_model
+    from distillpose_jax.inference import load_model
+
+    _, scenes = load_scenes(cfg.data, verbose=False)
+    wd = tmp_path / ("ft" if fmt != "nerfstudio" else "pre")
+    avg = evaluate_model(load_model(wd, None if fmt != "nerfstudio" else 1), scenes, progress=False).average()
+    assert avg["queries"] == len(frames) // 4 and np.isfinite(avg["regression"]["t_median_m"])
