@@ -1,5 +1,6 @@
 """The XLA flag study runs each flag set in its own process and compares descriptors with an in-process one."""
 
+import numpy as np
 import pytest
 
 from tools.benchmark_xla import xla_flag_study
@@ -47,11 +48,17 @@ def test_gemm_peak_is_the_best_of_the_float32_backends():
 
 def test_torch_training_peer_runs_when_torch_is_installed():
     pytest.importorskip("torch", reason="torch is an optional extra (CI installs torch==2.13.0)")
-    from tools.benchmark import median_time
-    from tools.torch_reference import TorchLayerwise, pretrain_step_rate
-
     import torch
+
+    from tools.torch_reference import TorchLayerwise, pretrain_step_rate
 
     outs = TorchLayerwise()(torch.rand(2, 3, 32, 32), torch.rand(2, 3, 32, 32))
     assert [tuple(o.shape) for o in outs] == [(2, 7)] * 4
-    assert pretrain_step_rate(2, 32, median_time) > 0
+    steps = []
+
+    def one_step(fn, **_):  # one real Adam step instead of the timed repeats
+        loss = fn()
+        steps.append(float(loss))
+        return 0.5
+
+    assert pretrain_step_rate(2, 32, one_step) == 4.0 and np.isfinite(steps).all() and len(steps) == 1

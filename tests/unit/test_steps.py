@@ -45,23 +45,34 @@ def test_loss_decreases_on_a_fixed_batch():
 
 
 def test_bfloat16_mixed_precision_keeps_float32_weights_and_finite_losses():
-    """pretrain.precision='bfloat16': same variables, float32 params / BN statistics / heads, loss near float32's."""
-    batch = _pair_batch()
-    x = batch["img_db"][:1]
-    f32, bf16 = LayerwiseModel(), LayerwiseModel(dtype=jnp.bfloat16)
+    """precision='bfloat16': same variables, float32 params / BN statistics / heads, loss near float32's.
+
+    On the distilled model (stage 1 + P1 + PA): the encoder code is the layerwise model's, and one stage
+    compiles in seconds where four take a minute.
+    """
+    rng = np.random.default_rng(5)
+    b = 2
+    batch = {"images": jnp.asarray(rng.integers(0, 256, (b, 4, 32, 32, 3)), jnp.uint8),
+             "t": jnp.asarray(rng.normal(size=(b, 3, 3)), jnp.float32),
+             "q": jnp.asarray(np.tile([1.0, 0, 0, 0], (b, 3, 1)), jnp.float32),
+             "alpha": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
+             "d1": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
+             "d2": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
+             "swap": jnp.asarray([False, True]), "seed": jnp.arange(b, dtype=jnp.uint32), "mask": jnp.ones(b)}
+    x = batch["images"][:1, 0]
+    f32, bf16 = DistilledModel(aux="PA"), DistilledModel(aux="PA", dtype=jnp.bfloat16)
     v = f32.init(jax.random.key(0), x, x)
     chex.assert_trees_all_equal_shapes_and_dtypes(v, bf16.init(jax.random.key(0), x, x))
-    out = bf16.apply(v, batch["img_db"], batch["img_q"])
-    for f in out["features_db"]:
-        chex.assert_type(f, jnp.float32)
-    chex.assert_shape([t for t, _ in out["poses"]], (4, 3))
-    chex.assert_type([q for _, q in out["poses"]], jnp.float32)
+    out = bf16.apply(v, batch["images"][:, 0], batch["images"][:, 1])
+    chex.assert_type([out["features_db"], out["pose"][0], out["pose"][1], out["aux"]], jnp.float32)
+    chex.assert_shape([out["features_db"], out["pose"][0]], [(b, 64), (b, 3)])
     losses = {}
     for name, model in (("f32", f32), ("bf16", bf16)):
         state = S.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
-                                    tx=S.make_optimizer(OptimConfig(lr=1e-3)))
-        state, m = jax.jit(lambda s, b, model=model: S.pretrain_step(s, b, model=model, beta=1.0, augment_cfg=None))(
-            state, batch)
+                                    tx=S.make_optimizer(OptimConfig(optimizer="sgd", lr=1e-3)))
+        step = functools.partial(S.finetune_step, model=model, aux="PA", homoscedastic=False, beta=1.0, margin=0.5,
+                                 aux_weight=1.0, augment_cfg=None)
+        state, m = jax.jit(step)(state, batch)
         chex.assert_trees_all_equal_dtypes(state.params, {"model": v["params"]})  # float32 master weights
         chex.assert_trees_all_equal_dtypes(state.batch_stats, v["batch_stats"])
         chex.assert_tree_all_finite((state.params, state.batch_stats, m["loss"]))
