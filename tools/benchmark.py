@@ -24,7 +24,7 @@ from distillpose_jax.data.mining import bilateral_overlaps
 from distillpose_jax.data.pipeline import EpochSampler, PairSource
 from distillpose_jax.data.sevenscenes import SEVEN_SCENES_INTRINSICS
 from distillpose_jax.inference import Database, localize
-from distillpose_jax.inference.model import embed_map_fn, random_model
+from distillpose_jax.inference.model import embed_map_fn, ort_session, random_model, session_encoder
 from distillpose_jax.inference.search import nearest_neighbours_chunked, squared_distances
 from distillpose_jax.models import DistilledModel, LayerwiseModel, count_params
 from distillpose_jax.train import steps as S
@@ -58,7 +58,6 @@ def jax_matmul_gflops(n: int = 4096, dtype=jnp.float32) -> float:
 
 def _ort_matmul(n: int, a_type: int, b_type: int, op: str = "MatMul"):
     import onnx
-    import onnxruntime as ort
     from onnx import TensorProto, helper
 
     out_type = TensorProto.INT32 if op == "MatMulInteger" else a_type
@@ -68,9 +67,7 @@ def _ort_matmul(n: int, a_type: int, b_type: int, op: str = "MatMul"):
     m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
     m.ir_version = min(m.ir_version, 9)
     onnx.checker.check_model(m)
-    opts = ort.SessionOptions()
-    opts.log_severity_level = 3
-    return ort.InferenceSession(m.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+    return ort_session(m.SerializeToString())
 
 
 def gemm_peaks(n: int = 4096) -> dict:
@@ -353,13 +350,11 @@ def gpu_section(force: bool = False, size: int | None = None, pre_batch: int | N
 def int8_study(workdir: str, data: str | None = None, calibration: int = 200) -> dict:
     """The int8 encoder (``bin/export --int8``) against float32 on a trained model's own scene: same neighbour,
     final pose medians, descriptor error, ONNX Runtime latency at batch 1 and 32, all measured here."""
-    import onnxruntime as ort
-
     from distillpose_jax import geometry as G
     from distillpose_jax.cli.common import scenes_for
     from distillpose_jax.data.pipeline import ImageStore, network_images
     from distillpose_jax.inference import load_model
-    from distillpose_jax.inference.export import export, quantize_encoder
+    from distillpose_jax.inference.export import evenly_spaced, export, quantize_encoder
 
     model = load_model(workdir)
     _, scenes, _ = scenes_for(workdir, data)
@@ -372,15 +367,9 @@ def int8_study(workdir: str, data: str | None = None, calibration: int = 200) ->
             store = ImageStore({name: sc}, model.image_size, progress=False)
             db_x = network_images(sc.train, model.image_size, store).astype(np.float32)
             q_x = network_images(sc.test, model.image_size, store).astype(np.float32)
-            pick = np.linspace(0, len(db_x) - 1, min(calibration, len(db_x))).round().astype(int)
-            info = quantize_encoder(d, db_x[pick])
-            opts = ort.SessionOptions()
-            opts.log_severity_level = 3
-            sess = {k: ort.InferenceSession(f"{d}/{f}", opts, providers=["CPUExecutionProvider"])
-                    for k, f in (("float32", "encoder.onnx"), ("int8", "encoder.int8.onnx"))}
-            enc = {k: (lambda x, s=s_: np.concatenate([s.run(None, {"images": x[i : i + 64]})[0]
-                                                        for i in range(0, len(x), 64)])) for k, s_ in sess.items()}
-            desc = {k: (enc[k](db_x), enc[k](q_x)) for k in sess}
+            info = quantize_encoder(d, db_x[evenly_spaced(len(db_x), calibration)])
+            sess = {k: ort_session(f"{d}/{f}") for k, f in (("float32", "encoder.onnx"), ("int8", "encoder.int8.onnx"))}
+            desc = {k: (session_encoder(s_)(db_x), session_encoder(s_)(q_x)) for k, s_ in sess.items()}
             t_db, q_db = np.stack([f.t for f in sc.train]), np.stack([f.q for f in sc.train])
             t_true, q_true = np.stack([f.t for f in sc.test]), np.stack([f.q for f in sc.test])
 

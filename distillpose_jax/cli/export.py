@@ -12,7 +12,7 @@ from distillpose_jax.data.pipeline import network_images, resize_for_network
 from distillpose_jax.data.sevenscenes import load_color
 from distillpose_jax.inference import load_model
 from distillpose_jax.inference.export import __doc__ as export_doc
-from distillpose_jax.inference.export import export, quantize_encoder
+from distillpose_jax.inference.export import evenly_spaced, export, quantize_encoder
 
 
 def main(argv=None) -> None:
@@ -37,8 +37,7 @@ def main(argv=None) -> None:
         if args.calibration < 1 or not frames:
             raise ConfigError(f"--calibration must be >= 1 and the data must have training frames, got "
                               f"{args.calibration} and {len(frames)} frames")
-        pick = np.linspace(0, len(frames) - 1, min(args.calibration, len(frames))).round().astype(int)
-        calib = network_images([frames[i] for i in pick], model.image_size)
+        calib = network_images([frames[i] for i in evenly_spaced(len(frames), args.calibration)], model.image_size)
         info = quantize_encoder(args.out, calib)
         print(f"wrote {args.out}/encoder.int8.onnx: calibrated on {info['calibration_images']} database images; "
               f"descriptor error vs float32 median {info['descriptor_rel_err_median']:.2%}, "

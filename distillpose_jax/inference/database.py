@@ -17,7 +17,7 @@ from distillpose_jax import geometry as G
 from distillpose_jax import parallel
 from distillpose_jax.data.pipeline import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import Frame
-from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
+from distillpose_jax.inference.model import LoadedModel, LocalizeError, onnx_file_encoder, preprocess
 
 DB_FORMAT = "distillpose-db-v1"
 
@@ -155,18 +155,6 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
         out.append(np.asarray(embed(imgs))[:n])
     return Database(np.concatenate(out).astype(np.float32), t, q, list(names), scene, model.fingerprint, model.layer, model)
 
-
-
-def onnx_file_encoder(path: str | Path):
-    """images (B, S, S, 3) -> descriptors with an exported encoder file (``bin/export``, float32 or int8)."""
-    import onnxruntime as ort
-
-    if not Path(path).is_file():
-        raise LocalizeError(f"{path}: encoder file not found (bin/export --int8 writes encoder.int8.onnx)")
-    opts = ort.SessionOptions()
-    opts.log_severity_level = 3
-    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    return lambda x: sess.run(None, {"images": np.asarray(x, np.float32)})[0]
 
 
 def device_arrays(db: Database):

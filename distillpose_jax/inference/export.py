@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from distillpose_jax.inference.model import LocalizeError
+from distillpose_jax.inference.model import LocalizeError, onnx_file_encoder
 
 TOLERANCE = 1e-4
 
@@ -79,6 +79,11 @@ def export(model, out_dir: str | Path, check_images: np.ndarray | None = None) -
     return meta
 
 
+def evenly_spaced(n: int, k: int) -> np.ndarray:
+    """``min(k, n)`` indices spread evenly over ``range(n)``: which database frames calibrate the int8 encoder."""
+    return np.linspace(0, n - 1, min(k, n)).round().astype(int)
+
+
 def quantize_encoder(out_dir: str | Path, calibration: np.ndarray, batch_size: int = 16) -> dict:
     """``encoder.int8.onnx`` from ``encoder.onnx``: ONNX Runtime's pre-processing (shape inference, graph
     optimisation), then static QDQ quantization calibrated (min-max) on ``calibration`` (N, S, S, 3) images.
@@ -86,7 +91,6 @@ def quantize_encoder(out_dir: str | Path, calibration: np.ndarray, batch_size: i
     Returns the descriptor error on the calibration images, max and median over images of
     ``|f_int8 - f_fp32| / |f_fp32|``, also written into ``model.json``.
     """
-    import onnxruntime as ort
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
@@ -109,12 +113,8 @@ def quantize_encoder(out_dir: str | Path, calibration: np.ndarray, batch_size: i
                         per_channel=True, weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8)
     finally:
         pre.unlink(missing_ok=True)
-    opts = ort.SessionOptions()
-    opts.log_severity_level = 3
-    f32 = ort.InferenceSession(str(out / "encoder.onnx"), opts, providers=["CPUExecutionProvider"])
-    i8 = ort.InferenceSession(str(out / "encoder.int8.onnx"), opts, providers=["CPUExecutionProvider"])
-    a = np.concatenate([f32.run(None, {"images": x[i : i + 64]})[0] for i in range(0, len(x), 64)])
-    b = np.concatenate([i8.run(None, {"images": x[i : i + 64]})[0] for i in range(0, len(x), 64)])
+    a = onnx_file_encoder(out / "encoder.onnx")(x)
+    b = onnx_file_encoder(out / "encoder.int8.onnx")(x)
     if not np.isfinite(b).all():
         raise RuntimeError("the int8 encoder returns non-finite descriptors; calibrate on real images of the scene")
     rel = np.linalg.norm(b - a, axis=1) / np.maximum(np.linalg.norm(a, axis=1), 1e-12)

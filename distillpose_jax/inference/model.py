@@ -82,8 +82,6 @@ class LoadedModel:
         Needs jax2onnx and onnxruntime (the ``export`` extra). Outputs match JAX within 1e-4 (tested).
         """
         if getattr(self, "_ort", None) is None:
-            import onnxruntime as ort
-
             path = cache_root() / "onnx" / f"{self.fingerprint}-L{self.layer}.onnx"
             if not path.is_file():
                 from jax2onnx import to_onnx
@@ -103,9 +101,7 @@ class LoadedModel:
                 for f in sorted(tmp_dir.iterdir(), key=lambda f: f.name == path.name):  # the .onnx itself last
                     f.rename(path.parent / f.name)
                 tmp_dir.rmdir()
-            opts = ort.SessionOptions()
-            opts.log_severity_level = 3
-            object.__setattr__(self, "_ort", ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"]))
+            object.__setattr__(self, "_ort", ort_session(path))
         return self._ort
 
     def embed_onnx(self, images) -> np.ndarray:
@@ -114,6 +110,32 @@ class LoadedModel:
 
     def relative(self, f_db, f_q):
         return relative_fn(self.model, self.layer)(self.variables, f_db, f_q)
+
+
+def ort_session(model):
+    """An ONNX Runtime CPU session of a model file (or serialised bytes), errors only in its log."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    src = model if isinstance(model, bytes) else str(model)
+    return ort.InferenceSession(src, opts, providers=["CPUExecutionProvider"])
+
+
+def session_encoder(sess, chunk: int = 64):
+    """images (N, S, S, 3) -> descriptors (N, D) with an exported encoder's session, ``chunk`` images a run."""
+    def encode(x):
+        x = np.asarray(x, np.float32)
+        return np.concatenate([sess.run(None, {"images": x[i : i + chunk]})[0] for i in range(0, len(x), chunk)])
+
+    return encode
+
+
+def onnx_file_encoder(path: str | Path):
+    """``session_encoder`` of an exported encoder file (``bin/export``, float32 or int8)."""
+    if not Path(path).is_file():
+        raise LocalizeError(f"{path}: encoder file not found (bin/export --int8 writes encoder.int8.onnx)")
+    return session_encoder(ort_session(path))
 
 
 @functools.lru_cache(maxsize=None)

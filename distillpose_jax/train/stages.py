@@ -17,6 +17,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from distillpose_jax import geometry as G
 from distillpose_jax.checkpoint import (
     WorkdirError,
     WorkdirLock,
@@ -29,7 +30,6 @@ from distillpose_jax.checkpoint import (
     restore_raw,
     run_name,
 )
-from distillpose_jax import geometry as G
 from distillpose_jax.config import Config, ConfigError, to_dict
 from distillpose_jax.convert import load_imagenet_encoder, replace_encoder
 from distillpose_jax.data import mining
@@ -93,6 +93,16 @@ def _info(stage: str, cfg: Config, **extra) -> dict:
     return {"stage": stage, "config": to_dict(cfg), **extra}
 
 
+def _training_data(cfg: Config, workdir: Path, info: dict, progress: bool):
+    """Load the data, record it in ``info`` and check the workdir against it; the image cache of every frame
+    and the scenes as training sees them (``holdout_view``: without the held-out frames, which validate)."""
+    root, all_scenes = load_scenes(cfg.data, verbose=progress)
+    info["data"] = {"root": str(root), "fingerprint": data_fingerprint(all_scenes)}
+    check_workdir(workdir, info)
+    store = ImageStore(all_scenes, cfg.data.image_size, progress=progress)
+    return store, holdout_view(all_scenes, cfg.data.holdout_fraction)
+
+
 def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_after: int | None = None) -> dict:
     """Layerwise pretraining (stages 1-4, heads P1..P4, L_PL summed over the heads) on NN-Net pairs.
 
@@ -103,11 +113,7 @@ def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_a
 
 def _pretrain(cfg: Config, workdir: Path, progress: bool, stop_after: int | None) -> dict:
     info = _info("pretrain", cfg)
-    root, all_scenes = load_scenes(cfg.data, verbose=progress)
-    info["data"] = {"root": str(root), "fingerprint": data_fingerprint(all_scenes)}
-    check_workdir(workdir, info)
-    store = ImageStore(all_scenes, cfg.data.image_size, progress=progress)
-    scenes = holdout_view(all_scenes, cfg.data.holdout_fraction)
+    store, scenes = _training_data(cfg, workdir, info, progress)
     train_pairs, val_pairs = _pairs(cfg, workdir, scenes, progress)
     aug = cfg.augment
     source = PairSource.from_pairs(store, train_pairs, scenes, cfg.data.frame, aug.swap, cfg.run.seed)
@@ -162,11 +168,7 @@ def run_finetune(cfg: Config, workdir: str | Path, from_dir: str | Path | None =
 def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress: bool, stop_after: int | None) -> dict:
     from_dir = Path(from_dir) if from_dir else find_latest_pretrain(workdir.parent)
     info = _info("finetune", cfg, source=str(from_dir), name=run_name(cfg))
-    root, all_scenes = load_scenes(cfg.data, verbose=progress)
-    info["data"] = {"root": str(root), "fingerprint": data_fingerprint(all_scenes)}
-    check_workdir(workdir, info)
-    store = ImageStore(all_scenes, cfg.data.image_size, progress=progress)
-    scenes = holdout_view(all_scenes, cfg.data.holdout_fraction)
+    store, scenes = _training_data(cfg, workdir, info, progress)
     quads = _quadruplets(cfg, workdir, scenes, progress)
     val_pairs = _val_pairs(cfg, workdir, scenes, progress, reuse_from=Path(from_dir))
     aug = cfg.augment

@@ -28,6 +28,19 @@ def _pair_batch(n=4, size=32, seed=0):
             "mask": jnp.ones(n)}
 
 
+def _quad_batch(b=2, size=32, seed=0):
+    """A quadruplet batch (anchor + 3 partners) with random images and labels; every second example swapped."""
+    rng = np.random.default_rng(seed)
+    return {"images": jnp.asarray(rng.integers(0, 256, (b, 4, size, size, 3)), jnp.uint8),
+            "t": jnp.asarray(rng.normal(size=(b, 3, 3)), jnp.float32),
+            "q": jnp.asarray(np.tile([1.0, 0, 0, 0], (b, 3, 1)), jnp.float32),
+            "alpha": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
+            "d1": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
+            "d2": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
+            "swap": jnp.arange(b) % 2 == 1, "seed": jnp.arange(b, dtype=jnp.uint32),
+            "mask": jnp.ones(b)}
+
+
 def test_loss_decreases_on_a_fixed_batch():
     model = LayerwiseModel()
     batch = _pair_batch()
@@ -50,15 +63,8 @@ def test_bfloat16_mixed_precision_keeps_float32_weights_and_finite_losses():
     On the distilled model (stage 1 + P1 + PA): the encoder code is the layerwise model's, and one stage
     compiles in seconds where four take a minute.
     """
-    rng = np.random.default_rng(5)
     b = 2
-    batch = {"images": jnp.asarray(rng.integers(0, 256, (b, 4, 32, 32, 3)), jnp.uint8),
-             "t": jnp.asarray(rng.normal(size=(b, 3, 3)), jnp.float32),
-             "q": jnp.asarray(np.tile([1.0, 0, 0, 0], (b, 3, 1)), jnp.float32),
-             "alpha": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
-             "d1": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
-             "d2": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
-             "swap": jnp.asarray([False, True]), "seed": jnp.arange(b, dtype=jnp.uint32), "mask": jnp.ones(b)}
+    batch = _quad_batch(b, seed=5)
     x = batch["images"][:1, 0]
     f32, bf16 = DistilledModel(aux="PA"), DistilledModel(aux="PA", dtype=jnp.bfloat16)
     v = f32.init(jax.random.key(0), x, x)
@@ -93,15 +99,7 @@ class FinetuneStepJit(chex.TestCase):
     def test_finetune_loss_jit_and_eager_agree_for_every_aux(self):
         from distillpose_jax.auxiliary import AUX_NAMES, get
 
-        rng = np.random.default_rng(2)
-        b = 2
-        batch = {"images": jnp.asarray(rng.integers(0, 256, (b, 4, 32, 32, 3)), jnp.uint8),
-                 "t": jnp.asarray(rng.normal(size=(b, 3, 3)), jnp.float32),
-                 "q": jnp.asarray(np.tile([1.0, 0, 0, 0], (b, 3, 1)), jnp.float32),
-                 "alpha": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
-                 "d1": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
-                 "d2": jnp.asarray(rng.uniform(size=(b, 3)), jnp.float32),
-                 "swap": jnp.asarray([False, True]), "seed": jnp.arange(b, dtype=jnp.uint32), "mask": jnp.ones(b)}
+        batch = _quad_batch(2, seed=2)
         for aux in AUX_NAMES:
             model = DistilledModel(aux=aux if get(aux).head_outputs else None)
             x = jnp.zeros((1, 32, 32, 3), jnp.uint8)
