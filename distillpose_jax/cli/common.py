@@ -15,6 +15,7 @@ from distillpose_jax.convert import WeightImportError
 from distillpose_jax.data.resolve import load_scenes
 from distillpose_jax.data.sevenscenes import DatasetError, data_fingerprint
 from distillpose_jax.inference import LocalizeError
+from distillpose_jax.interrupt import request_stop
 
 USER_ERRORS = (DatasetError, ConfigError, WeightImportError, LocalizeError)
 
@@ -42,6 +43,7 @@ def run(main, argv=None) -> None:
 
 
 def _sigterm(signum, frame):
+    request_stop()  # kept even if this raise lands where Python ignores exceptions; training checks it per step
     raise KeyboardInterrupt
 
 

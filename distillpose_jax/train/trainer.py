@@ -22,6 +22,7 @@ from distillpose_jax import parallel
 from distillpose_jax.checkpoint import WorkdirError, checkpoint_manager, flat_dict, restore_intact, save_checkpoint
 from distillpose_jax.config import Config
 from distillpose_jax.data.pipeline import EpochSampler, PairSource, padded_batches
+from distillpose_jax.interrupt import stop_requested
 from distillpose_jax.train import steps as S
 
 
@@ -153,6 +154,8 @@ class Trainer:
                 step += 1
                 ran += 1
                 bar.update(1)
+                if stop_requested():  # a SIGTERM whose KeyboardInterrupt was swallowed (distillpose_jax.interrupt)
+                    raise KeyboardInterrupt
                 if ran in (2, 12):  # the first step compiles: time steps 3-12 for the first ETA worth printing
                     jax.block_until_ready(state)
                     if ran == 2:

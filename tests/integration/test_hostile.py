@@ -153,6 +153,20 @@ def test_sigterm_checkpoints_and_a_second_run_is_locked_out(tiny_cfg, tmp_path):
     assert steps and max(steps) > 0  # the interrupted step was checkpointed although checkpoint_every is huge
 
 
+def test_a_swallowed_sigterm_still_stops_training_with_a_checkpoint(tiny_cfg, tmp_path):
+    """The stop request outlives a KeyboardInterrupt lost in an ignored callback: the loop raises it itself."""
+    from distillpose_jax import interrupt
+
+    interrupt.request_stop()  # as the SIGTERM handler does, without its raise reaching the loop
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_pretrain(apply_overrides(tiny_cfg, ["pretrain.steps=100000"]), tmp_path / "wd", progress=False)
+    finally:
+        interrupt.clear()
+    steps = [int(d.name) for d in (tmp_path / "wd" / "checkpoints").iterdir() if d.name.isdigit()]
+    assert steps == [1]  # stopped after the first step, which was checkpointed
+
+
 def test_resume_on_changed_data_is_refused(tiny_cfg, tmp_path, tiny_synthetic):
     data = tmp_path / "data"
     shutil.copytree(tiny_synthetic, data)
