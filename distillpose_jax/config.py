@@ -101,6 +101,10 @@ class RunConfig:
     # bin/reproduce: pretrain seeds run.seed .. run.seed + n - 1 and fine-tune the one whose P1 scores best on the
     # validation pairs (t / 0.1 m + r / 10 deg); > 1 needs data.holdout_fraction > 0.
     pretrain_seeds: int = 1
+    # bin/reproduce with pretrain_seeds = n > 1: also fine-tune every variant from every seed and add, per
+    # variant, the row of the ensemble variant (inference.localize_ensemble); the paper's rows stay one model's
+    # (the selected seed with held-out frames, else run.seed), so no held-out frames are needed.
+    ensemble: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,8 +123,9 @@ class Config:
 
 # The config groups (or single keys) that each stage reads: a workdir's identity is these, and only these,
 # so changing a fine-tuning setting never invalidates a pretraining workdir.
-# run.pretrain_seeds is the study's choice (bin/reproduce), not a workdir's: each seed's workdir is a plain run.
-_RUN_KEYS = tuple(f"run.{f.name}" for f in dataclasses.fields(RunConfig) if f.name != "pretrain_seeds")
+# run.pretrain_seeds and run.ensemble are the study's choice (bin/reproduce), not a workdir's: each seed's
+# workdir is a plain run.
+_RUN_KEYS = tuple(f"run.{f.name}" for f in dataclasses.fields(RunConfig) if f.name not in ("pretrain_seeds", "ensemble"))
 STAGE_KEYS = {
     "pretrain": ("data", "nnnet", "augment", "model.head_hidden", "model.init", "loss.beta", "pretrain") + _RUN_KEYS,
     "finetune": ("data", "nnnet", "camnet", "augment", "model.head_hidden", "model.aux_hidden", "loss", "finetune",
@@ -229,9 +234,12 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"run.pretrain_seeds must be >= 1, got {r.pretrain_seeds}")
     if not 0.0 <= cfg.data.holdout_fraction < 0.5:
         raise ConfigError(f"data.holdout_fraction must be in [0, 0.5), got {cfg.data.holdout_fraction}")
-    if r.pretrain_seeds > 1 and cfg.data.holdout_fraction == 0:
+    if r.pretrain_seeds > 1 and cfg.data.holdout_fraction == 0 and not r.ensemble:
         raise ConfigError("run.pretrain_seeds > 1 selects a seed on the validation pairs; with data.holdout_fraction=0 "
-                          "those are test frames, so set data.holdout_fraction (e.g. 0.1) to select on training frames")
+                          "those are test frames, so set data.holdout_fraction (e.g. 0.1) to select on training frames, "
+                          "or set run.ensemble=true to use every seed")
+    if r.ensemble and r.pretrain_seeds < 2:
+        raise ConfigError(f"run.ensemble needs run.pretrain_seeds >= 2 (its members), got {r.pretrain_seeds}")
     if cfg.data.image_size < 32:
         raise ConfigError(f"data.image_size must be >= 32 (the encoder downsamples by 4 before stage 1), got {cfg.data.image_size}")
     return cfg

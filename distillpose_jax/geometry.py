@@ -147,6 +147,19 @@ def invert_relative_pose(t_rel, q_rel, frame: str = "world"):
     return -t_rel, q_inv
 
 
+def mean_pose(t, q):
+    """Mean of K poses along axis -2: t (..., K, 3), q (..., K, 4) -> (..., 3), unit canonical (..., 4).
+
+    The translation is the arithmetic mean. The rotation is the normalised sum of the quaternions after
+    flipping each onto the first one's hemisphere (q and -q are one rotation): the chordal L2 mean, which
+    equals the rotation-averaging optimum to second order in the spread and is exact for K = 1 and, for two
+    rotations, gives their slerp midpoint.
+    """
+    t, q = jnp.asarray(t), jnp.asarray(q)
+    sign = jnp.where(jnp.sum(q * q[..., :1, :], -1, keepdims=True) < 0, -1.0, 1.0)
+    return jnp.mean(t, axis=-2), quat_canonical(quat_normalize(jnp.sum(sign * q, axis=-2)))
+
+
 def translation_error(t_hat, t):
     """Euclidean distance ``||t_hat - t||`` (metres)."""
     return jnp.linalg.norm(jnp.asarray(t_hat) - jnp.asarray(t), axis=-1)

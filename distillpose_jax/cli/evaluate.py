@@ -7,13 +7,16 @@ import sys
 
 from distillpose_jax.cli.common import check_output_file, command, scenes_for
 from distillpose_jax.data.pipeline import ImageStore
-from distillpose_jax.eval.evaluate import evaluate_model, evaluate_thumbnail, run_evaluation
+from distillpose_jax.eval.evaluate import evaluate_ensemble, evaluate_model, evaluate_thumbnail, run_evaluation
 from distillpose_jax.inference import load_model
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="evaluate", description="The paper's two tables for trained models.")
     ap.add_argument("--finetune", nargs="*", default=[], metavar="WORKDIR", help="fine-tuned (or distilled) workdirs: rows 'L1 (PL+...)'")
+    ap.add_argument("--ensemble", nargs="+", action="append", default=[], metavar="WORKDIR",
+                    help="a row for the ensemble variant: these workdirs localize together, their poses averaged "
+                         "(repeat the flag for several ensembles)")
     ap.add_argument("--pretrain", metavar="WORKDIR", help="pretrained layerwise workdir: rows 'L4..L1 (PL)' and the NN-Net baseline")
     ap.add_argument("--layer", default="4,3,2,1", help="pretrained heads to evaluate (default 4,3,2,1)")
     ap.add_argument("--no-nnnet", action="store_true", help="skip the NN-Net baseline row")
@@ -26,9 +29,9 @@ def main(argv=None) -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
-    first = (args.finetune or [args.pretrain] or [None])[0]
+    first = next(iter(args.finetune + [args.pretrain] * bool(args.pretrain) + [wd for g in args.ensemble for wd in g]), None)
     if first is None:
-        raise SystemExit("evaluate: give --finetune WORKDIR ... and/or --pretrain WORKDIR")
+        raise SystemExit("evaluate: give --finetune WORKDIR ..., --pretrain WORKDIR and/or --ensemble WORKDIR ...")
     root, scenes, cfg = scenes_for(first, args.data, args.scenes)
 
     store = ImageStore(scenes, cfg.data.image_size)  # decoded once, shared by every row
@@ -42,6 +45,9 @@ def main(argv=None) -> None:
                                                                         batch_size=args.batch_size, store=store)))
     for wd in args.finetune:
         rows.append((wd, lambda wd=wd: evaluate_model(load_model(wd), scenes, batch_size=args.batch_size, store=store)))
+    for group in args.ensemble:
+        rows.append((",".join(group), lambda group=group: evaluate_ensemble([load_model(wd) for wd in group], scenes,
+                                                                          batch_size=args.batch_size, store=store)))
     if not args.no_thumbnail:
         rows.append(("thumb", lambda: evaluate_thumbnail(scenes, store.size, store)))
     md, _ = run_evaluation(rows, scenes, str(root), args.json, args.plots, args.tensorboard)

@@ -2,7 +2,8 @@
 
 data -> NN-Net pairs and CamNet quadruplets -> layerwise pretraining -> distillation and fine-tuning of
 every variant of the paper's tables -> evaluation of every row (L4..L1 (PL), the NN-Net baseline, the
-thumbnail floor, all fine-tuned variants) -> both tables (Markdown and JSON) and plots in ``--out``.
+thumbnail floor, all fine-tuned variants; with ``run.ensemble`` also each variant's ensemble over the
+pretraining seeds) -> both tables (Markdown and JSON) and plots in ``--out``.
 
 Each training stage lives in its own workdir under ``--out`` and resumes from its checkpoints, so a
 finished stage costs only a check and an interrupted run continues where it stopped.
@@ -22,7 +23,7 @@ from distillpose_jax.cli.common import add_config_flags, command, config_from_fl
 from distillpose_jax.config import AuxConfig, Config, ConfigError
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.data.resolve import load_scenes
-from distillpose_jax.eval.evaluate import evaluate_model, evaluate_thumbnail, run_evaluation
+from distillpose_jax.eval.evaluate import evaluate_ensemble, evaluate_model, evaluate_thumbnail, run_evaluation
 from distillpose_jax.inference import load_model
 from distillpose_jax.train import run_finetune, run_pretrain, select_pretrain
 
@@ -43,18 +44,25 @@ def select_variants(spec: str | None) -> list[AuxConfig]:
     return [v for n, v in names.items() if n in wanted or n.removeprefix("PL+") in wanted]
 
 
-def pretrain_stage(cfg: Config, out: Path, timed) -> Path:
-    """``out/pretrain``; with ``run.pretrain_seeds = n > 1``, ``out/pretrain-seed{s}`` for n seeds and the one
-    whose P1 scores best on the held-out validation pairs (``out/pretrain_selection.json`` has every score)."""
+def pretrain_stage(cfg: Config, out: Path, timed) -> tuple[Path, list[Path]]:
+    """(the workdir the paper's rows fine-tune from, every pretraining workdir).
+
+    ``out/pretrain``; with ``run.pretrain_seeds = n > 1``, ``out/pretrain-seed{s}`` for n seeds, and the paper's
+    rows use the one whose P1 scores best on the held-out validation pairs (``out/pretrain_selection.json`` has
+    every score), or, for an ensemble without held-out frames, the first seed.
+    """
     n = cfg.run.pretrain_seeds
     if n == 1:
         timed("pretrain", lambda: run_pretrain(cfg, out / "pretrain"))
-        return out / "pretrain"
+        return out / "pretrain", [out / "pretrain"]
     dirs = []
     for seed in range(cfg.run.seed, cfg.run.seed + n):
-        scfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, seed=seed, pretrain_seeds=1))
+        scfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, seed=seed, pretrain_seeds=1, ensemble=False))
         dirs.append(out / f"pretrain-seed{seed}")
         timed(f"pretrain seed {seed}", lambda scfg=scfg, wd=dirs[-1]: run_pretrain(scfg, wd))
+    if cfg.data.holdout_fraction == 0:  # an ensemble (validated): no selection on test frames
+        print(f"ensemble of {n} pretraining seeds; the paper's rows fine-tune from {dirs[0].name}", file=sys.stderr)
+        return dirs[0], dirs
     best, scores = select_pretrain(dirs)
     (out / "pretrain_selection.json").write_text(json.dumps({"selected": str(best), "by": "P1 validation score "
                                                              "t/0.1m + r/10deg, lower is better", "runs": scores},
@@ -62,7 +70,7 @@ def pretrain_stage(cfg: Config, out: Path, timed) -> Path:
     print("pretraining seeds, P1 on the held-out validation pairs: " + "; ".join(
         f"{Path(s['workdir']).name} {s['t_median_m']:.3f} m {s['r_median_deg']:.2f} deg (score {s['score']:.2f})"
         for s in scores) + f"; fine-tuning from {best.name}", file=sys.stderr)
-    return best
+    return best, dirs
 
 
 def main(argv=None) -> None:
@@ -89,23 +97,34 @@ def main(argv=None) -> None:
         return result
 
     root, scenes = timed("data", lambda: load_scenes(cfg.data))
-    seeds = f" x {cfg.run.pretrain_seeds} seeds" if cfg.run.pretrain_seeds > 1 else ""
-    print(f"plan: pretraining {cfg.pretrain.steps} steps{seeds}, then {len(variants)} fine-tuned variant(s) of "
-          f"{cfg.finetune.steps} steps each, then {5 + len(variants) + 1} evaluated rows; every stage prints its ETA "
-          "once it is running", file=sys.stderr)
-    pre = pretrain_stage(cfg, out, timed)
-    ft_dirs = []
+    n_seeds = cfg.run.pretrain_seeds
+    seeds = f" x {n_seeds} seeds" if n_seeds > 1 else ""
+    per_variant = n_seeds if cfg.run.ensemble else 1
+    n_rows = 5 + len(variants) * (2 if cfg.run.ensemble else 1) + 1
+    print(f"plan: pretraining {cfg.pretrain.steps} steps{seeds}, then {len(variants) * per_variant} fine-tuning run(s) "
+          f"of {cfg.finetune.steps} steps each, then {n_rows} evaluated rows; every stage prints its ETA once it is "
+          "running", file=sys.stderr)
+    pre, pre_dirs = pretrain_stage(cfg, out, timed)
+    ft_dirs, ensembles = [], {}
     for v in variants:
         vcfg = dataclasses.replace(cfg, aux=v)
         wd = default_workdir("finetune", vcfg, root=str(out))
         timed(f"finetune {run_name(vcfg)}", lambda wd=wd, vcfg=vcfg: run_finetune(vcfg, wd, pre))
         ft_dirs.append(wd)
+        if cfg.run.ensemble:  # the paper's row is the first member, the other seeds' runs follow in seed order
+            members = [wd]
+            for d in (d for d in pre_dirs if d != pre):
+                members.append(Path(f"{wd}-{d.name}"))
+                timed(f"finetune {run_name(vcfg)} ({d.name})", lambda d=d, m=members[-1], vcfg=vcfg: run_finetune(vcfg, m, d))
+            ensembles[run_name(vcfg)] = [str(m) for m in members]
     store = ImageStore(scenes, cfg.data.image_size, progress=False)  # the training's image cache, shared by every row
     rows = []
     if cfg.data.frame == "world":  # NN-Net's filtering triangulates world-frame directions
         rows.append(("nnnet", lambda: evaluate_model(load_model(pre, 4), scenes, "nnnet", name="NN-Net (ours)", store=store)))
     rows += [(f"L{l}", lambda l=l: evaluate_model(load_model(pre, l), scenes, store=store)) for l in (4, 3, 2, 1)]
     rows += [(str(wd), lambda wd=wd: evaluate_model(load_model(wd), scenes, store=store)) for wd in ft_dirs]
+    rows += [(",".join(m), lambda m=m: evaluate_ensemble([load_model(w) for w in m], scenes, store=store))
+             for m in ensembles.values()]
     rows.append(("thumb", lambda: evaluate_thumbnail(scenes, cfg.data.image_size, store)))
     md, results = timed("evaluate", lambda: run_evaluation(rows, scenes, str(root), str(out / "results.json"), str(out / "plots"),
                                                                  str(out / "tb")))
@@ -113,7 +132,8 @@ def main(argv=None) -> None:
     (out / "tables.md").write_text(f"Results on {label} (config {args.config}).\n\n{md}")
     summary = {"config": args.config, "data": str(root), "timings_s": timings, "tables": str(out / "tables.md"),
                "json": str(out / "results.json"), "plots": str(out / "plots"), "workdirs": [str(pre)] + [str(w) for w in ft_dirs],
-               "pretrain_selection": str(out / "pretrain_selection.json") if cfg.run.pretrain_seeds > 1 else None}
+               "pretrain_selection": str(out / "pretrain_selection.json") if (out / "pretrain_selection.json").is_file() and n_seeds > 1 else None,
+               "ensembles": ensembles}
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(md)
     print("stage timings (s): " + ", ".join(f"{k} {v}" for k, v in timings.items()))

@@ -35,6 +35,11 @@ class NNNetPairConfig:
     max_overlap: float = 0.85  # and not both above this: near-duplicates collapse the model to 'no motion'
     min_translation_m: float = 0.1  # a pair closer than this ...
     min_rotation_deg: float = 5.0  # ... and with less rotation than this is a near-duplicate
+    # Extra partners per frame drawn only among the valid ones within ``near_max_translation_m``: retrieval
+    # returns neighbours closer than the typical overlapping pair, and a head that rarely trains on them
+    # adds a near-constant offset to a close neighbour (docs/results.md, "Close pairs").
+    near_pairs_per_frame: int = 0
+    near_max_translation_m: float = 0.35
     stride: int = 8
     seed: int = 0
     assumed_depth_m: float = 2.0  # only for datasets without depth
@@ -159,7 +164,9 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
     above ``max_overlap``, and are not near-duplicates (closer than
     ``min_translation_m`` *and* less rotated than ``min_rotation_deg``). Among the
     valid ones, partners are drawn with weights inverse to the density of their
-    (translation, rotation) bin, so the relative-pose distribution is broad.
+    (translation, rotation) bin, so the relative-pose distribution is broad;
+    ``near_pairs_per_frame`` more are drawn the same way among the valid partners within
+    ``near_max_translation_m``.
     The frame itself is the query (img2), the partner the database image (img1).
     ``query_split="test"`` makes held-out validation pairs: test frames as queries,
     training frames as database images.
@@ -184,6 +191,7 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
         hi = np.maximum(th1, th2)
         dup = (trans < cfg.min_translation_m) & (rot < cfg.min_rotation_deg)
         valid = (lo >= cfg.min_overlap) & (hi <= cfg.max_overlap) & ~dup
+        near = valid & (trans <= cfg.near_max_translation_m)
         # Inverse-density weights over a 2D histogram of (|t|, rotation) among valid candidates.
         t_bins = np.quantile(trans[valid], np.linspace(0, 1, 6)[1:-1]) if valid.any() else np.zeros(4)
         r_bins = np.quantile(rot[valid], np.linspace(0, 1, 6)[1:-1]) if valid.any() else np.zeros(4)
@@ -195,6 +203,12 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
                 continue
             w = 1.0 / counts[cell[i, ok]]
             pick = rng.choice(ok, min(cfg.pairs_per_frame, len(ok)), replace=False, p=w / w.sum())
+            if cfg.near_pairs_per_frame:
+                close = np.setdiff1d(np.nonzero(near[i])[0], pick)
+                if len(close):
+                    wc = 1.0 / counts[cell[i, close]]
+                    pick = np.concatenate([pick, rng.choice(close, min(cfg.near_pairs_per_frame, len(close)),
+                                                            replace=False, p=wc / wc.sum())])
             for j in pick:
                 partner = scene.train[cand[i, j]]
                 db.append(partner.name)

@@ -37,7 +37,7 @@ from distillpose_jax.data.pipeline import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import SCENES, Scene
 from distillpose_jax.eval.plots import plot_cdfs, plot_head_scatter, plot_trajectories
 from distillpose_jax.eval.tables import THRESHOLDS, markdown_tables
-from distillpose_jax.inference import build_database, localize_batch
+from distillpose_jax.inference import build_database, localize_batch, localize_ensemble
 from distillpose_jax.inference.search import nearest_neighbours
 
 THUMB_SIZE = (32, 24)
@@ -105,27 +105,61 @@ def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose",
     ``store``: an ``ImageStore`` of these scenes; rows then read its memmap instead of decoding every PNG
     again (the same resize, so the same pixels).
     """
+    name = name or model.name
+
+    def localizer(scene):
+        db = build_database(model, scene.train, batch_size=batch_size, progress=False, store=store)
+        return lambda chunk: localize_batch(chunk, db, method=method)
+
+    kind = "nnnet" if method == "nnnet" else model.kind
+    return _evaluate_rows(name, kind, model.workdir, scenes, model.image_size, localizer, batch_size, progress, store)
+
+
+def ensemble_name(models) -> str:
+    """'L1 (PL+PA+H), ensemble of 3' (members of different kinds: 'ensemble of 3: L1 (PL), L1 (PL+PA+H)')."""
+    names = list(dict.fromkeys(m.name for m in models))
+    return f"{names[0]}, ensemble of {len(models)}" if len(names) == 1 else f"ensemble of {len(models)}: {', '.join(names)}"
+
+
+def evaluate_ensemble(models, scenes: dict[str, Scene], batch_size: int = 32, progress: bool = True,
+                      name: str | None = None, store=None) -> RowResult:
+    """The ensemble variant's row (``localize_ensemble``): every member localizes against its own database of
+    the scene's training frames; retrieval is the mean of the members' neighbours' poses, regression the mean
+    of their final poses. Members must share the input size (one image cache)."""
+    models = list(models)
+    sizes = sorted({m.image_size for m in models})
+    if len(sizes) != 1:
+        raise ValueError(f"ensemble members have different input sizes {sizes}: "
+                         + ", ".join(f"{m.workdir or m.name} {m.image_size}" for m in models))
+
+    def localizer(scene):
+        dbs = [build_database(m, scene.train, batch_size=batch_size, progress=False, store=store) for m in models]
+        return lambda chunk: localize_ensemble(chunk, dbs)
+
+    return _evaluate_rows(name or ensemble_name(models), "ensemble", ",".join(m.workdir for m in models), scenes,
+                          sizes[0], localizer, batch_size, progress, store)
+
+
+def _evaluate_rows(name, kind, workdir, scenes, image_size, localizer, batch_size, progress, store) -> RowResult:
     per_scene, raw = {}, {}
     for sname, scene in scenes.items():
         if not scene.test:
             continue
-        db = build_database(model, scene.train, batch_size=batch_size, progress=False, store=store)
-        imgs = network_images(scene.test, model.image_size, store)
+        run = localizer(scene)
+        imgs = network_images(scene.test, image_size, store)
         outs = []
-        for start in tqdm(range(0, len(imgs), batch_size), desc=f"{name or model.name}: {sname}", unit="batch",
+        for start in tqdm(range(0, len(imgs), batch_size), desc=f"{name}: {sname}", unit="batch",
                           disable=not progress, file=sys.stderr, leave=False):
             chunk = imgs[start : start + batch_size]
             n = len(chunk)
-            chunk = pad_rows(chunk, batch_size)
-            p = localize_batch(chunk, db, method=method)
+            p = run(pad_rows(chunk, batch_size))
             outs.append((p.t[:n], p.q[:n], p.neighbour_t[:n], p.neighbour_q[:n]))
         t_hat, q_hat, t_nn, q_nn = (np.concatenate(x) for x in zip(*outs))
         t_true = np.stack([f.t for f in scene.test])
         q_true = np.stack([f.q for f in scene.test])
         per_scene[sname], raw[sname] = scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat)
         raw[sname]["sequence"] = np.array([f.sequence for f in scene.test])
-    kind = "nnnet" if method == "nnnet" else model.kind
-    return RowResult(name or model.name, kind, model.workdir, per_scene, raw)
+    return RowResult(name, kind, workdir, per_scene, raw)
 
 
 def thumbnail(images: np.ndarray) -> np.ndarray:

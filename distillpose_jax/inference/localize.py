@@ -4,6 +4,12 @@ One jitted function per (model, database shape): encode the query, L2 nearest
 neighbour over the database descriptors (matrix-product form with precomputed
 norms), the relative pose head on [f_db, f_q], and composition with the
 neighbour's absolute pose (paper: t = t_db + t_rel, q = q_db q_rel).
+
+``localize_ensemble(query, [db_1, ..., db_K])`` is an extra, clearly named variant (not the paper's
+method): K independently trained models, each with its own database, localize the query and their final
+poses are averaged (``geometry.mean_pose``). On a small real scene the runs of one recipe with different
+seeds make large and largely independent errors, so the mean is more reliable than any one of them
+(docs/results.md, "Ensembles").
 """
 
 from __future__ import annotations
@@ -74,3 +80,25 @@ def localize_batch(queries, db: Database, method: str = "distillpose", model: Lo
     if q.ndim != 4:
         raise LocalizeError(f"localize_batch takes a stack (B, H, W, 3), got shape {q.shape}")
     return localize(q, db, method, model)
+
+
+def localize_ensemble(query, dbs, backend: str = "jax") -> Pose:
+    """Mean pose of K models' ``localize`` (each database with its model attached) on one query or a stack.
+
+    ``t``, ``q``: the mean of the members' final poses; ``neighbour_t``, ``neighbour_q``: the mean of their
+    retrieved neighbours' poses (the ensemble's retrieval); ``index``, ``name`` and ``distance`` keep every
+    member's neighbour on a last axis of length K (a list of K names for one query).
+    """
+    dbs = list(dbs)
+    if not dbs:
+        raise LocalizeError("an ensemble needs at least one database")
+    for i, db in enumerate(dbs):
+        if db.model is None:
+            raise LocalizeError(f"ensemble member {i}: the database has no model attached (build_database(model, ...))")
+    outs = [localize(query, db, backend=backend) for db in dbs]
+    stack = lambda field: np.stack([getattr(o, field) for o in outs], axis=-2 if field in ("t", "q", "neighbour_t", "neighbour_q") else -1)  # noqa: E731
+    t, q = (np.asarray(a) for a in G.mean_pose(stack("t"), stack("q")))
+    nt, nq = (np.asarray(a) for a in G.mean_pose(stack("neighbour_t"), stack("neighbour_q")))
+    names = [o.name for o in outs]
+    names = names if np.ndim(outs[0].index) == 0 else [list(n) for n in zip(*names)]
+    return Pose(t, q, stack("index"), names, stack("distance"), nt, nq)

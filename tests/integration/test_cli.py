@@ -58,15 +58,21 @@ def test_real_sample_pairs_and_quadruplets(tmp_path, sample_root):
 
 @pytest.mark.slow
 def test_reproduce_reduced_end_to_end(tmp_path):
-    """Two pretraining seeds, selected on held-out training frames, then two variants; a rerun resumes."""
+    """Two pretraining seeds, selected on held-out training frames, fine-tuned and evaluated alone and as an
+    ensemble; a rerun resumes."""
     cmd = [str(ROOT / "bin" / "reproduce"), "--config", "tiny", "--out", "rep", "--variants", "PA+H",
-           "--set", "data.holdout_fraction=0.2", "--set", "run.pretrain_seeds=2"]
+           "--set", "data.holdout_fraction=0.2", "--set", "run.pretrain_seeds=2", "--set", "run.ensemble=true"]
     r = run(cmd, tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     doc = json.loads((tmp_path / "rep" / "results.json").read_text())
     names = [row["name"] for row in doc["rows"]]
-    assert names == ["NN-Net (ours)", "L4 (PL)", "L3 (PL)", "L2 (PL)", "L1 (PL)", "L1 (PL+PA+H)", "Thumbnail (floor)"]
+    assert names == ["NN-Net (ours)", "L4 (PL)", "L3 (PL)", "L2 (PL)", "L1 (PL)", "L1 (PL+PA+H)",
+                     "L1 (PL+PA+H), ensemble of 2", "Thumbnail (floor)"]
     summary = json.loads((tmp_path / "rep" / "summary.json").read_text())
+    members = summary["ensembles"]["L1 (PL+PA+H)"]
+    ens = next(row for row in doc["rows"] if row["kind"] == "ensemble")
+    assert ens["workdir"] == ",".join(members) and len(members) == 2
+    other = json.loads((Path(members[1]) if Path(members[1]).is_absolute() else tmp_path / members[1]).joinpath("run.json").read_text())
     assert set(summary["timings_s"]) >= {"data", "pretrain seed 0", "pretrain seed 1", "finetune L1 (PL+PA+H)", "evaluate"}
     assert "Pose Regression" in (tmp_path / "rep" / "tables.md").read_text()
     sel = json.loads((tmp_path / "rep" / "pretrain_selection.json").read_text())
@@ -74,7 +80,7 @@ def test_reproduce_reduced_end_to_end(tmp_path):
     best = min(sel["runs"], key=lambda x: x["score"])["workdir"]
     assert sel["selected"] == best == summary["workdirs"][0] and "fine-tuning from pretrain-seed" in r.stderr
     ft_run = json.loads((tmp_path / "rep" / "finetune-PL+PA+H" / "run.json").read_text())
-    assert ft_run["source"] == best
+    assert ft_run["source"] == best and other["source"] != best and "pretrain-seed" in other["source"]
     assert list((tmp_path / "rep" / "tb").glob("events.out.tfevents.*"))
     # A second run reuses every finished stage.
     r2 = run(cmd, tmp_path)

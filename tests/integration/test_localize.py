@@ -10,6 +10,7 @@ import pytest
 from reference import assert_localize_matches_reference
 
 from distillpose_jax import build_database, load_model, localize
+from distillpose_jax.inference import LocalizeError, localize_ensemble
 from distillpose_jax.data import load_color
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -40,6 +41,31 @@ def test_localize_matches_the_slow_reference(model, db, scene):
     assert single.t.shape == (3,) and batched.t.shape == (5, 3)
 
 
+def test_localize_ensemble_is_the_mean_of_its_members(model, db, pretrained, scene):
+    from scipy.spatial.transform import Rotation
+
+    m1 = load_model(pretrained, layer=1)
+    db1 = build_database(m1, scene.train, progress=False, batch_size=8)
+    stack = np.stack([load_color(f.color_path) for f in scene.test[:4]])
+    a, b = localize(stack, db), localize(stack, db1)
+    e = localize_ensemble(stack, [db, db1])
+    np.testing.assert_allclose(e.t, (a.t + b.t) / 2, atol=1e-6)
+    np.testing.assert_allclose(e.neighbour_t, (a.neighbour_t + b.neighbour_t) / 2, atol=1e-6)
+    for i in range(4):  # the slow reference: scipy's rotation mean of the two members
+        ref = Rotation.from_quat(np.stack([a.q[i], b.q[i]])[:, [1, 2, 3, 0]]).mean().as_quat()[[3, 0, 1, 2]]
+        assert min(np.abs(e.q[i] - ref).max(), np.abs(e.q[i] + ref).max()) < 1e-5
+    assert e.index.shape == (4, 2) and e.distance.shape == (4, 2)
+    np.testing.assert_array_equal(e.index, np.stack([a.index, b.index], -1))
+    assert e.name[0] == [a.name[0], b.name[0]]
+    one = localize_ensemble(stack[0], [db, db1])
+    assert one.t.shape == (3,) and one.index.shape == (2,) and len(one.name) == 2
+    alone = localize_ensemble(stack, [db])
+    np.testing.assert_allclose(alone.t, a.t, atol=1e-6)
+    np.testing.assert_allclose(np.abs(np.sum(alone.q * a.q, -1)), 1.0, atol=1e-6)
+    with pytest.raises(LocalizeError, match=r"^an ensemble needs at least one database$"):
+        localize_ensemble(stack, [])
+
+
 def test_nnnet_method_runs_through_localize(pretrained, scene):
     m4 = load_model(pretrained, layer=4)
     db4 = build_database(m4, scene.train, progress=False, batch_size=8)
@@ -50,13 +76,18 @@ def test_nnnet_method_runs_through_localize(pretrained, scene):
 def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
     out = tmp_path / "eval.json"
     r = subprocess.run([sys.executable, str(ROOT / "bin" / "evaluate"), "--pretrain", str(pretrained), "--layer", "1,4",
-                        "--finetune", str(finetuned), "--json", str(out), "--plots", str(tmp_path / "plots"),
+                        "--finetune", str(finetuned), "--ensemble", str(finetuned), str(finetuned), "--json", str(out), "--plots", str(tmp_path / "plots"),
                         "--tensorboard", str(tmp_path / "tb")], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "Information Retrieval Median Localization Error" in r.stdout and "| L1 (PL+PA+H) |" in r.stdout
     doc = json.loads(out.read_text())
     names = [row["name"] for row in doc["rows"]]
-    assert names == ["NN-Net (ours)", "L1 (PL)", "L4 (PL)", "L1 (PL+PA+H)", "Thumbnail (floor)"]
+    assert names == ["NN-Net (ours)", "L1 (PL)", "L4 (PL)", "L1 (PL+PA+H)", "L1 (PL+PA+H), ensemble of 2", "Thumbnail (floor)"]
+    single, twice = doc["rows"][3], doc["rows"][4]  # an ensemble of one model twice is that model
+    assert twice["kind"] == "ensemble"
+    for part in ("retrieval", "regression"):
+        for k in ("t_median_m", "r_median_deg"):
+            np.testing.assert_allclose(twice["average"][part][k], single["average"][part][k], rtol=1e-5, atol=1e-6)
     for row in doc["rows"]:
         assert set(row["scenes"]) == set(doc["scenes"]) == {"synth00", "synth01"}
         for s in row["scenes"].values():

@@ -86,3 +86,6 @@ def test_seed_selection_needs_held_out_training_frames():
     with pytest.raises(ConfigError, match=r"^run.pretrain_seeds must be >= 1, got 0$"):
         apply_overrides(cfg, ["run.pretrain_seeds=0"])
     assert apply_overrides(cfg, ["data.holdout_fraction=0.1", "run.pretrain_seeds=2"]).run.pretrain_seeds == 2
+    assert apply_overrides(cfg, ["run.pretrain_seeds=3", "run.ensemble=true"]).run.ensemble  # no selection: no holdout
+    with pytest.raises(ConfigError, match=r"^run.ensemble needs run.pretrain_seeds >= 2 \(its members\), got 1$"):
+        apply_overrides(cfg, ["run.ensemble=true"])

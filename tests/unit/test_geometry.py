@@ -107,6 +107,28 @@ def test_errors_and_angular_distance():
     close(G.translation_error([[0, 0, 0], [1, 1, 1]], [[3, 4, 0], [1, 1, 1]]), [5, 0])
 
 
+def test_mean_pose_against_scipy_rotation_mean():
+    rng = np.random.default_rng(4)
+    centre = Rotation.random(random_state=5)
+    rots = [centre * Rotation.from_rotvec(rng.normal(scale=0.1, size=3)) for _ in range(5)]
+    q = np.stack([r.as_quat()[[3, 0, 1, 2]] for r in rots])
+    q[1] *= -1  # the other hemisphere: the same rotation
+    t = rng.normal(size=(5, 3))
+    t_m, q_m = G.mean_pose(t, q)
+    close(t_m, t.mean(0))
+    ref = Rotation.concatenate(rots).mean()  # scipy: the same chordal L2 mean
+    same_rotation(q_m, ref.as_quat()[[3, 0, 1, 2]], 1e-5)
+    assert np.asarray(q_m)[0] >= 0
+    # one member: itself; two: the slerp midpoint; batched leading axes
+    same_rotation(G.mean_pose(t[:1], q[:1])[1], q[0])
+    a, b = Rotation.from_euler("z", 10, degrees=True), Rotation.from_euler("z", 30, degrees=True)
+    qa, qb = a.as_quat()[[3, 0, 1, 2]], b.as_quat()[[3, 0, 1, 2]]
+    same_rotation(G.mean_pose(np.zeros((2, 3)), np.stack([qa, qb]))[1],
+                  Rotation.from_euler("z", 20, degrees=True).as_quat()[[3, 0, 1, 2]])
+    tb, qb2 = G.mean_pose(np.zeros((7, 3, 3)), np.broadcast_to(q[:3], (7, 3, 4)))
+    assert tb.shape == (7, 3) and qb2.shape == (7, 4)
+
+
 def test_pose_matrix_round_trip():
     rot = Rotation.random(8, random_state=3)
     t = np.random.default_rng(0).normal(size=(8, 3))

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -95,6 +97,21 @@ def test_generated_nnnet_pairs(tiny_synthetic, tmp_path):
     # No near-duplicates: every pair moves or turns.
     rot = np.degrees(2 * np.arccos(np.clip(np.abs(lst.q[:, 0]), 0, 1)))
     assert not np.any((np.linalg.norm(lst.t, axis=1) < cfg.min_translation_m) & (rot < cfg.min_rotation_deg))
+
+
+def test_near_pairs_add_close_partners_to_every_frame(tiny_synthetic):
+    scenes = load_dataset(tiny_synthetic)
+    base = mining.NNNetPairConfig(pairs_per_frame=3, candidates=31, min_overlap=0.1, stride=4)
+    broad = mining.make_nnnet_pairs(scenes, base, progress=False)
+    near_m = float(np.quantile(np.linalg.norm(broad.t, axis=1), 0.25))
+    mixed = mining.make_nnnet_pairs(scenes, dataclasses.replace(base, near_pairs_per_frame=2, near_max_translation_m=near_m),
+                                    progress=False)
+    d_broad, d_mixed = np.linalg.norm(broad.t, axis=1), np.linalg.norm(mixed.t, axis=1)
+    assert len(mixed) > len(broad)
+    assert np.mean(d_mixed <= near_m) > np.mean(d_broad <= near_m) + 0.1  # the extra pairs are the close ones
+    # no frame gets the same partner twice
+    assert len(set(zip(mixed.scenes, mixed.db, mixed.query))) == len(mixed)
+
 
 
 def test_holdout_view_keeps_test_frames_out_of_training_and_validation(tiny_synthetic):
