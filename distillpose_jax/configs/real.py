@@ -1,6 +1,8 @@
 """CPU-sized recipe for a real captured scene (a few hundred to a few thousand posed RGB-D frames).
 
 Run: bin/reproduce --quick --data DIR            (--quick with --data picks this config)
+     bin/reproduce --quick --data DIR --set run.pretrain_seeds=3 --set run.ensemble=true
+                                                  (adds the 3-seed ensemble variant's rows; 3x the training)
      bin/train --config real --data DIR --stage pretrain
      bin/train --config real --data DIR --stage finetune --aux PA --homoscedastic
 
