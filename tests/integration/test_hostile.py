@@ -111,6 +111,15 @@ def test_localize_keeps_good_images_and_refuses_colliding_pose_files(finetuned, 
     assert not (tmp_path / "poses").exists()
     r = cli(["localize", "--workdir", str(finetuned), "--db", "db.npz", "--json", "a", good[0]], tmp_path)
     one_error_line(r, "a: --json names a folder; give a file name")
+    # an ensemble of the same model twice: that model's pose, both neighbours listed
+    r = cli(["localize", "--workdir", str(finetuned), "--db", "db.npz", "--workdir", str(finetuned), "--db", "db.npz",
+             "--json", "ens.json", good[0]], tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    ens = json.loads((tmp_path / "ens.json").read_text())[0]
+    np.testing.assert_allclose(ens["t"], out[0]["t"], atol=1e-5)
+    assert ens["neighbour"] == [out[0]["neighbour"]] * 2 and ens["neighbour_index"] == [out[0]["neighbour_index"]] * 2
+    r = cli(["localize", "--workdir", str(finetuned), "--db", "db.npz", "--workdir", str(finetuned), good[0]], tmp_path)
+    one_error_line(r, "2 --workdir but 1 --db: give one database per workdir, in the same order")
 
 
 def test_damaged_latest_checkpoint_falls_back_with_a_warning(tiny_cfg, tmp_path):
