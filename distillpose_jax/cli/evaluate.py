@@ -29,7 +29,8 @@ def main(argv=None) -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
-    first = next(iter(args.finetune + [args.pretrain] * bool(args.pretrain) + [wd for g in args.ensemble for wd in g]), None)
+    named = args.finetune + ([args.pretrain] if args.pretrain else []) + [wd for group in args.ensemble for wd in group]
+    first = named[0] if named else None
     if first is None:
         raise SystemExit("evaluate: give --finetune WORKDIR ..., --pretrain WORKDIR and/or --ensemble WORKDIR ...")
     root, scenes, cfg = scenes_for(first, args.data, args.scenes)

@@ -132,7 +132,7 @@ def main(argv=None) -> None:
     (out / "tables.md").write_text(f"Results on {label} (config {args.config}).\n\n{md}")
     summary = {"config": args.config, "data": str(root), "timings_s": timings, "tables": str(out / "tables.md"),
                "json": str(out / "results.json"), "plots": str(out / "plots"), "workdirs": [str(pre)] + [str(w) for w in ft_dirs],
-               "pretrain_selection": str(out / "pretrain_selection.json") if (out / "pretrain_selection.json").is_file() and n_seeds > 1 else None,
+               "pretrain_selection": str(out / "pretrain_selection.json") if n_seeds > 1 and cfg.data.holdout_fraction > 0 else None,
                "ensembles": ensembles}
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(md)

@@ -37,7 +37,7 @@ from distillpose_jax.data.pipeline import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import SCENES, Scene
 from distillpose_jax.eval.plots import plot_cdfs, plot_head_scatter, plot_trajectories
 from distillpose_jax.eval.tables import THRESHOLDS, markdown_tables
-from distillpose_jax.inference import build_database, localize_batch, localize_ensemble
+from distillpose_jax.inference import LocalizeError, build_database, localize_batch, localize_ensemble
 from distillpose_jax.inference.search import nearest_neighbours
 
 THUMB_SIZE = (32, 24)
@@ -129,7 +129,7 @@ def evaluate_ensemble(models, scenes: dict[str, Scene], batch_size: int = 32, pr
     models = list(models)
     sizes = sorted({m.image_size for m in models})
     if len(sizes) != 1:
-        raise ValueError(f"ensemble members have different input sizes {sizes}: "
+        raise LocalizeError(f"ensemble members have different input sizes {sizes}: "
                          + ", ".join(f"{m.workdir or m.name} {m.image_size}" for m in models))
 
     def localizer(scene):

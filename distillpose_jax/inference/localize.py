@@ -92,13 +92,15 @@ def localize_ensemble(query, dbs, backend: str = "jax") -> Pose:
     dbs = list(dbs)
     if not dbs:
         raise LocalizeError("an ensemble needs at least one database")
-    for i, db in enumerate(dbs):
-        if db.model is None:
-            raise LocalizeError(f"ensemble member {i}: the database has no model attached (build_database(model, ...))")
-    outs = [localize(query, db, backend=backend) for db in dbs]
-    stack = lambda field: np.stack([getattr(o, field) for o in outs], axis=-2 if field in ("t", "q", "neighbour_t", "neighbour_q") else -1)  # noqa: E731
-    t, q = (np.asarray(a) for a in G.mean_pose(stack("t"), stack("q")))
-    nt, nq = (np.asarray(a) for a in G.mean_pose(stack("neighbour_t"), stack("neighbour_q")))
+    outs = [localize(query, db, backend=backend) for db in dbs]  # each refuses a database without its model
+
+    def mean(t_field, q_field):  # members on axis -2, as mean_pose takes them
+        t, q = G.mean_pose(np.stack([getattr(o, t_field) for o in outs], -2), np.stack([getattr(o, q_field) for o in outs], -2))
+        return np.asarray(t), np.asarray(q)
+
+    def per_member(field):  # members on a last axis
+        return np.stack([getattr(o, field) for o in outs], -1)
+
     names = [o.name for o in outs]
     names = names if np.ndim(outs[0].index) == 0 else [list(n) for n in zip(*names)]
-    return Pose(t, q, stack("index"), names, stack("distance"), nt, nq)
+    return Pose(*mean("t", "q"), per_member("index"), names, per_member("distance"), *mean("neighbour_t", "neighbour_q"))

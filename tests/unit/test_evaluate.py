@@ -19,6 +19,17 @@ def test_head_gain_by_hand():
     assert same["better_fraction"] == 0.0 and same["median_delta_t_m"] == 0.0
 
 
+def test_ensemble_members_must_share_the_input_size():
+    import pytest
+
+    from distillpose_jax.eval.evaluate import evaluate_ensemble
+    from distillpose_jax.inference import LocalizeError
+    from distillpose_jax.inference.model import random_model
+
+    with pytest.raises(LocalizeError, match=r"^ensemble members have different input sizes \[32, 64\]: distilled 32, distilled 64$"):
+        evaluate_ensemble([random_model("distilled", 32), random_model("distilled", 64)], {})
+
+
 def test_head_gain_reaches_the_tables():
     t = np.zeros((3, 3))
     q = np.tile([1.0, 0, 0, 0], (3, 1))
