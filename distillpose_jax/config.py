@@ -108,6 +108,21 @@ class RunConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class LocalizeConfig:
+    """The extra rows of ``bin/reproduce`` beside the paper's (inference settings, no workdir's identity).
+
+    ``head_step``: the '<row>, half step' row applies this fraction of the head's relative pose
+    (``t = t_db + s t_rel``, ``q = q_db q_rel^s``): on frames the head has not seen its error is about the
+    neighbour's, and the two estimates are averaged (docs/results.md, "Unseen frames").
+    ``gate``: the '<row>, gated' row keeps the neighbour's pose where the confidence is below this (the query
+    lies farther from the database than that fraction of the database's own frames do from each other).
+    """
+
+    head_step: float = 0.5
+    gate: float = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     data: DataConfig = DataConfig()
     nnnet: NNNetPairConfig = NNNetPairConfig()
@@ -119,6 +134,7 @@ class Config:
     finetune: OptimConfig = OptimConfig(optimizer="sgd", steps=20_000)
     aux: AuxConfig = AuxConfig()
     run: RunConfig = RunConfig()
+    localize: LocalizeConfig = LocalizeConfig()
 
 
 # The config groups (or single keys) that each stage reads: a workdir's identity is these, and only these,
@@ -242,6 +258,11 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"run.ensemble needs run.pretrain_seeds >= 2 (its members), got {r.pretrain_seeds}")
     if cfg.data.image_size < 32:
         raise ConfigError(f"data.image_size must be >= 32 (the encoder downsamples by 4 before stage 1), got {cfg.data.image_size}")
+    loc = cfg.localize
+    if not (math.isfinite(loc.head_step) and 0.0 <= loc.head_step <= 1.0):
+        raise ConfigError(f"localize.head_step must be in [0, 1], got {loc.head_step}")
+    if not (math.isfinite(loc.gate) and 0.0 <= loc.gate <= 1.0):
+        raise ConfigError(f"localize.gate must be in [0, 1], got {loc.gate}")
     return cfg
 
 

@@ -147,6 +147,28 @@ def invert_relative_pose(t_rel, q_rel, frame: str = "world"):
     return -t_rel, q_inv
 
 
+def quat_power(q, s):
+    """``q^s`` for a unit quaternion: the rotation about the same axis by ``s`` times the angle (slerp from the
+    identity), taking the short way (``q`` made canonical first). Exact at the identity and at ``s`` = 0 / 1."""
+    q = quat_canonical(quat_normalize(jnp.asarray(q)))
+    v = q[..., 1:]
+    norm = jnp.linalg.norm(v, axis=-1, keepdims=True)
+    half = jnp.arctan2(norm, q[..., :1])  # half the rotation angle, in [0, pi/2]
+    safe = jnp.where(norm > 1e-12, norm, 1.0)
+    axis = jnp.where(norm > 1e-12, v / safe, 0.0)
+    return jnp.concatenate([jnp.cos(s * half), jnp.sin(s * half) * axis], -1)
+
+
+def partial_relative_pose(t_rel, q_rel, step):
+    """A fraction ``step`` in [0, 1] of a relative pose: ``(step t_rel, q_rel^step)``.
+
+    Composed with the neighbour's pose it moves the answer that fraction of the way from the neighbour to the
+    head's estimate: ``t = t_db + step t_rel`` (both frames, since composing is linear in ``t_rel``),
+    ``q = q_db q_rel^step``. ``step = 1`` is the paper's pose; ``step = 0.5`` averages the two estimates.
+    """
+    return jnp.asarray(t_rel) * step, quat_power(q_rel, step)
+
+
 def mean_pose(t, q):
     """Mean of K poses along axis -2: t (..., K, 3), q (..., K, 4) -> (..., 3), unit canonical (..., 4).
 

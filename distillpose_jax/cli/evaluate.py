@@ -8,7 +8,7 @@ import sys
 from distillpose_jax.cli.common import check_output_file, command, scenes_for
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.eval.evaluate import evaluate_ensemble, evaluate_model, evaluate_thumbnail, run_evaluation
-from distillpose_jax.inference import load_model
+from distillpose_jax.inference import LocalizeError, load_model
 
 
 def main(argv=None) -> None:
@@ -26,6 +26,12 @@ def main(argv=None) -> None:
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--plots", help="folder for error CDFs and top-down trajectories (PNG)")
     ap.add_argument("--tensorboard", metavar="DIR", help="also write the figures (and the plots, with --plots) as TensorBoard events here")
+    ap.add_argument("--head-step", type=float, metavar="S",
+                    help="extra row per --finetune workdir: '<row>, half step' (S = 0.5) applies fraction S of the head's "
+                         "relative pose (not the paper's method)")
+    ap.add_argument("--gate", type=float, metavar="C",
+                    help="extra row per --finetune workdir: '<row>, gated' keeps the neighbour's pose where the "
+                         "confidence is below C (not the paper's method)")
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
@@ -44,8 +50,14 @@ def main(argv=None) -> None:
         for layer in [int(x) for x in args.layer.split(",") if x]:
             rows.append((f"L{layer}", lambda layer=layer: evaluate_model(load_model(args.pretrain, layer), scenes,
                                                                         batch_size=args.batch_size, store=store)))
+    for name, value in (("--head-step", args.head_step), ("--gate", args.gate)):
+        if value is not None and not 0.0 <= value <= 1.0:
+            raise LocalizeError(f"{name} must be in [0, 1], got {value}")
+    extras = [kw for kw, v in (({"head_step": args.head_step}, args.head_step), ({"gate": args.gate}, args.gate)) if v is not None]
     for wd in args.finetune:
         rows.append((wd, lambda wd=wd: evaluate_model(load_model(wd), scenes, batch_size=args.batch_size, store=store)))
+        rows += [(wd, lambda wd=wd, kw=kw: evaluate_model(load_model(wd), scenes, batch_size=args.batch_size, store=store,
+                                                          **kw)) for kw in extras]
     for group in args.ensemble:
         rows.append((",".join(group), lambda group=group: evaluate_ensemble([load_model(wd) for wd in group], scenes,
                                                                           batch_size=args.batch_size, store=store)))

@@ -6,30 +6,32 @@ Run: bin/reproduce --quick --data DIR            (--quick with --data picks this
      bin/train --config real --data DIR --stage pretrain
      bin/train --config real --data DIR --stage finetune --aux PA --homoscedastic
 
-Found by measurement on the real RedKitchen development scene (600 database frames, 100 queries); the
-ablation with its commands, step counts, times and medians is in docs/results.md. What differs from the
-synthetic default, and why:
-* a cosine decay: with a constant learning rate the held-out medians swing by a degree or more from one
-  validation to the next, so the final weights depend on where the schedule happens to stop;
-* more NN-Net pairs per frame (8): a small scene otherwise repeats the same pairs dozens of times;
-* fine-tuning at the paper's learning rate (1e-4): at the default's 1e-3 the head lost most of its gain.
+Found by measurement on the real RedKitchen development scene (fold a: 600 database frames, 100 queries) and
+reported on folds b, c and d; the ablation with its commands, step counts, times and medians is in
+docs/results.md. Every field that differs from the synthetic default (``configs/default.py``), and why:
+* ``nnnet.pairs_per_frame = 8`` (default 2): a small scene otherwise repeats the same pairs dozens of times;
+* ``nnnet.stride = 8``, ``camnet.stride = 8`` (default 4): 640x480 frames, so the same sampling density as
+  the default's stride 4 at 160x120;
+* ``camnet.medium_min_rotation_deg = 60`` (default 40; CamNet's own value): handheld footage is adapted down
+  by ``camnet.adapt`` where it lacks such pairs;
+* ``pretrain.steps = 1200``, ``pretrain.schedule = "cosine"``, ``pretrain.warmup_steps = 50`` and
+  ``finetune.schedule = "cosine"``: with a constant learning rate the held-out medians swing by a degree or
+  more from one validation to the next, so the final weights depend on where the schedule happens to stop;
+* ``finetune.lr = 1e-4`` (default 1e-3; the paper's): at 1e-3 the head lost most of its gain.
+Everything else is the default's.
 """
 
 import dataclasses
 
-from distillpose_jax.config import DataConfig, OptimConfig, RunConfig
 from distillpose_jax.configs.default import get_config as default_config
-from distillpose_jax.data.mining import CamNetConfig, NNNetPairConfig
 
 
 def get_config():
     cfg = default_config()
     return dataclasses.replace(
         cfg,
-        data=DataConfig(image_size=32),
-        nnnet=NNNetPairConfig(pairs_per_frame=8, min_overlap=0.45, stride=8),
-        camnet=CamNetConfig(candidates=150, stride=8),
-        pretrain=OptimConfig(optimizer="adam", lr=1e-3, batch_size=32, steps=1200, schedule="cosine", warmup_steps=50),
-        finetune=OptimConfig(optimizer="sgd", lr=1e-4, momentum=0.9, batch_size=16, steps=400, schedule="cosine"),
-        run=RunConfig(log_every=50, checkpoint_every=250),
+        nnnet=dataclasses.replace(cfg.nnnet, pairs_per_frame=8, stride=8),
+        camnet=dataclasses.replace(cfg.camnet, medium_min_rotation_deg=60.0, stride=8),
+        pretrain=dataclasses.replace(cfg.pretrain, steps=1200, schedule="cosine", warmup_steps=50),
+        finetune=dataclasses.replace(cfg.finetune, lr=1e-4, schedule="cosine"),
     )

@@ -15,6 +15,10 @@ JSON schema (``--json FILE``)::
                           "regression": {"t_median_m", "r_median_deg"},
                           "thresholds": {"5cm_5deg", "10cm_10deg", "25cm_10deg"}, "queries": int}},
        "average": {same keys, means over scenes}}]}
+
+Rows whose poses carry a confidence (every learned row) add, per scene, ``"confidence"`` (medians of the 80 %
+most confident queries and of all: ``t_median_m``, ``r_median_deg``, ``t_median_all_m``, ``r_median_all_deg``,
+``kept_fraction``) and ``"rejection"`` (medians after rejecting 0 .. 90 % of the least confident queries).
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ from tqdm.auto import tqdm
 from distillpose_jax import geometry as G
 from distillpose_jax.data.pipeline import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import SCENES, Scene
-from distillpose_jax.eval.plots import plot_cdfs, plot_head_scatter, plot_trajectories
+from distillpose_jax.eval.plots import plot_cdfs, plot_head_scatter, plot_rejection, plot_trajectories
 from distillpose_jax.eval.tables import THRESHOLDS, markdown_tables
 from distillpose_jax.inference import LocalizeError, build_database, localize_batch, localize_ensemble
 from distillpose_jax.inference.search import nearest_neighbours
@@ -72,6 +76,9 @@ class RowResult:
             avg[part] = {k: float(np.mean([self.scenes[s][part][k] for s in names])) for k in ("t_median_m", "r_median_deg")}
         avg["thresholds"] = {k: float(np.mean([self.scenes[s]["thresholds"][k] for s in names])) for k in THRESHOLDS}
         avg["head_gain"] = {k: float(np.mean([self.scenes[s]["head_gain"][k] for s in names])) for k in HEAD_GAIN_KEYS}
+        if names and all("confidence" in self.scenes[s] for s in names):
+            keys = self.scenes[names[0]]["confidence"]
+            avg["confidence"] = {k: float(np.mean([self.scenes[s]["confidence"][k] for s in names])) for k in keys}
         avg["queries"] = int(sum(self.scenes[s]["queries"] for s in names))
         return avg
 
@@ -80,7 +87,35 @@ class RowResult:
                 "average": self.average()}
 
 
-def scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat) -> tuple[dict, dict]:
+CONFIDENT_FRACTION = 0.8  # 'the 80 % most confident queries'
+
+
+def confidence_ranking(e_t, e_r, conf, keep: float = CONFIDENT_FRACTION) -> dict:
+    """How well a confidence ranks the errors: medians of the ``keep`` most confident queries against all.
+
+    Ties at the cut are broken by query order (a stable sort), so exactly ``round(keep * n)`` are kept.
+    """
+    e_t, e_r, conf = (np.asarray(x, np.float64) for x in (e_t, e_r, conf))
+    n_keep = max(1, int(round(keep * len(e_t))))
+    top = np.argsort(-conf, kind="stable")[:n_keep]
+    return {"kept_fraction": n_keep / len(e_t), "t_median_m": float(np.median(e_t[top])),
+            "r_median_deg": float(np.median(e_r[top])), "t_median_all_m": float(np.median(e_t)),
+            "r_median_all_deg": float(np.median(e_r))}
+
+
+def rejection_curve(e_t, e_r, conf, fractions=np.linspace(0.0, 0.9, 10)) -> dict:
+    """Median errors of the queries kept after rejecting the given fractions of least confident ones."""
+    e_t, e_r, conf = (np.asarray(x, np.float64) for x in (e_t, e_r, conf))
+    order = np.argsort(-conf, kind="stable")
+    t, r = [], []
+    for f in fractions:
+        kept = order[: max(1, int(round((1 - f) * len(order))))]
+        t.append(float(np.median(e_t[kept])))
+        r.append(float(np.median(e_r[kept])))
+    return {"rejected": [float(f) for f in fractions], "t_median_m": t, "r_median_deg": r}
+
+
+def scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat, confidence=None) -> tuple[dict, dict]:
     e_rt = np.asarray(G.translation_error(t_nn, t_true))
     e_rr = np.asarray(G.rotation_error_deg(q_nn, q_true))
     e_t = np.asarray(G.translation_error(t_hat, t_true))
@@ -95,21 +130,38 @@ def scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat) -> tuple[dict, dict]
     }
     raw = {"e_t": e_t, "e_r": e_r, "e_rt": e_rt, "e_rr": e_rr, "t_true": np.asarray(t_true), "t_nn": np.asarray(t_nn),
            "t_hat": np.asarray(t_hat)}
+    if confidence is not None:
+        metrics["confidence"] = confidence_ranking(e_t, e_r, confidence)
+        metrics["rejection"] = rejection_curve(e_t, e_r, confidence)
+        raw["confidence"] = np.asarray(confidence)
     return metrics, raw
 
 
+def variant_name(name: str, head_step: float = 1.0, gate: float | None = None) -> str:
+    """'L1 (PL+PA+H)' -> 'L1 (PL+PA+H), half step' / ', gated' / ', step 0.3': the extra rows' names."""
+    parts = [name]
+    if head_step != 1.0:
+        parts.append("half step" if head_step == 0.5 else f"step {head_step:g}")
+    if gate is not None:
+        parts.append("gated")
+    return ", ".join(parts)
+
+
 def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose", batch_size: int = 32,
-                   progress: bool = True, name: str | None = None, store=None) -> RowResult:
+                   progress: bool = True, name: str | None = None, store=None, head_step: float = 1.0,
+                   gate: float | None = None) -> RowResult:
     """One row: for each scene build the database from its training frames and localize its test frames.
 
     ``store``: an ``ImageStore`` of these scenes; rows then read its memmap instead of decoding every PNG
-    again (the same resize, so the same pixels).
+    again (the same resize, so the same pixels). ``head_step`` and ``gate``: the extra variants of
+    ``localize`` (the row is then named by ``variant_name``).
     """
-    name = name or model.name
+    name = name or variant_name(model.name, head_step, gate)
+    kw = {} if method == "nnnet" else {"head_step": head_step, "gate": gate}
 
     def localizer(scene):
         db = build_database(model, scene.train, batch_size=batch_size, progress=False, store=store)
-        return lambda chunk: localize_batch(chunk, db, method=method)
+        return lambda chunk: localize_batch(chunk, db, method=method, **kw)
 
     kind = "nnnet" if method == "nnnet" else model.kind
     return _evaluate_rows(name, kind, model.workdir, scenes, model.image_size, localizer, batch_size, progress, store)
@@ -153,11 +205,11 @@ def _evaluate_rows(name, kind, workdir, scenes, image_size, localizer, batch_siz
             chunk = imgs[start : start + batch_size]
             n = len(chunk)
             p = run(pad_rows(chunk, batch_size))
-            outs.append((p.t[:n], p.q[:n], p.neighbour_t[:n], p.neighbour_q[:n]))
-        t_hat, q_hat, t_nn, q_nn = (np.concatenate(x) for x in zip(*outs))
+            outs.append((p.t[:n], p.q[:n], p.neighbour_t[:n], p.neighbour_q[:n], p.confidence[:n]))
+        t_hat, q_hat, t_nn, q_nn, conf = (np.concatenate(x) for x in zip(*outs))
         t_true = np.stack([f.t for f in scene.test])
         q_true = np.stack([f.q for f in scene.test])
-        per_scene[sname], raw[sname] = scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat)
+        per_scene[sname], raw[sname] = scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat, conf)
         raw[sname]["sequence"] = np.array([f.sequence for f in scene.test])
     return RowResult(name, kind, workdir, per_scene, raw)
 
@@ -233,6 +285,7 @@ def run_evaluation(rows_spec: list[tuple[str, Callable[[], RowResult]]], scenes:
         d.mkdir(parents=True, exist_ok=True)
         plot_cdfs(rows, d / "error_cdf.png")
         plot_head_scatter(rows, d / "head_scatter.png")
+        plot_rejection(rows, d / "error_vs_rejection.png")
         learned = [r for r in rows if r.kind == "distilled"] or [r for r in rows if r.kind != "thumbnail"] or rows
         plot_trajectories(learned[0], scenes, d)
     if tb_dir:

@@ -109,3 +109,38 @@ def plot_head_scatter(rows: list, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_rejection(rows: list, path: Path) -> Path:
+    """Median translation and rotation error of the queries kept against the fraction rejected as least
+    confident (``Pose.confidence``), pooled over scenes; a confidence that ranks errors well falls to the right.
+    Rows without a confidence (the thumbnail) are skipped."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    colours = plt.get_cmap("tab20").colors
+    fractions = np.linspace(0.0, 0.9, 19)
+    shown = [r for r in rows if all("confidence" in v for v in r.raw.values()) and r.raw]
+    for i, r in enumerate(shown):
+        conf = np.concatenate([v["confidence"] for v in r.raw.values()])
+        order = np.argsort(-conf, kind="stable")
+        for ax, key in zip(axes, ("e_t", "e_r")):
+            err = np.concatenate([v[key] for v in r.raw.values()])[order]
+            ys = [np.median(err[: max(1, int(round((1 - f) * len(err))))]) for f in fractions]
+            ax.plot(100 * fractions, ys, "-", color=colours[i % 20], label=r.name)
+    for ax, unit in zip(axes, ("m", "deg")):
+        ax.set_xlabel("queries rejected as least confident (%)")
+        ax.set_ylabel(f"median error of the rest ({unit})")
+        ax.grid(alpha=0.3)
+    axes[0].set_title("translation")
+    axes[1].set_title("rotation")
+    if shown:
+        axes[1].legend(fontsize=7)
+    fig.suptitle("Error versus rejection by confidence")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -47,4 +47,14 @@ def markdown_tables(rows: list[RowResult], with_paper: bool) -> str:
         g = r.average()["head_gain"]
         out.append(f"| {r.name} | {100 * g['better_fraction']:.0f}% | {100 * g['t_better_fraction']:.0f}% | "
                    f"{100 * g['r_better_fraction']:.0f}% | {g['median_delta_t_m']:+.3f} m | {g['median_delta_r_deg']:+.2f}° |")
+    ranked = [r for r in rows if "confidence" in r.average()]
+    if ranked:
+        out.append("")
+        out.append("**Confidence: median error of the 80 % most confident queries against all (mean over scenes)**\n")
+        out.append("| Row | 80 % most confident | all |")
+        out.append("|---|---|---|")
+        for r in ranked:
+            c = r.average()["confidence"]
+            out.append(f"| {r.name} | {c['t_median_m']:.3f} m, {c['r_median_deg']:.2f}° | "
+                       f"{c['t_median_all_m']:.3f} m, {c['r_median_all_deg']:.2f}° |")
     return "\n".join(out) + "\n"

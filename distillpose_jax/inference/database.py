@@ -15,6 +15,7 @@ from tqdm.auto import tqdm
 
 from distillpose_jax import geometry as G
 from distillpose_jax import parallel
+from distillpose_jax.inference import confidence as CONF
 from distillpose_jax.data.pipeline import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import Frame
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, onnx_file_encoder, preprocess
@@ -33,6 +34,9 @@ class Pose:
     distance: np.ndarray
     neighbour_t: np.ndarray
     neighbour_q: np.ndarray
+    # In [0, 1], higher is more trustworthy: the fraction of the database's own pseudo-query distances at or
+    # above the neighbour's descriptor distance (``inference.confidence``); None where not computed.
+    confidence: Any = None
 
     def matrix(self) -> np.ndarray:
         return np.asarray(G.tq_to_pose(self.t, self.q))
@@ -51,18 +55,30 @@ class Database:
     fingerprint: str
     layer: int = 1
     model: LoadedModel | None = dataclasses.field(default=None, repr=False, compare=False)
+    # Sorted pseudo-query distances of the entries among themselves (``confidence.calibration_distances``);
+    # computed from the descriptors and names when absent (databases of older files, or built from arrays).
+    calibration: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
+    calibration_window: int = CONF.DEFAULT_WINDOW
 
     def __len__(self) -> int:
         return len(self.names)
+
+    def confidence_calibration(self) -> np.ndarray:
+        """The sorted calibration distances, computed once (``inference.confidence``)."""
+        if self.calibration is None:
+            self.calibration = CONF.calibration_distances(self.descriptors, CONF.sequence_groups(self.names),
+                                                          self.calibration_window)
+        return self.calibration
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {"format": DB_FORMAT, "scene": self.scene, "fingerprint": self.fingerprint, "layer": self.layer,
-                "names": list(self.names)}
+                "names": list(self.names), "calibration_window": self.calibration_window}
         with open(path, "wb") as f:
             np.savez(f, descriptors=self.descriptors.astype(np.float32), t=self.t.astype(np.float64),
-                     q=self.q.astype(np.float64), meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
+                     q=self.q.astype(np.float64), calibration=self.confidence_calibration().astype(np.float64),
+                     meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
         return path
 
     @classmethod
@@ -77,6 +93,7 @@ class Database:
             with z:
                 meta = json.loads(z["meta"].tobytes().decode())
                 desc, t, q = z["descriptors"], z["t"], z["q"]
+                cal = z["calibration"] if "calibration" in z.files else None
         except Exception as e:  # noqa: BLE001 - zip, pickle and JSON errors all mean: not a database
             first = (str(e).splitlines() or [type(e).__name__])[0][:120]
             raise LocalizeError(f"{path}: not a distillpose database ({type(e).__name__}: {first})") from None
@@ -94,7 +111,14 @@ class Database:
         if n and np.max(np.abs(norms - 1.0)) > 1e-3:
             bad = int(np.argmax(np.abs(norms - 1.0)))
             raise LocalizeError(f"{path}: quaternion of entry {bad} ({meta['names'][bad]}) has norm {norms[bad]:.4g}, not 1")
-        db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1))
+        if cal is not None and (cal.ndim != 1 or len(cal) > n or not np.all(np.isfinite(cal)) or np.any(np.diff(cal) < 0)
+                                or (len(cal) and cal[0] < 0)):
+            raise LocalizeError(f"{path}: calibration must be at most {n} sorted, finite, non-negative distances")
+        window = meta.get("calibration_window", CONF.DEFAULT_WINDOW)
+        if not isinstance(window, int) or isinstance(window, bool) or window < 0:
+            raise LocalizeError(f"{path}: calibration_window must be a non-negative integer, got {window!r}")
+        db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1),
+                 calibration=cal, calibration_window=window)
         if model is not None:
             db.attach(model, where=str(path))
         return db
@@ -158,11 +182,12 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
 
 
 def device_arrays(db: Database):
-    """(descriptors, their squared norms, t, q) as device arrays, computed once per database."""
+    """(descriptors, their squared norms, t, q, calibration distances) as device arrays, computed once per database."""
     cache = getattr(db, "_device_arrays", None)
     if cache is None:
         desc = jnp.asarray(db.descriptors, jnp.float32)
-        cache = (desc, jnp.sum(desc * desc, -1), jnp.asarray(db.t, jnp.float32), jnp.asarray(db.q, jnp.float32))
+        cache = (desc, jnp.sum(desc * desc, -1), jnp.asarray(db.t, jnp.float32), jnp.asarray(db.q, jnp.float32),
+                 jnp.asarray(db.confidence_calibration(), jnp.float32))
         object.__setattr__(db, "_device_arrays", cache)
     return cache
 

@@ -17,9 +17,11 @@ from __future__ import annotations
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from distillpose_jax import geometry as G
+from distillpose_jax.inference import confidence as CONF
 from distillpose_jax.inference.database import Database, Pose, device_arrays
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
 from distillpose_jax.inference.nnnet import localize_nnnet
@@ -27,26 +29,37 @@ from distillpose_jax.inference.search import nearest_neighbours
 
 
 @functools.lru_cache(maxsize=None)
-def _localize_fn(model, layer: int, frame: str, encode: bool = True):
-    def fn(variables, images, desc, desc_sq, db_t, db_q):
+def _localize_fn(model, layer: int, frame: str, encode: bool = True, head_step: float = 1.0, gate: float | None = None):
+    def fn(variables, images, desc, desc_sq, db_t, db_q, calibration):
         f_q = model.apply(variables, images, layer, method=type(model).embed_at) if encode else images
         idx, dist = nearest_neighbours(f_q, desc, desc_sq, 1)
         idx, dist = idx[:, 0], dist[:, 0]
         t_rel, q_rel = model.apply(variables, desc[idx], f_q, layer, method=type(model).pose_at)
+        if head_step != 1.0:
+            t_rel, q_rel = G.partial_relative_pose(t_rel, q_rel, head_step)
         t, q = G.compose_pose(db_t[idx], db_q[idx], t_rel, q_rel, frame=frame)
-        return t, q, idx, dist
+        conf = CONF.confidence(dist, calibration)
+        if gate is not None:  # not confident: the neighbour's own pose
+            keep = (conf >= gate)[:, None]
+            t, q = jnp.where(keep, t, db_t[idx]), jnp.where(keep, q, db_q[idx])
+        return t, q, idx, dist, conf
 
     return jax.jit(fn)
 
 
 def localize(query, db: Database, method: str = "distillpose", model: LoadedModel | None = None,
-             backend: str = "jax") -> Pose:
+             backend: str = "jax", head_step: float = 1.0, gate: float | None = None) -> Pose:
     """Absolute camera pose of one query (H, W, 3) or a stack (B, H, W, 3) against ``db``.
 
     ``method='distillpose'`` (default): one neighbour, P_layer, no filtering.
     ``method='nnnet'``: NN-Net's 5 neighbours and pose filtering (use a layer-4 database of a pretrained model).
     ``backend='onnx'`` runs the encoder with ONNX Runtime (faster on CPU, see the benchmark) and the
     search, head and composition in JAX (for either method); ``'jax'`` (default) is the reference.
+    Every pose carries ``confidence`` in [0, 1] (``inference.confidence``: how close the query lies to the
+    database, against the database's own frames), computed in the same pass.
+    Two extra variants, not the paper's method (``method='distillpose'`` only): ``head_step`` in [0, 1] applies
+    that fraction of the head's relative pose (``geometry.partial_relative_pose``; 0.5 averages the head's
+    estimate with the neighbour's pose); ``gate`` keeps the neighbour's pose where ``confidence < gate``.
     """
     model = model or db.model
     if model is None:
@@ -59,30 +72,39 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
     imgs = preprocess(query, model.image_size)
     if backend not in ("jax", "onnx"):
         raise LocalizeError(f"backend must be 'jax' or 'onnx', got {backend!r}")
+    head_step = float(head_step)
+    if not 0.0 <= head_step <= 1.0:
+        raise LocalizeError(f"head_step must be in [0, 1], got {head_step}")
+    if gate is not None and not 0.0 <= float(gate) <= 1.0:
+        raise LocalizeError(f"gate must be in [0, 1] (a confidence), got {gate}")
     if method == "nnnet":
+        if head_step != 1.0 or gate is not None:
+            raise LocalizeError("head_step and gate are variants of method 'distillpose', not of NN-Net's filtering")
         out = localize_nnnet(imgs, db, model, backend=backend)
     elif method == "distillpose":
         encode = backend == "jax"
-        fn = _localize_fn(model.model, model.layer, model.frame, encode)
+        fn = _localize_fn(model.model, model.layer, model.frame, encode, head_step, None if gate is None else float(gate))
         x = imgs if encode else model.embed_onnx(imgs)
-        t, q, idx, dist = (np.asarray(a) for a in fn(model.variables, x, *device_arrays(db)))
-        out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx])
+        t, q, idx, dist, conf = (np.asarray(a) for a in fn(model.variables, x, *device_arrays(db)))
+        out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx], conf)
     else:
         raise LocalizeError(f"method must be 'distillpose' or 'nnnet', got {method!r}")
     if single:
-        out = Pose(out.t[0], out.q[0], out.index[0], out.name[0], out.distance[0], out.neighbour_t[0], out.neighbour_q[0])
+        out = Pose(out.t[0], out.q[0], out.index[0], out.name[0], out.distance[0], out.neighbour_t[0], out.neighbour_q[0],
+                   out.confidence[0])
     return out
 
 
-def localize_batch(queries, db: Database, method: str = "distillpose", model: LoadedModel | None = None) -> Pose:
-    """``localize`` on a stack (B, H, W, 3); always returns batched arrays."""
+def localize_batch(queries, db: Database, method: str = "distillpose", model: LoadedModel | None = None,
+                   **kw) -> Pose:
+    """``localize`` on a stack (B, H, W, 3); always returns batched arrays (``kw``: ``head_step``, ``gate``)."""
     q = np.asarray(queries)
     if q.ndim != 4:
         raise LocalizeError(f"localize_batch takes a stack (B, H, W, 3), got shape {q.shape}")
-    return localize(q, db, method, model)
+    return localize(q, db, method, model, **kw)
 
 
-def localize_ensemble(query, dbs, backend: str = "jax") -> Pose:
+def localize_ensemble(query, dbs, backend: str = "jax", **kw) -> Pose:
     """Mean pose of K models' ``localize`` (each database with its model attached) on one query or a stack.
 
     ``t``, ``q``: the mean of the members' final poses; ``neighbour_t``, ``neighbour_q``: the mean of their
@@ -92,7 +114,7 @@ def localize_ensemble(query, dbs, backend: str = "jax") -> Pose:
     dbs = list(dbs)
     if not dbs:
         raise LocalizeError("an ensemble needs at least one database")
-    outs = [localize(query, db, backend=backend) for db in dbs]  # each refuses a database without its model
+    outs = [localize(query, db, backend=backend, **kw) for db in dbs]  # each refuses a database without its model
 
     def mean(t_field, q_field):  # members on axis -2, as mean_pose takes them
         t, q = G.mean_pose(np.stack([getattr(o, t_field) for o in outs], -2), np.stack([getattr(o, q_field) for o in outs], -2))
@@ -103,4 +125,6 @@ def localize_ensemble(query, dbs, backend: str = "jax") -> Pose:
 
     names = [o.name for o in outs]
     names = names if np.ndim(outs[0].index) == 0 else [list(n) for n in zip(*names)]
-    return Pose(*mean("t", "q"), per_member("index"), names, per_member("distance"), *mean("neighbour_t", "neighbour_q"))
+    conf = np.mean(np.stack([o.confidence for o in outs], -1), -1)  # the members' mean
+    return Pose(*mean("t", "q"), per_member("index"), names, per_member("distance"), *mean("neighbour_t", "neighbour_q"),
+                conf)

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from distillpose_jax import geometry as G
+from distillpose_jax.inference import confidence as CONF
 from distillpose_jax.inference.database import Pose, device_arrays
 from distillpose_jax.inference.model import LocalizeError
 from distillpose_jax.inference.search import nearest_neighbours
@@ -149,7 +150,7 @@ def localize_nnnet(images: np.ndarray, db, model, k: int = K_NEIGHBOURS, backend
     if model.frame != "world":
         raise LocalizeError("NN-Net's filtering triangulates world-frame directions: use a world-frame model")
     k = min(k, len(db))
-    desc, desc_sq, _, _ = device_arrays(db)
+    desc, desc_sq, _, _, cal = device_arrays(db)
     if backend == "onnx":
         f_q = jnp.asarray(model.embed_onnx(images))
     else:
@@ -160,4 +161,5 @@ def localize_nnnet(images: np.ndarray, db, model, k: int = K_NEIGHBOURS, backend
     t_rel, q_rel = (np.asarray(a).reshape(b, k, -1) for a in model.relative(f_db, jnp.repeat(f_q, k, axis=0)))
     t, q = filter_poses_batch(db.t[idx], db.q[idx], t_rel, q_rel)
     first = idx[:, 0]
-    return Pose(t.astype(np.float32), q.astype(np.float32), first, [db.names[j] for j in first], dist[:, 0], db.t[first], db.q[first])
+    return Pose(t.astype(np.float32), q.astype(np.float32), first, [db.names[j] for j in first], dist[:, 0], db.t[first],
+                db.q[first], np.asarray(CONF.confidence(dist[:, 0], cal)))
