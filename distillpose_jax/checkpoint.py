@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from distillpose_jax import atomic
 from distillpose_jax.auxiliary import get as get_aux
 from distillpose_jax.config import STAGE_KEYS, Config, ConfigError, from_dict, to_dict
 from distillpose_jax.models import DistilledModel, LayerwiseModel
@@ -105,8 +106,8 @@ def check_workdir(workdir: Path, info: dict) -> None:
                                f"{now.get('root')} has fingerprint {now['fingerprint']} (other frames or poses); "
                                "resume on the same data or use another --workdir")
     workdir.mkdir(parents=True, exist_ok=True)
-    run_file.write_text(json.dumps(info, indent=1) + "\n")
-    (workdir / "config.json").write_text(json.dumps(info["config"], indent=1, sort_keys=True) + "\n")
+    atomic.write_json(run_file, info, indent=1)
+    atomic.write_json(workdir / "config.json", info["config"], indent=1, sort_keys=True)
 
 
 class WorkdirLock:
@@ -236,7 +237,7 @@ def save_variables(workdir: str | Path, variables: dict, cfg: Config, source: st
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     info = {"stage": "distilled", "config": to_dict(cfg), "source": source, "name": "L1 (distilled)"}
-    (workdir / "run.json").write_text(json.dumps(info, indent=1) + "\n")
+    atomic.write_json(workdir / "run.json", info, indent=1)
     mgr = checkpoint_manager(workdir)
     state = {"params": {"model": variables["params"]}, "batch_stats": variables["batch_stats"]}
     save_checkpoint(mgr, 0, state, {"stage": "distilled", "step": 0})

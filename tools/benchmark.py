@@ -17,15 +17,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from distillpose_jax import parallel
+from distillpose_jax import atomic, parallel
 from distillpose_jax.cli.common import command
 from distillpose_jax.config import OptimConfig, load_config
 from distillpose_jax.data.mining import bilateral_overlaps
 from distillpose_jax.data.pipeline import EpochSampler, PairSource
 from distillpose_jax.data.sevenscenes import SEVEN_SCENES_INTRINSICS
 from distillpose_jax.inference import Database, localize
-from distillpose_jax.inference.model import embed_map_fn, ort_session, random_model, session_encoder
-from distillpose_jax.inference.search import nearest_neighbours_chunked, squared_distances
+from distillpose_jax.inference.model import (
+    embed_map_fn,
+    ort_session,
+    random_model,
+    session_encoder,
+)
+from distillpose_jax.inference.search import (
+    nearest_neighbours_chunked,
+    squared_distances,
+)
 from distillpose_jax.models import DistilledModel, LayerwiseModel, count_params
 from distillpose_jax.train import steps as S
 
@@ -486,8 +494,7 @@ def main(argv=None) -> None:
         res["xla_flags"] = xla_flag_study()
     print(json.dumps(res, indent=1))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=1)
+        atomic.write_json(args.json, res, indent=1)
 
 
 cli = command(main)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import errno
+import os
 import signal
 import sys
 from pathlib import Path
@@ -30,16 +31,29 @@ def run(main, argv=None) -> None:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
     except OSError as e:
-        if e.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EROFS):
+        if e.errno not in WRITE_ERRNOS:
             raise
-        print(f"error: {e.filename or ''}: {e.strerror}" + (" (the disk is full; free space and re-run to resume)"
-              if e.errno in (errno.ENOSPC, errno.EDQUOT) else ""), file=sys.stderr)
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         sys.exit(130)
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EACCES, errno.EROFS)
+_HINTS = {errno.ENOSPC: "the disk is full; free space and run the command again",
+          errno.EDQUOT: "the disk quota is used up; free space and run the command again",
+          errno.EFBIG: "the file-size limit (ulimit -f) was reached"}
+
+
+def os_error_line(e: OSError) -> str:
+    """``<file>: <problem> (<what to do>)``: the file is the destination (``atomic`` names it), else the path
+    the system call was given; the previous file of that name is intact (every writer is atomic)."""
+    where = e.filename or getattr(e, "filename2", None) or "(unknown file)"
+    hint = _HINTS.get(e.errno)
+    return f"{where}: {e.strerror or os.strerror(e.errno)}" + (f" ({hint}; the previous file is unchanged)" if hint else "")
 
 
 def _sigterm(signum, frame):

@@ -6,6 +6,7 @@ import argparse
 
 import numpy as np
 
+from distillpose_jax import atomic
 from distillpose_jax.cli.common import command
 from distillpose_jax.convert import convert_resnet34, read_state_dict
 from distillpose_jax.models import count_params
@@ -22,7 +23,7 @@ def main(argv=None) -> None:
     print(f"{args.weights}: fits a {args.stages}-stage encoder; {count_params(enc['params']):,} parameters, "
           f"{count_params(enc['batch_stats']):,} BatchNorm statistics")
     if args.out:
-        np.savez(args.out, **{k: np.asarray(v) for k, v in sd.items()})
+        atomic.savez(args.out, **{k: np.asarray(v) for k, v in sd.items()})
         print(f"wrote {args.out}; use it with: bin/train --stage pretrain --init imagenet={args.out}")
 
 

@@ -2,21 +2,28 @@
 
 ``--workdir W1 --db DB1 --workdir W2 --db DB2 ...`` (pairs in order) localizes with the ensemble variant
 (``inference.localize_ensemble``): the members' poses averaged; each JSON entry then lists every member's
-neighbour.
+neighbour. Every entry carries ``confidence`` in [0, 1] (``inference.confidence``; for an ensemble the members'
+mean).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from distillpose_jax import atomic
 from distillpose_jax.cli.common import check_output_file, command
 from distillpose_jax.data.sevenscenes import DatasetError, load_color
-from distillpose_jax.inference import Database, LocalizeError, load_model, localize, localize_ensemble
+from distillpose_jax.inference import (
+    Database,
+    LocalizeError,
+    load_model,
+    localize,
+    localize_ensemble,
+)
 
 
 def main(argv=None) -> None:
@@ -26,11 +33,22 @@ def main(argv=None) -> None:
     ap.add_argument("--db", required=True, action="append", help="database built with bin/build-db by the same model")
     ap.add_argument("--layer", type=int)
     ap.add_argument("--method", default="distillpose", choices=("distillpose", "nnnet"))
+    ap.add_argument("--head-step", type=float, default=1.0, metavar="S",
+                    help="apply fraction S in [0, 1] of the head's relative pose (0.5: the 'half step' variant, not the "
+                         "paper's method; default 1)")
+    ap.add_argument("--gate", type=float, metavar="C",
+                    help="keep the neighbour's pose where the confidence is below C in [0, 1] (the 'gated' variant)")
     ap.add_argument("--json", help="write all poses to this JSON file")
     ap.add_argument("--pose-dir", help="write one 7-Scenes-style NAME.pose.txt (4x4 camera-to-world) per image here")
     ap.add_argument("images", nargs="+")
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
+    if not 0.0 <= args.head_step <= 1.0:
+        raise LocalizeError(f"--head-step must be in [0, 1], got {args.head_step}")
+    if args.gate is not None and not 0.0 <= args.gate <= 1.0:
+        raise LocalizeError(f"--gate must be in [0, 1], got {args.gate}")
+    if args.method == "nnnet" and (args.head_step != 1.0 or args.gate is not None):
+        raise LocalizeError("--head-step and --gate are variants of --method distillpose, not of NN-Net's filtering")
     if len(args.workdir) != len(args.db):
         raise LocalizeError(f"{len(args.workdir)} --workdir but {len(args.db)} --db: give one database per workdir, in the same order")
     if len(args.workdir) > 1 and args.method != "distillpose":
@@ -51,7 +69,8 @@ def main(argv=None) -> None:
     for path in args.images:
         try:
             img = load_color(path)
-            p = localize(img, dbs[0], method=args.method) if len(dbs) == 1 else localize_ensemble(img, dbs)
+            kw = {} if args.method == "nnnet" else {"head_step": args.head_step, "gate": args.gate}
+            p = localize(img, dbs[0], method=args.method, **kw) if len(dbs) == 1 else localize_ensemble(img, dbs, **kw)
         except (DatasetError, LocalizeError) as e:  # one bad image never discards the others' poses
             failed += 1
             print(f"error: {e}", file=sys.stderr)
@@ -60,16 +79,16 @@ def main(argv=None) -> None:
         pose = p.matrix()
         results.append({"image": path, "t": p.t.tolist(), "q": p.q.tolist(), "pose": pose.tolist(),
                         "neighbour": p.name, "neighbour_index": np.asarray(p.index).tolist(),
-                        "distance": np.asarray(p.distance, float).tolist()})
+                        "distance": np.asarray(p.distance, float).tolist(), "confidence": float(p.confidence)})
         where = (f"neighbour {p.name}, distance {float(p.distance):.3f}" if len(dbs) == 1 else
-                 f"ensemble of {len(dbs)}, neighbours {', '.join(p.name)}")
+                 f"ensemble of {len(dbs)}, neighbours {', '.join(p.name)}") + f", confidence {float(p.confidence):.2f}"
         print(f"{path}: t = {np.array2string(p.t, precision=4)}  q = {np.array2string(p.q, precision=4)}  ({where})")
         if args.pose_dir:
             out = Path(args.pose_dir)
             out.mkdir(parents=True, exist_ok=True)
-            np.savetxt(out / pose_file_name(path), pose, fmt="%.18e")
+            atomic.savetxt(out / pose_file_name(path), pose, fmt="%.18e")
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
+        atomic.write_json(args.json, results, indent=1)
     if failed:
         raise LocalizeError(f"{failed} of {len(args.images)} images could not be localized (see above); "
                             "the others' poses were written")

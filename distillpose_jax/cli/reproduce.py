@@ -13,17 +13,22 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
 
+from distillpose_jax import atomic
 from distillpose_jax.checkpoint import default_workdir, run_name, variant
 from distillpose_jax.cli.common import add_config_flags, command, config_from_flags
 from distillpose_jax.config import AuxConfig, Config, ConfigError
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.data.resolve import load_scenes
-from distillpose_jax.eval.evaluate import evaluate_ensemble, evaluate_model, evaluate_thumbnail, run_evaluation
+from distillpose_jax.eval.evaluate import (
+    evaluate_ensemble,
+    evaluate_model,
+    evaluate_thumbnail,
+    run_evaluation,
+)
 from distillpose_jax.inference import load_model
 from distillpose_jax.train import run_finetune, run_pretrain, select_pretrain
 
@@ -67,9 +72,8 @@ def pretrain_stage(cfg: Config, out: Path, timed) -> tuple[Path, list[Path]]:
         print(f"ensemble of {n} pretraining seeds; the paper's rows fine-tune from {dirs[0].name}", file=sys.stderr)
         return dirs[0], dirs
     best, scores = select_pretrain(dirs)
-    (out / "pretrain_selection.json").write_text(json.dumps({"selected": str(best), "by": "P1 validation score "
-                                                             "t/0.1m + r/10deg, lower is better", "runs": scores},
-                                                            indent=1) + "\n")
+    atomic.write_json(out / "pretrain_selection.json", {"selected": str(best), "by": "P1 validation score "
+                      "t/0.1m + r/10deg, lower is better", "runs": scores}, indent=1)
     print("pretraining seeds, P1 on the held-out validation pairs: " + "; ".join(
         f"{Path(s['workdir']).name} {s['t_median_m']:.3f} m {s['r_median_deg']:.2f} deg (score {s['score']:.2f})"
         for s in scores) + f"; fine-tuning from {best.name}", file=sys.stderr)
@@ -137,12 +141,12 @@ def main(argv=None) -> None:
     md, results = timed("evaluate", lambda: run_evaluation(rows, scenes, str(root), str(out / "results.json"), str(out / "plots"),
                                                                  str(out / "tb")))
     label = "synthetic data" if not cfg.data.root else f"data: {root}"
-    (out / "tables.md").write_text(f"Results on {label} (config {args.config}).\n\n{md}")
+    atomic.write_text(out / "tables.md", f"Results on {label} (config {args.config}).\n\n{md}")
     summary = {"config": args.config, "data": str(root), "timings_s": timings, "tables": str(out / "tables.md"),
                "json": str(out / "results.json"), "plots": str(out / "plots"), "workdirs": [str(pre)] + [str(w) for w in ft_dirs],
                "pretrain_selection": str(out / "pretrain_selection.json") if n_seeds > 1 and cfg.data.holdout_fraction > 0 else None,
                "ensembles": ensembles}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    atomic.write_json(out / "summary.json", summary, indent=1)
     print(md)
     print("stage timings (s): " + ", ".join(f"{k} {v}" for k, v in timings.items()))
     print(f"results: {out / 'tables.md'}, {out / 'results.json'}, plots in {out / 'plots'}")

@@ -15,6 +15,7 @@ import os
 import shutil
 from pathlib import Path
 
+from distillpose_jax import atomic
 from distillpose_jax.data.synthetic import SyntheticConfig, generate_dataset
 
 COMPLETE_MARKER = "COMPLETE"
@@ -42,6 +43,6 @@ def ensure_synthetic(cfg: SyntheticConfig = SyntheticConfig(), verbose: bool = T
     if verbose:
         print(f"generating the synthetic default dataset into {out} (once)")
     generate_dataset(tmp, cfg, verbose=verbose)
-    (tmp / COMPLETE_MARKER).write_text("ok\n")
+    atomic.write_text(tmp / COMPLETE_MARKER, "ok\n")
     tmp.rename(out)
     return out

@@ -38,6 +38,7 @@ import cv2
 import jax
 import numpy as np
 
+from distillpose_jax import atomic
 from distillpose_jax import geometry as G
 from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics, write_intrinsics
 
@@ -90,12 +91,12 @@ def _write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, d
     if color_src.suffix.lower() == ".png":
         shutil.copyfile(color_src, str(stem) + ".color.png")
     else:
-        cv2.imwrite(str(stem) + ".color.png", img)
+        atomic.imwrite(str(stem) + ".color.png", img)
     if depth_mm is not None:
         d = depth_mm.copy()
         d[d == 0] = 65535
-        cv2.imwrite(str(stem) + ".depth.png", d)
-    np.savetxt(str(stem) + ".pose.txt", pose, fmt="%.12e")
+        atomic.imwrite(str(stem) + ".depth.png", d)
+    atomic.savetxt(str(stem) + ".pose.txt", pose, fmt="%.12e")
 
 
 def _write_scene(out: Path, frames: list[tuple[Path, np.ndarray, np.ndarray | None]], intr: Intrinsics,
@@ -112,8 +113,8 @@ def _write_scene(out: Path, frames: list[tuple[Path, np.ndarray, np.ndarray | No
         d.mkdir(parents=True, exist_ok=True)
         for i, (color, pose, depth) in enumerate(items):
             _write_frame(d, i, color, pose, depth)
-    (out / "TrainSplit.txt").write_text("sequence1\n")
-    (out / "TestSplit.txt").write_text("sequence2\n")
+    atomic.write_text(out / "TrainSplit.txt", "sequence1\n")
+    atomic.write_text(out / "TestSplit.txt", "sequence2\n")
     write_intrinsics(out, intr, sparse_depth)
     return {"train": len(seqs["seq-01"]), "test": len(seqs["seq-02"])}
 

@@ -22,6 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
+from distillpose_jax import atomic
 from distillpose_jax.data.sevenscenes import SCENES, DatasetError, Scene
 from distillpose_jax.geometry import relative_pose, rotation_error_deg
 
@@ -114,12 +115,12 @@ def write_nnnet_pairs(path: str | os.PathLike, pairs: PairList, scene_names: Seq
     lines = []
     for a, b, s, t, q in zip(pairs.db, pairs.query, pairs.scenes, pairs.t, pairs.q):
         lines.append(" ".join([a, b, str(index[s])] + [f"{v:.6f}" for v in (*t, *q)]))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(line + "\n" for line in lines))
+    # The side file first, the list last: a list on disk always has its scene mapping beside it.
     side = scene_mapping_path(path)
     if tuple(scene_names) != SCENES:
-        side.write_text(json.dumps({"scenes": list(scene_names)}, indent=1) + "\n")
-    elif side.exists():
+        atomic.write_json(side, {"scenes": list(scene_names)}, indent=1)
+    atomic.write_text(path, "".join(line + "\n" for line in lines))
+    if tuple(scene_names) == SCENES and side.exists():
         side.unlink()
 
 
@@ -207,7 +208,7 @@ def write_quadruplets(path: str | os.PathLike, quads: Quadruplets) -> None:
         for k in KINDS:
             cols += [quads.partner[k][i], f"{quads.theta1[k][i]:.6f}", f"{quads.theta2[k][i]:.6f}", f"{quads.rotation_deg[k][i]:.6f}"]
         lines.append(" ".join(cols))
-    path.write_text("".join(line + "\n" for line in lines))
+    atomic.write_text(path, "".join(line + "\n" for line in lines))
 
 
 def read_quadruplets(path: str | os.PathLike) -> Quadruplets:

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from distillpose_jax import atomic
 from distillpose_jax import geometry as G
 from distillpose_jax.data.defaults import cache_root
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets, pair_labels
@@ -87,15 +88,17 @@ class ImageStore:
         self.images = np.memmap(self.path, np.uint8, "r", shape=shape)
 
     def _build(self, frames: Sequence[Frame], shape, progress: bool) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_suffix(".partial")
-        arr = np.memmap(tmp, np.uint8, "w+", shape=shape)
-        for i, f in enumerate(tqdm(frames, desc=f"caching images at {self.size}x{self.size}", unit="img",
-                                   disable=not progress, file=sys.stderr)):
-            arr[i] = resize_for_network(load_color(f.color_path), self.size)
-        arr.flush()
-        del arr
-        tmp.rename(self.path)  # only a complete file is ever used
+        # Each builder writes its own temporary (two trainings building one cold cache never share a half-written
+        # file), reserved up front so that a full disk is an error here and not a Bus error inside the memmap;
+        # the rename publishes only a complete cache (two builders write identical bytes; the last rename wins).
+        with atomic.atomic_path(self.path) as tmp:
+            atomic.preallocate(tmp, int(np.prod(shape)))
+            arr = np.memmap(tmp, np.uint8, "r+", shape=shape)
+            for i, f in enumerate(tqdm(frames, desc=f"caching images at {self.size}x{self.size}", unit="img",
+                                       disable=not progress, file=sys.stderr)):
+                arr[i] = resize_for_network(load_color(f.color_path), self.size)
+            arr.flush()
+            del arr
 
     def rows(self, scenes: Sequence[str], names: Sequence[str], where: str = "list") -> np.ndarray:
         """Rows of (scene, frame name) pairs; an unknown frame is an error naming ``where``."""

@@ -30,7 +30,7 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
-from distillpose_jax import geometry
+from distillpose_jax import atomic, geometry
 
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 DEPTH_INVALID = (0, 65535)
@@ -207,7 +207,7 @@ def read_intrinsics(scene_dir: str | os.PathLike, default: Intrinsics | None = N
 
 def write_intrinsics(scene_dir: str | os.PathLike, intr: Intrinsics, sparse_depth: bool = False) -> None:
     d = dataclasses.asdict(intr) | ({"depth": "sparse"} if sparse_depth else {})
-    (Path(scene_dir) / "intrinsics.json").write_text(json.dumps(d, indent=1) + "\n")
+    atomic.write_json(Path(scene_dir) / "intrinsics.json", d, indent=1)
 
 
 def read_depth_kind(scene_dir: str | os.PathLike) -> bool:

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from distillpose_jax import atomic
 from distillpose_jax import geometry as G
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets
 from distillpose_jax.data.sevenscenes import Scene, load_depth
@@ -76,7 +77,7 @@ def plot_distributions(columns: dict[str, dict[str, np.ndarray]], path: str | Pa
     fig.suptitle(title)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    atomic.savefig(fig, path, dpi=110)
     plt.close(fig)
     return path
 

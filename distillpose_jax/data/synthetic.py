@@ -22,7 +22,6 @@ in random blobs. Everything is deterministic in the seed.
 from __future__ import annotations
 
 import dataclasses
-import json
 import multiprocessing
 import os
 import time
@@ -32,7 +31,12 @@ import cv2
 import numpy as np
 from tqdm.auto import tqdm
 
-from distillpose_jax.data.sevenscenes import SEVEN_SCENES_INTRINSICS, Intrinsics, write_intrinsics
+from distillpose_jax import atomic
+from distillpose_jax.data.sevenscenes import (
+    SEVEN_SCENES_INTRINSICS,
+    Intrinsics,
+    write_intrinsics,
+)
 
 # Face ids: room faces 0..5 = (-x, +x, -y, +y, floor, ceiling); object faces follow.
 _AXIS_NORMALS = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]], np.float64)
@@ -286,7 +290,7 @@ def render(layout: RoomLayout, pose: np.ndarray, intr: Intrinsics, rng: np.rando
 
 
 def _write_pose(path: Path, pose: np.ndarray) -> None:
-    np.savetxt(path, pose, fmt="%.18e")
+    atomic.savetxt(path, pose, fmt="%.18e")
 
 
 def _scene_layout(cfg: SyntheticConfig, k: int) -> RoomLayout:
@@ -304,8 +308,8 @@ def _write_sequence(args) -> int:
     for i, pose in enumerate(poses):
         rgb, depth_mm, _ = render(layout, pose, cfg.intrinsics, rng, cfg.max_depth_m, cfg.hole_fraction)
         stem = seq_dir / f"frame-{i:06d}"
-        cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        cv2.imwrite(f"{stem}.depth.png", depth_mm)
+        atomic.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        atomic.imwrite(f"{stem}.depth.png", depth_mm)
         _write_pose(Path(f"{stem}.pose.txt"), pose)
     return len(poses)
 
@@ -315,10 +319,10 @@ def _write_scene_files(cfg: SyntheticConfig, out: Path, k: int) -> None:
     scene_dir.mkdir(parents=True, exist_ok=True)
     write_intrinsics(scene_dir, cfg.intrinsics)
     seq_ids = list(range(1, cfg.sequences_per_scene + 1))
-    (scene_dir / "TrainSplit.txt").write_text("".join(f"sequence{i}\n" for i in seq_ids[: cfg.n_train]))
-    (scene_dir / "TestSplit.txt").write_text("".join(f"sequence{i}\n" for i in seq_ids[cfg.n_train:]))
+    atomic.write_text(scene_dir / "TrainSplit.txt", "".join(f"sequence{i}\n" for i in seq_ids[: cfg.n_train]))
+    atomic.write_text(scene_dir / "TestSplit.txt", "".join(f"sequence{i}\n" for i in seq_ids[cfg.n_train:]))
     layout = _scene_layout(cfg, k)
-    (scene_dir / "scene.json").write_text(json.dumps({"seed": [cfg.seed, k], **layout.to_json()}, indent=1) + "\n")
+    atomic.write_json(scene_dir / "scene.json", {"seed": [cfg.seed, k], **layout.to_json()}, indent=1)
 
 
 def scene_names(cfg: SyntheticConfig) -> list[str]:
@@ -351,7 +355,7 @@ def generate_dataset(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), 
             with multiprocessing.get_context("spawn").Pool(workers) as pool:
                 for n in pool.imap_unordered(_write_sequence, tasks):
                     bar.update(n)
-    (out / "synthetic.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1) + "\n")
+    atomic.write_json(out / "synthetic.json", dataclasses.asdict(cfg), indent=1)
     if verbose:
         print(f"wrote {total} frames of {cfg.num_scenes} scenes to {out} in {time.perf_counter() - start:.1f} s")
     return out

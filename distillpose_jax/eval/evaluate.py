@@ -24,7 +24,6 @@ most confident queries and of all: ``t_median_m``, ``r_median_deg``, ``t_median_
 from __future__ import annotations
 
 import dataclasses
-import json
 import re
 import sys
 from pathlib import Path
@@ -36,12 +35,23 @@ import numpy as np
 from tensorboardX import SummaryWriter
 from tqdm.auto import tqdm
 
+from distillpose_jax import atomic
 from distillpose_jax import geometry as G
 from distillpose_jax.data.pipeline import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import SCENES, Scene
-from distillpose_jax.eval.plots import plot_cdfs, plot_head_scatter, plot_rejection, plot_trajectories
+from distillpose_jax.eval.plots import (
+    plot_cdfs,
+    plot_head_scatter,
+    plot_rejection,
+    plot_trajectories,
+)
 from distillpose_jax.eval.tables import THRESHOLDS, markdown_tables
-from distillpose_jax.inference import LocalizeError, build_database, localize_batch, localize_ensemble
+from distillpose_jax.inference import (
+    LocalizeError,
+    build_database,
+    localize_batch,
+    localize_ensemble,
+)
 from distillpose_jax.inference.search import nearest_neighbours
 
 THUMB_SIZE = (32, 24)
@@ -278,8 +288,7 @@ def run_evaluation(rows_spec: list[tuple[str, Callable[[], RowResult]]], scenes:
     md = markdown_tables(rows, with_paper=is_seven_scenes(scenes))
     if json_path:
         doc = {"dataset": str(root), "scenes": list(rows[0].scenes) if rows else [], "rows": [r.to_json() for r in rows]}
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(doc, indent=1) + "\n")
+        atomic.write_json(json_path, doc, indent=1)
     if plot_dir:
         d = Path(plot_dir)
         d.mkdir(parents=True, exist_ok=True)

@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from distillpose_jax import atomic
 from distillpose_jax.data.sevenscenes import Scene
 
 if TYPE_CHECKING:  # the row type lives in evaluate, which imports this module
@@ -39,7 +40,7 @@ def plot_cdfs(rows: list[RowResult], path: Path) -> Path:
     axes[1].legend(fontsize=7, loc="lower right")
     fig.suptitle("Pose regression error CDFs (x axis to the 98th percentile of all rows)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic.savefig(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -70,7 +71,7 @@ def plot_trajectories(row: RowResult, scenes: dict[str, Scene], out_dir: Path) -
         ax.set_title(f"{sname}: top-down trajectory")
         fig.tight_layout()
         p = out_dir / f"trajectory_{sname}.png"
-        fig.savefig(p, dpi=110)
+        atomic.savefig(fig, p, dpi=110)
         plt.close(fig)
         paths.append(p)
     return paths
@@ -106,7 +107,7 @@ def plot_head_scatter(rows: list, path: Path) -> Path:
     axes[1].legend(fontsize=7, loc="upper left", markerscale=2)
     fig.suptitle("Head gain per query: below the diagonal the head improved on its neighbour")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic.savefig(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -141,6 +142,6 @@ def plot_rejection(rows: list, path: Path) -> Path:
         axes[1].legend(fontsize=7)
     fig.suptitle("Error versus rejection by confidence")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic.savefig(fig, path, dpi=110)
     plt.close(fig)
     return path

@@ -13,12 +13,17 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from distillpose_jax import atomic, parallel
 from distillpose_jax import geometry as G
-from distillpose_jax import parallel
-from distillpose_jax.inference import confidence as CONF
 from distillpose_jax.data.pipeline import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import Frame
-from distillpose_jax.inference.model import LoadedModel, LocalizeError, onnx_file_encoder, preprocess
+from distillpose_jax.inference import confidence as CONF
+from distillpose_jax.inference.model import (
+    LoadedModel,
+    LocalizeError,
+    onnx_file_encoder,
+    preprocess,
+)
 
 DB_FORMAT = "distillpose-db-v1"
 
@@ -72,11 +77,9 @@ class Database:
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         meta = {"format": DB_FORMAT, "scene": self.scene, "fingerprint": self.fingerprint, "layer": self.layer,
                 "names": list(self.names), "calibration_window": self.calibration_window}
-        with open(path, "wb") as f:
-            np.savez(f, descriptors=self.descriptors.astype(np.float32), t=self.t.astype(np.float64),
+        atomic.savez(path, descriptors=self.descriptors.astype(np.float32), t=self.t.astype(np.float64),
                      q=self.q.astype(np.float64), calibration=self.confidence_calibration().astype(np.float64),
                      meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
         return path

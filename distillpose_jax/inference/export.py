@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from distillpose_jax import atomic
 from distillpose_jax.inference.model import LocalizeError, onnx_file_encoder
 
 TOLERANCE = 1e-4
@@ -75,7 +76,7 @@ def export(model, out_dir: str | Path, check_images: np.ndarray | None = None) -
     errs = verify(out, imgs, lambda x: np.asarray(enc(jnp.asarray(x))), lambda a, b: [np.asarray(t) for t in head(a, b)])
     meta = {"image_size": s, "frame": model.frame, "fingerprint": model.fingerprint, "name": model.name,
             "max_abs_diff": errs, "checked_images": int(len(imgs)), "input": "float32 NHWC RGB in [0, 255]"}
-    (out / "model.json").write_text(json.dumps(meta, indent=1) + "\n")
+    atomic.write_json(out / "model.json", meta, indent=1)
     return meta
 
 
@@ -91,7 +92,12 @@ def quantize_encoder(out_dir: str | Path, calibration: np.ndarray, batch_size: i
     Returns the descriptor error on the calibration images, max and median over images of
     ``|f_int8 - f_fp32| / |f_fp32|``, also written into ``model.json``.
     """
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     out = Path(out_dir)
@@ -124,7 +130,7 @@ def quantize_encoder(out_dir: str | Path, calibration: np.ndarray, batch_size: i
     if meta_path.is_file():
         meta = json.loads(meta_path.read_text())
         meta["int8"] = info
-        meta_path.write_text(json.dumps(meta, indent=1) + "\n")
+        atomic.write_json(meta_path, meta, indent=1)
     return info
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from distillpose_jax import atomic
 from distillpose_jax import geometry as G
 from distillpose_jax.checkpoint import (
     WorkdirError,
@@ -34,7 +35,12 @@ from distillpose_jax.config import Config, ConfigError, to_dict
 from distillpose_jax.convert import load_imagenet_encoder, replace_encoder
 from distillpose_jax.data import mining
 from distillpose_jax.data import pairs as P
-from distillpose_jax.data.pipeline import EpochSampler, ImageStore, PairSource, QuadSource
+from distillpose_jax.data.pipeline import (
+    EpochSampler,
+    ImageStore,
+    PairSource,
+    QuadSource,
+)
 from distillpose_jax.data.resolve import holdout_view, load_scenes
 from distillpose_jax.data.sevenscenes import data_fingerprint
 from distillpose_jax.models import distill_variables
@@ -83,7 +89,7 @@ def _quadruplets(cfg: Config, workdir: Path, scenes, progress: bool) -> P.Quadru
     if len(quads) == 0:
         raise ConfigError("no CamNet quadruplet could be mined with the camnet.* thresholds; relax them with --set")
     P.write_quadruplets(path, quads)
-    (workdir / "camnet_thresholds.json").write_text(json.dumps(report, indent=1) + "\n")
+    atomic.write_json(workdir / "camnet_thresholds.json", report, indent=1)
     return quads
 
 

@@ -18,8 +18,14 @@ import numpy as np
 from tensorboardX import SummaryWriter
 from tqdm.auto import tqdm
 
-from distillpose_jax import parallel
-from distillpose_jax.checkpoint import WorkdirError, checkpoint_manager, flat_dict, restore_intact, save_checkpoint
+from distillpose_jax import atomic, parallel
+from distillpose_jax.checkpoint import (
+    WorkdirError,
+    checkpoint_manager,
+    flat_dict,
+    restore_intact,
+    save_checkpoint,
+)
 from distillpose_jax.config import Config
 from distillpose_jax.data.pipeline import EpochSampler, PairSource, padded_batches
 from distillpose_jax.interrupt import stop_requested
@@ -77,8 +83,8 @@ class Trainer:
         return _median_report(errs)
 
     def _log(self, record: dict, tb: SummaryWriter | None) -> None:
-        with open(self.workdir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(record) + "\n")
+        log = self.workdir / "metrics.jsonl"  # appended by an atomic rewrite: a failed write keeps every earlier line
+        atomic.write_text(log, (log.read_text() if log.is_file() else "") + json.dumps(record) + "\n")
         if tb is not None:
             scalars = {k: v for k, v in flat_dict(record).items() if isinstance(v, (int, float)) and k not in ("step", "epoch")}
             for tag, v in scalars.items():

@@ -100,6 +100,14 @@ def test_localize_keeps_good_images_and_refuses_colliding_pose_files(finetuned, 
     assert r.returncode == 2 and "error: 1 of 3 images could not be localized (see above); the others' poses were written" in r.stderr
     out = json.loads((tmp_path / "out.json").read_text())
     assert [("error" in o) for o in out] == [False, True, False] and out[0]["image"] == good[0]
+    assert 0.0 <= out[0]["confidence"] <= 1.0 and "confidence" in r.stdout
+    for flag, value, message in (("--head-step", "2", "--head-step must be in [0, 1], got 2.0"),
+                                 ("--gate", "-1", "--gate must be in [0, 1], got -1.0")):
+        r = cli(["localize", "--workdir", str(finetuned), "--db", "db.npz", flag, value, good[0]], tmp_path)
+        one_error_line(r, message)
+    r = cli(["localize", "--workdir", str(finetuned), "--db", "db.npz", "--head-step", "0", "--json", "zero.json", good[0]], tmp_path)
+    zero = json.loads((tmp_path / "zero.json").read_text())[0]  # no head step: the neighbour's own pose
+    np.testing.assert_allclose(zero["t"], db.t[zero["neighbour_index"]], atol=1e-5)
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     for d in ("a", "b"):
@@ -191,3 +199,18 @@ def test_resume_on_changed_data_is_refused(tiny_cfg, tmp_path, tiny_synthetic):
 
     with pytest.raises(WorkdirError, match=r"was trained on .* \(data fingerprint [0-9a-f]+\); .* has fingerprint"):
         run_pretrain(cfg, tmp_path / "wd", progress=False)
+
+
+def test_a_file_size_limit_keeps_the_previous_database_and_names_it(finetuned, tmp_path):
+    """A real EFBIG (RLIMIT_FSIZE) while bin/build-db replaces a good database: one line naming the file, exit 2,
+    the previous database intact and loadable, no temporary left."""
+    r = cli(["build-db", "--workdir", str(finetuned), "--scene", "synth00", "--out", "db.npz"], tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    good = (tmp_path / "db.npz").read_bytes()
+    kib = max(1, len(good) // 2048)  # files larger than half the database cannot be written (bash's ulimit -f: KiB)
+    r = subprocess.run(["bash", "-c", f'ulimit -f {kib}; exec "$0" "$@"', sys.executable, str(ROOT / "bin" / "build-db"),
+                        "--workdir", str(finetuned), "--scene", "synth00", "--out", "db.npz"], capture_output=True,
+                       text=True, cwd=tmp_path, timeout=600)
+    one_error_line(r, "db.npz: File too large (the file-size limit (ulimit -f) was reached; the previous file is unchanged)")
+    assert (tmp_path / "db.npz").read_bytes() == good
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".db.npz")) == []

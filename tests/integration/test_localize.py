@@ -10,8 +10,8 @@ import pytest
 from reference import assert_localize_matches_reference
 
 from distillpose_jax import build_database, load_model, localize
-from distillpose_jax.inference import LocalizeError, localize_ensemble
 from distillpose_jax.data import load_color
+from distillpose_jax.inference import LocalizeError, localize_ensemble
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow
@@ -76,14 +76,16 @@ def test_nnnet_method_runs_through_localize(pretrained, scene):
 def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
     out = tmp_path / "eval.json"
     r = subprocess.run([sys.executable, str(ROOT / "bin" / "evaluate"), "--pretrain", str(pretrained), "--layer", "1,4",
-                        "--finetune", str(finetuned), "--ensemble", str(finetuned), str(finetuned), "--json", str(out), "--plots", str(tmp_path / "plots"),
+                        "--finetune", str(finetuned), "--head-step", "0.5", "--gate", "0.2",
+                        "--ensemble", str(finetuned), str(finetuned), "--json", str(out), "--plots", str(tmp_path / "plots"),
                         "--tensorboard", str(tmp_path / "tb")], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "Information Retrieval Median Localization Error" in r.stdout and "| L1 (PL+PA+H) |" in r.stdout
     doc = json.loads(out.read_text())
     names = [row["name"] for row in doc["rows"]]
-    assert names == ["NN-Net (ours)", "L1 (PL)", "L4 (PL)", "L1 (PL+PA+H)", "L1 (PL+PA+H), ensemble of 2", "Thumbnail (floor)"]
-    single, twice = doc["rows"][3], doc["rows"][4]  # an ensemble of one model twice is that model
+    assert names == ["NN-Net (ours)", "L1 (PL)", "L4 (PL)", "L1 (PL+PA+H)", "L1 (PL+PA+H), half step",
+                     "L1 (PL+PA+H), gated", "L1 (PL+PA+H), ensemble of 2", "Thumbnail (floor)"]
+    single, twice = doc["rows"][3], doc["rows"][6]  # an ensemble of one model twice is that model
     assert twice["kind"] == "ensemble"
     for part in ("retrieval", "regression"):
         for k in ("t_median_m", "r_median_deg"):
@@ -97,6 +99,19 @@ def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
         np.testing.assert_allclose(row["average"]["regression"]["t_median_m"],
                                    np.mean([s["regression"]["t_median_m"] for s in row["scenes"].values()]))
     assert (tmp_path / "plots" / "error_cdf.png").is_file() and (tmp_path / "plots" / "trajectory_synth00.png").is_file()
+    assert (tmp_path / "plots" / "error_vs_rejection.png").is_file()
+    # every learned row ranks its errors by confidence; the thumbnail has none
+    for row in doc["rows"]:
+        for s in row["scenes"].values():
+            assert ("confidence" in s) == (row["kind"] != "thumbnail")
+            if "confidence" in s:
+                c = s["confidence"]
+                assert c["kept_fraction"] == pytest.approx(round(0.8 * s["queries"]) / s["queries"])
+                assert c["t_median_all_m"] == pytest.approx(s["regression"]["t_median_m"])
+                assert len(s["rejection"]["t_median_m"]) == 10 and s["rejection"]["t_median_m"][0] == pytest.approx(c["t_median_all_m"])
+    # the half step never moves farther from its neighbour than the head, and uses the same neighbour
+    half = doc["rows"][4]
+    assert half["average"]["retrieval"] == single["average"]["retrieval"]
     # TensorBoard's own reader sees the same figures and every plot as an image
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 

@@ -5,7 +5,14 @@ import dataclasses
 import pytest
 
 from distillpose_jax import auxiliary, checkpoint
-from distillpose_jax.config import Config, ConfigError, apply_overrides, load_config, resolve_config_path, to_dict
+from distillpose_jax.config import (
+    Config,
+    ConfigError,
+    apply_overrides,
+    load_config,
+    resolve_config_path,
+    to_dict,
+)
 
 
 def test_shipped_configs_load_by_name_and_path():
@@ -33,6 +40,28 @@ def test_overrides_and_validation():
     with pytest.raises(ConfigError, match=r"model.init \(--init\) expects imagenet=PATH"):
         apply_overrides(cfg, ["model.init=resnet.pth"])
     assert apply_overrides(cfg, ["aux.name=PA", "aux.homoscedastic=yes"]).aux.homoscedastic is True
+    with pytest.raises(ConfigError, match=r"localize.head_step must be in \[0, 1\], got 1.5"):
+        apply_overrides(cfg, ["localize.head_step=1.5"])
+    with pytest.raises(ConfigError, match=r"localize.gate must be in \[0, 1\], got nan"):
+        apply_overrides(cfg, ["localize.gate=nan"])
+
+
+def test_real_config_docstring_lists_every_difference_from_the_default():
+    """configs/real.py overrides single fields of the default, and its docstring names each one."""
+    import importlib
+
+    from distillpose_jax.config import to_dict
+
+    def flat(d, prefix=""):
+        for k, v in d.items():
+            yield from (flat(v, f"{prefix}{k}.") if isinstance(v, dict) else [(prefix + k, v)])
+
+    real, default = dict(flat(to_dict(load_config("real")))), dict(flat(to_dict(load_config("default"))))
+    differing = {k for k in real if real[k] != default[k]}
+    assert differing == {"nnnet.pairs_per_frame", "nnnet.stride", "camnet.medium_min_rotation_deg", "camnet.stride",
+                         "pretrain.steps", "pretrain.schedule", "pretrain.warmup_steps", "finetune.schedule", "finetune.lr"}
+    doc = importlib.import_module("distillpose_jax.configs.real").__doc__
+    assert all(f"``{k}" in doc for k in differing), [k for k in differing if f"``{k}" not in doc]
 
 
 def test_registry_drives_heads_and_partners():

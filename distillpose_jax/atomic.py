@@ -1,0 +1,127 @@
+"""Atomic file writes: every file the project writes goes through here.
+
+A writer gets a temporary path in the destination's folder (same file system, so the final rename is
+atomic), writes it completely, and ``commit`` flushes it to disk and renames it over the destination. A
+failed write (a full disk, a file-size limit, an exception, a kill) leaves the previous file as it was and
+no temporary behind (except after ``kill -9``: a ``.NAME.tmp-*`` file, never read by anything). The error
+is re-raised as an ``OSError`` whose ``filename`` is the destination, so the command line prints one line
+naming it (``cli.common``).
+
+Why not ``tempfile`` alone: its files live elsewhere by default (a rename across file systems is a copy),
+and the error would name the temporary.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+import os
+import secrets
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+
+def _tmp_name(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+
+
+def commit(tmp: Path, path: Path) -> None:
+    """fsync ``tmp`` and rename it over ``path`` (the one step that makes a write visible)."""
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (ending in ``suffix``, for writers that pick a format by it);
+    on a clean exit it replaces ``path``, on any error it is removed and ``path`` is untouched."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_name(path)
+    tmp = tmp.with_name(tmp.name + suffix)
+    try:
+        yield tmp
+        commit(tmp, path)
+    except OSError as e:
+        _remove(tmp)
+        if e.filename == str(path):
+            raise
+        raise OSError(e.errno, e.strerror or os.strerror(e.errno or errno.EIO), str(path)) from e
+    except BaseException:
+        _remove(tmp)
+        raise
+
+
+def _remove(tmp: Path) -> None:
+    with contextlib.suppress(OSError):
+        tmp.unlink()
+
+
+def write_bytes(path, data: bytes) -> Path:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+    return Path(path)
+
+
+def write_text(path, text: str) -> Path:
+    return write_bytes(path, text.encode())
+
+
+def write_json(path, obj: Any, **kw) -> Path:
+    """JSON with a final newline; NaN and infinities are refused (``ValueError``) rather than written as the
+    non-standard ``NaN`` / ``Infinity``."""
+    return write_text(path, json.dumps(obj, allow_nan=False, **kw) + "\n")
+
+
+def savez(path, **arrays) -> Path:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+    return Path(path)
+
+
+def savetxt(path, array, **kw) -> Path:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savetxt(f, array, **kw)
+    return Path(path)
+
+
+def savefig(fig, path, **kw) -> Path:
+    """A matplotlib figure, in the format of ``path``'s suffix."""
+    path = Path(path)
+    with atomic_path(path, path.suffix) as tmp:
+        fig.savefig(tmp, format=path.suffix.lstrip(".") or None, **kw)
+    return path
+
+
+def imwrite(path, image) -> Path:
+    """An image through OpenCV (format by suffix); OpenCV's silent ``False`` becomes an error naming the file."""
+    import cv2
+
+    path = Path(path)
+    with atomic_path(path, path.suffix) as tmp:
+        if not cv2.imwrite(str(tmp), image):
+            raise OSError(errno.EIO, "OpenCV could not write the image", str(path))
+    return path
+
+
+def preallocate(path: str | os.PathLike, size: int) -> None:
+    """Reserve ``size`` bytes for a file about to be memory-mapped: a full disk is then an ``ENOSPC`` here
+    instead of a SIGBUS (Bus error) at the first page written."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        if hasattr(os, "posix_fallocate"):
+            os.posix_fallocate(fd, 0, max(int(size), 1))
+        else:  # pragma: no cover - not Linux
+            os.ftruncate(fd, size)
+    finally:
+        os.close(fd)

@@ -1,0 +1,184 @@
+"""Per-query confidence, the half-step and gated variants of localize, and how evaluation ranks by confidence."""
+
+import chex
+import jax
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation, Slerp
+
+from distillpose_jax import Database, build_database, localize
+from distillpose_jax import geometry as G
+from distillpose_jax.eval.evaluate import (
+    confidence_ranking,
+    rejection_curve,
+    variant_name,
+)
+from distillpose_jax.inference import LocalizeError, localize_ensemble
+from distillpose_jax.inference.confidence import (
+    calibration_distances,
+    confidence,
+    sequence_groups,
+)
+from distillpose_jax.inference.model import random_model
+
+
+def slow_calibration(desc, groups, window):
+    """Reference: for every entry, the nearest entry outside its own temporal window, by a double loop."""
+    pos = {}
+    positions = []
+    for g in groups:
+        positions.append(pos.get(g, 0))
+        pos[g] = positions[-1] + 1
+    out = []
+    for i in range(len(desc)):
+        best = np.inf
+        for j in range(len(desc)):
+            if groups[i] == groups[j] and abs(positions[i] - positions[j]) <= window:
+                continue
+            best = min(best, float(np.linalg.norm(desc[i] - desc[j])))
+        if np.isfinite(best):
+            out.append(best)
+    return np.sort(out)
+
+
+@pytest.mark.parametrize("window,chunk", [(0, 1000), (3, 7), (40, 5)])
+def test_calibration_equals_the_slow_reference(window, chunk):
+    rng = np.random.default_rng(window)
+    desc = rng.normal(size=(45, 6))
+    names = [f"/seq-0{1 + i % 2}/frame-{i:06d}.color.png" for i in range(45)]  # interleaved sequences
+    groups = sequence_groups(names)
+    np.testing.assert_allclose(calibration_distances(desc, groups, window, chunk), slow_calibration(desc, groups, window),
+                               rtol=1e-9)
+
+
+def test_sequence_groups_from_names():
+    g = sequence_groups(["/seq-01/a.png", "/seq-02/b.png", "/seq-01/c.png", "plain.png"])
+    assert g[0] == g[2] and len(set(g.tolist())) == 3
+
+
+def test_confidence_is_the_fraction_of_calibration_distances_at_or_above():
+    cal = np.array([1.0, 2.0, 2.0, 3.0])
+    d = np.array([0.5, 1.0, 2.0, 2.5, 3.0, 9.0])
+    want = np.array([np.mean(cal >= x) for x in d])
+    np.testing.assert_allclose(confidence(d, cal), want, atol=1e-7)
+    np.testing.assert_allclose(jax.jit(confidence)(d, cal), want, atol=1e-7)  # jit = no jit
+    assert np.all(np.asarray(confidence(d, np.zeros(0))) == 0)
+
+
+def test_quat_power_is_slerp_from_the_identity():
+    rng = np.random.default_rng(3)
+    for q in Rotation.random(20, random_state=4):
+        ref = Slerp([0, 1], Rotation.concatenate([Rotation.identity(), q]))
+        for s in (0.0, 0.25, 0.5, 1.0):
+            got = np.asarray(G.quat_power(q.as_quat()[[3, 0, 1, 2]], s))
+            want = ref(s).as_quat()[[3, 0, 1, 2]]
+            assert abs(abs(got @ want) - 1) < 1e-6
+    np.testing.assert_allclose(G.quat_power(np.array([1.0, 0, 0, 0]), 0.5), [1, 0, 0, 0])
+    q = rng.normal(size=4)
+    np.testing.assert_allclose(G.quat_power(q, 0.5), G.quat_power(-q, 0.5), atol=1e-7)  # q and -q: one rotation
+    chex.assert_shape(G.quat_power(rng.normal(size=(2, 5, 4)), 0.3), (2, 5, 4))
+
+
+def test_half_step_lands_halfway_between_neighbour_and_head():
+    rng = np.random.default_rng(5)
+    t_db, t_rel = rng.normal(size=(6, 3)), rng.normal(size=(6, 3))
+    q_db = G.quat_normalize(rng.normal(size=(6, 4)))
+    q_rel = G.quat_canonical(G.quat_normalize(rng.normal(size=(6, 4))))
+    for frame in ("world", "camera"):
+        t_full, q_full = G.compose_pose(t_db, q_db, t_rel, q_rel, frame)
+        t_half, q_half = G.compose_pose(t_db, q_db, *G.partial_relative_pose(t_rel, q_rel, 0.5), frame)
+        np.testing.assert_allclose(t_half, (np.asarray(t_full) + t_db) / 2, atol=1e-6)
+        # half the rotation angle from the neighbour, on the geodesic to the head's estimate
+        np.testing.assert_allclose(G.rotation_error_deg(q_half, q_db), G.rotation_error_deg(q_full, q_db) / 2, atol=1e-3)
+        np.testing.assert_allclose(G.rotation_error_deg(q_half, q_full), G.rotation_error_deg(q_full, q_db) / 2, atol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return random_model("distilled", 32)
+
+
+@pytest.fixture(scope="module")
+def db(model):
+    rng = np.random.default_rng(1)
+    imgs = rng.integers(0, 256, (24, 32, 32, 3)).astype(np.uint8)
+    q = G.quat_canonical(G.quat_normalize(rng.normal(size=(24, 4))))
+    names = [f"/seq-0{1 + i // 12}/frame-{i % 12:06d}.color.png" for i in range(24)]
+    return build_database(model, imgs, poses=(rng.normal(size=(24, 3)), np.asarray(q)), names=names, progress=False,
+                          batch_size=8)
+
+
+@pytest.fixture(scope="module")
+def queries():
+    return np.random.default_rng(2).integers(0, 256, (6, 32, 32, 3)).astype(np.uint8)
+
+
+def test_localize_carries_the_confidence_of_its_neighbour_distance(model, db, queries):
+    p = localize(queries, db)
+    want = [np.mean(db.confidence_calibration() >= d) for d in p.distance]
+    np.testing.assert_allclose(p.confidence, want, atol=1e-6)
+    chex.assert_shape(p.confidence, (6,))
+    assert 0.0 <= float(localize(queries[0], db).confidence) <= 1.0
+    ens = localize_ensemble(queries, [db, db])  # members' mean
+    np.testing.assert_allclose(ens.confidence, p.confidence, atol=1e-7)
+
+
+def test_head_step_and_gate_variants(model, db, queries):
+    full = localize(queries, db)
+    np.testing.assert_allclose(localize(queries, db, head_step=1.0).t, full.t)
+    none = localize(queries, db, head_step=0.0)
+    np.testing.assert_allclose(none.t, full.neighbour_t, atol=1e-6)
+    assert np.all(np.asarray(G.rotation_error_deg(none.q, full.neighbour_q)) < 0.05)
+    half = localize(queries, db, head_step=0.5)
+    np.testing.assert_allclose(half.t, (full.t + full.neighbour_t) / 2, atol=1e-5)
+    np.testing.assert_array_equal(half.index, full.index)
+    # the gate keeps the neighbour's pose exactly where the confidence is below it
+    gate = float(np.median(full.confidence))
+    gated = localize(queries, db, gate=gate)
+    low = full.confidence < gate
+    assert low.any() and (~low).any()
+    np.testing.assert_allclose(gated.t[low], full.neighbour_t[low], atol=1e-6)
+    np.testing.assert_allclose(gated.t[~low], full.t[~low], atol=1e-6)
+    np.testing.assert_allclose(localize(queries, db, gate=0.0).t, full.t)
+
+
+def test_bad_variant_arguments(db, queries):
+    with pytest.raises(LocalizeError, match=r"head_step must be in \[0, 1\], got 1.5"):
+        localize(queries, db, head_step=1.5)
+    with pytest.raises(LocalizeError, match=r"gate must be in \[0, 1\] \(a confidence\), got -0.1"):
+        localize(queries, db, gate=-0.1)
+    with pytest.raises(LocalizeError, match="variants of method 'distillpose'"):
+        localize(queries, db, method="nnnet", head_step=0.5)
+
+
+def test_calibration_round_trips_and_is_checked(model, db, tmp_path):
+    path = db.save(tmp_path / "db.npz")
+    back = Database.load(path, model)
+    np.testing.assert_array_equal(back.calibration, db.confidence_calibration())
+    assert back.calibration_window == db.calibration_window
+    # a database file without calibration (an older file): computed from its descriptors and names
+    with np.load(path) as z:
+        members = {k: z[k] for k in z.files if k != "calibration"}
+    np.savez(tmp_path / "old.npz", **members)
+    np.testing.assert_allclose(Database.load(tmp_path / "old.npz", model).confidence_calibration(), back.calibration)
+    for bad in (np.array([2.0, 1.0]), np.array([np.nan]), np.array([-1.0, 0.5]), np.ones((2, 2))):
+        np.savez(tmp_path / "bad.npz", **{**members, "calibration": bad})
+        with pytest.raises(LocalizeError, match="calibration must be at most 24 sorted, finite, non-negative distances"):
+            Database.load(tmp_path / "bad.npz", model)
+
+
+def test_confidence_ranking_and_rejection_curve():
+    e_t = np.array([0.5, 0.1, 0.2, 0.9, 0.05])
+    e_r = np.array([5.0, 1.0, 2.0, 9.0, 0.5])
+    conf = np.array([0.2, 0.9, 0.7, 0.1, 0.8])  # ranks the errors perfectly
+    r = confidence_ranking(e_t, e_r, conf, keep=0.6)  # the 3 most confident: 0.1, 0.2, 0.05
+    assert r["t_median_m"] == pytest.approx(0.1) and r["r_median_deg"] == pytest.approx(1.0)
+    assert r["t_median_all_m"] == pytest.approx(0.2) and r["kept_fraction"] == pytest.approx(0.6)
+    curve = rejection_curve(e_t, e_r, conf, fractions=[0.0, 0.4, 0.8])
+    assert curve["t_median_m"] == pytest.approx([0.2, 0.1, 0.1])
+
+
+def test_variant_names():
+    assert variant_name("L1 (PL+PA+H)") == "L1 (PL+PA+H)"
+    assert variant_name("L1 (PL+PA+H)", 0.5) == "L1 (PL+PA+H), half step"
+    assert variant_name("L1 (PL+PA+H)", 0.3, 0.1) == "L1 (PL+PA+H), step 0.3, gated"
