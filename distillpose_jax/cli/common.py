@@ -11,7 +11,13 @@ import sys
 from pathlib import Path
 
 from distillpose_jax.checkpoint import read_run
-from distillpose_jax.config import Config, ConfigError, apply_overrides, load_config, shipped_config_names
+from distillpose_jax.config import (
+    Config,
+    ConfigError,
+    apply_overrides,
+    load_config,
+    shipped_config_names,
+)
 from distillpose_jax.convert import WeightImportError
 from distillpose_jax.data.resolve import load_scenes
 from distillpose_jax.data.sevenscenes import DatasetError, data_fingerprint

@@ -7,7 +7,12 @@ import sys
 
 from distillpose_jax.cli.common import check_output_file, command, scenes_for
 from distillpose_jax.data.pipeline import ImageStore
-from distillpose_jax.eval.evaluate import evaluate_ensemble, evaluate_model, evaluate_thumbnail, run_evaluation
+from distillpose_jax.eval.evaluate import (
+    evaluate_ensemble,
+    evaluate_model,
+    evaluate_thumbnail,
+    run_evaluation,
+)
 from distillpose_jax.inference import LocalizeError, load_model
 
 

@@ -170,7 +170,7 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
     if encoder == "onnx":
         embed = model.embed_onnx
     elif encoder != "jax":
-        embed = onnx_file_encoder(encoder)
+        embed = onnx_file_encoder(encoder, model.fingerprint)
     out = []
     for start in tqdm(range(0, len(items), batch_size), desc=f"building database{' ' + scene if scene else ''}",
                       unit="batch", disable=not progress, file=sys.stderr):

@@ -22,18 +22,28 @@ the failure to catch.
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from distillpose_jax import atomic
-from distillpose_jax.inference.model import LocalizeError, onnx_file_encoder
+from distillpose_jax.inference.model import (
+    LocalizeError,
+    onnx_file_encoder,
+    onnx_fingerprint,
+)
 
 TOLERANCE = 1e-4
 
 
-def clean_onnx(path: str | Path) -> None:
-    """Drop the exporter's intermediate shape annotations (``value_info``) and check the model fully.
+FINGERPRINT_KEY = "distillpose_fingerprint"  # ONNX metadata_props: the model an exported file came from
+
+
+def clean_onnx(path: str | Path, fingerprint: str | None = None) -> None:
+    """Drop the exporter's intermediate shape annotations (``value_info``), record the model ``fingerprint`` in
+    the file's metadata (readers check it: ``model.onnx_file_encoder``), check the model fully, and save it in
+    place atomically.
 
     jax2onnx annotates some NHWC intermediates with NCHW shapes, which ONNX Runtime reports on every session
     ("Error merging shape info"); the graph itself is right, and without the annotations the checker's own
@@ -44,8 +54,11 @@ def clean_onnx(path: str | Path) -> None:
     path = Path(path)
     m = onnx.load(str(path))
     m.graph.ClearField("value_info")
+    if fingerprint is not None:
+        onnx.helper.set_model_props(m, {**{p.key: p.value for p in m.metadata_props}, FINGERPRINT_KEY: fingerprint})
     onnx.checker.check_model(m, full_check=True)
-    onnx.save(m, str(path))
+    with atomic.atomic_path(path) as tmp:
+        onnx.save(m, str(tmp))
 
 
 def export(model, out_dir: str | Path, check_images: np.ndarray | None = None) -> dict:
@@ -63,12 +76,16 @@ def export(model, out_dir: str | Path, check_images: np.ndarray | None = None) -
     m, v = model.model, model.variables
     enc = lambda images: m.apply(v, images, 1, method=type(m).embed_at)  # noqa: E731
     head = lambda f_db, f_q: m.apply(v, f_db, f_q, 1, method=type(m).pose_at)  # noqa: E731
-    to_onnx(enc, [("B", s, s, 3)], return_mode="file", output_path=str(out / "encoder.onnx"),
-            input_names=["images"], output_names=["descriptor"])
-    to_onnx(head, [("B", 64), ("B", 64)], return_mode="file", output_path=str(out / "head.onnx"),
-            input_names=["f_db", "f_q"], output_names=["t_rel", "q_rel"])
-    clean_onnx(out / "encoder.onnx")
-    clean_onnx(out / "head.onnx")
+    stale = out / "encoder.int8.onnx"  # made from an earlier encoder.onnx: it must not outlive it
+    if stale.is_file():
+        stale.unlink()
+        print(f"note: removed {stale} of the previous export (bin/export --int8 makes it again)", file=sys.stderr)
+    # Exported beside their final names, then cleaned, stamped and renamed: a failed export leaves no half file.
+    for fn, shapes, name, ins, outs in ((enc, [("B", s, s, 3)], "encoder.onnx", ["images"], ["descriptor"]),
+                                        (head, [("B", 64), ("B", 64)], "head.onnx", ["f_db", "f_q"], ["t_rel", "q_rel"])):
+        with atomic.atomic_path(out / name, ".onnx") as tmp:
+            to_onnx(fn, shapes, return_mode="file", output_path=str(tmp), input_names=ins, output_names=outs)
+            clean_onnx(tmp, model.fingerprint)
     rng = np.random.default_rng(0)
     imgs = rng.integers(0, 256, (4, s, s, 3)).astype(np.float32)
     if check_images is not None:
@@ -115,8 +132,10 @@ def quantize_encoder(out_dir: str | Path, calibration: np.ndarray, batch_size: i
     pre = out / "encoder.pre.onnx"
     quant_pre_process(str(out / "encoder.onnx"), str(pre))
     try:
-        quantize_static(str(pre), str(out / "encoder.int8.onnx"), Reader(), quant_format=QuantFormat.QDQ,
-                        per_channel=True, weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8)
+        with atomic.atomic_path(out / "encoder.int8.onnx", ".onnx") as tmp:
+            quantize_static(str(pre), str(tmp), Reader(), quant_format=QuantFormat.QDQ,
+                            per_channel=True, weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8)
+            clean_onnx(tmp, onnx_fingerprint(out / "encoder.onnx"))  # the float encoder's model
     finally:
         pre.unlink(missing_ok=True)
     a = onnx_file_encoder(out / "encoder.onnx")(x)

@@ -95,7 +95,9 @@ class LoadedModel:
                 tmp_dir.mkdir(parents=True, exist_ok=True)
                 to_onnx(lambda x: m.apply(v, x, layer, method=type(m).embed_at), [("B", self.image_size, self.image_size, 3)],
                         return_mode="file", output_path=str(tmp), input_names=["images"], output_names=["descriptor"])
-                from distillpose_jax.inference.export import clean_onnx  # export imports this module
+                from distillpose_jax.inference.export import (
+                    clean_onnx,  # export imports this module
+                )
 
                 clean_onnx(tmp)
                 for f in sorted(tmp_dir.iterdir(), key=lambda f: f.name == path.name):  # the .onnx itself last
@@ -131,10 +133,27 @@ def session_encoder(sess, chunk: int = 64):
     return encode
 
 
-def onnx_file_encoder(path: str | Path):
-    """``session_encoder`` of an exported encoder file (``bin/export``, float32 or int8)."""
+def onnx_fingerprint(path: str | Path) -> str | None:
+    """The model fingerprint ``bin/export`` records in an ONNX file's metadata (None if it has none)."""
+    import onnx
+
+    m = onnx.load(str(path), load_external_data=False)
+    return {p.key: p.value for p in m.metadata_props}.get("distillpose_fingerprint")
+
+
+def onnx_file_encoder(path: str | Path, fingerprint: str | None = None):
+    """``session_encoder`` of an exported encoder file (``bin/export``, float32 or int8). With ``fingerprint``
+    (the model in use), a file exported from another model, or recording none, is refused."""
     if not Path(path).is_file():
         raise LocalizeError(f"{path}: encoder file not found (bin/export --int8 writes encoder.int8.onnx)")
+    if fingerprint is not None:
+        try:
+            found = onnx_fingerprint(path)
+        except Exception as e:  # noqa: BLE001 - protobuf errors: not an ONNX file
+            raise LocalizeError(f"{path}: not an ONNX model ({type(e).__name__})") from None
+        if found != fingerprint:
+            what = f"exported from model {found}" if found else "records no model fingerprint (exported before they were recorded?)"
+            raise LocalizeError(f"{path}: {what}, but the model in use is {fingerprint}; export it again with bin/export")
     return session_encoder(ort_session(path))
 
 

@@ -45,6 +45,11 @@ class OnnxLocalizer:
             self.desc, self.t, self.q = z["descriptors"], z["t"], z["q"]
         if db_meta["fingerprint"] != self.meta["fingerprint"]:
             raise ValueError(f"{db_path} was built by model {db_meta['fingerprint']}, the export is {self.meta['fingerprint']}")
+        for name, sess in ((encoder, self.enc), ("head.onnx", self.head)):  # each file records its model (bin/export)
+            found = sess.get_modelmeta().custom_metadata_map.get("distillpose_fingerprint")
+            if found != self.meta["fingerprint"]:
+                raise ValueError(f"{d / name} was exported from model {found}, model.json names {self.meta['fingerprint']}; "
+                                 "export again with bin/export")
         self.names = db_meta["names"]
         self.sq = np.sum(self.desc * self.desc, 1)
 

@@ -49,38 +49,77 @@ from distillpose_jax.train.trainer import Trainer
 
 # ------------------------------------------------------------------ data preparation
 
-def _val_pairs(cfg: Config, workdir: Path, scenes, progress: bool, reuse_from: Path | None = None) -> P.PairList:
+def _source(cfg: Config, info: dict, kind: str) -> dict:
+    """What a derived list in a workdir is made from: the data (fingerprint), the split view, and the config
+    group its miner reads. Recorded beside the list (``NAME.source.json``) and compared by every reader."""
+    group = {"nnnet": to_dict(cfg.nnnet), "val": to_dict(cfg.nnnet), "camnet": to_dict(cfg.camnet)}[kind]
+    return {"kind": kind, "data": info["data"]["fingerprint"], "scenes": list(cfg.data.scenes),
+            "holdout_fraction": cfg.data.holdout_fraction, kind if kind != "val" else "nnnet": group}
+
+
+def _source_path(path: Path) -> Path:
+    return path.with_name(path.name + ".source.json")
+
+
+def _derived_is_current(path: Path, source: dict, progress: bool) -> bool:
+    """Whether ``path`` exists and was made from ``source``; a list made from other data or settings (a first
+    run that died before its first checkpoint, then a corrected command) is remade, with a note."""
+    if not path.is_file():
+        return False
+    try:
+        recorded = json.loads(_source_path(path).read_text())
+    except (OSError, ValueError):
+        recorded = None
+    if recorded == source:
+        return True
+    why = "records no source" if recorded is None else "was made from other data or settings"
+    print(f"note: {path} {why}; making it again", file=sys.stderr)
+    return False
+
+
+def _write_derived(path: Path, source: dict, write) -> None:
+    """The list first, then its source record: a list without a record (a kill in between) is remade."""
+    _source_path(path).unlink(missing_ok=True)
+    write()
+    atomic.write_json(_source_path(path), source, indent=1, sort_keys=True)
+
+
+def _val_pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool, reuse_from: Path | None = None) -> P.PairList:
     """Validation pairs (the view's test frames as queries, its training frames as database), made once per
-    workdir: real test frames, or with ``data.holdout_fraction`` the held-out ends of the training sequences."""
+    workdir: real test frames, or with ``data.holdout_fraction`` the held-out ends of the training sequences.
+    Fine-tuning reuses the pretraining's pairs only when they were made from the same data and settings."""
+    source = _source(cfg, info, "val")
     for d in ([reuse_from] if reuse_from else []) + [workdir]:
-        if (d / "val_pairs.txt").is_file():
+        if _derived_is_current(d / "val_pairs.txt", source, progress and d == workdir):
             return P.read_nnnet_pairs(d / "val_pairs.txt")
     val_cfg = dataclasses.replace(cfg.nnnet, pairs_per_frame=1, seed=cfg.nnnet.seed + 1)
     val = mining.make_nnnet_pairs(scenes, val_cfg, progress, query_split="test")
-    P.write_nnnet_pairs(workdir / "val_pairs.txt", val)
+    _write_derived(workdir / "val_pairs.txt", source, lambda: P.write_nnnet_pairs(workdir / "val_pairs.txt", val))
     return val
 
 
-def _pairs(cfg: Config, workdir: Path, scenes, progress: bool) -> tuple[P.PairList, P.PairList]:
+def _pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool) -> tuple[P.PairList, P.PairList]:
     train_file = workdir / "nnnet_pairs.txt"
+    source = _source(cfg, info, "nnnet")
     if cfg.data.nnnet_pairs:
         train = P.read_nnnet_pairs(cfg.data.nnnet_pairs)
         P.check_pairs_against(train, scenes, cfg.data.nnnet_pairs, train_only=True)
-    elif train_file.is_file():
+    elif _derived_is_current(train_file, source, True):
         train = P.read_nnnet_pairs(train_file)
     else:
         train = mining.make_nnnet_pairs(scenes, cfg.nnnet, progress)
-        P.write_nnnet_pairs(train_file, train)
-    return train, _val_pairs(cfg, workdir, scenes, progress)
+        _write_derived(train_file, source, lambda: P.write_nnnet_pairs(train_file, train))
+    return train, _val_pairs(cfg, workdir, scenes, info, progress)
 
 
-def _quadruplets(cfg: Config, workdir: Path, scenes, progress: bool) -> P.Quadruplets:
+def _quadruplets(cfg: Config, workdir: Path, scenes, info: dict, progress: bool) -> P.Quadruplets:
     path = workdir / "camnet_quadruplets.txt"
+    source = _source(cfg, info, "camnet")
     if cfg.data.quadruplets:
         quads = P.read_quadruplets(cfg.data.quadruplets)
         P.check_quadruplets_against(quads, scenes, cfg.data.quadruplets, train_only=True)
         return quads
-    if path.is_file():
+    if _derived_is_current(path, source, True):
         return P.read_quadruplets(path)
     quads, report = mining.mine_camnet_quadruplets(scenes, cfg.camnet, progress)
     if progress:
@@ -88,8 +127,8 @@ def _quadruplets(cfg: Config, workdir: Path, scenes, progress: bool) -> P.Quadru
             print(line, file=sys.stderr)
     if len(quads) == 0:
         raise ConfigError("no CamNet quadruplet could be mined with the camnet.* thresholds; relax them with --set")
-    P.write_quadruplets(path, quads)
     atomic.write_json(workdir / "camnet_thresholds.json", report, indent=1)
+    _write_derived(path, source, lambda: P.write_quadruplets(path, quads))
     return quads
 
 
@@ -120,7 +159,7 @@ def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_a
 def _pretrain(cfg: Config, workdir: Path, progress: bool, stop_after: int | None) -> dict:
     info = _info("pretrain", cfg)
     store, scenes = _training_data(cfg, workdir, info, progress)
-    train_pairs, val_pairs = _pairs(cfg, workdir, scenes, progress)
+    train_pairs, val_pairs = _pairs(cfg, workdir, scenes, info, progress)
     aug = cfg.augment
     source = PairSource.from_pairs(store, train_pairs, scenes, cfg.data.frame, aug.swap, cfg.run.seed)
     val = PairSource.from_pairs(store, val_pairs, scenes, cfg.data.frame, False, cfg.run.seed)
@@ -175,8 +214,8 @@ def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress:
     from_dir = Path(from_dir) if from_dir else find_latest_pretrain(workdir.parent)
     info = _info("finetune", cfg, source=str(from_dir), name=run_name(cfg))
     store, scenes = _training_data(cfg, workdir, info, progress)
-    quads = _quadruplets(cfg, workdir, scenes, progress)
-    val_pairs = _val_pairs(cfg, workdir, scenes, progress, reuse_from=Path(from_dir))
+    quads = _quadruplets(cfg, workdir, scenes, info, progress)
+    val_pairs = _val_pairs(cfg, workdir, scenes, info, progress, reuse_from=Path(from_dir))
     aug = cfg.augment
     source = QuadSource.from_quadruplets(store, quads, scenes, cfg.data.frame, aug.swap, cfg.run.seed)
     val = PairSource.from_pairs(store, val_pairs, scenes, cfg.data.frame, False, cfg.run.seed)

@@ -8,6 +8,7 @@ from distillpose_jax import build_database, load_model, localize
 from distillpose_jax.checkpoint import read_run
 from distillpose_jax.data import load_color, load_scene
 from distillpose_jax.data.resolve import load_scenes
+from distillpose_jax.inference import LocalizeError
 
 pytest.importorskip("jax2onnx", reason="ONNX export needs jax2onnx (in the test extra)")
 pytest.importorskip("onnxruntime", reason="ONNX verification needs onnxruntime (in the test extra)")
@@ -97,3 +98,15 @@ def test_int8_export_calibrates_on_the_scene_and_serves_both_paths(finetuned, tm
     assert np.isfinite(t).all() and abs(np.linalg.norm(q) - 1) < 1e-5 and name in db8.names
     with pytest.raises(Exception, match="encoder file not found"):
         build_database(model, scene.train, progress=False, encoder=str(tmp_path / "nope.onnx"))
+    # provenance: the files record their model; another model's encoder is refused; a re-export without --int8
+    # removes the previous model's int8 encoder
+    from distillpose_jax.inference.model import onnx_fingerprint, random_model
+
+    assert onnx_fingerprint(out / "encoder.int8.onnx") == onnx_fingerprint(out / "head.onnx") == model.fingerprint
+    other = random_model("distilled", model.image_size, seed=7)
+    with pytest.raises(LocalizeError, match=f"exported from model {model.fingerprint}, but the model in use is "
+                                            f"{other.fingerprint}; export it again with bin/export"):
+        build_database(other, scene.train[:4], progress=False, encoder=str(out / "encoder.int8.onnx"))
+    r = subprocess.run([sys.executable, str(root / "bin" / "export"), "--workdir", str(finetuned), "--out", str(out)],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0 and "removed" in r.stderr and not (out / "encoder.int8.onnx").exists()

@@ -1,5 +1,7 @@
 """Hostile and careless inputs: one clear message per class, nothing on disk lost (issue: reliability)."""
 
+import json
+
 import pytest
 
 from distillpose_jax.checkpoint import WorkdirError, WorkdirLock
@@ -54,3 +56,34 @@ def test_data_fingerprint_sees_poses_and_frames(tiny_synthetic):
     object.__setattr__(f, "pose", moved)
     assert data_fingerprint(scenes) != fp
     assert data_fingerprint({"synth00": scenes["synth00"]}) != data_fingerprint(load_dataset(tiny_synthetic))
+
+
+def test_derived_lists_record_their_source_and_are_remade_for_other_data(tiny_synthetic, tmp_path, capsys):
+    """A first run that died after writing its pair lists, then a corrected command on other data: the lists
+    are made again from the new data (with a note), never silently reused; the same data reuses them."""
+    from distillpose_jax.config import load_config
+    from distillpose_jax.train import stages
+
+    cfg = load_config("tiny")
+    scenes = load_dataset(tiny_synthetic)
+    info = {"data": {"fingerprint": data_fingerprint(scenes)}}
+    wd = tmp_path / "wd"
+    wd.mkdir()
+    train, val = stages._pairs(cfg, wd, scenes, info, progress=False)
+    record = json.loads((wd / "nnnet_pairs.txt.source.json").read_text())
+    assert record["data"] == info["data"]["fingerprint"] and record["kind"] == "nnnet"
+    assert json.loads((wd / "val_pairs.txt.source.json").read_text())["kind"] == "val"
+    stamp = (wd / "nnnet_pairs.txt").stat().st_mtime_ns
+    stages._pairs(cfg, wd, scenes, info, progress=False)  # same data and settings: reused as they are
+    assert (wd / "nnnet_pairs.txt").stat().st_mtime_ns == stamp
+    capsys.readouterr()
+    one = {"synth00": scenes["synth00"]}  # other data: the lists must describe it
+    other = {"data": {"fingerprint": data_fingerprint(one)}}
+    train2, _ = stages._pairs(cfg, wd, one, other, progress=False)
+    assert set(train2.scenes) == {"synth00"} and set(train.scenes) == {"synth00", "synth01"}
+    assert "nnnet_pairs.txt was made from other data or settings; making it again" in capsys.readouterr().err
+    assert json.loads((wd / "nnnet_pairs.txt.source.json").read_text())["data"] == other["data"]["fingerprint"]
+    # a list without its record (killed between the two writes) is remade too
+    (wd / "nnnet_pairs.txt.source.json").unlink()
+    stages._pairs(cfg, wd, one, other, progress=False)
+    assert "records no source; making it again" in capsys.readouterr().err
