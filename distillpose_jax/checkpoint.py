@@ -100,6 +100,9 @@ def check_workdir(workdir: Path, info: dict) -> None:
             details = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diff)
             raise WorkdirError(f"{workdir} was trained with a different config ({details}); "
                                "resume with the same config or use another --workdir")
+        if old.get("source") and info.get("source") and Path(old["source"]).resolve() != Path(info["source"]).resolve():
+            raise WorkdirError(f"{workdir} was fine-tuned from {old['source']}; this command names {info['source']} "
+                               "(--from); resume with the same --from or use another --workdir")
         was, now = old.get("data", {}), info.get("data", {})
         if was.get("fingerprint") and now.get("fingerprint") and was["fingerprint"] != now["fingerprint"]:
             raise WorkdirError(f"{workdir} was trained on {was.get('root')} (data fingerprint {was['fingerprint']}); "
@@ -158,16 +161,17 @@ def latest_step(workdir: Path) -> int | None:
     return step
 
 
-def tree_checksum(tree) -> str:
-    """SHA-256 over the ``params`` and ``batch_stats`` leaves, keyed by their paths (so a TrainState and the
-    plain dict it restores to agree): stored with every checkpoint, checked on restore."""
+def tree_checksum(tree, parts: tuple[str, ...] = ("params", "batch_stats")) -> str:
+    """SHA-256 over the leaves of ``parts`` (the weights by default; ``("opt_state",)`` for the optimizer),
+    keyed by their paths (so a TrainState and the plain dict it restores to agree): stored with every
+    checkpoint, checked on restore."""
     def key(entry):
         for attr in ("key", "name", "idx"):
             if hasattr(entry, attr):
                 return str(getattr(entry, attr))
         return str(entry)
 
-    parts = {name: (tree[name] if isinstance(tree, dict) else getattr(tree, name)) for name in ("params", "batch_stats")}
+    parts = {name: (tree[name] if isinstance(tree, dict) else getattr(tree, name)) for name in parts}
     leaves = jax.tree_util.tree_flatten_with_path(jax.device_get(parts))[0]
     h = hashlib.sha256()
     named = [("/".join(key(e) for e in path), leaf) for path, leaf in leaves]
@@ -193,6 +197,10 @@ def restore_intact(mgr: ocp.CheckpointManager, workdir: Path, abstract_state=Non
             want = meta.get("checksum")
             if want and tree_checksum(out["state"]) != want:
                 raise ValueError("checksum mismatch (the stored arrays changed after they were written)")
+            # Resuming restores the optimizer too (abstract_state given): its moments are checked as well.
+            want_opt = meta.get("opt_checksum")
+            if abstract_state is not None and want_opt and tree_checksum(out["state"], ("opt_state",)) != want_opt:
+                raise ValueError("optimizer-state checksum mismatch (the stored moments changed after they were written)")
             return step, out["state"], meta
         except Exception as e:  # noqa: BLE001 - any failure to read one checkpoint means: try the previous one
             first = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
@@ -228,6 +236,8 @@ def read_run(workdir: str | Path) -> tuple[dict, Config]:
 def save_checkpoint(mgr: ocp.CheckpointManager, step: int, state, meta: dict) -> None:
     """One synchronous save of a train state (or plain variables tree) and its JSON meta with the checksum."""
     meta = {**meta, "checksum": tree_checksum(state)}
+    if not isinstance(state, dict) and hasattr(state, "opt_state"):  # a TrainState: the optimizer state too
+        meta["opt_checksum"] = tree_checksum(state, ("opt_state",))
     mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)), force=True)
     mgr.wait_until_finished()
 

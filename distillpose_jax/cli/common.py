@@ -100,6 +100,11 @@ def config_from_flags(args, shorthands: dict | None = None) -> Config:
     return apply_overrides(load_config(args.config), sets + list(args.set))
 
 
+def info_scenes(info: dict) -> tuple:
+    """The scenes a run was trained on, as its config records them (() = every scene under the root)."""
+    return tuple(info.get("config", {}).get("data", {}).get("scenes", ()) or ())
+
+
 def scenes_for(workdir: str, data: str | None = None, scenes: str | None = None):
     """(root, scenes, cfg) of the data a workdir was trained on (or of ``data``); ``scenes`` a comma list."""
     info, cfg = read_run(workdir)
@@ -112,7 +117,11 @@ def scenes_for(workdir: str, data: str | None = None, scenes: str | None = None)
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **changes))
     root, loaded = load_scenes(cfg.data)
     trained = info.get("data", {})
-    fp = data_fingerprint(loaded) if not scenes else None
+    # The training fingerprint covers every scene it read: with --scene, compare the same set of scenes.
+    fp = None
+    if not data:
+        full = loaded if not scenes else load_scenes(dataclasses.replace(cfg.data, scenes=info_scenes(info)), False)[1]
+        fp = data_fingerprint(full)
     if data:
         print(f"data: {root} (given with --data)", file=sys.stderr)
     else:

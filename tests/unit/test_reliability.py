@@ -1,7 +1,10 @@
 """Hostile and careless inputs: one clear message per class, nothing on disk lost (issue: reliability)."""
 
+import dataclasses
 import json
 
+import jax
+import numpy as np
 import pytest
 
 from distillpose_jax.checkpoint import WorkdirError, WorkdirLock
@@ -87,3 +90,74 @@ def test_derived_lists_record_their_source_and_are_remade_for_other_data(tiny_sy
     (wd / "nnnet_pairs.txt.source.json").unlink()
     stages._pairs(cfg, wd, one, other, progress=False)
     assert "records no source; making it again" in capsys.readouterr().err
+
+
+def test_optimizer_state_is_checksummed_for_resuming(tmp_path):
+    """A checkpoint whose optimizer moments differ from what its meta records is skipped when resuming (one
+    warning naming the step); inference, which reads only the weights, is unaffected."""
+    import jax.numpy as jnp
+    import optax
+
+    from distillpose_jax import checkpoint as C
+    from distillpose_jax.train.steps import TrainState
+
+    tx = optax.adam(1e-3)
+    state = TrainState.create(apply_fn=None, params={"w": jnp.ones(3)}, tx=tx, batch_stats={"m": jnp.zeros(2)})
+    mgr = C.checkpoint_manager(tmp_path)
+    C.save_checkpoint(mgr, 1, state, {"step": 1})
+    moved = state.replace(opt_state=jax.tree_util.tree_map(lambda x: x + 1, state.opt_state))
+    meta = {"step": 2, "checksum": C.tree_checksum(moved), "opt_checksum": C.tree_checksum(state, ("opt_state",))}
+    mgr.save(2, args=C.ocp.args.Composite(state=C.ocp.args.StandardSave(moved), meta=C.ocp.args.JsonSave(meta)), force=True)
+    mgr.wait_until_finished()
+    warnings = []
+    step, restored, _ = C.restore_intact(mgr, tmp_path, state, warn=warnings.append)
+    assert step == 1 and len(warnings) == 1 and "checkpoint step 2 is damaged" in warnings[0]
+    assert "optimizer-state checksum mismatch" in warnings[0]
+    step, _, _ = C.restore_intact(mgr, tmp_path, None, warn=warnings.append)  # weights only: step 2 is fine
+    assert step == 2
+    mgr.close()
+
+
+def test_one_scene_of_a_workdir_still_warns_when_the_data_changed(tiny_synthetic, tmp_path, capsys):
+    """bin/build-db --scene S (scenes_for with one scene) compares the training's fingerprint over the same
+    scenes as training read, so a changed pose anywhere is reported as for bin/evaluate."""
+    import shutil
+
+    from distillpose_jax.cli.common import scenes_for
+    from distillpose_jax.config import load_config, to_dict
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_synthetic, data)
+    cfg = load_config("tiny")
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(data)))
+    wd = tmp_path / "wd"
+    wd.mkdir()
+    info = {"stage": "finetune", "config": to_dict(cfg), "data": {"root": str(data), "fingerprint": data_fingerprint(load_dataset(data))}}
+    (wd / "run.json").write_text(json.dumps(info))
+    scenes_for(str(wd), None, "synth00")
+    assert "WARNING" not in capsys.readouterr().err
+    pose = next((data / "synth01").rglob("*.pose.txt"))  # another scene than the one asked for
+    m = np.loadtxt(pose)
+    m[0, 3] += 0.5
+    np.savetxt(pose, m)
+    scenes_for(str(wd), None, "synth00")
+    assert "WARNING: its frames or poses changed since training" in capsys.readouterr().err
+
+
+def test_resuming_with_another_from_is_refused(tmp_path):
+    import jax.numpy as jnp
+
+    from distillpose_jax import checkpoint as C
+    from distillpose_jax.config import load_config, to_dict
+
+    cfg = to_dict(load_config("tiny"))
+    wd = tmp_path / "ft"
+    C.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-a")})
+    mgr = C.checkpoint_manager(wd)
+    C.save_checkpoint(mgr, 1, {"params": {"w": jnp.ones(2)}, "batch_stats": {}}, {"step": 1})
+    mgr.close()
+    C.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-a")})  # same: resumes
+    with pytest.raises(C.WorkdirError, match=r"ft was fine-tuned from .*pre-a; this command names .*pre-b \(--from\); "
+                                             "resume with the same --from or use another --workdir"):
+        C.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-b")})
+    assert json.loads((wd / "run.json").read_text())["source"].endswith("pre-a")  # the record is not rewritten
