@@ -26,6 +26,10 @@ from distillpose_jax.inference.model import (
 )
 
 DB_FORMAT = "distillpose-db-v1"
+# Range checks on load: a stage-1 descriptor is a mean of BatchNorm'd ReLU activations (units to hundreds), and a
+# scene spans metres; values far beyond overflow float32 in the head or the JSON (1e38, 1e300).
+MAX_DESCRIPTOR = 1e6
+MAX_TRANSLATION_M = 1e5
 
 
 @dataclasses.dataclass
@@ -105,11 +109,21 @@ class Database:
         missing = [k for k in ("names", "scene", "fingerprint") if k not in meta]
         if missing:
             raise LocalizeError(f"{path}: database meta lacks {', '.join(missing)}")
+        if not isinstance(meta["names"], list) or not all(isinstance(x, str) for x in meta["names"]):
+            raise LocalizeError(f"{path}: database meta 'names' must be a list of strings")
         n = len(meta["names"])
+        for member, arr in (("descriptors", desc), ("t", t), ("q", q)) + ((("calibration", cal),) if cal is not None else ()):
+            if not isinstance(arr, np.ndarray) or arr.dtype.kind != "f":
+                kind = arr.dtype if isinstance(arr, np.ndarray) else type(arr).__name__
+                raise LocalizeError(f"{path}: {member} must be floating point, got {kind}")
         if desc.ndim != 2 or desc.shape[0] != n or t.shape != (n, 3) or q.shape != (n, 4):
             raise LocalizeError(f"{path}: inconsistent shapes: descriptors {desc.shape}, t {t.shape}, q {q.shape}, {n} names")
         if not (np.all(np.isfinite(desc)) and np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
             raise LocalizeError(f"{path}: database has non-finite descriptors or poses")
+        for member, arr, bound, unit in (("descriptors", desc, MAX_DESCRIPTOR, ""), ("t", t, MAX_TRANSLATION_M, " m")):
+            if arr.size and np.max(np.abs(arr)) > bound:
+                raise LocalizeError(f"{path}: {member} reach {np.max(np.abs(arr)):.3g}{unit}, beyond {bound:g}{unit}: "
+                                    "not a database of this project (rebuild it with bin/build-db)")
         norms = np.linalg.norm(q, axis=1)
         if n and np.max(np.abs(norms - 1.0)) > 1e-3:
             bad = int(np.argmax(np.abs(norms - 1.0)))

@@ -89,6 +89,10 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
         out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx], conf)
     else:
         raise LocalizeError(f"method must be 'distillpose' or 'nnnet', got {method!r}")
+    bad = ~(np.all(np.isfinite(out.t), -1) & np.all(np.isfinite(out.q), -1))
+    if np.any(bad):
+        raise LocalizeError(f"{int(np.sum(bad))} of {len(out.t)} poses are not finite (query {int(np.argmax(bad))}): the "
+                            "model or the database is damaged")
     if single:
         out = Pose(out.t[0], out.q[0], out.index[0], out.name[0], out.distance[0], out.neighbour_t[0], out.neighbour_q[0],
                    out.confidence[0])

@@ -182,3 +182,21 @@ def test_variant_names():
     assert variant_name("L1 (PL+PA+H)") == "L1 (PL+PA+H)"
     assert variant_name("L1 (PL+PA+H)", 0.5) == "L1 (PL+PA+H), half step"
     assert variant_name("L1 (PL+PA+H)", 0.3, 0.1) == "L1 (PL+PA+H), step 0.3, gated"
+
+
+@pytest.mark.parametrize("member,value,message", [
+    ("descriptors", lambda d: d.descriptors.astype(np.int64), "descriptors must be floating point, got int64"),
+    ("descriptors", lambda d: d.descriptors.astype(bool), "descriptors must be floating point, got bool"),
+    ("descriptors", lambda d: d.descriptors.astype(np.complex64), "descriptors must be floating point, got complex64"),
+    ("t", lambda d: d.t.astype(np.int32), "t must be floating point, got int32"),
+    ("descriptors", lambda d: d.descriptors * 1e38, "descriptors reach .* beyond 1e\\+06: not a database of this project"),
+    ("t", lambda d: d.t + 1e300, "t reach 1e\\+300 m, beyond 100000 m"),
+])
+def test_database_members_are_checked_by_type_and_range(model, db, tmp_path, member, value, message):
+    path = db.save(tmp_path / "db.npz")
+    with np.load(path) as z:
+        members = {k: z[k] for k in z.files}
+    members[member] = value(db)
+    np.savez(tmp_path / "bad.npz", **members)
+    with pytest.raises(LocalizeError, match=f"bad.npz: {message}"):
+        Database.load(tmp_path / "bad.npz", model)
