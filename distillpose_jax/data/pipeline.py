@@ -84,10 +84,11 @@ class ImageStore:
                   "rebuilding it", file=sys.stderr)
             self.path.unlink()
         if not self.path.is_file():
-            self._build(frames, shape, progress)
+            sizes = {sc.name: (sc.intrinsics.height, sc.intrinsics.width) for sc in scenes.values()}
+            self._build(frames, shape, progress, sizes)
         self.images = np.memmap(self.path, np.uint8, "r", shape=shape)
 
-    def _build(self, frames: Sequence[Frame], shape, progress: bool) -> None:
+    def _build(self, frames: Sequence[Frame], shape, progress: bool, sizes: dict | None = None) -> None:
         # Each builder writes its own temporary (two trainings building one cold cache never share a half-written
         # file), reserved up front so that a full disk is an error here and not a Bus error inside the memmap;
         # the rename publishes only a complete cache (two builders write identical bytes; the last rename wins).
@@ -96,7 +97,7 @@ class ImageStore:
             arr = np.memmap(tmp, np.uint8, "r+", shape=shape)
             for i, f in enumerate(tqdm(frames, desc=f"caching images at {self.size}x{self.size}", unit="img",
                                        disable=not progress, file=sys.stderr)):
-                arr[i] = resize_for_network(load_color(f.color_path), self.size)
+                arr[i] = resize_for_network(checked_color(f, sizes), self.size)
             arr.flush()
             del arr
 
@@ -267,6 +268,18 @@ class EpochSampler:
     def position(self, global_step: int) -> tuple[int, int]:
         """(epoch, step in epoch) of a global step: what a checkpoint needs to resume the data exactly."""
         return divmod(global_step, self.steps_per_epoch)
+
+
+def checked_color(frame: Frame, sizes: dict | None) -> np.ndarray:
+    """The frame's RGB image, refused (one line naming the file) when its size is not the scene's
+    (``sizes``: scene -> (height, width) of its intrinsics): a 1x1, 160x120 or portrait image in a 640x480
+    scene would otherwise be squashed to the network size silently."""
+    img = load_color(frame.color_path)
+    want = (sizes or {}).get(frame.scene)
+    if want is not None and img.shape[:2] != tuple(want):
+        raise DatasetError(f"{frame.color_path}: colour image is {img.shape[1]}x{img.shape[0]}, the scene's intrinsics "
+                           f"say {want[1]}x{want[0]}")
+    return img
 
 
 def network_images(frames: Sequence[Frame], size: int, store: "ImageStore | None" = None) -> np.ndarray:

@@ -195,9 +195,20 @@ def read_intrinsics(scene_dir: str | os.PathLike, default: Intrinsics | None = N
         return default or SEVEN_SCENES_INTRINSICS
     try:
         d = json.loads(path.read_text())
-        intr = Intrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
-    except (ValueError, KeyError, TypeError) as e:
-        raise DatasetError(f"{path}: expected JSON with fx, fy, cx, cy, width, height ({e!r})") from None
+    except ValueError as e:
+        raise DatasetError(f"{path}: not JSON ({e})") from None
+    if not isinstance(d, dict):
+        raise DatasetError(f"{path}: expected a JSON object with fx, fy, cx, cy, width, height")
+    missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in d]
+    if missing:
+        raise DatasetError(f"{path}: expected JSON with fx, fy, cx, cy, width, height (missing {', '.join(missing)})")
+    for k in ("fx", "fy", "cx", "cy", "width", "height"):  # numbers, not booleans or strings; sizes whole
+        v = d[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise DatasetError(f"{path}: {k} must be a number, got {v!r}")
+        if k in ("width", "height") and float(v) != int(v):
+            raise DatasetError(f"{path}: {k} must be a whole number of pixels, got {v!r}")
+    intr = Intrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
     values = (intr.fx, intr.fy, intr.cx, intr.cy)
     if not all(np.isfinite(values)) or intr.fx <= 0 or intr.fy <= 0 or intr.width <= 0 or intr.height <= 0:
         raise DatasetError(f"{path}: fx, fy, width and height must be positive and all values finite, got "

@@ -1,10 +1,19 @@
+import json
+import re
 import shutil
 
 import numpy as np
 import pytest
 
 from distillpose_jax import geometry as G
-from distillpose_jax.data import DatasetError, load_color, load_dataset, load_depth, load_scene, read_pose
+from distillpose_jax.data import (
+    DatasetError,
+    load_color,
+    load_dataset,
+    load_depth,
+    load_scene,
+    read_pose,
+)
 
 
 def test_real_sample_loads(sample_root):
@@ -86,3 +95,40 @@ def test_empty_folder_is_a_clear_error(tmp_path):
         load_dataset(tmp_path)
     with pytest.raises(DatasetError, match="scene folder not found"):
         load_scene(tmp_path, "chess")
+
+
+@pytest.mark.parametrize("field,value,message", [
+    ("fx", True, "fx must be a number, got True"),
+    ("fy", "585", "fy must be a number, got '585'"),
+    ("width", 80.7, "width must be a whole number of pixels, got 80.7"),
+    ("height", None, "height must be a number, got None"),
+])
+def test_intrinsics_fields_are_checked_by_type(tmp_path, field, value, message):
+    from distillpose_jax.data.sevenscenes import DatasetError, read_intrinsics
+
+    d = {"fx": 585.0, "fy": 585.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480, field: value}
+    (tmp_path / "intrinsics.json").write_text(json.dumps(d))
+    with pytest.raises(DatasetError, match=re.escape(f"{tmp_path / 'intrinsics.json'}: {message}")):
+        read_intrinsics(tmp_path)
+    (tmp_path / "intrinsics.json").write_text("[1, 2]")
+    with pytest.raises(DatasetError, match="expected a JSON object"):
+        read_intrinsics(tmp_path)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (120, 160), (64, 48)])
+def test_colour_images_of_another_size_than_the_scene_are_refused(tiny_synthetic, tmp_path, shape):
+    """A colour image whose size is not the scene's intrinsics is one line naming it, not squashed."""
+    import shutil
+
+    import cv2
+
+    from distillpose_jax.data.pipeline import ImageStore
+    from distillpose_jax.data.sevenscenes import DatasetError, load_dataset
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_synthetic, data)
+    victim = sorted((data / "synth00").rglob("*.color.png"))[3]
+    cv2.imwrite(str(victim), np.zeros(shape + (3,), np.uint8))
+    with pytest.raises(DatasetError, match=re.escape(f"{victim}: colour image is {shape[1]}x{shape[0]}, the scene's "
+                                                     "intrinsics say 80x60")):
+        ImageStore(load_dataset(data), 32, cache_dir=tmp_path / "cache", progress=False)
