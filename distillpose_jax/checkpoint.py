@@ -267,8 +267,18 @@ def distilled_model(cfg: Config, precision: str = "float32") -> DistilledModel:
 
 
 def find_latest_pretrain(root: str | Path = "runs") -> Path:
-    cands = [p.parent for p in Path(root).glob("*/run.json")
-             if json.loads(p.read_text()).get("stage") == "pretrain" and (p.parent / "checkpoints").is_dir()]
+    """The pretrain workdir under ``root`` with the newest checkpoints; a workdir whose run.json is damaged is
+    skipped with a warning naming it (it is not a candidate, but it must not hide the others)."""
+    cands = []
+    for p in sorted(Path(root).glob("*/run.json")):
+        try:
+            stage = json.loads(p.read_text()).get("stage")
+        except (OSError, ValueError, AttributeError) as e:
+            print(f"warning: {p}: unreadable ({type(e).__name__}); not considered as the latest pretraining",
+                  file=sys.stderr)
+            continue
+        if stage == "pretrain" and (p.parent / "checkpoints").is_dir():
+            cands.append(p.parent)
     if not cands:
         raise WorkdirError(f"no pretrain workdir under {root}/; run bin/train --stage pretrain first or pass --from")
     return max(cands, key=lambda p: (p / "checkpoints").stat().st_mtime)

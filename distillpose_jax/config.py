@@ -275,9 +275,13 @@ def resolve_config_path(name: str | None) -> Path:
     if name is None:
         return PACKAGE_CONFIGS / "default.py"
     p = Path(name)
+    shipped = PACKAGE_CONFIGS / (p.name if p.suffix == ".py" else p.name + ".py")
+    # A bare shipped name ('tiny') means the shipped config, even where a file of that name happens to lie in
+    # the working folder; a file is named with its suffix or a folder ('./tiny.py', 'my/tiny').
+    if p.suffix != ".py" and p.parent == Path(".") and shipped.is_file():
+        return shipped
     if p.is_file():
         return p
-    shipped = PACKAGE_CONFIGS / (p.name if p.suffix == ".py" else p.name + ".py")
     if p.parent == Path(".") or p.parent.name == "configs":
         if shipped.is_file():
             return shipped
@@ -289,11 +293,24 @@ def load_config(path: str | None = None) -> Config:
     """``get_config()`` of a config file (default: the shipped ``configs/default.py``)."""
     p = resolve_config_path(path)
     spec = importlib.util.spec_from_file_location(f"distillpose_config_{p.stem}", p)
+    if spec is None or spec.loader is None:
+        raise ConfigError(f"{p}: not a Python config file (name it NAME.py)")
     mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    try:
+        spec.loader.exec_module(mod)
+    except SyntaxError as e:
+        raise ConfigError(f"{p}: line {e.lineno}: {e.msg}") from None
+    except Exception as e:  # noqa: BLE001 - a user's config raising anything is that config's fault, named as such
+        raise ConfigError(f"{p}: running it failed ({type(e).__name__}: {e})") from None
     if not hasattr(mod, "get_config"):
         raise ConfigError(f"{p}: a config file must define get_config()")
-    return validate(mod.get_config())
+    try:
+        cfg = mod.get_config()
+    except Exception as e:  # noqa: BLE001
+        raise ConfigError(f"{p}: get_config() failed ({type(e).__name__}: {e})") from None
+    if not isinstance(cfg, Config):
+        raise ConfigError(f"{p}: get_config() must return a distillpose_jax.config.Config, got {type(cfg).__name__}")
+    return validate(cfg)
 
 
 def to_dict(cfg) -> dict:

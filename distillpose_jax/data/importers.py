@@ -177,26 +177,43 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10) ->
         raise DatasetError(f"{tf}: not found (a nerfstudio dataset has transforms.json)")
     try:
         meta = json.loads(tf.read_text())
-        entries = meta["frames"]
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise DatasetError(f"{tf}: expected JSON with a 'frames' list ({type(e).__name__}: {e})") from None
-    scale = float(meta.get("depth_unit_scale_factor", 1e-3))
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{tf}: not JSON ({e})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list):
+        raise DatasetError(f"{tf}: expected a JSON object with a 'frames' list")
+    entries = meta["frames"]
+    scale = _json_number(meta.get("depth_unit_scale_factor", 1e-3), f"{tf}: depth_unit_scale_factor")
     frames, skipped, intr = [], [], None
     for k, fr in enumerate(entries):
-        try:
-            vals = [float(fr.get(key, meta.get(key))) for key in ("fl_x", "fl_y", "cx", "cy", "w", "h")]
-        except TypeError:
-            raise DatasetError(f"{tf}: frame {k} lacks fl_x, fl_y, cx, cy, w or h (per frame or global)") from None
+        if not isinstance(fr, dict):
+            raise DatasetError(f"{tf}: frame {k} must be a JSON object, got {type(fr).__name__}")
+        vals = []
+        for key in ("fl_x", "fl_y", "cx", "cy", "w", "h"):
+            v = fr.get(key, meta.get(key))
+            if v is None:
+                raise DatasetError(f"{tf}: frame {k} lacks fl_x, fl_y, cx, cy, w or h (per frame or global)")
+            vals.append(_json_number(v, f"{tf}: frame {k}: {key}"))
         this = Intrinsics(vals[0], vals[1], vals[2], vals[3], int(vals[4]), int(vals[5]))
         if intr is not None and this != intr:
             raise DatasetError(f"{tf}: frame {k} has other intrinsics than frame 0 (one camera per scene)")
-        intr = this
-        c2w = np.asarray(fr.get("transform_matrix"), np.float64)
+        try:
+            c2w = np.asarray(fr.get("transform_matrix"), np.float64)
+        except (TypeError, ValueError):
+            c2w = np.zeros(0)
         if c2w.shape != (4, 4) or not np.isfinite(c2w).all():
             raise DatasetError(f"{tf}: frame {k} transform_matrix must be a finite 4x4 matrix")
+        r = c2w[:3, :3]
+        if np.abs(r.T @ r - np.eye(3)).max() > 1e-3 or abs(np.linalg.det(r) - 1) > 1e-3:
+            raise DatasetError(f"{tf}: frame {k} transform_matrix's rotation is not orthonormal (scale "
+                               f"{np.cbrt(abs(np.linalg.det(r))):.4g}, det {np.linalg.det(r):.4g}): a scaled or "
+                               "mirrored pose; export camera-to-world poses with a pure rotation")
+        if not isinstance(fr.get("file_path"), str) or not fr["file_path"]:
+            raise DatasetError(f"{tf}: frame {k} has no file_path")
         color = root / fr["file_path"]
-        if not color.is_file():
-            raise DatasetError(f"{color}: named in {tf.name} (frame {k}) but not found")
+        if not color.is_file():  # a capture with absent frames is normal: skipped and listed, not fatal
+            skipped.append(f"{fr['file_path']} (frame {k}): image not found")
+            continue
+        intr = this
         depth = None
         if fr.get("depth_file_path"):
             dpath = root / fr["depth_file_path"]
@@ -210,6 +227,13 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10) ->
     counts = _write_scene(out, frames, intr, test_every)
     return {"format": "nerfstudio", "frames": len(frames), **counts, "skipped": skipped,
             "convention": "camera-to-world OpenGL axes -> OpenCV (c2w @ diag(1, -1, -1, 1)); depth to millimetres"}
+
+
+def _json_number(v, where: str) -> float:
+    """A JSON number (not a boolean, string or null), finite: one line naming ``where`` otherwise."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        raise DatasetError(f"{where} must be a finite number, got {v!r}")
+    return float(v)
 
 
 COLMAP_PINHOLE = {"PINHOLE": lambda p: (p[0], p[1], p[2], p[3]), "SIMPLE_PINHOLE": lambda p: (p[0], p[0], p[1], p[2])}

@@ -118,3 +118,21 @@ def test_seed_selection_needs_held_out_training_frames():
     assert apply_overrides(cfg, ["run.pretrain_seeds=3", "run.ensemble=true"]).run.ensemble  # no selection: no holdout
     with pytest.raises(ConfigError, match=r"^run.ensemble needs run.pretrain_seeds >= 2 \(its members\), got 1$"):
         apply_overrides(cfg, ["run.ensemble=true"])
+
+
+def test_bad_config_files_are_one_line(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "tiny").write_text("not python at all")  # a stray file does not shadow the shipped name
+    assert load_config("tiny") == load_config(str(resolve_config_path("tiny")))
+    (tmp_path / "syntax.py").write_text("def get_config(:\n")
+    with pytest.raises(ConfigError, match=r"syntax.py: line 1: "):
+        load_config("syntax.py")
+    (tmp_path / "answer.py").write_text("def get_config():\n    return 42\n")
+    with pytest.raises(ConfigError, match="answer.py: get_config\\(\\) must return a distillpose_jax.config.Config, got int"):
+        load_config("answer.py")
+    (tmp_path / "boom.py").write_text("import not_a_module_anywhere\n")
+    with pytest.raises(ConfigError, match="boom.py: running it failed \\(ModuleNotFoundError"):
+        load_config("boom.py")
+    (tmp_path / "raises.py").write_text("def get_config():\n    raise KeyError('x')\n")
+    with pytest.raises(ConfigError, match="raises.py: get_config\\(\\) failed \\(KeyError"):
+        load_config("raises.py")

@@ -1,6 +1,7 @@
 """Capture-format importers: round trips from a synthetic scene, and one clear error per bad input."""
 
 import json
+import re
 import shutil
 
 import cv2
@@ -8,7 +9,13 @@ import numpy as np
 import pytest
 
 from distillpose_jax.data import DatasetError, load_dataset, load_depth, load_scene
-from distillpose_jax.data.importers import OPENGL_TO_OPENCV, associate, import_colmap, import_nerfstudio, import_tum
+from distillpose_jax.data.importers import (
+    OPENGL_TO_OPENCV,
+    associate,
+    import_colmap,
+    import_nerfstudio,
+    import_tum,
+)
 from distillpose_jax.geometry import rotmat_to_quat
 
 
@@ -95,12 +102,40 @@ def test_nerfstudio_round_trip_and_bad_inputs(tiny_synthetic, tmp_path):
     for a, b in zip(src, back.train + back.test):
         np.testing.assert_allclose(b.pose, a.pose, atol=1e-6)
     assert back.intrinsics == scene.intrinsics
-    (tmp_path / "ns" / "images" / "0002.png").unlink()
-    with pytest.raises(DatasetError, match=r"images/0002.png: named in transforms.json \(frame 2\) but not found"):
-        import_nerfstudio(tmp_path / "ns", tmp_path / "o1")
-    (tmp_path / "ns" / "transforms.json").write_text("{}")
-    with pytest.raises(DatasetError, match=r"transforms.json: expected JSON with a 'frames' list"):
-        import_nerfstudio(tmp_path / "ns", tmp_path / "o2")
+    (tmp_path / "ns" / "images" / "0002.png").unlink()  # an absent frame is skipped and listed, not fatal
+    report = import_nerfstudio(tmp_path / "ns", tmp_path / "root1" / "mine")
+    assert report["frames"] == len(frames) - 1 and report["skipped"] == ["images/0002.png (frame 2): image not found"]
+    good = json.loads((tmp_path / "ns" / "transforms.json").read_text())
+    tf = tmp_path / "ns" / "transforms.json"
+
+    def bad(edit, message, name):
+        doc = json.loads(json.dumps(good))
+        edit(doc)
+        tf.write_text(json.dumps(doc))
+        with pytest.raises(DatasetError, match=re.escape(f"{tf}: {message}")):
+            import_nerfstudio(tmp_path / "ns", tmp_path / name)
+
+    bad(lambda d: d["frames"][1].pop("file_path"), "frame 1 has no file_path", "o1")
+    bad(lambda d: d["frames"].__setitem__(1, "frame"), "frame 1 must be a JSON object, got str", "o2")
+    bad(lambda d: d.__setitem__("frames", {"a": 1}), "expected a JSON object with a 'frames' list", "o3")
+    bad(lambda d: d["frames"][0].__setitem__("transform_matrix", "eye(4)"), "frame 0 transform_matrix must be a finite 4x4", "o4")
+    bad(lambda d: d["frames"][0].__setitem__("w", "eighty"), "frame 0: w must be a finite number, got 'eighty'", "o5")
+    bad(lambda d: d.__setitem__("depth_unit_scale_factor", "0.001"), "depth_unit_scale_factor must be a finite number", "o6")
+
+    def scaled(d):
+        m = np.asarray(d["frames"][3]["transform_matrix"])
+        m[:3, :3] *= 2
+        d["frames"][3]["transform_matrix"] = m.tolist()
+
+    bad(scaled, "frame 3 transform_matrix's rotation is not orthonormal (scale 2", "o7")
+    for name in [f["file_path"] for f in good["frames"]]:
+        (tmp_path / "ns" / name).unlink(missing_ok=True)
+    tf.write_text(json.dumps(good))
+    with pytest.raises(DatasetError, match="no frame could be imported"):
+        import_nerfstudio(tmp_path / "ns", tmp_path / "o8")
+    tf.write_text("{}")
+    with pytest.raises(DatasetError, match=r"transforms.json: expected a JSON object with a 'frames' list"):
+        import_nerfstudio(tmp_path / "ns", tmp_path / "o9")
 
 
 def _write_colmap(scene, frames, d, binary=False, every=7, model="PINHOLE"):

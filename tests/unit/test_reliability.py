@@ -161,3 +161,19 @@ def test_resuming_with_another_from_is_refused(tmp_path):
                                              "resume with the same --from or use another --workdir"):
         C.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-b")})
     assert json.loads((wd / "run.json").read_text())["source"].endswith("pre-a")  # the record is not rewritten
+
+
+def test_a_damaged_run_json_does_not_hide_the_latest_pretraining(tmp_path, capsys):
+    from distillpose_jax.checkpoint import WorkdirError, find_latest_pretrain
+
+    (tmp_path / "good" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "good" / "run.json").write_text(json.dumps({"stage": "pretrain"}))
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "run.json").write_text('{"stage": "pre')
+    (tmp_path / "list").mkdir()
+    (tmp_path / "list" / "run.json").write_text("[1]")
+    assert find_latest_pretrain(tmp_path) == tmp_path / "good"
+    err = capsys.readouterr().err
+    assert "bad/run.json: unreadable (JSONDecodeError)" in err and "list/run.json: unreadable (AttributeError)" in err
+    with pytest.raises(WorkdirError, match="no pretrain workdir under"):
+        find_latest_pretrain(tmp_path / "bad")
