@@ -64,6 +64,24 @@ def _read_tum_list(path: Path, columns: int) -> list[tuple[float, list[str]]]:
     return out
 
 
+def _check_ground_truth(gt: list[tuple[float, list[str]]], path: Path) -> None:
+    """Every ground-truth value a finite number, and no timestamp given twice with different poses (which pose
+    a frame gets would otherwise depend on the association's tie-breaking)."""
+    seen: dict[float, list[str]] = {}
+    for k, (t, vals) in enumerate(gt):
+        try:
+            nums = [float(v) for v in vals]
+        except ValueError:
+            raise DatasetError(f"{path}: pose {k + 1} (timestamp {t}) has a value that is not a number") from None
+        if not np.isfinite(nums).all() or not np.isfinite(t):
+            raise DatasetError(f"{path}: pose {k + 1} (timestamp {t}) has a non-finite value")
+        if max(abs(v) for v in nums[:3]) > 1e5:
+            raise DatasetError(f"{path}: pose {k + 1} (timestamp {t}) has a translation beyond 1e5 m")
+        if t in seen and seen[t] != vals:
+            raise DatasetError(f"{path}: timestamp {t} is given twice with different poses")
+        seen[t] = vals
+
+
 def associate(first: list[float], second: list[float], max_difference: float) -> list[tuple[int, int]]:
     """Index pairs (i, j), each index used once, matched greedily by smallest |t_i - t_j| <= max_difference
     (the rule of the TUM benchmark's associate.py); returned in the order of ``first``."""
@@ -126,6 +144,7 @@ def import_tum(src: str | Path, out: str | Path, test_every: int = 10, max_diffe
     rgb = _read_tum_list(src / "rgb.txt", 2)
     depth = _read_tum_list(src / "depth.txt", 2)
     gt = _read_tum_list(src / "groundtruth.txt", 8)
+    _check_ground_truth(gt, src / "groundtruth.txt")
     rd = associate([t for t, _ in rgb], [t for t, _ in depth], max_difference)
     if not rd:
         raise DatasetError(f"{src}: no colour image has a depth image within {max_difference} s "

@@ -75,6 +75,21 @@ def test_tum_bad_inputs(tiny_synthetic, tmp_path):
         import_tum(tmp_path / "nogt", tmp_path / "o1")
     with pytest.raises(DatasetError, match=r"no colour image has a depth image within 0.001 s"):
         import_tum(tmp_path / "tum", tmp_path / "o2", max_difference=0.001)
+    gt_path = tmp_path / "tum" / "groundtruth.txt"
+    good = gt_path.read_text()
+    rows = [line for line in good.splitlines() if line and not line.startswith("#")]
+    stamp, *vals = rows[1].split()
+    for text, message in ((good + f"{stamp} {' '.join(['0.5'] * 3 + vals[3:])}\n",
+                           f"timestamp {float(stamp)} is given twice with different poses"),
+                          (good.replace(rows[2], " ".join(rows[2].split()[:1] + ["nan"] + rows[2].split()[2:])),
+                           "pose 3 (timestamp"),
+                          (good.replace(rows[2], " ".join(rows[2].split()[:1] + ["1e30"] + rows[2].split()[2:])),
+                           "has a translation beyond 1e5 m")):
+        gt_path.write_text(text)
+        with pytest.raises(DatasetError, match=re.escape(f"{gt_path}: ") + ".*" + re.escape(message)):
+            import_tum(tmp_path / "tum", tmp_path / "o4")
+    gt_path.write_text(good + rows[1] + "\n")  # the same line twice is harmless
+    import_tum(tmp_path / "tum", tmp_path / "o5")
     next((tmp_path / "tum" / "rgb").iterdir()).unlink()
     with pytest.raises(DatasetError, match=r"\.png: named in rgb.txt but not found"):
         import_tum(tmp_path / "tum", tmp_path / "o3")
