@@ -17,6 +17,7 @@ inference never imports the training code.
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import hashlib
 import json
@@ -190,22 +191,33 @@ def restore_intact(mgr: ocp.CheckpointManager, workdir: Path, abstract_state=Non
     failing or, worse, going on with corrupt weights.
     """
     state_args = ocp.args.StandardRestore(abstract_state) if abstract_state is not None else ocp.args.StandardRestore()
-    for step in sorted(mgr.all_steps(), reverse=True):
-        try:
-            out = mgr.restore(step, args=ocp.args.Composite(state=state_args, meta=ocp.args.JsonRestore()))
-            meta = dict(out["meta"] or {})
-            want = meta.get("checksum")
-            if want and tree_checksum(out["state"]) != want:
-                raise ValueError("checksum mismatch (the stored arrays changed after they were written)")
-            # Resuming restores the optimizer too (abstract_state given): its moments are checked as well.
-            want_opt = meta.get("opt_checksum")
-            if abstract_state is not None and want_opt and tree_checksum(out["state"], ("opt_state",)) != want_opt:
-                raise ValueError("optimizer-state checksum mismatch (the stored moments changed after they were written)")
-            return step, out["state"], meta
-        except Exception as e:  # noqa: BLE001 - any failure to read one checkpoint means: try the previous one
-            first = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
-            warn(f"warning: {workdir}: checkpoint step {step} is damaged ({type(e).__name__}: {first}); "
-                 "trying the previous one")
+    damaged: set[int] = set()
+    # A run still training rotates old checkpoints away (run.keep_checkpoints) while this reads: a step that
+    # vanishes is not damage, the list is read again (a few times at most) and the newest present one tried.
+    for _ in range(5):
+        vanished = False
+        for step in sorted(set(mgr.all_steps(read=True)) - damaged, reverse=True):
+            try:
+                out = mgr.restore(step, args=ocp.args.Composite(state=state_args, meta=ocp.args.JsonRestore()))
+                meta = dict(out["meta"] or {})
+                want = meta.get("checksum")
+                if want and tree_checksum(out["state"]) != want:
+                    raise ValueError("checksum mismatch (the stored arrays changed after they were written)")
+                # Resuming restores the optimizer too (abstract_state given): its moments are checked as well.
+                want_opt = meta.get("opt_checksum")
+                if abstract_state is not None and want_opt and tree_checksum(out["state"], ("opt_state",)) != want_opt:
+                    raise ValueError("optimizer-state checksum mismatch (the stored moments changed after they were written)")
+                return step, out["state"], meta
+            except Exception as e:  # noqa: BLE001 - any failure to read one checkpoint means: try the previous one
+                if not (Path(mgr.directory) / str(step)).exists():
+                    vanished = True
+                    break
+                damaged.add(step)
+                first = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
+                warn(f"warning: {workdir}: checkpoint step {step} is damaged ({type(e).__name__}: {first}); "
+                     "trying the previous one")
+        if not vanished:
+            break
     return None, None, {}
 
 
@@ -238,8 +250,26 @@ def save_checkpoint(mgr: ocp.CheckpointManager, step: int, state, meta: dict) ->
     meta = {**meta, "checksum": tree_checksum(state)}
     if not isinstance(state, dict) and hasattr(state, "opt_state"):  # a TrainState: the optimizer state too
         meta["opt_checksum"] = tree_checksum(state, ("opt_state",))
-    mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)), force=True)
-    mgr.wait_until_finished()
+    try:
+        mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)), force=True)
+        mgr.wait_until_finished()
+    except OSError:
+        raise
+    except Exception as e:  # noqa: BLE001 - tensorstore reports a full disk as its own error type
+        code = disk_errno(str(e))
+        if code is None:
+            raise
+        where = str(Path(mgr.directory) / str(step))
+        raise OSError(code, os.strerror(code), where) from e
+
+
+_DISK_MESSAGES = {"No space left on device": errno.ENOSPC, "Disk quota exceeded": errno.EDQUOT,
+                  "File too large": errno.EFBIG}
+
+
+def disk_errno(message: str) -> int | None:
+    """The errno of a full disk or a size limit named in a library's error message (tensorstore, Orbax)."""
+    return next((code for text, code in _DISK_MESSAGES.items() if text in message), None)
 
 
 def save_variables(workdir: str | Path, variables: dict, cfg: Config, source: str = "") -> None:

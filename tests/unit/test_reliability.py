@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import shutil
 
 import jax
 import numpy as np
@@ -177,3 +178,52 @@ def test_a_damaged_run_json_does_not_hide_the_latest_pretraining(tmp_path, capsy
     assert "bad/run.json: unreadable (JSONDecodeError)" in err and "list/run.json: unreadable (AttributeError)" in err
     with pytest.raises(WorkdirError, match="no pretrain workdir under"):
         find_latest_pretrain(tmp_path / "bad")
+
+
+def test_a_checkpoint_rotated_away_while_read_is_not_damage(tmp_path):
+    """Reading a workdir that is still training (keep_checkpoints=1): the step listed first vanishes between the
+    listing and the read; the reader lists again and takes the newer one, without a 'damaged' warning."""
+    import jax.numpy as jnp
+
+    from distillpose_jax import checkpoint as C
+
+    mgr = C.checkpoint_manager(tmp_path)
+    for step in (1, 2):
+        C.save_checkpoint(mgr, step, {"params": {"w": jnp.full(2, step)}, "batch_stats": {}}, {"step": step})
+    real_restore = mgr.restore
+    calls = []
+
+    def racing_restore(step, args=None):
+        calls.append(step)
+        if len(calls) == 1:  # the trainer saves step 3 and rotates step 2 away just now
+            C.save_checkpoint(mgr_writer, 3, {"params": {"w": jnp.full(2, 3)}, "batch_stats": {}}, {"step": 3})
+            shutil.rmtree(tmp_path / "checkpoints" / "2")
+            raise FileNotFoundError(str(tmp_path / "checkpoints" / "2"))
+        return real_restore(step, args=args)
+
+    mgr_writer = C.checkpoint_manager(tmp_path)
+    mgr.restore = racing_restore
+    warnings = []
+    step, state, _ = C.restore_intact(mgr, tmp_path, None, warn=warnings.append)
+    assert warnings == [] and step == 3 and float(state["params"]["w"][0]) == 3
+    mgr.close()
+    mgr_writer.close()
+
+
+def test_a_full_disk_inside_the_checkpoint_library_is_an_os_error_naming_the_step(tmp_path):
+    import errno
+
+    import jax.numpy as jnp
+
+    from distillpose_jax import checkpoint as C
+
+    mgr = C.checkpoint_manager(tmp_path)
+
+    def full(*a, **k):
+        raise ValueError("tensorstore: Error writing local file: [OS error: No space left on device]")
+
+    mgr.save = full
+    with pytest.raises(OSError) as e:
+        C.save_checkpoint(mgr, 7, {"params": {"w": jnp.ones(2)}, "batch_stats": {}}, {"step": 7})
+    assert e.value.errno == errno.ENOSPC and e.value.filename.endswith("checkpoints/7")
+    mgr.close()
