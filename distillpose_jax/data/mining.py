@@ -71,17 +71,18 @@ def scene_depths(scene: Scene, stride: int, assumed_depth_m: float | None = None
     intr = scene.intrinsics
     shape = (len(range(0, intr.height, stride)), len(range(0, intr.width, stride)))
     frames = scene.train if frames is None else frames
-    if any(f.depth_path is None for f in frames):
-        if assumed_depth_m is None:
-            missing = next(f for f in frames if f.depth_path is None)
-            raise DatasetError(
-                f"{scene.root}: frame {missing.name} has no depth.png; CamNet quadruplets need depth "
-                "(NN-Net pairs can be made from poses alone: --kind nnnet)"
-            )
-        return np.full((len(frames),) + shape, assumed_depth_m, np.float32)
+    if assumed_depth_m is None and any(f.depth_path is None for f in frames):
+        missing = next(f for f in frames if f.depth_path is None)
+        raise DatasetError(
+            f"{scene.root}: frame {missing.name} has no depth.png; CamNet quadruplets need depth "
+            "(NN-Net pairs can be made from poses alone: --kind nnnet)"
+        )
     out = np.empty((len(frames),) + shape, np.float32)
     for i, f in enumerate(tqdm(frames, desc=f"{scene.name}: loading depth", unit="frame", disable=not progress,
                                file=sys.stderr)):
+        if f.depth_path is None:  # only this frame's overlaps assume a depth; the others keep their own
+            out[i] = assumed_depth_m
+            continue
         d = load_depth(f.depth_path)
         if d.shape != (intr.height, intr.width):
             raise DatasetError(f"{f.depth_path}: depth is {d.shape[1]}x{d.shape[0]}, intrinsics say {intr.width}x{intr.height}")
@@ -175,15 +176,19 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
     db, query, names = [], [], []
     db_frames, q_frames, overlaps = [], [], []
     for name, scene in scenes.items():
-        has_depth = all(f.depth_path is not None for f in scene.train)
-        depths = scene_depths(scene, cfg.stride, None if has_depth else cfg.assumed_depth_m, progress)
-        if not has_depth and progress:
-            print(f"{scene.name}: no depth, pose-based overlaps with an assumed depth of {cfg.assumed_depth_m} m", file=sys.stderr)
+        missing = sum(f.depth_path is None for f in scene.train)
+        depths = scene_depths(scene, cfg.stride, cfg.assumed_depth_m, progress)
+        if missing == len(scene.train):
+            print(f"note: {scene.name}: no depth, pose-based overlaps with an assumed depth of {cfg.assumed_depth_m} m",
+                  file=sys.stderr)
+        elif missing:  # always shown (--quiet too): the pairs of these frames rest on an assumption
+            print(f"warning: {scene.name}: {missing} of {len(scene.train)} training frames have no depth.png; their "
+                  f"overlaps assume a depth of {cfg.assumed_depth_m} m, the other frames use their own depth",
+                  file=sys.stderr)
         anchors = scene.frames(query_split)
         anchor_depths = None
         if query_split != "train":
-            anchor_depths = scene_depths(scene, cfg.stride, None if has_depth else cfg.assumed_depth_m, progress,
-                                         frames=anchors)
+            anchor_depths = scene_depths(scene, cfg.stride, cfg.assumed_depth_m, progress, frames=anchors)
         cand, th1, th2, rot, trans = _candidate_stats(scene, depths, rng, cfg.candidates, cfg.stride, progress,
                                                       anchors=None if query_split == "train" else anchors,
                                                       anchor_depths=anchor_depths)

@@ -19,6 +19,7 @@ import json
 import os
 from pathlib import Path
 from typing import Sequence
+from urllib.parse import quote, unquote
 
 import numpy as np
 
@@ -198,15 +199,20 @@ class Quadruplets:
         return len(self.anchor)
 
 
+def _encode(name: str) -> str:
+    """A name as one whitespace-free column: percent-encoding of whitespace and '%' (read back with unquote)."""
+    return quote(name, safe="/-_.+~:@()[]!$&'*,;=")
+
+
 def write_quadruplets(path: str | os.PathLike, quads: Quadruplets) -> None:
     """One anchor a line: ``scene anchor`` then, per kind, ``name theta1 theta2 rotation_deg`` (14 columns)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     lines = [CAMNET_HEADER]
     for i, (s, a) in enumerate(zip(quads.scenes, quads.anchor)):
-        cols = [s, a]
+        cols = [_encode(s), _encode(a)]  # a scene folder named 'my kitchen' must stay one column
         for k in KINDS:
-            cols += [quads.partner[k][i], f"{quads.theta1[k][i]:.6f}", f"{quads.theta2[k][i]:.6f}", f"{quads.rotation_deg[k][i]:.6f}"]
+            cols += [_encode(quads.partner[k][i]), f"{quads.theta1[k][i]:.6f}", f"{quads.theta2[k][i]:.6f}", f"{quads.rotation_deg[k][i]:.6f}"]
         lines.append(" ".join(cols))
     atomic.write_text(path, "".join(line + "\n" for line in lines))
 
@@ -223,8 +229,8 @@ def read_quadruplets(path: str | os.PathLike) -> Quadruplets:
         if len(cols) != 14:
             raise DatasetError(f"{path}:{lineno}: expected 14 columns (scene anchor, then name theta1 theta2 rotation_deg "
                                f"for easy, medium, hard), got {len(cols)}")
-        q.scenes.append(cols[0])
-        q.anchor.append(cols[1])
+        q.scenes.append(unquote(cols[0]))
+        q.anchor.append(unquote(cols[1]))
         for j, k in enumerate(KINDS):
             name, *vals = cols[2 + 4 * j : 6 + 4 * j]
             try:
@@ -233,7 +239,7 @@ def read_quadruplets(path: str | os.PathLike) -> Quadruplets:
                 raise DatasetError(f"{path}:{lineno}: overlap and rotation columns must be numeric") from None
             if not (0 <= t1 <= 1 and 0 <= t2 <= 1 and 0 <= r <= 180):
                 raise DatasetError(f"{path}:{lineno}: {k} overlaps must be in [0, 1] and rotation in [0, 180]")
-            q.partner[k].append(name)
+            q.partner[k].append(unquote(name))
             q.theta1[k].append(t1)
             q.theta2[k].append(t2)
             q.rotation_deg[k].append(r)

@@ -306,4 +306,7 @@ def load_dataset(
 ) -> dict[str, Scene]:
     """Load several scenes (default: every scene folder under ``root``)."""
     names: Sequence[str] = list(scenes) if scenes else list_scenes(root)
+    for n in names:  # a scene is a folder directly under the root, never a path that leaves it
+        if not n or n in (".", "..") or "/" in n or "\\" in n:
+            raise DatasetError(f"{n}: a scene is the name of a folder directly under {root}, not a path")
     return {n: load_scene(root, n, intrinsics) for n in names}

@@ -1,4 +1,6 @@
 import dataclasses
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -313,3 +315,54 @@ def test_quadruplet_list_naming_a_missing_frame(tiny_synthetic, tmp_path):
     with pytest.raises(DatasetError, match=r"q.txt: quadruplet 1 names hard frame synth00/seq-07/frame-000009.color.png, "
                                            r"which is not a training frame"):
         P.check_quadruplets_against(quads, scenes, "q.txt", train_only=True)
+
+
+def test_one_missing_depth_assumes_depth_for_that_frame_only(tiny_synthetic, tmp_path, capsys):
+    """A capture with one absent depth PNG: that frame's overlaps use the assumed depth, every other frame its own
+    depth, and a warning says so (printed without progress output too)."""
+    import shutil
+
+    from distillpose_jax.data.mining import (
+        NNNetPairConfig,
+        make_nnnet_pairs,
+        scene_depths,
+    )
+    from distillpose_jax.data.sevenscenes import load_dataset
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_synthetic, data)
+    scenes = load_dataset(data)
+    full = scene_depths(scenes["synth00"], 4, 2.0, progress=False)
+    victim = scenes["synth00"].train[5]
+    Path(victim.depth_path).unlink()
+    scenes = load_dataset(data)
+    part = scene_depths(scenes["synth00"], 4, 2.0, progress=False)
+    assert np.all(part[5] == 2.0)
+    np.testing.assert_array_equal(np.delete(part, 5, 0), np.delete(full, 5, 0))
+    make_nnnet_pairs({"synth00": scenes["synth00"]}, NNNetPairConfig(stride=4, pairs_per_frame=1), progress=False)
+    assert f"warning: synth00: 1 of {len(scenes['synth00'].train)} training frames have no depth.png" in capsys.readouterr().err
+
+
+def test_quadruplet_names_with_spaces_round_trip(tmp_path):
+    from distillpose_jax.data.pairs import (
+        KINDS,
+        Quadruplets,
+        read_quadruplets,
+        write_quadruplets,
+    )
+
+    q = Quadruplets(["my kitchen", "100%"], ["/seq-01/frame-000001.color.png"] * 2,
+                    {k: ["/seq-01/frame-000002.color.png"] * 2 for k in KINDS},
+                    {k: np.array([0.5, 0.6]) for k in KINDS}, {k: np.array([0.4, 0.3]) for k in KINDS},
+                    {k: np.array([10.0, 20.0]) for k in KINDS})
+    write_quadruplets(tmp_path / "q.txt", q)
+    back = read_quadruplets(tmp_path / "q.txt")
+    assert back.scenes == ["my kitchen", "100%"] and back.anchor == q.anchor and back.partner == q.partner
+
+
+def test_a_scene_is_a_folder_name_not_a_path(tiny_synthetic):
+    from distillpose_jax.data.sevenscenes import DatasetError, load_dataset
+
+    for bad in ("../other/S", "..", "a/b"):
+        with pytest.raises(DatasetError, match=f"{re.escape(bad)}: a scene is the name of a folder directly under"):
+            load_dataset(tiny_synthetic, [bad])
