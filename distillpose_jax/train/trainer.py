@@ -83,6 +83,7 @@ class Trainer:
         return _median_report(errs)
 
     def _log(self, record: dict, tb: SummaryWriter | None) -> None:
+        self._check_workdir()
         log = self.workdir / "metrics.jsonl"  # appended by an atomic rewrite: a failed write keeps every earlier line
         atomic.write_text(log, (log.read_text() if log.is_file() else "") + json.dumps(record) + "\n")
         if tb is not None:
@@ -91,7 +92,15 @@ class Trainer:
                 tb.add_scalar(tag, v, record["step"])
             tb.flush()
 
+    def _check_workdir(self) -> None:
+        """A workdir deleted (or moved) while training stops the run with one line; writing on would silently
+        recreate a partial workdir without its run.json."""
+        if not (self.workdir / "run.json").is_file():
+            raise WorkdirError(f"{self.workdir}: the workdir (or its run.json) was removed while training; stopped "
+                               "without writing into it")
+
     def _save(self, mgr, state, step: int, extra: dict) -> None:
+        self._check_workdir()
         epoch, in_epoch = self.sampler.position(step)
         meta = {"step": step, "epoch": epoch, "step_in_epoch": in_epoch, **self.info_meta(), **extra}
         save_checkpoint(mgr, step, state, meta)

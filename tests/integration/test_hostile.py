@@ -214,3 +214,20 @@ def test_a_file_size_limit_keeps_the_previous_database_and_names_it(finetuned, t
     one_error_line(r, "db.npz: File too large (the file-size limit (ulimit -f) was reached; the previous file is unchanged)")
     assert (tmp_path / "db.npz").read_bytes() == good
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".db.npz")) == []
+
+
+def test_a_workdir_deleted_while_training_stops_with_one_line(tiny_cfg, tmp_path):
+    args = [sys.executable, str(ROOT / "bin" / "train"), "--stage", "pretrain", "--config", "tiny", "--workdir", "wd",
+            "--quiet", "--set", "pretrain.steps=100000", "--set", "run.checkpoint_every=100000", "--set", "run.log_every=2"]
+    p = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and not (tmp_path / "wd" / "metrics.jsonl").is_file():
+            time.sleep(0.5)
+        shutil.rmtree(tmp_path / "wd")
+        _, err = p.communicate(timeout=300)
+    finally:
+        p.kill()
+    one_error_line(subprocess.CompletedProcess(args, p.returncode, "", err),
+                   "wd: the workdir (or its run.json) was removed while training; stopped without writing into it")
+    assert not (tmp_path / "wd").exists()

@@ -227,3 +227,30 @@ def test_a_full_disk_inside_the_checkpoint_library_is_an_os_error_naming_the_ste
         C.save_checkpoint(mgr, 7, {"params": {"w": jnp.ones(2)}, "batch_stats": {}}, {"step": 7})
     assert e.value.errno == errno.ENOSPC and e.value.filename.endswith("checkpoints/7")
     mgr.close()
+
+
+def test_two_builders_of_one_cold_image_cache_both_succeed(tiny_synthetic, tmp_path):
+    """Two trainings start on a cold cache at once: each writes its own temporary and the rename publishes only a
+    complete file, so both see every row (no FileNotFoundError, no half-written rows)."""
+    import threading
+
+    from distillpose_jax.data.pipeline import ImageStore
+
+    scenes = load_dataset(tiny_synthetic)
+    stores, errors = [], []
+
+    def build():
+        try:
+            stores.append(ImageStore(scenes, 32, cache_dir=tmp_path, progress=False))
+        except Exception as e:  # noqa: BLE001 - collected for the assertion
+            errors.append(e)
+
+    threads = [threading.Thread(target=build) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and len(stores) == 2
+    np.testing.assert_array_equal(np.asarray(stores[0].images), np.asarray(stores[1].images))
+    assert np.asarray(stores[0].images).reshape(len(stores[0].keys), -1).max(1).min() > 0  # no black (unwritten) row
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temporary left
