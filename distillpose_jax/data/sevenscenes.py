@@ -134,6 +134,9 @@ def read_split(path: str | os.PathLike) -> list[str]:
     return seqs
 
 
+MAX_TRANSLATION_M = 1e5  # 100 km: far beyond any scene this project localizes in
+
+
 def read_pose(path: str | os.PathLike) -> np.ndarray:
     """Read and validate a 4x4 camera-to-world pose file."""
     path = Path(path)
@@ -157,6 +160,9 @@ def read_pose(path: str | os.PathLike) -> np.ndarray:
         )
     if np.abs(pose[3] - [0, 0, 0, 1]).max() > 1e-6:
         raise DatasetError(f"{path}: last row must be 0 0 0 1, got {pose[3].tolist()}")
+    if np.abs(pose[:3, 3]).max() > MAX_TRANSLATION_M:  # metres: a scene, not a unit mix-up or garbage
+        raise DatasetError(f"{path}: translation {pose[:3, 3].tolist()} is beyond {MAX_TRANSLATION_M:g} m; poses are "
+                           "camera-to-world in metres")
     return pose
 
 

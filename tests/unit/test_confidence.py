@@ -200,3 +200,15 @@ def test_database_members_are_checked_by_type_and_range(model, db, tmp_path, mem
     np.savez(tmp_path / "bad.npz", **members)
     with pytest.raises(LocalizeError, match=f"bad.npz: {message}"):
         Database.load(tmp_path / "bad.npz", model)
+
+
+def test_database_with_string_descriptors_or_an_object_member_is_one_line(model, db, tmp_path):
+    path = db.save(tmp_path / "db.npz")
+    with np.load(path) as z:
+        members = {k: z[k] for k in z.files}
+    np.savez(tmp_path / "s.npz", **{**members, "descriptors": np.array([["a"] * 64] * len(db))})
+    with pytest.raises(LocalizeError, match="s.npz: descriptors must be floating point, got <U1"):
+        Database.load(tmp_path / "s.npz", model)
+    np.savez(tmp_path / "o.npz", **{**members, "t": np.array([{"x": 1}] * len(db), dtype=object)})
+    with pytest.raises(LocalizeError, match="o.npz: not a distillpose database"):
+        Database.load(tmp_path / "o.npz", model)

@@ -132,3 +132,14 @@ def test_colour_images_of_another_size_than_the_scene_are_refused(tiny_synthetic
     with pytest.raises(DatasetError, match=re.escape(f"{victim}: colour image is {shape[1]}x{shape[0]}, the scene's "
                                                      "intrinsics say 80x60")):
         ImageStore(load_dataset(data), 32, cache_dir=tmp_path / "cache", progress=False)
+
+
+def test_pose_translations_beyond_a_scene_are_refused(tmp_path):
+    from distillpose_jax.data.sevenscenes import DatasetError, read_pose
+
+    pose = np.eye(4)
+    pose[0, 3] = 1e30
+    np.savetxt(tmp_path / "p.pose.txt", pose)
+    with pytest.raises(DatasetError, match=re.escape(f"{tmp_path / 'p.pose.txt'}: translation [1e+30, 0.0, 0.0] is "
+                                                     "beyond 100000 m")):
+        read_pose(tmp_path / "p.pose.txt")
