@@ -16,6 +16,12 @@ def _cell(v: dict) -> str:
     return f"{v['t_median_m']:.2f}m, {v['r_median_deg']:.2f}°"
 
 
+def _table(title: str, header: list[str], rows: list[list[str]]) -> list[str]:
+    """A bold title and a Markdown table."""
+    return [f"**{title}**\n", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + \
+        ["| " + " | ".join(cells) + " |" for cells in rows]
+
+
 def markdown_tables(rows: list[RowResult], with_paper: bool) -> str:
     scenes = list(rows[0].scenes) if rows else []
     out = []
@@ -32,29 +38,26 @@ def markdown_tables(rows: list[RowResult], with_paper: bool) -> str:
                 cells.append(f"{pv[0]:.2f}m, {pv[1]:.2f}°" if pv else "-")
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
-    th = ["Row"] + [k.replace("_", " / ") for k in THRESHOLDS]
-    out.append("**Pose regression: fraction of queries within thresholds (mean over scenes)**\n")
-    out.append("| " + " | ".join(th) + " |")
-    out.append("|" + "---|" * len(th))
-    for r in rows:
-        a = r.average()["thresholds"]
-        out.append("| " + " | ".join([r.name] + [f"{100 * a[k]:.1f}%" for k in THRESHOLDS]) + " |")
+    out += _table("Pose regression: fraction of queries within thresholds (mean over scenes)",
+                  ["Row"] + [k.replace("_", " / ") for k in THRESHOLDS],
+                  [[r.name] + [f"{100 * r.average()['thresholds'][k]:.1f}%" for k in THRESHOLDS] for r in rows])
     out.append("")
-    out.append("**Head gain: what the relative-pose head does to the retrieved neighbour's pose (mean over scenes)**\n")
-    out.append("| Row | better (t/0.1 m + r/10°) | t better | r better | median Δt | median Δr |")
-    out.append("|---|---|---|---|---|---|")
-    for r in rows:
+
+    def gain(r):
         g = r.average()["head_gain"]
-        out.append(f"| {r.name} | {100 * g['better_fraction']:.0f}% | {100 * g['t_better_fraction']:.0f}% | "
-                   f"{100 * g['r_better_fraction']:.0f}% | {g['median_delta_t_m']:+.3f} m | {g['median_delta_r_deg']:+.2f}° |")
+        return [r.name, f"{100 * g['better_fraction']:.0f}%", f"{100 * g['t_better_fraction']:.0f}%",
+                f"{100 * g['r_better_fraction']:.0f}%", f"{g['median_delta_t_m']:+.3f} m", f"{g['median_delta_r_deg']:+.2f}°"]
+
+    out += _table("Head gain: what the relative-pose head does to the retrieved neighbour's pose (mean over scenes)",
+                  ["Row", "better (t/0.1 m + r/10°)", "t better", "r better", "median Δt", "median Δr"], [gain(r) for r in rows])
+
+    def ranking(r):
+        c = r.average()["confidence"]
+        return [r.name, f"{c['t_median_m']:.3f} m, {c['r_median_deg']:.2f}°", f"{c['t_median_all_m']:.3f} m, {c['r_median_all_deg']:.2f}°"]
+
     ranked = [r for r in rows if "confidence" in r.average()]
     if ranked:
         out.append("")
-        out.append("**Confidence: median error of the 80 % most confident queries against all (mean over scenes)**\n")
-        out.append("| Row | 80 % most confident | all |")
-        out.append("|---|---|---|")
-        for r in ranked:
-            c = r.average()["confidence"]
-            out.append(f"| {r.name} | {c['t_median_m']:.3f} m, {c['r_median_deg']:.2f}° | "
-                       f"{c['t_median_all_m']:.3f} m, {c['r_median_all_deg']:.2f}° |")
+        out += _table("Confidence: median error of the 80 % most confident queries against all (mean over scenes)",
+                      ["Row", "80 % most confident", "all"], [ranking(r) for r in ranked])
     return "\n".join(out) + "\n"
