@@ -63,7 +63,14 @@ def _writers(tmp_path):
                         np.zeros((v + 1, 3)), np.tile([1.0, 0, 0, 0], (v + 1, 1)))
         P.write_nnnet_pairs(tmp_path / "pairs.txt", pl)
 
+    def quads_writer(v):
+        q = P.Quadruplets(["s"] * (v + 1), ["/seq-01/a.png"] * (v + 1), {k: ["/seq-01/b.png"] * (v + 1) for k in P.KINDS},
+                          {k: np.full(v + 1, 0.5) for k in P.KINDS}, {k: np.full(v + 1, 0.5) for k in P.KINDS},
+                          {k: np.full(v + 1, 10.0) for k in P.KINDS})
+        P.write_quadruplets(tmp_path / "quads.txt", q)
+
     return [
+        ("write_quadruplets", tmp_path / "quads.txt", quads_writer),
         ("write_text", tmp_path / "a.txt", lambda v: atomic.write_text(tmp_path / "a.txt", "x" * (100 + v))),
         ("write_json", tmp_path / "a.json", lambda v: atomic.write_json(tmp_path / "a.json", {"v": [v] * 50})),
         ("savez", tmp_path / "a.npz", lambda v: atomic.savez(tmp_path / "a.npz", x=np.full(100, v))),
@@ -75,7 +82,7 @@ def _writers(tmp_path):
     ]
 
 
-@pytest.mark.parametrize("index", range(8))
+@pytest.mark.parametrize("index", range(9))
 def test_a_failed_write_leaves_the_previous_file(tmp_path, failing_commit, index):
     name, dest, write = _writers(tmp_path)[index]
     fails_at = Path(str(dest) + ".scenes.json") if name == "write_nnnet_pairs" else dest  # its side file comes first
@@ -94,7 +101,7 @@ def test_a_failed_write_leaves_the_previous_file(tmp_path, failing_commit, index
 
 def test_pair_list_side_file_is_written_before_the_list(tmp_path, failing_commit):
     """A list on disk always has its scene mapping: the side file is committed first, the list last."""
-    _, dest, write = _writers(tmp_path)[7]
+    _, dest, write = next(w for w in _writers(tmp_path) if w[0] == "write_nnnet_pairs")
     failing_commit()
     with pytest.raises(OSError):
         write(0)
@@ -135,3 +142,17 @@ def test_no_writer_bypasses_atomic():
             if pattern.search(code) and "atomic." not in code:
                 offenders.append(f"{path.relative_to(PACKAGE)}:{i}: {line.strip()}")
     assert not offenders, "\n".join(offenders)
+
+
+def test_a_failed_image_cache_build_publishes_nothing(tiny_synthetic, tmp_path, failing_commit):
+    """The image cache (a memmap) goes through the same commit: a failure leaves no cache and no temporary, and
+    the next build starts afresh."""
+    from distillpose_jax.data.pipeline import ImageStore
+    from distillpose_jax.data.sevenscenes import load_dataset
+
+    scenes = load_dataset(tiny_synthetic)
+    code = failing_commit()
+    with pytest.raises(OSError) as e:
+        ImageStore(scenes, 32, cache_dir=tmp_path, progress=False)
+    assert e.value.errno == code and e.value.filename.endswith("-32.u8")
+    assert list(tmp_path.iterdir()) == []
