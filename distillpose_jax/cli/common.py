@@ -25,6 +25,10 @@ from distillpose_jax.inference import LocalizeError
 from distillpose_jax.interrupt import request_stop
 
 USER_ERRORS = (DatasetError, ConfigError, WeightImportError, LocalizeError)
+# Optional dependencies (pyproject extras): a command that needs one says how to install it, in one line.
+OPTIONAL_MODULES = {"pycolmap": "pip install -e '.[colmap]'", "onnxruntime": "pip install -e '.[export]'",
+                    "jax2onnx": "pip install -e '.[export]'", "onnx": "pip install -e '.[export]'",
+                    "torch": "pip install torch (only bin/convert-weights reads .pth files with it)"}
 
 
 def run(main, argv=None) -> None:
@@ -35,6 +39,12 @@ def run(main, argv=None) -> None:
         main(argv)
     except USER_ERRORS as e:
         print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except ModuleNotFoundError as e:
+        top = (e.name or "").split(".")[0]
+        if top not in OPTIONAL_MODULES:
+            raise
+        print(f"error: {top}: not installed; this command needs it: {OPTIONAL_MODULES[top]}", file=sys.stderr)
         sys.exit(2)
     except OSError as e:
         if e.errno not in WRITE_ERRNOS:

@@ -142,10 +142,12 @@ def import_tum(src: str | Path, out: str | Path, test_every: int = 10, max_diffe
     """A TUM RGB-D sequence folder -> ``out`` in the 7-Scenes layout; returns the report."""
     src, out = Path(src), Path(out)
     rgb = _read_tum_list(src / "rgb.txt", 2)
-    depth = _read_tum_list(src / "depth.txt", 2)
+    has_depth = (src / "depth.txt").is_file()  # an RGB-only recording with ground truth is a depth-free scene
+    depth = _read_tum_list(src / "depth.txt", 2) if has_depth else []
     gt = _read_tum_list(src / "groundtruth.txt", 8)
     _check_ground_truth(gt, src / "groundtruth.txt")
-    rd = associate([t for t, _ in rgb], [t for t, _ in depth], max_difference)
+    rd = associate([t for t, _ in rgb], [t for t, _ in depth], max_difference) if has_depth else \
+        [(i, None) for i in range(len(rgb))]
     if not rd:
         raise DatasetError(f"{src}: no colour image has a depth image within {max_difference} s "
                            "(timestamps of rgb.txt and depth.txt do not match)")
@@ -168,6 +170,11 @@ def import_tum(src: str | Path, out: str | Path, test_every: int = 10, max_diffe
             pose[:3, :3] = np.asarray(G.quat_to_rotmat(q / np.linalg.norm(q)))
         pose[:3, 3] = (tx, ty, tz)
         color = src / name
+        if j is None:
+            if not color.is_file():
+                raise DatasetError(f"{color}: named in rgb.txt but not found")
+            frames.append((color, pose, None))
+            continue
         dpath = src / depth[j][1][0]
         for f, what in ((color, "rgb.txt"), (dpath, "depth.txt")):
             if not f.is_file():
@@ -182,9 +189,11 @@ def import_tum(src: str | Path, out: str | Path, test_every: int = 10, max_diffe
     h, w = cv2.imread(str(frames[0][0]), cv2.IMREAD_UNCHANGED).shape[:2]
     fx, fy, cx, cy = intrinsics
     counts = _write_scene(out, frames, Intrinsics(fx, fy, cx, cy, w, h), test_every)
-    return {"format": "tum", "frames": len(frames), **counts, "skipped": skipped,
-            "convention": "TUM ground truth is camera-to-world in OpenCV axes already; quaternion reordered "
-                          "(qx qy qz qw -> w x y z), depth rescaled from 5000/m to millimetres"}
+    convention = ("TUM ground truth is camera-to-world in OpenCV axes already; quaternion reordered "
+                  "(qx qy qz qw -> w x y z), " + ("depth rescaled from 5000/m to millimetres" if has_depth else
+                                                  "no depth.txt: a depth-free scene (pairs from poses with an assumed "
+                                                  "depth; fine-tuning needs depth)"))
+    return {"format": "tum", "frames": len(frames), **counts, "skipped": skipped, "convention": convention}
 
 
 def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10) -> dict:

@@ -243,3 +243,15 @@ def test_colmap_bad_inputs(tiny_synthetic, tmp_path):
         import_colmap(tmp_path / "radial" / "sparse" / "0", tmp_path / "o4")
     with pytest.raises(DatasetError, match=r"nowhere: image folder not found \(pass --images DIR\)$"):
         import_colmap(model, tmp_path / "o5", images=tmp_path / "nowhere")
+
+
+def test_tum_without_depth_imports_as_a_depth_free_scene(tiny_synthetic, tmp_path):
+    scene, frames = _frames(tiny_synthetic)
+    _write_tum(scene, frames[:6], tmp_path / "tum")
+    (tmp_path / "tum" / "depth.txt").unlink()
+    report = import_tum(tmp_path / "tum", tmp_path / "root" / "rgbonly", test_every=3)
+    assert report["frames"] == 6 and "no depth.txt: a depth-free scene" in report["convention"]
+    back = load_scene(tmp_path / "root", "rgbonly")
+    assert all(f.depth_path is None for f in back.train + back.test)
+    for a, b in zip([f for k, f in enumerate(frames[:6]) if k % 3 != 2], back.train):
+        np.testing.assert_allclose(b.pose, a.pose, atol=1e-6)

@@ -254,3 +254,36 @@ def test_two_builders_of_one_cold_image_cache_both_succeed(tiny_synthetic, tmp_p
     np.testing.assert_array_equal(np.asarray(stores[0].images), np.asarray(stores[1].images))
     assert np.asarray(stores[0].images).reshape(len(stores[0].keys), -1).max(1).min() > 0  # no black (unwritten) row
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temporary left
+
+
+def test_a_missing_optional_dependency_is_one_line_naming_its_extra(capsys):
+    from distillpose_jax.cli.common import run
+
+    def needs_pycolmap(argv):
+        raise ModuleNotFoundError("No module named 'pycolmap'", name="pycolmap")
+
+    with pytest.raises(SystemExit) as e:
+        run(needs_pycolmap)
+    assert e.value.code == 2
+    assert capsys.readouterr().err == "error: pycolmap: not installed; this command needs it: pip install -e '.[colmap]'\n"
+
+    def needs_other(argv):
+        raise ModuleNotFoundError("No module named 'nothing_optional'", name="nothing_optional")
+
+    with pytest.raises(ModuleNotFoundError):  # a missing required module is a real bug: its traceback stays
+        run(needs_other)
+
+
+def test_a_study_on_a_scene_without_depth_is_refused_before_pretraining(tiny_synthetic, tmp_path):
+    from distillpose_jax.cli.reproduce import check_depth_for_finetuning
+    from distillpose_jax.config import load_config
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_synthetic, data)
+    for p in (data / "synth01").rglob("*.depth.png"):
+        p.unlink()
+    scenes = load_dataset(data)
+    cfg = load_config("tiny")
+    with pytest.raises(ConfigError, match=r"synth01: 32 of 32 training frames have no depth.png; the fine-tuning stage"):
+        check_depth_for_finetuning(scenes, cfg)
+    check_depth_for_finetuning({"synth00": scenes["synth00"]}, cfg)  # with depth: nothing to refuse
