@@ -20,7 +20,8 @@ def main(argv=None) -> None:
     ap.add_argument("--max-difference", type=float, default=0.02, help="TUM: timestamp tolerance in seconds")
     ap.add_argument("--intrinsics", help="TUM: fx,fy,cx,cy (default: the benchmark's 525,525,319.5,239.5)")
     ap.add_argument("--images", help="COLMAP: the image folder (default: MODEL/../../images)")
-    ap.add_argument("--scale", type=float, default=1.0, help="COLMAP: metres per model unit (default 1)")
+    ap.add_argument("--scale", type=float, default=1.0,
+                    help="COLMAP and nerfstudio: metres per unit of the capture's translations (default 1)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
@@ -40,6 +41,8 @@ def main(argv=None) -> None:
             kw["intrinsics"] = TUM_DEFAULT_INTRINSICS
     if args.fmt == "colmap":
         kw.update(images=args.images, scale=args.scale)
+    if args.fmt == "nerfstudio":
+        kw.update(scale=args.scale)
     report = IMPORTERS[args.fmt](args.src, out, **kw)
     print(f"wrote {out}: {report['frames']} frames ({report['train']} train in seq-01, {report['test']} test in seq-02)")
     print(f"convention: {report['convention']}")

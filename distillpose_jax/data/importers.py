@@ -101,24 +101,50 @@ def associate(first: list[float], second: list[float], max_difference: float) ->
     return sorted(pairs)
 
 
-def _write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, depth_mm: np.ndarray | None) -> None:
+class Undistorter:
+    """Maps a distorted camera (OpenCV's radial-tangential ``k1 k2 p1 p2 [k3]``, or its fisheye model ``k1..k4``)
+    to a pinhole one with the same size, by OpenCV's own undistortion maps: ``K`` is the new pinhole matrix,
+    chosen so that every output pixel sees the scene (no black border). Colour is resampled bilinearly, depth
+    with the nearest source pixel (interpolating depth across an edge would invent surfaces)."""
+
+    def __init__(self, model: str, K: np.ndarray, coeffs: dict, size: tuple[int, int]):
+        w, h = size
+        if model == "OPENCV_FISHEYE":
+            d = np.array([coeffs.get(k, 0.0) for k in ("k1", "k2", "k3", "k4")], np.float64)
+            self.K = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(K, d, (w, h), np.eye(3), balance=0.0)
+            self.maps = cv2.fisheye.initUndistortRectifyMap(K, d, np.eye(3), self.K, (w, h), cv2.CV_32FC1)
+        else:
+            d = np.array([coeffs.get(k, 0.0) for k in ("k1", "k2", "p1", "p2", "k3")], np.float64)
+            self.K = cv2.getOptimalNewCameraMatrix(K, d, (w, h), 0.0)[0]
+            self.maps = cv2.initUndistortRectifyMap(K, d, None, self.K, (w, h), cv2.CV_32FC1)
+
+    def __call__(self, img: np.ndarray, nearest: bool = False) -> np.ndarray:
+        return cv2.remap(img, *self.maps, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def _write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, depth_mm: np.ndarray | None,
+                 undistort: Undistorter | None = None) -> None:
     stem = seq_dir / f"frame-{index:06d}"
     img = cv2.imread(str(color_src), cv2.IMREAD_COLOR)
     if img is None:
         raise DatasetError(f"{color_src}: unreadable colour image")
-    if color_src.suffix.lower() == ".png":
-        shutil.copyfile(color_src, str(stem) + ".color.png")
+    if undistort is not None:
+        atomic.imwrite(str(stem) + ".color.png", undistort(img))
+    elif color_src.suffix.lower() == ".png":
+        with atomic.atomic_path(str(stem) + ".color.png") as tmp:
+            shutil.copyfile(color_src, tmp)
     else:
         atomic.imwrite(str(stem) + ".color.png", img)
     if depth_mm is not None:
-        d = depth_mm.copy()
+        d = depth_mm.copy() if undistort is None else undistort(depth_mm, nearest=True)
         d[d == 0] = 65535
         atomic.imwrite(str(stem) + ".depth.png", d)
     atomic.savetxt(str(stem) + ".pose.txt", pose, fmt="%.12e")
 
 
 def _write_scene(out: Path, frames: list[tuple[Path, np.ndarray, np.ndarray | None]], intr: Intrinsics,
-                 test_every: int, sparse_depth: bool = False) -> dict:
+                 test_every: int, sparse_depth: bool = False, undistort: Undistorter | None = None) -> dict:
     if test_every < 2:
         raise DatasetError(f"--test-every must be >= 2 (every N-th frame becomes a query), got {test_every}")
     if not frames:
@@ -130,7 +156,7 @@ def _write_scene(out: Path, frames: list[tuple[Path, np.ndarray, np.ndarray | No
         d = out / name
         d.mkdir(parents=True, exist_ok=True)
         for i, (color, pose, depth) in enumerate(items):
-            _write_frame(d, i, color, pose, depth)
+            _write_frame(d, i, color, pose, depth, undistort)
     atomic.write_text(out / "TrainSplit.txt", "sequence1\n")
     atomic.write_text(out / "TestSplit.txt", "sequence2\n")
     write_intrinsics(out, intr, sparse_depth)
@@ -196,8 +222,20 @@ def import_tum(src: str | Path, out: str | Path, test_every: int = 10, max_diffe
     return {"format": "tum", "frames": len(frames), **counts, "skipped": skipped, "convention": convention}
 
 
-def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10) -> dict:
-    """A nerfstudio dataset (``transforms.json`` + images) -> ``out`` in the 7-Scenes layout; returns the report."""
+DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
+CAMERA_MODELS = ("OPENCV", "OPENCV_FISHEYE")
+
+
+def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, scale: float = 1.0) -> dict:
+    """A nerfstudio dataset (``transforms.json`` + images) -> ``out`` in the 7-Scenes layout; returns the report.
+
+    ``camera_model`` OPENCV (``k1 k2 p1 p2 [k3]``) or OPENCV_FISHEYE (``k1..k4``) with non-zero coefficients:
+    the images (and depth) are undistorted into pinhole images by OpenCV and the new intrinsics written.
+    ``scale``: metres per unit of the capture's translations (a capture from SfM has an arbitrary scale); depth
+    is already in metres through ``depth_unit_scale_factor`` and is not rescaled.
+    """
+    if not (np.isfinite(scale) and scale > 0):
+        raise DatasetError(f"--scale must be a positive number of metres per unit, got {scale}")
     src, out = Path(src), Path(out)
     tf = src / "transforms.json" if src.is_dir() else src
     root = tf.parent
@@ -210,8 +248,8 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10) ->
     if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list):
         raise DatasetError(f"{tf}: expected a JSON object with a 'frames' list")
     entries = meta["frames"]
-    scale = _json_number(meta.get("depth_unit_scale_factor", 1e-3), f"{tf}: depth_unit_scale_factor")
-    frames, skipped, intr = [], [], None
+    depth_scale = _json_number(meta.get("depth_unit_scale_factor", 1e-3), f"{tf}: depth_unit_scale_factor")
+    frames, skipped, intr, camera0 = [], [], None, None
     for k, fr in enumerate(entries):
         if not isinstance(fr, dict):
             raise DatasetError(f"{tf}: frame {k} must be a JSON object, got {type(fr).__name__}")
@@ -221,9 +259,19 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10) ->
             if v is None:
                 raise DatasetError(f"{tf}: frame {k} lacks fl_x, fl_y, cx, cy, w or h (per frame or global)")
             vals.append(_json_number(v, f"{tf}: frame {k}: {key}"))
+        model = fr.get("camera_model", meta.get("camera_model", "OPENCV"))
+        if model not in CAMERA_MODELS:
+            raise DatasetError(f"{tf}: frame {k} camera_model {model!r} is not one of {', '.join(CAMERA_MODELS)}")
+        coeffs = {}
+        for key in DISTORTION_KEYS:
+            v = fr.get(key, meta.get(key))
+            if v is not None:
+                coeffs[key] = _json_number(v, f"{tf}: frame {k}: {key}")
         this = Intrinsics(vals[0], vals[1], vals[2], vals[3], int(vals[4]), int(vals[5]))
-        if intr is not None and this != intr:
-            raise DatasetError(f"{tf}: frame {k} has other intrinsics than frame 0 (one camera per scene)")
+        camera = (this, model, tuple(sorted(coeffs.items())))
+        if intr is not None and camera != camera0:
+            raise DatasetError(f"{tf}: frame {k} has other intrinsics or distortion than frame 0 (one camera per scene)")
+        camera0 = camera
         try:
             c2w = np.asarray(fr.get("transform_matrix"), np.float64)
         except (TypeError, ValueError):
@@ -248,13 +296,26 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10) ->
             raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
             if raw is None or raw.dtype != np.uint16:
                 raise DatasetError(f"{dpath}: depth must be a 16-bit PNG")
-            depth = np.round(raw.astype(np.float64) * scale * 1000.0).astype(np.uint16)
-        frames.append((color, c2w @ OPENGL_TO_OPENCV, depth))
+            depth = np.round(raw.astype(np.float64) * depth_scale * 1000.0).astype(np.uint16)
+        pose = c2w @ OPENGL_TO_OPENCV
+        pose[:3, 3] *= scale
+        frames.append((color, pose, depth))
     if not frames:
         raise DatasetError(f"{tf}: no frame could be imported; skipped: {skipped[:3]}")
-    counts = _write_scene(out, frames, intr, test_every)
-    return {"format": "nerfstudio", "frames": len(frames), **counts, "skipped": skipped,
-            "convention": "camera-to-world OpenGL axes -> OpenCV (c2w @ diag(1, -1, -1, 1)); depth to millimetres"}
+    _, model, coeffs = camera0
+    undistort, note = None, ""
+    if any(v != 0 for _, v in coeffs):
+        undistort = Undistorter(model, intr.K, dict(coeffs), (intr.width, intr.height))
+        K = undistort.K
+        note = (f"; {model} distortion ({', '.join(f'{k}={v:g}' for k, v in coeffs if v)}) removed by OpenCV: "
+                f"pinhole fx={K[0, 0]:.2f} fy={K[1, 1]:.2f} cx={K[0, 2]:.2f} cy={K[1, 2]:.2f}")
+        intr = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), intr.width, intr.height)
+    counts = _write_scene(out, frames, intr, test_every, undistort=undistort)
+    has_depth = any(d is not None for _, _, d in frames)
+    convention = ("camera-to-world OpenGL axes -> OpenCV (c2w @ diag(1, -1, -1, 1))"
+                  + ("; depth to millimetres" if has_depth else "; no depth")
+                  + (f"; translations x {scale:g} m per unit" if scale != 1.0 else "") + note)
+    return {"format": "nerfstudio", "frames": len(frames), **counts, "skipped": skipped, "convention": convention}
 
 
 def _json_number(v, where: str) -> float:

@@ -255,3 +255,38 @@ def test_tum_without_depth_imports_as_a_depth_free_scene(tiny_synthetic, tmp_pat
     assert all(f.depth_path is None for f in back.train + back.test)
     for a, b in zip([f for k, f in enumerate(frames[:6]) if k % 3 != 2], back.train):
         np.testing.assert_allclose(b.pose, a.pose, atol=1e-6)
+
+
+@pytest.mark.parametrize("model,coeffs", [("OPENCV", {"k1": -0.12, "k2": 0.03, "p1": 0.001, "p2": -0.002}),
+                                          ("OPENCV_FISHEYE", {"k1": 0.05, "k2": -0.01, "k3": 0.002, "k4": 0.0})])
+def test_nerfstudio_distortion_is_removed_and_scale_applied(tiny_synthetic, tmp_path, model, coeffs):
+    """A distorted camera: every image is undistorted by OpenCV's maps into the new pinhole intrinsics (equal to
+    cv2.undistort / cv2.fisheye.undistortImage of the source), said in the report; --scale multiplies translations."""
+    scene, frames = _frames(tiny_synthetic)
+    _write_nerfstudio(scene, frames[:5], tmp_path / "ns")
+    tf = tmp_path / "ns" / "transforms.json"
+    doc = json.loads(tf.read_text())
+    doc.update(camera_model=model, **coeffs)
+    tf.write_text(json.dumps(doc))
+    report = import_nerfstudio(tmp_path / "ns", tmp_path / "root" / "d", test_every=3, scale=2.0)
+    assert f"{model} distortion" in report["convention"] and "removed by OpenCV" in report["convention"]
+    back = load_scene(tmp_path / "root", "d")
+    i = scene.intrinsics
+    K = i.K
+    if model == "OPENCV":
+        d = np.array([coeffs["k1"], coeffs["k2"], coeffs["p1"], coeffs["p2"], 0.0])
+        new_k = cv2.getOptimalNewCameraMatrix(K, d, (i.width, i.height), 0.0)[0]
+        want = cv2.undistort(cv2.imread(str(tmp_path / "ns" / "images" / "0000.png")), K, d, None, new_k)
+    else:
+        d = np.array([coeffs[k] for k in ("k1", "k2", "k3", "k4")])
+        new_k = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(K, d, (i.width, i.height), np.eye(3), balance=0.0)
+        want = cv2.fisheye.undistortImage(cv2.imread(str(tmp_path / "ns" / "images" / "0000.png")), K, d, Knew=new_k)
+    np.testing.assert_allclose(back.intrinsics.K, new_k, rtol=1e-6)
+    got = cv2.imread(back.train[0].color_path)
+    assert got.shape == want.shape and np.mean(np.abs(got.astype(int) - want.astype(int))) < 2.0
+    np.testing.assert_allclose(back.train[0].pose[:3, 3], 2.0 * frames[0].pose[:3, 3], atol=1e-6)
+    np.testing.assert_allclose(back.train[0].pose[:3, :3], frames[0].pose[:3, :3], atol=1e-6)
+    doc.update(camera_model="EQUIRECTANGULAR")
+    tf.write_text(json.dumps(doc))
+    with pytest.raises(DatasetError, match="camera_model 'EQUIRECTANGULAR' is not one of OPENCV, OPENCV_FISHEYE"):
+        import_nerfstudio(tmp_path / "ns", tmp_path / "root" / "e")
