@@ -299,6 +299,8 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, sc
             depth = np.round(raw.astype(np.float64) * depth_scale * 1000.0).astype(np.uint16)
         pose = c2w @ OPENGL_TO_OPENCV
         pose[:3, 3] *= scale
+        if np.abs(pose[:3, 3]).max() > 1e5:
+            raise DatasetError(f"{tf}: frame {k} translation {pose[:3, 3].tolist()} m is beyond 1e5 m (check --scale)")
         frames.append((color, pose, depth))
     if not frames:
         raise DatasetError(f"{tf}: no frame could be imported; skipped: {skipped[:3]}")
