@@ -145,9 +145,9 @@ def test_nerfstudio_round_trip_and_bad_inputs(tiny_synthetic, tmp_path):
     bad(scaled, "frame 3 transform_matrix's rotation is not orthonormal (scale 2", "o7")
 
     def far(d):
-        d["frames"][2]["transform_matrix"][0][3] = 1e30
+        d["frames"][4]["transform_matrix"][0][3] = 1e30
 
-    bad(far, "frame 2 translation", "o10")
+    bad(far, "frame 4 translation", "o10")
     for name in [f["file_path"] for f in good["frames"]]:
         (tmp_path / "ns" / name).unlink(missing_ok=True)
     tf.write_text(json.dumps(good))
