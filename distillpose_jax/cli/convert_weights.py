@@ -23,6 +23,8 @@ def main(argv=None) -> None:
     print(f"{args.weights}: fits a {args.stages}-stage encoder; {count_params(enc['params']):,} parameters, "
           f"{count_params(enc['batch_stats']):,} BatchNorm statistics")
     if args.out:
+        if not args.out.endswith(".npz"):  # as np.savez names a path without the suffix
+            args.out += ".npz"
         atomic.savez(args.out, **{k: np.asarray(v) for k, v in sd.items()})
         print(f"wrote {args.out}; use it with: bin/train --stage pretrain --init imagenet={args.out}")
 
