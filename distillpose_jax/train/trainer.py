@@ -85,7 +85,11 @@ class Trainer:
     def _log(self, record: dict, tb: SummaryWriter | None) -> None:
         self._check_workdir()
         log = self.workdir / "metrics.jsonl"  # appended by an atomic rewrite: a failed write keeps every earlier line
-        atomic.write_text(log, (log.read_text() if log.is_file() else "") + json.dumps(record) + "\n")
+        try:
+            atomic.write_text(log, (log.read_text() if log.is_file() else "") + json.dumps(record) + "\n")
+        except FileNotFoundError:  # the workdir went away in the middle of the write
+            self._check_workdir()
+            raise
         if tb is not None:
             scalars = {k: v for k, v in flat_dict(record).items() if isinstance(v, (int, float)) and k not in ("step", "epoch")}
             for tag, v in scalars.items():
@@ -103,7 +107,11 @@ class Trainer:
         self._check_workdir()
         epoch, in_epoch = self.sampler.position(step)
         meta = {"step": step, "epoch": epoch, "step_in_epoch": in_epoch, **self.info_meta(), **extra}
-        save_checkpoint(mgr, step, state, meta)
+        try:
+            save_checkpoint(mgr, step, state, meta)
+        except (FileNotFoundError, OSError):  # removed in the middle of the save: say so, not the library's error
+            self._check_workdir()
+            raise
 
     def _save_new(self, mgr, state, step: int, extra: dict) -> None:
         """Save unless a checkpoint of this step (or a later one) exists already."""

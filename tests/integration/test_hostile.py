@@ -224,7 +224,8 @@ def test_a_workdir_deleted_while_training_stops_with_one_line(tiny_cfg, tmp_path
         deadline = time.time() + 300
         while time.time() < deadline and not (tmp_path / "wd" / "metrics.jsonl").is_file():
             time.sleep(0.5)
-        shutil.rmtree(tmp_path / "wd")
+        while (tmp_path / "wd").exists():  # the run may create a file while the tree is removed: remove again
+            shutil.rmtree(tmp_path / "wd", ignore_errors=True)
         _, err = p.communicate(timeout=300)
     finally:
         p.kill()
