@@ -40,7 +40,12 @@ import numpy as np
 
 from distillpose_jax import atomic
 from distillpose_jax import geometry as G
-from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics, write_intrinsics
+from distillpose_jax.data.sevenscenes import (
+    MAX_TRANSLATION_M,
+    DatasetError,
+    Intrinsics,
+    write_intrinsics,
+)
 
 TUM_DEPTH_PER_METRE = 5000.0
 TUM_DEFAULT_INTRINSICS = (525.0, 525.0, 319.5, 239.5)  # the TUM benchmark's ROS default; fr1/2/3 differ slightly
@@ -75,7 +80,7 @@ def _check_ground_truth(gt: list[tuple[float, list[str]]], path: Path) -> None:
             raise DatasetError(f"{path}: pose {k + 1} (timestamp {t}) has a value that is not a number") from None
         if not np.isfinite(nums).all() or not np.isfinite(t):
             raise DatasetError(f"{path}: pose {k + 1} (timestamp {t}) has a non-finite value")
-        if max(abs(v) for v in nums[:3]) > 1e5:
+        if max(abs(v) for v in nums[:3]) > MAX_TRANSLATION_M:
             raise DatasetError(f"{path}: pose {k + 1} (timestamp {t}) has a translation beyond 1e5 m")
         if t in seen and seen[t] != vals:
             raise DatasetError(f"{path}: timestamp {t} is given twice with different poses")
@@ -299,7 +304,7 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, sc
             depth = np.round(raw.astype(np.float64) * depth_scale * 1000.0).astype(np.uint16)
         pose = c2w @ OPENGL_TO_OPENCV
         pose[:3, 3] *= scale
-        if np.abs(pose[:3, 3]).max() > 1e5:
+        if np.abs(pose[:3, 3]).max() > MAX_TRANSLATION_M:
             raise DatasetError(f"{tf}: frame {k} translation {pose[:3, 3].tolist()} m is beyond 1e5 m (check --scale)")
         frames.append((color, pose, depth))
     if not frames:

@@ -16,7 +16,7 @@ from tqdm.auto import tqdm
 from distillpose_jax import atomic, parallel
 from distillpose_jax import geometry as G
 from distillpose_jax.data.pipeline import network_images, pad_rows
-from distillpose_jax.data.sevenscenes import Frame
+from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame
 from distillpose_jax.inference import confidence as CONF
 from distillpose_jax.inference.model import (
     LoadedModel,
@@ -29,7 +29,6 @@ DB_FORMAT = "distillpose-db-v1"
 # Range checks on load: a stage-1 descriptor is a mean of BatchNorm'd ReLU activations (units to hundreds), and a
 # scene spans metres; values far beyond overflow float32 in the head or the JSON (1e38, 1e300).
 MAX_DESCRIPTOR = 1e6
-MAX_TRANSLATION_M = 1e5
 
 
 @dataclasses.dataclass
