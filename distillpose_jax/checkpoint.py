@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from distillpose_jax import atomic
+from distillpose_jax import atomic, parallel
 from distillpose_jax.auxiliary import get as get_aux
 from distillpose_jax.config import STAGE_KEYS, Config, ConfigError, from_dict, to_dict
 from distillpose_jax.models import DistilledModel, LayerwiseModel
@@ -109,6 +109,8 @@ def check_workdir(workdir: Path, info: dict) -> None:
             raise WorkdirError(f"{workdir} was trained on {was.get('root')} (data fingerprint {was['fingerprint']}); "
                                f"{now.get('root')} has fingerprint {now['fingerprint']} (other frames or poses); "
                                "resume on the same data or use another --workdir")
+    if not parallel.is_primary():  # the other processes check the same files, and process 0 writes them
+        return
     workdir.mkdir(parents=True, exist_ok=True)
     atomic.write_json(run_file, info, indent=1)
     atomic.write_json(workdir / "config.json", info["config"], indent=1, sort_keys=True)
@@ -119,6 +121,7 @@ class WorkdirLock:
 
     ``flock`` on ``workdir/.lock``: the kernel releases it when the process ends, however it ends, so a lock
     left by a killed run never blocks the next one; the file names the holder's pid for the message.
+    In a multi-process run only process 0 takes it: the others train in the same workdir by design.
     """
 
     def __init__(self, workdir: str | Path):
@@ -126,6 +129,8 @@ class WorkdirLock:
         self.file = None
 
     def __enter__(self):
+        if not parallel.is_primary():
+            return self
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.file = open(self.path, "a+")
         try:
@@ -143,6 +148,8 @@ class WorkdirLock:
         return self
 
     def __exit__(self, *exc):
+        if self.file is None:
+            return False
         fcntl.flock(self.file, fcntl.LOCK_UN)
         self.file.close()
         return False
@@ -173,7 +180,7 @@ def tree_checksum(tree, parts: tuple[str, ...] = ("params", "batch_stats")) -> s
         return str(entry)
 
     parts = {name: (tree[name] if isinstance(tree, dict) else getattr(tree, name)) for name in parts}
-    leaves = jax.tree_util.tree_flatten_with_path(jax.device_get(parts))[0]
+    leaves = jax.tree_util.tree_flatten_with_path(parallel.host_get(parts))[0]
     h = hashlib.sha256()
     named = [("/".join(key(e) for e in path), leaf) for path, leaf in leaves]
     for name, leaf in sorted(named, key=lambda kv: kv[0]):
@@ -190,7 +197,6 @@ def restore_intact(mgr: ocp.CheckpointManager, workdir: Path, abstract_state=Non
     line naming its step; older ones are tried in turn, so training and inference fall back instead of
     failing or, worse, going on with corrupt weights.
     """
-    state_args = ocp.args.StandardRestore(abstract_state) if abstract_state is not None else ocp.args.StandardRestore()
     damaged: set[int] = set()
     # A run still training rotates old checkpoints away (run.keep_checkpoints) while this reads: a step that
     # vanishes is not damage, the list is read again (a few times at most) and the newest present one tried.
@@ -198,7 +204,9 @@ def restore_intact(mgr: ocp.CheckpointManager, workdir: Path, abstract_state=Non
         vanished = False
         for step in sorted(set(mgr.all_steps(read=True)) - damaged, reverse=True):
             try:
-                out = mgr.restore(step, args=ocp.args.Composite(state=state_args, meta=ocp.args.JsonRestore()))
+                target = abstract_state if abstract_state is not None else _local_target(mgr, step)
+                out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
+                                                                meta=ocp.args.JsonRestore()))
                 meta = dict(out["meta"] or {})
                 want = meta.get("checksum")
                 if want and tree_checksum(out["state"]) != want:
@@ -219,6 +227,16 @@ def restore_intact(mgr: ocp.CheckpointManager, workdir: Path, abstract_state=Non
         if not vanished:
             break
     return None, None, {}
+
+
+def _local_target(mgr: ocp.CheckpointManager, step: int) -> dict:
+    """The stored tree's shapes and dtypes on this process's first device: a checkpoint saved from a mesh of
+    several devices or hosts (another topology) then restores on one, as inference and distillation need."""
+    md = ocp.StandardCheckpointer().metadata(Path(mgr.directory) / str(step) / "state")
+    tree = getattr(md, "item_metadata", md)
+    tree = getattr(tree, "tree", tree)
+    dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    return jax.tree_util.tree_map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=dev), tree)
 
 
 def restore_raw(workdir: Path) -> tuple[dict, dict]:

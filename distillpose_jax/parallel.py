@@ -5,8 +5,11 @@ launch one process per host with the usual coordinator environment
 (``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID``, or a
 SLURM / Cloud TPU environment that ``jax.distributed.initialize()`` detects);
 ``maybe_initialize_distributed`` calls it when one is set. Each process feeds its
-slice of the global batch. BatchNorm statistics are computed by XLA over the
-whole sharded batch (a global mean), as on one device.
+slice of the global batch (``local_slice``). BatchNorm statistics are computed by
+XLA over the whole sharded batch (a global mean), as on one device. Parameters and
+optimizer state are replicated; Orbax saves them once. Process 0 alone writes
+run.json, metrics.jsonl, TensorBoard and the derived lists, and shows progress
+(``is_primary``); the test is tests/integration/test_multihost.py.
 """
 
 from __future__ import annotations
@@ -21,10 +24,60 @@ from jax.sharding import PartitionSpec as P
 DATA_AXIS = "data"
 
 
-def maybe_initialize_distributed() -> None:
-    env = ("JAX_COORDINATOR_ADDRESS", "SLURM_JOB_ID", "TPU_WORKER_HOSTNAMES")
-    if any(os.environ.get(k) for k in env) and jax.process_count() == 1 and os.environ.get("JAX_NUM_PROCESSES", "1") != "1":
+def maybe_initialize_distributed() -> bool:
+    """``jax.distributed.initialize`` when the environment names a multi-process run; True when it did.
+
+    ``JAX_COORDINATOR_ADDRESS`` (host:port of process 0), ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID`` are
+    passed on as they are (JAX itself reads only the address); under SLURM or on a Cloud TPU pod JAX detects
+    all three. Must run before anything touches a JAX backend, so it never asks JAX for the process count.
+    CPU processes exchange their collectives through gloo (the CPU client's default is none).
+    """
+    env = os.environ
+    explicit = env.get("JAX_COORDINATOR_ADDRESS") and env.get("JAX_NUM_PROCESSES", "1") != "1"
+    detected = env.get("SLURM_JOB_ID") and int(env.get("SLURM_NTASKS", "1") or 1) > 1 or env.get("TPU_WORKER_HOSTNAMES")
+    if not (explicit or detected) or jax.distributed.is_initialized():
+        return False
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if explicit:
+        try:
+            n, pid = int(env["JAX_NUM_PROCESSES"]), int(env.get("JAX_PROCESS_ID", ""))
+        except ValueError:
+            raise ValueError(f"JAX_NUM_PROCESSES={env.get('JAX_NUM_PROCESSES')!r} and JAX_PROCESS_ID="
+                             f"{env.get('JAX_PROCESS_ID')!r} must both be integers (0 <= id < count)") from None
+        if not 0 <= pid < n:
+            raise ValueError(f"JAX_PROCESS_ID={pid} is outside 0..{n - 1} (JAX_NUM_PROCESSES={n})")
+        jax.distributed.initialize(env["JAX_COORDINATOR_ADDRESS"], num_processes=n, process_id=pid)
+    else:
         jax.distributed.initialize()
+    return True
+
+
+def is_primary() -> bool:
+    """Process 0: the one that writes run.json, metrics, TensorBoard, derived lists and progress."""
+    return jax.process_index() == 0
+
+
+def barrier(name: str) -> None:
+    """Wait until every process reaches the same named point (no-op in a single process)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def host_get(tree):
+    """``jax.device_get`` that also works on arrays spread over several processes: a replicated array is read
+    from this process's own copy, a sharded one gathered from all processes."""
+    def get(x):
+        if not isinstance(x, jax.Array) or x.is_fully_addressable:
+            return jax.device_get(x)
+        if x.is_fully_replicated:
+            return np.asarray(x.addressable_data(0))
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+    return jax.tree_util.tree_map(get, tree)
 
 
 def make_mesh(devices=None) -> Mesh:
@@ -34,8 +87,11 @@ def make_mesh(devices=None) -> Mesh:
 def describe_devices(devices=None) -> str:
     """One line for the start of a run: backend, device kind and count, and device memory where reported."""
     devices = devices if devices is not None else jax.devices()
-    d = devices[0]
+    # memory stats exist only for this process's own devices
+    d = next((x for x in devices if x.process_index == jax.process_index()), devices[0])
     line = f"{d.platform} {getattr(d, 'device_kind', '')} x{len(devices)}"
+    if jax.process_count() > 1:
+        line += f" over {jax.process_count()} processes (this is process {jax.process_index()})"
     limit = (d.memory_stats() or {}).get("bytes_limit") if hasattr(d, "memory_stats") else None
     return line + (f", {limit / 2**30:.1f} GiB each" if limit else "")
 

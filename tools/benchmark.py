@@ -451,7 +451,13 @@ def mining_throughput(n_frames: int = 1000, candidates: int = 100) -> dict:
     return {"mining_1000_frames_100_candidates_s": time.perf_counter() - t}
 
 
-SECTIONS = ("latency", "encoder", "search", "train", "pipeline", "mining", "gpu", "int8")
+def _multihost() -> dict:
+    from tools.benchmark_multihost import multihost_overhead
+
+    return multihost_overhead()
+
+
+SECTIONS = ("latency", "encoder", "search", "train", "pipeline", "mining", "gpu", "int8", "multihost")
 
 
 def main(argv=None) -> None:
@@ -471,7 +477,8 @@ def main(argv=None) -> None:
     if unknown:
         raise SystemExit(f"error: unknown section(s) {', '.join(sorted(unknown))}; the sections are {', '.join(SECTIONS)}")
     if not only:
-        only = set(SECTIONS) - ({"gpu"} if jax.default_backend() == "cpu" else set()) - ({"int8"} if not args.workdir else set())
+        only = (set(SECTIONS) - ({"gpu"} if jax.default_backend() == "cpu" else set())
+                - ({"int8"} if not args.workdir else set()) - {"multihost"})  # multihost: on request (~3 min)
     if "int8" in only and not args.workdir:
         raise SystemExit("error: section int8 needs --workdir (a fine-tuned workdir and its scene)")
     cfg = load_config()
@@ -483,7 +490,7 @@ def main(argv=None) -> None:
     sections = [("latency", lambda: localize_latency()), ("encoder", lambda: encoder_throughput(peak=peak)),
                 ("search", nn_search), ("train", lambda: training_throughput(cfg)), ("pipeline", lambda: pipeline_throughput(cfg)),
                 ("mining", mining_throughput), ("gpu", gpu_section),
-                ("int8", lambda: int8_study(args.workdir, args.data))]
+                ("int8", lambda: int8_study(args.workdir, args.data)), ("multihost", _multihost)]
     for name, fn in sections:
         if name in only and name not in skip:
             res[name] = fn()

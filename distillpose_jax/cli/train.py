@@ -63,7 +63,8 @@ def main(argv=None) -> None:
         out = run_finetune(cfg, workdir, args.from_dir, progress)
     val = out.get("val", {})
     summary = "  ".join(f"{k} {v:.3f}" for k, v in sorted(val.items()))
-    print(f"done: {workdir} at step {out['step']}; held-out medians (m, deg): {summary}")
+    if parallel.is_primary():
+        print(f"done: {workdir} at step {out['step']}; held-out medians (m, deg): {summary}")
     sys.stdout.flush()
 
 

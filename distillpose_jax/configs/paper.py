@@ -8,6 +8,13 @@ Fine-tuning: CamNet quadruplets, SGD (momentum 0.9, not given in the paper), lr 
 In steps (schedules count steps here): 7-Scenes has 26,000 training frames; 4 NN-Net pairs per frame at batch
 128 are 815 steps per pass, so 300 epochs = 244,000 steps; one quadruplet per frame at batch 128 is 203 steps
 per pass, so 75 epochs = 15,200 steps.
+
+On N hosts (one process per host, every host sees the same data root and workdir on a shared file system;
+batch 128 must be a multiple of the total device count):
+     JAX_COORDINATOR_ADDRESS=host0:12345 JAX_NUM_PROCESSES=N JAX_PROCESS_ID=i \
+       bin/train --config configs/paper.py --data /shared/7scenes --workdir /shared/runs/pretrain --stage pretrain
+on host i = 0 .. N-1 (under SLURM, `srun bin/train ...` sets all three). Each host feeds its 128/N rows of every
+batch; process 0 writes run.json, metrics and TensorBoard; README "Several machines".
 """
 
 import dataclasses

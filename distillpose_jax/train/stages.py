@@ -17,7 +17,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from distillpose_jax import atomic
+from distillpose_jax import atomic, parallel
 from distillpose_jax import geometry as G
 from distillpose_jax.checkpoint import (
     WorkdirError,
@@ -78,7 +78,10 @@ def _derived_is_current(path: Path, source: dict, progress: bool) -> bool:
 
 
 def _write_derived(path: Path, source: dict, write) -> None:
-    """The list first, then its source record: a list without a record (a kill in between) is remade."""
+    """The list first, then its source record: a list without a record (a kill in between) is remade.
+    Every process mines the same list (deterministic); only process 0 writes it."""
+    if not parallel.is_primary():
+        return
     _source_path(path).unlink(missing_ok=True)
     write()
     atomic.write_json(_source_path(path), source, indent=1, sort_keys=True)
@@ -104,7 +107,7 @@ def _pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool) -> tu
     if cfg.data.nnnet_pairs:
         train = P.read_nnnet_pairs(cfg.data.nnnet_pairs)
         P.check_pairs_against(train, scenes, cfg.data.nnnet_pairs, train_only=True)
-    elif _derived_is_current(train_file, source, True):
+    elif _derived_is_current(train_file, source, parallel.is_primary()):
         train = P.read_nnnet_pairs(train_file)
     else:
         train = mining.make_nnnet_pairs(scenes, cfg.nnnet, progress)
@@ -119,7 +122,7 @@ def _quadruplets(cfg: Config, workdir: Path, scenes, info: dict, progress: bool)
         quads = P.read_quadruplets(cfg.data.quadruplets)
         P.check_quadruplets_against(quads, scenes, cfg.data.quadruplets, train_only=True)
         return quads
-    if _derived_is_current(path, source, True):
+    if _derived_is_current(path, source, parallel.is_primary()):
         return P.read_quadruplets(path)
     quads, report = mining.mine_camnet_quadruplets(scenes, cfg.camnet, progress)
     if progress:
@@ -127,7 +130,8 @@ def _quadruplets(cfg: Config, workdir: Path, scenes, info: dict, progress: bool)
             print(line, file=sys.stderr)
     if len(quads) == 0:
         raise ConfigError("no CamNet quadruplet could be mined with the camnet.* thresholds; relax them with --set")
-    atomic.write_json(workdir / "camnet_thresholds.json", report, indent=1)
+    if parallel.is_primary():
+        atomic.write_json(workdir / "camnet_thresholds.json", report, indent=1)
     _write_derived(path, source, lambda: P.write_quadruplets(path, quads))
     return quads
 
@@ -144,6 +148,7 @@ def _training_data(cfg: Config, workdir: Path, info: dict, progress: bool):
     root, all_scenes = load_scenes(cfg.data, verbose=progress)
     info["data"] = {"root": str(root), "fingerprint": data_fingerprint(all_scenes)}
     check_workdir(workdir, info)
+    parallel.barrier("workdir checked")  # run.json is written (by process 0) before any process trains
     store = ImageStore(all_scenes, cfg.data.image_size, progress=progress)
     return store, holdout_view(all_scenes, cfg.data.holdout_fraction)
 
@@ -153,7 +158,7 @@ def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_a
 
     The workdir is locked before anything in it is checked or written (a second run on it fails at once)."""
     with WorkdirLock(workdir):
-        return _pretrain(cfg, Path(workdir), progress, stop_after)
+        return _pretrain(cfg, Path(workdir), progress and parallel.is_primary(), stop_after)
 
 
 def _pretrain(cfg: Config, workdir: Path, progress: bool, stop_after: int | None) -> dict:
@@ -207,7 +212,7 @@ def run_finetune(cfg: Config, workdir: str | Path, from_dir: str | Path | None =
     """Distil ``from_dir`` (stage 1 + P1) and fine-tune it on CamNet quadruplets with ``cfg.aux``; the workdir
     is locked first, as for pretraining."""
     with WorkdirLock(workdir):
-        return _finetune(cfg, Path(workdir), from_dir, progress, stop_after)
+        return _finetune(cfg, Path(workdir), from_dir, progress and parallel.is_primary(), stop_after)
 
 
 def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress: bool, stop_after: int | None) -> dict:

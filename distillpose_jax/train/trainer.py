@@ -50,7 +50,9 @@ class Trainer:
                  val_source: PairSource | None, init_state_fn, step_fn, eval_fn, items: str, progress: bool = True):
         self.workdir, self.cfg, self.opt_cfg, self.info = Path(workdir), cfg, opt_cfg, info
         self.sampler, self.source, self.val_source = sampler, source, val_source
-        self.items, self.progress = items, progress
+        self.items = items
+        self.primary = parallel.is_primary()
+        self.progress = progress and self.primary  # progress bars and lines from process 0 only
         self.mesh = parallel.make_mesh()
         parallel.check_batch_size(opt_cfg.batch_size, self.mesh, f"{info['stage']}.batch_size")
         rep, data = parallel.replicated(self.mesh), parallel.batch_sharded(self.mesh)
@@ -79,11 +81,13 @@ class Trainer:
             b = self.val_source.batch(idx, epoch=0)
             b["mask"] = mask
             sl = parallel.local_slice(len(idx))
-            errs.append(jax.device_get(self.eval_fn(state, parallel.shard_batch({k: v[sl] for k, v in b.items()}, self.mesh))))
+            errs.append(parallel.host_get(self.eval_fn(state, parallel.shard_batch({k: v[sl] for k, v in b.items()}, self.mesh))))
         return _median_report(errs)
 
     def _log(self, record: dict, tb: SummaryWriter | None) -> None:
         self._check_workdir()
+        if not self.primary:  # one metrics.jsonl, written by process 0
+            return
         log = self.workdir / "metrics.jsonl"  # appended by an atomic rewrite: a failed write keeps every earlier line
         try:
             atomic.write_text(log, (log.read_text() if log.is_file() else "") + json.dumps(record) + "\n")
@@ -154,14 +158,14 @@ class Trainer:
             raise WorkdirError(f"{self.workdir}: every checkpoint is damaged; move the workdir away to start afresh")
         else:
             state = self._init()
-        step = int(jax.device_get(state.step))
+        step = int(parallel.host_get(state.step))
         total = self.opt_cfg.steps
         spe = self.sampler.steps_per_epoch
         self._say(f"device: {parallel.describe_devices(list(self.mesh.devices.flat))}; precision {self.opt_cfg.precision}")
         self._say(f"{total} steps planned (batch {self.opt_cfg.batch_size}, {len(self.source)} {self.items}, "
                   f"{spe} steps per pass = {total / spe:.1f} passes)" + (f"; {total - step} to go" if step else "")
                   + (f"; time budget {self.opt_cfg.time_budget_s:.0f} s" if self.opt_cfg.time_budget_s else ""))
-        tb = SummaryWriter(str(self.workdir / "tb")) if jax.process_index() == 0 else None
+        tb = SummaryWriter(str(self.workdir / "tb")) if self.primary else None
         acc, last_log_t, last_log_step = None, time.perf_counter(), step
         start_t, start_step = time.perf_counter(), step
         ran, val, stopped, warm_t = 0, None, None, time.perf_counter()
@@ -190,7 +194,7 @@ class Trainer:
                 at_log = step % self.cfg.run.log_every == 0 or step == total
                 at_ckpt = step % self.cfg.run.checkpoint_every == 0 or step == total
                 if at_log or at_ckpt:
-                    host = jax.device_get(acc)
+                    host = parallel.host_get(acc)
                     count = float(host.pop("count"))
                     means = {k: float(v) / count for k, v in host.items()}
                     if not all(math.isfinite(v) for v in means.values()):

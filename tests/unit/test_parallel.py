@@ -1,0 +1,70 @@
+"""parallel: each process's slice of the global batch, the coordinator environment, host reads."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from distillpose_jax import parallel
+
+
+@pytest.mark.parametrize("processes", [1, 2, 4])
+@pytest.mark.parametrize("batch", [4, 8, 32])
+def test_local_slices_cover_the_global_batch_once(monkeypatch, processes, batch):
+    rows = []
+    for pid in range(processes):
+        monkeypatch.setattr(jax, "process_index", lambda pid=pid: pid)
+        monkeypatch.setattr(jax, "process_count", lambda: processes)
+        rows.extend(range(batch)[parallel.local_slice(batch)])
+    assert rows == list(range(batch))  # in order, none twice, none dropped
+
+
+def test_no_coordinator_environment_means_no_initialisation(monkeypatch):
+    for k in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "SLURM_JOB_ID", "TPU_WORKER_HOSTNAMES"):
+        monkeypatch.delenv(k, raising=False)
+    called = []
+    monkeypatch.setattr(jax.distributed, "initialize", lambda *a, **k: called.append(1))
+    assert parallel.maybe_initialize_distributed() is False and not called
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "127.0.0.1:1234")
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "1")  # one process: nothing to coordinate
+    monkeypatch.setenv("SLURM_JOB_ID", "7")
+    monkeypatch.setenv("SLURM_NTASKS", "1")
+    assert parallel.maybe_initialize_distributed() is False and not called
+
+
+@pytest.mark.parametrize("count, pid, message", [
+    ("2", "5", "JAX_PROCESS_ID=5 is outside 0..1 (JAX_NUM_PROCESSES=2)"),
+    ("2", "", "JAX_NUM_PROCESSES='2' and JAX_PROCESS_ID='' must both be integers (0 <= id < count)"),
+    ("two", "0", "JAX_NUM_PROCESSES='two' and JAX_PROCESS_ID='0' must both be integers (0 <= id < count)"),
+])
+def test_bad_coordinator_environment_is_one_line(monkeypatch, count, pid, message):
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "127.0.0.1:1234")
+    monkeypatch.setenv("JAX_NUM_PROCESSES", count)
+    monkeypatch.setenv("JAX_PROCESS_ID", pid)
+    monkeypatch.setattr(jax.distributed, "is_initialized", lambda: False)
+    monkeypatch.setattr(jax.distributed, "initialize", lambda *a, **k: pytest.fail("must not initialise"))
+    monkeypatch.setattr(jax.config, "update", lambda *a: None)
+    with pytest.raises(ValueError) as e:
+        parallel.maybe_initialize_distributed()
+    assert str(e.value) == message
+
+
+def test_coordinator_environment_is_passed_on(monkeypatch):
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "10.0.0.1:1234")
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "4")
+    monkeypatch.setenv("JAX_PROCESS_ID", "3")
+    seen, flags = [], []
+    monkeypatch.setattr(jax.distributed, "is_initialized", lambda: False)
+    monkeypatch.setattr(jax.distributed, "initialize", lambda *a, **k: seen.append((a, k)))
+    monkeypatch.setattr(jax.config, "update", lambda *a: flags.append(a))
+    assert parallel.maybe_initialize_distributed() is True
+    assert seen == [(("10.0.0.1:1234",), {"num_processes": 4, "process_id": 3})]
+    assert ("jax_cpu_collectives_implementation", "gloo") in flags
+
+
+def test_host_get_reads_plain_and_replicated_arrays():
+    mesh = parallel.make_mesh()
+    x = jax.device_put(jnp.arange(6.0), parallel.replicated(mesh))
+    out = parallel.host_get({"a": x, "b": 3})
+    np.testing.assert_array_equal(out["a"], np.arange(6.0))
+    assert out["b"] == 3
