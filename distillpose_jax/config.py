@@ -116,10 +116,13 @@ class LocalizeConfig:
     neighbour's, and the two estimates are averaged (docs/results.md, "Unseen frames").
     ``gate``: the '<row>, gated' row keeps the neighbour's pose where the confidence is below this (the query
     lies farther from the database than that fraction of the database's own frames do from each other).
+    ``top_k``: the '<row>, top-10 fusion' row applies the head to the query's k nearest database frames and
+    averages the k composed poses (chosen on fold a, docs/results.md, "Unseen frames").
     """
 
     head_step: float = 0.5
     gate: float = 0.05
+    top_k: int = 10
 
 
 @dataclasses.dataclass(frozen=True)
@@ -263,6 +266,8 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"localize.head_step must be in [0, 1], got {loc.head_step}")
     if not (math.isfinite(loc.gate) and 0.0 <= loc.gate <= 1.0):
         raise ConfigError(f"localize.gate must be in [0, 1], got {loc.gate}")
+    if loc.top_k < 1:
+        raise ConfigError(f"localize.top_k must be >= 1, got {loc.top_k}")
     return cfg
 
 

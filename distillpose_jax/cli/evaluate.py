@@ -37,6 +37,9 @@ def main(argv=None) -> None:
     ap.add_argument("--gate", type=float, metavar="C",
                     help="extra row per --finetune workdir: '<row>, gated' keeps the neighbour's pose where the "
                          "confidence is below C (not the paper's method)")
+    ap.add_argument("--top-k", type=int, metavar="K",
+                    help="extra row per --finetune workdir: '<row>, top-K fusion' applies the head to the K nearest "
+                         "database frames and averages the K poses (not the paper's method)")
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
@@ -58,7 +61,10 @@ def main(argv=None) -> None:
     for name, value in (("--head-step", args.head_step), ("--gate", args.gate)):
         if value is not None and not 0.0 <= value <= 1.0:
             raise LocalizeError(f"{name} must be in [0, 1], got {value}")
-    extras = [kw for kw, v in (({"head_step": args.head_step}, args.head_step), ({"gate": args.gate}, args.gate)) if v is not None]
+    if args.top_k is not None and args.top_k < 1:
+        raise LocalizeError(f"--top-k must be >= 1, got {args.top_k}")
+    extras = [kw for kw, v in (({"head_step": args.head_step}, args.head_step), ({"gate": args.gate}, args.gate),
+                               ({"top_k": args.top_k}, args.top_k)) if v is not None]
     for wd in args.finetune:
         rows.append((wd, lambda wd=wd: evaluate_model(load_model(wd), scenes, batch_size=args.batch_size, store=store)))
         rows += [(wd, lambda wd=wd, kw=kw: evaluate_model(load_model(wd), scenes, batch_size=args.batch_size, store=store,

@@ -38,6 +38,9 @@ def main(argv=None) -> None:
                          "paper's method; default 1)")
     ap.add_argument("--gate", type=float, metavar="C",
                     help="keep the neighbour's pose where the confidence is below C in [0, 1] (the 'gated' variant)")
+    ap.add_argument("--top-k", type=int, default=1, metavar="K",
+                    help="apply the head to the K nearest database frames and average the K poses (the 'top-K fusion' "
+                         "variant, not the paper's method; default 1)")
     ap.add_argument("--json", help="write all poses to this JSON file")
     ap.add_argument("--pose-dir", help="write one 7-Scenes-style NAME.pose.txt (4x4 camera-to-world) per image here")
     ap.add_argument("images", nargs="+")
@@ -47,8 +50,10 @@ def main(argv=None) -> None:
         raise LocalizeError(f"--head-step must be in [0, 1], got {args.head_step}")
     if args.gate is not None and not 0.0 <= args.gate <= 1.0:
         raise LocalizeError(f"--gate must be in [0, 1], got {args.gate}")
-    if args.method == "nnnet" and (args.head_step != 1.0 or args.gate is not None):
-        raise LocalizeError("--head-step and --gate are variants of --method distillpose, not of NN-Net's filtering")
+    if args.top_k < 1:
+        raise LocalizeError(f"--top-k must be >= 1, got {args.top_k}")
+    if args.method == "nnnet" and (args.head_step != 1.0 or args.gate is not None or args.top_k != 1):
+        raise LocalizeError("--head-step, --gate and --top-k are variants of --method distillpose, not of NN-Net's filtering")
     if len(args.workdir) != len(args.db):
         raise LocalizeError(f"{len(args.workdir)} --workdir but {len(args.db)} --db: give one database per workdir, in the same order")
     if len(args.workdir) > 1 and args.method != "distillpose":
@@ -69,7 +74,7 @@ def main(argv=None) -> None:
     for path in args.images:
         try:
             img = load_color(path)
-            kw = {} if args.method == "nnnet" else {"head_step": args.head_step, "gate": args.gate}
+            kw = {} if args.method == "nnnet" else {"head_step": args.head_step, "gate": args.gate, "top_k": args.top_k}
             p = localize(img, dbs[0], method=args.method, **kw) if len(dbs) == 1 else localize_ensemble(img, dbs, **kw)
         except (DatasetError, LocalizeError) as e:  # one bad image never discards the others' poses
             failed += 1

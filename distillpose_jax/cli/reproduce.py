@@ -2,8 +2,8 @@
 
 data -> NN-Net pairs and CamNet quadruplets -> layerwise pretraining -> distillation and fine-tuning of
 every variant of the paper's tables -> evaluation of every row (L4..L1 (PL), the NN-Net baseline, the
-thumbnail floor, all fine-tuned variants, and for L1 (PL+PA+H) the extra rows '..., half step' and
-'..., gated' of ``cfg.localize``; with ``run.ensemble`` also each variant's ensemble over the pretraining seeds) -> both tables (Markdown and JSON) and plots in ``--out``.
+thumbnail floor, all fine-tuned variants, and for L1 (PL+PA+H) the extra rows '..., half step',
+'..., gated' and '..., top-10 fusion' of ``cfg.localize``; with ``run.ensemble`` also each variant's ensemble over the pretraining seeds) -> both tables (Markdown and JSON) and plots in ``--out``.
 
 Each training stage lives in its own workdir under ``--out`` and resumes from its checkpoints, so a
 finished stage costs only a check and an interrupted run continues where it stopped.
@@ -121,7 +121,7 @@ def main(argv=None) -> None:
     n_seeds = cfg.run.pretrain_seeds
     seeds = f" x {n_seeds} seeds" if n_seeds > 1 else ""
     per_variant = n_seeds if cfg.run.ensemble else 1
-    n_rows = 5 + len(variants) * (2 if cfg.run.ensemble else 1) + 1 + 2 * (EXTRA_ROWS_FOR in variants)
+    n_rows = 5 + len(variants) * (2 if cfg.run.ensemble else 1) + 1 + 3 * (EXTRA_ROWS_FOR in variants)
     print(f"plan: pretraining {cfg.pretrain.steps} steps{seeds}, then {len(variants) * per_variant} fine-tuning run(s) "
           f"of {cfg.finetune.steps} steps each, then {n_rows} evaluated rows; every stage prints its ETA once it is "
           "running", file=sys.stderr)
@@ -144,11 +144,12 @@ def main(argv=None) -> None:
         rows.append(("nnnet", lambda: evaluate_model(load_model(pre, 4), scenes, "nnnet", name="NN-Net (ours)", store=store)))
     rows += [(f"L{l}", lambda l=l: evaluate_model(load_model(pre, l), scenes, store=store)) for l in (4, 3, 2, 1)]
     rows += [(str(wd), lambda wd=wd: evaluate_model(load_model(wd), scenes, store=store)) for wd in ft_dirs]
-    # Extra rows, not the paper's method, for the design card's variant: half a head step and the confidence gate.
+    # Extra rows, not the paper's method, for the design card's variant: half a head step, the confidence gate
+    # and the top-k fusion.
     loc = cfg.localize
     rows += [(str(wd), lambda wd=wd, kw=kw: evaluate_model(load_model(wd), scenes, store=store, **kw))
              for wd, v in zip(ft_dirs, variants) if v == EXTRA_ROWS_FOR
-             for kw in ({"head_step": loc.head_step}, {"gate": loc.gate})]
+             for kw in ({"head_step": loc.head_step}, {"gate": loc.gate}, {"top_k": loc.top_k})]
     rows += [(",".join(m), lambda m=m: evaluate_ensemble([load_model(w) for w in m], scenes, store=store))
              for m in ensembles.values()]
     rows.append(("thumb", lambda: evaluate_thumbnail(scenes, cfg.data.image_size, store)))

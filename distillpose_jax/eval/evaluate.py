@@ -147,9 +147,12 @@ def scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat, confidence=None) -> 
     return metrics, raw
 
 
-def variant_name(name: str, head_step: float = 1.0, gate: float | None = None) -> str:
-    """'L1 (PL+PA+H)' -> 'L1 (PL+PA+H), half step' / ', gated' / ', step 0.3': the extra rows' names."""
+def variant_name(name: str, head_step: float = 1.0, gate: float | None = None, top_k: int = 1) -> str:
+    """'L1 (PL+PA+H)' -> 'L1 (PL+PA+H), half step' / ', gated' / ', step 0.3' / ', top-10 fusion': the extra
+    rows' names."""
     parts = [name]
+    if top_k != 1:
+        parts.append(f"top-{top_k} fusion")
     if head_step != 1.0:
         parts.append("half step" if head_step == 0.5 else f"step {head_step:g}")
     if gate is not None:
@@ -159,15 +162,15 @@ def variant_name(name: str, head_step: float = 1.0, gate: float | None = None) -
 
 def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose", batch_size: int = 32,
                    progress: bool = True, name: str | None = None, store=None, head_step: float = 1.0,
-                   gate: float | None = None) -> RowResult:
+                   gate: float | None = None, top_k: int = 1) -> RowResult:
     """One row: for each scene build the database from its training frames and localize its test frames.
 
     ``store``: an ``ImageStore`` of these scenes; rows then read its memmap instead of decoding every PNG
-    again (the same resize, so the same pixels). ``head_step`` and ``gate``: the extra variants of
+    again (the same resize, so the same pixels). ``head_step``, ``gate`` and ``top_k``: the extra variants of
     ``localize`` (the row is then named by ``variant_name``).
     """
-    name = name or variant_name(model.name, head_step, gate)
-    kw = {} if method == "nnnet" else {"head_step": head_step, "gate": gate}
+    name = name or variant_name(model.name, head_step, gate, top_k)
+    kw = {} if method == "nnnet" else {"head_step": head_step, "gate": gate, "top_k": top_k}
 
     def localizer(scene):
         db = build_database(model, scene.train, batch_size=batch_size, progress=False, store=store)

@@ -29,15 +29,21 @@ from distillpose_jax.inference.search import nearest_neighbours
 
 
 @functools.lru_cache(maxsize=None)
-def _localize_fn(model, layer: int, frame: str, encode: bool = True, head_step: float = 1.0, gate: float | None = None):
+def _localize_fn(model, layer: int, frame: str, encode: bool = True, head_step: float = 1.0, gate: float | None = None,
+                 top_k: int = 1):
     def fn(variables, images, desc, desc_sq, db_t, db_q, calibration):
         f_q = model.apply(variables, images, layer, method=type(model).embed_at) if encode else images
-        idx, dist = nearest_neighbours(f_q, desc, desc_sq, 1)
-        idx, dist = idx[:, 0], dist[:, 0]
-        t_rel, q_rel = model.apply(variables, desc[idx], f_q, layer, method=type(model).pose_at)
+        idx_k, dist_k = nearest_neighbours(f_q, desc, desc_sq, top_k)
+        b, k = idx_k.shape
+        flat = idx_k.reshape(-1)
+        f_rep = jnp.repeat(f_q, k, axis=0)  # each query against each of its k neighbours
+        t_rel, q_rel = model.apply(variables, desc[flat], f_rep, layer, method=type(model).pose_at)
         if head_step != 1.0:
             t_rel, q_rel = G.partial_relative_pose(t_rel, q_rel, head_step)
-        t, q = G.compose_pose(db_t[idx], db_q[idx], t_rel, q_rel, frame=frame)
+        t, q = G.compose_pose(db_t[flat], db_q[flat], t_rel, q_rel, frame=frame)
+        if k > 1:  # top-k fusion: the mean of the k composed poses
+            t, q = G.mean_pose(t.reshape(b, k, 3), q.reshape(b, k, 4))
+        idx, dist = idx_k[:, 0], dist_k[:, 0]
         conf = CONF.confidence(dist, calibration)
         if gate is not None:  # not confident: the neighbour's own pose
             keep = (conf >= gate)[:, None]
@@ -48,7 +54,7 @@ def _localize_fn(model, layer: int, frame: str, encode: bool = True, head_step: 
 
 
 def localize(query, db: Database, method: str = "distillpose", model: LoadedModel | None = None,
-             backend: str = "jax", head_step: float = 1.0, gate: float | None = None) -> Pose:
+             backend: str = "jax", head_step: float = 1.0, gate: float | None = None, top_k: int = 1) -> Pose:
     """Absolute camera pose of one query (H, W, 3) or a stack (B, H, W, 3) against ``db``.
 
     ``method='distillpose'`` (default): one neighbour, P_layer, no filtering.
@@ -59,7 +65,10 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
     database, against the database's own frames), computed in the same pass.
     Two extra variants, not the paper's method (``method='distillpose'`` only): ``head_step`` in [0, 1] applies
     that fraction of the head's relative pose (``geometry.partial_relative_pose``; 0.5 averages the head's
-    estimate with the neighbour's pose); ``gate`` keeps the neighbour's pose where ``confidence < gate``.
+    estimate with the neighbour's pose); ``gate`` keeps the neighbour's pose where ``confidence < gate``;
+    ``top_k`` > 1 applies the head to each of the query's k nearest database entries and returns the mean of
+    the k composed poses (``geometry.mean_pose``; NN-Net also fuses several neighbours). ``index``, ``name``,
+    ``distance``, the neighbour's pose and the confidence stay those of the nearest entry.
     """
     model = model or db.model
     if model is None:
@@ -77,13 +86,16 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
         raise LocalizeError(f"head_step must be in [0, 1], got {head_step}")
     if gate is not None and not 0.0 <= float(gate) <= 1.0:
         raise LocalizeError(f"gate must be in [0, 1] (a confidence), got {gate}")
+    if isinstance(top_k, bool) or not isinstance(top_k, (int, np.integer)) or top_k < 1:
+        raise LocalizeError(f"top_k must be an integer >= 1, got {top_k!r}")
     if method == "nnnet":
-        if head_step != 1.0 or gate is not None:
-            raise LocalizeError("head_step and gate are variants of method 'distillpose', not of NN-Net's filtering")
+        if head_step != 1.0 or gate is not None or top_k != 1:
+            raise LocalizeError("head_step, gate and top_k are variants of method 'distillpose', not of NN-Net's filtering")
         out = localize_nnnet(imgs, db, model, backend=backend)
     elif method == "distillpose":
         encode = backend == "jax"
-        fn = _localize_fn(model.model, model.layer, model.frame, encode, head_step, None if gate is None else float(gate))
+        fn = _localize_fn(model.model, model.layer, model.frame, encode, head_step, None if gate is None else float(gate),
+                          min(int(top_k), len(db)))
         x = imgs if encode else model.embed_onnx(imgs)
         t, q, idx, dist, conf = (np.asarray(a) for a in fn(model.variables, x, *device_arrays(db)))
         out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx], conf)
@@ -101,7 +113,8 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
 
 def localize_batch(queries, db: Database, method: str = "distillpose", model: LoadedModel | None = None,
                    **kw) -> Pose:
-    """``localize`` on a stack (B, H, W, 3); always returns batched arrays (``kw``: ``head_step``, ``gate``)."""
+    """``localize`` on a stack (B, H, W, 3); always returns batched arrays (``kw``: ``head_step``, ``gate``,
+    ``top_k``)."""
     q = np.asarray(queries)
     if q.ndim != 4:
         raise LocalizeError(f"localize_batch takes a stack (B, H, W, 3), got shape {q.shape}")

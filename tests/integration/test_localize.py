@@ -76,7 +76,7 @@ def test_nnnet_method_runs_through_localize(pretrained, scene):
 def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
     out = tmp_path / "eval.json"
     r = subprocess.run([sys.executable, str(ROOT / "bin" / "evaluate"), "--pretrain", str(pretrained), "--layer", "1,4",
-                        "--finetune", str(finetuned), "--head-step", "0.5", "--gate", "0.2",
+                        "--finetune", str(finetuned), "--head-step", "0.5", "--gate", "0.2", "--top-k", "3",
                         "--ensemble", str(finetuned), str(finetuned), "--json", str(out), "--plots", str(tmp_path / "plots"),
                         "--tensorboard", str(tmp_path / "tb")], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -84,8 +84,9 @@ def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
     doc = json.loads(out.read_text())
     names = [row["name"] for row in doc["rows"]]
     assert names == ["NN-Net (ours)", "L1 (PL)", "L4 (PL)", "L1 (PL+PA+H)", "L1 (PL+PA+H), half step",
-                     "L1 (PL+PA+H), gated", "L1 (PL+PA+H), ensemble of 2", "Thumbnail (floor)"]
-    single, twice = doc["rows"][3], doc["rows"][6]  # an ensemble of one model twice is that model
+                     "L1 (PL+PA+H), gated", "L1 (PL+PA+H), top-3 fusion", "L1 (PL+PA+H), ensemble of 2",
+                     "Thumbnail (floor)"]
+    single, twice = doc["rows"][3], doc["rows"][7]  # an ensemble of one model twice is that model
     assert twice["kind"] == "ensemble"
     for part in ("retrieval", "regression"):
         for k in ("t_median_m", "r_median_deg"):

@@ -1,4 +1,4 @@
-"""Per-query confidence, the half-step and gated variants of localize, and how evaluation ranks by confidence."""
+"""Per-query confidence, the half-step, gated and top-k fusion variants of localize, and how evaluation ranks by confidence."""
 
 import chex
 import jax
@@ -19,6 +19,7 @@ from distillpose_jax.inference.confidence import (
     confidence,
     sequence_groups,
 )
+from distillpose_jax.inference.model import preprocess as localize_preprocess
 from distillpose_jax.inference.model import random_model
 
 
@@ -142,7 +143,49 @@ def test_head_step_and_gate_variants(model, db, queries):
     np.testing.assert_allclose(localize(queries, db, gate=0.0).t, full.t)
 
 
+def slow_top_k(model, db, queries, k):
+    """Reference for top-k fusion: per query, a loop over its k nearest entries, one head call each."""
+    variables, layer = model.variables, model.layer
+    f_q = np.asarray(model.model.apply(variables, localize_preprocess(queries, model.image_size), layer,
+                                       method=type(model.model).embed_at))
+    t_out, q_out = [], []
+    for f in f_q:
+        order = np.argsort(((db.descriptors - f) ** 2).sum(-1), kind="stable")[:k]
+        ts, qs = [], []
+        for i in order:
+            t_rel, q_rel = model.model.apply(variables, db.descriptors[i][None], f[None], layer, method=type(model.model).pose_at)
+            t, q = G.compose_pose(db.t[i][None], db.q[i][None], t_rel, q_rel, frame=model.frame)
+            ts.append(np.asarray(t)[0])
+            qs.append(np.asarray(q)[0])
+        t, q = G.mean_pose(np.stack(ts), np.stack(qs))
+        t_out.append(np.asarray(t))
+        q_out.append(np.asarray(q))
+    return np.stack(t_out), np.stack(q_out)
+
+
+def test_top_k_fusion_equals_the_slow_reference(model, db, queries):
+    full = localize(queries, db)
+    one = localize(queries, db, top_k=1)
+    np.testing.assert_array_equal(one.t, full.t)
+    fused = localize(queries, db, top_k=3)
+    t_ref, q_ref = slow_top_k(model, db, queries, 3)
+    np.testing.assert_allclose(fused.t, t_ref, atol=1e-5)
+    assert np.all(np.asarray(G.rotation_error_deg(fused.q, q_ref)) < 0.01)
+    # the nearest entry, its pose and the confidence are unchanged; the pose is not the 1-NN one
+    np.testing.assert_array_equal(fused.index, full.index)
+    np.testing.assert_allclose(fused.confidence, full.confidence)
+    assert not np.allclose(fused.t, full.t)
+    # more neighbours than entries: all of them
+    np.testing.assert_allclose(localize(queries, db, top_k=10 * len(db)).t, localize(queries, db, top_k=len(db)).t)
+    chex.assert_shape(localize(queries[0], db, top_k=3).t, (3,))
+
+
 def test_bad_variant_arguments(db, queries):
+    for bad in (0, -2, 2.5, True):
+        with pytest.raises(LocalizeError, match=r"top_k must be an integer >= 1, got " + repr(bad).replace(".", r"\.")):
+            localize(queries, db, top_k=bad)
+    with pytest.raises(LocalizeError, match="variants of method 'distillpose'"):
+        localize(queries, db, method="nnnet", top_k=5)
     with pytest.raises(LocalizeError, match=r"head_step must be in \[0, 1\], got 1.5"):
         localize(queries, db, head_step=1.5)
     with pytest.raises(LocalizeError, match=r"gate must be in \[0, 1\] \(a confidence\), got -0.1"):
@@ -182,6 +225,7 @@ def test_variant_names():
     assert variant_name("L1 (PL+PA+H)") == "L1 (PL+PA+H)"
     assert variant_name("L1 (PL+PA+H)", 0.5) == "L1 (PL+PA+H), half step"
     assert variant_name("L1 (PL+PA+H)", 0.3, 0.1) == "L1 (PL+PA+H), step 0.3, gated"
+    assert variant_name("L1 (PL+PA+H)", top_k=10) == "L1 (PL+PA+H), top-10 fusion"
 
 
 @pytest.mark.parametrize("member,value,message", [

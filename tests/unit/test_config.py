@@ -44,6 +44,8 @@ def test_overrides_and_validation():
         apply_overrides(cfg, ["localize.head_step=1.5"])
     with pytest.raises(ConfigError, match=r"localize.gate must be in \[0, 1\], got nan"):
         apply_overrides(cfg, ["localize.gate=nan"])
+    with pytest.raises(ConfigError, match=r"localize.top_k must be >= 1, got 0"):
+        apply_overrides(cfg, ["localize.top_k=0"])
 
 
 def test_real_config_docstring_lists_every_difference_from_the_default():
