@@ -103,13 +103,14 @@ def savefig(fig, path, **kw) -> Path:
     return path
 
 
-def imwrite(path, image) -> Path:
-    """An image through OpenCV (format by suffix); OpenCV's silent ``False`` becomes an error naming the file."""
+def imwrite(path, image, params=None) -> Path:
+    """An image through OpenCV (format by suffix, ``params`` as ``cv2.imwrite``'s); OpenCV's silent ``False``
+    becomes an error naming the file."""
     import cv2
 
     path = Path(path)
     with atomic_path(path, path.suffix) as tmp:
-        if not cv2.imwrite(str(tmp), image):
+        if not cv2.imwrite(str(tmp), image, list(params or [])):
             raise OSError(errno.EIO, "OpenCV could not write the image", str(path))
     return path
 

@@ -223,11 +223,13 @@ def tq_to_pose(t, q):
     return jnp.concatenate([top, bottom], axis=-2)
 
 
-def overlap_from_sampled_depth(depth, pose_a, pose_b, K, image_size, stride):
+def overlap_from_sampled_depth(depth, pose_a, pose_b, K, image_size, stride, K_b=None):
     """``frustum_overlap`` for one pair given the already subsampled depth ``depth_a[::stride, ::stride]``.
 
-    Mining keeps every frame's subsampled depth in memory and vmaps this over candidates.
+    Mining keeps every frame's subsampled depth in memory and vmaps this over candidates. ``K`` is camera a's;
+    ``K_b`` camera b's where the two differ (one camera per image; both on the same ``image_size`` grid).
     """
+    K_b = K if K_b is None else K_b
     h, w = depth.shape
     vs, us = jnp.meshgrid(
         jnp.arange(h, dtype=jnp.float32) * stride, jnp.arange(w, dtype=jnp.float32) * stride, indexing="ij"
@@ -242,7 +244,7 @@ def overlap_from_sampled_depth(depth, pose_a, pose_b, K, image_size, stride):
     off = pose_b[:3, :3].T @ (pose_a[:3, 3] - pose_b[:3, 3])
     ray = [k_inv[i, 0] * us + k_inv[i, 1] * vs + k_inv[i, 2] for i in range(3)]
     x_b = [d * (m[i, 0] * ray[0] + m[i, 1] * ray[1] + m[i, 2] * ray[2]) + off[i] for i in range(3)]
-    proj = [K[i, 0] * x_b[0] + K[i, 1] * x_b[1] + K[i, 2] * x_b[2] for i in range(3)]
+    proj = [K_b[i, 0] * x_b[0] + K_b[i, 1] * x_b[1] + K_b[i, 2] * x_b[2] for i in range(3)]
     z = x_b[2]
     safe = jnp.where(z > 1e-6, proj[2], 1.0)
     u = proj[0] / safe

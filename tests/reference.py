@@ -36,3 +36,49 @@ def assert_localize_matches_reference(model, db, imgs):
             np.testing.assert_allclose(pick(p.t), t, atol=1e-4)
             assert float(G.rotation_error_deg(pick(p.q), q)) < 0.05
     return single, batched
+
+
+def rescale_sequence(scene_dir, sequence, factor):
+    """Rewrite every frame of one sequence at 1/factor of its size with its own, scaled camera (as one camera
+    per image gives): colour, depth and frame-XXXXXX.intrinsics.json."""
+    import cv2
+
+    from distillpose_jax.data.sevenscenes import read_intrinsics, write_frame_intrinsics
+
+    intr = read_intrinsics(scene_dir)
+    w, h = intr.width // factor, intr.height // factor
+    for color in sorted((scene_dir / sequence).glob("*.color.png")):
+        stem = str(color)[: -len(".color.png")]
+        cv2.imwrite(str(color), cv2.resize(cv2.imread(str(color)), (w, h), interpolation=cv2.INTER_AREA))
+        depth = cv2.imread(f"{stem}.depth.png", cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(f"{stem}.depth.png", cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST))
+        write_frame_intrinsics(stem, intr.scaled(w, h))
+    return intr.scaled(w, h)
+
+
+def crop_sequence(scene_dir, sequence, x0, y0, width, height):
+    """Rewrite every frame of one sequence as a crop (another principal point and field of view, the same focal
+    length) with its own camera file: what a per-image camera that is not a rescaling of the scene's looks like."""
+    import cv2
+
+    from distillpose_jax.data.sevenscenes import Intrinsics, read_intrinsics, write_frame_intrinsics
+
+    intr = read_intrinsics(scene_dir)
+    for color in sorted((scene_dir / sequence).glob("*.color.png")):
+        stem = str(color)[: -len(".color.png")]
+        cv2.imwrite(str(color), cv2.imread(str(color))[y0:y0 + height, x0:x0 + width])
+        depth = cv2.imread(f"{stem}.depth.png", cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(f"{stem}.depth.png", depth[y0:y0 + height, x0:x0 + width])
+        write_frame_intrinsics(stem, Intrinsics(intr.fx, intr.fy, intr.cx - x0, intr.cy - y0, width, height))
+
+
+def slow_native_overlap(scene, a, c, stride):
+    """theta(a -> c) on each frame's own camera and image size: a's depth sampled on its own grid, projected
+    with c's K into c's own image (the reference for mining's common-grid path)."""
+    from distillpose_jax.data.sevenscenes import load_depth
+
+    ka, kc = scene.frame_intrinsics(a), scene.frame_intrinsics(c)
+    d = load_depth(a.depth_path)[::stride, ::stride]
+    return float(G.overlap_from_sampled_depth(jnp.asarray(d), jnp.asarray(a.pose, jnp.float32),
+                                              jnp.asarray(c.pose, jnp.float32), jnp.asarray(ka.K, jnp.float32),
+                                              kc.image_size, stride, jnp.asarray(kc.K, jnp.float32)))

@@ -44,7 +44,10 @@ def main(argv=None) -> None:
     if args.fmt == "nerfstudio":
         kw.update(scale=args.scale)
     report = IMPORTERS[args.fmt](args.src, out, **kw)
-    print(f"wrote {out}: {report['frames']} frames ({report['train']} train in seq-01, {report['test']} test in seq-02)")
+    skipped = f"; {len(report['skipped'])} skipped, listed below" if report["skipped"] else ""
+    cams = f"; {report['cameras']} cameras" if report.get("cameras", 1) > 1 else ""
+    print(f"wrote {out}: {report['frames']} frames ({report['train']} train in seq-01, {report['test']} test in "
+          f"seq-02{cams}{skipped})")
     print(f"convention: {report['convention']}")
     for line in report["skipped"]:
         print(f"skipped {line}")

@@ -101,7 +101,10 @@ def main(argv=None) -> None:
 
 def pose_file_name(image_path: str) -> str:
     """``frame-000001.color.png`` -> ``frame-000001.pose.txt`` (7-Scenes naming)."""
-    return Path(image_path).name.replace(".color.png", "").rsplit(".", 1)[0] + ".pose.txt"
+    name = Path(image_path).name
+    for ext in (".color.png", ".color.jpg"):
+        name = name.replace(ext, "")
+    return name.rsplit(".", 1)[0] + ".pose.txt"
 
 
 cli = command(main)

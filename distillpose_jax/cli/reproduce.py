@@ -52,19 +52,6 @@ def select_variants(spec: str | None) -> list[AuxConfig]:
     return [v for n, v in names.items() if n in wanted or n.removeprefix("PL+") in wanted]
 
 
-def check_depth_for_finetuning(scenes, cfg: Config) -> None:
-    """Refuse, before any training, a study whose fine-tuning cannot run: CamNet quadruplets need the depth of
-    every training frame (dense, or the sparse depth of an imported COLMAP model), unless lists are given."""
-    if cfg.data.quadruplets:
-        return
-    for sc in scenes.values():
-        missing = sum(f.depth_path is None for f in sc.train)
-        if missing:
-            raise ConfigError(f"{sc.root}: {missing} of {len(sc.train)} training frames have no depth.png; the fine-tuning "
-                              "stage mines CamNet quadruplets from depth, so this study would stop after pretraining. "
-                              "Pretrain alone (bin/train --stage pretrain) or give data.quadruplets")
-
-
 def pretrain_stage(cfg: Config, out: Path, timed) -> tuple[Path, list[Path]]:
     """(the workdir the paper's rows fine-tune from, every pretraining workdir).
 
@@ -117,7 +104,11 @@ def main(argv=None) -> None:
         return result
 
     root, scenes = timed("data", lambda: load_scenes(cfg.data))
-    check_depth_for_finetuning(scenes, cfg)
+    for sc in scenes.values():  # said once, before the long work; mining says it again per list
+        missing = sum(f.depth_path is None for f in sc.train)
+        if missing:
+            print(f"note: {sc.name}: {missing} of {len(sc.train)} training frames have no depth; their pairs and "
+                  f"quadruplets come from poses with an assumed depth of {cfg.camnet.assumed_depth_m} m", file=sys.stderr)
     n_seeds = cfg.run.pretrain_seeds
     seeds = f" x {n_seeds} seeds" if n_seeds > 1 else ""
     per_variant = n_seeds if cfg.run.ensemble else 1

@@ -2,9 +2,11 @@
 
 Each importer writes ``OUT/seq-01`` (training frames) and ``OUT/seq-02`` (test frames, every ``test_every``-th
 frame in capture order), ``TrainSplit.txt`` / ``TestSplit.txt``, ``intrinsics.json``, and per frame
-``frame-XXXXXX.color.png``, ``frame-XXXXXX.depth.png`` (uint16 millimetres, 65535 = no depth) where the source
-has depth, and ``frame-XXXXXX.pose.txt`` (4x4 camera-to-world, metres, OpenCV axes). It returns a report of what
-it converted, the convention change it applied and every frame it skipped with the reason.
+``frame-XXXXXX.color.png`` (or ``.color.jpg``: a JPEG or PNG source is copied as it is),
+``frame-XXXXXX.depth.png`` (uint16 millimetres, 65535 = no depth) where the source has depth,
+``frame-XXXXXX.pose.txt`` (4x4 camera-to-world, metres, OpenCV axes), and ``frame-XXXXXX.intrinsics.json`` for
+a frame whose camera is not the scene's (the most common one, in ``intrinsics.json``). It returns a report of
+what it converted, the convention change it applied and every frame it skipped with the reason.
 
 * TUM RGB-D (``rgb.txt``, ``depth.txt``, ``groundtruth.txt`` with ``timestamp tx ty tz qx qy qz qw``; depth
   PNGs at 5000 per metre): colour, depth and ground truth are associated by timestamp as the benchmark's
@@ -13,14 +15,14 @@ it converted, the convention change it applied and every frame it skipped with t
   only the quaternion order changes (x y z w -> w x y z).
 * nerfstudio: ``transforms.json`` with camera-to-world matrices in OpenGL axes (x right, y up, z backwards)
   -> OpenCV (x right, y down, z forward): ``c2w_cv = c2w_gl @ diag(1, -1, -1, 1)``. Intrinsics ``fl_x fl_y cx cy
-  w h`` (global or per frame; per-frame values must agree). Depth (``depth_file_path``) is read as uint16 in
+  w h`` (global or per frame), or instant-ngp's ``camera_angle_x`` alone. Depth (``depth_file_path``) is read as uint16 in
   ``depth_unit_scale_factor`` metres per unit (nerfstudio's default 1e-3).
 * COLMAP: a sparse model (``cameras``, ``images``, ``points3D``, ``.txt`` or ``.bin``; read with pycolmap) and
   its image folder. COLMAP stores world-to-camera poses (``QW QX QY QZ TX TY TZ``); they are inverted, and
   multiplied by ``scale`` (metres per model unit: an SfM model's scale is arbitrary unless it was
   georegistered). COLMAP's pixel centres are at +0.5 (its principal point is measured from the image corner),
-  so ``cx, cy`` lose 0.5. Only undistorted models (PINHOLE, SIMPLE_PINHOLE, one camera) are accepted: run
-  ``colmap image_undistorter`` first. There is no depth; each frame gets a sparse depth map instead, the
+  so ``cx, cy`` lose 0.5. Only undistorted models (PINHOLE, SIMPLE_PINHOLE; any number of cameras) are
+  accepted: run ``colmap image_undistorter`` first. There is no depth; each frame gets a sparse depth map instead, the
   camera-frame depth of every 3D point the image observes at the pixel where it observes it, and
   ``intrinsics.json`` says ``"depth": "sparse"``. Frustum overlaps for mining are then the fraction of image
   a's observed points that project inside image b (the depth formula evaluated at those points only), which
@@ -44,6 +46,7 @@ from distillpose_jax.data.sevenscenes import (
     MAX_TRANSLATION_M,
     DatasetError,
     Intrinsics,
+    write_frame_intrinsics,
     write_intrinsics,
 )
 
@@ -129,43 +132,62 @@ class Undistorter:
 
 
 def _write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, depth_mm: np.ndarray | None,
-                 undistort: Undistorter | None = None) -> None:
+                 undistort: Undistorter | None = None, own: Intrinsics | None = None) -> None:
+    """One frame. Colour keeps its encoding where it can: a PNG or JPEG source is copied byte for byte; an
+    undistorted JPEG is written as JPEG (quality 95), anything else as PNG. ``own``: this frame's camera where
+    it is not the scene's (``frame-XXXXXX.intrinsics.json``)."""
     stem = seq_dir / f"frame-{index:06d}"
-    img = cv2.imread(str(color_src), cv2.IMREAD_COLOR)
-    if img is None:
-        raise DatasetError(f"{color_src}: unreadable colour image")
-    if undistort is not None:
-        atomic.imwrite(str(stem) + ".color.png", undistort(img))
-    elif color_src.suffix.lower() == ".png":
-        with atomic.atomic_path(str(stem) + ".color.png") as tmp:
+    suffix = color_src.suffix.lower()
+    ext = ".color.jpg" if suffix in (".jpg", ".jpeg") else ".color.png"
+    if undistort is None and suffix in (".png", ".jpg", ".jpeg"):
+        if cv2.imread(str(color_src), cv2.IMREAD_REDUCED_COLOR_8) is None:  # decodable (at 1/8 size: cheap)
+            raise DatasetError(f"{color_src}: unreadable colour image")
+        with atomic.atomic_path(str(stem) + ext) as tmp:
             shutil.copyfile(color_src, tmp)
     else:
-        atomic.imwrite(str(stem) + ".color.png", img)
+        img = cv2.imread(str(color_src), cv2.IMREAD_COLOR)
+        if img is None:
+            raise DatasetError(f"{color_src}: unreadable colour image")
+        atomic.imwrite(str(stem) + ext, undistort(img) if undistort is not None else img,
+                       [cv2.IMWRITE_JPEG_QUALITY, 95] if ext == ".color.jpg" else None)
     if depth_mm is not None:
         d = depth_mm.copy() if undistort is None else undistort(depth_mm, nearest=True)
         d[d == 0] = 65535
         atomic.imwrite(str(stem) + ".depth.png", d)
     atomic.savetxt(str(stem) + ".pose.txt", pose, fmt="%.12e")
+    if own is not None:
+        write_frame_intrinsics(stem, own)
 
 
-def _write_scene(out: Path, frames: list[tuple[Path, np.ndarray, np.ndarray | None]], intr: Intrinsics,
-                 test_every: int, sparse_depth: bool = False, undistort: Undistorter | None = None) -> dict:
+def _write_scene(out: Path, frames: list, cameras: dict, test_every: int, sparse_depth: bool = False) -> dict:
+    """``frames``: (colour path, pose, depth in mm or None, camera key); ``cameras``: key -> (pinhole
+    Intrinsics after undistortion, Undistorter or None). The most common camera is the scene's
+    (``intrinsics.json``); a frame with another one gets its own ``frame-XXXXXX.intrinsics.json``."""
     if test_every < 2:
         raise DatasetError(f"--test-every must be >= 2 (every N-th frame becomes a query), got {test_every}")
     if not frames:
         raise DatasetError(f"{out}: no frame to write")
+    counts = {}
+    for *_, key in frames:
+        counts[key] = counts.get(key, 0) + 1
+    scene_intr = cameras[max(counts, key=counts.get)][0]
     seqs = {"seq-01": [], "seq-02": []}
     for k, fr in enumerate(frames):
         seqs["seq-02" if k % test_every == test_every - 1 else "seq-01"].append(fr)
+    own_cameras = 0
     for name, items in seqs.items():
         d = out / name
         d.mkdir(parents=True, exist_ok=True)
-        for i, (color, pose, depth) in enumerate(items):
-            _write_frame(d, i, color, pose, depth, undistort)
+        for i, (color, pose, depth, key) in enumerate(items):
+            intr, undistort = cameras[key]
+            own = intr if intr != scene_intr else None
+            own_cameras += own is not None
+            _write_frame(d, i, color, pose, depth, undistort, own)
     atomic.write_text(out / "TrainSplit.txt", "sequence1\n")
     atomic.write_text(out / "TestSplit.txt", "sequence2\n")
-    write_intrinsics(out, intr, sparse_depth)
-    return {"train": len(seqs["seq-01"]), "test": len(seqs["seq-02"])}
+    write_intrinsics(out, scene_intr, sparse_depth)
+    return {"train": len(seqs["seq-01"]), "test": len(seqs["seq-02"]), "cameras": len(counts),
+            "frames_with_own_camera": own_cameras}
 
 
 def import_tum(src: str | Path, out: str | Path, test_every: int = 10, max_difference: float = 0.02,
@@ -204,7 +226,7 @@ def import_tum(src: str | Path, out: str | Path, test_every: int = 10, max_diffe
         if j is None:
             if not color.is_file():
                 raise DatasetError(f"{color}: named in rgb.txt but not found")
-            frames.append((color, pose, None))
+            frames.append((color, pose, None, None))
             continue
         dpath = src / depth[j][1][0]
         for f, what in ((color, "rgb.txt"), (dpath, "depth.txt")):
@@ -214,16 +236,16 @@ def import_tum(src: str | Path, out: str | Path, test_every: int = 10, max_diffe
         if raw is None or raw.dtype != np.uint16:
             raise DatasetError(f"{dpath}: depth must be a 16-bit PNG (TUM: 5000 per metre)")
         mm = np.round(raw.astype(np.float64) * (1000.0 / TUM_DEPTH_PER_METRE)).astype(np.uint16)
-        frames.append((color, pose, mm))
+        frames.append((color, pose, mm, None))
     if not frames:
         raise DatasetError(f"{src}: no frame has colour, depth and a ground-truth pose; skipped: {skipped[:3]}")
     h, w = cv2.imread(str(frames[0][0]), cv2.IMREAD_UNCHANGED).shape[:2]
     fx, fy, cx, cy = intrinsics
-    counts = _write_scene(out, frames, Intrinsics(fx, fy, cx, cy, w, h), test_every)
+    counts = _write_scene(out, frames, {None: (Intrinsics(fx, fy, cx, cy, w, h), None)}, test_every)
     convention = ("TUM ground truth is camera-to-world in OpenCV axes already; quaternion reordered "
                   "(qx qy qz qw -> w x y z), " + ("depth rescaled from 5000/m to millimetres" if has_depth else
-                                                  "no depth.txt: a depth-free scene (pairs from poses with an assumed "
-                                                  "depth; fine-tuning needs depth)"))
+                                                  "no depth.txt: a depth-free scene (pairs and quadruplets from poses "
+                                                  "with an assumed depth)"))
     return {"format": "tum", "frames": len(frames), **counts, "skipped": skipped, "convention": convention}
 
 
@@ -254,16 +276,21 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, sc
         raise DatasetError(f"{tf}: expected a JSON object with a 'frames' list")
     entries = meta["frames"]
     depth_scale = _json_number(meta.get("depth_unit_scale_factor", 1e-3), f"{tf}: depth_unit_scale_factor")
-    frames, skipped, intr, camera0 = [], [], None, None
+    frames, skipped, cameras, undistorters = [], [], {}, {}
     for k, fr in enumerate(entries):
         if not isinstance(fr, dict):
             raise DatasetError(f"{tf}: frame {k} must be a JSON object, got {type(fr).__name__}")
-        vals = []
-        for key in ("fl_x", "fl_y", "cx", "cy", "w", "h"):
-            v = fr.get(key, meta.get(key))
-            if v is None:
-                raise DatasetError(f"{tf}: frame {k} lacks fl_x, fl_y, cx, cy, w or h (per frame or global)")
-            vals.append(_json_number(v, f"{tf}: frame {k}: {key}"))
+        if not isinstance(fr.get("file_path"), str) or not fr["file_path"]:
+            raise DatasetError(f"{tf}: frame {k} has no file_path")
+        color = root / fr["file_path"]
+        if not color.is_file():  # a capture with absent frames is normal: skipped and listed, not fatal
+            skipped.append(f"{fr['file_path']} (frame {k}): image not found")
+            continue
+        try:
+            this = _nerfstudio_camera(fr, meta, color, f"{tf}: frame {k}")
+        except _Unreadable as e:
+            skipped.append(f"{fr['file_path']} (frame {k}): {e}")
+            continue
         model = fr.get("camera_model", meta.get("camera_model", "OPENCV"))
         if model not in CAMERA_MODELS:
             raise DatasetError(f"{tf}: frame {k} camera_model {model!r} is not one of {', '.join(CAMERA_MODELS)}")
@@ -272,11 +299,6 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, sc
             v = fr.get(key, meta.get(key))
             if v is not None:
                 coeffs[key] = _json_number(v, f"{tf}: frame {k}: {key}")
-        this = Intrinsics(vals[0], vals[1], vals[2], vals[3], int(vals[4]), int(vals[5]))
-        camera = (this, model, tuple(sorted(coeffs.items())))
-        if intr is not None and camera != camera0:
-            raise DatasetError(f"{tf}: frame {k} has other intrinsics or distortion than frame 0 (one camera per scene)")
-        camera0 = camera
         try:
             c2w = np.asarray(fr.get("transform_matrix"), np.float64)
         except (TypeError, ValueError):
@@ -288,41 +310,86 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, sc
             raise DatasetError(f"{tf}: frame {k} transform_matrix's rotation is not orthonormal (scale "
                                f"{np.cbrt(abs(np.linalg.det(r))):.4g}, det {np.linalg.det(r):.4g}): a scaled or "
                                "mirrored pose; export camera-to-world poses with a pure rotation")
-        if not isinstance(fr.get("file_path"), str) or not fr["file_path"]:
-            raise DatasetError(f"{tf}: frame {k} has no file_path")
-        color = root / fr["file_path"]
-        if not color.is_file():  # a capture with absent frames is normal: skipped and listed, not fatal
-            skipped.append(f"{fr['file_path']} (frame {k}): image not found")
-            continue
-        intr = this
+        key = (this, model, tuple(sorted((c, v) for c, v in coeffs.items() if v != 0)))
+        if key not in cameras:  # one undistortion map per distinct camera, not per frame
+            if key[2]:
+                und = Undistorter(model, this.K, dict(key[2]), (this.width, this.height))
+                K = und.K
+                pinhole = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), this.width, this.height)
+                undistorters[key] = (model, key[2], pinhole)
+            else:
+                und, pinhole = None, this
+            cameras[key] = (pinhole, und)
         depth = None
         if fr.get("depth_file_path"):
             dpath = root / fr["depth_file_path"]
             raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
             if raw is None or raw.dtype != np.uint16:
                 raise DatasetError(f"{dpath}: depth must be a 16-bit PNG")
+            if raw.shape != (this.height, this.width):
+                raise DatasetError(f"{dpath}: depth is {raw.shape[1]}x{raw.shape[0]}, frame {k}'s camera is "
+                                   f"{this.width}x{this.height}")
             depth = np.round(raw.astype(np.float64) * depth_scale * 1000.0).astype(np.uint16)
         pose = c2w @ OPENGL_TO_OPENCV
         pose[:3, 3] *= scale
         if np.abs(pose[:3, 3]).max() > MAX_TRANSLATION_M:
             raise DatasetError(f"{tf}: frame {k} translation {pose[:3, 3].tolist()} m is beyond 1e5 m (check --scale)")
-        frames.append((color, pose, depth))
+        frames.append((color, pose, depth, key))
     if not frames:
         raise DatasetError(f"{tf}: no frame could be imported; skipped: {skipped[:3]}")
-    _, model, coeffs = camera0
-    undistort, note = None, ""
-    if any(v != 0 for _, v in coeffs):
-        undistort = Undistorter(model, intr.K, dict(coeffs), (intr.width, intr.height))
-        K = undistort.K
-        note = (f"; {model} distortion ({', '.join(f'{k}={v:g}' for k, v in coeffs if v)}) removed by OpenCV: "
-                f"pinhole fx={K[0, 0]:.2f} fy={K[1, 1]:.2f} cx={K[0, 2]:.2f} cy={K[1, 2]:.2f}")
-        intr = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), intr.width, intr.height)
-    counts = _write_scene(out, frames, intr, test_every, undistort=undistort)
-    has_depth = any(d is not None for _, _, d in frames)
+    counts = _write_scene(out, frames, cameras, test_every)
+    note = "".join(f"; {model} distortion ({', '.join(f'{c}={v:g}' for c, v in co)}) removed by OpenCV: pinhole "
+                   f"fx={p.fx:.2f} fy={p.fy:.2f} cx={p.cx:.2f} cy={p.cy:.2f}" for model, co, p in list(undistorters.values())[:3])
+    if len(undistorters) > 3:
+        note += f"; and {len(undistorters) - 3} more distorted cameras"
+    if counts["frames_with_own_camera"]:
+        note += (f"; {counts['cameras']} cameras: {counts['frames_with_own_camera']} frames carry their own "
+                 "(frame-XXXXXX.intrinsics.json)")
+    has_depth = any(d is not None for _, _, d, _ in frames)
     convention = ("camera-to-world OpenGL axes -> OpenCV (c2w @ diag(1, -1, -1, 1))"
                   + ("; depth to millimetres" if has_depth else "; no depth")
                   + (f"; translations x {scale:g} m per unit" if scale != 1.0 else "") + note)
     return {"format": "nerfstudio", "frames": len(frames), **counts, "skipped": skipped, "convention": convention}
+
+
+class _Unreadable(Exception):
+    """A frame whose image cannot be read: skipped and listed, like an absent one."""
+
+
+def _nerfstudio_camera(fr: dict, meta: dict, color: Path, where: str) -> Intrinsics:
+    """The frame's pinhole camera: ``fl_x fl_y cx cy w h`` per frame or global; instant-ngp files may give only
+    ``camera_angle_x`` (``fl_x = w / (2 tan(angle_x / 2))``; ``camera_angle_y`` or ``fl_y = fl_x``), leave out
+    ``cx``, ``cy`` (the image centre) and ``w``, ``h`` (read from the image)."""
+    def get(key):
+        v = fr.get(key, meta.get(key))
+        return None if v is None else _json_number(v, f"{where}: {key}")
+
+    w, h = get("w"), get("h")
+    if w is None or h is None:
+        img = cv2.imread(str(color), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise _Unreadable("unreadable image")
+        h, w = (float(x) for x in img.shape[:2])
+    fx, fy = get("fl_x"), get("fl_y")
+    ax, ay = get("camera_angle_x"), get("camera_angle_y")
+    if fx is None and ax is not None:
+        if not 0 < ax < np.pi:
+            raise DatasetError(f"{where}: camera_angle_x must be in (0, pi) radians, got {ax}")
+        fx = 0.5 * w / np.tan(0.5 * ax)
+    if fy is None and ay is not None:
+        if not 0 < ay < np.pi:
+            raise DatasetError(f"{where}: camera_angle_y must be in (0, pi) radians, got {ay}")
+        fy = 0.5 * h / np.tan(0.5 * ay)
+    if fx is None:
+        raise DatasetError(f"{where} lacks fl_x (or camera_angle_x), per frame or global")
+    fy = fx if fy is None else fy
+    cx, cy = get("cx"), get("cy")
+    cx = w / 2 if cx is None else cx
+    cy = h / 2 if cy is None else cy
+    if w != int(w) or h != int(h) or w <= 0 or h <= 0 or fx <= 0 or fy <= 0:
+        raise DatasetError(f"{where}: w, h must be positive whole pixels and fl_x, fl_y positive, got w={w:g} h={h:g} "
+                           f"fl_x={fx:g} fl_y={fy:g}")
+    return Intrinsics(float(fx), float(fy), float(cx), float(cy), int(w), int(h))
 
 
 def _json_number(v, where: str) -> float:
@@ -363,16 +430,13 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int = 10, images
     cams = {cid: cam for cid, cam in rec.cameras.items()}
     if not cams:
         raise DatasetError(f"{src}: the model has no camera")
-    intr = None
+    cameras = {}  # camera id -> (pinhole Intrinsics, no undistortion): COLMAP often has one camera per image
     for cid, cam in cams.items():
         if cam.model_name not in COLMAP_PINHOLE:
             raise DatasetError(f"{src}: camera {cid} is {cam.model_name}; only undistorted PINHOLE / SIMPLE_PINHOLE "
                                "models can be imported (run colmap image_undistorter first)")
         fx, fy, cx, cy = (float(v) for v in COLMAP_PINHOLE[cam.model_name](cam.params))
-        this = Intrinsics(fx, fy, cx - 0.5, cy - 0.5, int(cam.width), int(cam.height))
-        if intr is not None and this != intr:
-            raise DatasetError(f"{src}: cameras differ ({intr} vs {this}); one camera per scene")
-        intr = this
+        cameras[cid] = (Intrinsics(fx, fy, cx - 0.5, cy - 0.5, int(cam.width), int(cam.height)), None)
     points = {pid: np.asarray(p.xyz, np.float64) for pid, p in rec.points3D.items()}
     frames, skipped, n_obs = [], [], []
     for img in sorted(rec.images.values(), key=lambda im: im.name):
@@ -380,8 +444,10 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int = 10, images
             skipped.append(f"{img.name}: not registered in the model (no pose)")
             continue
         color = img_dir / img.name
-        if not color.is_file():
-            raise DatasetError(f"{color}: named in {src / 'images'} but not found in the image folder")
+        if not color.is_file():  # absent frames are normal: skipped and listed
+            skipped.append(f"{img.name}: not found in {img_dir}")
+            continue
+        intr = cameras[img.camera_id][0]
         cw = np.asarray(img.cam_from_world().matrix(), np.float64)  # 3x4 world -> camera
         r_cw, t_cw = cw[:, :3], cw[:, 3]
         pose = np.eye(4)
@@ -397,14 +463,16 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int = 10, images
                 if mm < 65535 and (depth[v, u] == 0 or mm < depth[v, u]):
                     depth[v, u] = mm
         n_obs.append(int(np.count_nonzero(depth)))
-        frames.append((color, pose, np.round(depth).astype(np.uint16)))
+        frames.append((color, pose, np.round(depth).astype(np.uint16), img.camera_id))
     if not frames:
         raise DatasetError(f"{src}: no registered image; skipped: {skipped[:3]}")
-    counts = _write_scene(out, frames, intr, test_every, sparse_depth=True)
+    counts = _write_scene(out, frames, cameras, test_every, sparse_depth=True)
     return {"format": "colmap", "frames": len(frames), **counts, "skipped": skipped,
             "convention": f"COLMAP world-to-camera inverted to camera-to-world, times scale {scale:g} m per unit; "
                           "cx, cy - 0.5 (COLMAP pixel centres at +0.5); sparse depth from the observed 3D points "
-                          f"(median {int(np.median(n_obs))} per frame)"}
+                          f"(median {int(np.median(n_obs))} per frame)"
+                          + (f"; {counts['cameras']} cameras: {counts['frames_with_own_camera']} frames carry their "
+                             "own (frame-XXXXXX.intrinsics.json)" if counts["frames_with_own_camera"] else "")}
 
 
 IMPORTERS = {"tum": import_tum, "nerfstudio": import_nerfstudio, "colmap": import_colmap}

@@ -5,9 +5,9 @@ subsampled on the mining stride and kept in memory; bilateral frustum overlaps
 theta(a->c), theta(c->a) between a chunk of anchors and their candidates are one
 jitted, vmapped call (fixed shapes, so it compiles once per scene size).
 
-A dataset without depth can still get pose-based NN-Net pairs: every pixel is
-then given ``assumed_depth_m`` (a fronto-parallel plane), which turns the
-frustum overlap into a pure view-cone overlap. CamNet quadruplets need real depth.
+A frame without depth gets ``assumed_depth_m`` at every pixel (a fronto-parallel plane), which turns
+its frustum overlaps into pure view-cone overlaps: NN-Net pairs and CamNet quadruplets of a depth-free
+scene come from its poses alone (README, "Your own scene", says how that differs from real depth).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ import dataclasses
 import functools
 import sys
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -56,6 +57,7 @@ class CamNetConfig:
     hard_max_overlap: float = 0.25
     stride: int = 8
     seed: int = 0
+    assumed_depth_m: float = 2.0  # only for frames without depth (as NNNetPairConfig.assumed_depth_m)
     # Handheld footage rarely holds pairs that overlap by > 30 % and are rotated by > 60 deg. With ``adapt``,
     # a scene where fewer than ``min_anchor_fraction`` of the anchors have a medium partner gets the medium
     # rotation threshold lowered (never below ``min_medium_rotation_deg``) to the value where that fraction
@@ -67,15 +69,19 @@ class CamNetConfig:
 
 def scene_depths(scene: Scene, stride: int, assumed_depth_m: float | None = None, progress: bool = True,
                  frames=None) -> np.ndarray:
-    """Subsampled depth (N, h, w) of the scene's training frames (or ``frames``), metres, 0 = invalid."""
+    """Subsampled depth (N, h, w) of the scene's training frames (or ``frames``), metres, 0 = invalid.
+
+    A frame with its own camera (``Frame.intrinsics``) is brought onto the scene camera's pixel grid first
+    (``reference_grid_depth``), so every frame shares one sampling grid; its own K, scaled to that grid, is
+    ``frame_K``'s."""
     intr = scene.intrinsics
     shape = (len(range(0, intr.height, stride)), len(range(0, intr.width, stride)))
     frames = scene.train if frames is None else frames
     if assumed_depth_m is None and any(f.depth_path is None for f in frames):
         missing = next(f for f in frames if f.depth_path is None)
         raise DatasetError(
-            f"{scene.root}: frame {missing.name} has no depth.png; CamNet quadruplets need depth "
-            "(NN-Net pairs can be made from poses alone: --kind nnnet)"
+            f"{scene.root}: frame {missing.name} has no depth.png and no depth to assume was given "
+            "(assumed_depth_m)"
         )
     out = np.empty((len(frames),) + shape, np.float32)
     for i, f in enumerate(tqdm(frames, desc=f"{scene.name}: loading depth", unit="frame", disable=not progress,
@@ -84,10 +90,48 @@ def scene_depths(scene: Scene, stride: int, assumed_depth_m: float | None = None
             out[i] = assumed_depth_m
             continue
         d = load_depth(f.depth_path)
-        if d.shape != (intr.height, intr.width):
-            raise DatasetError(f"{f.depth_path}: depth is {d.shape[1]}x{d.shape[0]}, intrinsics say {intr.width}x{intr.height}")
+        own = scene.frame_intrinsics(f)
+        if d.shape != (own.height, own.width):
+            raise DatasetError(f"{f.depth_path}: depth is {d.shape[1]}x{d.shape[0]}, intrinsics say {own.width}x{own.height}")
+        d = reference_grid_depth(d, intr.width, intr.height, scene.sparse_depth)
         out[i] = pool_sparse_depth(d, stride) if scene.sparse_depth else d[::stride, ::stride]
     return out
+
+
+def reference_grid_depth(depth: np.ndarray, width: int, height: int, sparse: bool = False) -> np.ndarray:
+    """Depth of a frame (its own camera's size) on a ``width`` x ``height`` grid: pixel (u, v) goes to the pixel
+    nearest (u width / w, v height / h), the map ``Intrinsics.scaled`` applies to K. Dense depth by nearest neighbour;
+    sparse depth point by point (the nearest point where several land in one pixel), so none is lost."""
+    h, w = depth.shape
+    if (h, w) == (height, width):
+        return depth
+    if not sparse:
+        return cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
+    vs, us = np.nonzero(np.isfinite(depth) & (depth > 0))
+    out = np.full((height, width), np.inf, np.float32)
+    tv = np.clip(np.floor(vs * height / h + 0.5).astype(np.int64), 0, height - 1)  # u -> u width / w, as K scales
+    tu = np.clip(np.floor(us * width / w + 0.5).astype(np.int64), 0, width - 1)
+    np.minimum.at(out, (tv, tu), depth[vs, us].astype(np.float32))
+    return np.where(np.isfinite(out), out, 0.0).astype(np.float32)
+
+
+def frame_K(scene: Scene, frames) -> np.ndarray:
+    """(N, 3, 3) float32: each frame's camera on the scene camera's grid (``reference_grid_depth``)."""
+    ref = scene.intrinsics
+    return np.stack([scene.frame_intrinsics(f).scaled(ref.width, ref.height).K for f in frames]).astype(np.float32)
+
+
+def training_depths(scene: Scene, stride: int, assumed_depth_m: float, progress: bool = True) -> np.ndarray:
+    """``scene_depths`` of the training frames, saying when some or all of them assume ``assumed_depth_m``
+    (a note for a depth-free scene; a warning, shown under --quiet too, when only some frames lack depth)."""
+    missing = sum(f.depth_path is None for f in scene.train)
+    if missing == len(scene.train):
+        print(f"note: {scene.name}: no depth, pose-based overlaps with an assumed depth of {assumed_depth_m} m",
+              file=sys.stderr)
+    elif missing:  # the pairs of these frames rest on an assumption
+        print(f"warning: {scene.name}: {missing} of {len(scene.train)} training frames have no depth.png; their "
+              f"overlaps assume a depth of {assumed_depth_m} m, the other frames use their own depth", file=sys.stderr)
+    return scene_depths(scene, stride, assumed_depth_m, progress)
 
 
 def pool_sparse_depth(depth: np.ndarray, stride: int) -> np.ndarray:
@@ -104,16 +148,21 @@ def pool_sparse_depth(depth: np.ndarray, stride: int) -> np.ndarray:
 
 
 @functools.partial(jax.jit, static_argnames=("image_size", "stride"))
-def bilateral_overlaps(depth_a, pose_a, depth_c, pose_c, K, image_size, stride):
-    """theta(a->c), theta(c->a) for anchors (A, h, w)/(A, 4, 4) and candidates (A, C, h, w)/(A, C, 4, 4)."""
+def bilateral_overlaps(depth_a, pose_a, depth_c, pose_c, K, image_size, stride, K_a=None, K_c=None):
+    """theta(a->c), theta(c->a) for anchors (A, h, w)/(A, 4, 4) and candidates (A, C, h, w)/(A, C, 4, 4).
 
-    def one(d_a, p_a, d_c, p_c):
-        fwd = G.overlap_from_sampled_depth(d_a, p_a, p_c, K, image_size, stride)
-        bwd = G.overlap_from_sampled_depth(d_c, p_c, p_a, K, image_size, stride)
+    One camera ``K`` for all, or one per frame: ``K_a`` (A, 3, 3) and ``K_c`` (A, C, 3, 3)."""
+    a_shape, c_shape = depth_a.shape[:1] + (3, 3), depth_c.shape[:2] + (3, 3)
+    K_a = jnp.broadcast_to(K, a_shape) if K_a is None else K_a
+    K_c = jnp.broadcast_to(K, c_shape) if K_c is None else K_c
+
+    def one(d_a, p_a, k_a, d_c, p_c, k_c):
+        fwd = G.overlap_from_sampled_depth(d_a, p_a, p_c, k_a, image_size, stride, k_c)
+        bwd = G.overlap_from_sampled_depth(d_c, p_c, p_a, k_c, image_size, stride, k_a)
         return fwd, bwd
 
-    per_candidate = jax.vmap(one, in_axes=(None, None, 0, 0))
-    return jax.vmap(per_candidate)(depth_a, pose_a, depth_c, pose_c)
+    per_candidate = jax.vmap(one, in_axes=(None, None, None, 0, 0, 0))
+    return jax.vmap(per_candidate)(depth_a, pose_a, K_a, depth_c, pose_c, K_c)
 
 
 def _candidate_stats(scene: Scene, depths: np.ndarray, rng: np.random.Generator, n_candidates: int, stride: int,
@@ -144,13 +193,19 @@ def _candidate_stats(scene: Scene, depths: np.ndarray, rng: np.random.Generator,
     a_quats = np.stack([f.q for f in anchors])
     K = jnp.asarray(scene.intrinsics.K, jnp.float32)
     size = scene.intrinsics.image_size
+    per_frame = any(f.intrinsics is not None for f in list(train) + list(anchors))
+    Ks, a_Ks = (frame_K(scene, train), frame_K(scene, anchors)) if per_frame else (None, None)
     th1 = np.empty((n, c), np.float32)
     th2 = np.empty((n, c), np.float32)
     for start in tqdm(range(0, n, chunk), desc=f"{scene.name}: frustum overlaps", unit="chunk",
                       disable=not progress, file=sys.stderr):
         idx = np.arange(start, min(start + chunk, n))
         pad = pad_rows(idx, chunk)  # fixed shape: one compilation
-        a, b = bilateral_overlaps(anchor_depths[pad], a_poses[pad], depths[cand[pad]], poses[cand[pad]], K, size, stride)
+        if per_frame:
+            a, b = bilateral_overlaps(anchor_depths[pad], a_poses[pad], depths[cand[pad]], poses[cand[pad]], K, size,
+                                      stride, a_Ks[pad], Ks[cand[pad]])
+        else:
+            a, b = bilateral_overlaps(anchor_depths[pad], a_poses[pad], depths[cand[pad]], poses[cand[pad]], K, size, stride)
         th1[idx], th2[idx] = np.asarray(a)[: len(idx)], np.asarray(b)[: len(idx)]
     rot = np.asarray(G.rotation_error_deg(a_quats[:, None], quats[cand]))
     trans = np.linalg.norm(a_poses[:, None, :3, 3] - poses[cand][..., :3, 3], axis=-1)
@@ -176,15 +231,7 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
     db, query, names = [], [], []
     db_frames, q_frames, overlaps = [], [], []
     for name, scene in scenes.items():
-        missing = sum(f.depth_path is None for f in scene.train)
-        depths = scene_depths(scene, cfg.stride, cfg.assumed_depth_m, progress)
-        if missing == len(scene.train):
-            print(f"note: {scene.name}: no depth, pose-based overlaps with an assumed depth of {cfg.assumed_depth_m} m",
-                  file=sys.stderr)
-        elif missing:  # always shown (--quiet too): the pairs of these frames rest on an assumption
-            print(f"warning: {scene.name}: {missing} of {len(scene.train)} training frames have no depth.png; their "
-                  f"overlaps assume a depth of {cfg.assumed_depth_m} m, the other frames use their own depth",
-                  file=sys.stderr)
+        depths = training_depths(scene, cfg.stride, cfg.assumed_depth_m, progress)
         anchors = scene.frames(query_split)
         anchor_depths = None
         if query_split != "train":
@@ -276,7 +323,7 @@ def mine_camnet_quadruplets(scenes: dict[str, Scene], cfg: CamNetConfig = CamNet
     out = Quadruplets([], [], {k: [] for k in KINDS}, {k: [] for k in KINDS}, {k: [] for k in KINDS}, {k: [] for k in KINDS})
     skipped: dict[str, dict[str, int]] = {}
     for name, scene in scenes.items():
-        depths = scene_depths(scene, cfg.stride, None, progress)
+        depths = training_depths(scene, cfg.stride, cfg.assumed_depth_m, progress)
         cand, th1, th2, rot, _ = _candidate_stats(scene, depths, rng, cfg.candidates, cfg.stride, progress)
         lo, hi = np.minimum(th1, th2), np.maximum(th1, th2)
         medium_rot, easy_rot = adapted_thresholds(lo, rot, cfg)

@@ -275,9 +275,12 @@ def checked_color(frame: Frame, sizes: dict | None) -> np.ndarray:
     (``sizes``: scene -> (height, width) of its intrinsics): a 1x1, 160x120 or portrait image in a 640x480
     scene would otherwise be squashed to the network size silently."""
     img = load_color(frame.color_path)
-    want = (sizes or {}).get(frame.scene)
+    if frame.intrinsics is not None:  # the frame's own camera
+        want, whose = (frame.intrinsics.height, frame.intrinsics.width), "its own intrinsics"
+    else:
+        want, whose = (sizes or {}).get(frame.scene), "the scene's intrinsics"
     if want is not None and img.shape[:2] != tuple(want):
-        raise DatasetError(f"{frame.color_path}: colour image is {img.shape[1]}x{img.shape[0]}, the scene's intrinsics "
+        raise DatasetError(f"{frame.color_path}: colour image is {img.shape[1]}x{img.shape[0]}, {whose} "
                            f"say {want[1]}x{want[0]}")
     return img
 

@@ -4,10 +4,12 @@ Layout (per scene folder)::
 
     scene/TrainSplit.txt              lines like "sequence1" -> seq-01
     scene/TestSplit.txt
-    scene/seq-XX/frame-XXXXXX.color.png   RGB
+    scene/seq-XX/frame-XXXXXX.color.png   RGB (or .color.jpg, as a capture's JPEGs are imported)
     scene/seq-XX/frame-XXXXXX.depth.png   uint16 millimetres, 0 and 65535 invalid
     scene/seq-XX/frame-XXXXXX.pose.txt    4x4 camera-to-world, metres
     scene/intrinsics.json             optional: {"fx","fy","cx","cy","width","height"[, "depth": "sparse"]}
+    scene/seq-XX/frame-XXXXXX.intrinsics.json   optional, per frame: the same fields (one camera per image,
+                                      as COLMAP and nerfstudio captures have); overrides the scene's for that frame
 
 ``"depth": "sparse"`` marks depth maps that hold values only at a few pixels (the observed 3D points of a
 COLMAP model, written by ``bin/import-scene --from colmap``); mining then pools each sampling cell instead
@@ -36,7 +38,7 @@ SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 DEPTH_INVALID = (0, 65535)
 ROTATION_TOLERANCE = 1e-2
 SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
-_FRAME_RE = re.compile(r"^frame-(\d+)\.color\.png$")
+_FRAME_RE = re.compile(r"^frame-(\d+)\.color\.(png|jpg)$")
 
 
 class DatasetError(ValueError):
@@ -81,11 +83,14 @@ class Frame:
     pose: np.ndarray
     t: np.ndarray
     q: np.ndarray
+    intrinsics: Intrinsics | None = None  # this frame's own camera (frame-XXXXXX.intrinsics.json); None = the scene's
 
     @property
     def name(self) -> str:
-        """NN-Net style path relative to the scene folder: ``/seq-01/frame-000000.color.png``."""
-        return f"/{self.sequence}/frame-{self.index:06d}.color.png"
+        """NN-Net style path relative to the scene folder: ``/seq-01/frame-000000.color.png`` (``.color.jpg`` for
+        a JPEG frame)."""
+        ext = "jpg" if self.color_path.endswith(".jpg") else "png"
+        return f"/{self.sequence}/frame-{self.index:06d}.color.{ext}"
 
 
 @dataclasses.dataclass
@@ -104,6 +109,10 @@ class Scene:
 
     def by_name(self) -> dict[str, Frame]:
         return {f.name: f for f in self.train + self.test}
+
+    def frame_intrinsics(self, frame: Frame) -> Intrinsics:
+        """The frame's own camera where it has one, else the scene's."""
+        return frame.intrinsics or self.intrinsics
 
 
 def poses_to_quats(poses: np.ndarray) -> np.ndarray:
@@ -196,9 +205,16 @@ def load_depth(path: str | os.PathLike) -> np.ndarray:
 
 
 def read_intrinsics(scene_dir: str | os.PathLike, default: Intrinsics | None = None) -> Intrinsics:
+    """The scene's ``intrinsics.json``, or ``default`` (the 7-Scenes camera) where it has none."""
     path = Path(scene_dir) / "intrinsics.json"
     if not path.is_file():
         return default or SEVEN_SCENES_INTRINSICS
+    return read_intrinsics_file(path)
+
+
+def read_intrinsics_file(path: str | os.PathLike) -> Intrinsics:
+    """One intrinsics JSON (a scene's or a frame's), checked field by field; the error names the file."""
+    path = Path(path)
     try:
         d = json.loads(path.read_text())
     except ValueError as e:
@@ -227,6 +243,11 @@ def write_intrinsics(scene_dir: str | os.PathLike, intr: Intrinsics, sparse_dept
     atomic.write_json(Path(scene_dir) / "intrinsics.json", d, indent=1)
 
 
+def write_frame_intrinsics(stem: str | os.PathLike, intr: Intrinsics) -> None:
+    """``STEM.intrinsics.json`` (``STEM`` = ``.../seq-XX/frame-XXXXXX``): one frame's own camera."""
+    atomic.write_json(f"{stem}.intrinsics.json", dataclasses.asdict(intr), indent=1)
+
+
 def read_depth_kind(scene_dir: str | os.PathLike) -> bool:
     """Whether ``intrinsics.json`` marks the scene's depth as sparse (``"depth": "sparse"``)."""
     path = Path(scene_dir) / "intrinsics.json"
@@ -242,25 +263,35 @@ def load_sequence(scene_dir: str | os.PathLike, scene: str, sequence: str) -> li
     seq_dir = Path(scene_dir) / sequence
     if not seq_dir.is_dir():
         raise DatasetError(f"{seq_dir}: sequence listed in the split file but the folder is missing")
-    indices = sorted(int(m.group(1)) for n in os.listdir(seq_dir) if (m := _FRAME_RE.match(n)))
+    listing = set(os.listdir(seq_dir))
+    ext = {}
+    for n in sorted(listing):
+        if m := _FRAME_RE.match(n):
+            i = int(m.group(1))
+            if i in ext:
+                raise DatasetError(f"{seq_dir / n}: frame {i} has both a .color.png and a .color.jpg; keep one")
+            ext[i] = m.group(2)
+    indices = sorted(ext)
     if not indices:
-        raise DatasetError(f"{seq_dir}: no frame-XXXXXX.color.png files")
+        raise DatasetError(f"{seq_dir}: no frame-XXXXXX.color.png (or .color.jpg) files")
     stems = [seq_dir / f"frame-{i:06d}" for i in indices]
     poses = np.stack([read_pose(f"{stem}.pose.txt") for stem in stems])
     quats = poses_to_quats(poses)
     frames = []
     for i, stem, pose, q in zip(indices, stems, poses, quats):
         depth = f"{stem}.depth.png"
+        own = f"frame-{i:06d}.intrinsics.json"
         frames.append(
             Frame(
                 scene=scene,
                 sequence=sequence,
                 index=i,
-                color_path=f"{stem}.color.png",
+                color_path=f"{stem}.color.{ext[i]}",
                 depth_path=depth if os.path.isfile(depth) else None,
                 pose=pose,
                 t=pose[:3, 3].copy(),
                 q=q,
+                intrinsics=read_intrinsics_file(seq_dir / own) if own in listing else None,
             )
         )
     return frames
@@ -295,7 +326,8 @@ def list_scenes(root: str | os.PathLike) -> list[str]:
 
 
 def data_fingerprint(scenes: dict[str, "Scene"]) -> str:
-    """Hash of the scenes, their train/test frame names and poses: what a workdir was trained on."""
+    """Hash of the scenes, their train/test frame names, poses and per-frame cameras: what a workdir was
+    trained on."""
     h = hashlib.sha1()
     for name in sorted(scenes):
         sc = scenes[name]
@@ -304,6 +336,8 @@ def data_fingerprint(scenes: dict[str, "Scene"]) -> str:
             for f in frames:
                 h.update(f.name.encode())
                 h.update(np.ascontiguousarray(np.round(np.asarray(f.pose, np.float64), 9)).tobytes())
+                if f.intrinsics is not None:  # only then: scenes with one camera keep their fingerprints
+                    h.update(repr(dataclasses.astuple(f.intrinsics)).encode())
     return h.hexdigest()[:16]
 
 

@@ -88,3 +88,33 @@ def test_reproduce_reduced_end_to_end(tmp_path):
     # A second run reuses every finished stage.
     r2 = run(cmd, tmp_path)
     assert r2.returncode == 0 and "resuming" in r2.stderr
+
+
+def test_import_scene_reports_cameras_and_skipped_frames(tiny_synthetic, tmp_path):
+    """A capture with absent images and one camera per image, as bin/import-scene's user sees it."""
+    import cv2
+    import numpy as np
+
+    from distillpose_jax.data import load_dataset
+    from distillpose_jax.data.importers import OPENGL_TO_OPENCV
+
+    scene = load_dataset(tiny_synthetic)["synth00"]
+    src = tmp_path / "ns"
+    (src / "images").mkdir(parents=True)
+    intr = scene.intrinsics
+    doc = {"fl_x": intr.fx, "fl_y": intr.fy, "frames": []}
+    for k, f in enumerate(scene.train[:8]):
+        img = cv2.imread(str(f.color_path))[:, k % 2:]
+        if k != 3:  # frame 3's image is absent
+            cv2.imwrite(str(src / "images" / f"{k}.jpg"), img)
+        doc["frames"].append({"file_path": f"images/{k}.jpg", "transform_matrix": (f.pose @ OPENGL_TO_OPENCV).tolist(),
+                              "cx": intr.cx - k % 2, "cy": intr.cy, "w": img.shape[1], "h": img.shape[0]})
+    (src / "transforms.json").write_text(json.dumps(doc))
+    r = run([str(ROOT / "bin" / "import-scene"), "--from", "nerfstudio", str(src), "--out", "root/mine",
+             "--test-every", "3"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "wrote root/mine: 7 frames (5 train in seq-01, 2 test in seq-02; 2 cameras; 1 skipped, listed below)" in r.stdout
+    assert "skipped images/3.jpg (frame 3): image not found" in r.stdout
+    assert np.isclose(json.loads(next((tmp_path / "root" / "mine").rglob("*.intrinsics.json")).read_text())["cx"],
+                      intr.cx - 1) or np.isclose(json.loads((tmp_path / "root" / "mine" / "intrinsics.json").read_text())["cx"],
+                                                 intr.cx - 1)

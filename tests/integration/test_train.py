@@ -135,3 +135,20 @@ def test_cli_rejects_bad_combinations(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "bin" / "train"), "--stage", "finetune", "--aux", "QQ"],
                        capture_output=True, text=True, env=env, cwd=tmp_path)
     assert r.returncode == 2 and "'PA', 'PF', 'EA', 'EF', 'ATL', 'FTL'" in r.stderr
+
+
+def test_a_depth_free_scene_fine_tunes(pretrained, tiny_cfg, tiny_synthetic, tmp_path, capsys):
+    """No depth at all: CamNet quadruplets and the validation pairs come from poses with the assumed depth,
+    so fine-tuning (the stage that refused such a scene before) runs to its last step."""
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_synthetic, data)
+    for p in data.rglob("*.depth.png"):
+        p.unlink()
+    cfg = apply_overrides(tiny_cfg, [f"data.root={data}", "aux.name=PA", "aux.homoscedastic=true"])
+    out = run_finetune(cfg, tmp_path / "ft", pretrained, progress=False)
+    assert out["step"] == cfg.finetune.steps and np.isfinite(out["val"]["P1_t"])
+    quads = [q for q in (tmp_path / "ft" / "camnet_quadruplets.txt").read_text().splitlines() if not q.startswith("#")]
+    assert quads
+    assert "no depth, pose-based overlaps with an assumed depth of 2.0 m" in capsys.readouterr().err

@@ -239,9 +239,9 @@ def test_colmap_bad_inputs(tiny_synthetic, tmp_path):
         import_colmap(tmp_path / "nopts", tmp_path / "o1", images=tmp_path / "proj" / "images")
     with pytest.raises(DatasetError, match=r"--scale must be a positive number of metres per model unit, got -1"):
         import_colmap(model, tmp_path / "o2", scale=-1)
-    (tmp_path / "proj" / "images" / "0002.png").unlink()
-    with pytest.raises(DatasetError, match=r"images/0002.png: named in .*images but not found in the image folder$"):
-        import_colmap(model, tmp_path / "o3")
+    (tmp_path / "proj" / "images" / "0002.png").unlink()  # an absent image is skipped and listed, not fatal
+    report = import_colmap(model, tmp_path / "o3")
+    assert report["frames"] == 3 and report["skipped"] == [f"0002.png: not found in {tmp_path / 'proj' / 'images'}"]
     _write_colmap(scene, frames[:2], tmp_path / "radial", model="SIMPLE_RADIAL")
     with pytest.raises(DatasetError, match=r"camera 1 is SIMPLE_RADIAL; only undistorted PINHOLE / SIMPLE_PINHOLE "
                                            r"models can be imported \(run colmap image_undistorter first\)$"):
@@ -295,3 +295,92 @@ def test_nerfstudio_distortion_is_removed_and_scale_applied(tiny_synthetic, tmp_
     tf.write_text(json.dumps(doc))
     with pytest.raises(DatasetError, match="camera_model 'EQUIRECTANGULAR' is not one of OPENCV, OPENCV_FISHEYE"):
         import_nerfstudio(tmp_path / "ns", tmp_path / "root" / "e")
+
+
+def _crop(img, k):
+    """Frame k's own camera: a crop whose corner moves with k (another principal point and size per image)."""
+    x0, y0 = 2 * (k % 3), k % 2
+    return img[y0:, x0:], x0, y0
+
+
+def test_nerfstudio_per_frame_cameras_jpeg_and_camera_angle_only(tiny_synthetic, tmp_path):
+    scene, frames = _frames(tiny_synthetic)
+    frames = frames[:9]
+    intr = scene.intrinsics
+    src = tmp_path / "ns"
+    (src / "images").mkdir(parents=True)
+    doc = {"fl_x": intr.fx, "fl_y": intr.fy, "frames": []}
+    want = []
+    for k, f in enumerate(frames):
+        img, x0, y0 = _crop(cv2.imread(str(f.color_path)), k)
+        cv2.imwrite(str(src / "images" / f"{k:04d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        h, w = img.shape[:2]
+        gl = f.pose @ np.linalg.inv(OPENGL_TO_OPENCV)
+        doc["frames"].append({"file_path": f"images/{k:04d}.jpg", "transform_matrix": gl.tolist(),
+                              "cx": intr.cx - x0, "cy": intr.cy - y0, "w": w, "h": h})
+        want.append((intr.fx, intr.fy, intr.cx - x0, intr.cy - y0, w, h))
+    (src / "transforms.json").write_text(json.dumps(doc))
+    report = import_nerfstudio(src, tmp_path / "root" / "crops", test_every=3)
+    assert report["cameras"] == 6 and "frames carry their own (frame-XXXXXX.intrinsics.json)" in report["convention"]
+    back = load_scene(tmp_path / "root", "crops")
+    order = [k for k in range(9) if k % 3 != 2] + [k for k in range(9) if k % 3 == 2]
+    for k, b in zip(order, back.train + back.test):
+        got = back.frame_intrinsics(b)
+        assert (got.fx, got.fy, got.cx, got.cy, got.width, got.height) == pytest.approx(want[k])
+        # JPEG stays JPEG, byte for byte, and reads back at its own size
+        assert b.color_path.endswith(".color.jpg") and b.name.endswith(".color.jpg")
+        assert open(b.color_path, "rb").read() == (src / "images" / f"{k:04d}.jpg").read_bytes()
+        assert cv2.imread(b.color_path).shape[:2] == (want[k][5], want[k][4])
+    # instant-ngp: camera_angle_x only, no cx/cy (the centre) and no w/h (the image's own size)
+    ngp = tmp_path / "ngp"
+    shutil.copytree(src / "images", ngp / "images")
+    angle = 1.1
+    frames_doc = [{"file_path": fr["file_path"], "transform_matrix": fr["transform_matrix"]} for fr in doc["frames"]]
+    (ngp / "transforms.json").write_text(json.dumps({"camera_angle_x": angle, "frames": frames_doc}))
+    import_nerfstudio(ngp, tmp_path / "root2" / "ngp", test_every=3)
+    back = load_scene(tmp_path / "root2", "ngp")
+    for b in back.train + back.test:
+        got = back.frame_intrinsics(b)
+        assert got.fx == pytest.approx(0.5 * got.width / np.tan(angle / 2)) and got.fy == got.fx
+        assert (got.cx, got.cy) == (got.width / 2, got.height / 2)
+    (ngp / "transforms.json").write_text(json.dumps({"camera_angle_x": 4.0, "frames": frames_doc}))
+    with pytest.raises(DatasetError, match=re.escape("frame 0: camera_angle_x must be in (0, pi) radians, got 4.0")):
+        import_nerfstudio(ngp, tmp_path / "o1")
+    (ngp / "transforms.json").write_text(json.dumps({"frames": frames_doc}))
+    with pytest.raises(DatasetError, match=re.escape("frame 0 lacks fl_x (or camera_angle_x), per frame or global")):
+        import_nerfstudio(ngp, tmp_path / "o2")
+
+
+def test_colmap_one_camera_per_image(tiny_synthetic, tmp_path):
+    """COLMAP's default (one camera per image, as image_undistorter's output has): every image keeps its own
+    camera; the most common one is the scene's."""
+    pycolmap = pytest.importorskip("pycolmap")
+    scene, frames = _frames(tiny_synthetic)
+    frames = frames[:6]
+    d = tmp_path / "proj"
+    (d / "images").mkdir(parents=True)
+    (d / "sparse" / "0").mkdir(parents=True)
+    i = scene.intrinsics
+    rec = pycolmap.Reconstruction()
+    want = {}
+    for k, f in enumerate(frames):
+        img, x0, y0 = _crop(cv2.imread(str(f.color_path)), k)
+        name = f"{k:04d}.png"
+        cv2.imwrite(str(d / "images" / name), img)
+        h, w = img.shape[:2]
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(camera_id=k + 1, model="PINHOLE", width=w, height=h,
+                                                        params=np.array([i.fx, i.fy, i.cx - x0 + 0.5, i.cy - y0 + 0.5])))
+        w2c = np.linalg.inv(f.pose)
+        im = pycolmap.Image(name=name, points2D=pycolmap.Point2DList([]), camera_id=k + 1, image_id=k + 1)
+        rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(w2c[:3, :4]))
+        want[name] = (i.fx, i.fy, i.cx - x0, i.cy - y0, w, h)
+    rec.write_text(str(d / "sparse" / "0"))
+    report = import_colmap(d / "sparse" / "0", tmp_path / "root" / "cams", test_every=3)
+    assert report["frames"] == 6 and report["cameras"] == 6
+    back = load_scene(tmp_path / "root", "cams")
+    names = sorted(want)
+    order = [k for k in range(6) if k % 3 != 2] + [k for k in range(6) if k % 3 == 2]
+    for k, b in zip(order, back.train + back.test):
+        got = back.frame_intrinsics(b)
+        assert (got.fx, got.fy, got.cx, got.cy, got.width, got.height) == pytest.approx(want[names[k]])
+        assert load_depth(b.depth_path).shape == (got.height, got.width)  # sparse depth on the image's own camera

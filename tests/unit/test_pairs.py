@@ -167,17 +167,23 @@ def test_quadruplet_thresholds_and_round_trip(tiny_synthetic, tmp_path):
     np.testing.assert_allclose(back.theta2["medium"], quads.theta2["medium"], atol=1e-6)
 
 
-def test_camnet_needs_depth_nnnet_does_not(tiny_synthetic, tmp_path):
+def test_a_depth_free_scene_mines_pairs_and_quadruplets_from_poses(tiny_synthetic, tmp_path, capsys):
     import shutil
 
     shutil.copytree(tiny_synthetic / "synth00", tmp_path / "synth00")
     for p in (tmp_path / "synth00").glob("seq-*/*.depth.png"):
         p.unlink()
     scenes = load_dataset(tmp_path)
-    with pytest.raises(DatasetError, match="CamNet quadruplets need depth"):
-        mining.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)
+    quads, _ = mining.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)
+    assert len(quads) > 0
+    assert "note: synth00: no depth, pose-based overlaps with an assumed depth of 2.0 m" in capsys.readouterr().err
     lst = mining.make_nnnet_pairs(scenes, mining.NNNetPairConfig(candidates=20, min_overlap=0.1, stride=4), progress=False)
     assert len(lst) > 0
+    # the assumed depth is the plane the overlaps are computed on: another plane, other overlaps
+    far, _ = mining.mine_camnet_quadruplets(scenes, dataclasses.replace(TINY_CAMNET, assumed_depth_m=6.0), progress=False)
+    assert not np.allclose(far.theta1["easy"][:5], quads.theta1["easy"][:5]) or far.anchor != quads.anchor
+    with pytest.raises(DatasetError, match="has no depth.png and no depth to assume was given"):
+        mining.scene_depths(scenes["synth00"], 4, None, progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -366,3 +372,68 @@ def test_a_scene_is_a_folder_name_not_a_path(tiny_synthetic):
     for bad in ("../other/S", "..", "a/b"):
         with pytest.raises(DatasetError, match=f"{re.escape(bad)}: a scene is the name of a folder directly under"):
             load_dataset(tiny_synthetic, [bad])
+
+
+def test_per_frame_cameras_give_the_overlaps_of_the_scene_camera(tiny_synthetic, tmp_path):
+    """One sequence rewritten at half size with its own scaled camera: the frustum overlaps of every pair are
+    exactly those of the original frames (the scaled camera maps back onto the scene's grid)."""
+    import shutil
+
+    from reference import rescale_sequence
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_synthetic, data)
+    original = load_dataset(tiny_synthetic)["synth00"]
+    rescale_sequence(data / "synth00", "seq-01", 2)
+    mixed = load_dataset(data)["synth00"]
+    assert any(f.intrinsics is not None for f in mixed.train) and any(f.intrinsics is None for f in mixed.train)
+    out = []
+    for scene in (original, mixed):
+        depths = mining.scene_depths(scene, 4, None, progress=False)
+        out.append(mining._candidate_stats(scene, depths, np.random.default_rng(0), 20, 4, False))
+    (cand_a, a1, a2, *_), (cand_b, b1, b2, *_) = out
+    np.testing.assert_array_equal(cand_a, cand_b)
+    np.testing.assert_allclose(b1, a1, atol=1e-6)
+    np.testing.assert_allclose(b2, a2, atol=1e-6)
+
+
+def test_per_frame_cameras_match_the_slow_native_reference(tiny_synthetic, tmp_path):
+    """One sequence cropped (another principal point and field of view): mining's overlaps on the common grid
+    equal the slow reference on each frame's own camera and size, for pairs within and across the cameras,
+    and ignoring the frames' own cameras would not."""
+    import dataclasses
+    import shutil
+
+    from reference import crop_sequence, slow_native_overlap
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_synthetic, data)
+    crop_sequence(data / "synth00", "seq-01", 12, 8, 56, 44)
+    scene = load_dataset(data)["synth00"]
+    depths = mining.scene_depths(scene, 4, None, progress=False)
+    cand, th1, th2, *_ = mining._candidate_stats(scene, depths, np.random.default_rng(0), 6, 4, False)
+    pairs = [(i, j) for i in range(0, len(scene.train), 3) for j in range(cand.shape[1])]
+    ref1 = np.array([slow_native_overlap(scene, scene.train[i], scene.train[cand[i, j]], 4) for i, j in pairs])
+    ref2 = np.array([slow_native_overlap(scene, scene.train[cand[i, j]], scene.train[i], 4) for i, j in pairs])
+    got1 = np.array([th1[i, j] for i, j in pairs])
+    got2 = np.array([th2[i, j] for i, j in pairs])
+    cross = np.array([(scene.train[i].intrinsics is None) != (scene.train[cand[i, j]].intrinsics is None) for i, j in pairs])
+    assert cross.any() and (~cross).any() and ref1.std() > 0.05
+    assert np.mean(np.abs(got1 - ref1)) < 0.03 and np.mean(np.abs(got2 - ref2)) < 0.03
+    # the same frames read as if they had the scene's camera: clearly off
+    plain = dataclasses.replace(scene, train=[dataclasses.replace(f, intrinsics=None) for f in scene.train])
+    wrong = mining._candidate_stats(plain, depths, np.random.default_rng(0), 6, 4, False)[1]
+    assert np.mean(np.abs(np.array([wrong[i, j] for i, j in pairs]) - ref1)) > 2 * np.mean(np.abs(got1 - ref1))
+
+
+def test_reference_grid_depth_keeps_every_sparse_point_and_resamples_dense():
+    sparse = np.zeros((30, 40), np.float32)
+    sparse[0, 0], sparse[29, 39], sparse[10, 20], sparse[10, 21] = 1.0, 2.0, 3.0, 2.5
+    up = mining.reference_grid_depth(sparse, 80, 60, sparse=True)
+    assert up.shape == (60, 80) and np.count_nonzero(up) == 4  # none lost, none invented
+    assert up[0, 0] == 1.0 and up[58, 78] == 2.0 and up[20, 40] == 3.0 and up[20, 42] == 2.5  # u -> 2 u, as K
+    down = mining.reference_grid_depth(sparse, 10, 15, sparse=True)
+    assert np.count_nonzero(down) == 3 and down[5, 5] == 2.5  # two points in one pixel: the nearer
+    dense = np.arange(12, dtype=np.float32).reshape(3, 4)
+    np.testing.assert_array_equal(mining.reference_grid_depth(dense, 8, 6), np.repeat(np.repeat(dense, 2, 0), 2, 1))
+    assert mining.reference_grid_depth(dense, 4, 3) is dense

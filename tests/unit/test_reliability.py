@@ -272,18 +272,3 @@ def test_a_missing_optional_dependency_is_one_line_naming_its_extra(capsys):
 
     with pytest.raises(ModuleNotFoundError):  # a missing required module is a real bug: its traceback stays
         run(needs_other)
-
-
-def test_a_study_on_a_scene_without_depth_is_refused_before_pretraining(tiny_synthetic, tmp_path):
-    from distillpose_jax.cli.reproduce import check_depth_for_finetuning
-    from distillpose_jax.config import load_config
-
-    data = tmp_path / "data"
-    shutil.copytree(tiny_synthetic, data)
-    for p in (data / "synth01").rglob("*.depth.png"):
-        p.unlink()
-    scenes = load_dataset(data)
-    cfg = load_config("tiny")
-    with pytest.raises(ConfigError, match=r"synth01: 32 of 32 training frames have no depth.png; the fine-tuning stage"):
-        check_depth_for_finetuning(scenes, cfg)
-    check_depth_for_finetuning({"synth00": scenes["synth00"]}, cfg)  # with depth: nothing to refuse

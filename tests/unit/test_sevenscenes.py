@@ -4,6 +4,7 @@ import shutil
 
 import numpy as np
 import pytest
+from reference import rescale_sequence
 
 from distillpose_jax import geometry as G
 from distillpose_jax.data import (
@@ -143,3 +144,32 @@ def test_pose_translations_beyond_a_scene_are_refused(tmp_path):
     with pytest.raises(DatasetError, match=re.escape(f"{tmp_path / 'p.pose.txt'}: translation [1e+30, 0.0, 0.0] is "
                                                      "beyond 100000 m")):
         read_pose(tmp_path / "p.pose.txt")
+
+
+def test_per_frame_intrinsics_are_read_checked_and_fingerprinted(tiny_synthetic, tmp_path):
+    from distillpose_jax.data.pipeline import ImageStore
+    from distillpose_jax.data.sevenscenes import data_fingerprint
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_synthetic, data)
+    before = data_fingerprint(load_dataset(data))
+    own = rescale_sequence(data / "synth00", "seq-02", 2)
+    scenes = load_dataset(data)
+    sc = scenes["synth00"]
+    frames = sc.train + sc.test
+    assert {f.intrinsics for f in frames if f.sequence == "seq-02"} == {own}
+    assert all(f.intrinsics is None for f in frames if f.sequence != "seq-02")
+    assert sc.frame_intrinsics(next(f for f in frames if f.sequence == "seq-02")) == own
+    assert data_fingerprint(scenes) != before  # another camera is other data
+    ImageStore(scenes, 32, cache_dir=tmp_path / "cache", progress=False)  # 40x30 frames match their own camera
+    # a colour image that is not its own camera's size is refused, naming that camera
+    import cv2
+
+    victim = sorted((data / "synth00" / "seq-02").glob("*.color.png"))[0]
+    cv2.imwrite(str(victim), np.zeros((60, 80, 3), np.uint8))
+    with pytest.raises(DatasetError, match=re.escape(f"{victim}: colour image is 80x60, its own intrinsics say 40x30")):
+        ImageStore(load_dataset(data), 32, cache_dir=tmp_path / "cache2", progress=False)
+    bad = victim.parent / "frame-000001.intrinsics.json"
+    bad.write_text(json.dumps({"fx": 1.0}))
+    with pytest.raises(DatasetError, match=re.escape(f"{bad}: expected JSON with fx, fy, cx, cy, width, height (missing fy")):
+        load_dataset(data)
