@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
 
 from distillpose_jax import atomic
@@ -34,6 +35,8 @@ def ensure_synthetic(cfg: SyntheticConfig = SyntheticConfig(), verbose: bool = T
     """Path of the synthetic dataset for ``cfg``, generating it on first use."""
     out = cache_root() / synthetic_key(cfg)
     if (out / COMPLETE_MARKER).is_file():
+        if verbose:
+            print(f"synthetic scenes: {out} (cached; $DISTILLPOSE_CACHE sets the folder)", file=sys.stderr)
         return out
     if out.exists():
         shutil.rmtree(out)  # a previous generation was interrupted
@@ -41,7 +44,7 @@ def ensure_synthetic(cfg: SyntheticConfig = SyntheticConfig(), verbose: bool = T
     if tmp.exists():
         shutil.rmtree(tmp)
     if verbose:
-        print(f"generating the synthetic default dataset into {out} (once)")
+        print(f"generating the synthetic default dataset into {out} (once; $DISTILLPOSE_CACHE sets the folder)")
     generate_dataset(tmp, cfg, verbose=verbose)
     atomic.write_text(tmp / COMPLETE_MARKER, "ok\n")
     tmp.rename(out)

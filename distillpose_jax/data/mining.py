@@ -20,7 +20,7 @@ import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from distillpose_jax import geometry as G
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets, pair_labels

@@ -34,7 +34,7 @@ import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from distillpose_jax import atomic
 from distillpose_jax import geometry as G

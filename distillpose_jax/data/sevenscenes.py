@@ -321,6 +321,9 @@ def list_scenes(root: str | os.PathLike) -> list[str]:
             raise DatasetError(f"{p}: has sequence folders but no {SPLIT_FILES['train']}; add the split files "
                                "or move the folder out of the dataset root")
     if not names:
+        if (root / SPLIT_FILES["train"]).is_file():
+            raise DatasetError(f"{root}: this is a scene folder, not a dataset root; use the parent folder "
+                               f"({root.resolve().parent}) and the scene's name selects it")
         raise DatasetError(f"{root}: no scene folders (subfolders with {SPLIT_FILES['train']}) found")
     return sorted(names, key=lambda n: (SCENES.index(n) if n in SCENES else len(SCENES), n))
 

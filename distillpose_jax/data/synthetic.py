@@ -29,7 +29,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from distillpose_jax import atomic
 from distillpose_jax.data.sevenscenes import (

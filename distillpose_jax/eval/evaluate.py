@@ -33,7 +33,7 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 from tensorboardX import SummaryWriter
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from distillpose_jax import atomic
 from distillpose_jax import geometry as G

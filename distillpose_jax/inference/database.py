@@ -11,7 +11,7 @@ from typing import Any, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from distillpose_jax import atomic, parallel
 from distillpose_jax import geometry as G

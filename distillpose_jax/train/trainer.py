@@ -16,7 +16,7 @@ from pathlib import Path
 import jax
 import numpy as np
 from tensorboardX import SummaryWriter
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from distillpose_jax import atomic, parallel
 from distillpose_jax.checkpoint import (
@@ -128,8 +128,9 @@ class Trainer:
 
     # ---------------------------------------------------------------- the loop
     def _say(self, msg: str) -> None:
-        if self.progress:
-            print(f"[{self.info['stage']}] {msg}", file=sys.stderr, flush=True)
+        if self.progress:  # through tqdm: on a terminal above the bar, in a file on a line of its own
+            tqdm.write(f"[{self.info['stage']}] {msg}", file=sys.stderr)
+            sys.stderr.flush()
 
     def _report_val(self, state, step: int, total: int, start_t: float, start_step: int, tb) -> dict:
         val = self.validate(state)
@@ -170,8 +171,9 @@ class Trainer:
         start_t, start_step = time.perf_counter(), step
         ran, val, stopped, warm_t = 0, None, None, time.perf_counter()
         eval_every = self.cfg.run.eval_every or max(total // 8, 1)
+        interactive = sys.stderr.isatty()  # into a file: a bar line every 30 s, not every step
         bar = tqdm(total=total, initial=step, desc=self.info["stage"], unit="step", disable=not self.progress,
-                   file=sys.stderr, leave=False)
+                   file=sys.stderr, leave=False, mininterval=0.1 if interactive else 30.0)
         try:
             while step < total:
                 epoch, in_epoch = self.sampler.position(step)

@@ -21,3 +21,4 @@ def test_localize_notebook_executes(finetuned, tmp_path, monkeypatch):
     nbclient.NotebookClient(nb, timeout=900, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
     out = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
     assert "database frames" in out and "median" in out and "retrieved neighbour alone" in out
+    assert "thumbnail floor:" in out

@@ -96,6 +96,10 @@ def test_empty_folder_is_a_clear_error(tmp_path):
         load_dataset(tmp_path)
     with pytest.raises(DatasetError, match="scene folder not found"):
         load_scene(tmp_path, "chess")
+    (tmp_path / "TrainSplit.txt").write_text("sequence1\n")  # --data ROOT/SCENE instead of ROOT
+    with pytest.raises(DatasetError, match=re.escape(f"{tmp_path}: this is a scene folder, not a dataset root; use the "
+                                                     f"parent folder ({tmp_path.resolve().parent})")):
+        load_dataset(tmp_path)
 
 
 @pytest.mark.parametrize("field,value,message", [
