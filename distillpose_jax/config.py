@@ -22,6 +22,7 @@ from pathlib import Path
 from distillpose_jax.auxiliary import AUX_NAMES
 from distillpose_jax.data.mining import CamNetConfig, NNNetPairConfig
 from distillpose_jax.data.synthetic import SyntheticConfig
+from distillpose_jax.errors import UserError
 
 OPTIMIZERS = ("adam", "sgd")
 PACKAGE_CONFIGS = Path(__file__).resolve().parent / "configs"
@@ -152,7 +153,7 @@ STAGE_KEYS = {
 }
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError):
     pass
 
 

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from distillpose_jax.errors import UserError
 from distillpose_jax.models import StageEncoder
 
 _BN_PARAM = {"scale": "weight", "bias": "bias"}
@@ -34,7 +35,7 @@ _SAFETENSORS_DTYPES = {"F32": np.float32, "F16": np.float16, "F64": np.float64, 
                        "BF16": None}
 
 
-class WeightImportError(ValueError):
+class WeightImportError(UserError):
     """The weight file does not fit the ResNet34 encoder; the message lists the keys."""
 
 

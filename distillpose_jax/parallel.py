@@ -21,7 +21,13 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from distillpose_jax.errors import UserError
+
 DATA_AXIS = "data"
+
+
+class DistributedSetupError(UserError):
+    """The multi-process environment variables are inconsistent."""
 
 
 def maybe_initialize_distributed() -> bool:
@@ -42,10 +48,10 @@ def maybe_initialize_distributed() -> bool:
         try:
             n, pid = int(env["JAX_NUM_PROCESSES"]), int(env.get("JAX_PROCESS_ID", ""))
         except ValueError:
-            raise ValueError(f"JAX_NUM_PROCESSES={env.get('JAX_NUM_PROCESSES')!r} and JAX_PROCESS_ID="
+            raise DistributedSetupError(f"JAX_NUM_PROCESSES={env.get('JAX_NUM_PROCESSES')!r} and JAX_PROCESS_ID="
                              f"{env.get('JAX_PROCESS_ID')!r} must both be integers (0 <= id < count)") from None
         if not 0 <= pid < n:
-            raise ValueError(f"JAX_PROCESS_ID={pid} is outside 0..{n - 1} (JAX_NUM_PROCESSES={n})")
+            raise DistributedSetupError(f"JAX_PROCESS_ID={pid} is outside 0..{n - 1} (JAX_NUM_PROCESSES={n})")
         jax.distributed.initialize(env["JAX_COORDINATOR_ADDRESS"], num_processes=n, process_id=pid)
     else:
         jax.distributed.initialize()

@@ -18,13 +18,12 @@ from distillpose_jax.config import (
     load_config,
     shipped_config_names,
 )
-from distillpose_jax.convert import WeightImportError
 from distillpose_jax.data.resolve import load_scenes
-from distillpose_jax.data.sevenscenes import DatasetError, data_fingerprint
-from distillpose_jax.inference import LocalizeError
+from distillpose_jax.data.sevenscenes import data_fingerprint
+from distillpose_jax.errors import UserError
 from distillpose_jax.interrupt import request_stop
 
-USER_ERRORS = (DatasetError, ConfigError, WeightImportError, LocalizeError)
+USER_ERRORS = (UserError,)  # every error a user can fix: distillpose_jax.errors
 # Optional dependencies (pyproject extras): a command that needs one says how to install it, in one line.
 OPTIONAL_MODULES = {"pycolmap": "pip install -e '.[colmap]'", "onnxruntime": "pip install -e '.[export]'",
                     "jax2onnx": "pip install -e '.[export]'", "onnx": "pip install -e '.[export]'",

@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from distillpose_jax import atomic, geometry
+from distillpose_jax.errors import UserError
 
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 DEPTH_INVALID = (0, 65535)
@@ -41,7 +42,7 @@ SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
 _FRAME_RE = re.compile(r"^frame-(\d+)\.color\.(png|jpg)$")
 
 
-class DatasetError(ValueError):
+class DatasetError(UserError):
     """A dataset file is missing or malformed; the message names the file."""
 
 

@@ -21,10 +21,11 @@ import numpy as np
 from distillpose_jax import checkpoint
 from distillpose_jax.data.defaults import cache_root
 from distillpose_jax.data.pipeline import resize_for_network
+from distillpose_jax.errors import UserError
 from distillpose_jax.models import DistilledModel, LayerwiseModel
 
 
-class LocalizeError(ValueError):
+class LocalizeError(UserError):
     """Bad query, database or model combination; the message says which and why."""
 
 
