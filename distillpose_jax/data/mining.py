@@ -23,8 +23,8 @@ import numpy as np
 from tqdm import tqdm
 
 from distillpose_jax import geometry as G
+from distillpose_jax.data.images import pad_rows
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets, pair_labels
-from distillpose_jax.data.pipeline import pad_rows
 from distillpose_jax.data.sevenscenes import DatasetError, Scene, load_depth
 
 

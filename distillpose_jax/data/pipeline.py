@@ -30,7 +30,6 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -39,13 +38,9 @@ from tqdm import tqdm
 from distillpose_jax import atomic
 from distillpose_jax import geometry as G
 from distillpose_jax.data.defaults import cache_root
+from distillpose_jax.data.images import network_images, pad_rows, resize_for_network  # noqa: F401 (also from here)
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets, pair_labels
 from distillpose_jax.data.sevenscenes import DatasetError, Frame, Scene, load_color
-
-
-def resize_for_network(rgb: np.ndarray, size: int) -> np.ndarray:
-    """The network's input contract: RGB uint8 resized to (size, size) with INTER_AREA (as cached for training)."""
-    return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
 
 
 def _file_stamp(path) -> str:
@@ -283,20 +278,6 @@ def checked_color(frame: Frame, sizes: dict | None) -> np.ndarray:
         raise DatasetError(f"{frame.color_path}: colour image is {img.shape[1]}x{img.shape[0]}, {whose} "
                            f"say {want[1]}x{want[0]}")
     return img
-
-
-def network_images(frames: Sequence[Frame], size: int, store: "ImageStore | None" = None) -> np.ndarray:
-    """(N, size, size, 3) uint8 network inputs of ``frames``: from ``store`` (the training's memory-mapped
-    cache) when it holds that size, else decoded and resized exactly as the cache does."""
-    if store is not None and store.size == size:
-        return np.asarray(store.images[store.frames_rows(frames)])
-    return np.stack([resize_for_network(load_color(f.color_path), size) for f in frames])
-
-
-def pad_rows(x: np.ndarray, n: int) -> np.ndarray:
-    """``x`` with its last row repeated up to ``n`` rows: every batch gets one fixed shape (one compilation)."""
-    x = np.asarray(x)
-    return x if len(x) >= n else np.concatenate([x, np.repeat(x[-1:], n - len(x), 0)])
 
 
 def padded_batches(n: int, batch_size: int):

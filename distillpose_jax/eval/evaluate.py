@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from distillpose_jax import atomic
 from distillpose_jax import geometry as G
-from distillpose_jax.data.pipeline import network_images, pad_rows
+from distillpose_jax.data.images import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import SCENES, Scene
 from distillpose_jax.eval.plots import (
     plot_cdfs,

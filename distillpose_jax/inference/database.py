@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from distillpose_jax import atomic, parallel
 from distillpose_jax import geometry as G
-from distillpose_jax.data.pipeline import network_images, pad_rows
+from distillpose_jax.data.images import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame
 from distillpose_jax.inference import confidence as CONF
 from distillpose_jax.inference.model import (

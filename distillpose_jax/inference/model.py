@@ -20,7 +20,7 @@ import numpy as np
 
 from distillpose_jax import checkpoint
 from distillpose_jax.data.defaults import cache_root
-from distillpose_jax.data.pipeline import resize_for_network
+from distillpose_jax.data.images import resize_for_network
 from distillpose_jax.errors import UserError
 from distillpose_jax.models import DistilledModel, LayerwiseModel
 
