@@ -24,12 +24,8 @@ from distillpose_jax.data.mining import bilateral_overlaps
 from distillpose_jax.data.pipeline import EpochSampler, PairSource
 from distillpose_jax.data.sevenscenes import SEVEN_SCENES_INTRINSICS
 from distillpose_jax.inference import Database, localize
-from distillpose_jax.inference.model import (
-    embed_map_fn,
-    ort_session,
-    random_model,
-    session_encoder,
-)
+from distillpose_jax.inference.model import embed_map_fn, random_model
+from distillpose_jax.inference.onnx import ort_session, session_encoder
 from distillpose_jax.inference.search import (
     nearest_neighbours_chunked,
     squared_distances,

@@ -18,12 +18,8 @@ from distillpose_jax import geometry as G
 from distillpose_jax.data.images import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame
 from distillpose_jax.inference import confidence as CONF
-from distillpose_jax.inference.model import (
-    LoadedModel,
-    LocalizeError,
-    onnx_file_encoder,
-    preprocess,
-)
+from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
+from distillpose_jax.inference.onnx import onnx_file_encoder
 
 DB_FORMAT = "distillpose-db-v1"
 # Range checks on load: a stage-1 descriptor is a mean of BatchNorm'd ReLU activations (units to hundreds), and a

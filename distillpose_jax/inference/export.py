@@ -28,37 +28,14 @@ from pathlib import Path
 import numpy as np
 
 from distillpose_jax import atomic
-from distillpose_jax.inference.model import (
-    LocalizeError,
+from distillpose_jax.inference.model import LocalizeError
+from distillpose_jax.inference.onnx import (
+    clean_onnx,
     onnx_file_encoder,
     onnx_fingerprint,
 )
 
 TOLERANCE = 1e-4
-
-
-FINGERPRINT_KEY = "distillpose_fingerprint"  # ONNX metadata_props: the model an exported file came from
-
-
-def clean_onnx(path: str | Path, fingerprint: str | None = None) -> None:
-    """Drop the exporter's intermediate shape annotations (``value_info``), record the model ``fingerprint`` in
-    the file's metadata (readers check it: ``model.onnx_file_encoder``), check the model fully, and save it in
-    place atomically.
-
-    jax2onnx annotates some NHWC intermediates with NCHW shapes, which ONNX Runtime reports on every session
-    ("Error merging shape info"); the graph itself is right, and without the annotations the checker's own
-    shape inference passes (``onnx.checker.check_model(full_check=True)``).
-    """
-    import onnx
-
-    path = Path(path)
-    m = onnx.load(str(path))
-    m.graph.ClearField("value_info")
-    if fingerprint is not None:
-        onnx.helper.set_model_props(m, {**{p.key: p.value for p in m.metadata_props}, FINGERPRINT_KEY: fingerprint})
-    onnx.checker.check_model(m, full_check=True)
-    with atomic.atomic_path(path) as tmp:
-        onnx.save(m, str(tmp))
 
 
 def export(model, out_dir: str | Path, check_images: np.ndarray | None = None) -> dict:

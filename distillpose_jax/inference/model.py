@@ -19,14 +19,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from distillpose_jax import checkpoint
-from distillpose_jax.data.defaults import cache_root
 from distillpose_jax.data.images import resize_for_network
-from distillpose_jax.errors import UserError
+from distillpose_jax.errors import LocalizeError  # noqa: F401 (inference.LocalizeError)
+from distillpose_jax.inference.onnx import cached_encoder_file, ort_session
 from distillpose_jax.models import DistilledModel, LayerwiseModel
-
-
-class LocalizeError(UserError):
-    """Bad query, database or model combination; the message says which and why."""
 
 
 @dataclasses.dataclass
@@ -83,28 +79,7 @@ class LoadedModel:
         Needs jax2onnx and onnxruntime (the ``export`` extra). Outputs match JAX within 1e-4 (tested).
         """
         if getattr(self, "_ort", None) is None:
-            path = cache_root() / "onnx" / f"{self.fingerprint}-L{self.layer}.onnx"
-            if not path.is_file():
-                from jax2onnx import to_onnx
-
-                path.parent.mkdir(parents=True, exist_ok=True)
-                m, v, layer = self.model, self.variables, self.layer
-                # Written under its final name in a side folder, then moved: a large model's external weights
-                # file is referenced by name from the .onnx, so it must never be renamed.
-                tmp_dir = path.parent / (path.stem + ".partial")
-                tmp = tmp_dir / path.name
-                tmp_dir.mkdir(parents=True, exist_ok=True)
-                to_onnx(lambda x: m.apply(v, x, layer, method=type(m).embed_at), [("B", self.image_size, self.image_size, 3)],
-                        return_mode="file", output_path=str(tmp), input_names=["images"], output_names=["descriptor"])
-                from distillpose_jax.inference.export import (
-                    clean_onnx,  # export imports this module
-                )
-
-                clean_onnx(tmp)
-                for f in sorted(tmp_dir.iterdir(), key=lambda f: f.name == path.name):  # the .onnx itself last
-                    f.rename(path.parent / f.name)
-                tmp_dir.rmdir()
-            object.__setattr__(self, "_ort", ort_session(path))
+            object.__setattr__(self, "_ort", ort_session(cached_encoder_file(self)))
         return self._ort
 
     def embed_onnx(self, images) -> np.ndarray:
@@ -113,49 +88,6 @@ class LoadedModel:
 
     def relative(self, f_db, f_q):
         return relative_fn(self.model, self.layer)(self.variables, f_db, f_q)
-
-
-def ort_session(model):
-    """An ONNX Runtime CPU session of a model file (or serialised bytes), errors only in its log."""
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.log_severity_level = 3
-    src = model if isinstance(model, bytes) else str(model)
-    return ort.InferenceSession(src, opts, providers=["CPUExecutionProvider"])
-
-
-def session_encoder(sess, chunk: int = 64):
-    """images (N, S, S, 3) -> descriptors (N, D) with an exported encoder's session, ``chunk`` images a run."""
-    def encode(x):
-        x = np.asarray(x, np.float32)
-        return np.concatenate([sess.run(None, {"images": x[i : i + chunk]})[0] for i in range(0, len(x), chunk)])
-
-    return encode
-
-
-def onnx_fingerprint(path: str | Path) -> str | None:
-    """The model fingerprint ``bin/export`` records in an ONNX file's metadata (None if it has none)."""
-    import onnx
-
-    m = onnx.load(str(path), load_external_data=False)
-    return {p.key: p.value for p in m.metadata_props}.get("distillpose_fingerprint")
-
-
-def onnx_file_encoder(path: str | Path, fingerprint: str | None = None):
-    """``session_encoder`` of an exported encoder file (``bin/export``, float32 or int8). With ``fingerprint``
-    (the model in use), a file exported from another model, or recording none, is refused."""
-    if not Path(path).is_file():
-        raise LocalizeError(f"{path}: encoder file not found (bin/export --int8 writes encoder.int8.onnx)")
-    if fingerprint is not None:
-        try:
-            found = onnx_fingerprint(path)
-        except Exception as e:  # noqa: BLE001 - protobuf errors: not an ONNX file
-            raise LocalizeError(f"{path}: not an ONNX model ({type(e).__name__})") from None
-        if found != fingerprint:
-            what = f"exported from model {found}" if found else "records no model fingerprint (exported before they were recorded?)"
-            raise LocalizeError(f"{path}: {what}, but the model in use is {fingerprint}; export it again with bin/export")
-    return session_encoder(ort_session(path))
 
 
 @functools.lru_cache(maxsize=None)

@@ -100,7 +100,8 @@ def test_int8_export_calibrates_on_the_scene_and_serves_both_paths(finetuned, tm
         build_database(model, scene.train, progress=False, encoder=str(tmp_path / "nope.onnx"))
     # provenance: the files record their model; another model's encoder is refused; a re-export without --int8
     # removes the previous model's int8 encoder
-    from distillpose_jax.inference.model import onnx_fingerprint, random_model
+    from distillpose_jax.inference.model import random_model
+    from distillpose_jax.inference.onnx import onnx_fingerprint
 
     assert onnx_fingerprint(out / "encoder.int8.onnx") == onnx_fingerprint(out / "head.onnx") == model.fingerprint
     other = random_model("distilled", model.image_size, seed=7)
