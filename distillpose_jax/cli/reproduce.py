@@ -22,7 +22,8 @@ from distillpose_jax.checkpoint import default_workdir, run_name, variant
 from distillpose_jax.cli.common import add_config_flags, command, config_from_flags
 from distillpose_jax.config import AuxConfig, Config, ConfigError
 from distillpose_jax.data.pipeline import ImageStore
-from distillpose_jax.data.resolve import load_scenes
+from distillpose_jax.data.mining import mine_camnet_quadruplets
+from distillpose_jax.data.resolve import holdout_view, load_scenes
 from distillpose_jax.eval.evaluate import (
     evaluate_ensemble,
     evaluate_model,
@@ -50,6 +51,31 @@ def select_variants(spec: str | None) -> list[AuxConfig]:
     if unknown:
         raise ConfigError(f"--variants: unknown {', '.join(unknown)}; choose from {', '.join(names)}")
     return [v for n, v in names.items() if n in wanted or n.removeprefix("PL+") in wanted]
+
+
+def check_finetuning_data(scenes, cfg: Config) -> None:
+    """Refuse, before any training, a study whose fine-tuning would stop for lack of CamNet quadruplets: mine
+    them once as the stage will (seconds; the stage mines them again into its workdir) and compare the count
+    with one batch. Says first when frames assume a depth."""
+    for sc in scenes.values():
+        missing = sum(f.depth_path is None for f in sc.train)
+        if missing:
+            print(f"note: {sc.name}: {missing} of {len(sc.train)} training frames have no depth; their pairs and "
+                  f"quadruplets come from poses with an assumed depth of {cfg.camnet.assumed_depth_m} m", file=sys.stderr)
+    if cfg.data.quadruplets:
+        return
+    quads, _ = mine_camnet_quadruplets(holdout_view(scenes, cfg.data.holdout_fraction), cfg.camnet, progress=False)
+    if len(quads) < cfg.finetune.batch_size:
+        depth_hint = (f"; without depth, set camnet.assumed_depth_m to the capture's distance from camera to "
+                      f"subject (now {cfg.camnet.assumed_depth_m:g})"
+                      if any(f.depth_path is None for sc in scenes.values() for f in sc.train) else "")
+        raise ConfigError(f"{root_of(scenes)}: CamNet mining finds {len(quads)} quadruplets, fewer than one fine-tuning "
+                          f"batch of {cfg.finetune.batch_size}, so this study would stop after pretraining; lower "
+                          f"finetune.batch_size, relax the camnet.* overlap thresholds or add frames{depth_hint}")
+
+
+def root_of(scenes) -> str:
+    return str(Path(next(iter(scenes.values())).root).parent)
 
 
 def pretrain_stage(cfg: Config, out: Path, timed) -> tuple[Path, list[Path]]:
@@ -104,11 +130,7 @@ def main(argv=None) -> None:
         return result
 
     root, scenes = timed("data", lambda: load_scenes(cfg.data))
-    for sc in scenes.values():  # said once, before the long work; mining says it again per list
-        missing = sum(f.depth_path is None for f in sc.train)
-        if missing:
-            print(f"note: {sc.name}: {missing} of {len(sc.train)} training frames have no depth; their pairs and "
-                  f"quadruplets come from poses with an assumed depth of {cfg.camnet.assumed_depth_m} m", file=sys.stderr)
+    timed("checking that fine-tuning will have quadruplets", lambda: check_finetuning_data(scenes, cfg))
     n_seeds = cfg.run.pretrain_seeds
     seeds = f" x {n_seeds} seeds" if n_seeds > 1 else ""
     per_variant = n_seeds if cfg.run.ensemble else 1

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import re
 import shutil
 
 import jax
@@ -272,3 +273,17 @@ def test_a_missing_optional_dependency_is_one_line_naming_its_extra(capsys):
 
     with pytest.raises(ModuleNotFoundError):  # a missing required module is a real bug: its traceback stays
         run(needs_other)
+
+
+def test_a_study_without_enough_quadruplets_is_refused_before_pretraining(tiny_synthetic, tmp_path):
+    from distillpose_jax.cli.reproduce import check_finetuning_data
+    from distillpose_jax.config import apply_overrides, load_config
+
+    scenes = load_dataset(tiny_synthetic)
+    cfg = load_config("tiny")
+    check_finetuning_data(scenes, cfg)  # enough: nothing to refuse
+    strict = apply_overrides(cfg, ["camnet.hard_max_overlap=0.02", "camnet.adapt=false"])  # no hard partner anywhere
+    with pytest.raises(ConfigError, match=re.escape(f"{tiny_synthetic}: CamNet mining finds 0 quadruplets, fewer than "
+                                                    "one fine-tuning batch of 4, so this study would stop after "
+                                                    "pretraining")):
+        check_finetuning_data(scenes, strict)
