@@ -23,7 +23,6 @@ from distillpose_jax.data.sevenscenes import data_fingerprint
 from distillpose_jax.errors import UserError
 from distillpose_jax.interrupt import request_stop
 
-USER_ERRORS = (UserError,)  # every error a user can fix: distillpose_jax.errors
 # Optional dependencies (pyproject extras): a command that needs one says how to install it, in one line.
 OPTIONAL_MODULES = {"pycolmap": "pip install -e '.[colmap]'", "onnxruntime": "pip install -e '.[export]'",
                     "jax2onnx": "pip install -e '.[export]'", "onnx": "pip install -e '.[export]'",
@@ -36,7 +35,7 @@ def run(main, argv=None) -> None:
     previous = signal.signal(signal.SIGTERM, _sigterm)
     try:
         main(argv)
-    except USER_ERRORS as e:
+    except UserError as e:  # every error a user can fix (distillpose_jax.errors)
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
     except ModuleNotFoundError as e:

@@ -53,15 +53,10 @@ def select_variants(spec: str | None) -> list[AuxConfig]:
     return [v for n, v in names.items() if n in wanted or n.removeprefix("PL+") in wanted]
 
 
-def check_finetuning_data(scenes, cfg: Config) -> None:
+def check_finetuning_data(root, scenes, cfg: Config) -> None:
     """Refuse, before any training, a study whose fine-tuning would stop for lack of CamNet quadruplets: mine
     them once as the stage will (seconds; the stage mines them again into its workdir) and compare the count
-    with one batch. Says first when frames assume a depth."""
-    for sc in scenes.values():
-        missing = sum(f.depth_path is None for f in sc.train)
-        if missing:
-            print(f"note: {sc.name}: {missing} of {len(sc.train)} training frames have no depth; their pairs and "
-                  f"quadruplets come from poses with an assumed depth of {cfg.camnet.assumed_depth_m} m", file=sys.stderr)
+    with one batch. Mining says, before the long work, when frames assume a depth."""
     if cfg.data.quadruplets:
         return
     quads, _ = mine_camnet_quadruplets(holdout_view(scenes, cfg.data.holdout_fraction), cfg.camnet, progress=False)
@@ -69,13 +64,9 @@ def check_finetuning_data(scenes, cfg: Config) -> None:
         depth_hint = (f"; without depth, set camnet.assumed_depth_m to the capture's distance from camera to "
                       f"subject (now {cfg.camnet.assumed_depth_m:g})"
                       if any(f.depth_path is None for sc in scenes.values() for f in sc.train) else "")
-        raise ConfigError(f"{root_of(scenes)}: CamNet mining finds {len(quads)} quadruplets, fewer than one fine-tuning "
+        raise ConfigError(f"{root}: CamNet mining finds {len(quads)} quadruplets, fewer than one fine-tuning "
                           f"batch of {cfg.finetune.batch_size}, so this study would stop after pretraining; lower "
                           f"finetune.batch_size, relax the camnet.* overlap thresholds or add frames{depth_hint}")
-
-
-def root_of(scenes) -> str:
-    return str(Path(next(iter(scenes.values())).root).parent)
 
 
 def pretrain_stage(cfg: Config, out: Path, timed) -> tuple[Path, list[Path]]:
@@ -130,7 +121,7 @@ def main(argv=None) -> None:
         return result
 
     root, scenes = timed("data", lambda: load_scenes(cfg.data))
-    timed("checking that fine-tuning will have quadruplets", lambda: check_finetuning_data(scenes, cfg))
+    timed("checking that fine-tuning will have quadruplets", lambda: check_finetuning_data(root, scenes, cfg))
     n_seeds = cfg.run.pretrain_seeds
     seeds = f" x {n_seeds} seeds" if n_seeds > 1 else ""
     per_variant = n_seeds if cfg.run.ensemble else 1

@@ -32,6 +32,7 @@ what it converted, the convention change it applied and every frame it skipped w
 
 from __future__ import annotations
 
+import collections
 import json
 import shutil
 from pathlib import Path
@@ -167,10 +168,8 @@ def _write_scene(out: Path, frames: list, cameras: dict, test_every: int, sparse
         raise DatasetError(f"--test-every must be >= 2 (every N-th frame becomes a query), got {test_every}")
     if not frames:
         raise DatasetError(f"{out}: no frame to write")
-    counts = {}
-    for *_, key in frames:
-        counts[key] = counts.get(key, 0) + 1
-    scene_intr = cameras[max(counts, key=counts.get)][0]
+    counts = collections.Counter(key for *_, key in frames)
+    scene_intr = cameras[counts.most_common(1)[0][0]][0]
     seqs = {"seq-01": [], "seq-02": []}
     for k, fr in enumerate(frames):
         seqs["seq-02" if k % test_every == test_every - 1 else "seq-01"].append(fr)
@@ -276,7 +275,7 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, sc
         raise DatasetError(f"{tf}: expected a JSON object with a 'frames' list")
     entries = meta["frames"]
     depth_scale = _json_number(meta.get("depth_unit_scale_factor", 1e-3), f"{tf}: depth_unit_scale_factor")
-    frames, skipped, cameras, undistorters = [], [], {}, {}
+    frames, skipped, cameras = [], [], {}
     for k, fr in enumerate(entries):
         if not isinstance(fr, dict):
             raise DatasetError(f"{tf}: frame {k} must be a JSON object, got {type(fr).__name__}")
@@ -316,7 +315,6 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, sc
                 und = Undistorter(model, this.K, dict(key[2]), (this.width, this.height))
                 K = und.K
                 pinhole = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), this.width, this.height)
-                undistorters[key] = (model, key[2], pinhole)
             else:
                 und, pinhole = None, this
             cameras[key] = (pinhole, und)
@@ -338,10 +336,11 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, sc
     if not frames:
         raise DatasetError(f"{tf}: no frame could be imported; skipped: {skipped[:3]}")
     counts = _write_scene(out, frames, cameras, test_every)
+    distorted = [(model, co, pinhole) for (_, model, co), (pinhole, und) in cameras.items() if und is not None]
     note = "".join(f"; {model} distortion ({', '.join(f'{c}={v:g}' for c, v in co)}) removed by OpenCV: pinhole "
-                   f"fx={p.fx:.2f} fy={p.fy:.2f} cx={p.cx:.2f} cy={p.cy:.2f}" for model, co, p in list(undistorters.values())[:3])
-    if len(undistorters) > 3:
-        note += f"; and {len(undistorters) - 3} more distorted cameras"
+                   f"fx={p.fx:.2f} fy={p.fy:.2f} cx={p.cx:.2f} cy={p.cy:.2f}" for model, co, p in distorted[:3])
+    if len(distorted) > 3:
+        note += f"; and {len(distorted) - 3} more distorted cameras"
     if counts["frames_with_own_camera"]:
         note += (f"; {counts['cameras']} cameras: {counts['frames_with_own_camera']} frames carry their own "
                  "(frame-XXXXXX.intrinsics.json)")

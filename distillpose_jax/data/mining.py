@@ -201,11 +201,9 @@ def _candidate_stats(scene: Scene, depths: np.ndarray, rng: np.random.Generator,
                       disable=not progress, file=sys.stderr):
         idx = np.arange(start, min(start + chunk, n))
         pad = pad_rows(idx, chunk)  # fixed shape: one compilation
-        if per_frame:
-            a, b = bilateral_overlaps(anchor_depths[pad], a_poses[pad], depths[cand[pad]], poses[cand[pad]], K, size,
-                                      stride, a_Ks[pad], Ks[cand[pad]])
-        else:
-            a, b = bilateral_overlaps(anchor_depths[pad], a_poses[pad], depths[cand[pad]], poses[cand[pad]], K, size, stride)
+        own_K = (a_Ks[pad], Ks[cand[pad]]) if per_frame else (None, None)  # None: the scene's K for every frame
+        a, b = bilateral_overlaps(anchor_depths[pad], a_poses[pad], depths[cand[pad]], poses[cand[pad]], K, size, stride,
+                                  *own_K)
         th1[idx], th2[idx] = np.asarray(a)[: len(idx)], np.asarray(b)[: len(idx)]
     rot = np.asarray(G.rotation_error_deg(a_quats[:, None], quats[cand]))
     trans = np.linalg.norm(a_poses[:, None, :3, 3] - poses[cand][..., :3, 3], axis=-1)

@@ -113,7 +113,7 @@ class Trainer:
         meta = {"step": step, "epoch": epoch, "step_in_epoch": in_epoch, **self.info_meta(), **extra}
         try:
             save_checkpoint(mgr, step, state, meta)
-        except (FileNotFoundError, OSError):  # removed in the middle of the save: say so, not the library's error
+        except OSError:  # removed in the middle of the save: say so, not the library's error
             self._check_workdir()
             raise
 

@@ -281,9 +281,9 @@ def test_a_study_without_enough_quadruplets_is_refused_before_pretraining(tiny_s
 
     scenes = load_dataset(tiny_synthetic)
     cfg = load_config("tiny")
-    check_finetuning_data(scenes, cfg)  # enough: nothing to refuse
+    check_finetuning_data(tiny_synthetic, scenes, cfg)  # enough: nothing to refuse
     strict = apply_overrides(cfg, ["camnet.hard_max_overlap=0.02", "camnet.adapt=false"])  # no hard partner anywhere
     with pytest.raises(ConfigError, match=re.escape(f"{tiny_synthetic}: CamNet mining finds 0 quadruplets, fewer than "
                                                     "one fine-tuning batch of 4, so this study would stop after "
                                                     "pretraining")):
-        check_finetuning_data(scenes, strict)
+        check_finetuning_data(tiny_synthetic, scenes, strict)
