@@ -41,13 +41,17 @@ def make_optimizer(opt_cfg, has_log_vars: bool = False) -> optax.GradientTransfo
     parts = []
     if opt_cfg.grad_clip:
         parts.append(optax.clip_by_global_norm(opt_cfg.grad_clip))
-    if opt_cfg.weight_decay:
-        mask = lambda p: {k: jax.tree_util.tree_map(lambda _: k != "log_vars", v) for k, v in p.items()}  # noqa: E731
-        parts.append(optax.add_decayed_weights(opt_cfg.weight_decay, mask=mask))
+    if not opt_cfg.weight_decay:
+        parts.append(optax.adam(lr) if opt_cfg.optimizer == "adam" else optax.sgd(lr, momentum=opt_cfg.momentum or None))
+        return optax.chain(*parts)
+    # Decoupled (AdamW / SGDW, Loshchilov & Hutter): the decay is added after Adam's scaling, so every weight
+    # shrinks by lr * weight_decay * w a step whatever its gradient statistics.
+    mask = lambda p: {k: jax.tree_util.tree_map(lambda _: k != "log_vars", v) for k, v in p.items()}  # noqa: E731
     if opt_cfg.optimizer == "adam":
-        parts.append(optax.adam(lr))
-    else:
-        parts.append(optax.sgd(lr, momentum=opt_cfg.momentum or None))
+        parts.append(optax.scale_by_adam())
+    elif opt_cfg.momentum:
+        parts.append(optax.trace(decay=opt_cfg.momentum))
+    parts += [optax.add_decayed_weights(opt_cfg.weight_decay, mask=mask), optax.scale_by_learning_rate(lr)]
     return optax.chain(*parts)
 
 

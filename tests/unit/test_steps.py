@@ -166,3 +166,18 @@ def test_sharded_step_on_four_devices_equals_single_device():
     r = subprocess.run([sys.executable, "-c", FOUR_DEVICES], capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.startswith("OK")
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "sgd"])
+def test_weight_decay_is_decoupled_and_skips_the_log_variances(optimizer):
+    # One step by hand: Adam's first step moves each weight by lr * g / (|g| + eps); the decay then adds
+    # lr * wd * w whatever the gradient (coupled L2 would go through Adam's normalisation instead).
+    lr, wd = 0.1, 0.5
+    params = {"model": {"w": jnp.array([1.0, -2.0, 3.0])}, "log_vars": {"pose": jnp.array(1.0)}}
+    grads = {"model": {"w": jnp.array([0.5, 0.0, -1.0])}, "log_vars": {"pose": jnp.array(0.0)}}
+    tx = S.make_optimizer(OptimConfig(optimizer=optimizer, lr=lr, momentum=0.9, weight_decay=wd))
+    upd, _ = tx.update(grads, tx.init(params), params)
+    g, w = np.asarray(grads["model"]["w"]), np.asarray(params["model"]["w"])
+    step = g / (np.abs(g) + 1e-8) if optimizer == "adam" else g
+    np.testing.assert_allclose(np.asarray(upd["model"]["w"]), -lr * (step + wd * w), rtol=1e-5, atol=1e-6)
+    assert float(upd["log_vars"]["pose"]) == 0.0
