@@ -1,4 +1,4 @@
-"""``bin/evaluate``: the paper's two tables for trained workdirs."""
+"""``bin/evaluate``: the paper's two tables for trained workdirs (rows from ``study.evaluation_rows``)."""
 
 from __future__ import annotations
 
@@ -7,13 +7,9 @@ import sys
 
 from distillpose_jax.cli.common import check_output_file, command, scenes_for
 from distillpose_jax.data.pipeline import ImageStore
-from distillpose_jax.eval.evaluate import (
-    evaluate_ensemble,
-    evaluate_model,
-    evaluate_thumbnail,
-    run_evaluation,
-)
-from distillpose_jax.inference import LocalizeError, load_model
+from distillpose_jax.eval.evaluate import run_evaluation
+from distillpose_jax.inference import LocalizeError
+from distillpose_jax.study import evaluation_rows
 
 
 def main(argv=None) -> None:
@@ -49,15 +45,6 @@ def main(argv=None) -> None:
         raise SystemExit("evaluate: give --finetune WORKDIR ..., --pretrain WORKDIR and/or --ensemble WORKDIR ...")
     root, scenes, cfg = scenes_for(first, args.data, args.scenes)
 
-    store = ImageStore(scenes, cfg.data.image_size)  # decoded once, shared by every row
-    rows = []
-    if args.pretrain:
-        if not args.no_nnnet:
-            rows.append(("nnnet", lambda: evaluate_model(load_model(args.pretrain, 4), scenes, "nnnet", args.batch_size,
-                                                          name="NN-Net (ours)", store=store)))
-        for layer in [int(x) for x in args.layer.split(",") if x]:
-            rows.append((f"L{layer}", lambda layer=layer: evaluate_model(load_model(args.pretrain, layer), scenes,
-                                                                        batch_size=args.batch_size, store=store)))
     for name, value in (("--head-step", args.head_step), ("--gate", args.gate)):
         if value is not None and not 0.0 <= value <= 1.0:
             raise LocalizeError(f"{name} must be in [0, 1], got {value}")
@@ -65,15 +52,10 @@ def main(argv=None) -> None:
         raise LocalizeError(f"--top-k must be >= 1, got {args.top_k}")
     extras = [kw for kw, v in (({"head_step": args.head_step}, args.head_step), ({"gate": args.gate}, args.gate),
                                ({"top_k": args.top_k}, args.top_k)) if v is not None]
-    for wd in args.finetune:
-        rows.append((wd, lambda wd=wd: evaluate_model(load_model(wd), scenes, batch_size=args.batch_size, store=store)))
-        rows += [(wd, lambda wd=wd, kw=kw: evaluate_model(load_model(wd), scenes, batch_size=args.batch_size, store=store,
-                                                          **kw)) for kw in extras]
-    for group in args.ensemble:
-        rows.append((",".join(group), lambda group=group: evaluate_ensemble([load_model(wd) for wd in group], scenes,
-                                                                          batch_size=args.batch_size, store=store)))
-    if not args.no_thumbnail:
-        rows.append(("thumb", lambda: evaluate_thumbnail(scenes, store.size, store)))
+    store = ImageStore(scenes, cfg.data.image_size)  # decoded once, shared by every row
+    rows = evaluation_rows(scenes, store, pretrain=args.pretrain, layers=[int(x) for x in args.layer.split(",") if x],
+                           nnnet=not args.no_nnnet, finetune=[(wd, kw) for wd in args.finetune for kw in [{}] + extras],
+                           ensembles=args.ensemble, thumbnail=not args.no_thumbnail, batch_size=args.batch_size)
     md, _ = run_evaluation(rows, scenes, str(root), args.json, args.plots, args.tensorboard)
     print(md)
     if args.json:

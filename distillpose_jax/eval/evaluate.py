@@ -286,8 +286,12 @@ def write_tensorboard(rows: list[RowResult], tb_dir: str | Path, plot_dir: str |
 def run_evaluation(rows_spec: list[tuple[str, Callable[[], RowResult]]], scenes: dict[str, Scene], root: str,
                    json_path: str | None = None, plot_dir: str | None = None,
                    tb_dir: str | None = None) -> tuple[str, list[RowResult]]:
-    """Evaluate every row; write the Markdown tables (returned), the JSON, the plots and TensorBoard events."""
-    rows = [fn() for _, fn in rows_spec]
+    """Evaluate every (label, thunk) row in order, naming each on stderr as it starts; write the Markdown tables
+    (returned), the JSON, the plots and TensorBoard events."""
+    rows = []
+    for i, (label, fn) in enumerate(rows_spec):
+        print(f"row {i + 1}/{len(rows_spec)}: {label}", file=sys.stderr)
+        rows.append(fn())
     md = markdown_tables(rows, with_paper=is_seven_scenes(scenes))
     if json_path:
         doc = {"dataset": str(root), "scenes": list(rows[0].scenes) if rows else [], "rows": [r.to_json() for r in rows]}

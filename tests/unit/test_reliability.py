@@ -276,7 +276,7 @@ def test_a_missing_optional_dependency_is_one_line_naming_its_extra(capsys):
 
 
 def test_a_study_without_enough_quadruplets_is_refused_before_pretraining(tiny_synthetic, tmp_path):
-    from distillpose_jax.cli.reproduce import check_finetuning_data
+    from distillpose_jax.study import check_finetuning_data
     from distillpose_jax.config import apply_overrides, load_config
 
     scenes = load_dataset(tiny_synthetic)

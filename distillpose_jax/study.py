@@ -1,0 +1,173 @@
+"""The study as a library step: data -> pretraining -> fine-tuning of every variant -> every row evaluated.
+
+``run_study(cfg, out, variants)`` is what ``bin/reproduce`` runs (hloc-style: the command only parses flags);
+``evaluation_rows`` builds the rows that both ``bin/reproduce`` and ``bin/evaluate`` evaluate. Each training
+stage lives in its own workdir under ``out`` and resumes from its checkpoints, so a finished stage costs only a
+check and an interrupted study continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+from distillpose_jax import atomic
+from distillpose_jax.checkpoint import default_workdir, run_name, variant
+from distillpose_jax.config import AuxConfig, Config, ConfigError
+from distillpose_jax.data.mining import mine_camnet_quadruplets
+from distillpose_jax.data.pipeline import ImageStore
+from distillpose_jax.data.resolve import holdout_view, load_scenes
+from distillpose_jax.eval.evaluate import RowResult, evaluate_ensemble, evaluate_model, evaluate_thumbnail, run_evaluation
+from distillpose_jax.inference import load_model
+from distillpose_jax.train import run_finetune, run_pretrain, select_pretrain
+
+# The paper's fine-tuned rows: plain PL, then every auxiliary loss with and without H (ATL, FTL without).
+VARIANTS = [AuxConfig()] + [AuxConfig(a, h) for a in ("EA", "EF", "PA", "PF") for h in (False, True)] + \
+    [AuxConfig("ATL"), AuxConfig("FTL")]
+
+EXTRA_ROWS_FOR = AuxConfig("PA", True)  # 'L1 (PL+PA+H)' gets the extra rows (cfg.localize)
+
+
+def select_variants(spec: str | None) -> list[AuxConfig]:
+    """``--variants PL,PA+H,ATL`` (with or without the 'PL+' prefix) -> their AuxConfigs, in the paper's order."""
+    if not spec:
+        return VARIANTS
+    wanted = {w.strip() for w in spec.split(",") if w.strip()}
+    names = {variant(Config(aux=v)): v for v in VARIANTS}
+    unknown = sorted(w for w in wanted if w not in names and "PL+" + w not in names)
+    if unknown:
+        raise ConfigError(f"--variants: unknown {', '.join(unknown)}; choose from {', '.join(names)}")
+    return [v for n, v in names.items() if n in wanted or n.removeprefix("PL+") in wanted]
+
+
+def check_finetuning_data(root, scenes, cfg: Config) -> None:
+    """Refuse, before any training, a study whose fine-tuning would stop for lack of CamNet quadruplets: mine
+    them once as the stage will (seconds; the stage mines them again into its workdir) and compare the count
+    with one batch. Mining says, before the long work, when frames assume a depth."""
+    if cfg.data.quadruplets:
+        return
+    quads, _ = mine_camnet_quadruplets(holdout_view(scenes, cfg.data.holdout_fraction), cfg.camnet, progress=False)
+    if len(quads) < cfg.finetune.batch_size:
+        depth_hint = (f"; without depth, set camnet.assumed_depth_m to the capture's distance from camera to "
+                      f"subject (now {cfg.camnet.assumed_depth_m:g})"
+                      if any(f.depth_path is None for sc in scenes.values() for f in sc.train) else "")
+        raise ConfigError(f"{root}: CamNet mining finds {len(quads)} quadruplets, fewer than one fine-tuning "
+                          f"batch of {cfg.finetune.batch_size}, so this study would stop after pretraining; lower "
+                          f"finetune.batch_size, relax the camnet.* overlap thresholds or add frames{depth_hint}")
+
+
+def pretrain_stage(cfg: Config, out: Path, timed) -> tuple[Path, list[Path]]:
+    """(the workdir the paper's rows fine-tune from, every pretraining workdir).
+
+    ``out/pretrain``; with ``run.pretrain_seeds = n > 1``, ``out/pretrain-seed{s}`` for n seeds, and the paper's
+    rows use the one whose P1 scores best on the held-out validation pairs (``out/pretrain_selection.json`` has
+    every score), or, for an ensemble without held-out frames, the first seed.
+    """
+    n = cfg.run.pretrain_seeds
+    if n == 1:
+        timed("pretrain", lambda: run_pretrain(cfg, out / "pretrain"))
+        return out / "pretrain", [out / "pretrain"]
+    dirs = []
+    for seed in range(cfg.run.seed, cfg.run.seed + n):
+        scfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, seed=seed, pretrain_seeds=1, ensemble=False))
+        dirs.append(out / f"pretrain-seed{seed}")
+        timed(f"pretrain seed {seed}", lambda scfg=scfg, wd=dirs[-1]: run_pretrain(scfg, wd))
+    if cfg.data.holdout_fraction == 0:  # an ensemble (validated): no selection on test frames
+        print(f"ensemble of {n} pretraining seeds; the paper's rows fine-tune from {dirs[0].name}", file=sys.stderr)
+        return dirs[0], dirs
+    best, scores = select_pretrain(dirs)
+    atomic.write_json(out / "pretrain_selection.json", {"selected": str(best), "by": "P1 validation score "
+                      "t/0.1m + r/10deg, lower is better", "runs": scores}, indent=1)
+    print("pretraining seeds, P1 on the held-out validation pairs: " + "; ".join(
+        f"{Path(s['workdir']).name} {s['t_median_m']:.3f} m {s['r_median_deg']:.2f} deg (score {s['score']:.2f})"
+        for s in scores) + f"; fine-tuning from {best.name}", file=sys.stderr)
+    return best, dirs
+
+
+def evaluation_rows(scenes, store: ImageStore, *, pretrain=None, layers: Sequence[int] = (4, 3, 2, 1),
+                    nnnet: bool = True, finetune: Sequence[tuple[str | Path, dict]] = (),
+                    ensembles: Sequence[Sequence[str | Path]] = (), thumbnail: bool = True,
+                    batch_size: int = 32) -> list[tuple[str, Callable[[], RowResult]]]:
+    """The rows to evaluate, in table order, as (label, thunk): with ``pretrain`` the NN-Net baseline (when
+    ``nnnet``) and 'L4..L1 (PL)' for ``layers``; one row per ``(workdir, localize keywords)`` of ``finetune``
+    ({} is the workdir's own row, ``head_step`` / ``gate`` / ``top_k`` its extra rows); one per ensemble; the
+    thumbnail floor last. Models load when their row runs, so one row's weights are in memory at a time."""
+    rows = []
+    if pretrain is not None:
+        if nnnet:
+            rows.append(("nnnet", lambda: evaluate_model(load_model(pretrain, 4), scenes, "nnnet", batch_size,
+                                                          name="NN-Net (ours)", store=store)))
+        rows += [(f"L{layer}", lambda layer=layer: evaluate_model(load_model(pretrain, layer), scenes,
+                                                                 batch_size=batch_size, store=store)) for layer in layers]
+    rows += [(str(wd), lambda wd=wd, kw=kw: evaluate_model(load_model(wd), scenes, batch_size=batch_size, store=store, **kw))
+             for wd, kw in finetune]
+    rows += [(",".join(map(str, group)), lambda group=group: evaluate_ensemble([load_model(wd) for wd in group], scenes,
+                                                                             batch_size=batch_size, store=store))
+             for group in ensembles]
+    if thumbnail:
+        rows.append(("thumb", lambda: evaluate_thumbnail(scenes, store.size, store)))
+    return rows
+
+
+def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARIANTS, config_name: str = "") -> dict:
+    """Run (or resume) the whole study into ``out``: workdirs, ``tables.md``, ``results.json``, plots,
+    TensorBoard events and ``summary.json`` (returned, with the tables' Markdown under ``"markdown"``).
+
+    The rows: NN-Net (world frame only), L4..L1 (PL), every variant of ``variants``; for L1 (PL+PA+H) the extra
+    rows of ``cfg.localize`` (half step, gated, top-k fusion); with ``run.ensemble`` each variant's ensemble
+    over the pretraining seeds; the thumbnail floor.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+
+    def timed(name, fn):
+        t = time.perf_counter()
+        print(f"== {name}", file=sys.stderr)
+        result = fn()
+        timings[name] = round(time.perf_counter() - t, 1)
+        return result
+
+    root, scenes = timed("data", lambda: load_scenes(cfg.data))
+    timed("checking that fine-tuning will have quadruplets", lambda: check_finetuning_data(root, scenes, cfg))
+    n_seeds = cfg.run.pretrain_seeds
+    seeds = f" x {n_seeds} seeds" if n_seeds > 1 else ""
+    per_variant = n_seeds if cfg.run.ensemble else 1
+    n_rows = 5 + len(variants) * (2 if cfg.run.ensemble else 1) + 1 + 3 * (EXTRA_ROWS_FOR in variants)
+    print(f"plan: pretraining {cfg.pretrain.steps} steps{seeds}, then {len(variants) * per_variant} fine-tuning run(s) "
+          f"of {cfg.finetune.steps} steps each, then {n_rows} evaluated rows; every stage prints its ETA once it is "
+          "running", file=sys.stderr)
+    pre, pre_dirs = pretrain_stage(cfg, out, timed)
+    ft_dirs, ensembles = [], {}
+    for v in variants:
+        vcfg = dataclasses.replace(cfg, aux=v)
+        wd = default_workdir("finetune", vcfg, root=str(out))
+        timed(f"finetune {run_name(vcfg)}", lambda wd=wd, vcfg=vcfg: run_finetune(vcfg, wd, pre))
+        ft_dirs.append(wd)
+        if cfg.run.ensemble:  # the paper's row is the first member, the other seeds' runs follow in seed order
+            members = [wd]
+            for d in (d for d in pre_dirs if d != pre):
+                members.append(Path(f"{wd}-{d.name}"))
+                timed(f"finetune {run_name(vcfg)} ({d.name})", lambda d=d, m=members[-1], vcfg=vcfg: run_finetune(vcfg, m, d))
+            ensembles[run_name(vcfg)] = [str(m) for m in members]
+    store = ImageStore(scenes, cfg.data.image_size, progress=False)  # the training's image cache, shared by every row
+    # Extra rows, not the paper's method, for the design card's variant: half a head step, the confidence gate
+    # and the top-k fusion.
+    loc = cfg.localize
+    extras = [(wd, kw) for wd, v in zip(ft_dirs, variants) if v == EXTRA_ROWS_FOR
+              for kw in ({"head_step": loc.head_step}, {"gate": loc.gate}, {"top_k": loc.top_k})]
+    rows = evaluation_rows(scenes, store, pretrain=pre, nnnet=cfg.data.frame == "world",  # NN-Net triangulates world directions
+                           finetune=[(wd, {}) for wd in ft_dirs] + extras, ensembles=list(ensembles.values()))
+    md, _ = timed("evaluate", lambda: run_evaluation(rows, scenes, str(root), str(out / "results.json"), str(out / "plots"),
+                                                    str(out / "tb")))
+    label = "synthetic data" if not cfg.data.root else f"data: {root}"
+    atomic.write_text(out / "tables.md", f"Results on {label} (config {config_name}).\n\n{md}")
+    summary = {"config": config_name, "data": str(root), "timings_s": timings, "tables": str(out / "tables.md"),
+               "json": str(out / "results.json"), "plots": str(out / "plots"), "workdirs": [str(pre)] + [str(w) for w in ft_dirs],
+               "pretrain_selection": str(out / "pretrain_selection.json") if n_seeds > 1 and cfg.data.holdout_fraction > 0 else None,
+               "ensembles": ensembles}
+    atomic.write_json(out / "summary.json", summary, indent=1)
+    return {**summary, "markdown": md}
