@@ -8,6 +8,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "localize": "distillpose_jax.inference",
     "localize_batch": "distillpose_jax.inference",
+    "Localizer": "distillpose_jax.inference",
     "Database": "distillpose_jax.inference",
     "load_model": "distillpose_jax.inference",
     "build_database": "distillpose_jax.inference",

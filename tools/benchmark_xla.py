@@ -35,7 +35,7 @@ _CHILD = r'''
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
 import distillpose_jax.models as M
-from tools.benchmark import L1_GFLOP_224, median_time, jax_matmul_gflops
+from tools.bench_common import L1_GFLOP_224, jax_matmul_gflops, median_time
 from distillpose_jax.inference.model import random_model
 
 if sys.argv[1] == "im2col":  # the encoder's own patch-matmul lowering, for every convolution

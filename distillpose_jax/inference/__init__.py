@@ -2,6 +2,7 @@
 
 from distillpose_jax.inference.database import Database, Pose, build_database  # noqa: F401
 from distillpose_jax.inference.localize import (  # noqa: F401
+    Localizer,
     localize,
     localize_batch,
     localize_ensemble,

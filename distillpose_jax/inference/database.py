@@ -6,7 +6,7 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -49,7 +49,11 @@ class Pose:
 
 @dataclasses.dataclass
 class Database:
-    """Reference frames: descriptors (N, D), absolute poses (t, q), names, scene, and the model fingerprint."""
+    """Reference frames: descriptors (N, D), absolute poses (t, q), names, scene, and the model fingerprint.
+
+    Plain data: ``model`` is the model it was built or loaded with (checked then), so that ``localize(query,
+    db)`` needs no other argument; what runs on the device is a ``Localizer``'s.
+    """
 
     descriptors: np.ndarray
     t: np.ndarray
@@ -132,18 +136,17 @@ class Database:
         db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1),
                  calibration=cal, calibration_window=window)
         if model is not None:
-            db.attach(model, where=str(path))
-        return db
+            db.check_model(model, where=str(path))
+        return dataclasses.replace(db, model=model)
 
-    def attach(self, model: LoadedModel, where: str = "database") -> "Database":
+    def check_model(self, model: LoadedModel, where: str = "database") -> None:
+        """Refuse a model this database was not built by (descriptor size, then the weights' fingerprint)."""
         if self.descriptors.shape[1] != model.descriptor_dim:
             raise LocalizeError(f"{where}: descriptors are {self.descriptors.shape[1]}-d, the model's layer "
                                 f"{model.layer} gives {model.descriptor_dim}-d")
         if self.fingerprint != model.fingerprint:
             raise LocalizeError(f"{where}: built by model {self.fingerprint}, but the model in use is "
                                 f"{model.fingerprint} ({model.name}); rebuild it with bin/build-db")
-        self.model = model
-        return self
 
 
 def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequence[str] | None = None,
@@ -193,13 +196,18 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
 
 
 
-def device_arrays(db: Database):
-    """(descriptors, their squared norms, t, q, calibration distances) as device arrays, computed once per database."""
-    cache = getattr(db, "_device_arrays", None)
-    if cache is None:
-        desc = jnp.asarray(db.descriptors, jnp.float32)
-        cache = (desc, jnp.sum(desc * desc, -1), jnp.asarray(db.t, jnp.float32), jnp.asarray(db.q, jnp.float32),
-                 jnp.asarray(db.confidence_calibration(), jnp.float32))
-        object.__setattr__(db, "_device_arrays", cache)
-    return cache
+class DeviceArrays(NamedTuple):
+    """A database on the device, as the search and the head take it (``Localizer`` builds it once)."""
 
+    descriptors: jax.Array
+    squared_norms: jax.Array
+    t: jax.Array
+    q: jax.Array
+    calibration: jax.Array
+
+
+def device_arrays(db: Database) -> DeviceArrays:
+    """The database's descriptors, their squared norms, poses and calibration distances as device arrays."""
+    desc = jnp.asarray(db.descriptors, jnp.float32)
+    return DeviceArrays(desc, jnp.sum(desc * desc, -1), jnp.asarray(db.t, jnp.float32), jnp.asarray(db.q, jnp.float32),
+                        jnp.asarray(db.confidence_calibration(), jnp.float32))

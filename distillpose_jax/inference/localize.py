@@ -15,6 +15,7 @@ seeds make large and largely independent errors, so the mean is more reliable th
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +26,7 @@ from distillpose_jax.inference import confidence as CONF
 from distillpose_jax.inference.database import Database, Pose, device_arrays
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
 from distillpose_jax.inference.nnnet import localize_nnnet
+from distillpose_jax.inference.onnx import onnx_file_encoder
 from distillpose_jax.inference.search import nearest_neighbours
 
 
@@ -53,14 +55,82 @@ def _localize_fn(model, layer: int, frame: str, encode: bool = True, head_step: 
     return jax.jit(fn)
 
 
+class Localizer:
+    """A model and its database, set up once: the model checked against the database, the database's device
+    arrays (``database.device_arrays``) and, per variant, one jitted function (encode, search, head, compose).
+
+    ``Localizer(model, db)(query)`` is ``localize(query, db, model=model)`` without the per-call set-up: use it
+    for a stream of queries. ``method``, ``backend``, ``head_step``, ``gate`` and ``top_k`` are ``localize``'s.
+    """
+
+    def __init__(self, model: LoadedModel, db: Database):
+        if len(db) == 0:
+            raise LocalizeError("the database is empty")
+        db.check_model(model)
+        self.model, self.db = model, db
+        self.arrays = device_arrays(db)
+        self._file_encoders: dict[str, object] = {}
+
+    def encoder(self, backend: str):
+        """images -> query descriptors for ``backend`` (None for 'jax': the jitted function encodes)."""
+        if backend == "jax":
+            return None
+        if backend == "onnx":
+            return self.model.embed_onnx
+        if not isinstance(backend, (str, Path)) or not str(backend).endswith(".onnx"):
+            raise LocalizeError(f"backend must be 'jax', 'onnx' or the path of an exported encoder (.onnx), got {backend!r}")
+        if str(backend) not in self._file_encoders:  # one ONNX Runtime session per file, checked against the model
+            self._file_encoders[str(backend)] = onnx_file_encoder(backend, self.model.fingerprint)
+        return self._file_encoders[str(backend)]
+
+    def __call__(self, query, method: str = "distillpose", backend: str = "jax", head_step: float = 1.0,
+                 gate: float | None = None, top_k: int = 1) -> Pose:
+        model, db = self.model, self.db
+        single = np.asarray(query).ndim == 3
+        imgs = preprocess(query, model.image_size)
+        embed = self.encoder(backend)
+        head_step = float(head_step)
+        if not 0.0 <= head_step <= 1.0:
+            raise LocalizeError(f"head_step must be in [0, 1], got {head_step}")
+        if gate is not None and not 0.0 <= float(gate) <= 1.0:
+            raise LocalizeError(f"gate must be in [0, 1] (a confidence), got {gate}")
+        if isinstance(top_k, bool) or not isinstance(top_k, (int, np.integer)) or top_k < 1:
+            raise LocalizeError(f"top_k must be an integer >= 1, got {top_k!r}")
+        if method == "nnnet":
+            if head_step != 1.0 or gate is not None or top_k != 1:
+                raise LocalizeError("head_step, gate and top_k are variants of method 'distillpose', not of NN-Net's filtering")
+            out = localize_nnnet(imgs, db, model, self.arrays, embed=embed)
+        elif method == "distillpose":
+            fn = _localize_fn(model.model, model.layer, model.frame, embed is None, head_step,
+                              None if gate is None else float(gate), min(int(top_k), len(db)))
+            x = imgs if embed is None else np.asarray(embed(imgs), np.float32)
+            t, q, idx, dist, conf = (np.asarray(a) for a in fn(model.variables, x, *self.arrays))
+            out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx], conf)
+        else:
+            raise LocalizeError(f"method must be 'distillpose' or 'nnnet', got {method!r}")
+        bad = ~(np.all(np.isfinite(out.t), -1) & np.all(np.isfinite(out.q), -1))
+        if np.any(bad):
+            raise LocalizeError(f"{int(np.sum(bad))} of {len(out.t)} poses are not finite (query {int(np.argmax(bad))}): "
+                                "the model or the database is damaged")
+        if single:
+            out = Pose(out.t[0], out.q[0], out.index[0], out.name[0], out.distance[0], out.neighbour_t[0],
+                       out.neighbour_q[0], out.confidence[0])
+        return out
+
+
+_last: list[Localizer] = []  # the last (model, database) pair's Localizer: a loop of localize calls sets up once
+
+
 def localize(query, db: Database, method: str = "distillpose", model: LoadedModel | None = None,
              backend: str = "jax", head_step: float = 1.0, gate: float | None = None, top_k: int = 1) -> Pose:
-    """Absolute camera pose of one query (H, W, 3) or a stack (B, H, W, 3) against ``db``.
+    """Absolute camera pose of one query (H, W, 3) or a stack (B, H, W, 3) against ``db``, with ``model`` or
+    the model the database was built or loaded with (a thin wrapper of ``Localizer``).
 
     ``method='distillpose'`` (default): one neighbour, P_layer, no filtering.
     ``method='nnnet'``: NN-Net's 5 neighbours and pose filtering (use a layer-4 database of a pretrained model).
     ``backend='onnx'`` runs the encoder with ONNX Runtime (faster on CPU, see the benchmark) and the
-    search, head and composition in JAX (for either method); ``'jax'`` (default) is the reference.
+    search, head and composition in JAX (for either method); ``'jax'`` (default) is the reference; the path of
+    an encoder ``bin/export`` wrote (``encoder.int8.onnx``) runs that file (refused if exported from another model).
     Every pose carries ``confidence`` in [0, 1] (``inference.confidence``: how close the query lies to the
     database, against the database's own frames), computed in the same pass.
     Two extra variants, not the paper's method (``method='distillpose'`` only): ``head_step`` in [0, 1] applies
@@ -72,43 +142,11 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
     """
     model = model or db.model
     if model is None:
-        raise LocalizeError("the database has no model attached: Database.load(path, model) or build_database(model, ...)")
-    if len(db) == 0:
-        raise LocalizeError("the database is empty")
-    if db.model is not model:
-        db.attach(model)
-    single = np.asarray(query).ndim == 3
-    imgs = preprocess(query, model.image_size)
-    if backend not in ("jax", "onnx"):
-        raise LocalizeError(f"backend must be 'jax' or 'onnx', got {backend!r}")
-    head_step = float(head_step)
-    if not 0.0 <= head_step <= 1.0:
-        raise LocalizeError(f"head_step must be in [0, 1], got {head_step}")
-    if gate is not None and not 0.0 <= float(gate) <= 1.0:
-        raise LocalizeError(f"gate must be in [0, 1] (a confidence), got {gate}")
-    if isinstance(top_k, bool) or not isinstance(top_k, (int, np.integer)) or top_k < 1:
-        raise LocalizeError(f"top_k must be an integer >= 1, got {top_k!r}")
-    if method == "nnnet":
-        if head_step != 1.0 or gate is not None or top_k != 1:
-            raise LocalizeError("head_step, gate and top_k are variants of method 'distillpose', not of NN-Net's filtering")
-        out = localize_nnnet(imgs, db, model, backend=backend)
-    elif method == "distillpose":
-        encode = backend == "jax"
-        fn = _localize_fn(model.model, model.layer, model.frame, encode, head_step, None if gate is None else float(gate),
-                          min(int(top_k), len(db)))
-        x = imgs if encode else model.embed_onnx(imgs)
-        t, q, idx, dist, conf = (np.asarray(a) for a in fn(model.variables, x, *device_arrays(db)))
-        out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx], conf)
-    else:
-        raise LocalizeError(f"method must be 'distillpose' or 'nnnet', got {method!r}")
-    bad = ~(np.all(np.isfinite(out.t), -1) & np.all(np.isfinite(out.q), -1))
-    if np.any(bad):
-        raise LocalizeError(f"{int(np.sum(bad))} of {len(out.t)} poses are not finite (query {int(np.argmax(bad))}): the "
-                            "model or the database is damaged")
-    if single:
-        out = Pose(out.t[0], out.q[0], out.index[0], out.name[0], out.distance[0], out.neighbour_t[0], out.neighbour_q[0],
-                   out.confidence[0])
-    return out
+        raise LocalizeError("the database has no model: Database.load(path, model), build_database(model, ...) or "
+                            "localize(..., model=model)")
+    if not (_last and _last[0].model is model and _last[0].db is db):
+        _last[:] = [Localizer(model, db)]
+    return _last[0](query, method, backend, head_step, gate, top_k)
 
 
 def localize_batch(queries, db: Database, method: str = "distillpose", model: LoadedModel | None = None,

@@ -118,7 +118,7 @@ def load_model(workdir: str | Path, layer: int | None = None) -> LoadedModel:
     raw, _ = checkpoint.restore_raw(workdir)
     variables = {"params": raw["params"]["model"], "batch_stats": raw["batch_stats"]}
     if info["stage"] == "pretrain":
-        model = LayerwiseModel(head_hidden=(cfg.model.head_hidden,) * 4)
+        model = checkpoint.layerwise_model(cfg)
         kind, layer = "layerwise", layer or 1
         name = f"L{layer} (PL)"
     else:

@@ -24,7 +24,7 @@ import numpy as np
 
 from distillpose_jax import geometry as G
 from distillpose_jax.inference import confidence as CONF
-from distillpose_jax.inference.database import Pose, device_arrays
+from distillpose_jax.inference.database import DeviceArrays, Pose
 from distillpose_jax.inference.model import LocalizeError
 from distillpose_jax.inference.search import nearest_neighbours
 
@@ -142,19 +142,16 @@ def filter_poses(db_t, db_q, t_rel, q_rel):
     return t[0], q[0]
 
 
-def localize_nnnet(images: np.ndarray, db, model, k: int = K_NEIGHBOURS, backend: str = "jax"):
-    """Batched NN-Net localisation; ``model`` is a layerwise model at layer 4 (its descriptors fill ``db``).
-
-    ``backend='onnx'`` computes the query descriptors with ONNX Runtime, as DistillPose's fast path does.
+def localize_nnnet(images: np.ndarray, db, model, arrays: DeviceArrays, k: int = K_NEIGHBOURS, embed=None):
+    """Batched NN-Net localisation; ``model`` is a layerwise model at layer 4 (its descriptors fill ``db``,
+    on the device as ``arrays``). ``embed``: images -> descriptors (ONNX Runtime, as DistillPose's fast path
+    can use); default the model's JAX encoder.
     """
     if model.frame != "world":
         raise LocalizeError("NN-Net's filtering triangulates world-frame directions: use a world-frame model")
     k = min(k, len(db))
-    desc, desc_sq, _, _, cal = device_arrays(db)
-    if backend == "onnx":
-        f_q = jnp.asarray(model.embed_onnx(images))
-    else:
-        f_q = model.embed(images)
+    desc, desc_sq, _, _, cal = arrays
+    f_q = model.embed(images) if embed is None else jnp.asarray(embed(images), jnp.float32)
     idx, dist = (np.asarray(a) for a in nearest_neighbours(f_q, desc, desc_sq, k))
     b = len(images)
     f_db = desc[jnp.asarray(idx.reshape(-1))]

@@ -37,7 +37,7 @@ def test_gpu_section_skips_on_cpu_and_runs_small_when_forced():
 
 
 def test_gemm_peak_is_the_best_of_the_float32_backends():
-    from tools.benchmark import gemm_peaks
+    from tools.bench_common import gemm_peaks
 
     res = gemm_peaks(256)
     rates = {k: v for k, v in res["float32"].items() if isinstance(v, float)}

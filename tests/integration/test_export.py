@@ -96,6 +96,14 @@ def test_int8_export_calibrates_on_the_scene_and_serves_both_paths(finetuned, tm
     db8.save(tmp_path / "db8.npz")
     t, q, name = OnnxLocalizer(out, tmp_path / "db8.npz", "encoder.int8.onnx")(queries[0])
     assert np.isfinite(t).all() and abs(np.linalg.norm(q) - 1) < 1e-5 and name in db8.names
+    # localize with an exported encoder file as its backend: the int8 answer of the numpy deployment script,
+    # and the float32 file's answer equals backend 'onnx'
+    p8 = localize(queries[0], db8, backend=str(out / "encoder.int8.onnx"))
+    assert p8.name == name
+    np.testing.assert_allclose(p8.t, t, atol=1e-4)
+    f32, ort = localize(queries, db32, backend=str(out / "encoder.onnx")), localize(queries, db32, backend="onnx")
+    np.testing.assert_array_equal(f32.index, ort.index)
+    np.testing.assert_allclose(f32.t, ort.t, atol=1e-5)
     with pytest.raises(Exception, match="encoder file not found"):
         build_database(model, scene.train, progress=False, encoder=str(tmp_path / "nope.onnx"))
     # provenance: the files record their model; another model's encoder is refused; a re-export without --int8

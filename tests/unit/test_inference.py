@@ -1,5 +1,6 @@
 """Inference without training: random-weight models against slow references (seconds, no fixture runs)."""
 
+import dataclasses
 import itertools
 
 import chex
@@ -11,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from distillpose_jax import Database, build_database, localize
 from distillpose_jax import geometry as G
-from distillpose_jax.inference import LocalizeError
+from distillpose_jax.inference import LocalizeError, Localizer
 from distillpose_jax.inference.model import random_model
 from distillpose_jax.inference.nnnet import filter_poses, filter_poses_batch, filter_rotation, filter_translation
 from distillpose_jax.inference.search import nearest_neighbours, nearest_neighbours_chunked
@@ -71,6 +72,29 @@ def test_database_round_trip_and_mismatches(model, db, tmp_path):
         Database.load(tmp_path / "nan.npz")
     with pytest.raises(LocalizeError, match="not found"):
         Database.load(tmp_path / "missing.npz")
+
+
+def test_localizer_equals_localize_and_leaves_the_database_as_it_was(model, db, images):
+    loc = Localizer(model, db)
+    queries = images[32:37]
+    a, b = loc(queries, top_k=3), localize(queries, db, top_k=3)
+    for field in ("t", "q", "index", "distance", "confidence"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+    other = random_model("distilled", 32, seed=1)
+    other_db = build_database(other, images[:32], poses=(db.t, db.q), progress=False, batch_size=8)
+    p = localize(queries[0], other_db)
+    assert other_db.model is other and db.model is model  # no model is attached behind the caller's back
+    assert np.asarray(p.t).shape == (3,)
+    with pytest.raises(LocalizeError, match="built by model .* but the model in use is .* rebuild it with bin/build-db"):
+        Localizer(other, db)
+    with pytest.raises(LocalizeError, match="built by model"):
+        localize(queries[0], db, model=other)
+    with pytest.raises(LocalizeError, match="backend must be 'jax', 'onnx' or the path of an exported encoder"):
+        loc(queries[0], backend="tpu")
+    with pytest.raises(LocalizeError, match="encoder file not found"):
+        loc(queries[0], backend="missing/encoder.int8.onnx")
+    with pytest.raises(LocalizeError, match="the database has no model"):
+        localize(queries[0], dataclasses.replace(db, model=None))
 
 
 # ------------------------------------------------------------------ NN-Net filtering

@@ -1,0 +1,198 @@
+"""Benchmark sections of inference: localize latency, the encoder against the peak, database building, the
+nearest-neighbour search, and the int8 encoder on a trained model's scene."""
+
+from __future__ import annotations
+
+import tempfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from distillpose_jax.inference import localize
+from distillpose_jax.inference.model import embed_map_fn, random_model
+from distillpose_jax.inference.onnx import ort_session
+from distillpose_jax.inference.search import (
+    nearest_neighbours_chunked,
+    squared_distances,
+)
+
+from tools.bench_common import L1_GFLOP_224, median_time, random_db
+
+
+def localize_latency(size: int = 224, n_db: int = 10_000) -> dict:
+    """Per-query latency of both methods with both encoder backends; ratios like for like (same backend)."""
+    img = np.random.default_rng(0).integers(0, 256, (size, size, 3)).astype(np.uint8)
+    out = {}
+    for name, kind, method in (("distillpose", "distilled", "distillpose"), ("nnnet", "layerwise", "nnnet")):
+        m = random_model(kind, size)
+        db = random_db(m, n_db)
+        out[name + "_ms"] = 1000 * median_time(lambda: localize(img, db, method=method).t, repeats=10)
+        try:
+            localize(img, db, method=method, backend="onnx")
+            out[name + "_onnx_encoder_ms"] = 1000 * median_time(
+                lambda: localize(img, db, method=method, backend="onnx").t, repeats=10)
+        except ImportError as e:
+            out[name + "_onnx_encoder_ms"] = f"skipped: {e}"
+    # What localize adds to its encoder (search, head, composition, transfers, dispatch), same backend.
+    m = random_model("distilled", size)
+    db = random_db(m, n_db)
+    stack = np.random.default_rng(1).integers(0, 256, (8, size, size, 3)).astype(np.uint8)
+    for label, x in (("batch1", img[None]), ("stack8", stack)):
+        xj = jnp.asarray(x)
+        enc = median_time(lambda xj=xj: m.embed(xj), repeats=10)
+        out[f"distillpose_jax_{label}_localize_over_encoder"] = median_time(lambda x=x: localize(x, db).t, repeats=10) / enc
+        try:
+            sess, xf = m.onnx_encoder(), x.astype(np.float32)
+            enc = median_time(lambda sess=sess, xf=xf: sess.run(None, {"images": xf})[0], repeats=10)
+            out[f"distillpose_onnx_{label}_localize_over_encoder"] = median_time(
+                lambda x=x: localize(x, db, backend="onnx").t, repeats=10) / enc
+        except ImportError:
+            pass
+    out["speedup"] = out["nnnet_ms"] / out["distillpose_ms"]
+    if isinstance(out.get("distillpose_onnx_encoder_ms"), float):
+        out["speedup_onnx_encoder"] = out["nnnet_onnx_encoder_ms"] / out["distillpose_onnx_encoder_ms"]
+        out["speedup_best_vs_best"] = (min(out["nnnet_ms"], out["nnnet_onnx_encoder_ms"])
+                                       / min(out["distillpose_ms"], out["distillpose_onnx_encoder_ms"]))
+    return out
+
+
+def encoder_throughput(size: int = 224, peak: float | None = None) -> dict:
+    m = random_model("distilled", size)
+    x1 = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, size, size, 3)), jnp.uint8)
+    t1 = median_time(lambda: m.embed(x1), repeats=10)
+    gflops = L1_GFLOP_224 * (size / 224) ** 2 / t1
+    res = {"encoder_ms_batch1": 1000 * t1, "encoder_gflops": gflops}
+    if peak:
+        res["fraction_of_peak"] = gflops / peak
+    try:
+        sess = m.onnx_encoder()
+        xf = np.asarray(x1, np.float32)
+        t_ort = median_time(lambda: sess.run(None, {"images": xf})[0], repeats=10)
+        res["encoder_onnxruntime_ms_batch1"] = 1000 * t_ort
+        res["encoder_onnxruntime_gflops"] = L1_GFLOP_224 * (size / 224) ** 2 / t_ort
+        if peak:
+            res["onnxruntime_fraction_of_peak"] = res["encoder_onnxruntime_gflops"] / peak
+    except ImportError as e:
+        res["encoder_onnxruntime_ms_batch1"] = f"skipped: {e}"
+    res.update(db_build_throughput(peak=peak))
+    return res
+
+
+def db_build_throughput(bs: int = 32, peak: float | None = None) -> dict:
+    """Images/s encoding a batch at once or image by image under ``lax.map``: what ``embed_many`` chooses from."""
+    res = {}
+    for kind in ("distilled", "layerwise"):
+        for size in (32, 224):
+            m = random_model(kind, size)
+            xb = jnp.asarray(np.random.default_rng(0).integers(0, 256, (bs, size, size, 3)), jnp.uint8)
+            mapped = embed_map_fn(m.model, m.layer)
+            key = f"db_build_images_per_s {kind} L{m.layer} {size}x{size} batch{bs}"
+            res[key + " batched"] = bs / median_time(lambda: m.embed(xb), repeats=3)
+            res[key + " mapped"] = bs / median_time(lambda: mapped(m.variables, xb), repeats=3)
+            res[key + " embed_many uses"] = "mapped" if m.maps_single_images else "batched"
+            if kind == "distilled":  # build_database(..., encoder="onnx"), bin/build-db --encoder onnx
+                try:
+                    sess, xf = m.onnx_encoder(), np.asarray(xb, np.float32)
+                    t = median_time(lambda sess=sess, xf=xf: sess.run(None, {"images": xf})[0], repeats=3)
+                    res[key + " onnxruntime batched"] = bs / t
+                    if peak:
+                        res[key + " onnxruntime batched fraction_of_peak"] = bs * L1_GFLOP_224 * (size / 224) ** 2 / t / peak
+                except ImportError:
+                    pass
+    return res
+
+
+def nn_search() -> dict:
+
+    out = {}
+    rng = np.random.default_rng(0)
+    for n in (1_000, 10_000, 100_000, 1_000_000):
+        desc = jnp.asarray(rng.normal(size=(n, 64)), jnp.float32)
+        sq = jnp.sum(desc * desc, -1)
+        for nq in (1, 1000):
+            q = jnp.asarray(rng.normal(size=(nq, 64)), jnp.float32)
+            out[f"N={n:.0e} queries={nq} ms"] = 1000 * median_time(lambda: nearest_neighbours_chunked(q, desc, sq)[0],
+                                                                    repeats=3, warmup=1)
+    out["selection, N=1e6, one query, ms"] = _selection_methods(desc, sq, jnp.asarray(rng.normal(size=(1, 64)), jnp.float32))
+    return out
+
+
+def _selection_methods(desc, sq, q) -> dict:
+    """Exact 1-NN selections over one distance row: which reduction is fastest (all must agree)."""
+    d2 = squared_distances
+
+    def two_level(q, d, s, width=1000):
+        x = d2(q, d, s)
+        pad = (-x.shape[1]) % width
+        x = jnp.pad(x, ((0, 0), (0, pad)), constant_values=jnp.inf).reshape(x.shape[0], -1, width)
+        blk = jnp.argmin(jnp.min(x, -1), -1)
+        return blk * width + jnp.argmin(jnp.take_along_axis(x, blk[:, None, None], 1)[:, 0], -1)
+
+    fns = {"distances only": d2,
+           "argmin": lambda q, d, s: jnp.argmin(d2(q, d, s), -1),
+           "top_k(k=1)": lambda q, d, s: jax.lax.top_k(-d2(q, d, s), 1)[1][:, 0],
+           "min, then first index equal to it": lambda q, d, s: jnp.argmax(
+               (lambda x: x == jnp.min(x, -1, keepdims=True))(d2(q, d, s)), -1),
+           "two-level argmin (blocks of 1000)": two_level}
+    out, ref = {}, None
+    for name, f in fns.items():
+        f = jax.jit(f)
+        out[name] = 1000 * median_time(lambda: f(q, desc, sq), repeats=5, warmup=1)
+        if name != "distances only":
+            idx = np.asarray(f(q, desc, sq))
+            ref = idx if ref is None else ref
+            if not np.array_equal(idx, ref):
+                out[name] = f"disagrees with argmin: {idx} vs {ref}"
+    return out
+
+
+def int8_study(workdir: str, data: str | None = None, calibration: int = 200) -> dict:
+    """The int8 encoder (``bin/export --int8``) against float32 on a trained model's own scene: same neighbour,
+    final pose medians, descriptor error, ONNX Runtime latency at batch 1 and 32, all measured here."""
+    from distillpose_jax import geometry as G
+    from distillpose_jax.cli.common import scenes_for
+    from distillpose_jax.data.images import network_images
+    from distillpose_jax.data.pipeline import ImageStore
+    from distillpose_jax.inference import build_database, load_model, localize
+    from distillpose_jax.inference.export import evenly_spaced, export, quantize_encoder
+
+    model = load_model(workdir)
+    _, scenes, _ = scenes_for(workdir, data)
+    out = {}
+    with tempfile.TemporaryDirectory() as d:
+        export(model, d)
+        for name, sc in scenes.items():
+            if not sc.test:
+                continue
+            store = ImageStore({name: sc}, model.image_size, progress=False)
+            db_x = network_images(sc.train, model.image_size, store).astype(np.float32)
+            q_x = network_images(sc.test, model.image_size, store)
+            info = quantize_encoder(d, db_x[evenly_spaced(len(db_x), calibration)])
+            files = {k: f"{d}/{f}" for k, f in (("float32", "encoder.onnx"), ("int8", "encoder.int8.onnx"))}
+            sess = {k: ort_session(f) for k, f in files.items()}
+            dbs = {k: build_database(model, sc.train, store=store, encoder=f, progress=False) for k, f in files.items()}
+            t_true, q_true = np.stack([f.t for f in sc.test]), np.stack([f.q for f in sc.test])
+
+            def pipeline(db_kind, query_kind):  # the deployed path: localize with an exported encoder file
+                p = localize(q_x, dbs[db_kind], backend=files[query_kind])
+                return p.index, float(np.median(np.asarray(G.translation_error(p.t, t_true)))), \
+                    float(np.median(np.asarray(G.rotation_error_deg(p.q, q_true))))
+
+            ref_idx, ref_t, ref_r = pipeline("float32", "float32")
+            res = {"queries": int(len(q_x)), "descriptor": info, "float32": {"t_median_m": ref_t, "r_median_deg": ref_r}}
+            for label, kinds in (("int8 queries, float32 database", ("float32", "int8")),
+                                 ("int8 queries and database", ("int8", "int8"))):
+                idx, t, r = pipeline(*kinds)
+                res[label] = {"same_neighbour_fraction": float(np.mean(idx == ref_idx)), "t_median_m": t,
+                              "r_median_deg": r, "t_median_change": t / ref_t - 1, "r_median_change": r / ref_r - 1}
+            q_x = q_x.astype(np.float32)
+            for k, s_ in sess.items():
+                x1, x32 = q_x[:1], q_x[:32]
+                res[f"{k}_ms_batch1"] = 1000 * median_time(lambda s_=s_, x1=x1: s_.run(None, {"images": x1})[0], repeats=50)
+                res[f"{k}_images_per_s_batch32"] = len(x32) / median_time(
+                    lambda s_=s_, x32=x32: s_.run(None, {"images": x32})[0], repeats=10)
+            res["int8_speedup_batch1"] = res["float32_ms_batch1"] / res["int8_ms_batch1"]
+            res["int8_speedup_batch32"] = res["int8_images_per_s_batch32"] / res["float32_images_per_s_batch32"]
+            out[name] = res
+    return out
