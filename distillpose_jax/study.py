@@ -20,7 +20,8 @@ from distillpose_jax.config import AuxConfig, Config, ConfigError
 from distillpose_jax.data.mining import mine_camnet_quadruplets
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.data.resolve import holdout_view, load_scenes
-from distillpose_jax.eval.evaluate import RowResult, evaluate_ensemble, evaluate_model, evaluate_thumbnail, run_evaluation
+from distillpose_jax.eval.evaluate import evaluate_ensemble, evaluate_model, evaluate_thumbnail, run_evaluation
+from distillpose_jax.eval.metrics import RowResult
 from distillpose_jax.inference import load_model
 from distillpose_jax.train import run_finetune, run_pretrain, select_pretrain
 

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from distillpose_jax import atomic
 from distillpose_jax.data.sevenscenes import Scene
+from distillpose_jax.eval.metrics import RowResult
 
-if TYPE_CHECKING:  # the row type lives in evaluate, which imports this module
-    from distillpose_jax.eval.evaluate import RowResult
 
 
 def plot_cdfs(rows: list[RowResult], path: Path) -> Path:

@@ -2,14 +2,8 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
+from distillpose_jax.eval.metrics import THRESHOLDS, RowResult
 from distillpose_jax.eval.paper import paper_value
-
-THRESHOLDS = {"5cm_5deg": (0.05, 5.0), "10cm_10deg": (0.10, 10.0), "25cm_10deg": (0.25, 10.0)}
-
-if TYPE_CHECKING:  # the row type lives in evaluate, which imports this module
-    from distillpose_jax.eval.evaluate import RowResult
 
 
 def _cell(v: dict) -> str:

@@ -8,11 +8,8 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from distillpose_jax import Database, build_database, localize
 from distillpose_jax import geometry as G
-from distillpose_jax.eval.evaluate import (
-    confidence_ranking,
-    rejection_curve,
-    variant_name,
-)
+from distillpose_jax.eval.evaluate import variant_name
+from distillpose_jax.eval.metrics import confidence_ranking, rejection_curve
 from distillpose_jax.inference import LocalizeError, localize_ensemble
 from distillpose_jax.inference.confidence import (
     calibration_distances,

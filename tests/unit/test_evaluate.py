@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from distillpose_jax.eval.evaluate import RowResult, head_gain, scene_metrics
+from distillpose_jax.eval.metrics import RowResult, head_gain, scene_metrics
 from distillpose_jax.eval.tables import markdown_tables
 
 

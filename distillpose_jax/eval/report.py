@@ -1,0 +1,64 @@
+"""Reports of an evaluation: the Markdown tables, the JSON (schema in ``eval.metrics``), the plots and
+TensorBoard events."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import cv2
+from tensorboardX import SummaryWriter
+
+from distillpose_jax import atomic
+from distillpose_jax.data.sevenscenes import SCENES, Scene
+from distillpose_jax.eval.metrics import RowResult
+from distillpose_jax.eval.plots import plot_cdfs, plot_head_scatter, plot_rejection, plot_trajectories
+from distillpose_jax.eval.tables import markdown_tables
+
+
+def is_seven_scenes(scenes: dict[str, Scene]) -> bool:
+    return bool(scenes) and set(scenes) <= set(SCENES)
+
+
+def row_tag(name: str) -> str:
+    """A row's TensorBoard tag prefix: 'L1 (PL+PA+H)' -> 'L1_PL_PA_H' (tags allow only word characters, - . /)."""
+    return re.sub(r"[^\w.-]+", "_", name).strip("_")
+
+
+def write_tensorboard(rows: list[RowResult], tb_dir: str | Path, plot_dir: str | Path | None = None, step: int = 0) -> None:
+    """Every row's averaged medians, threshold fractions and head gain as scalars (tags ``row_tag(name)/...``),
+    and the plots as images (``plots/<file stem>``)."""
+    with SummaryWriter(str(tb_dir)) as w:
+        for r in rows:
+            a, tag = r.average(), row_tag(r.name)
+            for part in ("retrieval", "regression"):
+                w.add_scalar(f"{tag}/{part}_t_median_m", a[part]["t_median_m"], step)
+                w.add_scalar(f"{tag}/{part}_r_median_deg", a[part]["r_median_deg"], step)
+            for k, v in a["thresholds"].items():
+                w.add_scalar(f"{tag}/within_{k}", v, step)
+            for k, v in a["head_gain"].items():
+                w.add_scalar(f"{tag}/head_gain/{k}", v, step)
+        for png in sorted(Path(plot_dir).glob("*.png")) if plot_dir else []:
+            img = cv2.imread(str(png), cv2.IMREAD_COLOR)
+            w.add_image(f"plots/{png.stem}", img[..., ::-1].copy(), step, dataformats="HWC")
+
+
+def write_report(rows: list[RowResult], scenes: dict[str, Scene], root: str, json_path: str | None = None,
+                 plot_dir: str | None = None, tb_dir: str | None = None) -> str:
+    """The Markdown tables (returned; the paper's averages beside ours on 7-Scenes), and with the paths given,
+    the JSON, the plots and TensorBoard events."""
+    md = markdown_tables(rows, with_paper=is_seven_scenes(scenes))
+    if json_path:
+        doc = {"dataset": str(root), "scenes": list(rows[0].scenes) if rows else [], "rows": [r.to_json() for r in rows]}
+        atomic.write_json(json_path, doc, indent=1)
+    if plot_dir:
+        d = Path(plot_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        plot_cdfs(rows, d / "error_cdf.png")
+        plot_head_scatter(rows, d / "head_scatter.png")
+        plot_rejection(rows, d / "error_vs_rejection.png")
+        learned = [r for r in rows if r.kind == "distilled"] or [r for r in rows if r.kind != "thumbnail"] or rows
+        plot_trajectories(learned[0], scenes, d)
+    if tb_dir:
+        write_tensorboard(rows, tb_dir, plot_dir)
+    return md
