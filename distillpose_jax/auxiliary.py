@@ -22,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable
 
-from distillpose_jax import losses as L
+from distillpose_jax import losses
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,24 +39,24 @@ def _mean(xs):
 
 
 def _pa(fa, fp, preds, batch, margin, mask, cols):
-    return _mean([L.predicted_angle_loss(p[:, 0], batch["alpha"][:, j], mask) for p, j in zip(preds, cols)])
+    return _mean([losses.predicted_angle_loss(p[:, 0], batch["alpha"][:, j], mask) for p, j in zip(preds, cols)])
 
 
 def _pf(fa, fp, preds, batch, margin, mask, cols):
-    return _mean([L.predicted_frustum_loss(p, batch["d1"][:, j], batch["d2"][:, j], mask) for p, j in zip(preds, cols)])
+    return _mean([losses.predicted_frustum_loss(p, batch["d1"][:, j], batch["d2"][:, j], mask) for p, j in zip(preds, cols)])
 
 
 def _ea(fa, fp, preds, batch, margin, mask, cols):
-    return _mean([L.enforced_angle_loss(fa, fp[:, j], batch["alpha"][:, j], mask) for j in cols])
+    return _mean([losses.enforced_angle_loss(fa, fp[:, j], batch["alpha"][:, j], mask) for j in cols])
 
 
 def _ef(fa, fp, preds, batch, margin, mask, cols):
-    return _mean([L.enforced_frustum_loss(fa, fp[:, j], batch["d1"][:, j], batch["d2"][:, j], mask) for j in cols])
+    return _mean([losses.enforced_frustum_loss(fa, fp[:, j], batch["d1"][:, j], batch["d2"][:, j], mask) for j in cols])
 
 
 def _triplet(fa, fp, preds, batch, margin, mask, cols):
     pos, neg = cols
-    return L.triplet_loss(fa, fp[:, pos], fp[:, neg], margin, mask)
+    return losses.triplet_loss(fa, fp[:, pos], fp[:, neg], margin, mask)
 
 
 AUX_LOSSES: dict[str, AuxLoss] = {a.name: a for a in (

@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 
-from distillpose_jax import geometry as G
+from distillpose_jax import geometry
 from distillpose_jax.inference import preprocess
 
 
@@ -17,7 +17,7 @@ def slow_localize(model, db, image):
             best, best_d = i, dist
     t_rel, q_rel = model.relative(jnp.asarray(db.descriptors[best : best + 1]), jnp.asarray(f_q[None]))
     t = db.t[best] + np.asarray(t_rel)[0]
-    q = np.asarray(G.quat_mul(db.q[best], G.quat_normalize(np.asarray(q_rel)[0])))
+    q = np.asarray(geometry.quat_mul(db.q[best], geometry.quat_normalize(np.asarray(q_rel)[0])))
     return t, q, best, best_d
 
 
@@ -34,7 +34,7 @@ def assert_localize_matches_reference(model, db, imgs):
             assert int(pick(p.index)) == idx and pick(p.name) == db.names[idx]
             np.testing.assert_allclose(pick(p.distance), dist, rtol=1e-4, atol=1e-4)
             np.testing.assert_allclose(pick(p.t), t, atol=1e-4)
-            assert float(G.rotation_error_deg(pick(p.q), q)) < 0.05
+            assert float(geometry.rotation_error_deg(pick(p.q), q)) < 0.05
     return single, batched
 
 
@@ -79,6 +79,6 @@ def slow_native_overlap(scene, a, c, stride):
 
     ka, kc = scene.frame_intrinsics(a), scene.frame_intrinsics(c)
     d = load_depth(a.depth_path)[::stride, ::stride]
-    return float(G.overlap_from_sampled_depth(jnp.asarray(d), jnp.asarray(a.pose, jnp.float32),
+    return float(geometry.overlap_from_sampled_depth(jnp.asarray(d), jnp.asarray(a.pose, jnp.float32),
                                               jnp.asarray(c.pose, jnp.float32), jnp.asarray(ka.K, jnp.float32),
                                               kc.image_size, stride, jnp.asarray(kc.K, jnp.float32)))

@@ -150,7 +150,7 @@ def _selection_methods(desc, sq, q) -> dict:
 def int8_study(workdir: str, data: str | None = None, calibration: int = 200) -> dict:
     """The int8 encoder (``bin/export --int8``) against float32 on a trained model's own scene: same neighbour,
     final pose medians, descriptor error, ONNX Runtime latency at batch 1 and 32, all measured here."""
-    from distillpose_jax import geometry as G
+    from distillpose_jax import geometry
     from distillpose_jax.cli.common import scenes_for
     from distillpose_jax.data.images import network_images
     from distillpose_jax.data.pipeline import ImageStore
@@ -176,8 +176,8 @@ def int8_study(workdir: str, data: str | None = None, calibration: int = 200) ->
 
             def pipeline(db_kind, query_kind):  # the deployed path: localize with an exported encoder file
                 p = localize(q_x, dbs[db_kind], backend=files[query_kind])
-                return p.index, float(np.median(np.asarray(G.translation_error(p.t, t_true)))), \
-                    float(np.median(np.asarray(G.rotation_error_deg(p.q, q_true))))
+                return p.index, float(np.median(np.asarray(geometry.translation_error(p.t, t_true)))), \
+                    float(np.median(np.asarray(geometry.rotation_error_deg(p.q, q_true))))
 
             ref_idx, ref_t, ref_r = pipeline("float32", "float32")
             res = {"queries": int(len(q_x)), "descriptor": info, "float32": {"t_median_m": ref_t, "r_median_deg": ref_r}}

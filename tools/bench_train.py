@@ -18,7 +18,7 @@ from distillpose_jax.data.sevenscenes import SEVEN_SCENES_INTRINSICS
 from distillpose_jax.inference import localize
 from distillpose_jax.inference.model import random_model
 from distillpose_jax.models import DistilledModel, LayerwiseModel
-from distillpose_jax.train import steps as S
+from distillpose_jax.train import steps
 
 from tools.bench_common import device_name, median_time, peak_memory_gb, random_db
 
@@ -36,9 +36,9 @@ def train_step_rates(pre_batch: int, ft_batch: int, size: int, precision: str = 
              "seed": jnp.arange(b, dtype=jnp.uint32), "mask": jnp.ones(b)}
     x = batch["img_db"][:1]
     v = model.init(jax.random.key(0), x, x)
-    st = S.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
-                             tx=S.make_optimizer(OptimConfig()))
-    step = jax.jit(functools.partial(S.pretrain_step, model=model, beta=1.0, augment_cfg=augment_cfg))
+    st = steps.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
+                             tx=steps.make_optimizer(OptimConfig()))
+    step = jax.jit(functools.partial(steps.pretrain_step, model=model, beta=1.0, augment_cfg=augment_cfg))
     state = [st]
 
     def run_pre():
@@ -52,9 +52,9 @@ def train_step_rates(pre_batch: int, ft_batch: int, size: int, precision: str = 
           "q": jnp.tile(jnp.array([1.0, 0, 0, 0]), (b, 3, 1)), "alpha": jnp.zeros((b, 3)), "d1": jnp.zeros((b, 3)),
           "d2": jnp.zeros((b, 3)), "swap": jnp.zeros(b, bool), "seed": jnp.arange(b, dtype=jnp.uint32), "mask": jnp.ones(b)}
     dv = dm.init(jax.random.key(0), x, x)
-    fst = S.TrainState.create(apply_fn=dm.apply, params={"model": dv["params"], "log_vars": {"pose": jnp.zeros(()), "aux": jnp.zeros(())}},
-                              batch_stats=dv["batch_stats"], tx=S.make_optimizer(OptimConfig(optimizer="sgd")))
-    fstep = jax.jit(functools.partial(S.finetune_step, model=dm, aux="PA", homoscedastic=True, beta=1.0, margin=0.5,
+    fst = steps.TrainState.create(apply_fn=dm.apply, params={"model": dv["params"], "log_vars": {"pose": jnp.zeros(()), "aux": jnp.zeros(())}},
+                              batch_stats=dv["batch_stats"], tx=steps.make_optimizer(OptimConfig(optimizer="sgd")))
+    fstep = jax.jit(functools.partial(steps.finetune_step, model=dm, aux="PA", homoscedastic=True, beta=1.0, margin=0.5,
                                       aux_weight=1.0, augment_cfg=augment_cfg))
     fstate = [fst]
 

@@ -34,15 +34,15 @@ FLAG_SETS = {
 _CHILD = r'''
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
-import distillpose_jax.models as M
+from distillpose_jax import models
 from tools.bench_common import L1_GFLOP_224, jax_matmul_gflops, median_time
 from distillpose_jax.inference.model import random_model
 
 if sys.argv[1] == "im2col":  # the encoder's own patch-matmul lowering, for every convolution
-    class PatchConv(M.Conv):
+    class PatchConv(models.Conv):
         def uses_patch_matmul(self, x):
             return True
-    M.Conv = PatchConv
+    models.Conv = PatchConv
 m = random_model("distilled", 224)
 x = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, 224, 224, 3)), jnp.uint8)
 t = median_time(lambda: m.embed(x), repeats=30, warmup=3)

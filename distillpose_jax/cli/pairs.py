@@ -9,7 +9,7 @@ from pathlib import Path
 
 from distillpose_jax.cli.common import add_config_flags, command, config_from_flags
 from distillpose_jax.data import mining, stats
-from distillpose_jax.data import pairs as P
+from distillpose_jax.data import pairs
 from distillpose_jax.data.resolve import load_scenes
 
 
@@ -27,25 +27,25 @@ def main(argv=None) -> None:
     start = time.perf_counter()
     if args.kind == "nnnet":
         if args.read:
-            lst = P.read_nnnet_pairs(args.read)
-            P.check_pairs_against(lst, scenes, args.read)
+            lst = pairs.read_nnnet_pairs(args.read)
+            pairs.check_pairs_against(lst, scenes, args.read)
             overlaps = stats.pair_overlaps(lst, scenes) if args.plot else None
             src = args.read
         else:
             lst = mining.make_nnnet_pairs(scenes, cfg.nnnet)
-            P.write_nnnet_pairs(out, lst)
+            pairs.write_nnnet_pairs(out, lst)
             overlaps, src = lst.overlap, out
             print(f"wrote {len(lst)} NN-Net pairs to {out} in {time.perf_counter() - start:.1f} s")
         columns = stats.nnnet_columns(lst, scenes, overlaps)
         title = f"NN-Net pairs distribution ({src})"
     else:
         if args.read:
-            quads = P.read_quadruplets(args.read)
-            P.check_quadruplets_against(quads, scenes, args.read)
+            quads = pairs.read_quadruplets(args.read)
+            pairs.check_quadruplets_against(quads, scenes, args.read)
             src = args.read
         else:
             quads, report = mining.mine_camnet_quadruplets(scenes, cfg.camnet)
-            P.write_quadruplets(out, quads)
+            pairs.write_quadruplets(out, quads)
             src = out
             print(f"wrote {len(quads)} CamNet quadruplets to {out} in {time.perf_counter() - start:.1f} s")
             for line in mining.camnet_report(report):

@@ -42,7 +42,7 @@ import jax
 import numpy as np
 
 from distillpose_jax import atomic
-from distillpose_jax import geometry as G
+from distillpose_jax import geometry
 from distillpose_jax.data.sevenscenes import (
     MAX_TRANSLATION_M,
     DatasetError,
@@ -219,7 +219,7 @@ def import_tum(src: str | Path, out: str | Path, test_every: int = 10, max_diffe
             continue
         pose = np.eye(4)
         with jax.enable_x64(True):  # file conversion keeps every digit the source has
-            pose[:3, :3] = np.asarray(G.quat_to_rotmat(q / np.linalg.norm(q)))
+            pose[:3, :3] = np.asarray(geometry.quat_to_rotmat(q / np.linalg.norm(q)))
         pose[:3, 3] = (tx, ty, tz)
         color = src / name
         if j is None:

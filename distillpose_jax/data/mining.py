@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from distillpose_jax import geometry as G
+from distillpose_jax import geometry
 from distillpose_jax.data.images import pad_rows
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets, pair_labels
 from distillpose_jax.data.sevenscenes import DatasetError, Scene, load_depth
@@ -157,8 +157,8 @@ def bilateral_overlaps(depth_a, pose_a, depth_c, pose_c, K, image_size, stride, 
     K_c = jnp.broadcast_to(K, c_shape) if K_c is None else K_c
 
     def one(d_a, p_a, k_a, d_c, p_c, k_c):
-        fwd = G.overlap_from_sampled_depth(d_a, p_a, p_c, k_a, image_size, stride, k_c)
-        bwd = G.overlap_from_sampled_depth(d_c, p_c, p_a, k_c, image_size, stride, k_a)
+        fwd = geometry.overlap_from_sampled_depth(d_a, p_a, p_c, k_a, image_size, stride, k_c)
+        bwd = geometry.overlap_from_sampled_depth(d_c, p_c, p_a, k_c, image_size, stride, k_a)
         return fwd, bwd
 
     per_candidate = jax.vmap(one, in_axes=(None, None, None, 0, 0, 0))
@@ -205,7 +205,7 @@ def _candidate_stats(scene: Scene, depths: np.ndarray, rng: np.random.Generator,
         a, b = bilateral_overlaps(anchor_depths[pad], a_poses[pad], depths[cand[pad]], poses[cand[pad]], K, size, stride,
                                   *own_K)
         th1[idx], th2[idx] = np.asarray(a)[: len(idx)], np.asarray(b)[: len(idx)]
-    rot = np.asarray(G.rotation_error_deg(a_quats[:, None], quats[cand]))
+    rot = np.asarray(geometry.rotation_error_deg(a_quats[:, None], quats[cand]))
     trans = np.linalg.norm(a_poses[:, None, :3, 3] - poses[cand][..., :3, 3], axis=-1)
     return cand, th1, th2, rot, trans
 

@@ -36,7 +36,7 @@ import numpy as np
 from tqdm import tqdm
 
 from distillpose_jax import atomic
-from distillpose_jax import geometry as G
+from distillpose_jax import geometry
 from distillpose_jax.data.defaults import cache_root
 from distillpose_jax.data.images import network_images, pad_rows, resize_for_network  # noqa: F401 (also from here)
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets, pair_labels
@@ -153,7 +153,7 @@ class PairSource:
         t, q = self.t[indices], self.q[indices]
         if self.swap:
             flip = swap_flags(self.seed, epoch, indices)
-            t_inv, q_inv = (np.asarray(a) for a in G.invert_relative_pose(t, q, frame=self.frame))
+            t_inv, q_inv = (np.asarray(a) for a in geometry.invert_relative_pose(t, q, frame=self.frame))
             db, qr = np.where(flip, qr, db), np.where(flip, db, qr)
             t = np.where(flip[:, None], t_inv, t)
             q = np.where(flip[:, None], q_inv, q)
@@ -213,9 +213,9 @@ class QuadSource:
                 break
             rows[:, 1 + j] = store.frames_rows(partners[k])
             tp, qp = np.stack([f.t for f in partners[k]]), np.stack([f.q for f in partners[k]])
-            tr, qr = G.relative_pose(ta, qa, tp, qp, frame=frame)
+            tr, qr = geometry.relative_pose(ta, qa, tp, qp, frame=frame)
             t[:, j], q[:, j] = np.asarray(tr), np.asarray(qr)
-            alpha[:, j] = np.asarray(G.angular_distance(qa, qp))
+            alpha[:, j] = np.asarray(geometry.angular_distance(qa, qp))
         d1 = np.stack([1 - quads.theta1[k] for k in KINDS], -1).astype(np.float32).reshape(n, 3)
         d2 = np.stack([1 - quads.theta2[k] for k in KINDS], -1).astype(np.float32).reshape(n, 3)
         return cls(store, rows, t, q, alpha, d1, d2, frame, swap, seed)
@@ -228,7 +228,7 @@ class QuadSource:
         rows = self.rows[indices]
         t, q = self.t[indices].copy(), self.q[indices].copy()
         swap = swap_flags(self.seed, epoch, indices) if self.swap else np.zeros(len(indices), bool)
-        t_inv, q_inv = (np.asarray(a) for a in G.invert_relative_pose(t[:, 0], q[:, 0], frame=self.frame))
+        t_inv, q_inv = (np.asarray(a) for a in geometry.invert_relative_pose(t[:, 0], q[:, 0], frame=self.frame))
         t[:, 0] = np.where(swap[:, None], t_inv, t[:, 0])
         q[:, 0] = np.where(swap[:, None], q_inv, q[:, 0])
         return {

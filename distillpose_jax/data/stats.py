@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from distillpose_jax import atomic
-from distillpose_jax import geometry as G
+from distillpose_jax import geometry
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets
 from distillpose_jax.data.sevenscenes import Scene, load_depth
 
@@ -96,6 +96,6 @@ def pair_overlaps(pairs: PairList, scenes: dict[str, Scene], stride: int = 8) ->
         for x, y in ((fa, fb), (fb, fa)):
             if x.depth_path not in cache:
                 cache[x.depth_path] = load_depth(x.depth_path)
-            vals.append(float(G.frustum_overlap(cache[x.depth_path], x.pose, y.pose, intr.K, intr.image_size, stride)))
+            vals.append(float(geometry.frustum_overlap(cache[x.depth_path], x.pose, y.pose, intr.K, intr.image_size, stride)))
         out[i] = min(vals)
     return out

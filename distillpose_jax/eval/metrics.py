@@ -27,7 +27,7 @@ import dataclasses
 
 import numpy as np
 
-from distillpose_jax import geometry as G
+from distillpose_jax import geometry
 
 THRESHOLDS = {"5cm_5deg": (0.05, 5.0), "10cm_10deg": (0.10, 10.0), "25cm_10deg": (0.25, 10.0)}
 HEAD_GAIN_KEYS = ("better_fraction", "t_better_fraction", "r_better_fraction", "median_delta_t_m", "median_delta_r_deg")
@@ -41,7 +41,7 @@ def head_gain(e_rt, e_rr, e_t, e_r) -> dict:
     (regression error - retrieval error), negative when the head helps.
     """
     e_rt, e_rr, e_t, e_r = (np.asarray(x, np.float64) for x in (e_rt, e_rr, e_t, e_r))
-    return {"better_fraction": float(np.mean(G.pose_score(e_t, e_r) < G.pose_score(e_rt, e_rr))),
+    return {"better_fraction": float(np.mean(geometry.pose_score(e_t, e_r) < geometry.pose_score(e_rt, e_rr))),
             "t_better_fraction": float(np.mean(e_t < e_rt)), "r_better_fraction": float(np.mean(e_r < e_rr)),
             "median_delta_t_m": float(np.median(e_t - e_rt)), "median_delta_r_deg": float(np.median(e_r - e_rr))}
 
@@ -101,10 +101,10 @@ def rejection_curve(e_t, e_r, conf, fractions=np.linspace(0.0, 0.9, 10)) -> dict
 
 
 def scene_metrics(t_true, q_true, t_nn, q_nn, t_hat, q_hat, confidence=None) -> tuple[dict, dict]:
-    e_rt = np.asarray(G.translation_error(t_nn, t_true))
-    e_rr = np.asarray(G.rotation_error_deg(q_nn, q_true))
-    e_t = np.asarray(G.translation_error(t_hat, t_true))
-    e_r = np.asarray(G.rotation_error_deg(q_hat, q_true))
+    e_rt = np.asarray(geometry.translation_error(t_nn, t_true))
+    e_rr = np.asarray(geometry.rotation_error_deg(q_nn, q_true))
+    e_t = np.asarray(geometry.translation_error(t_hat, t_true))
+    e_r = np.asarray(geometry.rotation_error_deg(q_hat, q_true))
     metrics = {
         "retrieval": {"t_median_m": float(np.median(e_rt)), "r_median_deg": float(np.median(e_rr))},
         "regression": {"t_median_m": float(np.median(e_t)), "r_median_deg": float(np.median(e_r))},

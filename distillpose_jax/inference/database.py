@@ -14,10 +14,10 @@ import numpy as np
 from tqdm import tqdm
 
 from distillpose_jax import atomic, parallel
-from distillpose_jax import geometry as G
+from distillpose_jax import geometry
 from distillpose_jax.data.images import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame
-from distillpose_jax.inference import confidence as CONF
+from distillpose_jax.inference.confidence import DEFAULT_WINDOW, calibration_distances, sequence_groups
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
 from distillpose_jax.inference.onnx import onnx_file_encoder
 
@@ -43,7 +43,7 @@ class Pose:
     confidence: Any = None
 
     def matrix(self) -> np.ndarray:
-        return np.asarray(G.tq_to_pose(self.t, self.q))
+        return np.asarray(geometry.tq_to_pose(self.t, self.q))
 
 
 
@@ -66,7 +66,7 @@ class Database:
     # Sorted pseudo-query distances of the entries among themselves (``confidence.calibration_distances``);
     # computed from the descriptors and names when absent (databases of older files, or built from arrays).
     calibration: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
-    calibration_window: int = CONF.DEFAULT_WINDOW
+    calibration_window: int = DEFAULT_WINDOW
 
     def __len__(self) -> int:
         return len(self.names)
@@ -74,7 +74,7 @@ class Database:
     def confidence_calibration(self) -> np.ndarray:
         """The sorted calibration distances, computed once (``inference.confidence``)."""
         if self.calibration is None:
-            self.calibration = CONF.calibration_distances(self.descriptors, CONF.sequence_groups(self.names),
+            self.calibration = calibration_distances(self.descriptors, sequence_groups(self.names),
                                                           self.calibration_window)
         return self.calibration
 
@@ -130,7 +130,7 @@ class Database:
         if cal is not None and (cal.ndim != 1 or len(cal) > n or not np.all(np.isfinite(cal)) or np.any(np.diff(cal) < 0)
                                 or (len(cal) and cal[0] < 0)):
             raise LocalizeError(f"{path}: calibration must be at most {n} sorted, finite, non-negative distances")
-        window = meta.get("calibration_window", CONF.DEFAULT_WINDOW)
+        window = meta.get("calibration_window", DEFAULT_WINDOW)
         if not isinstance(window, int) or isinstance(window, bool) or window < 0:
             raise LocalizeError(f"{path}: calibration_window must be a non-negative integer, got {window!r}")
         db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1),

@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from distillpose_jax import geometry as G
-from distillpose_jax.inference import confidence as CONF
+from distillpose_jax import geometry
+from distillpose_jax.inference import confidence
 from distillpose_jax.inference.database import Database, Pose, device_arrays
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
 from distillpose_jax.inference.nnnet import localize_nnnet
@@ -41,12 +41,12 @@ def _localize_fn(model, layer: int, frame: str, encode: bool = True, head_step: 
         f_rep = jnp.repeat(f_q, k, axis=0)  # each query against each of its k neighbours
         t_rel, q_rel = model.apply(variables, desc[flat], f_rep, layer, method=type(model).pose_at)
         if head_step != 1.0:
-            t_rel, q_rel = G.partial_relative_pose(t_rel, q_rel, head_step)
-        t, q = G.compose_pose(db_t[flat], db_q[flat], t_rel, q_rel, frame=frame)
+            t_rel, q_rel = geometry.partial_relative_pose(t_rel, q_rel, head_step)
+        t, q = geometry.compose_pose(db_t[flat], db_q[flat], t_rel, q_rel, frame=frame)
         if k > 1:  # top-k fusion: the mean of the k composed poses
-            t, q = G.mean_pose(t.reshape(b, k, 3), q.reshape(b, k, 4))
+            t, q = geometry.mean_pose(t.reshape(b, k, 3), q.reshape(b, k, 4))
         idx, dist = idx_k[:, 0], dist_k[:, 0]
-        conf = CONF.confidence(dist, calibration)
+        conf = confidence.confidence(dist, calibration)
         if gate is not None:  # not confident: the neighbour's own pose
             keep = (conf >= gate)[:, None]
             t, q = jnp.where(keep, t, db_t[idx]), jnp.where(keep, q, db_q[idx])
@@ -172,7 +172,7 @@ def localize_ensemble(query, dbs, backend: str = "jax", **kw) -> Pose:
     outs = [localize(query, db, backend=backend, **kw) for db in dbs]  # each refuses a database without its model
 
     def mean(t_field, q_field):  # members on axis -2, as mean_pose takes them
-        t, q = G.mean_pose(np.stack([getattr(o, t_field) for o in outs], -2), np.stack([getattr(o, q_field) for o in outs], -2))
+        t, q = geometry.mean_pose(np.stack([getattr(o, t_field) for o in outs], -2), np.stack([getattr(o, q_field) for o in outs], -2))
         return np.asarray(t), np.asarray(q)
 
     def per_member(field):  # members on a last axis

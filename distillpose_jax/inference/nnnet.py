@@ -22,8 +22,8 @@ import itertools
 import jax.numpy as jnp
 import numpy as np
 
-from distillpose_jax import geometry as G
-from distillpose_jax.inference import confidence as CONF
+from distillpose_jax import geometry
+from distillpose_jax.inference import confidence
 from distillpose_jax.inference.database import DeviceArrays, Pose
 from distillpose_jax.inference.model import LocalizeError
 from distillpose_jax.inference.search import nearest_neighbours
@@ -111,7 +111,7 @@ def filter_rotation_batch(qs: np.ndarray, thr_deg: float = ROTATION_INLIER_DEG):
     the inlier sets of all max-consensus hypotheses are averaged. Returns (q (B, 4), inliers (B,), ok (B,)).
     """
     qs = np.asarray(qs, np.float64)
-    inliers = np.asarray(G.rotation_error_deg(qs[:, :, None], qs[:, None])) < thr_deg
+    inliers = np.asarray(geometry.rotation_error_deg(qs[:, :, None], qs[:, None])) < thr_deg
     counts = inliers.sum(-1)  # (B, k)
     best = counts.max(-1)
     members = counts == best[:, None]
@@ -130,7 +130,7 @@ def filter_poses_batch(db_t, db_q, t_rel, q_rel):
 
     Without consensus a query falls back to its nearest neighbour's composed pose (as DistillPose).
     """
-    t_hyp, q_hyp = (np.asarray(a) for a in G.compose_pose(db_t, db_q, t_rel, q_rel))
+    t_hyp, q_hyp = (np.asarray(a) for a in geometry.compose_pose(db_t, db_q, t_rel, q_rel))
     t, _, ok_t = filter_translation_batch(db_t, t_rel)
     q, _, ok_q = filter_rotation_batch(q_hyp)
     return np.where(ok_t[:, None], t, t_hyp[:, 0]), np.where(ok_q[:, None], q, q_hyp[:, 0])
@@ -159,4 +159,4 @@ def localize_nnnet(images: np.ndarray, db, model, arrays: DeviceArrays, k: int =
     t, q = filter_poses_batch(db.t[idx], db.q[idx], t_rel, q_rel)
     first = idx[:, 0]
     return Pose(t.astype(np.float32), q.astype(np.float32), first, [db.names[j] for j in first], dist[:, 0], db.t[first],
-                db.q[first], np.asarray(CONF.confidence(dist[:, 0], cal)))
+                db.q[first], np.asarray(confidence.confidence(dist[:, 0], cal)))

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from distillpose_jax import atomic, parallel
-from distillpose_jax import geometry as G
+from distillpose_jax import geometry
 from distillpose_jax.checkpoint import (
     WorkdirError,
     WorkdirLock,
@@ -34,7 +34,7 @@ from distillpose_jax.checkpoint import (
 from distillpose_jax.config import Config, ConfigError, to_dict
 from distillpose_jax.convert import load_imagenet_encoder, replace_encoder
 from distillpose_jax.data import mining
-from distillpose_jax.data import pairs as P
+from distillpose_jax.data import pairs
 from distillpose_jax.data.pipeline import (
     EpochSampler,
     ImageStore,
@@ -44,7 +44,7 @@ from distillpose_jax.data.pipeline import (
 from distillpose_jax.data.resolve import holdout_view, load_scenes
 from distillpose_jax.data.sevenscenes import data_fingerprint
 from distillpose_jax.models import distill_variables
-from distillpose_jax.train import steps as S
+from distillpose_jax.train import steps
 from distillpose_jax.train.trainer import Trainer
 
 # ------------------------------------------------------------------ data preparation
@@ -87,43 +87,43 @@ def _write_derived(path: Path, source: dict, write) -> None:
     atomic.write_json(_source_path(path), source, indent=1, sort_keys=True)
 
 
-def _val_pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool, reuse_from: Path | None = None) -> P.PairList:
+def _val_pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool, reuse_from: Path | None = None) -> pairs.PairList:
     """Validation pairs (the view's test frames as queries, its training frames as database), made once per
     workdir: real test frames, or with ``data.holdout_fraction`` the held-out ends of the training sequences.
     Fine-tuning reuses the pretraining's pairs only when they were made from the same data and settings."""
     source = _source(cfg, info, "val")
     for d in ([reuse_from] if reuse_from else []) + [workdir]:
         if _derived_is_current(d / "val_pairs.txt", source, progress and d == workdir):
-            return P.read_nnnet_pairs(d / "val_pairs.txt")
+            return pairs.read_nnnet_pairs(d / "val_pairs.txt")
     val_cfg = dataclasses.replace(cfg.nnnet, pairs_per_frame=1, seed=cfg.nnnet.seed + 1)
     val = mining.make_nnnet_pairs(scenes, val_cfg, progress, query_split="test")
-    _write_derived(workdir / "val_pairs.txt", source, lambda: P.write_nnnet_pairs(workdir / "val_pairs.txt", val))
+    _write_derived(workdir / "val_pairs.txt", source, lambda: pairs.write_nnnet_pairs(workdir / "val_pairs.txt", val))
     return val
 
 
-def _pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool) -> tuple[P.PairList, P.PairList]:
+def _pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool) -> tuple[pairs.PairList, pairs.PairList]:
     train_file = workdir / "nnnet_pairs.txt"
     source = _source(cfg, info, "nnnet")
     if cfg.data.nnnet_pairs:
-        train = P.read_nnnet_pairs(cfg.data.nnnet_pairs)
-        P.check_pairs_against(train, scenes, cfg.data.nnnet_pairs, train_only=True)
+        train = pairs.read_nnnet_pairs(cfg.data.nnnet_pairs)
+        pairs.check_pairs_against(train, scenes, cfg.data.nnnet_pairs, train_only=True)
     elif _derived_is_current(train_file, source, parallel.is_primary()):
-        train = P.read_nnnet_pairs(train_file)
+        train = pairs.read_nnnet_pairs(train_file)
     else:
         train = mining.make_nnnet_pairs(scenes, cfg.nnnet, progress)
-        _write_derived(train_file, source, lambda: P.write_nnnet_pairs(train_file, train))
+        _write_derived(train_file, source, lambda: pairs.write_nnnet_pairs(train_file, train))
     return train, _val_pairs(cfg, workdir, scenes, info, progress)
 
 
-def _quadruplets(cfg: Config, workdir: Path, scenes, info: dict, progress: bool) -> P.Quadruplets:
+def _quadruplets(cfg: Config, workdir: Path, scenes, info: dict, progress: bool) -> pairs.Quadruplets:
     path = workdir / "camnet_quadruplets.txt"
     source = _source(cfg, info, "camnet")
     if cfg.data.quadruplets:
-        quads = P.read_quadruplets(cfg.data.quadruplets)
-        P.check_quadruplets_against(quads, scenes, cfg.data.quadruplets, train_only=True)
+        quads = pairs.read_quadruplets(cfg.data.quadruplets)
+        pairs.check_quadruplets_against(quads, scenes, cfg.data.quadruplets, train_only=True)
         return quads
     if _derived_is_current(path, source, parallel.is_primary()):
-        return P.read_quadruplets(path)
+        return pairs.read_quadruplets(path)
     quads, report = mining.mine_camnet_quadruplets(scenes, cfg.camnet, progress)
     if progress:
         for line in mining.camnet_report(report):
@@ -132,7 +132,7 @@ def _quadruplets(cfg: Config, workdir: Path, scenes, info: dict, progress: bool)
         raise ConfigError("no CamNet quadruplet could be mined with the camnet.* thresholds; relax them with --set")
     if parallel.is_primary():
         atomic.write_json(workdir / "camnet_thresholds.json", report, indent=1)
-    _write_derived(path, source, lambda: P.write_quadruplets(path, quads))
+    _write_derived(path, source, lambda: pairs.write_quadruplets(path, quads))
     return quads
 
 
@@ -169,7 +169,7 @@ def _pretrain(cfg: Config, workdir: Path, progress: bool, stop_after: int | None
     source = PairSource.from_pairs(store, train_pairs, scenes, cfg.data.frame, aug.swap, cfg.run.seed)
     val = PairSource.from_pairs(store, val_pairs, scenes, cfg.data.frame, False, cfg.run.seed)
     model = layerwise_model(cfg, cfg.pretrain.precision)
-    tx = S.make_optimizer(cfg.pretrain)
+    tx = steps.make_optimizer(cfg.pretrain)
     s = cfg.data.image_size
     encoder_init = None
     if cfg.model.init:
@@ -180,15 +180,15 @@ def _pretrain(cfg: Config, workdir: Path, progress: bool, stop_after: int | None
         v = model.init(jax.random.key(cfg.run.seed), x, x)
         if encoder_init is not None:
             v = replace_encoder(v, encoder_init)
-        return S.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, tx=tx,
+        return steps.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, tx=tx,
                                    batch_stats=v["batch_stats"])
 
     trainer = Trainer(
         workdir=workdir, cfg=cfg, opt_cfg=cfg.pretrain, info=info,
         sampler=EpochSampler(len(source), cfg.pretrain.batch_size, cfg.run.seed), source=source, val_source=val,
         init_state_fn=init_state, items="pairs",
-        step_fn=functools.partial(S.pretrain_step, model=model, beta=cfg.loss.beta, augment_cfg=aug),
-        eval_fn=functools.partial(S.pretrain_eval_step, model=model), progress=progress)
+        step_fn=functools.partial(steps.pretrain_step, model=model, beta=cfg.loss.beta, augment_cfg=aug),
+        eval_fn=functools.partial(steps.pretrain_eval_step, model=model), progress=progress)
     return trainer.run(stop_after)
 
 
@@ -226,7 +226,7 @@ def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress:
     val = PairSource.from_pairs(store, val_pairs, scenes, cfg.data.frame, False, cfg.run.seed)
     model = distilled_model(cfg, cfg.finetune.precision)
     aux, has_lv = cfg.aux.name or None, cfg.aux.homoscedastic
-    tx = S.make_optimizer(cfg.finetune, has_lv)
+    tx = steps.make_optimizer(cfg.finetune, has_lv)
     start_vars = None
     if not (workdir / "checkpoints").is_dir() or latest_step(workdir) is None:
         start_vars = distill(from_dir, cfg, cfg.run.seed)
@@ -241,16 +241,16 @@ def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress:
         if has_lv:
             params["log_vars"] = {"pose": jnp.asarray(cfg.loss.init_log_var_pose, jnp.float32),
                                   "aux": jnp.asarray(cfg.loss.init_log_var_aux, jnp.float32)}
-        return S.TrainState.create(apply_fn=model.apply, params=params, tx=tx, batch_stats=v["batch_stats"])
+        return steps.TrainState.create(apply_fn=model.apply, params=params, tx=tx, batch_stats=v["batch_stats"])
 
-    step = functools.partial(S.finetune_step, model=model, aux=aux, homoscedastic=has_lv, beta=cfg.loss.beta,
+    step = functools.partial(steps.finetune_step, model=model, aux=aux, homoscedastic=has_lv, beta=cfg.loss.beta,
                              margin=cfg.loss.margin, aux_weight=cfg.loss.aux_weight, augment_cfg=aug,
                              freeze_batchnorm=cfg.finetune.freeze_batchnorm)
     trainer = Trainer(
         workdir=workdir, cfg=cfg, opt_cfg=cfg.finetune, info=info,
         sampler=EpochSampler(len(source), cfg.finetune.batch_size, cfg.run.seed), source=source, val_source=val,
         init_state_fn=init_state, items="quadruplets", step_fn=step,
-        eval_fn=functools.partial(S.distilled_eval_step, model=model), progress=progress)
+        eval_fn=functools.partial(steps.distilled_eval_step, model=model), progress=progress)
     return trainer.run(stop_after)
 
 
@@ -261,7 +261,7 @@ def validation_score(workdir: str | Path, head: str = "P1") -> dict:
     if not vals or f"{head}_t" not in vals[-1]:
         raise WorkdirError(f"{workdir}: no validation line for {head} in metrics.jsonl (has it finished training?)")
     t, r = vals[-1][f"{head}_t"], vals[-1][f"{head}_r"]
-    return {"workdir": str(workdir), "t_median_m": t, "r_median_deg": r, "score": float(G.pose_score(t, r))}
+    return {"workdir": str(workdir), "t_median_m": t, "r_median_deg": r, "score": float(geometry.pose_score(t, r))}
 
 
 def select_pretrain(workdirs: list[str | Path]) -> tuple[Path, list[dict]]:

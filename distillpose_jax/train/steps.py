@@ -20,8 +20,8 @@ import optax
 from flax.training import train_state
 
 from distillpose_jax import auxiliary
-from distillpose_jax import geometry as G
-from distillpose_jax import losses as L
+from distillpose_jax import geometry
+from distillpose_jax import losses
 from distillpose_jax.data.pipeline import augment_images
 
 
@@ -71,7 +71,7 @@ def pretrain_loss(params, batch_stats, batch, *, model, beta, augment_cfg, train
         new_stats = upd["batch_stats"]
     else:
         out, new_stats = model.apply(variables, imgs[:, 0], imgs[:, 1], train=False), batch_stats
-    per_head = [L.pose_loss(t, q, batch["t"], batch["q"], beta, batch["mask"]) for t, q in out["poses"]]
+    per_head = [losses.pose_loss(t, q, batch["t"], batch["q"], beta, batch["mask"]) for t, q in out["poses"]]
     loss = sum(per_head)
     metrics = {"loss": loss, **{f"loss_P{i + 1}": v for i, v in enumerate(per_head)}}
     return loss, (new_stats, metrics, out)
@@ -88,7 +88,7 @@ def pretrain_step(state: TrainState, batch, *, model, beta: float, augment_cfg):
 
 def pose_errors(t_hat, q_hat, t, q):
     """Retrieval-free errors of a relative pose: metres and degrees (= absolute errors after composing)."""
-    return G.translation_error(t_hat, t), G.rotation_error_deg(q_hat, q)
+    return geometry.translation_error(t_hat, t), geometry.rotation_error_deg(q_hat, q)
 
 
 def pretrain_eval_step(state: TrainState, batch, *, model):
@@ -126,7 +126,7 @@ def finetune_loss(params, batch_stats, batch, *, model, aux: str | None, homosce
     f_q = jnp.where(swap, fa, partners[:, 0])
     pmodel = {"params": params["model"]}
     t_hat, q_hat = model.apply(pmodel, f_db, f_q, method=type(model).pose)
-    l_pose = L.pose_loss(t_hat, q_hat, batch["t"][:, 0], batch["q"][:, 0], beta, mask)
+    l_pose = losses.pose_loss(t_hat, q_hat, batch["t"][:, 0], batch["q"][:, 0], beta, mask)
     metrics = {"loss_PL": l_pose}
     l_aux = jnp.zeros(())
     if aux is not None:
@@ -138,7 +138,7 @@ def finetune_loss(params, batch_stats, batch, *, model, aux: str | None, homosce
         loss = l_pose
     elif homoscedastic:
         lv = params["log_vars"]
-        loss = L.homoscedastic([l_pose, l_aux], [lv["pose"], lv["aux"]])
+        loss = losses.homoscedastic([l_pose, l_aux], [lv["pose"], lv["aux"]])
         metrics.update(log_var_pose=lv["pose"], log_var_aux=lv["aux"])
     else:
         loss = l_pose + aux_weight * l_aux

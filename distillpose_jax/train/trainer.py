@@ -29,7 +29,7 @@ from distillpose_jax.checkpoint import (
 from distillpose_jax.config import Config
 from distillpose_jax.data.pipeline import EpochSampler, PairSource, padded_batches
 from distillpose_jax.interrupt import stop_requested
-from distillpose_jax.train import steps as S
+from distillpose_jax.train import steps
 
 
 class TrainingDivergedError(RuntimeError):
@@ -65,7 +65,7 @@ class Trainer:
         self.step_fn = jax.jit(step_fn, in_shardings=(self.state_sharding, data), out_shardings=(self.state_sharding, rep),
                                donate_argnums=0)
         self.eval_fn = jax.jit(eval_fn, in_shardings=(self.state_sharding, data), out_shardings=rep)
-        self.acc_fn = jax.jit(S.sum_metrics)
+        self.acc_fn = jax.jit(steps.sum_metrics)
 
     # ---------------------------------------------------------------- helpers
     def _batch(self, indices, epoch):

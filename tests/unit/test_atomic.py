@@ -43,7 +43,7 @@ def _writers(tmp_path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from distillpose_jax.data import pairs as P
+    from distillpose_jax.data import pairs
     from distillpose_jax.inference.database import Database
 
     def fig_writer(v):
@@ -59,15 +59,15 @@ def _writers(tmp_path):
                  "fp").save(tmp_path / "db.npz")
 
     def pairs_writer(v):
-        pl = P.PairList(["/seq-01/a.png"] * (v + 1), ["/seq-01/b.png"] * (v + 1), ["myscene"] * (v + 1),
+        pl = pairs.PairList(["/seq-01/a.png"] * (v + 1), ["/seq-01/b.png"] * (v + 1), ["myscene"] * (v + 1),
                         np.zeros((v + 1, 3)), np.tile([1.0, 0, 0, 0], (v + 1, 1)))
-        P.write_nnnet_pairs(tmp_path / "pairs.txt", pl)
+        pairs.write_nnnet_pairs(tmp_path / "pairs.txt", pl)
 
     def quads_writer(v):
-        q = P.Quadruplets(["s"] * (v + 1), ["/seq-01/a.png"] * (v + 1), {k: ["/seq-01/b.png"] * (v + 1) for k in P.KINDS},
-                          {k: np.full(v + 1, 0.5) for k in P.KINDS}, {k: np.full(v + 1, 0.5) for k in P.KINDS},
-                          {k: np.full(v + 1, 10.0) for k in P.KINDS})
-        P.write_quadruplets(tmp_path / "quads.txt", q)
+        q = pairs.Quadruplets(["s"] * (v + 1), ["/seq-01/a.png"] * (v + 1), {k: ["/seq-01/b.png"] * (v + 1) for k in pairs.KINDS},
+                          {k: np.full(v + 1, 0.5) for k in pairs.KINDS}, {k: np.full(v + 1, 0.5) for k in pairs.KINDS},
+                          {k: np.full(v + 1, 10.0) for k in pairs.KINDS})
+        pairs.write_quadruplets(tmp_path / "quads.txt", q)
 
     return [
         ("write_quadruplets", tmp_path / "quads.txt", quads_writer),

@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from distillpose_jax import Database, build_database, localize
-from distillpose_jax import geometry as G
+from distillpose_jax import geometry
 from distillpose_jax.eval.evaluate import variant_name
 from distillpose_jax.eval.metrics import confidence_ranking, rejection_curve
 from distillpose_jax.inference import LocalizeError, localize_ensemble
@@ -68,27 +68,27 @@ def test_quat_power_is_slerp_from_the_identity():
     for q in Rotation.random(20, random_state=4):
         ref = Slerp([0, 1], Rotation.concatenate([Rotation.identity(), q]))
         for s in (0.0, 0.25, 0.5, 1.0):
-            got = np.asarray(G.quat_power(q.as_quat()[[3, 0, 1, 2]], s))
+            got = np.asarray(geometry.quat_power(q.as_quat()[[3, 0, 1, 2]], s))
             want = ref(s).as_quat()[[3, 0, 1, 2]]
             assert abs(abs(got @ want) - 1) < 1e-6
-    np.testing.assert_allclose(G.quat_power(np.array([1.0, 0, 0, 0]), 0.5), [1, 0, 0, 0])
+    np.testing.assert_allclose(geometry.quat_power(np.array([1.0, 0, 0, 0]), 0.5), [1, 0, 0, 0])
     q = rng.normal(size=4)
-    np.testing.assert_allclose(G.quat_power(q, 0.5), G.quat_power(-q, 0.5), atol=1e-7)  # q and -q: one rotation
-    chex.assert_shape(G.quat_power(rng.normal(size=(2, 5, 4)), 0.3), (2, 5, 4))
+    np.testing.assert_allclose(geometry.quat_power(q, 0.5), geometry.quat_power(-q, 0.5), atol=1e-7)  # q and -q: one rotation
+    chex.assert_shape(geometry.quat_power(rng.normal(size=(2, 5, 4)), 0.3), (2, 5, 4))
 
 
 def test_half_step_lands_halfway_between_neighbour_and_head():
     rng = np.random.default_rng(5)
     t_db, t_rel = rng.normal(size=(6, 3)), rng.normal(size=(6, 3))
-    q_db = G.quat_normalize(rng.normal(size=(6, 4)))
-    q_rel = G.quat_canonical(G.quat_normalize(rng.normal(size=(6, 4))))
+    q_db = geometry.quat_normalize(rng.normal(size=(6, 4)))
+    q_rel = geometry.quat_canonical(geometry.quat_normalize(rng.normal(size=(6, 4))))
     for frame in ("world", "camera"):
-        t_full, q_full = G.compose_pose(t_db, q_db, t_rel, q_rel, frame)
-        t_half, q_half = G.compose_pose(t_db, q_db, *G.partial_relative_pose(t_rel, q_rel, 0.5), frame)
+        t_full, q_full = geometry.compose_pose(t_db, q_db, t_rel, q_rel, frame)
+        t_half, q_half = geometry.compose_pose(t_db, q_db, *geometry.partial_relative_pose(t_rel, q_rel, 0.5), frame)
         np.testing.assert_allclose(t_half, (np.asarray(t_full) + t_db) / 2, atol=1e-6)
         # half the rotation angle from the neighbour, on the geodesic to the head's estimate
-        np.testing.assert_allclose(G.rotation_error_deg(q_half, q_db), G.rotation_error_deg(q_full, q_db) / 2, atol=1e-3)
-        np.testing.assert_allclose(G.rotation_error_deg(q_half, q_full), G.rotation_error_deg(q_full, q_db) / 2, atol=1e-3)
+        np.testing.assert_allclose(geometry.rotation_error_deg(q_half, q_db), geometry.rotation_error_deg(q_full, q_db) / 2, atol=1e-3)
+        np.testing.assert_allclose(geometry.rotation_error_deg(q_half, q_full), geometry.rotation_error_deg(q_full, q_db) / 2, atol=1e-3)
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +100,7 @@ def model():
 def db(model):
     rng = np.random.default_rng(1)
     imgs = rng.integers(0, 256, (24, 32, 32, 3)).astype(np.uint8)
-    q = G.quat_canonical(G.quat_normalize(rng.normal(size=(24, 4))))
+    q = geometry.quat_canonical(geometry.quat_normalize(rng.normal(size=(24, 4))))
     names = [f"/seq-0{1 + i // 12}/frame-{i % 12:06d}.color.png" for i in range(24)]
     return build_database(model, imgs, poses=(rng.normal(size=(24, 3)), np.asarray(q)), names=names, progress=False,
                           batch_size=8)
@@ -126,7 +126,7 @@ def test_head_step_and_gate_variants(model, db, queries):
     np.testing.assert_allclose(localize(queries, db, head_step=1.0).t, full.t)
     none = localize(queries, db, head_step=0.0)
     np.testing.assert_allclose(none.t, full.neighbour_t, atol=1e-6)
-    assert np.all(np.asarray(G.rotation_error_deg(none.q, full.neighbour_q)) < 0.05)
+    assert np.all(np.asarray(geometry.rotation_error_deg(none.q, full.neighbour_q)) < 0.05)
     half = localize(queries, db, head_step=0.5)
     np.testing.assert_allclose(half.t, (full.t + full.neighbour_t) / 2, atol=1e-5)
     np.testing.assert_array_equal(half.index, full.index)
@@ -151,10 +151,10 @@ def slow_top_k(model, db, queries, k):
         ts, qs = [], []
         for i in order:
             t_rel, q_rel = model.model.apply(variables, db.descriptors[i][None], f[None], layer, method=type(model.model).pose_at)
-            t, q = G.compose_pose(db.t[i][None], db.q[i][None], t_rel, q_rel, frame=model.frame)
+            t, q = geometry.compose_pose(db.t[i][None], db.q[i][None], t_rel, q_rel, frame=model.frame)
             ts.append(np.asarray(t)[0])
             qs.append(np.asarray(q)[0])
-        t, q = G.mean_pose(np.stack(ts), np.stack(qs))
+        t, q = geometry.mean_pose(np.stack(ts), np.stack(qs))
         t_out.append(np.asarray(t))
         q_out.append(np.asarray(q))
     return np.stack(t_out), np.stack(q_out)
@@ -167,7 +167,7 @@ def test_top_k_fusion_equals_the_slow_reference(model, db, queries):
     fused = localize(queries, db, top_k=3)
     t_ref, q_ref = slow_top_k(model, db, queries, 3)
     np.testing.assert_allclose(fused.t, t_ref, atol=1e-5)
-    assert np.all(np.asarray(G.rotation_error_deg(fused.q, q_ref)) < 0.01)
+    assert np.all(np.asarray(geometry.rotation_error_deg(fused.q, q_ref)) < 0.01)
     # the nearest entry, its pose and the confidence are unchanged; the pose is not the 1-NN one
     np.testing.assert_array_equal(fused.index, full.index)
     np.testing.assert_allclose(fused.confidence, full.confidence)

@@ -11,7 +11,7 @@ from reference import assert_localize_matches_reference
 from scipy.spatial.transform import Rotation
 
 from distillpose_jax import Database, build_database, localize
-from distillpose_jax import geometry as G
+from distillpose_jax import geometry
 from distillpose_jax.inference import LocalizeError, Localizer
 from distillpose_jax.inference.model import random_model
 from distillpose_jax.inference.nnnet import filter_poses, filter_poses_batch, filter_rotation, filter_translation
@@ -105,7 +105,7 @@ def _neighbours(seed=0, k=5):
     q_q = Rotation.random(random_state=seed).as_quat()[[3, 0, 1, 2]]
     centres = t_q + rng.normal(size=(k, 3))
     q_db = Rotation.random(k, random_state=seed + 1).as_quat()[:, [3, 0, 1, 2]]
-    t_rel, q_rel = (np.asarray(a) for a in G.relative_pose(centres, q_db, t_q, q_q))
+    t_rel, q_rel = (np.asarray(a) for a in geometry.relative_pose(centres, q_db, t_q, q_q))
     return t_q, q_q, centres, q_db, t_rel, q_rel
 
 
@@ -114,7 +114,7 @@ def test_nnnet_exact_neighbours_give_the_exact_pose():
     t_rel_scaled = t_rel * np.array([0.3, 2.0, 1.0, 0.7, 1.5])[:, None]  # only directions matter
     t, q = filter_poses(centres, q_db, t_rel_scaled, q_rel)
     np.testing.assert_allclose(t, t_q, atol=1e-5)
-    assert float(G.rotation_error_deg(q, q_q)) < 1e-3
+    assert float(geometry.rotation_error_deg(q, q_q)) < 1e-3
 
 
 def test_nnnet_rejects_one_outlier_among_five():
@@ -122,13 +122,13 @@ def test_nnnet_rejects_one_outlier_among_five():
     t_rel = t_rel.copy()
     q_rel = q_rel.copy()
     t_rel[2] = np.array([0.0, 0.0, 1.0]) * np.linalg.norm(t_rel[2]) if abs(t_rel[2][2]) < 0.5 else np.array([1.0, 0, 0])
-    q_rel[2] = np.asarray(G.quat_mul(q_rel[2], Rotation.from_euler("x", 70, degrees=True).as_quat()[[3, 0, 1, 2]]))
+    q_rel[2] = np.asarray(geometry.quat_mul(q_rel[2], Rotation.from_euler("x", 70, degrees=True).as_quat()[[3, 0, 1, 2]]))
     t, n_t = filter_translation(centres, t_rel)
     assert n_t == 4
     np.testing.assert_allclose(t, t_q, atol=1e-5)
-    q_hyp = np.asarray(G.compose_pose(centres, q_db, t_rel, q_rel)[1])
+    q_hyp = np.asarray(geometry.compose_pose(centres, q_db, t_rel, q_rel)[1])
     q, n_q = filter_rotation(q_hyp)
-    assert n_q == 4 and float(G.rotation_error_deg(q, q_q)) < 1e-3
+    assert n_q == 4 and float(geometry.rotation_error_deg(q, q_q)) < 1e-3
     # Single-neighbour DistillPose would have been off by the outlier if it were the nearest one.
     t_single = centres[2] + t_rel[2]
     assert np.linalg.norm(t_single - t_q) > 0.1
@@ -146,7 +146,7 @@ def test_nnnet_parallel_rays_fall_back_to_the_nearest_neighbour():
 
 def _reference_filter_poses(db_t, db_q, t_rel, q_rel, thr_t=10.0, thr_r=20.0):
     """NN-Net's filtering written plainly, one query, loops over ray pairs and neighbours."""
-    t_hyp, q_hyp = (np.asarray(a, np.float64) for a in G.compose_pose(db_t, db_q, t_rel, q_rel))
+    t_hyp, q_hyp = (np.asarray(a, np.float64) for a in geometry.compose_pose(db_t, db_q, t_rel, q_rel))
     dirs = [d / max(np.linalg.norm(d), 1e-12) for d in np.asarray(t_rel, np.float64)]
     hyps = []
     for i, j in itertools.combinations(range(len(db_t)), 2):
@@ -165,7 +165,7 @@ def _reference_filter_poses(db_t, db_q, t_rel, q_rel, thr_t=10.0, thr_r=20.0):
         hyps.append((h, n))
     best = max([n for _, n in hyps], default=0)
     t = np.mean([h for h, n in hyps if n == best], 0) if best >= 2 else t_hyp[0]
-    counts = [sum(float(G.rotation_error_deg(qa, qb)) < thr_r for qb in q_hyp) for qa in q_hyp]
+    counts = [sum(float(geometry.rotation_error_deg(qa, qb)) < thr_r for qb in q_hyp) for qa in q_hyp]
     if max(counts) >= 2:
         members = [q for q, n in zip(q_hyp, counts) if n == max(counts)]
         sel = np.stack([qq if qq @ members[0] >= 0 else -qq for qq in members]).sum(0)
@@ -183,7 +183,7 @@ def test_nnnet_vectorised_filter_equals_the_plain_loops():
         t_q, q_q, centres, q_db, t_rel, q_rel = _neighbours(seed=seed)
         noise = rng.normal(size=t_rel.shape) * rng.choice([0.0, 0.05, 0.5])  # exact, noisy, mostly outliers
         q_noise = Rotation.from_rotvec(rng.normal(size=(5, 3)) * rng.choice([0.0, 0.1, 0.6])).as_quat()[:, [3, 0, 1, 2]]
-        cases.append((centres, q_db, t_rel + noise, np.asarray(G.quat_mul(q_rel, q_noise))))
+        cases.append((centres, q_db, t_rel + noise, np.asarray(geometry.quat_mul(q_rel, q_noise))))
     centres = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0], [4.0, 0, 0]])
     cases.append((centres, np.tile([[1.0, 0, 0, 0]], (5, 1)), np.tile([[1.0, 0, 0]], (5, 1)),
                   Rotation.random(5, random_state=1).as_quat()[:, [3, 0, 1, 2]]))  # parallel rays, no consensus

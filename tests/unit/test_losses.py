@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from distillpose_jax import losses as L
+from distillpose_jax import losses
 
 
 def test_pose_loss_by_hand():
@@ -14,34 +14,34 @@ def test_pose_loss_by_hand():
     q = jnp.array([[1.0, 0.0, 0.0, 0.0], [0.6, 0.0, 0.0, 0.8]])
     # example 0: |t| = 0.5 + 0 + 1 = 1.5, |q| = 0; example 1: |t| = 2, |q| = 0.6 + 0.2 = 0.8
     beta = 2.0
-    np.testing.assert_allclose(L.pose_loss(t_hat, q_hat, t, q, beta), ((1.5 + 0) + (2 + beta * 0.8)) / 2, rtol=1e-6)
-    np.testing.assert_allclose(L.pose_loss(t_hat, q_hat, t, q, beta, mask=jnp.array([1, 0])), 1.5, rtol=1e-6)
+    np.testing.assert_allclose(losses.pose_loss(t_hat, q_hat, t, q, beta), ((1.5 + 0) + (2 + beta * 0.8)) / 2, rtol=1e-6)
+    np.testing.assert_allclose(losses.pose_loss(t_hat, q_hat, t, q, beta, mask=jnp.array([1, 0])), 1.5, rtol=1e-6)
 
 
 def test_aux_losses_by_hand():
     f_a = jnp.array([[0.0, 0.0], [1.0, 1.0]])
     f_b = jnp.array([[3.0, 4.0], [1.0, 1.0]])  # distances 5 and 0
     alpha = jnp.array([0.5, 0.25])
-    np.testing.assert_allclose(L.enforced_angle_loss(f_a, f_b, alpha), (4.5 + 0.25) / 2, rtol=1e-5)
+    np.testing.assert_allclose(losses.enforced_angle_loss(f_a, f_b, alpha), (4.5 + 0.25) / 2, rtol=1e-5)
     d1, d2 = jnp.array([0.2, 0.4]), jnp.array([0.6, 0.1])
-    np.testing.assert_allclose(L.enforced_frustum_loss(f_a, f_b, d1, d2), ((4.8 + 4.4) + (0.4 + 0.1)) / 2, rtol=1e-5)
-    np.testing.assert_allclose(L.predicted_angle_loss(jnp.array([[0.4], [0.5]]), alpha), (0.1 + 0.25) / 2, rtol=1e-5)
-    np.testing.assert_allclose(L.predicted_frustum_loss(jnp.array([[0.0, 1.0], [0.4, 0.4]]), d1, d2),
+    np.testing.assert_allclose(losses.enforced_frustum_loss(f_a, f_b, d1, d2), ((4.8 + 4.4) + (0.4 + 0.1)) / 2, rtol=1e-5)
+    np.testing.assert_allclose(losses.predicted_angle_loss(jnp.array([[0.4], [0.5]]), alpha), (0.1 + 0.25) / 2, rtol=1e-5)
+    np.testing.assert_allclose(losses.predicted_frustum_loss(jnp.array([[0.0, 1.0], [0.4, 0.4]]), d1, d2),
                                ((0.2 + 0.4) + (0.0 + 0.3)) / 2, rtol=1e-5)
     f_pos = jnp.array([[1.0, 0.0], [1.0, 2.0]])  # distances to anchor 1, 1
     f_neg = jnp.array([[0.0, 3.0], [1.0, 1.5]])  # 3, 0.5
     # margin 0.5: [0.5 + 1 - 3]_+ = 0, [0.5 + 1 - 0.5]_+ = 1
-    np.testing.assert_allclose(L.triplet_loss(f_a, f_pos, f_neg, 0.5), 0.5, rtol=1e-5)
+    np.testing.assert_allclose(losses.triplet_loss(f_a, f_pos, f_neg, 0.5), 0.5, rtol=1e-5)
 
 
 def test_homoscedastic_by_hand_and_direction():
-    np.testing.assert_allclose(L.homoscedastic([2.0, 3.0], [0.0, jnp.log(3.0)]), 2.0 + 1.0 + jnp.log(3.0), rtol=1e-6)
+    np.testing.assert_allclose(losses.homoscedastic([2.0, 3.0], [0.0, jnp.log(3.0)]), 2.0 + 1.0 + jnp.log(3.0), rtol=1e-6)
     # dH/ds = 1 - L exp(-s): a loss larger than exp(s) pushes s up (down-weights it), a small one pushes s down.
-    g = jax.grad(lambda s: L.homoscedastic([jnp.array(10.0), jnp.array(0.1)], s))(jnp.zeros(2))
+    g = jax.grad(lambda s: losses.homoscedastic([jnp.array(10.0), jnp.array(0.1)], s))(jnp.zeros(2))
     assert g[0] < 0 and g[1] > 0
     s = jnp.zeros(2)
     for _ in range(200):
-        s = s - 0.1 * jax.grad(lambda s: L.homoscedastic([jnp.array(10.0), jnp.array(0.1)], s))(s)
+        s = s - 0.1 * jax.grad(lambda s: losses.homoscedastic([jnp.array(10.0), jnp.array(0.1)], s))(s)
     np.testing.assert_allclose(s, [np.log(10.0), np.log(0.1)], atol=0.05)  # optimum s = log L
 
 
@@ -66,19 +66,19 @@ def test_gradients_match_finite_differences(name):
     other = jnp.asarray(rng.normal(size=(3, 4)), jnp.float32)
     a = jnp.asarray(rng.uniform(size=3), jnp.float32)
     fns = {
-        "PL": lambda v: L.pose_loss(v[:, :3] * 2.0, v + 0.3, t, q, beta=3.0),
-        "PA": lambda v: L.predicted_angle_loss(v[:, :1], a),
-        "PF": lambda v: L.predicted_frustum_loss(v[:, :2], a, 1 - a),
-        "EA": lambda v: L.enforced_angle_loss(v, other, a * 10),
-        "EF": lambda v: L.enforced_frustum_loss(v, other, a * 10, a * 5),
-        "TL": lambda v: L.triplet_loss(v, other, other * 0.5, 1.0),
-        "H": lambda v: L.homoscedastic([jnp.sum(v[0] ** 2), jnp.sum(v[1] ** 2)], [v[2, 0], v[2, 1]]),
+        "PL": lambda v: losses.pose_loss(v[:, :3] * 2.0, v + 0.3, t, q, beta=3.0),
+        "PA": lambda v: losses.predicted_angle_loss(v[:, :1], a),
+        "PF": lambda v: losses.predicted_frustum_loss(v[:, :2], a, 1 - a),
+        "EA": lambda v: losses.enforced_angle_loss(v, other, a * 10),
+        "EF": lambda v: losses.enforced_frustum_loss(v, other, a * 10, a * 5),
+        "TL": lambda v: losses.triplet_loss(v, other, other * 0.5, 1.0),
+        "H": lambda v: losses.homoscedastic([jnp.sum(v[0] ** 2), jnp.sum(v[1] ** 2)], [v[2, 0], v[2, 1]]),
     }
     _finite_difference_check(fns[name], x)
 
 
 def test_embedding_distance_gradient_finite_at_zero():
-    g = jax.grad(lambda f: L.enforced_angle_loss(f, f, jnp.array([0.5])))(jnp.ones((1, 4)))
+    g = jax.grad(lambda f: losses.enforced_angle_loss(f, f, jnp.array([0.5])))(jnp.ones((1, 4)))
     assert np.all(np.isfinite(g))
 
 
@@ -93,10 +93,10 @@ class JitVariants(chex.TestCase):
         @self.variant
         def all_losses(f0, f1, f2, a, mask):
             return jnp.stack([
-                L.enforced_angle_loss(f0, f1, a, mask), L.enforced_frustum_loss(f0, f1, a, 1 - a, mask),
-                L.triplet_loss(f0, f1, f2, 0.3, mask), L.predicted_angle_loss(f0[:, :1], a, mask),
-                L.pose_loss(f0[:, :3], f0[:, 3:7], f1[:, :3], f1[:, 3:7] / jnp.linalg.norm(f1[:, 3:7], axis=-1, keepdims=True)),
-                L.homoscedastic([a[0], a[1]], [a[2], a[3]]),
+                losses.enforced_angle_loss(f0, f1, a, mask), losses.enforced_frustum_loss(f0, f1, a, 1 - a, mask),
+                losses.triplet_loss(f0, f1, f2, 0.3, mask), losses.predicted_angle_loss(f0[:, :1], a, mask),
+                losses.pose_loss(f0[:, :3], f0[:, 3:7], f1[:, :3], f1[:, 3:7] / jnp.linalg.norm(f1[:, 3:7], axis=-1, keepdims=True)),
+                losses.homoscedastic([a[0], a[1]], [a[2], a[3]]),
             ])
 
         got = all_losses(*f, a, mask)

@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from distillpose_jax import geometry as G
+from distillpose_jax import geometry
 from distillpose_jax.data import DatasetError, load_dataset, load_scene, mining
-from distillpose_jax.data import pairs as P
+from distillpose_jax.data import pairs
 from distillpose_jax.data.pipeline import (
     EpochSampler,
     ImageStore,
@@ -22,24 +22,24 @@ TINY_CAMNET = mining.CamNetConfig(candidates=31, easy_min_overlap=0.3, medium_mi
 
 
 def test_released_format_round_trips_exactly(nnnet_sample, tmp_path):
-    lst = P.read_nnnet_pairs(nnnet_sample)
+    lst = pairs.read_nnnet_pairs(nnnet_sample)
     assert len(lst) == 298
     assert lst.db[0] == "/seq-03/frame-000204.color.png" and lst.scenes[0] == "stairs"
     out = tmp_path / "pairs.txt"
-    P.write_nnnet_pairs(out, lst)
+    pairs.write_nnnet_pairs(out, lst)
     assert out.read_text() == nnnet_sample.read_text()
-    assert not P.scene_mapping_path(out).exists()  # 7-Scenes ids need no mapping file
+    assert not pairs.scene_mapping_path(out).exists()  # 7-Scenes ids need no mapping file
     # The released list's relative poses are broad (the issue quotes a median |t| of about 0.96 m).
     assert 0.5 < np.median(np.linalg.norm(lst.t, axis=1)) < 1.5
 
 
 def test_custom_scene_mapping_round_trip(tmp_path):
-    lst = P.PairList(["/seq-01/frame-000001.color.png"], ["/seq-01/frame-000002.color.png"], ["myroom"],
+    lst = pairs.PairList(["/seq-01/frame-000001.color.png"], ["/seq-01/frame-000002.color.png"], ["myroom"],
                      np.array([[0.1, 0.2, 0.3]]), np.array([[1.0, 0, 0, 0]]))
     out = tmp_path / "p.txt"
-    P.write_nnnet_pairs(out, lst)
+    pairs.write_nnnet_pairs(out, lst)
     assert out.read_text().split()[2] == "0"
-    assert P.read_nnnet_pairs(out).scenes == ["myroom"]
+    assert pairs.read_nnnet_pairs(out).scenes == ["myroom"]
 
 
 @pytest.mark.parametrize("line, message", [
@@ -52,29 +52,29 @@ def test_malformed_pair_lines(tmp_path, line, message):
     path = tmp_path / "p.txt"
     path.write_text("/a /b 0 1 2 3 1 0 0 0\n" + line + "\n")
     with pytest.raises(DatasetError, match=message):
-        P.read_nnnet_pairs(path)
+        pairs.read_nnnet_pairs(path)
 
 
 def test_released_labels_match_the_geometry_module(nnnet_sample, sample_root):
     """The convention check: released labels are t_q - t_db and q_db^-1 q_q (on the frames we have)."""
     scene = load_scene(sample_root, "redkitchen")
-    lst = P.read_nnnet_pairs(nnnet_sample)
+    lst = pairs.read_nnnet_pairs(nnnet_sample)
     with pytest.raises(DatasetError, match="names scene 'stairs', not in the dataset"):
-        P.check_pairs_against(lst, {"redkitchen": scene}, nnnet_sample)
+        pairs.check_pairs_against(lst, {"redkitchen": scene}, nnnet_sample)
     # Our own labels for sample frames obey the same definition as the released list.
     a, b = scene.train[0], scene.train[5]
-    t, q = P.pair_labels([a], [b])
+    t, q = pairs.pair_labels([a], [b])
     np.testing.assert_allclose(t[0], b.t - a.t, atol=1e-6)
-    np.testing.assert_allclose(G.quat_to_rotmat(q[0]), a.pose[:3, :3].T @ b.pose[:3, :3], atol=2e-3)
+    np.testing.assert_allclose(geometry.quat_to_rotmat(q[0]), a.pose[:3, :3].T @ b.pose[:3, :3], atol=2e-3)
     assert q[0, 0] >= 0
 
 
 def test_pair_list_naming_a_missing_frame(tiny_synthetic):
     scenes = load_dataset(tiny_synthetic)
-    lst = P.PairList(["/seq-01/frame-000001.color.png"], ["/seq-09/frame-000002.color.png"], ["synth00"],
+    lst = pairs.PairList(["/seq-01/frame-000001.color.png"], ["/seq-09/frame-000002.color.png"], ["synth00"],
                      np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
     with pytest.raises(DatasetError, match=r"pair 1 names frame synth00/seq-09/frame-000002.color.png"):
-        P.check_pairs_against(lst, scenes, "x.txt")
+        pairs.check_pairs_against(lst, scenes, "x.txt")
 
 
 def test_generated_nnnet_pairs(tiny_synthetic, tmp_path):
@@ -92,9 +92,9 @@ def test_generated_nnnet_pairs(tiny_synthetic, tmp_path):
     fb = [by[s][b] for s, b in zip(lst.scenes, lst.query)]
     np.testing.assert_allclose(lst.t, np.stack([f.t for f in fb]) - np.stack([f.t for f in fa]), atol=1e-5)
     out = tmp_path / "gen.txt"
-    P.write_nnnet_pairs(out, lst)
-    back = P.read_nnnet_pairs(out)
-    assert P.scene_mapping_path(out).is_file() and back.scenes == lst.scenes
+    pairs.write_nnnet_pairs(out, lst)
+    back = pairs.read_nnnet_pairs(out)
+    assert pairs.scene_mapping_path(out).is_file() and back.scenes == lst.scenes
     np.testing.assert_allclose(back.t, lst.t, atol=1e-6)
     # No near-duplicates: every pair moves or turns.
     rot = np.degrees(2 * np.arccos(np.clip(np.abs(lst.q[:, 0]), 0, 1)))
@@ -144,8 +144,8 @@ def test_quadruplet_thresholds_and_round_trip(tiny_synthetic, tmp_path):
     quads, skipped = mining.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)
     assert len(quads) > 10
     c = TINY_CAMNET
-    lo = {k: np.minimum(quads.theta1[k], quads.theta2[k]) for k in P.KINDS}
-    hi = {k: np.maximum(quads.theta1[k], quads.theta2[k]) for k in P.KINDS}
+    lo = {k: np.minimum(quads.theta1[k], quads.theta2[k]) for k in pairs.KINDS}
+    hi = {k: np.maximum(quads.theta1[k], quads.theta2[k]) for k in pairs.KINDS}
     assert np.all(lo["easy"] > c.easy_min_overlap) and np.all(quads.rotation_deg["easy"] < c.easy_max_rotation_deg)
     assert np.all(lo["medium"] > c.medium_min_overlap) and np.all(quads.rotation_deg["medium"] > c.medium_min_rotation_deg)
     assert np.all(lo["hard"] > c.hard_min_overlap) and np.all(hi["hard"] < c.hard_max_overlap)
@@ -155,14 +155,14 @@ def test_quadruplet_thresholds_and_round_trip(tiny_synthetic, tmp_path):
     for i in range(0, len(quads), 7):
         a, e = by[quads.scenes[i]][quads.anchor[i]], by[quads.scenes[i]][quads.partner["hard"][i]]
         intr = scenes[quads.scenes[i]].intrinsics
-        th1 = float(G.frustum_overlap(load_depth(a.depth_path), a.pose, e.pose, intr.K, intr.image_size, c.stride))
+        th1 = float(geometry.frustum_overlap(load_depth(a.depth_path), a.pose, e.pose, intr.K, intr.image_size, c.stride))
         np.testing.assert_allclose(th1, quads.theta1["hard"][i], atol=1e-6)
-        np.testing.assert_allclose(float(G.rotation_error_deg(a.q, e.q)), quads.rotation_deg["hard"][i], atol=1e-3)
+        np.testing.assert_allclose(float(geometry.rotation_error_deg(a.q, e.q)), quads.rotation_deg["hard"][i], atol=1e-3)
     # Every anchor is accounted for: kept or reported as skipped.
     assert len(quads) + sum(s["anchors"] for s in skipped.values()) == sum(len(s.train) for s in scenes.values())
     out = tmp_path / "q.txt"
-    P.write_quadruplets(out, quads)
-    back = P.read_quadruplets(out)
+    pairs.write_quadruplets(out, quads)
+    back = pairs.read_quadruplets(out)
     assert back.anchor == quads.anchor and back.partner == quads.partner
     np.testing.assert_allclose(back.theta2["medium"], quads.theta2["medium"], atol=1e-6)
 
@@ -220,9 +220,9 @@ def test_swap_augmentation_inverts_labels(tiny_store, frame):
     rows_q = np.where(flipped, src.db_rows, src.q_rows)
     for i in range(0, len(idx), 5):
         a, c = frames[rows_db[i]], frames[rows_q[i]]
-        t, q = G.relative_pose(a.t, a.q, c.t, c.q, frame=frame)
+        t, q = geometry.relative_pose(a.t, a.q, c.t, c.q, frame=frame)
         np.testing.assert_allclose(b["t"][i], t, atol=1e-4)
-        assert float(G.rotation_error_deg(b["q"][i], q)) < 0.05
+        assert float(geometry.rotation_error_deg(b["q"][i], q)) < 0.05
 
 
 def test_quad_source_labels(tiny_store):
@@ -233,7 +233,7 @@ def test_quad_source_labels(tiny_store):
     assert b["images"].shape == (4, 4, 32, 32, 3)
     by = {s: sc.by_name() for s, sc in scenes.items()}
     a, m = by[quads.scenes[1]][quads.anchor[1]], by[quads.scenes[1]][quads.partner["medium"][1]]
-    np.testing.assert_allclose(b["alpha"][1, 1], float(G.angular_distance(a.q, m.q)), atol=1e-6)
+    np.testing.assert_allclose(b["alpha"][1, 1], float(geometry.angular_distance(a.q, m.q)), atol=1e-6)
     np.testing.assert_allclose(b["d1"][1, 1], 1 - quads.theta1["medium"][1], atol=1e-6)
     np.testing.assert_allclose(b["t"][1, 1], m.t - a.t, atol=1e-5)
 
@@ -294,20 +294,20 @@ def test_pair_list_labels_are_checked_against_the_poses(tiny_synthetic):
     scenes = load_dataset(tiny_synthetic)
     train, test = scenes["synth00"].train, scenes["synth00"].test
     a, b = train[0], train[3]
-    t, q = P.pair_labels([a, b], [b, a])
-    good = P.PairList([a.name, b.name], [b.name, a.name], ["synth00"] * 2, t, q)
-    P.check_pairs_against(good, scenes, "ok.txt", train_only=True)
-    flipped = P.PairList(good.db, good.query, good.scenes, -t, q)
+    t, q = pairs.pair_labels([a, b], [b, a])
+    good = pairs.PairList([a.name, b.name], [b.name, a.name], ["synth00"] * 2, t, q)
+    pairs.check_pairs_against(good, scenes, "ok.txt", train_only=True)
+    flipped = pairs.PairList(good.db, good.query, good.scenes, -t, q)
     with pytest.raises(DatasetError, match=r"flipped.txt: pair 1 \(synth00/seq-01/frame-000000.color.png -> .*\) has label "
                                            r"t = .*2 of 2 pairs disagree\): expected t = t_query - t_db"):
-        P.check_pairs_against(flipped, scenes, "flipped.txt")
-    swapped = P.PairList(good.query, good.db, good.scenes, t, q)  # img1 / img2 exchanged, labels kept
+        pairs.check_pairs_against(flipped, scenes, "flipped.txt")
+    swapped = pairs.PairList(good.query, good.db, good.scenes, t, q)  # img1 / img2 exchanged, labels kept
     with pytest.raises(DatasetError, match="swapped.txt: pair 1 "):
-        P.check_pairs_against(swapped, scenes, "swapped.txt")
-    on_test = P.PairList([a.name], [test[0].name], ["synth00"], *P.pair_labels([a], [test[0]]))
-    P.check_pairs_against(on_test, scenes, "x.txt")  # fine for --read statistics
+        pairs.check_pairs_against(swapped, scenes, "swapped.txt")
+    on_test = pairs.PairList([a.name], [test[0].name], ["synth00"], *pairs.pair_labels([a], [test[0]]))
+    pairs.check_pairs_against(on_test, scenes, "x.txt")  # fine for --read statistics
     with pytest.raises(DatasetError, match=r"names frame synth00/seq-03/frame-000000.color.png, which is not a training frame"):
-        P.check_pairs_against(on_test, scenes, "train.txt", train_only=True)
+        pairs.check_pairs_against(on_test, scenes, "train.txt", train_only=True)
 
 
 def test_quadruplet_list_naming_a_missing_frame(tiny_synthetic, tmp_path):
@@ -316,11 +316,11 @@ def test_quadruplet_list_naming_a_missing_frame(tiny_synthetic, tmp_path):
         candidates=20, easy_min_overlap=0.1, medium_min_overlap=0.05, medium_min_rotation_deg=1.0, hard_min_overlap=0.0,
         hard_max_overlap=0.9, stride=4), progress=False)
     assert len(quads)
-    P.check_quadruplets_against(quads, scenes, "q.txt", train_only=True)
+    pairs.check_quadruplets_against(quads, scenes, "q.txt", train_only=True)
     quads.partner["hard"][0] = "/seq-07/frame-000009.color.png"
     with pytest.raises(DatasetError, match=r"q.txt: quadruplet 1 names hard frame synth00/seq-07/frame-000009.color.png, "
                                            r"which is not a training frame"):
-        P.check_quadruplets_against(quads, scenes, "q.txt", train_only=True)
+        pairs.check_quadruplets_against(quads, scenes, "q.txt", train_only=True)
 
 
 def test_one_missing_depth_assumes_depth_for_that_frame_only(tiny_synthetic, tmp_path, capsys):
@@ -412,18 +412,18 @@ def test_per_frame_cameras_match_the_slow_native_reference(tiny_synthetic, tmp_p
     scene = load_dataset(data)["synth00"]
     depths = mining.scene_depths(scene, 4, None, progress=False)
     cand, th1, th2, *_ = mining._candidate_stats(scene, depths, np.random.default_rng(0), 6, 4, False)
-    pairs = [(i, j) for i in range(0, len(scene.train), 3) for j in range(cand.shape[1])]
-    ref1 = np.array([slow_native_overlap(scene, scene.train[i], scene.train[cand[i, j]], 4) for i, j in pairs])
-    ref2 = np.array([slow_native_overlap(scene, scene.train[cand[i, j]], scene.train[i], 4) for i, j in pairs])
-    got1 = np.array([th1[i, j] for i, j in pairs])
-    got2 = np.array([th2[i, j] for i, j in pairs])
-    cross = np.array([(scene.train[i].intrinsics is None) != (scene.train[cand[i, j]].intrinsics is None) for i, j in pairs])
+    probe = [(i, j) for i in range(0, len(scene.train), 3) for j in range(cand.shape[1])]
+    ref1 = np.array([slow_native_overlap(scene, scene.train[i], scene.train[cand[i, j]], 4) for i, j in probe])
+    ref2 = np.array([slow_native_overlap(scene, scene.train[cand[i, j]], scene.train[i], 4) for i, j in probe])
+    got1 = np.array([th1[i, j] for i, j in probe])
+    got2 = np.array([th2[i, j] for i, j in probe])
+    cross = np.array([(scene.train[i].intrinsics is None) != (scene.train[cand[i, j]].intrinsics is None) for i, j in probe])
     assert cross.any() and (~cross).any() and ref1.std() > 0.05
     assert np.mean(np.abs(got1 - ref1)) < 0.03 and np.mean(np.abs(got2 - ref2)) < 0.03
     # the same frames read as if they had the scene's camera: clearly off
     plain = dataclasses.replace(scene, train=[dataclasses.replace(f, intrinsics=None) for f in scene.train])
     wrong = mining._candidate_stats(plain, depths, np.random.default_rng(0), 6, 4, False)[1]
-    assert np.mean(np.abs(np.array([wrong[i, j] for i, j in pairs]) - ref1)) > 2 * np.mean(np.abs(got1 - ref1))
+    assert np.mean(np.abs(np.array([wrong[i, j] for i, j in probe]) - ref1)) > 2 * np.mean(np.abs(got1 - ref1))
 
 
 def test_reference_grid_depth_keeps_every_sparse_point_and_resamples_dense():

@@ -100,22 +100,22 @@ def test_optimizer_state_is_checksummed_for_resuming(tmp_path):
     import jax.numpy as jnp
     import optax
 
-    from distillpose_jax import checkpoint as C
+    from distillpose_jax import checkpoint
     from distillpose_jax.train.steps import TrainState
 
     tx = optax.adam(1e-3)
     state = TrainState.create(apply_fn=None, params={"w": jnp.ones(3)}, tx=tx, batch_stats={"m": jnp.zeros(2)})
-    mgr = C.checkpoint_manager(tmp_path)
-    C.save_checkpoint(mgr, 1, state, {"step": 1})
+    mgr = checkpoint.checkpoint_manager(tmp_path)
+    checkpoint.save_checkpoint(mgr, 1, state, {"step": 1})
     moved = state.replace(opt_state=jax.tree_util.tree_map(lambda x: x + 1, state.opt_state))
-    meta = {"step": 2, "checksum": C.tree_checksum(moved), "opt_checksum": C.tree_checksum(state, ("opt_state",))}
-    mgr.save(2, args=C.ocp.args.Composite(state=C.ocp.args.StandardSave(moved), meta=C.ocp.args.JsonSave(meta)), force=True)
+    meta = {"step": 2, "checksum": checkpoint.tree_checksum(moved), "opt_checksum": checkpoint.tree_checksum(state, ("opt_state",))}
+    mgr.save(2, args=checkpoint.ocp.args.Composite(state=checkpoint.ocp.args.StandardSave(moved), meta=checkpoint.ocp.args.JsonSave(meta)), force=True)
     mgr.wait_until_finished()
     warnings = []
-    step, restored, _ = C.restore_intact(mgr, tmp_path, state, warn=warnings.append)
+    step, restored, _ = checkpoint.restore_intact(mgr, tmp_path, state, warn=warnings.append)
     assert step == 1 and len(warnings) == 1 and "checkpoint step 2 is damaged" in warnings[0]
     assert "optimizer-state checksum mismatch" in warnings[0]
-    step, _, _ = C.restore_intact(mgr, tmp_path, None, warn=warnings.append)  # weights only: step 2 is fine
+    step, _, _ = checkpoint.restore_intact(mgr, tmp_path, None, warn=warnings.append)  # weights only: step 2 is fine
     assert step == 2
     mgr.close()
 
@@ -149,19 +149,19 @@ def test_one_scene_of_a_workdir_still_warns_when_the_data_changed(tiny_synthetic
 def test_resuming_with_another_from_is_refused(tmp_path):
     import jax.numpy as jnp
 
-    from distillpose_jax import checkpoint as C
+    from distillpose_jax import checkpoint
     from distillpose_jax.config import load_config, to_dict
 
     cfg = to_dict(load_config("tiny"))
     wd = tmp_path / "ft"
-    C.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-a")})
-    mgr = C.checkpoint_manager(wd)
-    C.save_checkpoint(mgr, 1, {"params": {"w": jnp.ones(2)}, "batch_stats": {}}, {"step": 1})
+    checkpoint.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-a")})
+    mgr = checkpoint.checkpoint_manager(wd)
+    checkpoint.save_checkpoint(mgr, 1, {"params": {"w": jnp.ones(2)}, "batch_stats": {}}, {"step": 1})
     mgr.close()
-    C.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-a")})  # same: resumes
-    with pytest.raises(C.WorkdirError, match=r"ft was fine-tuned from .*pre-a; this command names .*pre-b \(--from\); "
+    checkpoint.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-a")})  # same: resumes
+    with pytest.raises(checkpoint.WorkdirError, match=r"ft was fine-tuned from .*pre-a; this command names .*pre-b \(--from\); "
                                              "resume with the same --from or use another --workdir"):
-        C.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-b")})
+        checkpoint.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-b")})
     assert json.loads((wd / "run.json").read_text())["source"].endswith("pre-a")  # the record is not rewritten
 
 
@@ -186,26 +186,26 @@ def test_a_checkpoint_rotated_away_while_read_is_not_damage(tmp_path):
     listing and the read; the reader lists again and takes the newer one, without a 'damaged' warning."""
     import jax.numpy as jnp
 
-    from distillpose_jax import checkpoint as C
+    from distillpose_jax import checkpoint
 
-    mgr = C.checkpoint_manager(tmp_path)
+    mgr = checkpoint.checkpoint_manager(tmp_path)
     for step in (1, 2):
-        C.save_checkpoint(mgr, step, {"params": {"w": jnp.full(2, step)}, "batch_stats": {}}, {"step": step})
+        checkpoint.save_checkpoint(mgr, step, {"params": {"w": jnp.full(2, step)}, "batch_stats": {}}, {"step": step})
     real_restore = mgr.restore
     calls = []
 
     def racing_restore(step, args=None):
         calls.append(step)
         if len(calls) == 1:  # the trainer saves step 3 and rotates step 2 away just now
-            C.save_checkpoint(mgr_writer, 3, {"params": {"w": jnp.full(2, 3)}, "batch_stats": {}}, {"step": 3})
+            checkpoint.save_checkpoint(mgr_writer, 3, {"params": {"w": jnp.full(2, 3)}, "batch_stats": {}}, {"step": 3})
             shutil.rmtree(tmp_path / "checkpoints" / "2")
             raise FileNotFoundError(str(tmp_path / "checkpoints" / "2"))
         return real_restore(step, args=args)
 
-    mgr_writer = C.checkpoint_manager(tmp_path)
+    mgr_writer = checkpoint.checkpoint_manager(tmp_path)
     mgr.restore = racing_restore
     warnings = []
-    step, state, _ = C.restore_intact(mgr, tmp_path, None, warn=warnings.append)
+    step, state, _ = checkpoint.restore_intact(mgr, tmp_path, None, warn=warnings.append)
     assert warnings == [] and step == 3 and float(state["params"]["w"][0]) == 3
     mgr.close()
     mgr_writer.close()
@@ -216,16 +216,16 @@ def test_a_full_disk_inside_the_checkpoint_library_is_an_os_error_naming_the_ste
 
     import jax.numpy as jnp
 
-    from distillpose_jax import checkpoint as C
+    from distillpose_jax import checkpoint
 
-    mgr = C.checkpoint_manager(tmp_path)
+    mgr = checkpoint.checkpoint_manager(tmp_path)
 
     def full(*a, **k):
         raise ValueError("tensorstore: Error writing local file: [OS error: No space left on device]")
 
     mgr.save = full
     with pytest.raises(OSError) as e:
-        C.save_checkpoint(mgr, 7, {"params": {"w": jnp.ones(2)}, "batch_stats": {}}, {"step": 7})
+        checkpoint.save_checkpoint(mgr, 7, {"params": {"w": jnp.ones(2)}, "batch_stats": {}}, {"step": 7})
     assert e.value.errno == errno.ENOSPC and e.value.filename.endswith("checkpoints/7")
     mgr.close()
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from reference import rescale_sequence
 
-from distillpose_jax import geometry as G
+from distillpose_jax import geometry
 from distillpose_jax.data import (
     DatasetError,
     load_color,
@@ -25,7 +25,7 @@ def test_real_sample_loads(sample_root):
     assert f.name == "/seq-01/frame-000000.color.png"
     np.testing.assert_allclose(f.pose[0, 0], 0.9093129)
     np.testing.assert_allclose(f.t, f.pose[:3, 3])
-    np.testing.assert_allclose(np.asarray(G.quat_to_rotmat(f.q)), f.pose[:3, :3], atol=2e-3)
+    np.testing.assert_allclose(np.asarray(geometry.quat_to_rotmat(f.q)), f.pose[:3, :3], atol=2e-3)
     assert f.q[0] >= 0
     np.testing.assert_allclose(scene.intrinsics.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
     rgb = load_color(f.color_path)

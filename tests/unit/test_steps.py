@@ -14,7 +14,7 @@ import pytest
 
 from distillpose_jax.config import OptimConfig
 from distillpose_jax.models import DistilledModel, LayerwiseModel
-from distillpose_jax.train import steps as S
+from distillpose_jax.train import steps
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -46,9 +46,9 @@ def test_loss_decreases_on_a_fixed_batch():
     batch = _pair_batch()
     x = batch["img_db"][:1]
     v = model.init(jax.random.key(0), x, x)
-    state = S.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
-                                tx=S.make_optimizer(OptimConfig(lr=1e-3)))
-    step = jax.jit(lambda s, b: S.pretrain_step(s, b, model=model, beta=1.0, augment_cfg=None))
+    state = steps.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
+                                tx=steps.make_optimizer(OptimConfig(lr=1e-3)))
+    step = jax.jit(lambda s, b: steps.pretrain_step(s, b, model=model, beta=1.0, augment_cfg=None))
     losses = []
     for _ in range(30):
         state, m = step(state, batch)
@@ -74,9 +74,9 @@ def test_bfloat16_mixed_precision_keeps_float32_weights_and_finite_losses():
     chex.assert_shape([out["features_db"], out["pose"][0]], [(b, 64), (b, 3)])
     losses = {}
     for name, model in (("f32", f32), ("bf16", bf16)):
-        state = S.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
-                                    tx=S.make_optimizer(OptimConfig(optimizer="sgd", lr=1e-3)))
-        step = functools.partial(S.finetune_step, model=model, aux="PA", homoscedastic=False, beta=1.0, margin=0.5,
+        state = steps.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
+                                    tx=steps.make_optimizer(OptimConfig(optimizer="sgd", lr=1e-3)))
+        step = functools.partial(steps.finetune_step, model=model, aux="PA", homoscedastic=False, beta=1.0, margin=0.5,
                                  aux_weight=1.0, augment_cfg=None)
         state, m = jax.jit(step)(state, batch)
         chex.assert_trees_all_equal_dtypes(state.params, {"model": v["params"]})  # float32 master weights
@@ -106,10 +106,10 @@ class FinetuneStepJit(chex.TestCase):
             v = model.init(jax.random.key(0), x, x)
             params = {"model": v["params"]}
             kw = dict(model=model, aux=aux, homoscedastic=False, beta=1.0, margin=0.5, aux_weight=1.0, augment_cfg=None)
-            fn = self.variant(functools.partial(S.finetune_loss, **kw))
+            fn = self.variant(functools.partial(steps.finetune_loss, **kw))
             loss, (_, metrics) = fn(params, v["batch_stats"], batch)
             with jax.disable_jit():
-                ref, (_, ref_m) = S.finetune_loss(params, v["batch_stats"], batch, **kw)
+                ref, (_, ref_m) = steps.finetune_loss(params, v["batch_stats"], batch, **kw)
             np.testing.assert_allclose(float(loss), float(ref), rtol=1e-4)
             np.testing.assert_allclose(float(metrics[f"loss_{aux}"]), float(ref_m[f"loss_{aux}"]), rtol=1e-4)
             assert float(metrics[f"loss_{aux}"]) >= 0.0
@@ -123,7 +123,7 @@ FOUR_DEVICES = textwrap.dedent("""
     from distillpose_jax import parallel
     from distillpose_jax.config import OptimConfig
     from distillpose_jax.models import LayerwiseModel
-    from distillpose_jax.train import steps as S
+    from distillpose_jax.train import steps
     assert jax.device_count() == 4, jax.devices()
     model = LayerwiseModel()
     rng = np.random.default_rng(0)
@@ -134,10 +134,10 @@ FOUR_DEVICES = textwrap.dedent("""
     x = jnp.zeros((1, 32, 32, 3), jnp.uint8)
     def init():
         v = model.init(jax.random.key(0), x, x)
-        return S.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
-                                   tx=S.make_optimizer(OptimConfig(optimizer="sgd", lr=1e-2, momentum=0.0)))
+        return steps.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
+                                   tx=steps.make_optimizer(OptimConfig(optimizer="sgd", lr=1e-2, momentum=0.0)))
     # SGD, not Adam: Adam divides by sqrt(v) and so amplifies float reassociation noise in tiny gradients.
-    step = functools.partial(S.pretrain_step, model=model, beta=1.0, augment_cfg=None)
+    step = functools.partial(steps.pretrain_step, model=model, beta=1.0, augment_cfg=None)
     results = []
     p0 = jax.device_get(init().params)
     for devices in (jax.devices()[:1], jax.devices()):
@@ -175,7 +175,7 @@ def test_weight_decay_is_decoupled_and_skips_the_log_variances(optimizer):
     lr, wd = 0.1, 0.5
     params = {"model": {"w": jnp.array([1.0, -2.0, 3.0])}, "log_vars": {"pose": jnp.array(1.0)}}
     grads = {"model": {"w": jnp.array([0.5, 0.0, -1.0])}, "log_vars": {"pose": jnp.array(0.0)}}
-    tx = S.make_optimizer(OptimConfig(optimizer=optimizer, lr=lr, momentum=0.9, weight_decay=wd))
+    tx = steps.make_optimizer(OptimConfig(optimizer=optimizer, lr=lr, momentum=0.9, weight_decay=wd))
     upd, _ = tx.update(grads, tx.init(params), params)
     g, w = np.asarray(grads["model"]["w"]), np.asarray(params["model"]["w"])
     step = g / (np.abs(g) + 1e-8) if optimizer == "adam" else g

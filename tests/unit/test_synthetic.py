@@ -2,7 +2,7 @@ import json
 
 import numpy as np
 
-from distillpose_jax import geometry as G
+from distillpose_jax import geometry
 from distillpose_jax.data import load_color, load_dataset, load_depth
 from distillpose_jax.data.synthetic import RoomLayout, SyntheticConfig, _scene_layout, render
 
@@ -70,9 +70,9 @@ def test_overlap_consecutive_high_opposite_low(tiny_synthetic):
     scene = load_dataset(tiny_synthetic)["synth01"]
     fr = scene.train[:16]  # one sequence
     K, size = scene.intrinsics.K, scene.intrinsics.image_size
-    consecutive = [float(G.frustum_overlap(load_depth(a.depth_path), a.pose, b.pose, K, size, 2)) for a, b in zip(fr, fr[1:])]
+    consecutive = [float(geometry.frustum_overlap(load_depth(a.depth_path), a.pose, b.pose, K, size, 2)) for a, b in zip(fr, fr[1:])]
     assert np.median(consecutive) > 0.7
     f = fr[0]
     opposite = f.pose.copy()
     opposite[:3, :3] = f.pose[:3, :3] @ np.diag([-1.0, 1.0, -1.0])  # same centre, turned 180 deg about its y axis
-    assert float(G.frustum_overlap(load_depth(f.depth_path), f.pose, opposite, K, size, 2)) < 0.05
+    assert float(geometry.frustum_overlap(load_depth(f.depth_path), f.pose, opposite, K, size, 2)) < 0.05
