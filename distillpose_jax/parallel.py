@@ -58,6 +58,42 @@ def maybe_initialize_distributed() -> bool:
     return True
 
 
+# What a fresh process's environment must not inherit from the caller's: the multi-process and device settings.
+_PROCESS_VARS = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID", "JAX_PLATFORMS", "XLA_FLAGS")
+
+
+def clean_environment(base=None, **extra) -> dict:
+    """A copy of ``base`` (default ``os.environ``) on the CPU without the caller's multi-process and device
+    settings, plus ``extra``; the compilation cache and everything else are kept."""
+    env = {k: v for k, v in (os.environ if base is None else base).items() if k not in _PROCESS_VARS}
+    env.update(JAX_PLATFORMS="cpu", **extra)
+    return env
+
+
+def free_port() -> int:
+    """A TCP port on the loopback interface that was free a moment ago (for a local coordinator)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def launch_local_hosts(cmd: list[str], num_processes: int = 2, base_env=None, outputs=None) -> list:
+    """Start ``cmd`` ``num_processes`` times on this machine as that many hosts of one run: a loopback
+    coordinator, one CPU device each, ``JAX_PROCESS_ID`` 0 .. n-1 (what ``maybe_initialize_distributed``
+    reads). ``outputs``: one open file per process for its stdout and stderr (default: discarded). Returns the
+    ``subprocess.Popen`` objects; the caller waits."""
+    import subprocess
+
+    port = free_port()
+    outputs = outputs or [subprocess.DEVNULL] * num_processes
+    return [subprocess.Popen(cmd, stdout=outputs[pid], stderr=subprocess.STDOUT,
+                             env=clean_environment(base_env, JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+                                                   JAX_NUM_PROCESSES=str(num_processes), JAX_PROCESS_ID=str(pid)))
+            for pid in range(num_processes)]
+
+
 def is_primary() -> bool:
     """Process 0: the one that writes run.json, metrics, TensorBoard, derived lists and progress."""
     return jax.process_index() == 0

@@ -11,19 +11,14 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
+from distillpose_jax.parallel import clean_environment, launch_local_hosts
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _env(cache: str, **extra) -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
-    env.update(JAX_PLATFORMS="cpu", DISTILLPOSE_CACHE=cache, **extra)
-    return env
 
 
 def _rate(workdir: Path) -> float:
@@ -40,16 +35,10 @@ def multihost_overhead(steps: int = 60) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cache = os.environ.get("DISTILLPOSE_CACHE", str(Path(tmp) / "cache"))
         one = Path(tmp) / "one"
-        subprocess.run(cmd + ["--workdir", str(one)], env=_env(cache, XLA_FLAGS="--xla_force_host_platform_device_count=2"),
-                       check=True, capture_output=True)
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
+        subprocess.run(cmd + ["--workdir", str(one)], check=True, capture_output=True,
+                       env=clean_environment(DISTILLPOSE_CACHE=cache, XLA_FLAGS="--xla_force_host_platform_device_count=2"))
         two = Path(tmp) / "two"
-        procs = [subprocess.Popen(cmd + ["--workdir", str(two)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                  env=_env(cache, JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
-                                           JAX_PROCESS_ID=str(pid)))
-                 for pid in (0, 1)]
+        procs = launch_local_hosts(cmd + ["--workdir", str(two)], 2, clean_environment(DISTILLPOSE_CACHE=cache))
         codes = [p.wait(timeout=900) for p in procs]
         if codes != [0, 0]:
             raise RuntimeError(f"two-process run failed with exit codes {codes}")

@@ -7,8 +7,6 @@ checkpoint and re-run, so the comparison also covers resuming.
 """
 
 import json
-import os
-import socket
 import subprocess
 import sys
 import time
@@ -16,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from distillpose_jax.parallel import clean_environment, launch_local_hosts
 
 ROOT = Path(__file__).resolve().parents[2]
 STEPS = 6
@@ -26,16 +26,8 @@ TIMEOUT_S = 420
 pytestmark = pytest.mark.slow
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _env(cache: Path, **extra) -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
-    env.update(JAX_PLATFORMS="cpu", DISTILLPOSE_CACHE=str(cache), PYTHONUNBUFFERED="1", **extra)
-    return env
+    return clean_environment(DISTILLPOSE_CACHE=str(cache), PYTHONUNBUFFERED="1", **extra)
 
 
 def _train_cmd(workdir: Path) -> list[str]:
@@ -44,13 +36,8 @@ def _train_cmd(workdir: Path) -> list[str]:
 
 
 def _launch_pair(workdir: Path, cache: Path, logs: Path) -> list[subprocess.Popen]:
-    port = _free_port()
-    procs = []
-    for pid in (0, 1):
-        env = _env(cache, JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(pid))
-        log = open(logs / f"p{pid}.log", "ab")
-        procs.append(subprocess.Popen(_train_cmd(workdir), env=env, stdout=log, stderr=subprocess.STDOUT))
-    return procs
+    outputs = [open(logs / f"p{pid}.log", "ab") for pid in (0, 1)]
+    return launch_local_hosts(_train_cmd(workdir), 2, _env(cache), outputs)
 
 
 def _wait(procs, logs: Path) -> None:

@@ -68,3 +68,13 @@ def test_host_get_reads_plain_and_replicated_arrays():
     out = parallel.host_get({"a": x, "b": 3})
     np.testing.assert_array_equal(out["a"], np.arange(6.0))
     assert out["b"] == 3
+
+
+def test_clean_environment_drops_the_callers_process_settings_and_keeps_the_rest():
+    from distillpose_jax.parallel import clean_environment
+
+    base = {"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "3", "XLA_FLAGS": "--x",
+            "JAX_PLATFORMS": "cuda", "JAX_COMPILATION_CACHE_DIR": "/tmp/c", "PATH": "/bin"}
+    env = clean_environment(base, JAX_PROCESS_ID="1")
+    assert env == {"JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": "/tmp/c", "PATH": "/bin", "JAX_PROCESS_ID": "1"}
+    assert base["XLA_FLAGS"] == "--x"  # the caller's copy is untouched
