@@ -165,7 +165,7 @@ def bilateral_overlaps(depth_a, pose_a, depth_c, pose_c, K, image_size, stride, 
     return jax.vmap(per_candidate)(depth_a, pose_a, K_a, depth_c, pose_c, K_c)
 
 
-def _candidate_stats(scene: Scene, depths: np.ndarray, rng: np.random.Generator, n_candidates: int, stride: int,
+def candidate_stats(scene: Scene, depths: np.ndarray, rng: np.random.Generator, n_candidates: int, stride: int,
                      progress: bool, anchors=None, anchor_depths=None, chunk: int = 16):
     """For every anchor, random training-frame candidates and their (theta1, theta2, rotation, translation).
 
@@ -234,7 +234,7 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
         anchor_depths = None
         if query_split != "train":
             anchor_depths = scene_depths(scene, cfg.stride, cfg.assumed_depth_m, progress, frames=anchors)
-        cand, th1, th2, rot, trans = _candidate_stats(scene, depths, rng, cfg.candidates, cfg.stride, progress,
+        cand, th1, th2, rot, trans = candidate_stats(scene, depths, rng, cfg.candidates, cfg.stride, progress,
                                                       anchors=None if query_split == "train" else anchors,
                                                       anchor_depths=anchor_depths)
         lo = np.minimum(th1, th2)
@@ -322,7 +322,7 @@ def mine_camnet_quadruplets(scenes: dict[str, Scene], cfg: CamNetConfig = CamNet
     skipped: dict[str, dict[str, int]] = {}
     for name, scene in scenes.items():
         depths = training_depths(scene, cfg.stride, cfg.assumed_depth_m, progress)
-        cand, th1, th2, rot, _ = _candidate_stats(scene, depths, rng, cfg.candidates, cfg.stride, progress)
+        cand, th1, th2, rot, _ = candidate_stats(scene, depths, rng, cfg.candidates, cfg.stride, progress)
         lo, hi = np.minimum(th1, th2), np.maximum(th1, th2)
         medium_rot, easy_rot = adapted_thresholds(lo, rot, cfg)
         masks = {

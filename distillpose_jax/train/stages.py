@@ -101,7 +101,9 @@ def _val_pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool, r
     return val
 
 
-def _pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool) -> tuple[pairs.PairList, pairs.PairList]:
+def workdir_pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool) -> tuple[pairs.PairList, pairs.PairList]:
+    """A pretraining workdir's NN-Net training pairs (the config's list; else the workdir's own when its recorded
+    source is current; else mined and written with their source) and its validation pairs."""
     train_file = workdir / "nnnet_pairs.txt"
     source = _source(cfg, info, "nnnet")
     if cfg.data.nnnet_pairs:
@@ -164,7 +166,7 @@ def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_a
 def _pretrain(cfg: Config, workdir: Path, progress: bool, stop_after: int | None) -> dict:
     info = _info("pretrain", cfg)
     store, scenes = _training_data(cfg, workdir, info, progress)
-    train_pairs, val_pairs = _pairs(cfg, workdir, scenes, info, progress)
+    train_pairs, val_pairs = workdir_pairs(cfg, workdir, scenes, info, progress)
     aug = cfg.augment
     source = PairSource.from_pairs(store, train_pairs, scenes, cfg.data.frame, aug.swap, cfg.run.seed)
     val = PairSource.from_pairs(store, val_pairs, scenes, cfg.data.frame, False, cfg.run.seed)

@@ -390,7 +390,7 @@ def test_per_frame_cameras_give_the_overlaps_of_the_scene_camera(tiny_synthetic,
     out = []
     for scene in (original, mixed):
         depths = mining.scene_depths(scene, 4, None, progress=False)
-        out.append(mining._candidate_stats(scene, depths, np.random.default_rng(0), 20, 4, False))
+        out.append(mining.candidate_stats(scene, depths, np.random.default_rng(0), 20, 4, False))
     (cand_a, a1, a2, *_), (cand_b, b1, b2, *_) = out
     np.testing.assert_array_equal(cand_a, cand_b)
     np.testing.assert_allclose(b1, a1, atol=1e-6)
@@ -411,7 +411,7 @@ def test_per_frame_cameras_match_the_slow_native_reference(tiny_synthetic, tmp_p
     crop_sequence(data / "synth00", "seq-01", 12, 8, 56, 44)
     scene = load_dataset(data)["synth00"]
     depths = mining.scene_depths(scene, 4, None, progress=False)
-    cand, th1, th2, *_ = mining._candidate_stats(scene, depths, np.random.default_rng(0), 6, 4, False)
+    cand, th1, th2, *_ = mining.candidate_stats(scene, depths, np.random.default_rng(0), 6, 4, False)
     probe = [(i, j) for i in range(0, len(scene.train), 3) for j in range(cand.shape[1])]
     ref1 = np.array([slow_native_overlap(scene, scene.train[i], scene.train[cand[i, j]], 4) for i, j in probe])
     ref2 = np.array([slow_native_overlap(scene, scene.train[cand[i, j]], scene.train[i], 4) for i, j in probe])
@@ -422,7 +422,7 @@ def test_per_frame_cameras_match_the_slow_native_reference(tiny_synthetic, tmp_p
     assert np.mean(np.abs(got1 - ref1)) < 0.03 and np.mean(np.abs(got2 - ref2)) < 0.03
     # the same frames read as if they had the scene's camera: clearly off
     plain = dataclasses.replace(scene, train=[dataclasses.replace(f, intrinsics=None) for f in scene.train])
-    wrong = mining._candidate_stats(plain, depths, np.random.default_rng(0), 6, 4, False)[1]
+    wrong = mining.candidate_stats(plain, depths, np.random.default_rng(0), 6, 4, False)[1]
     assert np.mean(np.abs(np.array([wrong[i, j] for i, j in probe]) - ref1)) > 2 * np.mean(np.abs(got1 - ref1))
 
 

@@ -74,23 +74,23 @@ def test_derived_lists_record_their_source_and_are_remade_for_other_data(tiny_sy
     info = {"data": {"fingerprint": data_fingerprint(scenes)}}
     wd = tmp_path / "wd"
     wd.mkdir()
-    train, val = stages._pairs(cfg, wd, scenes, info, progress=False)
+    train, val = stages.workdir_pairs(cfg, wd, scenes, info, progress=False)
     record = json.loads((wd / "nnnet_pairs.txt.source.json").read_text())
     assert record["data"] == info["data"]["fingerprint"] and record["kind"] == "nnnet"
     assert json.loads((wd / "val_pairs.txt.source.json").read_text())["kind"] == "val"
     stamp = (wd / "nnnet_pairs.txt").stat().st_mtime_ns
-    stages._pairs(cfg, wd, scenes, info, progress=False)  # same data and settings: reused as they are
+    stages.workdir_pairs(cfg, wd, scenes, info, progress=False)  # same data and settings: reused as they are
     assert (wd / "nnnet_pairs.txt").stat().st_mtime_ns == stamp
     capsys.readouterr()
     one = {"synth00": scenes["synth00"]}  # other data: the lists must describe it
     other = {"data": {"fingerprint": data_fingerprint(one)}}
-    train2, _ = stages._pairs(cfg, wd, one, other, progress=False)
+    train2, _ = stages.workdir_pairs(cfg, wd, one, other, progress=False)
     assert set(train2.scenes) == {"synth00"} and set(train.scenes) == {"synth00", "synth01"}
     assert "nnnet_pairs.txt was made from other data or settings; making it again" in capsys.readouterr().err
     assert json.loads((wd / "nnnet_pairs.txt.source.json").read_text())["data"] == other["data"]["fingerprint"]
     # a list without its record (killed between the two writes) is remade too
     (wd / "nnnet_pairs.txt.source.json").unlink()
-    stages._pairs(cfg, wd, one, other, progress=False)
+    stages.workdir_pairs(cfg, wd, one, other, progress=False)
     assert "records no source; making it again" in capsys.readouterr().err
 
 
