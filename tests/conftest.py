@@ -5,13 +5,17 @@ from pathlib import Path
 
 import pytest
 
-# One persistent XLA compilation cache for the whole session, in this process and in every command a test starts
-# (they inherit the environment): the suite compiles the same tiny models dozens of times, in-process and in
-# subprocesses, and a cached executable is the same program, so results are unchanged. A cache the caller set
-# is kept.
+# One persistent XLA compilation cache per test process, shared with every command its tests start (they inherit
+# the environment): the suite compiles the same tiny models dozens of times, in-process and in subprocesses, and a
+# cached executable is the same program, so results are unchanged. Under pytest-xdist each worker has its own
+# folder (JAX's cache writes are not atomic, so two workers must not read each other's half-written entries); a
+# cache the caller set is kept.
 _OWN_XLA_CACHE = None
-if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
-    _OWN_XLA_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="distillpose-test-xla-")
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ or "DISTILLPOSE_TEST_XLA_ROOT" in os.environ:
+    if "DISTILLPOSE_TEST_XLA_ROOT" not in os.environ:  # the first test process (the xdist controller, or the only one)
+        _OWN_XLA_CACHE = os.environ["DISTILLPOSE_TEST_XLA_ROOT"] = tempfile.mkdtemp(prefix="distillpose-test-xla-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.path.join(os.environ["DISTILLPOSE_TEST_XLA_ROOT"],
+                                                           os.environ.get("PYTEST_XDIST_WORKER", "main"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 import jax  # noqa: E402  (after the environment, which it reads at import)
@@ -20,7 +24,6 @@ jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
-
 
 
 def pytest_sessionfinish(session, exitstatus):
