@@ -5,17 +5,14 @@ from pathlib import Path
 
 import pytest
 
-# One persistent XLA compilation cache per test process, shared with every command its tests start (they inherit
-# the environment): the suite compiles the same tiny models dozens of times, in-process and in subprocesses, and a
-# cached executable is the same program, so results are unchanged. Under pytest-xdist each worker has its own
-# folder (JAX's cache writes are not atomic, so two workers must not read each other's half-written entries); a
-# cache the caller set is kept.
+# One persistent XLA compilation cache for the whole session: this process, the pytest-xdist workers and every
+# command a test starts inherit it through the environment. The suite compiles the same tiny models dozens of
+# times, and a cached executable is the same program, so results are unchanged. (JAX writes entries in place:
+# a process reading one while another writes it gets a warning and compiles again.) A cache the caller set is
+# kept.
 _OWN_XLA_CACHE = None
-if "JAX_COMPILATION_CACHE_DIR" not in os.environ or "DISTILLPOSE_TEST_XLA_ROOT" in os.environ:
-    if "DISTILLPOSE_TEST_XLA_ROOT" not in os.environ:  # the first test process (the xdist controller, or the only one)
-        _OWN_XLA_CACHE = os.environ["DISTILLPOSE_TEST_XLA_ROOT"] = tempfile.mkdtemp(prefix="distillpose-test-xla-")
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.path.join(os.environ["DISTILLPOSE_TEST_XLA_ROOT"],
-                                                           os.environ.get("PYTEST_XDIST_WORKER", "main"))
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _OWN_XLA_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="distillpose-test-xla-")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 import jax  # noqa: E402  (after the environment, which it reads at import)
