@@ -1,13 +1,7 @@
 """Evaluation in the paper's protocol: per scene, test frames query a database of the scene's training frames.
 
-For every row (a fine-tuned workdir, a pretrained head L1..L4, the NN-Net
-baseline, the thumbnail floor) and scene this reports the median translation (m)
-and rotation (deg) error of the retrieved neighbour ('Information Retrieval',
-the paper's first table) and of the final pose ('Pose Regression', the second),
-their average over scenes (mean of medians), and the fraction of queries within
-5 cm / 5 deg, 10 cm / 10 deg and 25 cm / 10 deg.
-
-The metrics and the JSON schema are ``eval.metrics``'s; the tables, JSON, plots and TensorBoard events
+Rows: a fine-tuned workdir, a pretrained head L1..L4, the NN-Net baseline, the ensemble variant, the thumbnail
+floor. The metrics and the JSON schema are ``eval.metrics``'s; the tables, JSON, plots and TensorBoard events
 ``eval.report``'s.
 """
 
