@@ -12,8 +12,11 @@ scene come from its poses alone (README, "Your own scene", says how that differs
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
+import hashlib
+import os
 import sys
 
 import cv2
@@ -123,7 +126,13 @@ def frame_K(scene: Scene, frames) -> np.ndarray:
 
 def training_depths(scene: Scene, stride: int, assumed_depth_m: float, progress: bool = True) -> np.ndarray:
     """``scene_depths`` of the training frames, saying when some or all of them assume ``assumed_depth_m``
-    (a note for a depth-free scene; a warning, shown under --quiet too, when only some frames lack depth)."""
+    (``say_assumed_depth``)."""
+    say_assumed_depth(scene, assumed_depth_m)
+    return scene_depths(scene, stride, assumed_depth_m, progress)
+
+
+def say_assumed_depth(scene: Scene, assumed_depth_m: float) -> None:
+    """A note for a depth-free scene; a warning, shown under --quiet too, when only some frames lack depth."""
     missing = sum(f.depth_path is None for f in scene.train)
     if missing == len(scene.train):
         print(f"note: {scene.name}: no depth, pose-based overlaps with an assumed depth of {assumed_depth_m} m",
@@ -131,7 +140,6 @@ def training_depths(scene: Scene, stride: int, assumed_depth_m: float, progress:
     elif missing:  # the pairs of these frames rest on an assumption
         print(f"warning: {scene.name}: {missing} of {len(scene.train)} training frames have no depth.png; their "
               f"overlaps assume a depth of {assumed_depth_m} m, the other frames use their own depth", file=sys.stderr)
-    return scene_depths(scene, stride, assumed_depth_m, progress)
 
 
 def pool_sparse_depth(depth: np.ndarray, stride: int) -> np.ndarray:
@@ -306,9 +314,29 @@ def camnet_report(report: dict) -> list[str]:
     return lines
 
 
+def mining_inputs_key(scenes: dict[str, Scene], cfg) -> str:
+    """A hash of everything mining reads: ``cfg``, and per scene its camera and every training frame's name,
+    pose, camera and depth file (path, size and modification time, as the image cache keys its PNGs)."""
+    h = hashlib.sha1(repr(cfg).encode())
+    for name, scene in scenes.items():
+        h.update(f"{name}|{scene.intrinsics}|{scene.sparse_depth}".encode())
+        for f in scene.train:
+            stat = os.stat(f.depth_path) if f.depth_path and os.path.exists(f.depth_path) else None
+            h.update(f"{f.name}|{f.intrinsics}|{f.depth_path}|{stat and (stat.st_size, stat.st_mtime_ns)}".encode())
+            h.update(np.ascontiguousarray(f.pose, np.float64).tobytes())
+    return h.hexdigest()
+
+
+# The last quadruplet mining, by its inputs: bin/reproduce mines once to check that fine-tuning will have a batch,
+# and each of its fine-tuning stages would otherwise mine the same list again (seconds to a minute each).
+_last_quadruplets: list = []
+
+
 def mine_camnet_quadruplets(scenes: dict[str, Scene], cfg: CamNetConfig = CamNetConfig(), progress: bool = True):
     """CamNet quadruplets; returns (Quadruplets, report): report maps scene -> {'anchors': skipped anchors, 'total',
-    kind: anchors lacking it, the effective rotation thresholds and whether they were adapted}.
+    kind: anchors lacking it, the effective rotation thresholds and whether they were adapted}. The same inputs
+    as the last call (``mining_inputs_key``) give a copy of its result again, with the same notes on assumed
+    depth.
 
     Per anchor, ``cfg.candidates`` random training frames of the same scene are
     checked; one partner of each kind is drawn at random among the valid ones:
@@ -317,6 +345,17 @@ def mine_camnet_quadruplets(scenes: dict[str, Scene], cfg: CamNetConfig = CamNet
     hard: both overlaps in (hard_min_overlap, hard_max_overlap).
     Anchors lacking any kind are skipped and counted, never filled in.
     """
+    key = mining_inputs_key(scenes, cfg)
+    if _last_quadruplets and _last_quadruplets[0] == key:
+        for scene in scenes.values():
+            say_assumed_depth(scene, cfg.assumed_depth_m)
+        return copy.deepcopy(_last_quadruplets[1])
+    result = _mine_quadruplets(scenes, cfg, progress)
+    _last_quadruplets[:] = [key, copy.deepcopy(result)]
+    return result
+
+
+def _mine_quadruplets(scenes: dict[str, Scene], cfg: CamNetConfig, progress: bool):
     rng = np.random.default_rng(cfg.seed)
     out = Quadruplets([], [], {k: [] for k in KINDS}, {k: [] for k in KINDS}, {k: [] for k in KINDS}, {k: [] for k in KINDS})
     skipped: dict[str, dict[str, int]] = {}

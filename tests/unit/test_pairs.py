@@ -437,3 +437,43 @@ def test_reference_grid_depth_keeps_every_sparse_point_and_resamples_dense():
     dense = np.arange(12, dtype=np.float32).reshape(3, 4)
     np.testing.assert_array_equal(mining.reference_grid_depth(dense, 8, 6), np.repeat(np.repeat(dense, 2, 0), 2, 1))
     assert mining.reference_grid_depth(dense, 4, 3) is dense
+
+
+def test_quadruplet_mining_is_done_once_for_the_same_inputs(tiny_synthetic, tmp_path, monkeypatch, capsys):
+    """bin/reproduce's check and every fine-tuning stage mine the same list: the second call reuses the first's
+    result (a copy), says the same depth notes, and any change to what mining reads mines again."""
+    import os
+    import shutil
+
+    scenes = load_dataset(tiny_synthetic)
+    cfg = mining.CamNetConfig(candidates=12, easy_min_overlap=0.3, medium_min_overlap=0.15, medium_min_rotation_deg=15.0,
+                       hard_min_overlap=0.01, hard_max_overlap=0.3, stride=4)
+    calls = []
+    real = mining.candidate_stats
+    monkeypatch.setattr(mining, "candidate_stats", lambda *a, **k: calls.append(1) or real(*a, **k))
+    first, _ = mining.mine_camnet_quadruplets(scenes, cfg, progress=False)
+    n = len(calls)
+    again, _ = mining.mine_camnet_quadruplets(scenes, cfg, progress=False)
+    assert len(calls) == n and again.anchor == first.anchor and again is not first
+    again.anchor.clear()  # a caller's change does not reach the next caller
+    assert mining.mine_camnet_quadruplets(scenes, cfg, progress=False)[0].anchor == first.anchor
+    mining.mine_camnet_quadruplets(scenes, dataclasses.replace(cfg, seed=cfg.seed + 1), progress=False)
+    assert len(calls) > n  # another setting: mined again
+    # a depth file rewritten on disk: mined again
+    data_copy = tmp_path / "data"
+    shutil.copytree(tiny_synthetic, data_copy)
+    scenes = load_dataset(data_copy)
+    mining.mine_camnet_quadruplets(scenes, cfg, progress=False)
+    n = len(calls)
+    depth = next(iter(scenes.values())).train[0].depth_path
+    stat = os.stat(depth)
+    os.utime(depth, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))  # as a rewrite would leave it
+    mining.mine_camnet_quadruplets(scenes, cfg, progress=False)
+    assert len(calls) > n
+    # the no-depth note is said on every call, also when the result is reused
+    nodepth = {k: dataclasses.replace(sc, train=[dataclasses.replace(f, depth_path=None) for f in sc.train])
+               for k, sc in scenes.items()}
+    capsys.readouterr()
+    mining.mine_camnet_quadruplets(nodepth, cfg, progress=False)
+    mining.mine_camnet_quadruplets(nodepth, cfg, progress=False)
+    assert capsys.readouterr().err.count("no depth, pose-based overlaps") == 2 * len(nodepth)
