@@ -19,6 +19,7 @@ from distillpose_jax.cli.common import check_output_file, command
 from distillpose_jax.data.sevenscenes import DatasetError, load_color
 from distillpose_jax.inference import (
     Database,
+    Localizer,
     LocalizeError,
     load_model,
     localize,
@@ -70,12 +71,16 @@ def main(argv=None) -> None:
             pose_names[name] = path
     layer = args.layer or (4 if args.method == "nnnet" else None)
     dbs = [Database.load(d, load_model(w, layer)) for w, d in zip(args.workdir, args.db)]
-    results, failed = [], 0
+    results, failed, members = [], 0, None
     for path in args.images:
         try:
             img = load_color(path)
             kw = {} if args.method == "nnnet" else {"head_step": args.head_step, "gate": args.gate, "top_k": args.top_k}
-            p = localize(img, dbs[0], method=args.method, **kw) if len(dbs) == 1 else localize_ensemble(img, dbs, **kw)
+            if len(dbs) == 1:
+                p = localize(img, dbs[0], method=args.method, **kw)
+            else:  # the members set up once (localize keeps only the last database's set-up)
+                members = members or [Localizer(db.model, db) for db in dbs]
+                p = localize_ensemble(img, members, **kw)
         except (DatasetError, LocalizeError) as e:  # one bad image never discards the others' poses
             failed += 1
             print(f"error: {e}", file=sys.stderr)

@@ -21,6 +21,7 @@ from distillpose_jax.eval.metrics import RowResult, scene_metrics
 from distillpose_jax.eval.report import write_report
 from distillpose_jax.inference import (
     LocalizeError,
+    Localizer,
     build_database,
     localize_batch,
     localize_ensemble,
@@ -81,8 +82,9 @@ def evaluate_ensemble(models, scenes: dict[str, Scene], batch_size: int = 32, pr
                          + ", ".join(f"{m.workdir or m.name} {m.image_size}" for m in models))
 
     def localizer(scene):
-        dbs = [build_database(m, scene.train, batch_size=batch_size, progress=False, store=store) for m in models]
-        return lambda chunk: localize_ensemble(chunk, dbs)
+        members = [Localizer(m, build_database(m, scene.train, batch_size=batch_size, progress=False, store=store))
+                   for m in models]  # set up once per scene, not once per batch
+        return lambda chunk: localize_ensemble(chunk, members)
 
     return _evaluate_rows(name or ensemble_name(models), "ensemble", ",".join(m.workdir for m in models), scenes,
                           sizes[0], localizer, batch_size, progress, store)

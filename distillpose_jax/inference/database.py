@@ -133,11 +133,11 @@ class Database:
         window = meta.get("calibration_window", DEFAULT_WINDOW)
         if not isinstance(window, int) or isinstance(window, bool) or window < 0:
             raise LocalizeError(f"{path}: calibration_window must be a non-negative integer, got {window!r}")
-        db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1),
+        db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1), model,
                  calibration=cal, calibration_window=window)
         if model is not None:
             db.check_model(model, where=str(path))
-        return dataclasses.replace(db, model=model)
+        return db
 
     def check_model(self, model: LoadedModel, where: str = "database") -> None:
         """Refuse a model this database was not built by (descriptor size, then the weights' fingerprint)."""

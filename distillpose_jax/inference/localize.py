@@ -160,7 +160,9 @@ def localize_batch(queries, db: Database, method: str = "distillpose", model: Lo
 
 
 def localize_ensemble(query, dbs, backend: str = "jax", **kw) -> Pose:
-    """Mean pose of K models' ``localize`` (each database with its model attached) on one query or a stack.
+    """Mean pose of K models' ``localize`` (each database with its model, or a ``Localizer``) on one query or a
+    stack. For a stream of queries pass Localizers: ``localize``'s own reuse keeps only the last pair's set-up,
+    which K databases in turn would rebuild at every call.
 
     ``t``, ``q``: the mean of the members' final poses; ``neighbour_t``, ``neighbour_q``: the mean of their
     retrieved neighbours' poses (the ensemble's retrieval); ``index``, ``name`` and ``distance`` keep every
@@ -169,7 +171,8 @@ def localize_ensemble(query, dbs, backend: str = "jax", **kw) -> Pose:
     dbs = list(dbs)
     if not dbs:
         raise LocalizeError("an ensemble needs at least one database")
-    outs = [localize(query, db, backend=backend, **kw) for db in dbs]  # each refuses a database without its model
+    outs = [m(query, backend=backend, **kw) if isinstance(m, Localizer) else localize(query, m, backend=backend, **kw)
+            for m in dbs]  # each refuses a database without its model
 
     def mean(t_field, q_field):  # members on axis -2, as mean_pose takes them
         t, q = geometry.mean_pose(np.stack([getattr(o, t_field) for o in outs], -2), np.stack([getattr(o, q_field) for o in outs], -2))

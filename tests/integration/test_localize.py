@@ -11,7 +11,7 @@ from reference import assert_localize_matches_reference
 
 from distillpose_jax import build_database, load_model, localize
 from distillpose_jax.data import load_color
-from distillpose_jax.inference import LocalizeError, localize_ensemble
+from distillpose_jax.inference import LocalizeError, Localizer, localize_ensemble
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow
@@ -57,6 +57,9 @@ def test_localize_ensemble_is_the_mean_of_its_members(model, db, pretrained, sce
     assert e.index.shape == (4, 2) and e.distance.shape == (4, 2)
     np.testing.assert_array_equal(e.index, np.stack([a.index, b.index], -1))
     assert e.name[0] == [a.name[0], b.name[0]]
+    members = [Localizer(model, db), Localizer(m1, db1)]  # set up once: the same answer as the databases
+    for field in ("t", "q", "index", "distance", "neighbour_t"):
+        np.testing.assert_array_equal(getattr(localize_ensemble(stack, members), field), getattr(e, field))
     one = localize_ensemble(stack[0], [db, db1])
     assert one.t.shape == (3,) and one.index.shape == (2,) and len(one.name) == 2
     alone = localize_ensemble(stack, [db])
