@@ -27,11 +27,14 @@ from distillpose_jax.data.images import network_images  # noqa: E402
 from distillpose_jax.data.pipeline import ImageStore  # noqa: E402
 from distillpose_jax.eval.evaluate import thumbnail  # noqa: E402
 from distillpose_jax.inference import load_model, preprocess  # noqa: E402
+from distillpose_jax.inference.search import nearest_neighbours  # noqa: E402
 from distillpose_jax.models import max_pool_3x3_s2, normalize_images  # noqa: E402
 
 
 def stage1_map(module, x):
-    """The distilled encoder's stage-1 feature map (before the global average pool that makes L1)."""
+    """The distilled encoder's stage-1 feature map (before the global average pool that makes L1): the first half
+    of ``StageEncoder.__call__``. It stays a copy here: moving it into the model (``__call__`` pooling a maps
+    method's output) changed a tiny study's tables, float differences that its short training amplifies."""
     enc = module.encoder
     x = nn.relu(enc.bn1(enc.conv1(normalize_images(x)), use_running_average=True))
     x = max_pool_3x3_s2(x)
@@ -49,8 +52,9 @@ def grid(maps, g: int, per_cell: bool):
 
 
 def nearest(d_db, d_q, k):
-    d2 = np.sum(d_q**2, 1)[:, None] - 2 * d_q @ d_db.T + np.sum(d_db**2, 1)[None]
-    return np.argsort(d2, 1, kind="stable")[:, :k]
+    """(Q, k) database indices by ``inference.search``'s exact L2 k-NN."""
+    desc = jnp.asarray(d_db, jnp.float32)
+    return np.asarray(nearest_neighbours(jnp.asarray(d_q, jnp.float32), desc, jnp.sum(desc * desc, -1), k)[0])
 
 
 def main(argv=None) -> None:

@@ -16,6 +16,7 @@ from distillpose_jax.data.images import network_images  # noqa: E402
 from distillpose_jax.data.pipeline import ImageStore  # noqa: E402
 from distillpose_jax.data.sevenscenes import load_dataset  # noqa: E402
 from distillpose_jax.inference import load_model, preprocess  # noqa: E402
+from distillpose_jax.inference.search import nearest_neighbours  # noqa: E402
 
 folds_dir, runs_dir = sys.argv[1], sys.argv[2]
 
@@ -29,7 +30,8 @@ for run in sys.argv[3:]:
     fq = np.asarray(m.embed(preprocess(network_images(sc.test, m.image_size, store), m.image_size)))
     td = np.stack([x.t for x in sc.train]); qd = np.stack([x.q for x in sc.train])
     tq = np.stack([x.t for x in sc.test]); qq = np.stack([x.q for x in sc.test])
-    i = np.argmin(((fq[:, None] - fd[None]) ** 2).sum(-1), 1)
+    desc = jnp.asarray(fd)
+    i = np.asarray(nearest_neighbours(jnp.asarray(fq), desc, jnp.sum(desc * desc, -1))[0][:, 0])
     t1, q1 = (np.asarray(a) for a in m.relative(jnp.asarray(fd[i]), jnp.asarray(fq)))
     t2, _ = (np.asarray(a) for a in m.relative(jnp.asarray(fq), jnp.asarray(fd[i])))
     res = {}
