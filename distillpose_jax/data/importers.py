@@ -160,6 +160,20 @@ def _write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, d
         write_frame_intrinsics(stem, own)
 
 
+def decodable(frames: list, skipped: list, where: Path) -> list:
+    """``frames`` whose colour image decodes (checked at 1/8 size, which is cheap); each other one is a frame
+    the capture lost, like an absent one: appended to ``skipped`` with the reason, not fatal. None left is."""
+    kept = []
+    for fr in frames:
+        if cv2.imread(str(fr[0]), cv2.IMREAD_REDUCED_COLOR_8) is None:
+            skipped.append(f"{fr[0]}: unreadable colour image")
+        else:
+            kept.append(fr)
+    if frames and not kept:
+        raise DatasetError(f"{where}: no colour image could be decoded; skipped: {skipped[-3:]}")
+    return kept
+
+
 def _write_scene(out: Path, frames: list, cameras: dict, test_every: int, sparse_depth: bool = False) -> dict:
     """``frames``: (colour path, pose, depth in mm or None, camera key); ``cameras``: key -> (pinhole
     Intrinsics after undistortion, Undistorter or None). The most common camera is the scene's
@@ -238,6 +252,7 @@ def import_tum(src: str | Path, out: str | Path, test_every: int = 10, max_diffe
         frames.append((color, pose, mm, None))
     if not frames:
         raise DatasetError(f"{src}: no frame has colour, depth and a ground-truth pose; skipped: {skipped[:3]}")
+    frames = decodable(frames, skipped, src)
     h, w = cv2.imread(str(frames[0][0]), cv2.IMREAD_UNCHANGED).shape[:2]
     fx, fy, cx, cy = intrinsics
     counts = _write_scene(out, frames, {None: (Intrinsics(fx, fy, cx, cy, w, h), None)}, test_every)
@@ -335,6 +350,7 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, sc
         frames.append((color, pose, depth, key))
     if not frames:
         raise DatasetError(f"{tf}: no frame could be imported; skipped: {skipped[:3]}")
+    frames = decodable(frames, skipped, tf)
     counts = _write_scene(out, frames, cameras, test_every)
     distorted = [(model, co, pinhole) for (_, model, co), (pinhole, und) in cameras.items() if und is not None]
     note = "".join(f"; {model} distortion ({', '.join(f'{c}={v:g}' for c, v in co)}) removed by OpenCV: pinhole "
@@ -465,6 +481,7 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int = 10, images
         frames.append((color, pose, np.round(depth).astype(np.uint16), img.camera_id))
     if not frames:
         raise DatasetError(f"{src}: no registered image; skipped: {skipped[:3]}")
+    frames = decodable(frames, skipped, src)
     counts = _write_scene(out, frames, cameras, test_every, sparse_depth=True)
     return {"format": "colmap", "frames": len(frames), **counts, "skipped": skipped,
             "convention": f"COLMAP world-to-camera inverted to camera-to-world, times scale {scale:g} m per unit; "

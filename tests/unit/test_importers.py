@@ -66,6 +66,26 @@ def test_tum_round_trip(tiny_synthetic, tmp_path):
     assert back.intrinsics == scene.intrinsics
 
 
+def test_an_undecodable_colour_image_is_skipped_and_listed(tiny_synthetic, tmp_path):
+    """A truncated image (here the first frame's, whose size the TUM importer reads) is a lost frame: skipped
+    with the reason, the rest imported and numbered without a gap; all of them undecodable is one error."""
+    scene, frames = _frames(tiny_synthetic)
+    _write_tum(scene, frames, tmp_path / "tum")
+    first = sorted((tmp_path / "tum" / "rgb").iterdir())[0]
+    first.write_bytes(first.read_bytes()[:40])
+    intr = (scene.intrinsics.fx, scene.intrinsics.fy, scene.intrinsics.cx, scene.intrinsics.cy)
+    report = import_tum(tmp_path / "tum", tmp_path / "root" / "mine", test_every=4, intrinsics=intr)
+    assert report["frames"] == len(frames) - 1 == report["train"] + report["test"]
+    assert report["skipped"] == [f"{first}: unreadable colour image"]
+    back = load_scene(tmp_path / "root", "mine")
+    assert sorted(f.index for f in back.train) == list(range(len(back.train)))
+    np.testing.assert_allclose(back.train[0].pose, frames[1].pose, atol=1e-6)
+    for f in (tmp_path / "tum" / "rgb").iterdir():
+        f.write_bytes(b"not an image")
+    with pytest.raises(DatasetError, match=re.escape(f"{tmp_path / 'tum'}: no colour image could be decoded; skipped: ")):
+        import_tum(tmp_path / "tum", tmp_path / "root" / "none", test_every=4, intrinsics=intr)
+
+
 def test_tum_bad_inputs(tiny_synthetic, tmp_path):
     scene, frames = _frames(tiny_synthetic)
     _write_tum(scene, frames[:6], tmp_path / "tum")
