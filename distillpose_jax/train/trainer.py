@@ -166,7 +166,10 @@ class Trainer:
         self._say(f"{total} steps planned (batch {self.opt_cfg.batch_size}, {len(self.source)} {self.items}, "
                   f"{spe} steps per pass = {total / spe:.1f} passes)" + (f"; {total - step} to go" if step else "")
                   + (f"; time budget {self.opt_cfg.time_budget_s:.0f} s" if self.opt_cfg.time_budget_s else ""))
-        tb = SummaryWriter(str(self.workdir / "tb")) if self.primary else None
+        # A finished run started again trains nothing and logs nothing: no second validation line in
+        # metrics.jsonl and no empty TensorBoard events file for the same step.
+        finished = step >= total
+        tb = SummaryWriter(str(self.workdir / "tb")) if self.primary and not finished else None
         acc, last_log_t, last_log_step = None, time.perf_counter(), step
         start_t, start_step = time.perf_counter(), step
         ran, val, stopped, warm_t = 0, None, None, time.perf_counter()
@@ -224,7 +227,7 @@ class Trainer:
             if stopped == "time_budget":
                 self._say(f"time budget of {self.opt_cfg.time_budget_s:.0f} s reached at step {step} of {total}")
             self._save_new(mgr, state, step, {})
-            val = self._report_val(state, step, total, start_t, start_step, tb)
+            val = self.validate(state) if finished else self._report_val(state, step, total, start_t, start_step, tb)
         except KeyboardInterrupt:
             self._save_new(mgr, state, step, {"interrupted": True})
             raise

@@ -122,9 +122,12 @@ def test_workdir_refuses_another_stage_or_config(tiny_cfg, pretrained, tmp_path)
     with pytest.raises(checkpoint.WorkdirError, match=r"different config \(pretrain.lr: 0.001 -> 0.5\)"):
         run_pretrain(apply_overrides(tiny_cfg, ["pretrain.lr=0.5"]), pretrained, progress=False)
     # Settings pretraining never reads do not make its workdir incompatible.
+    lines = (pretrained / "metrics.jsonl").read_text()
     out = run_pretrain(apply_overrides(tiny_cfg, ["camnet.medium_min_rotation_deg=7", "finetune.lr=0.3"]), pretrained,
                        progress=False)
-    assert out["step"] == 24
+    assert out["step"] == 24 and set(out["val"]) >= {"P1_t", "P4_r"}
+    # the finished run started again logs nothing: no second validation line, no second events file
+    assert (pretrained / "metrics.jsonl").read_text() == lines and len(list((pretrained / "tb").iterdir())) == 1
 
 
 def test_cli_rejects_bad_combinations(tmp_path):
