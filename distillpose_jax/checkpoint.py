@@ -204,9 +204,12 @@ def restore_intact(mgr: ocp.CheckpointManager, workdir: Path, abstract_state=Non
         vanished = False
         for step in sorted(set(mgr.all_steps(read=True)) - damaged, reverse=True):
             try:
-                target = abstract_state if abstract_state is not None else _local_target(mgr, step)
-                out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
-                                                                meta=ocp.args.JsonRestore()))
+                if abstract_state is not None:
+                    out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state),
+                                                                    meta=ocp.args.JsonRestore()))
+                else:
+                    out = {"state": _restore_weights(mgr, step),
+                           "meta": mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]}
                 meta = dict(out["meta"] or {})
                 want = meta.get("checksum")
                 if want and tree_checksum(out["state"]) != want:
@@ -229,6 +232,23 @@ def restore_intact(mgr: ocp.CheckpointManager, workdir: Path, abstract_state=Non
     return None, None, {}
 
 
+WEIGHT_PARTS = ("params", "batch_stats")
+
+
+def _restore_weights(mgr: ocp.CheckpointManager, step: int) -> dict:
+    """Only the weights (``WEIGHT_PARTS``) of a stored state, on this process's first device: what inference
+    and distillation read. A pretraining checkpoint also holds two Adam moments per weight; leaving them on
+    disk halves the load (``bin/benchmark --section restore``, docs/benchmarks.md)."""
+    target = _local_target(mgr, step)
+    target = {k: target[k] for k in WEIGHT_PARTS if k in target}
+    restore_args = jax.tree_util.tree_map(
+        lambda s: ocp.ArrayRestoreArgs(sharding=s.sharding, global_shape=s.shape, dtype=s.dtype), target)
+    path = Path(mgr.directory) / str(step) / "state"
+    with ocp.PyTreeCheckpointer() as ckptr:
+        return ckptr.restore(path, args=ocp.args.PyTreeRestore(item=target, restore_args=restore_args,
+                                                               partial_restore=True))
+
+
 def _local_target(mgr: ocp.CheckpointManager, step: int) -> dict:
     """The stored tree's shapes and dtypes on this process's first device: a checkpoint saved from a mesh of
     several devices or hosts (another topology) then restores on one, as inference and distillation need."""
@@ -240,7 +260,8 @@ def _local_target(mgr: ocp.CheckpointManager, step: int) -> dict:
 
 
 def restore_raw(workdir: Path) -> tuple[dict, dict]:
-    """The newest intact checkpoint of a workdir as plain arrays, without knowing its structure."""
+    """The weights (``params``, ``batch_stats``) of a workdir's newest intact checkpoint as plain arrays, without
+    knowing its structure, and its meta; the optimizer state stays on disk."""
     mgr = checkpoint_manager(workdir, read_only=True)
     try:
         found, state, meta = restore_intact(mgr, workdir, warn=lambda m: print(m, file=sys.stderr))

@@ -196,3 +196,36 @@ def int8_study(workdir: str, data: str | None = None, calibration: int = 200) ->
             res["int8_speedup_batch32"] = res["int8_images_per_s_batch32"] / res["float32_images_per_s_batch32"]
             out[name] = res
     return out
+
+
+def checkpoint_restore(repeats: int = 5) -> dict:
+    """What inference pays to read a pretraining checkpoint: the weights only (``checkpoint.restore_raw``, what
+    ``load_model`` and distillation use) against the whole train state with both Adam moments (what resuming
+    reads), from one random ResNet34 pretraining state saved once; medians, the two interleaved."""
+    import optax
+
+    from distillpose_jax import checkpoint
+    from distillpose_jax.models import LayerwiseModel
+    from distillpose_jax.train.steps import TrainState
+
+    model = LayerwiseModel()
+    x = jnp.zeros((1, 32, 32, 3), jnp.uint8)
+    v = model.init(jax.random.key(0), x, x)
+    state = TrainState.create(apply_fn=None, params={"model": v["params"]}, tx=optax.adam(1e-3), batch_stats=v["batch_stats"])
+    state = jax.device_put(state)  # every leaf an array (the step counter too), as training's state is
+    abstract = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding), state)
+    with tempfile.TemporaryDirectory() as d:
+        mgr = checkpoint.checkpoint_manager(d)
+        checkpoint.save_checkpoint(mgr, 1, state, {"step": 1, "stage": "pretrain"})
+
+        def whole():
+            step, _, _ = checkpoint.restore_intact(mgr, d, abstract)
+            assert step == 1
+
+        weights, full = [], []
+        for _ in range(repeats):
+            weights.append(median_time(lambda: checkpoint.restore_raw(d), repeats=1, warmup=0))
+            full.append(median_time(whole, repeats=1, warmup=0))
+        mgr.close()
+    w, f = float(np.median(weights)), float(np.median(full))
+    return {"weights_only_s": w, "whole_state_s": f, "whole_over_weights": f / w}

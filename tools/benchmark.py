@@ -2,7 +2,7 @@
 
 All timings are medians over repeated runs after a warm-up (compilation excluded).
 Weights are random: the timings do not depend on them. This module only dispatches: the sections live in
-``bench_inference`` (latency, encoder, search, int8), ``bench_train`` (train, pipeline, mining, gpu),
+``bench_inference`` (latency, encoder, search, restore, int8), ``bench_train`` (train, pipeline, mining, gpu),
 ``benchmark_multihost`` and ``benchmark_xla``; what they share (timing, the measured peaks) in ``bench_common``.
 """
 
@@ -17,7 +17,7 @@ from distillpose_jax import atomic
 from distillpose_jax.cli.common import command
 from distillpose_jax.config import load_config
 from tools.bench_common import device_name, gemm_peaks, param_counts
-from tools.bench_inference import encoder_throughput, int8_study, localize_latency, nn_search
+from tools.bench_inference import checkpoint_restore, encoder_throughput, int8_study, localize_latency, nn_search
 from tools.bench_train import gpu_section, mining_throughput, pipeline_throughput, training_throughput
 
 
@@ -27,7 +27,7 @@ def _multihost() -> dict:
     return multihost_overhead()
 
 
-SECTIONS = ("latency", "encoder", "search", "train", "pipeline", "mining", "gpu", "int8", "multihost")
+SECTIONS = ("latency", "encoder", "search", "restore", "train", "pipeline", "mining", "gpu", "int8", "multihost")
 
 
 def main(argv=None) -> None:
@@ -58,7 +58,7 @@ def main(argv=None) -> None:
     print("gemm: " + json.dumps(res["gemm"]), flush=True)
     peak = res["gemm"]["peak_gflops"]
     sections = [("latency", lambda: localize_latency()), ("encoder", lambda: encoder_throughput(peak=peak)),
-                ("search", nn_search), ("train", lambda: training_throughput(cfg)), ("pipeline", lambda: pipeline_throughput(cfg)),
+                ("search", nn_search), ("restore", checkpoint_restore), ("train", lambda: training_throughput(cfg)), ("pipeline", lambda: pipeline_throughput(cfg)),
                 ("mining", mining_throughput), ("gpu", gpu_section),
                 ("int8", lambda: int8_study(args.workdir, args.data)), ("multihost", _multihost)]
     for name, fn in sections:
