@@ -88,3 +88,26 @@ def finetuned(tiny_cfg, pretrained):
     wd = pretrained.parent / "finetune-PL+PA+H"
     run_finetune(apply_overrides(tiny_cfg, ["aux.name=PA", "aux.homoscedastic=true"]), wd, pretrained, progress=False)
     return wd
+
+
+# The longest tests first (from `pytest --durations`, docs/benchmarks.md "Test suite"), so that with two xdist
+# workers and `--dist worksteal` no long test starts last while the other worker idles. Order only: every
+# test still runs, and one missing from this list simply keeps its place.
+LONGEST_FIRST = (
+    "tests/integration/test_multihost.py::",
+    "tests/integration/test_cli.py::test_reproduce_reduced_end_to_end",
+    "tests/unit/test_steps.py::test_sharded_step_on_four_devices_equals_single_device",
+    "tests/integration/test_hostile.py::test_damaged_latest_checkpoint_falls_back_with_a_warning",
+    "tests/integration/test_benchmark.py::test_gpu_section_skips_on_cpu_and_runs_small_when_forced",
+    "tests/integration/test_train.py::test_resume_equals_uninterrupted",
+    "tests/integration/test_benchmark.py::test_xla_flag_study_reports_time_and_difference_and_failures",
+    "tests/integration/test_hostile.py::test_localize_keeps_good_images_and_refuses_colliding_pose_files",
+    "tests/unit/test_steps.py::test_loss_decreases_on_a_fixed_batch",
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    def rank(item):
+        return next((i for i, prefix in enumerate(LONGEST_FIRST) if item.nodeid.startswith(prefix)), len(LONGEST_FIRST))
+
+    items.sort(key=rank)  # stable: the rest keep pytest's order
