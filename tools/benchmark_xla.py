@@ -43,37 +43,42 @@ if sys.argv[1] == "im2col":  # the encoder's own patch-matmul lowering, for ever
         def uses_patch_matmul(self, x):
             return True
     models.Conv = PatchConv
-m = random_model("distilled", 224)
-x = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, 224, 224, 3)), jnp.uint8)
-t = median_time(lambda: m.embed(x), repeats=30, warmup=3)
+size, repeats, peak_n = (int(v) for v in sys.argv[3:6])
+m = random_model("distilled", size)
+x = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, size, size, 3)), jnp.uint8)
+t = median_time(lambda: m.embed(x), repeats=repeats, warmup=3)
 np.save(sys.argv[2], np.asarray(m.embed(x)))
-print(json.dumps({"ms": 1000 * t, "gflops": L1_GFLOP_224 / t, "peak_gflops": jax_matmul_gflops()}))
+gflop = L1_GFLOP_224 * (size / 224) ** 2  # convolution FLOPs scale with the pixel count
+print(json.dumps({"ms": 1000 * t, "gflops": gflop / t, "peak_gflops": jax_matmul_gflops(peak_n)}))
 '''
 
 
-def reference_descriptor() -> np.ndarray:
+def reference_descriptor(size: int = 224) -> np.ndarray:
     """The study's input through the same random model in this process (default flags): what every child is
     compared against, so a child whose flags change the arithmetic shows a difference."""
     import jax.numpy as jnp
 
     from distillpose_jax.inference.model import random_model
 
-    m = random_model("distilled", 224)
-    x = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, 224, 224, 3)), jnp.uint8)
+    m = random_model("distilled", size)
+    x = jnp.asarray(np.random.default_rng(0).integers(0, 256, (1, size, size, 3)), jnp.uint8)
     return np.asarray(m.embed(x))
 
 
-def xla_flag_study(flag_sets: dict[str, str] = FLAG_SETS, reference: np.ndarray | None = None) -> dict:
-    """Time the L1 encoder under each flag set in a fresh process; descriptors compared with ``reference``
-    (default: the in-process ``reference_descriptor()``)."""
+def xla_flag_study(flag_sets: dict[str, str] = FLAG_SETS, reference: np.ndarray | None = None, size: int = 224,
+                   repeats: int = 30, peak_n: int = 4096) -> dict:
+    """Time the L1 encoder under each flag set in a fresh process (``size`` x ``size`` input, median of
+    ``repeats``; the peak from a ``peak_n``^2 matmul); descriptors compared with ``reference`` (default: the
+    in-process ``reference_descriptor(size)``). Tests pass small sizes: the same code path, seconds not minutes."""
     repo = str(Path(__file__).resolve().parents[1])
     out: dict[str, dict | str] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        ref = reference_descriptor() if reference is None else reference
+        ref = reference_descriptor(size) if reference is None else reference
         for name, flags in flag_sets.items():
             path = os.path.join(tmp, f"{len(out)}.npy")
             env = dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=repo + os.pathsep + os.environ.get("PYTHONPATH", ""))
-            p = subprocess.run([sys.executable, "-c", _CHILD, "im2col" if name == "im2col" else "conv", path],
+            p = subprocess.run([sys.executable, "-c", _CHILD, "im2col" if name == "im2col" else "conv", path,
+                                str(size), str(repeats), str(peak_n)],
                                env=env, capture_output=True, text=True)
             if p.returncode:
                 out[name] = "failed: " + (p.stderr.strip().splitlines() or ["?"])[-1][:200]

@@ -9,7 +9,8 @@ pytestmark = pytest.mark.slow
 
 
 def test_xla_flag_study_reports_time_and_difference_and_failures():
-    res = xla_flag_study({"default": "", "im2col": "", "bogus": "--xla_cpu_no_such_flag=true"})
+    res = xla_flag_study({"default": "", "im2col": "", "bogus": "--xla_cpu_no_such_flag=true"}, size=64, repeats=3,
+                         peak_n=512)
     # A child process with default flags computes what this process computes, to float noise.
     assert res["default"]["max_rel_diff_vs_reference"] < 1e-6
     assert res["default"]["ms"] > 0 and 0 < res["default"]["fraction_of_peak"]
