@@ -1,0 +1,125 @@
+"""Does a pose head that sees spatial layout correct rotation better? A probe on a trained model's frozen encoder.
+
+    python tools/grid_head_probe.py --finetune out/fold-a-s0/finetune-PL+PA+H --pretrain out/fold-a-s0/pretrain \
+        --data /tmp/folds/a [--grid 2] [--steps 3000] [--seed 0]
+
+The 64-d L1 descriptor is the stage-1 map averaged over the whole image, nearly blind to the shifts a small
+rotation makes, and on unseen folds the head's rotation is what fails (docs/results.md, "A ceiling for
+neighbours"). This trains a new head, Dense(256) -> ReLU -> Dense(7) as P1 but on the stage-1 map pooled to a
+``grid`` x ``grid`` layout of cells (grid^2 x 64 numbers an image), on the pretraining's own NN-Net pairs, with
+the encoder frozen (the fine-tuned workdir's), L_PL with beta 1 (Adam, lr 1e-3, batch 256). It is then applied to
+the same neighbours the paper's row uses (L1's nearest database frame): rows for the shipped head, the grid head,
+and the grid head's rotation with the shipped head's translation. Nothing here is part of the package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from distillpose_jax import geometry  # noqa: E402
+from distillpose_jax.cli.common import scenes_for  # noqa: E402
+from distillpose_jax.data.images import network_images  # noqa: E402
+from distillpose_jax.data.pairs import read_nnnet_pairs  # noqa: E402
+from distillpose_jax.data.pipeline import ImageStore  # noqa: E402
+from distillpose_jax.inference import load_model, preprocess  # noqa: E402
+from distillpose_jax.losses import pose_loss  # noqa: E402
+from distillpose_jax.models import MLPHead, split_pose  # noqa: E402
+from tools.neighbour_probe import grid, nearest, stage1_map  # noqa: E402
+
+
+def cell(t, q, t_true, q_true) -> str:
+    e_t = np.asarray(geometry.translation_error(t, t_true))
+    e_r = np.asarray(geometry.rotation_error_deg(q, q_true))
+    return (f"{np.median(e_t):.3f} m, {np.median(e_r):.2f}° ({100 * np.mean((e_t <= .1) & (e_r <= 10)):.0f} / "
+            f"{100 * np.mean((e_t <= .25) & (e_r <= 10)):.0f} %)")
+
+
+def train_head(g_db, g_q, t, q, steps: int, seed: int, batch: int = 256):
+    head = MLPHead(256, 7)
+    params = head.init(jax.random.key(seed), g_db[:1], g_q[:1])
+    tx = optax.adam(1e-3)
+    opt = tx.init(params)
+    g_db, g_q, t, q = (jnp.asarray(a, jnp.float32) for a in (g_db, g_q, t, q))
+
+    @jax.jit
+    def step(params, opt, idx, swap):
+        def loss_fn(p):
+            a, b = jnp.where(swap[:, None], g_q[idx], g_db[idx]), jnp.where(swap[:, None], g_db[idx], g_q[idx])
+            # a swapped pair's label is the exact inverse (-t_rel, conj(q_rel)), as in pretraining
+            tt = jnp.where(swap[:, None], -t[idx], t[idx])
+            qq = jnp.where(swap[:, None], geometry.quat_conj(q[idx]), q[idx])
+            t_hat, q_hat = split_pose(head.apply(p, a, b))
+            return pose_loss(t_hat, q_hat, tt, qq)
+
+        loss, grads = jax.value_and_grad(loss_fn)(params)
+        upd, opt = tx.update(grads, opt, params)
+        return optax.apply_updates(params, upd), opt, loss
+
+    rng = np.random.default_rng(seed)
+    for i in range(steps):
+        idx = rng.integers(0, len(t), batch)
+        params, opt, loss = step(params, opt, jnp.asarray(idx), jnp.asarray(rng.random(batch) < 0.5))
+        if (i + 1) % 1000 == 0:
+            print(f"  step {i + 1}: loss {float(loss):.4f}", file=sys.stderr)
+    return lambda a, b: split_pose(head.apply(params, jnp.asarray(a), jnp.asarray(b)))
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--finetune", required=True, help="a fine-tuned L1 workdir (its encoder is frozen)")
+    ap.add_argument("--pretrain", required=True, help="its pretraining workdir (for nnnet_pairs.txt)")
+    ap.add_argument("--data", help="its dataset (default: the one it was trained on)")
+    ap.add_argument("--grid", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    model = load_model(args.finetune)
+    _, scenes, _ = scenes_for(args.finetune, args.data)
+    pairs = read_nnnet_pairs(Path(args.pretrain) / "nnnet_pairs.txt")
+    fmap = jax.jit(lambda v, x: model.model.apply(v, x, method=stage1_map))
+    for name, sc in scenes.items():
+        store = ImageStore({name: sc}, model.image_size, progress=False)
+        im_db, im_q = (network_images(f, model.image_size, store) for f in (sc.train, sc.test))
+        m_db, m_q = (np.asarray(fmap(model.variables, preprocess(x, model.image_size))) for x in (im_db, im_q))
+        f_db, f_q = m_db.mean((1, 2)), m_q.mean((1, 2))
+        g_db, g_q = grid(m_db, args.grid, False), grid(m_q, args.grid, False)
+        row = {f.name: i for i, f in enumerate(sc.train)}
+        keep = [i for i, s in enumerate(pairs.scenes) if s == name and pairs.db[i] in row and pairs.query[i] in row]
+        a = np.array([row[pairs.db[i]] for i in keep])
+        b = np.array([row[pairs.query[i]] for i in keep])
+        print(f"{name}: {len(keep)} training pairs, grid {args.grid}x{args.grid} ({g_db.shape[1]} numbers an image)",
+              file=sys.stderr)
+        grid_head = train_head(g_db[a], g_db[b], pairs.t[keep], pairs.q[keep], args.steps, args.seed)
+
+        t_db, q_db = np.stack([f.t for f in sc.train]), np.stack([f.q for f in sc.train])
+        t_true, q_true = np.stack([f.t for f in sc.test]), np.stack([f.q for f in sc.test])
+        nn = nearest(f_db, f_q, 1)[:, 0]
+        t_rel, q_rel = model.relative(jnp.asarray(f_db[nn]), jnp.asarray(f_q))
+        t_p, q_p = geometry.compose_pose(t_db[nn], q_db[nn], t_rel, q_rel, frame=model.frame)
+        gt_rel, gq_rel = grid_head(g_db[nn], g_q)
+        t_g, q_g = geometry.compose_pose(t_db[nn], q_db[nn], gt_rel, gq_rel, frame=model.frame)
+        print(f"| {name} | neighbour | {cell(t_db[nn], q_db[nn], t_true, q_true)} |")
+        print(f"| {name} | shipped head | {cell(t_p, q_p, t_true, q_true)} |")
+        print(f"| {name} | grid head | {cell(t_g, q_g, t_true, q_true)} |")
+        print(f"| {name} | shipped translation, grid rotation | {cell(t_p, q_g, t_true, q_true)} |")
+        # and on the training frames themselves (leave-self-out nearest): how much the grid head memorises
+        d = ((f_db[:, None] - f_db[None]) ** 2).sum(-1)
+        np.fill_diagonal(d, np.inf)
+        nn_tr = np.argmin(d, 1)
+        gt_tr, gq_tr = grid_head(g_db[nn_tr], g_db)
+        t_tr, q_tr = geometry.compose_pose(t_db[nn_tr], q_db[nn_tr], gt_tr, gq_tr, frame=model.frame)
+        print(f"| {name} | grid head, training frames as queries (own neighbour left out) | {cell(t_tr, q_tr, t_db, q_db)} |")
+
+
+if __name__ == "__main__":
+    main()
