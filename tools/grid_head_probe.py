@@ -28,20 +28,11 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from distillpose_jax import geometry  # noqa: E402
 from distillpose_jax.cli.common import scenes_for  # noqa: E402
-from distillpose_jax.data.images import network_images  # noqa: E402
 from distillpose_jax.data.pairs import read_nnnet_pairs  # noqa: E402
-from distillpose_jax.data.pipeline import ImageStore  # noqa: E402
-from distillpose_jax.inference import load_model, preprocess  # noqa: E402
+from distillpose_jax.inference import load_model  # noqa: E402
 from distillpose_jax.losses import pose_loss  # noqa: E402
 from distillpose_jax.models import MLPHead, split_pose  # noqa: E402
-from tools.neighbour_probe import grid, nearest, stage1_map  # noqa: E402
-
-
-def cell(t, q, t_true, q_true) -> str:
-    e_t = np.asarray(geometry.translation_error(t, t_true))
-    e_r = np.asarray(geometry.rotation_error_deg(q, q_true))
-    return (f"{np.median(e_t):.3f} m, {np.median(e_r):.2f}° ({100 * np.mean((e_t <= .1) & (e_r <= 10)):.0f} / "
-            f"{100 * np.mean((e_t <= .25) & (e_r <= 10)):.0f} %)")
+from tools.neighbour_probe import cell, grid, nearest, scene_maps, scene_poses, stage1_map  # noqa: E402
 
 
 def train_head(g_db, g_q, t, q, steps: int, seed: int, batch: int = 256):
@@ -88,9 +79,7 @@ def main(argv=None) -> None:
     pairs = read_nnnet_pairs(Path(args.pretrain) / "nnnet_pairs.txt")
     fmap = jax.jit(lambda v, x: model.model.apply(v, x, method=stage1_map))
     for name, sc in scenes.items():
-        store = ImageStore({name: sc}, model.image_size, progress=False)
-        im_db, im_q = (network_images(f, model.image_size, store) for f in (sc.train, sc.test))
-        m_db, m_q = (np.asarray(fmap(model.variables, preprocess(x, model.image_size))) for x in (im_db, im_q))
+        _, _, m_db, m_q = scene_maps(model, fmap, name, sc)
         f_db, f_q = m_db.mean((1, 2)), m_q.mean((1, 2))
         g_db, g_q = grid(m_db, args.grid, False), grid(m_q, args.grid, False)
         row = {f.name: i for i, f in enumerate(sc.train)}
@@ -101,8 +90,7 @@ def main(argv=None) -> None:
               file=sys.stderr)
         grid_head = train_head(g_db[a], g_db[b], pairs.t[keep], pairs.q[keep], args.steps, args.seed)
 
-        t_db, q_db = np.stack([f.t for f in sc.train]), np.stack([f.q for f in sc.train])
-        t_true, q_true = np.stack([f.t for f in sc.test]), np.stack([f.q for f in sc.test])
+        t_db, q_db, t_true, q_true = scene_poses(sc)
         nn = nearest(f_db, f_q, 1)[:, 0]
         t_rel, q_rel = model.relative(jnp.asarray(f_db[nn]), jnp.asarray(f_q))
         t_p, q_p = geometry.compose_pose(t_db[nn], q_db[nn], t_rel, q_rel, frame=model.frame)

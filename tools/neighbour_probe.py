@@ -57,6 +57,28 @@ def nearest(d_db, d_q, k):
     return np.asarray(nearest_neighbours(jnp.asarray(d_q, jnp.float32), desc, jnp.sum(desc * desc, -1), k)[0])
 
 
+def scene_maps(model, fmap, name, sc):
+    """A scene's network images and stage-1 maps (``fmap``, a jitted ``stage1_map``): (im_db, im_q, m_db, m_q)."""
+    store = ImageStore({name: sc}, model.image_size, progress=False)
+    im_db, im_q = (network_images(f, model.image_size, store) for f in (sc.train, sc.test))
+    m_db, m_q = (np.asarray(fmap(model.variables, preprocess(x, model.image_size))) for x in (im_db, im_q))
+    return im_db, im_q, m_db, m_q
+
+
+def scene_poses(sc):
+    """(t_db, q_db, t_true, q_true): the training frames' poses, then the queries'."""
+    return (np.stack([f.t for f in sc.train]), np.stack([f.q for f in sc.train]),
+            np.stack([f.t for f in sc.test]), np.stack([f.q for f in sc.test]))
+
+
+def cell(t, q, t_true, q_true) -> str:
+    """Median errors and the fractions within 10 cm / 10 deg and 25 cm / 10 deg."""
+    e_t = np.asarray(geometry.translation_error(t, t_true))
+    e_r = np.asarray(geometry.rotation_error_deg(q, q_true))
+    return (f"{np.median(e_t):.3f} m, {np.median(e_r):.2f} deg, {100 * np.mean((e_t <= .1) & (e_r <= 10)):.0f} / "
+            f"{100 * np.mean((e_t <= .25) & (e_r <= 10)):.0f} %")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--workdir", required=True, help="a fine-tuned (distilled) workdir")
@@ -66,12 +88,9 @@ def main(argv=None) -> None:
     _, scenes, _ = scenes_for(args.workdir, args.data)
     fmap = jax.jit(lambda v, x: model.model.apply(v, x, method=stage1_map))
     for name, sc in scenes.items():
-        store = ImageStore({name: sc}, model.image_size, progress=False)
-        im_db, im_q = (network_images(f, model.image_size, store) for f in (sc.train, sc.test))
-        m_db, m_q = (np.asarray(fmap(model.variables, preprocess(x, model.image_size))) for x in (im_db, im_q))
+        im_db, im_q, m_db, m_q = scene_maps(model, fmap, name, sc)
         f_db, f_q = m_db.mean((1, 2)), m_q.mean((1, 2))
-        t_db, q_db = np.stack([f.t for f in sc.train]), np.stack([f.q for f in sc.train])
-        t_true, q_true = np.stack([f.t for f in sc.test]), np.stack([f.q for f in sc.test])
+        t_db, q_db, t_true, q_true = scene_poses(sc)
 
         def composed(idx):  # (Q, k) neighbour indices -> the head's poses (Q, k, 3), (Q, k, 4)
             q_n, k = idx.shape
@@ -79,17 +98,13 @@ def main(argv=None) -> None:
             t, q = geometry.compose_pose(t_db[idx.reshape(-1)], q_db[idx.reshape(-1)], t_rel, q_rel, frame=model.frame)
             return np.asarray(t).reshape(q_n, k, 3), np.asarray(q).reshape(q_n, k, 4)
 
-        def cell(t, q):
-            e_t = np.asarray(geometry.translation_error(t, t_true))
-            e_r = np.asarray(geometry.rotation_error_deg(q, q_true))
-            return (f"{np.median(e_t):.3f} m, {np.median(e_r):.2f} deg, {100 * np.mean((e_t <= .1) & (e_r <= 10)):.0f} / "
-                    f"{100 * np.mean((e_t <= .25) & (e_r <= 10)):.0f} %")
-
         def row(label, idx):
             t, q = composed(idx)
             mean_t, mean_q = geometry.mean_pose(t, q)
-            print(f"{name} | {label} | neighbour {cell(t_db[idx[:, 0]], q_db[idx[:, 0]])} | head {cell(t[:, 0], q[:, 0])}"
-                  f" | head, averaged over {idx.shape[1]} {cell(np.asarray(mean_t), np.asarray(mean_q))}")
+            truth = (t_true, q_true)
+            print(f"{name} | {label} | neighbour {cell(t_db[idx[:, 0]], q_db[idx[:, 0]], *truth)} | head "
+                  f"{cell(t[:, 0], q[:, 0], *truth)} | head, averaged over {idx.shape[1]} "
+                  f"{cell(np.asarray(mean_t), np.asarray(mean_q), *truth)}")
 
         th_db, th_q = thumbnail(im_db), thumbnail(im_q)
         l1, th = nearest(f_db, f_q, 10), np.argsort(-(th_q @ th_db.T), 1, kind="stable")[:, :10]
