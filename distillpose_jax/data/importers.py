@@ -140,9 +140,7 @@ def _write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, d
     stem = seq_dir / f"frame-{index:06d}"
     suffix = color_src.suffix.lower()
     ext = ".color.jpg" if suffix in (".jpg", ".jpeg") else ".color.png"
-    if undistort is None and suffix in (".png", ".jpg", ".jpeg"):
-        if cv2.imread(str(color_src), cv2.IMREAD_REDUCED_COLOR_8) is None:  # decodable (at 1/8 size: cheap)
-            raise DatasetError(f"{color_src}: unreadable colour image")
+    if undistort is None and suffix in (".png", ".jpg", ".jpeg"):  # decodable: the importers kept only those
         with atomic.atomic_path(str(stem) + ext) as tmp:
             shutil.copyfile(color_src, tmp)
     else:
@@ -175,9 +173,9 @@ def decodable(frames: list, skipped: list, where: Path) -> list:
 
 
 def _write_scene(out: Path, frames: list, cameras: dict, test_every: int, sparse_depth: bool = False) -> dict:
-    """``frames``: (colour path, pose, depth in mm or None, camera key); ``cameras``: key -> (pinhole
-    Intrinsics after undistortion, Undistorter or None). The most common camera is the scene's
-    (``intrinsics.json``); a frame with another one gets its own ``frame-XXXXXX.intrinsics.json``."""
+    """``frames``: (colour path, pose, depth in mm or None, camera key), their colour images ``decodable``;
+    ``cameras``: key -> (pinhole Intrinsics after undistortion, Undistorter or None). The most common camera is
+    the scene's (``intrinsics.json``); a frame with another one gets its own ``frame-XXXXXX.intrinsics.json``."""
     if test_every < 2:
         raise DatasetError(f"--test-every must be >= 2 (every N-th frame becomes a query), got {test_every}")
     if not frames:
