@@ -15,7 +15,10 @@ pair's label is its exact inverse, as in pretraining), under one setting:
 * ``drop=P``: input dropout P;
 * ``wd=W``: AdamW's decoupled weight decay W;
 * ``retr``: the pairs retrieval will give it: each training frame with its 5 nearest database frames by
-  descriptor outside +-30 frames of its own sequence; ``mined+retr``: both pair sets.
+  descriptor outside +-30 frames of its own sequence; ``mined+retr``: both pair sets;
+* ``logvar``: per-sample log-variance (Kendall and Gal's aleatoric weighting, Laplace form): the head outputs
+  7 + 2 numbers (s_t, s_q) and the loss is |t - t_hat|_1 e^(-s_t) + s_t + |q - q_hat|_1 e^(-s_q) + s_q; its s_t
+  on the query's pair is compared, as a confidence, with the descriptor distance (Spearman against the error).
 
 It is then applied as the paper's row applies P1 (the query's nearest database frame) and as the top-10 fusion
 row does (the mean of the 10 nearest's composed poses). One JSON line per (setting, seed) on stdout; nothing here
@@ -34,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import scipy.stats
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
@@ -51,12 +55,14 @@ WINDOW = 30  # frames either side of a training frame, in its own sequence, that
 
 
 def parse_setting(s: str) -> dict:
-    out = {"name": s, "pairs": "mined", "noise": 0.0, "drop": 0.0, "wd": 0.0}
+    out = {"name": s, "pairs": "mined", "noise": 0.0, "drop": 0.0, "wd": 0.0, "logvar": False}
     for part in s.split(","):
         key, _, value = part.partition("=")
         if key == "base":
             continue
-        if key in ("retr", "mined+retr"):
+        if key == "logvar":
+            out["logvar"] = True
+        elif key in ("retr", "mined+retr"):
             out["pairs"] = key
         elif key in ("noise", "drop", "wd"):
             out[key] = float(value)
@@ -74,7 +80,7 @@ def outside_window(frames) -> np.ndarray:
 
 def train_head(f, a, b, t, q, setting: dict, scale: float, steps: int, seed: int, hidden: int, batch: int = 256):
     """Refit head parameters on descriptor rows ``f[a]`` (database side) and ``f[b]`` (query side)."""
-    head = MLPHead(hidden, 7)
+    head = MLPHead(hidden, 9 if setting["logvar"] else 7)
     key = jax.random.key(seed)
     params = head.init(key, f[:1], f[:1])
     tx = optax.adamw(1e-3, weight_decay=setting["wd"]) if setting["wd"] else optax.adam(1e-3)
@@ -97,8 +103,14 @@ def train_head(f, a, b, t, q, setting: dict, scale: float, steps: int, seed: int
         qq = jnp.where(swap[:, None], geometry.quat_conj(q[idx]), q[idx])
 
         def loss_fn(pr):
-            t_hat, q_hat = split_pose(head.apply(pr, fa, fb))
-            return pose_loss(t_hat, q_hat, tt, qq)
+            raw = head.apply(pr, fa, fb)
+            t_hat, q_hat = split_pose(raw[..., :7])
+            if not setting["logvar"]:
+                return pose_loss(t_hat, q_hat, tt, qq)
+            s_t, s_q = raw[..., 7], raw[..., 8]
+            l_t = jnp.sum(jnp.abs(t_hat - tt), -1)
+            l_q = jnp.sum(jnp.abs(q_hat - qq), -1)
+            return jnp.mean(l_t * jnp.exp(-s_t) + s_t + l_q * jnp.exp(-s_q) + s_q)
 
         loss, grads = jax.value_and_grad(loss_fn)(params)
         upd, opt = tx.update(grads, opt, params)
@@ -109,7 +121,11 @@ def train_head(f, a, b, t, q, setting: dict, scale: float, steps: int, seed: int
         key, sub = jax.random.split(key)
         idx = rng.integers(0, len(t), batch)
         params, opt, loss = step(params, opt, jnp.asarray(idx), jnp.asarray(rng.random(batch) < 0.5), sub)
-    return lambda x, y: split_pose(head.apply(params, jnp.asarray(x), jnp.asarray(y))), float(loss)
+    def apply(x, y):  # -> t_rel, q_rel, s_t (None without logvar)
+        raw = head.apply(params, jnp.asarray(x), jnp.asarray(y))
+        return (*split_pose(raw[..., :7]), np.asarray(raw[:, 7]) if setting["logvar"] else None)
+
+    return apply, float(loss)
 
 
 def medians(t, q, t_true, q_true) -> dict:
@@ -162,13 +178,18 @@ def main(argv=None) -> None:
             for seed in (int(s) for s in args.seeds.split(",")):
                 head, loss = train_head(f_db, a, b, t, q, st, scale, args.steps, seed, model.model.head_hidden)
                 idx = nn10.reshape(-1)
-                t_rel, q_rel = head(f_db[idx], np.repeat(f_q, 10, 0))
+                t_rel, q_rel, s_t = head(f_db[idx], np.repeat(f_q, 10, 0))
                 tc, qc = geometry.compose_pose(t_db[idx], q_db[idx], t_rel, q_rel, frame=model.frame)
                 tc, qc = np.asarray(tc).reshape(-1, 10, 3), np.asarray(qc).reshape(-1, 10, 4)
                 mt, mq = geometry.mean_pose(tc, qc)
                 out = dict(common, setting=st["name"], seed=seed, loss=loss,
                            refit=medians(tc[:, 0], qc[:, 0], t_true, q_true),
                            refit_top10=medians(np.asarray(mt), np.asarray(mq), t_true, q_true))
+                if s_t is not None:  # how each signal ranks the translation error of the paper's row
+                    err = np.asarray(geometry.translation_error(tc[:, 0], t_true))
+                    dist = np.sqrt(((f_db[nn10[:, 0]] - f_q) ** 2).sum(-1))
+                    out["spearman_s_t"] = float(scipy.stats.spearmanr(s_t.reshape(-1, 10)[:, 0], err)[0])
+                    out["spearman_distance"] = float(scipy.stats.spearmanr(dist, err)[0])
                 print(json.dumps(out), flush=True)
                 print(f"{st['name']:12s} seed {seed}: refit {out['refit']['t']:.3f} m {out['refit']['r']:.2f} deg "
                       f"(shipped {common['shipped']['t']:.3f} m {common['shipped']['r']:.2f} deg), loss {loss:.3f}",
