@@ -177,9 +177,9 @@ def _pretrain(cfg: Config, workdir: Path, progress: bool, stop_after: int | None
     if cfg.model.init:
         encoder_init = load_imagenet_encoder(cfg.model.init.partition("=")[2], num_stages=4)
 
-    def init_state():
+    def init_state(key):
         x = jnp.zeros((1, s, s, 3), jnp.uint8)
-        v = model.init(jax.random.key(cfg.run.seed), x, x)
+        v = model.init(key, x, x)
         if encoder_init is not None:
             v = replace_encoder(v, encoder_init)
         return steps.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, tx=tx,
@@ -188,7 +188,7 @@ def _pretrain(cfg: Config, workdir: Path, progress: bool, stop_after: int | None
     trainer = Trainer(
         workdir=workdir, cfg=cfg, opt_cfg=cfg.pretrain, info=info,
         sampler=EpochSampler(len(source), cfg.pretrain.batch_size, cfg.run.seed), source=source, val_source=val,
-        init_state_fn=init_state, items="pairs",
+        init_state_fn=init_state, init_key=jax.random.key(cfg.run.seed), items="pairs",
         step_fn=functools.partial(steps.pretrain_step, model=model, beta=cfg.loss.beta, augment_cfg=aug),
         eval_fn=functools.partial(steps.pretrain_eval_step, model=model), progress=progress)
     return trainer.run(stop_after)
@@ -233,10 +233,10 @@ def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress:
     if not (workdir / "checkpoints").is_dir() or latest_step(workdir) is None:
         start_vars = distill(from_dir, cfg, cfg.run.seed)
 
-    def init_state():
+    def init_state(key):
         if start_vars is None:  # resuming: only the shapes matter, the checkpoint supplies the values
             x = jnp.zeros((1, cfg.data.image_size, cfg.data.image_size, 3), jnp.uint8)
-            v = model.init(jax.random.key(0), x, x)
+            v = model.init(key, x, x)
         else:
             v = start_vars
         params = {"model": v["params"]}
@@ -251,7 +251,7 @@ def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress:
     trainer = Trainer(
         workdir=workdir, cfg=cfg, opt_cfg=cfg.finetune, info=info,
         sampler=EpochSampler(len(source), cfg.finetune.batch_size, cfg.run.seed), source=source, val_source=val,
-        init_state_fn=init_state, items="quadruplets", step_fn=step,
+        init_state_fn=init_state, init_key=jax.random.key(0), items="quadruplets", step_fn=step,
         eval_fn=functools.partial(steps.distilled_eval_step, model=model), progress=progress)
     return trainer.run(stop_after)
 

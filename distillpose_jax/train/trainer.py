@@ -47,7 +47,8 @@ class Trainer:
     """Shared loop for both stages."""
 
     def __init__(self, *, workdir: Path, cfg: Config, opt_cfg, info: dict, sampler: EpochSampler, source,
-                 val_source: PairSource | None, init_state_fn, step_fn, eval_fn, items: str, progress: bool = True):
+                 val_source: PairSource | None, init_state_fn, init_key, step_fn, eval_fn, items: str,
+                 progress: bool = True):
         self.workdir, self.cfg, self.opt_cfg, self.info = Path(workdir), cfg, opt_cfg, info
         self.sampler, self.source, self.val_source = sampler, source, val_source
         self.items = items
@@ -56,12 +57,15 @@ class Trainer:
         self.mesh = parallel.make_mesh()
         parallel.check_batch_size(opt_cfg.batch_size, self.mesh, f"{info['stage']}.batch_size")
         rep, data = parallel.replicated(self.mesh), parallel.batch_sharded(self.mesh)
-        # Shapes first, then one jitted init straight into the replicated layout.
-        abstract = jax.eval_shape(init_state_fn)
+        # Shapes first. The init is jitted for one device with the key as an argument, then replicated: one
+        # executable whatever the seed or the mesh (the compilation cache serves every run of a study), the
+        # same values as an init compiled for the mesh, which computes the same on every device.
+        self.init_key = init_key
+        abstract = jax.eval_shape(init_state_fn, init_key)
         self.state_sharding = jax.tree_util.tree_map(lambda _: rep, abstract)
         self.abstract_state = jax.tree_util.tree_map(
             lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, self.state_sharding)
-        self._init = jax.jit(init_state_fn, out_shardings=self.state_sharding)
+        self._init = jax.jit(init_state_fn)
         self.step_fn = jax.jit(step_fn, in_shardings=(self.state_sharding, data), out_shardings=(self.state_sharding, rep),
                                donate_argnums=0)
         self.eval_fn = jax.jit(eval_fn, in_shardings=(self.state_sharding, data), out_shardings=rep)
@@ -158,7 +162,7 @@ class Trainer:
         elif mgr.all_steps():
             raise WorkdirError(f"{self.workdir}: every checkpoint is damaged; move the workdir away to start afresh")
         else:
-            state = self._init()
+            state = parallel.replicate(self._init(self.init_key), self.state_sharding)
         step = int(parallel.host_get(state.step))
         total = self.opt_cfg.steps
         spe = self.sampler.steps_per_epoch

@@ -78,3 +78,17 @@ def test_clean_environment_drops_the_callers_process_settings_and_keeps_the_rest
     env = clean_environment(base, JAX_PROCESS_ID="1")
     assert env == {"JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": "/tmp/c", "PATH": "/bin", "JAX_PROCESS_ID": "1"}
     assert base["XLA_FLAGS"] == "--x"  # the caller's copy is untouched
+
+
+@pytest.mark.parametrize("processes", [1, 2])
+def test_replicate_lays_a_tree_out_as_its_shardings_with_the_same_values(monkeypatch, processes):
+    # processes=2 takes the multi-process path (each process builds its own copies from its host values) on
+    # this process's devices; test_multihost runs it across two real processes.
+    monkeypatch.setattr(jax, "process_count", lambda: processes)
+    mesh = parallel.make_mesh()
+    tree = {"w": jnp.arange(6.0).reshape(2, 3), "step": jnp.asarray(3, jnp.int32)}
+    shardings = jax.tree_util.tree_map(lambda _: parallel.replicated(mesh), tree)
+    out = parallel.replicate(tree, shardings)
+    for k in tree:
+        assert out[k].sharding == shardings[k] and out[k].dtype == tree[k].dtype
+        np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(tree[k]))

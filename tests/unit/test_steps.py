@@ -139,11 +139,13 @@ FOUR_DEVICES = textwrap.dedent("""
     # SGD, not Adam: Adam divides by sqrt(v) and so amplifies float reassociation noise in tiny gradients.
     step = functools.partial(steps.pretrain_step, model=model, beta=1.0, augment_cfg=None)
     results = []
-    p0 = jax.device_get(init().params)
+    # One jitted init (compiled once), replicated onto each mesh: both runs start from the same state
+    host = jax.device_get(jax.jit(init)())
+    p0 = host.params
     for devices in (jax.devices()[:1], jax.devices()):
         mesh = parallel.make_mesh(devices)
         rep, data = parallel.replicated(mesh), parallel.batch_sharded(mesh)
-        state = jax.jit(init, out_shardings=rep)()
+        state = jax.device_put(host, rep)
         sb = parallel.shard_batch(batch, mesh)
         assert len(sb["img_db"].sharding.device_set) == len(devices)
         fn = jax.jit(step, in_shardings=(rep, data), out_shardings=(rep, rep))
