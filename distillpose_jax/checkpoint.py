@@ -169,6 +169,21 @@ def latest_step(workdir: Path) -> int | None:
     return step
 
 
+def checkpoint_id(workdir: str | Path) -> dict | None:
+    """``{"step", "checksum"}`` of a workdir's newest checkpoint, from its JSON meta alone (no array is read);
+    None without a readable one. What a derived file (an evaluation) records of the weights it came from."""
+    try:
+        mgr = checkpoint_manager(Path(workdir), read_only=True)
+        try:
+            step = mgr.latest_step()
+            meta = None if step is None else mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        finally:
+            mgr.close()
+    except Exception:  # noqa: BLE001 - unreadable: no id, so whatever recorded one is out of date
+        return None
+    return None if step is None else {"step": int(step), "checksum": (meta or {}).get("checksum")}
+
+
 def tree_checksum(tree, parts: tuple[str, ...] = ("params", "batch_stats")) -> str:
     """SHA-256 over the leaves of ``parts`` (the weights by default; ``("opt_state",)`` for the optimizer),
     keyed by their paths (so a TrainState and the plain dict it restores to agree): stored with every

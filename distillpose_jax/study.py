@@ -9,17 +9,19 @@ check and an interrupted study continues where it stopped.
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
 from typing import Callable, Sequence
 
 from distillpose_jax import atomic
-from distillpose_jax.checkpoint import default_workdir, run_name, variant
+from distillpose_jax.checkpoint import checkpoint_id, default_workdir, run_name, variant
 from distillpose_jax.config import AuxConfig, Config, ConfigError
 from distillpose_jax.data.mining import mine_camnet_quadruplets
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.data.resolve import holdout_view, load_scenes
+from distillpose_jax.data.sevenscenes import data_fingerprint
 from distillpose_jax.eval.evaluate import evaluate_ensemble, evaluate_model, evaluate_thumbnail, run_evaluation
 from distillpose_jax.eval.metrics import RowResult
 from distillpose_jax.inference import load_model
@@ -103,7 +105,8 @@ def evaluation_rows(scenes, store: ImageStore, *, pretrain=None, layers: Sequenc
                                                           name="NN-Net (ours)", store=store)))
         rows += [(f"L{layer}", lambda layer=layer: evaluate_model(load_model(pretrain, layer), scenes,
                                                                  batch_size=batch_size, store=store)) for layer in layers]
-    rows += [(str(wd), lambda wd=wd, kw=kw: evaluate_model(load_model(wd), scenes, batch_size=batch_size, store=store, **kw))
+    rows += [(" ".join([str(wd)] + [f"{k}={v}" for k, v in kw.items()]),
+              lambda wd=wd, kw=kw: evaluate_model(load_model(wd), scenes, batch_size=batch_size, store=store, **kw))
              for wd, kw in finetune]
     rows += [(",".join(map(str, group)), lambda group=group: evaluate_ensemble([load_model(wd) for wd in group], scenes,
                                                                              batch_size=batch_size, store=store))
@@ -111,6 +114,28 @@ def evaluation_rows(scenes, store: ImageStore, *, pretrain=None, layers: Sequenc
     if thumbnail:
         rows.append(("thumb", lambda: evaluate_thumbnail(scenes, store.size, store)))
     return rows
+
+
+def evaluation_sources(scenes, rows: Sequence[tuple[str, Callable]], workdirs: Sequence[str | Path]) -> dict:
+    """What an evaluation's results come from, recorded in its ``results.json``: the data's fingerprint, the
+    rows' labels (workdirs and extra-row settings) and each workdir's newest checkpoint (step and weights
+    checksum, ``checkpoint.checkpoint_id``)."""
+    return {"data": data_fingerprint(scenes), "rows": [label for label, _ in rows],
+            "models": {str(wd): checkpoint_id(wd) for wd in dict.fromkeys(map(str, workdirs))}}
+
+
+def finished_evaluation(out: Path, sources: dict) -> str | None:
+    """The Markdown tables of ``out``'s finished evaluation when its ``results.json`` records exactly ``sources``
+    (and ``tables.md``, written last, exists), else None: a study run again evaluates only when a model, the
+    data or the rows changed."""
+    try:
+        doc = json.loads((out / "results.json").read_text())
+        tables = (out / "tables.md").read_text()
+    except (OSError, ValueError):
+        return None
+    if doc.get("sources") != sources or None in sources["models"].values():
+        return None
+    return tables.partition("\n\n")[2]
 
 
 def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARIANTS, config_name: str = "") -> dict:
@@ -162,10 +187,16 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
               for kw in ({"head_step": loc.head_step}, {"gate": loc.gate}, {"top_k": loc.top_k})]
     rows = evaluation_rows(scenes, store, pretrain=pre, nnnet=cfg.data.frame == "world",  # NN-Net triangulates world directions
                            finetune=[(wd, {}) for wd in ft_dirs] + extras, ensembles=list(ensembles.values()))
-    md, _ = timed("evaluate", lambda: run_evaluation(rows, scenes, str(root), str(out / "results.json"), str(out / "plots"),
-                                                    str(out / "tb")))
-    label = "synthetic data" if not cfg.data.root else f"data: {root}"
-    atomic.write_text(out / "tables.md", f"Results on {label} (config {config_name}).\n\n{md}")
+    sources = evaluation_sources(scenes, rows, [pre, *ft_dirs, *(m for group in ensembles.values() for m in group)])
+    md = finished_evaluation(out, sources)
+    if md is not None:
+        print("== evaluate: finished already (results.json records these models, data and rows)", file=sys.stderr)
+    else:
+        (out / "tables.md").unlink(missing_ok=True)  # written last: present only after a complete evaluation
+        md, _ = timed("evaluate", lambda: run_evaluation(rows, scenes, str(root), str(out / "results.json"),
+                                                        str(out / "plots"), str(out / "tb"), sources))
+        label = "synthetic data" if not cfg.data.root else f"data: {root}"
+        atomic.write_text(out / "tables.md", f"Results on {label} (config {config_name}).\n\n{md}")
     summary = {"config": config_name, "data": str(root), "timings_s": timings, "tables": str(out / "tables.md"),
                "json": str(out / "results.json"), "plots": str(out / "plots"), "workdirs": [str(pre)] + [str(w) for w in ft_dirs],
                "pretrain_selection": str(out / "pretrain_selection.json") if n_seeds > 1 and cfg.data.holdout_fraction > 0 else None,

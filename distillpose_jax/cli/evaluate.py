@@ -9,7 +9,7 @@ from distillpose_jax.cli.common import check_output_file, command, scenes_for
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.inference import LocalizeError
-from distillpose_jax.study import evaluation_rows
+from distillpose_jax.study import evaluation_rows, evaluation_sources
 
 
 def main(argv=None) -> None:
@@ -56,7 +56,8 @@ def main(argv=None) -> None:
     rows = evaluation_rows(scenes, store, pretrain=args.pretrain, layers=[int(x) for x in args.layer.split(",") if x],
                            nnnet=not args.no_nnnet, finetune=[(wd, kw) for wd in args.finetune for kw in [{}] + extras],
                            ensembles=args.ensemble, thumbnail=not args.no_thumbnail, batch_size=args.batch_size)
-    md, _ = run_evaluation(rows, scenes, str(root), args.json, args.plots, args.tensorboard)
+    sources = evaluation_sources(scenes, rows, named) if args.json else None
+    md, _ = run_evaluation(rows, scenes, str(root), args.json, args.plots, args.tensorboard, sources)
     print(md)
     if args.json:
         print(f"wrote {args.json}", file=sys.stderr)

@@ -143,11 +143,12 @@ def evaluate_thumbnail(scenes: dict[str, Scene], size: int = 64, store=None) -> 
 
 def run_evaluation(rows_spec: list[tuple[str, Callable[[], RowResult]]], scenes: dict[str, Scene], root: str,
                    json_path: str | None = None, plot_dir: str | None = None,
-                   tb_dir: str | None = None) -> tuple[str, list[RowResult]]:
+                   tb_dir: str | None = None, sources: dict | None = None) -> tuple[str, list[RowResult]]:
     """Evaluate every (label, thunk) row in order, naming each on stderr as it starts; then
-    ``report.write_report``: the Markdown tables (returned), the JSON, the plots and TensorBoard events."""
+    ``report.write_report``: the Markdown tables (returned), the JSON (recording ``sources``), the plots and
+    TensorBoard events."""
     rows = []
     for i, (label, fn) in enumerate(rows_spec):
         print(f"row {i + 1}/{len(rows_spec)}: {label}", file=sys.stderr)
         rows.append(fn())
-    return write_report(rows, scenes, root, json_path, plot_dir, tb_dir), rows
+    return write_report(rows, scenes, root, json_path, plot_dir, tb_dir, sources), rows

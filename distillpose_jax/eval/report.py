@@ -44,12 +44,15 @@ def write_tensorboard(rows: list[RowResult], tb_dir: str | Path, plot_dir: str |
 
 
 def write_report(rows: list[RowResult], scenes: dict[str, Scene], root: str, json_path: str | None = None,
-                 plot_dir: str | None = None, tb_dir: str | None = None) -> str:
+                 plot_dir: str | None = None, tb_dir: str | None = None, sources: dict | None = None) -> str:
     """The Markdown tables (returned; the paper's averages beside ours on 7-Scenes), and with the paths given,
-    the JSON, the plots and TensorBoard events."""
+    the JSON (with ``sources``, what the rows came from: ``study.evaluation_sources``), the plots and
+    TensorBoard events."""
     md = markdown_tables(rows, with_paper=is_seven_scenes(scenes))
     if json_path:
         doc = {"dataset": str(root), "scenes": list(rows[0].scenes) if rows else [], "rows": [r.to_json() for r in rows]}
+        if sources is not None:
+            doc["sources"] = sources
         atomic.write_json(json_path, doc, indent=1)
     if plot_dir:
         d = Path(plot_dir)

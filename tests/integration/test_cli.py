@@ -86,9 +86,13 @@ def test_reproduce_reduced_end_to_end(tmp_path):
     ft_run = json.loads((tmp_path / "rep" / "finetune-PL+PA+H" / "run.json").read_text())
     assert ft_run["source"] == best and other["source"] != best and "pretrain-seed" in other["source"]
     assert list((tmp_path / "rep" / "tb").glob("events.out.tfevents.*"))
-    # A second run reuses every finished stage.
+    assert set(doc["sources"]["models"]) == {*summary["workdirs"], *members} and all(doc["sources"]["models"].values())
+    # A second run reuses every finished stage, the evaluation included.
+    tables = (tmp_path / "rep" / "tables.md").read_text()
     r2 = run(cmd, tmp_path)
     assert r2.returncode == 0 and "resuming" in r2.stderr
+    assert "evaluate: finished already" in r2.stderr and "row 1/" not in r2.stderr
+    assert (tmp_path / "rep" / "tables.md").read_text() == tables
 
 
 def test_import_scene_reports_cameras_and_skipped_frames(tiny_synthetic, tmp_path):
