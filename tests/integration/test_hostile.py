@@ -132,24 +132,25 @@ def test_localize_keeps_good_images_and_refuses_colliding_pose_files(finetuned, 
 
 
 def test_damaged_latest_checkpoint_falls_back_with_a_warning(tiny_cfg, tmp_path):
-    cfg = apply_overrides(tiny_cfg, ["run.checkpoint_every=8", "run.keep_checkpoints=3"])
+    overrides = ["pretrain.steps=12", "run.checkpoint_every=4", "run.keep_checkpoints=3", "run.eval_every=6"]
+    cfg = apply_overrides(tiny_cfg, overrides)
     run_pretrain(cfg, tmp_path / "wd", progress=False)
     steps = sorted(int(p.name) for p in (tmp_path / "wd" / "checkpoints").iterdir() if p.name.isdigit())
-    assert steps == [8, 16, 24]
-    for f in (tmp_path / "wd" / "checkpoints" / "24" / "state").rglob("*"):  # a bit flip in every data file
+    assert steps == [4, 8, 12]
+    for f in (tmp_path / "wd" / "checkpoints" / "12" / "state").rglob("*"):  # a bit flip in every data file
         if f.is_file() and "d" in f.parent.name:
             b = bytearray(f.read_bytes())
             b[len(b) // 2] ^= 0x01
             f.write_bytes(bytes(b))
-    shutil.rmtree(tmp_path / "wd" / "checkpoints" / "16" / "state")  # and the one before deleted
+    shutil.rmtree(tmp_path / "wd" / "checkpoints" / "8" / "state")  # and the one before deleted
     r = cli(["train", "--stage", "pretrain", "--config", "tiny", "--workdir", "wd", "--quiet",
-             "--set", "run.checkpoint_every=8", "--set", "run.keep_checkpoints=3"], tmp_path)
+             *(a for o in overrides for a in ("--set", o))], tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     warnings = [line for line in r.stderr.splitlines() if line.startswith("warning:")]
-    assert len(warnings) == 2 and "checkpoint step 24 is damaged" in warnings[0] and "step 16" in warnings[1]
-    assert "resuming" not in r.stderr or "from step 8" in r.stderr
+    assert len(warnings) == 2 and "checkpoint step 12 is damaged" in warnings[0] and "step 8" in warnings[1]
+    assert "resuming" not in r.stderr or "from step 4" in r.stderr
     raw, meta = restore_raw(tmp_path / "wd")
-    assert meta["step"] == 24 and all(np.all(np.isfinite(x)) for x in __import__("jax").tree_util.tree_leaves(raw["params"]))
+    assert meta["step"] == 12 and all(np.all(np.isfinite(x)) for x in __import__("jax").tree_util.tree_leaves(raw["params"]))
 
 
 def test_sigterm_checkpoints_and_a_second_run_is_locked_out(tiny_cfg, tmp_path):

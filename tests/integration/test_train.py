@@ -80,12 +80,13 @@ def test_distill_stage_is_a_loadable_workdir(pretrained, tiny_cfg, tmp_path):
 
 
 def test_resume_equals_uninterrupted(tiny_cfg, tmp_path):
-    cfg = apply_overrides(tiny_cfg, ["run.checkpoint_every=1000"])
+    # half a pass (12 of 24 steps per pass): the resume lands mid-epoch, as the point is
+    cfg = apply_overrides(tiny_cfg, ["pretrain.steps=12", "run.checkpoint_every=1000", "run.eval_every=6"])
     full = run_pretrain(cfg, tmp_path / "a", progress=False)
-    part = run_pretrain(cfg, tmp_path / "b", progress=False, stop_after=7)  # stopped after 7 steps
-    assert part["interrupted"] and part["step"] == 7
+    part = run_pretrain(cfg, tmp_path / "b", progress=False, stop_after=5)  # stopped after 5 steps
+    assert part["interrupted"] and part["step"] == 5
     resumed = run_pretrain(cfg, tmp_path / "b", progress=False)
-    assert resumed["step"] == full["step"] > 7
+    assert resumed["step"] == full["step"] == 12
     chex_equal = jax.tree_util.tree_map(lambda a, b: np.array_equal(np.asarray(a), np.asarray(b)),
                                         full["state"].params, resumed["state"].params)
     assert all(jax.tree_util.tree_leaves(chex_equal))
