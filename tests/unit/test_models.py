@@ -55,7 +55,7 @@ def test_stem_spatial_sizes_match_torchvision():
 def test_layerwise_and_distilled_outputs():
     x, y = images(2, 32, 1), images(2, 32, 2)
     m = LayerwiseModel()
-    v = m.init(jax.random.key(0), x, y)
+    v = jax.jit(m.init)(jax.random.key(0), x, y)  # jitted: ResNet34's init op by op takes longer than compiling it
     out, upd = m.apply(v, x, y, train=True, mutable=["batch_stats"])
     assert len(out["poses"]) == 4
     for t, q in out["poses"]:

@@ -45,7 +45,7 @@ def test_loss_decreases_on_a_fixed_batch():
     model = LayerwiseModel()
     batch = _pair_batch()
     x = batch["img_db"][:1]
-    v = model.init(jax.random.key(0), x, x)
+    v = jax.jit(model.init)(jax.random.key(0), x, x)  # jitted: ResNet34's init op by op takes longer than compiling it
     state = steps.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
                                 tx=steps.make_optimizer(OptimConfig(lr=1e-3)))
     step = jax.jit(lambda s, b: steps.pretrain_step(s, b, model=model, beta=1.0, augment_cfg=None))
