@@ -176,7 +176,7 @@ def checkpoint_id(workdir: str | Path) -> dict | None:
         mgr = checkpoint_manager(Path(workdir), read_only=True)
         try:
             step = mgr.latest_step()
-            meta = None if step is None else mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+            meta = None if step is None else _read_meta(mgr, step)
         finally:
             mgr.close()
     except Exception:  # noqa: BLE001 - unreadable: no id, so whatever recorded one is out of date
@@ -184,7 +184,10 @@ def checkpoint_id(workdir: str | Path) -> dict | None:
     return None if step is None else {"step": int(step), "checksum": (meta or {}).get("checksum")}
 
 
-def tree_checksum(tree, parts: tuple[str, ...] = ("params", "batch_stats")) -> str:
+WEIGHT_PARTS = ("params", "batch_stats")
+
+
+def tree_checksum(tree, parts: tuple[str, ...] = WEIGHT_PARTS) -> str:
     """SHA-256 over the leaves of ``parts`` (the weights by default; ``("opt_state",)`` for the optimizer),
     keyed by their paths (so a TrainState and the plain dict it restores to agree): stored with every
     checkpoint, checked on restore."""
@@ -223,8 +226,7 @@ def restore_intact(mgr: ocp.CheckpointManager, workdir: Path, abstract_state=Non
                     out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state),
                                                                     meta=ocp.args.JsonRestore()))
                 else:
-                    out = {"state": _restore_weights(mgr, step),
-                           "meta": mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]}
+                    out = {"state": _restore_weights(mgr, step), "meta": _read_meta(mgr, step)}
                 meta = dict(out["meta"] or {})
                 want = meta.get("checksum")
                 if want and tree_checksum(out["state"]) != want:
@@ -247,7 +249,9 @@ def restore_intact(mgr: ocp.CheckpointManager, workdir: Path, abstract_state=Non
     return None, None, {}
 
 
-WEIGHT_PARTS = ("params", "batch_stats")
+def _read_meta(mgr: ocp.CheckpointManager, step: int) -> dict | None:
+    """A checkpoint's JSON meta alone (no array is read)."""
+    return mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
 
 
 def _restore_weights(mgr: ocp.CheckpointManager, step: int) -> dict:
