@@ -22,7 +22,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
@@ -30,39 +29,8 @@ from distillpose_jax import geometry  # noqa: E402
 from distillpose_jax.cli.common import scenes_for  # noqa: E402
 from distillpose_jax.data.pairs import read_nnnet_pairs  # noqa: E402
 from distillpose_jax.inference import load_model  # noqa: E402
-from distillpose_jax.losses import pose_loss  # noqa: E402
-from distillpose_jax.models import MLPHead, split_pose  # noqa: E402
+from tools.head_refit_probe import parse_setting, train_head  # noqa: E402
 from tools.neighbour_probe import cell, grid, nearest, scene_maps, scene_poses, stage1_map  # noqa: E402
-
-
-def train_head(g_db, g_q, t, q, steps: int, seed: int, batch: int = 256):
-    head = MLPHead(256, 7)
-    params = head.init(jax.random.key(seed), g_db[:1], g_q[:1])
-    tx = optax.adam(1e-3)
-    opt = tx.init(params)
-    g_db, g_q, t, q = (jnp.asarray(a, jnp.float32) for a in (g_db, g_q, t, q))
-
-    @jax.jit
-    def step(params, opt, idx, swap):
-        def loss_fn(p):
-            a, b = jnp.where(swap[:, None], g_q[idx], g_db[idx]), jnp.where(swap[:, None], g_db[idx], g_q[idx])
-            # a swapped pair's label is the exact inverse (-t_rel, conj(q_rel)), as in pretraining
-            tt = jnp.where(swap[:, None], -t[idx], t[idx])
-            qq = jnp.where(swap[:, None], geometry.quat_conj(q[idx]), q[idx])
-            t_hat, q_hat = split_pose(head.apply(p, a, b))
-            return pose_loss(t_hat, q_hat, tt, qq)
-
-        loss, grads = jax.value_and_grad(loss_fn)(params)
-        upd, opt = tx.update(grads, opt, params)
-        return optax.apply_updates(params, upd), opt, loss
-
-    rng = np.random.default_rng(seed)
-    for i in range(steps):
-        idx = rng.integers(0, len(t), batch)
-        params, opt, loss = step(params, opt, jnp.asarray(idx), jnp.asarray(rng.random(batch) < 0.5))
-        if (i + 1) % 1000 == 0:
-            print(f"  step {i + 1}: loss {float(loss):.4f}", file=sys.stderr)
-    return lambda a, b: split_pose(head.apply(params, jnp.asarray(a), jnp.asarray(b)))
 
 
 def main(argv=None) -> None:
@@ -88,13 +56,15 @@ def main(argv=None) -> None:
         b = np.array([row[pairs.query[i]] for i in keep])
         print(f"{name}: {len(keep)} training pairs, grid {args.grid}x{args.grid} ({g_db.shape[1]} numbers an image)",
               file=sys.stderr)
-        grid_head = train_head(g_db[a], g_db[b], pairs.t[keep], pairs.q[keep], args.steps, args.seed)
+        # the refit probe's plain head ('base': no regulariser), 256 wide, on the grid cells
+        grid_head, _ = train_head(g_db, a, b, pairs.t[keep], pairs.q[keep], parse_setting("base"), 0.0, args.steps,
+                                  args.seed, hidden=256)
 
         t_db, q_db, t_true, q_true = scene_poses(sc)
         nn = nearest(f_db, f_q, 1)[:, 0]
         t_rel, q_rel = model.relative(jnp.asarray(f_db[nn]), jnp.asarray(f_q))
         t_p, q_p = geometry.compose_pose(t_db[nn], q_db[nn], t_rel, q_rel, frame=model.frame)
-        gt_rel, gq_rel = grid_head(g_db[nn], g_q)
+        gt_rel, gq_rel, _ = grid_head(g_db[nn], g_q)
         t_g, q_g = geometry.compose_pose(t_db[nn], q_db[nn], gt_rel, gq_rel, frame=model.frame)
         print(f"| {name} | neighbour | {cell(t_db[nn], q_db[nn], t_true, q_true)} |")
         print(f"| {name} | shipped head | {cell(t_p, q_p, t_true, q_true)} |")
@@ -104,7 +74,7 @@ def main(argv=None) -> None:
         d = ((f_db[:, None] - f_db[None]) ** 2).sum(-1)
         np.fill_diagonal(d, np.inf)
         nn_tr = np.argmin(d, 1)
-        gt_tr, gq_tr = grid_head(g_db[nn_tr], g_db)
+        gt_tr, gq_tr, _ = grid_head(g_db[nn_tr], g_db)
         t_tr, q_tr = geometry.compose_pose(t_db[nn_tr], q_db[nn_tr], gt_tr, gq_tr, frame=model.frame)
         print(f"| {name} | grid head, training frames as queries (own neighbour left out) | {cell(t_tr, q_tr, t_db, q_db)} |")
 

@@ -49,7 +49,7 @@ from distillpose_jax.data.pipeline import ImageStore  # noqa: E402
 from distillpose_jax.inference import load_model, preprocess  # noqa: E402
 from distillpose_jax.losses import pose_loss  # noqa: E402
 from distillpose_jax.models import MLPHead, split_pose  # noqa: E402
-from tools.neighbour_probe import nearest, scene_poses  # noqa: E402
+from tools.neighbour_probe import medians, nearest, scene_poses  # noqa: E402
 
 WINDOW = 30  # frames either side of a training frame, in its own sequence, that it may not be paired with
 
@@ -79,7 +79,10 @@ def outside_window(frames) -> np.ndarray:
 
 
 def train_head(f, a, b, t, q, setting: dict, scale: float, steps: int, seed: int, hidden: int, batch: int = 256):
-    """Refit head parameters on descriptor rows ``f[a]`` (database side) and ``f[b]`` (query side)."""
+    """A new head (Dense ``hidden`` -> ReLU -> Dense 7, or 9 with ``logvar``) trained on feature rows ``f[a]``
+    (database side) and ``f[b]`` (query side) with labels ``t``, ``q``: Adam lr 1e-3 (AdamW with ``wd``),
+    ``steps`` batches of ``batch`` pairs, each in a random order (a swapped pair's label is its exact inverse, as in
+    pretraining). Returns (apply: (f_db, f_q) -> (t_rel, q_rel, s_t or None), the last batch's loss)."""
     head = MLPHead(hidden, 9 if setting["logvar"] else 7)
     key = jax.random.key(seed)
     params = head.init(key, f[:1], f[:1])
@@ -126,13 +129,6 @@ def train_head(f, a, b, t, q, setting: dict, scale: float, steps: int, seed: int
         return (*split_pose(raw[..., :7]), np.asarray(raw[:, 7]) if setting["logvar"] else None)
 
     return apply, float(loss)
-
-
-def medians(t, q, t_true, q_true) -> dict:
-    e_t = np.asarray(geometry.translation_error(t, t_true))
-    e_r = np.asarray(geometry.rotation_error_deg(q, q_true))
-    return {"t": float(np.median(e_t)), "r": float(np.median(e_r)),
-            "f10": float(np.mean((e_t <= .1) & (e_r <= 10))), "f25": float(np.mean((e_t <= .25) & (e_r <= 10)))}
 
 
 def main(argv=None) -> None:

@@ -71,12 +71,18 @@ def scene_poses(sc):
             np.stack([f.t for f in sc.test]), np.stack([f.q for f in sc.test]))
 
 
-def cell(t, q, t_true, q_true) -> str:
-    """Median errors and the fractions within 10 cm / 10 deg and 25 cm / 10 deg."""
+def medians(t, q, t_true, q_true) -> dict:
+    """Median errors (m, deg) and the fractions within 10 cm / 10 deg and 25 cm / 10 deg."""
     e_t = np.asarray(geometry.translation_error(t, t_true))
     e_r = np.asarray(geometry.rotation_error_deg(q, q_true))
-    return (f"{np.median(e_t):.3f} m, {np.median(e_r):.2f} deg, {100 * np.mean((e_t <= .1) & (e_r <= 10)):.0f} / "
-            f"{100 * np.mean((e_t <= .25) & (e_r <= 10)):.0f} %")
+    return {"t": float(np.median(e_t)), "r": float(np.median(e_r)),
+            "f10": float(np.mean((e_t <= .1) & (e_r <= 10))), "f25": float(np.mean((e_t <= .25) & (e_r <= 10)))}
+
+
+def cell(t, q, t_true, q_true) -> str:
+    """``medians`` as a table cell."""
+    m = medians(t, q, t_true, q_true)
+    return f"{m['t']:.3f} m, {m['r']:.2f} deg, {100 * m['f10']:.0f} / {100 * m['f25']:.0f} %"
 
 
 def main(argv=None) -> None:
