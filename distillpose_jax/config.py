@@ -119,11 +119,15 @@ class LocalizeConfig:
     lies farther from the database than that fraction of the database's own frames do from each other).
     ``top_k``: the '<row>, top-10 fusion' row applies the head to the query's k nearest database frames and
     averages the k composed poses (chosen on fold a, docs/results.md, "Unseen frames").
+    ``refine``: ``"pnp"`` adds the '<row>, PnP on database depth' row where the scenes have depth (ORB matches
+    against the 3 nearest database frames' depth, then PnP; ``inference.geometric``; chosen on fold a,
+    docs/results.md, "Geometry after retrieval"); ``""``: no such row.
     """
 
     head_step: float = 0.5
     gate: float = 0.05
     top_k: int = 10
+    refine: str = "pnp"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -269,6 +273,8 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"localize.gate must be in [0, 1], got {loc.gate}")
     if loc.top_k < 1:
         raise ConfigError(f"localize.top_k must be >= 1, got {loc.top_k}")
+    if loc.refine not in ("", "pnp"):
+        raise ConfigError(f"localize.refine must be '' or 'pnp', got {loc.refine!r}")
     return cfg
 
 

@@ -116,6 +116,12 @@ def evaluation_rows(scenes, store: ImageStore, *, pretrain=None, layers: Sequenc
     return rows
 
 
+def has_depth(scenes) -> bool:
+    """Whether every scene's database frames have depth files (the PnP row needs them; frames without simply
+    give PnP nothing to match)."""
+    return all(any(f.depth_path is not None for f in sc.train) for sc in scenes.values())
+
+
 def evaluation_sources(scenes, rows: Sequence[tuple[str, Callable]], workdirs: Sequence[str | Path]) -> dict:
     """What an evaluation's results come from, recorded in its ``results.json``: the data's fingerprint, the
     rows' labels (workdirs and extra-row settings) and each workdir's newest checkpoint (step and weights
@@ -162,7 +168,8 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
     n_seeds = cfg.run.pretrain_seeds
     seeds = f" x {n_seeds} seeds" if n_seeds > 1 else ""
     per_variant = n_seeds if cfg.run.ensemble else 1
-    n_rows = 5 + len(variants) * (2 if cfg.run.ensemble else 1) + 1 + 3 * (EXTRA_ROWS_FOR in variants)
+    pnp = bool(cfg.localize.refine) and has_depth(scenes)
+    n_rows = 5 + len(variants) * (2 if cfg.run.ensemble else 1) + 1 + (3 + pnp) * (EXTRA_ROWS_FOR in variants)
     print(f"plan: pretraining {cfg.pretrain.steps} steps{seeds}, then {len(variants) * per_variant} fine-tuning run(s) "
           f"of {cfg.finetune.steps} steps each, then {n_rows} evaluated rows; every stage prints its ETA once it is "
           "running", file=sys.stderr)
@@ -181,10 +188,11 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
             ensembles[run_name(vcfg)] = [str(m) for m in members]
     store = ImageStore(scenes, cfg.data.image_size, progress=False)  # the training's image cache, shared by every row
     # Extra rows, not the paper's method, for the design card's variant: half a head step, the confidence gate
-    # and the top-k fusion.
+    # the top-k fusion and PnP on the database's depth (where the scenes have depth).
     loc = cfg.localize
     extras = [(wd, kw) for wd, v in zip(ft_dirs, variants) if v == EXTRA_ROWS_FOR
-              for kw in ({"head_step": loc.head_step}, {"gate": loc.gate}, {"top_k": loc.top_k})]
+              for kw in ({"head_step": loc.head_step}, {"gate": loc.gate}, {"top_k": loc.top_k})
+              + (({"refine": loc.refine},) if pnp else ())]
     rows = evaluation_rows(scenes, store, pretrain=pre, nnnet=cfg.data.frame == "world",  # NN-Net triangulates world directions
                            finetune=[(wd, {}) for wd in ft_dirs] + extras, ensembles=list(ensembles.values()))
     sources = evaluation_sources(scenes, rows, [pre, *ft_dirs, *(m for group in ensembles.values() for m in group)])

@@ -20,16 +20,22 @@ def main(argv=None) -> None:
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--encoder", default="jax", help="jax (default), onnx (ONNX Runtime float32), or an exported "
                     "encoder file such as EXPORT/encoder.int8.onnx (the database of an int8 deployment)")
+    ap.add_argument("--geometry", action="store_true",
+                    help="also keep every frame's ORB keypoints with depth, for bin/localize --refine pnp "
+                         "(frames without depth get none)")
     args = ap.parse_args(argv)
     check_output_file(args.out, "--out")
     _, scenes, _ = scenes_for(args.workdir, args.data, args.scene)  # first line: which data
     if args.scene not in scenes:
         raise ConfigError(f"--scene {args.scene!r} is not in the data ({', '.join(scenes)})")
     model = load_model(args.workdir, args.layer)
-    db = build_database(model, scenes[args.scene].frames(args.split), scene=args.scene, batch_size=args.batch_size,
-                        encoder=args.encoder)
+    sc = scenes[args.scene]
+    db = build_database(model, sc.frames(args.split), scene=args.scene, batch_size=args.batch_size,
+                        encoder=args.encoder, geometry_intrinsics=sc.intrinsics if args.geometry else None)
     db.save(args.out)
-    print(f"wrote {args.out}: {len(db)} frames, {db.descriptors.shape[1]}-d descriptors, model {db.fingerprint}")
+    geo = "" if db.geometry is None else (f", geometry: {len(db.geometry.descriptors)} keypoints, "
+                                          f"{int(db.geometry.valid.sum())} with depth")
+    print(f"wrote {args.out}: {len(db)} frames, {db.descriptors.shape[1]}-d descriptors, model {db.fingerprint}{geo}")
 
 
 cli = command(main)

@@ -36,6 +36,10 @@ def main(argv=None) -> None:
     ap.add_argument("--top-k", type=int, metavar="K",
                     help="extra row per --finetune workdir: '<row>, top-K fusion' applies the head to the K nearest "
                          "database frames and averages the K poses (not the paper's method)")
+    ap.add_argument("--refine", choices=["pnp"],
+                    help="extra row per --finetune workdir: '<row>, PnP on database depth': ORB matches against the 3 "
+                         "nearest database frames' depth, then PnP; the head's pose where it finds under 30 inliers "
+                         "(a change of method, not the paper's)")
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
@@ -51,7 +55,8 @@ def main(argv=None) -> None:
     if args.top_k is not None and args.top_k < 1:
         raise LocalizeError(f"--top-k must be >= 1, got {args.top_k}")
     extras = [kw for kw, v in (({"head_step": args.head_step}, args.head_step), ({"gate": args.gate}, args.gate),
-                               ({"top_k": args.top_k}, args.top_k)) if v is not None]
+                               ({"top_k": args.top_k}, args.top_k), ({"refine": args.refine}, args.refine))
+              if v is not None]
     store = ImageStore(scenes, cfg.data.image_size)  # decoded once, shared by every row
     rows = evaluation_rows(scenes, store, pretrain=args.pretrain, layers=[int(x) for x in args.layer.split(",") if x],
                            nnnet=not args.no_nnnet, finetune=[(wd, kw) for wd in args.finetune for kw in [{}] + extras],

@@ -3,7 +3,8 @@
 ``--workdir W1 --db DB1 --workdir W2 --db DB2 ...`` (pairs in order) localizes with the ensemble variant
 (``inference.localize_ensemble``): the members' poses averaged; each JSON entry then lists every member's
 neighbour. Every entry carries ``confidence`` in [0, 1] (``inference.confidence``; for an ensemble the members'
-mean).
+mean). ``--refine pnp`` (one model, a database built with ``bin/build-db --geometry``) adds ``inliers``: the PnP
+inliers of the pose, 0 where the head's pose was kept (``inference.geometric``).
 """
 
 from __future__ import annotations
@@ -42,6 +43,9 @@ def main(argv=None) -> None:
     ap.add_argument("--top-k", type=int, default=1, metavar="K",
                     help="apply the head to the K nearest database frames and average the K poses (the 'top-K fusion' "
                          "variant, not the paper's method; default 1)")
+    ap.add_argument("--refine", choices=["pnp"],
+                    help="PnP on the database's depth (a database built with bin/build-db --geometry): ORB matches "
+                         "against the 3 nearest frames; the head's pose where under 30 inliers; 'inliers' in the JSON")
     ap.add_argument("--json", help="write all poses to this JSON file")
     ap.add_argument("--pose-dir", help="write one 7-Scenes-style NAME.pose.txt (4x4 camera-to-world) per image here")
     ap.add_argument("images", nargs="+")
@@ -53,10 +57,13 @@ def main(argv=None) -> None:
         raise LocalizeError(f"--gate must be in [0, 1], got {args.gate}")
     if args.top_k < 1:
         raise LocalizeError(f"--top-k must be >= 1, got {args.top_k}")
-    if args.method == "nnnet" and (args.head_step != 1.0 or args.gate is not None or args.top_k != 1):
-        raise LocalizeError("--head-step, --gate and --top-k are variants of --method distillpose, not of NN-Net's filtering")
+    if args.method == "nnnet" and (args.head_step != 1.0 or args.gate is not None or args.top_k != 1 or args.refine):
+        raise LocalizeError("--head-step, --gate, --top-k and --refine are variants of --method distillpose, not of "
+                            "NN-Net's filtering")
     if len(args.workdir) != len(args.db):
         raise LocalizeError(f"{len(args.workdir)} --workdir but {len(args.db)} --db: give one database per workdir, in the same order")
+    if len(args.workdir) > 1 and args.refine:
+        raise LocalizeError("--refine localizes with one model and its database, not an ensemble")
     if len(args.workdir) > 1 and args.method != "distillpose":
         raise LocalizeError(f"an ensemble (several --workdir) localizes with --method distillpose, not {args.method}")
     pose_names = {}
@@ -77,7 +84,7 @@ def main(argv=None) -> None:
             img = load_color(path)
             kw = {} if args.method == "nnnet" else {"head_step": args.head_step, "gate": args.gate, "top_k": args.top_k}
             if len(dbs) == 1:
-                p = localize(img, dbs[0], method=args.method, **kw)
+                p = localize(img, dbs[0], method=args.method, **kw, **({"refine": args.refine} if args.refine else {}))
             else:  # the members set up once (localize keeps only the last database's set-up)
                 members = members or [Localizer(db.model, db) for db in dbs]
                 p = localize_ensemble(img, members, **kw)
@@ -89,9 +96,11 @@ def main(argv=None) -> None:
         pose = p.matrix()
         results.append({"image": path, "t": p.t.tolist(), "q": p.q.tolist(), "pose": pose.tolist(),
                         "neighbour": p.name, "neighbour_index": np.asarray(p.index).tolist(),
-                        "distance": np.asarray(p.distance, float).tolist(), "confidence": float(p.confidence)})
+                        "distance": np.asarray(p.distance, float).tolist(), "confidence": float(p.confidence)}
+                       | ({} if p.inliers is None else {"inliers": int(p.inliers)}))
         where = (f"neighbour {p.name}, distance {float(p.distance):.3f}" if len(dbs) == 1 else
                  f"ensemble of {len(dbs)}, neighbours {', '.join(p.name)}") + f", confidence {float(p.confidence):.2f}"
+        where += "" if p.inliers is None else f", PnP inliers {int(p.inliers)}"
         print(f"{path}: t = {np.array2string(p.t, precision=4)}  q = {np.array2string(p.q, precision=4)}  ({where})")
         if args.pose_dir:
             out = Path(args.pose_dir)

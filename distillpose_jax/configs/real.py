@@ -19,8 +19,9 @@ docs/results.md. Every field that differs from the synthetic default (``configs/
   more from one validation to the next, so the final weights depend on where the schedule happens to stop;
 * ``finetune.lr = 1e-4`` (default 1e-3; the paper's): at 1e-3 the head lost most of its gain.
 Everything else is the default's, including the extra rows' settings ``localize.head_step = 0.5``,
-``localize.gate = 0.05`` and ``localize.top_k = 10``, all chosen on fold a. On folds b, c and d neither the half
-step nor the gate beats the paper's full step on average; the top-10 fusion does, in translation
+``localize.gate = 0.05``, ``localize.top_k = 10`` and ``localize.refine = "pnp"``, all chosen on fold a. On
+folds b, c and d neither the half step nor the gate beats the paper's full step on average; the top-10 fusion
+does, in translation; PnP on the database's depth (a change of method) meets every target of the unseen folds
 (docs/results.md, "Unseen frames").
 """
 

@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from distillpose_jax.data.images import network_images, pad_rows
-from distillpose_jax.data.sevenscenes import Scene
+from distillpose_jax.data.sevenscenes import Scene, load_color
 from distillpose_jax.eval.metrics import RowResult, scene_metrics
 from distillpose_jax.eval.report import write_report
 from distillpose_jax.inference import (
@@ -31,9 +31,10 @@ from distillpose_jax.inference.search import nearest_neighbours
 THUMB_SIZE = (32, 24)
 
 
-def variant_name(name: str, head_step: float = 1.0, gate: float | None = None, top_k: int = 1) -> str:
-    """'L1 (PL+PA+H)' -> 'L1 (PL+PA+H), half step' / ', gated' / ', step 0.3' / ', top-10 fusion': the extra
-    rows' names."""
+def variant_name(name: str, head_step: float = 1.0, gate: float | None = None, top_k: int = 1,
+                 refine: str | None = None) -> str:
+    """'L1 (PL+PA+H)' -> 'L1 (PL+PA+H), half step' / ', gated' / ', step 0.3' / ', top-10 fusion' / ', PnP on
+    database depth': the extra rows' names."""
     parts = [name]
     if top_k != 1:
         parts.append(f"top-{top_k} fusion")
@@ -41,24 +42,37 @@ def variant_name(name: str, head_step: float = 1.0, gate: float | None = None, t
         parts.append("half step" if head_step == 0.5 else f"step {head_step:g}")
     if gate is not None:
         parts.append("gated")
+    if refine == "pnp":
+        parts.append("PnP on database depth")
     return ", ".join(parts)
 
 
 def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose", batch_size: int = 32,
                    progress: bool = True, name: str | None = None, store=None, head_step: float = 1.0,
-                   gate: float | None = None, top_k: int = 1) -> RowResult:
+                   gate: float | None = None, top_k: int = 1, refine: str | None = None) -> RowResult:
     """One row: for each scene build the database from its training frames and localize its test frames.
 
     ``store``: an ``ImageStore`` of these scenes; rows then read its memmap instead of decoding every PNG
     again (the same resize, so the same pixels). ``head_step``, ``gate`` and ``top_k``: the extra variants of
-    ``localize`` (the row is then named by ``variant_name``).
+    ``localize`` (the row is then named by ``variant_name``). ``refine='pnp'``: the database also keeps its frames'
+    geometry, and PnP sees the queries' full-resolution colour images (``inference.geometric``).
     """
-    name = name or variant_name(model.name, head_step, gate, top_k)
+    name = name or variant_name(model.name, head_step, gate, top_k, refine)
     kw = {} if method == "nnnet" else {"head_step": head_step, "gate": gate, "top_k": top_k}
 
     def localizer(scene):
-        db = build_database(model, scene.train, batch_size=batch_size, progress=False, store=store)
-        return lambda chunk: localize_batch(chunk, db, method=method, **kw)
+        db = build_database(model, scene.train, batch_size=batch_size, progress=False, store=store,
+                            geometry_intrinsics=scene.intrinsics if refine else None)
+        if not refine:
+            return lambda chunk, frames: localize_batch(chunk, db, method=method, **kw)
+        loc = Localizer(model, db)
+
+        def run(chunk, frames):
+            full = [load_color(f.color_path) for f in frames]
+            full += full[-1:] * (len(chunk) - len(full))  # the padding rows, as pad_rows repeats the last
+            return loc(chunk, refine=refine, refine_images=full, **kw)
+
+        return run
 
     kind = "nnnet" if method == "nnnet" else model.kind
     return _evaluate_rows(name, kind, model.workdir, scenes, model.image_size, localizer, batch_size, progress, store)
@@ -84,7 +98,7 @@ def evaluate_ensemble(models, scenes: dict[str, Scene], batch_size: int = 32, pr
     def localizer(scene):
         members = [Localizer(m, build_database(m, scene.train, batch_size=batch_size, progress=False, store=store))
                    for m in models]  # set up once per scene, not once per batch
-        return lambda chunk: localize_ensemble(chunk, members)
+        return lambda chunk, frames: localize_ensemble(chunk, members)
 
     return _evaluate_rows(name or ensemble_name(models), "ensemble", ",".join(m.workdir for m in models), scenes,
                           sizes[0], localizer, batch_size, progress, store)
@@ -102,7 +116,7 @@ def _evaluate_rows(name, kind, workdir, scenes, image_size, localizer, batch_siz
                           disable=not progress, file=sys.stderr, leave=False):
             chunk = imgs[start : start + batch_size]
             n = len(chunk)
-            p = run(pad_rows(chunk, batch_size))
+            p = run(pad_rows(chunk, batch_size), scene.test[start : start + n])
             outs.append((p.t[:n], p.q[:n], p.neighbour_t[:n], p.neighbour_q[:n], p.confidence[:n]))
         t_hat, q_hat, t_nn, q_nn, conf = (np.concatenate(x) for x in zip(*outs))
         t_true = np.stack([f.t for f in scene.test])

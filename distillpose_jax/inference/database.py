@@ -16,8 +16,9 @@ from tqdm import tqdm
 from distillpose_jax import atomic, parallel
 from distillpose_jax import geometry
 from distillpose_jax.data.images import network_images, pad_rows
-from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame
+from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Intrinsics
 from distillpose_jax.inference.confidence import DEFAULT_WINDOW, calibration_distances, sequence_groups
+from distillpose_jax.inference.geometric import GeometryIndex, build_geometry
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
 from distillpose_jax.inference.onnx import onnx_file_encoder
 
@@ -41,6 +42,9 @@ class Pose:
     # In [0, 1], higher is more trustworthy: the fraction of the database's own pseudo-query distances at or
     # above the neighbour's descriptor distance (``inference.confidence``); None where not computed.
     confidence: Any = None
+    # PnP inliers of the returned pose (``refine='pnp'``, ``inference.geometric``); 0 where the head's pose was kept;
+    # None where not refined.
+    inliers: Any = None
 
     def matrix(self) -> np.ndarray:
         return np.asarray(geometry.tq_to_pose(self.t, self.q))
@@ -67,6 +71,8 @@ class Database:
     # computed from the descriptors and names when absent (databases of older files, or built from arrays).
     calibration: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
     calibration_window: int = DEFAULT_WINDOW
+    # ORB keypoints with depth and their world points (``inference.geometric``) for ``refine='pnp'``; None = none.
+    geometry: GeometryIndex | None = dataclasses.field(default=None, repr=False, compare=False)
 
     def __len__(self) -> int:
         return len(self.names)
@@ -82,9 +88,15 @@ class Database:
         path = Path(path)
         meta = {"format": DB_FORMAT, "scene": self.scene, "fingerprint": self.fingerprint, "layer": self.layer,
                 "names": list(self.names), "calibration_window": self.calibration_window}
+        extra = {}
+        if self.geometry is not None:
+            g = self.geometry
+            meta["geometry"] = {"features": g.features, "intrinsics": dataclasses.astuple(g.intrinsics)}
+            extra = {"geometry_offsets": g.offsets.astype(np.int64), "geometry_descriptors": g.descriptors,
+                     "geometry_points": g.points.astype(np.float32), "geometry_valid": g.valid}
         atomic.savez(path, descriptors=self.descriptors.astype(np.float32), t=self.t.astype(np.float64),
                      q=self.q.astype(np.float64), calibration=self.confidence_calibration().astype(np.float64),
-                     meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
+                     meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **extra)
         return path
 
     @classmethod
@@ -100,6 +112,8 @@ class Database:
                 meta = json.loads(z["meta"].tobytes().decode())
                 desc, t, q = z["descriptors"], z["t"], z["q"]
                 cal = z["calibration"] if "calibration" in z.files else None
+                geo = ({k: z[f"geometry_{k}"] for k in ("offsets", "descriptors", "points", "valid")}
+                       if "geometry_offsets" in z.files else None)
         except Exception as e:  # noqa: BLE001 - zip, pickle and JSON errors all mean: not a database
             first = (str(e).splitlines() or [type(e).__name__])[0][:120]
             raise LocalizeError(f"{path}: not a distillpose database ({type(e).__name__}: {first})") from None
@@ -133,8 +147,20 @@ class Database:
         window = meta.get("calibration_window", DEFAULT_WINDOW)
         if not isinstance(window, int) or isinstance(window, bool) or window < 0:
             raise LocalizeError(f"{path}: calibration_window must be a non-negative integer, got {window!r}")
+        geo_index = None
+        if geo is not None or "geometry" in meta:
+            g = meta.get("geometry")
+            if geo is None or not isinstance(g, dict) or not isinstance(g.get("intrinsics"), list) or len(g["intrinsics"]) != 6:
+                raise LocalizeError(f"{path}: geometry arrays and meta 'geometry' (features, intrinsics) must come together")
+            fx, fy, cx, cy, w, h = g["intrinsics"]
+            if not all(isinstance(v, (int, float)) and np.isfinite(v) and v > 0 for v in (fx, fy, cx, cy, w, h)):
+                raise LocalizeError(f"{path}: geometry intrinsics must be 6 positive numbers, got {g['intrinsics']!r}")
+            geo_index = GeometryIndex(geo["offsets"], geo["descriptors"], geo["points"], geo["valid"],
+                                     Intrinsics(float(fx), float(fy), float(cx), float(cy), int(w), int(h)),
+                                     str(g.get("features")))
+            geo_index.check(n, str(path))
         db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1), model,
-                 calibration=cal, calibration_window=window)
+                 calibration=cal, calibration_window=window, geometry=geo_index)
         if model is not None:
             db.check_model(model, where=str(path))
         return db
@@ -151,7 +177,7 @@ class Database:
 
 def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequence[str] | None = None,
                    scene: str = "", batch_size: int = 64, progress: bool = True, store=None,
-                   encoder: str = "jax") -> Database:
+                   encoder: str = "jax", geometry_intrinsics: Intrinsics | None = None) -> Database:
     """Encode reference frames (``Frame`` objects, or uint8 images with ``poses`` = (t, q)) in batches.
 
     Batches are sharded across all devices. ``store``: an ``ImageStore`` holding the frames at the model's
@@ -159,6 +185,8 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
     ``encoder``: ``"jax"`` (the reference), ``"onnx"`` (ONNX Runtime, float32), or the path of an exported
     ONNX encoder of this model, e.g. ``encoder.int8.onnx``: a database for int8 queries should be built by
     the int8 encoder too (docs/benchmarks.md measures why).
+    ``geometry_intrinsics``: the scene's intrinsics; the database then also keeps every frame's ORB keypoints with depth
+    (``inference.geometric.build_geometry``) for ``localize(..., refine='pnp')``. Frames only.
     """
     items = list(frames_or_images) if not isinstance(frames_or_images, np.ndarray) else frames_or_images
     if len(items) == 0:
@@ -192,7 +220,13 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
         n = len(imgs)
         imgs = pad_rows(imgs, batch_size)
         out.append(np.asarray(embed(imgs))[:n])
-    return Database(np.concatenate(out).astype(np.float32), t, q, list(names), scene, model.fingerprint, model.layer, model)
+    geo = None
+    if geometry_intrinsics is not None:
+        if not is_frames:
+            raise LocalizeError("geometry needs frames (colour and depth files), not image arrays")
+        geo = build_geometry(items, geometry_intrinsics, progress=progress)
+    return Database(np.concatenate(out).astype(np.float32), t, q, list(names), scene, model.fingerprint, model.layer,
+                    model, geometry=geo)
 
 
 

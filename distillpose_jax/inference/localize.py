@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from distillpose_jax import geometry
-from distillpose_jax.inference import confidence
+from distillpose_jax.inference import confidence, geometric
 from distillpose_jax.inference.database import Database, Pose, device_arrays
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
 from distillpose_jax.inference.nnnet import localize_nnnet
@@ -32,10 +32,11 @@ from distillpose_jax.inference.search import nearest_neighbours
 
 @functools.lru_cache(maxsize=None)
 def _localize_fn(model, layer: int, frame: str, encode: bool = True, head_step: float = 1.0, gate: float | None = None,
-                 top_k: int = 1):
+                 top_k: int = 1, candidates: int = 1):
     def fn(variables, images, desc, desc_sq, db_t, db_q, calibration):
         f_q = model.apply(variables, images, layer, method=type(model).embed_at) if encode else images
-        idx_k, dist_k = nearest_neighbours(f_q, desc, desc_sq, top_k)
+        idx_all, dist_k = nearest_neighbours(f_q, desc, desc_sq, max(top_k, candidates))
+        idx_k, dist_k = idx_all[:, :top_k], dist_k[:, :top_k]
         b, k = idx_k.shape
         flat = idx_k.reshape(-1)
         f_rep = jnp.repeat(f_q, k, axis=0)  # each query against each of its k neighbours
@@ -50,7 +51,7 @@ def _localize_fn(model, layer: int, frame: str, encode: bool = True, head_step: 
         if gate is not None:  # not confident: the neighbour's own pose
             keep = (conf >= gate)[:, None]
             t, q = jnp.where(keep, t, db_t[idx]), jnp.where(keep, q, db_q[idx])
-        return t, q, idx, dist, conf
+        return t, q, idx, dist, conf, idx_all[:, :candidates]
 
     return jax.jit(fn)
 
@@ -60,7 +61,9 @@ class Localizer:
     arrays (``database.device_arrays``) and, per variant, one jitted function (encode, search, head, compose).
 
     ``Localizer(model, db)(query)`` is ``localize(query, db, model=model)`` without the per-call set-up: use it
-    for a stream of queries. ``method``, ``backend``, ``head_step``, ``gate`` and ``top_k`` are ``localize``'s.
+    for a stream of queries. ``method``, ``backend``, ``head_step``, ``gate``, ``top_k`` and ``refine`` are
+    ``localize``'s; ``refine_images``: the images PnP sees, where the query given is already at the network's size
+    (the evaluation's image cache); default the query itself.
     """
 
     def __init__(self, model: LoadedModel, db: Database):
@@ -84,8 +87,13 @@ class Localizer:
         return self._file_encoders[str(backend)]
 
     def __call__(self, query, method: str = "distillpose", backend: str = "jax", head_step: float = 1.0,
-                 gate: float | None = None, top_k: int = 1) -> Pose:
+                 gate: float | None = None, top_k: int = 1, refine: str | None = None, refine_images=None) -> Pose:
         model, db = self.model, self.db
+        if refine not in (None, "pnp"):
+            raise LocalizeError(f"refine must be None or 'pnp', got {refine!r}")
+        if refine and db.geometry is None:
+            raise LocalizeError("refine='pnp' needs a database with geometry (bin/build-db --geometry, or "
+                                "build_database(..., geometry_intrinsics=...)) of frames with depth")
         single = np.asarray(query).ndim == 3
         imgs = preprocess(query, model.image_size)
         embed = self.encoder(backend)
@@ -97,15 +105,23 @@ class Localizer:
         if isinstance(top_k, bool) or not isinstance(top_k, (int, np.integer)) or top_k < 1:
             raise LocalizeError(f"top_k must be an integer >= 1, got {top_k!r}")
         if method == "nnnet":
-            if head_step != 1.0 or gate is not None or top_k != 1:
-                raise LocalizeError("head_step, gate and top_k are variants of method 'distillpose', not of NN-Net's filtering")
+            if head_step != 1.0 or gate is not None or top_k != 1 or refine:
+                raise LocalizeError("head_step, gate, top_k and refine are variants of method 'distillpose', not of NN-Net's filtering")
             out = localize_nnnet(imgs, db, model, self.arrays, embed=embed)
         elif method == "distillpose":
+            n_cand = min(geometric.DEFAULT_CANDIDATES, len(db)) if refine else 1
             fn = _localize_fn(model.model, model.layer, model.frame, embed is None, head_step,
-                              None if gate is None else float(gate), min(int(top_k), len(db)))
+                              None if gate is None else float(gate), min(int(top_k), len(db)), n_cand)
             x = imgs if embed is None else np.asarray(embed(imgs), np.float32)
-            t, q, idx, dist, conf = (np.asarray(a) for a in fn(model.variables, x, *self.arrays))
-            out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx], conf)
+            t, q, idx, dist, conf, cand = (np.asarray(a) for a in fn(model.variables, x, *self.arrays))
+            inliers = None
+            if refine:
+                full = query if refine_images is None else refine_images
+                full = [full] if np.ndim(full[0]) == 2 else list(full)  # one (H, W, 3) image, or B of them
+                if len(full) != len(t):
+                    raise LocalizeError(f"refine_images has {len(full)} images for {len(t)} queries")
+                t, q, inliers = geometric.refine(full, cand, t, q, db.geometry)
+            out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx], conf, inliers)
         else:
             raise LocalizeError(f"method must be 'distillpose' or 'nnnet', got {method!r}")
         bad = ~(np.all(np.isfinite(out.t), -1) & np.all(np.isfinite(out.q), -1))
@@ -114,7 +130,7 @@ class Localizer:
                                 "the model or the database is damaged")
         if single:
             out = Pose(out.t[0], out.q[0], out.index[0], out.name[0], out.distance[0], out.neighbour_t[0],
-                       out.neighbour_q[0], out.confidence[0])
+                       out.neighbour_q[0], out.confidence[0], None if out.inliers is None else out.inliers[0])
         return out
 
 
@@ -122,7 +138,8 @@ _last: list[Localizer] = []  # the last (model, database) pair's Localizer: a lo
 
 
 def localize(query, db: Database, method: str = "distillpose", model: LoadedModel | None = None,
-             backend: str = "jax", head_step: float = 1.0, gate: float | None = None, top_k: int = 1) -> Pose:
+             backend: str = "jax", head_step: float = 1.0, gate: float | None = None, top_k: int = 1,
+             refine: str | None = None) -> Pose:
     """Absolute camera pose of one query (H, W, 3) or a stack (B, H, W, 3) against ``db``, with ``model`` or
     the model the database was built or loaded with (a thin wrapper of ``Localizer``).
 
@@ -139,6 +156,9 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
     ``top_k`` > 1 applies the head to each of the query's k nearest database entries and returns the mean of
     the k composed poses (``geometry.mean_pose``; NN-Net also fuses several neighbours). ``index``, ``name``,
     ``distance``, the neighbour's pose and the confidence stay those of the nearest entry.
+    ``refine='pnp'`` (a change of method, needs a database with geometry): ORB matches of the full-resolution
+    query against its 3 nearest entries' depth, then RANSAC PnP (``inference.geometric``); where it finds at
+    least 30 inliers the pose is PnP's, elsewhere the head's; ``Pose.inliers`` says which and how well.
     """
     model = model or db.model
     if model is None:
@@ -146,7 +166,7 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
                             "localize(..., model=model)")
     if not (_last and _last[0].model is model and _last[0].db is db):
         _last[:] = [Localizer(model, db)]
-    return _last[0](query, method, backend, head_step, gate, top_k)
+    return _last[0](query, method, backend, head_step, gate, top_k, refine)
 
 
 def localize_batch(queries, db: Database, method: str = "distillpose", model: LoadedModel | None = None,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from reference import assert_localize_matches_reference
 
-from distillpose_jax import build_database, load_model, localize
+from distillpose_jax import Database, build_database, load_model, localize
 from distillpose_jax.data import load_color
 from distillpose_jax.inference import LocalizeError, Localizer, localize_ensemble
 
@@ -69,6 +69,31 @@ def test_localize_ensemble_is_the_mean_of_its_members(model, db, pretrained, sce
         localize_ensemble(stack, [])
 
 
+def test_pnp_refine_through_localize_and_its_refusals(model, db, scene, tmp_path):
+    """``refine='pnp'`` against a database with geometry (saved and loaded): the paper's nearest neighbour and
+    confidence unchanged, the pose PnP's where it has 30 inliers and the head's elsewhere; refused without
+    geometry and for NN-Net."""
+    geo_db = build_database(model, scene.train, progress=False, batch_size=8, geometry_intrinsics=scene.intrinsics)
+    assert geo_db.geometry is not None and len(geo_db.geometry) == len(scene.train)
+    geo_db = Database.load(geo_db.save(tmp_path / "db.npz"), model)
+    stack = np.stack([load_color(f.color_path) for f in scene.test[:6]])
+    plain = localize(stack, db)
+    refined = localize(stack, geo_db, refine="pnp")
+    np.testing.assert_array_equal(refined.index, plain.index)
+    np.testing.assert_allclose(refined.confidence, plain.confidence, rtol=1e-6)
+    assert refined.inliers.shape == (6,) and refined.inliers.dtype.kind == "i"
+    kept = refined.inliers < 30
+    np.testing.assert_allclose(refined.t[kept], plain.t[kept], rtol=1e-6, atol=1e-6)
+    one = localize(stack[0], geo_db, refine="pnp")
+    assert one.t.shape == (3,) and int(one.inliers) == int(refined.inliers[0])
+    with pytest.raises(LocalizeError, match=r"refine='pnp' needs a database with geometry \(bin/build-db --geometry"):
+        localize(stack, db, refine="pnp")
+    with pytest.raises(LocalizeError, match="refine must be None or 'pnp', got 'sift'"):
+        localize(stack, geo_db, refine="sift")
+    with pytest.raises(LocalizeError, match="head_step, gate, top_k and refine are variants of method 'distillpose'"):
+        localize(stack, geo_db, method="nnnet", refine="pnp")
+
+
 def test_nnnet_method_runs_through_localize(pretrained, scene):
     m4 = load_model(pretrained, layer=4)
     db4 = build_database(m4, scene.train, progress=False, batch_size=8)
@@ -79,7 +104,7 @@ def test_nnnet_method_runs_through_localize(pretrained, scene):
 def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
     out = tmp_path / "eval.json"
     r = subprocess.run([sys.executable, str(ROOT / "bin" / "evaluate"), "--pretrain", str(pretrained), "--layer", "1,4",
-                        "--finetune", str(finetuned), "--head-step", "0.5", "--gate", "0.2", "--top-k", "3",
+                        "--finetune", str(finetuned), "--head-step", "0.5", "--gate", "0.2", "--top-k", "3", "--refine", "pnp",
                         "--ensemble", str(finetuned), str(finetuned), "--json", str(out), "--plots", str(tmp_path / "plots"),
                         "--tensorboard", str(tmp_path / "tb")], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -87,9 +112,9 @@ def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
     doc = json.loads(out.read_text())
     names = [row["name"] for row in doc["rows"]]
     assert names == ["NN-Net (ours)", "L1 (PL)", "L4 (PL)", "L1 (PL+PA+H)", "L1 (PL+PA+H), half step",
-                     "L1 (PL+PA+H), gated", "L1 (PL+PA+H), top-3 fusion", "L1 (PL+PA+H), ensemble of 2",
-                     "Thumbnail (floor)"]
-    single, twice = doc["rows"][3], doc["rows"][7]  # an ensemble of one model twice is that model
+                     "L1 (PL+PA+H), gated", "L1 (PL+PA+H), top-3 fusion", "L1 (PL+PA+H), PnP on database depth",
+                     "L1 (PL+PA+H), ensemble of 2", "Thumbnail (floor)"]
+    single, twice = doc["rows"][3], doc["rows"][8]  # an ensemble of one model twice is that model
     assert twice["kind"] == "ensemble"
     for part in ("retrieval", "regression"):
         for k in ("t_median_m", "r_median_deg"):
@@ -114,8 +139,8 @@ def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
                 assert c["t_median_all_m"] == pytest.approx(s["regression"]["t_median_m"])
                 assert len(s["rejection"]["t_median_m"]) == 10 and s["rejection"]["t_median_m"][0] == pytest.approx(c["t_median_all_m"])
     # the half step never moves farther from its neighbour than the head, and uses the same neighbour
-    half = doc["rows"][4]
-    assert half["average"]["retrieval"] == single["average"]["retrieval"]
+    half, pnp = doc["rows"][4], doc["rows"][7]
+    assert half["average"]["retrieval"] == single["average"]["retrieval"] == pnp["average"]["retrieval"]
     # TensorBoard's own reader sees the same figures and every plot as an image
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -132,3 +157,21 @@ def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
     assert img.width > 100 and img.height > 100
 
 
+
+
+def test_build_db_geometry_and_localize_refine_cli(finetuned, scene, tmp_path, capsys):
+    """bin/build-db --geometry, then bin/localize --refine pnp: the JSON carries each pose's inliers (in process)."""
+    from distillpose_jax.cli import build_db as build_db_cli
+    from distillpose_jax.cli import localize as localize_cli
+
+    build_db_cli.main(["--workdir", str(finetuned), "--scene", "synth00", "--out", str(tmp_path / "db.npz"), "--geometry"])
+    assert "with depth" in capsys.readouterr().out
+    images = [f.color_path for f in scene.test[:2]]
+    localize_cli.main(["--workdir", str(finetuned), "--db", str(tmp_path / "db.npz"), "--refine", "pnp",
+                       "--json", str(tmp_path / "poses.json"), *images])
+    assert "PnP inliers" in capsys.readouterr().out
+    doc = json.loads((tmp_path / "poses.json").read_text())
+    assert [d["image"] for d in doc] == images and all(isinstance(d["inliers"], int) for d in doc)
+    with pytest.raises(LocalizeError, match="--refine localizes with one model and its database, not an ensemble"):
+        localize_cli.main(["--workdir", str(finetuned), "--db", str(tmp_path / "db.npz"), "--workdir", str(finetuned),
+                           "--db", str(tmp_path / "db.npz"), "--refine", "pnp", *images])
