@@ -229,3 +229,33 @@ def checkpoint_restore(repeats: int = 5) -> dict:
         mgr.close()
     w, f = float(np.median(weights)), float(np.median(full))
     return {"weights_only_s": w, "whole_state_s": f, "whole_over_weights": f / w}
+
+
+def pnp_latency(workdir: str, data: str | None = None, queries: int = 20) -> dict:
+    """``localize(..., refine='pnp')`` against the paper's ``localize`` on a trained model's own scene (full-resolution
+    colour queries, a database with geometry): per-query latency of both, their ratio, and what the refinement
+    spends on the query's ORB keypoints alone (``geometric.keypoints``), side by side in one process."""
+    from distillpose_jax.cli.common import scenes_for
+    from distillpose_jax.data.sevenscenes import load_color
+    from distillpose_jax.inference import Localizer, build_database, geometric, load_model
+
+    model = load_model(workdir)
+    _, scenes, _ = scenes_for(workdir, data)
+    out = {}
+    for name, sc in scenes.items():
+        if not sc.test:
+            continue
+        loc = Localizer(model, build_database(model, sc.train, progress=False, geometry_intrinsics=sc.intrinsics))
+        imgs = [load_color(f.color_path) for f in sc.test[:queries]]
+        it = iter(range(10**9))
+
+        def one(refine):  # a different query each repeat: PnP's time depends on the image
+            return loc(imgs[next(it) % len(imgs)], refine=refine).t
+
+        plain = median_time(lambda: one(None), repeats=len(imgs))
+        refined = median_time(lambda: one("pnp"), repeats=len(imgs))
+        orb = median_time(lambda: geometric.keypoints(imgs[next(it) % len(imgs)]), repeats=len(imgs))
+        out[name] = {"queries": len(imgs), "image": list(imgs[0].shape[:2]), "database_frames": len(sc.train),
+                     "localize_ms": 1000 * plain, "localize_pnp_ms": 1000 * refined,
+                     "pnp_over_localize": refined / plain, "query_orb_ms": 1000 * orb}
+    return out

@@ -17,7 +17,14 @@ from distillpose_jax import atomic
 from distillpose_jax.cli.common import command
 from distillpose_jax.config import load_config
 from tools.bench_common import device_name, gemm_peaks, param_counts
-from tools.bench_inference import checkpoint_restore, encoder_throughput, int8_study, localize_latency, nn_search
+from tools.bench_inference import (
+    checkpoint_restore,
+    encoder_throughput,
+    int8_study,
+    localize_latency,
+    nn_search,
+    pnp_latency,
+)
 from tools.bench_train import gpu_section, mining_throughput, pipeline_throughput, training_throughput
 
 
@@ -27,7 +34,7 @@ def _multihost() -> dict:
     return multihost_overhead()
 
 
-SECTIONS = ("latency", "encoder", "search", "restore", "train", "pipeline", "mining", "gpu", "int8", "multihost")
+SECTIONS = ("latency", "encoder", "search", "restore", "train", "pipeline", "mining", "gpu", "int8", "pnp", "multihost")
 
 
 def main(argv=None) -> None:
@@ -36,8 +43,8 @@ def main(argv=None) -> None:
     ap.add_argument("--skip", default="", help="comma-separated sections to skip: " + ",".join(SECTIONS))
     ap.add_argument("--section", default="", help="run only these comma-separated sections (gpu: the paper-scale "
                     "figures; runs by itself whenever a GPU is the default backend)")
-    ap.add_argument("--workdir", help="section int8: a fine-tuned workdir whose scene the int8 encoder is measured on")
-    ap.add_argument("--data", help="section int8: the dataset (default: the one the workdir was trained on)")
+    ap.add_argument("--workdir", help="sections int8 and pnp: a fine-tuned workdir whose scene they are measured on")
+    ap.add_argument("--data", help="sections int8 and pnp: the dataset (default: the one the workdir was trained on)")
     ap.add_argument("--xla-flags", action="store_true",
                     help="also time the L1 encoder under alternative XLA:CPU flag sets (a fresh process each, ~2 min)")
     args = ap.parse_args(argv)
@@ -48,9 +55,10 @@ def main(argv=None) -> None:
         raise SystemExit(f"error: unknown section(s) {', '.join(sorted(unknown))}; the sections are {', '.join(SECTIONS)}")
     if not only:
         only = (set(SECTIONS) - ({"gpu"} if jax.default_backend() == "cpu" else set())
-                - ({"int8"} if not args.workdir else set()) - {"multihost"})  # multihost: on request (~3 min)
-    if "int8" in only and not args.workdir:
-        raise SystemExit("error: section int8 needs --workdir (a fine-tuned workdir and its scene)")
+                - ({"int8", "pnp"} if not args.workdir else set()) - {"multihost"})  # multihost: on request (~3 min)
+    for name in ("int8", "pnp"):
+        if name in only and not args.workdir:
+            raise SystemExit(f"error: section {name} needs --workdir (a fine-tuned workdir and its scene)")
     cfg = load_config()
     res = {"device": device_name(), "jax": jax.__version__}
     res["params"] = param_counts()
@@ -60,7 +68,8 @@ def main(argv=None) -> None:
     sections = [("latency", lambda: localize_latency()), ("encoder", lambda: encoder_throughput(peak=peak)),
                 ("search", nn_search), ("restore", checkpoint_restore), ("train", lambda: training_throughput(cfg)), ("pipeline", lambda: pipeline_throughput(cfg)),
                 ("mining", mining_throughput), ("gpu", gpu_section),
-                ("int8", lambda: int8_study(args.workdir, args.data)), ("multihost", _multihost)]
+                ("int8", lambda: int8_study(args.workdir, args.data)), ("pnp", lambda: pnp_latency(args.workdir, args.data)),
+                ("multihost", _multihost)]
     for name, fn in sections:
         if name in only and name not in skip:
             res[name] = fn()

@@ -67,10 +67,10 @@ def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose",
             return lambda chunk, frames: localize_batch(chunk, db, method=method, **kw)
         loc = Localizer(model, db)
 
-        def run(chunk, frames):
-            full = [load_color(f.color_path) for f in frames]
-            full += full[-1:] * (len(chunk) - len(full))  # the padding rows, as pad_rows repeats the last
-            return loc(chunk, refine=refine, refine_images=full, **kw)
+        def run(chunk, frames):  # each query's own camera where the capture has one per image
+            full, cams = [load_color(f.color_path) for f in frames], [f.intrinsics for f in frames]
+            full, cams = (x + x[-1:] * (len(chunk) - len(x)) for x in (full, cams))  # padding rows repeat the last
+            return loc(chunk, refine=refine, refine_images=full, refine_intrinsics=cams, **kw)
 
         return run
 

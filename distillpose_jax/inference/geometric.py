@@ -167,15 +167,19 @@ def solve_pnp(uv_q: np.ndarray, desc_q, desc_db: np.ndarray, points_db: np.ndarr
 
 
 def refine(images, candidates: np.ndarray, t: np.ndarray, q: np.ndarray, index: GeometryIndex,
-           intrinsics: Intrinsics | None = None, min_inliers: int = DEFAULT_MIN_INLIERS):
-    """For each query image (a stack (B, H, W, 3) or a list of B images of any size, the scene's camera scaled
-    to each) and its candidate database entries (B, k): PnP against each, the most inliers wins; where it has at
-    least ``min_inliers``, (t, q) is replaced. Returns (t, q, inliers (B,))."""
+           intrinsics=None, min_inliers: int = DEFAULT_MIN_INLIERS):
+    """For each query image (a stack (B, H, W, 3) or a list of B images of any size) and its candidate database
+    entries (B, k): PnP against each, the most inliers wins; where it has at least ``min_inliers``, (t, q) is
+    replaced. ``intrinsics``: the queries' camera (one ``Intrinsics``, or one per query, None = the database's
+    scene camera), scaled to each image's size. Returns (t, q, inliers (B,))."""
     t, q = np.array(t, np.float64), np.array(q, np.float64)
     inliers = np.zeros(len(t), np.int64)
+    per_query = intrinsics if isinstance(intrinsics, (list, tuple)) else [intrinsics] * len(t)
+    if len(per_query) != len(t):
+        raise LocalizeError(f"{len(per_query)} query intrinsics for {len(t)} queries")
     for i, img in enumerate(images):
         h, w = np.shape(img)[:2]
-        cam = (intrinsics or index.intrinsics).scaled(w, h)
+        cam = (per_query[i] or index.intrinsics).scaled(w, h)
         uv, desc = keypoints(img)
         best = (0, None, None)
         for j in np.asarray(candidates[i]).reshape(-1):

@@ -63,7 +63,8 @@ class Localizer:
     ``Localizer(model, db)(query)`` is ``localize(query, db, model=model)`` without the per-call set-up: use it
     for a stream of queries. ``method``, ``backend``, ``head_step``, ``gate``, ``top_k`` and ``refine`` are
     ``localize``'s; ``refine_images``: the images PnP sees, where the query given is already at the network's size
-    (the evaluation's image cache); default the query itself.
+    (the evaluation's image cache); default the query itself; ``refine_intrinsics``: their camera (one, or one per
+    query; default the database's scene camera).
     """
 
     def __init__(self, model: LoadedModel, db: Database):
@@ -87,7 +88,8 @@ class Localizer:
         return self._file_encoders[str(backend)]
 
     def __call__(self, query, method: str = "distillpose", backend: str = "jax", head_step: float = 1.0,
-                 gate: float | None = None, top_k: int = 1, refine: str | None = None, refine_images=None) -> Pose:
+                 gate: float | None = None, top_k: int = 1, refine: str | None = None, refine_images=None,
+                 refine_intrinsics=None) -> Pose:
         model, db = self.model, self.db
         if refine not in (None, "pnp"):
             raise LocalizeError(f"refine must be None or 'pnp', got {refine!r}")
@@ -120,7 +122,7 @@ class Localizer:
                 full = [full] if np.ndim(full[0]) == 2 else list(full)  # one (H, W, 3) image, or B of them
                 if len(full) != len(t):
                     raise LocalizeError(f"refine_images has {len(full)} images for {len(t)} queries")
-                t, q, inliers = geometric.refine(full, cand, t, q, db.geometry)
+                t, q, inliers = geometric.refine(full, cand, t, q, db.geometry, refine_intrinsics)
             out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx], conf, inliers)
         else:
             raise LocalizeError(f"method must be 'distillpose' or 'nnnet', got {method!r}")
@@ -139,7 +141,7 @@ _last: list[Localizer] = []  # the last (model, database) pair's Localizer: a lo
 
 def localize(query, db: Database, method: str = "distillpose", model: LoadedModel | None = None,
              backend: str = "jax", head_step: float = 1.0, gate: float | None = None, top_k: int = 1,
-             refine: str | None = None) -> Pose:
+             refine: str | None = None, refine_intrinsics=None) -> Pose:
     """Absolute camera pose of one query (H, W, 3) or a stack (B, H, W, 3) against ``db``, with ``model`` or
     the model the database was built or loaded with (a thin wrapper of ``Localizer``).
 
@@ -159,6 +161,8 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
     ``refine='pnp'`` (a change of method, needs a database with geometry): ORB matches of the full-resolution
     query against its 3 nearest entries' depth, then RANSAC PnP (``inference.geometric``); where it finds at
     least 30 inliers the pose is PnP's, elsewhere the head's; ``Pose.inliers`` says which and how well.
+    ``refine_intrinsics``: the query's camera (an ``Intrinsics``, or one per query of a stack; default the
+    database's scene camera), scaled to the image's size.
     """
     model = model or db.model
     if model is None:
@@ -166,7 +170,7 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
                             "localize(..., model=model)")
     if not (_last and _last[0].model is model and _last[0].db is db):
         _last[:] = [Localizer(model, db)]
-    return _last[0](query, method, backend, head_step, gate, top_k, refine)
+    return _last[0](query, method, backend, head_step, gate, top_k, refine, refine_intrinsics=refine_intrinsics)
 
 
 def localize_batch(queries, db: Database, method: str = "distillpose", model: LoadedModel | None = None,
@@ -191,6 +195,8 @@ def localize_ensemble(query, dbs, backend: str = "jax", **kw) -> Pose:
     dbs = list(dbs)
     if not dbs:
         raise LocalizeError("an ensemble needs at least one database")
+    if kw.get("refine"):
+        raise LocalizeError("refine='pnp' localizes with one model and its database, not an ensemble")
     outs = [m(query, backend=backend, **kw) if isinstance(m, Localizer) else localize(query, m, backend=backend, **kw)
             for m in dbs]  # each refuses a database without its model
 

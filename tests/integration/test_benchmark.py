@@ -63,3 +63,13 @@ def test_torch_training_peer_runs_when_torch_is_installed():
         return 0.5
 
     assert pretrain_step_rate(2, 32, one_step) == 4.0 and np.isfinite(steps).all() and len(steps) == 1
+
+
+def test_pnp_section_times_both_paths_on_the_workdir_scene(finetuned):
+    from tools.bench_inference import pnp_latency
+
+    res = pnp_latency(str(finetuned), queries=3)
+    assert set(res) == {"synth00", "synth01"}
+    for r in res.values():
+        assert r["queries"] == 3 and r["localize_ms"] > 0 and r["localize_pnp_ms"] > 0 and r["query_orb_ms"] > 0
+        assert r["pnp_over_localize"] == pytest.approx(r["localize_pnp_ms"] / r["localize_ms"])

@@ -92,6 +92,8 @@ def test_pnp_refine_through_localize_and_its_refusals(model, db, scene, tmp_path
         localize(stack, geo_db, refine="sift")
     with pytest.raises(LocalizeError, match="head_step, gate, top_k and refine are variants of method 'distillpose'"):
         localize(stack, geo_db, method="nnnet", refine="pnp")
+    with pytest.raises(LocalizeError, match="refine='pnp' localizes with one model and its database, not an ensemble"):
+        localize_ensemble(stack, [geo_db, geo_db], refine="pnp")
 
 
 def test_nnnet_method_runs_through_localize(pretrained, scene):

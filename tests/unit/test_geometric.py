@@ -137,3 +137,22 @@ def test_pnp_on_real_7scenes_frames_beats_the_neighbour(sample_root):
         errs.append(float(np.linalg.norm(t[0] - frames[i].t)))
         base.append(float(np.linalg.norm(ref.t - frames[i].t)))
     assert np.median(errs) < 0.5 * np.median(base), (errs, base)
+
+
+def test_refine_uses_each_querys_own_camera(monkeypatch):
+    """One camera per query (a capture with per-image intrinsics): None means the database's scene camera, a
+    wrong one gives a wrong pose, and a list of the wrong length is refused."""
+    from distillpose_jax.data.sevenscenes import Intrinsics
+
+    rng = np.random.default_rng(6)
+    t, q, world, uv, desc = correspondences(rng)
+    monkeypatch.setattr(geometric, "keypoints", lambda img: (uv, desc))
+    head_t, head_q = np.zeros((2, 3), np.float32), np.tile(np.array([1.0, 0, 0, 0], np.float32), (2, 1))
+    images = [np.zeros((480, 640, 3), np.uint8)] * 2
+    other = Intrinsics(400.0, 400.0, 320.0, 240.0, 640, 480)
+    t_hat, _, _ = geometric.refine(images, np.array([[0], [0]]), head_t, head_q, index_of(world, desc),
+                                   intrinsics=[None, other], min_inliers=1)
+    np.testing.assert_allclose(t_hat[0], t, atol=1e-3)
+    assert np.linalg.norm(t_hat[1] - t) > 0.05
+    with pytest.raises(LocalizeError, match="1 query intrinsics for 2 queries"):
+        geometric.refine(images, np.array([[0], [0]]), head_t, head_q, index_of(world, desc), intrinsics=[None])
