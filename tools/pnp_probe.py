@@ -17,8 +17,10 @@ colour camera's focal length in pixels at 640x480 (7-Scenes ships only the depth
 colour camera's usual value), used for the query's projection; the neighbour's keypoints are lifted with the
 depth camera's intrinsics (7-Scenes depth and colour are not registered; the depth pixel under the colour
 keypoint is taken, as in most uses of the dataset). Prints, per setting, the medians and the fractions within
-10 cm / 10 deg and 25 cm / 10 deg of: the neighbour, the shipped head, the PnP row, and how often PnP was used
-(docs/results.md, "Geometry after retrieval").
+10 cm / 10 deg and 25 cm / 10 deg of: the neighbour, the shipped head, the PnP row, and how often PnP was used;
+``--json`` also records how the inlier count ranks the row's translation errors (Spearman of minus the inliers
+against the error, and the medians of the 80 % of queries with most inliers) (docs/results.md, "Geometry after
+retrieval").
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import time
 import cv2
 import jax.numpy as jnp
 import numpy as np
+import scipy.stats
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
@@ -133,8 +136,12 @@ def main(argv=None) -> None:
                 n_inl[i] = best[0]
                 if best[0] >= s["min_inliers"]:
                     t_out[i], q_out[i] = best[1], best[2]
+            err = np.linalg.norm(t_out - t_true, axis=1)
+            top = np.argsort(-n_inl, kind="stable")[: int(round(0.8 * len(n_inl)))]  # the 80 % with most inliers
             row = dict(base, scene=name, setting=s["label"], pnp=medians(t_out, q_out, *truth),
                        used=float(np.mean(n_inl >= s["min_inliers"])), median_inliers=float(np.median(n_inl)),
+                       spearman_inliers=float(scipy.stats.spearmanr(-n_inl, err)[0]),
+                       pnp_80_most_inliers=medians(t_out[top], q_out[top], t_true[top], q_true[top]),
                        seconds=round(time.time() - start, 1))
             fmt = lambda m: f"{m['t']:.3f} m, {m['r']:.2f} deg, {100 * m['f10']:.0f} / {100 * m['f25']:.0f} %"  # noqa: E731
             print(f"{name} | {s['label']} | neighbour {fmt(row['neighbour'])} | head {fmt(row['head'])} | "
