@@ -117,7 +117,7 @@ def evaluation_rows(scenes, store: ImageStore, *, pretrain=None, layers: Sequenc
 
 
 def has_depth(scenes) -> bool:
-    """Whether every scene's database frames have depth files (the PnP row needs them; frames without simply
+    """Whether every scene has database frames with depth files (the PnP row needs them; frames without simply
     give PnP nothing to match)."""
     return all(any(f.depth_path is not None for f in sc.train) for sc in scenes.values())
 

@@ -3,6 +3,7 @@ nearest-neighbour search, and the int8 encoder on a trained model's scene."""
 
 from __future__ import annotations
 
+import itertools
 import tempfile
 
 import jax
@@ -247,7 +248,7 @@ def pnp_latency(workdir: str, data: str | None = None, queries: int = 20) -> dic
             continue
         loc = Localizer(model, build_database(model, sc.train, progress=False, geometry_intrinsics=sc.intrinsics))
         imgs = [load_color(f.color_path) for f in sc.test[:queries]]
-        it = iter(range(10**9))
+        it = itertools.count()
 
         def one(refine):  # a different query each repeat: PnP's time depends on the image
             return loc(imgs[next(it) % len(imgs)], refine=refine).t

@@ -84,7 +84,7 @@ def main(argv=None) -> None:
             img = load_color(path)
             kw = {} if args.method == "nnnet" else {"head_step": args.head_step, "gate": args.gate, "top_k": args.top_k}
             if len(dbs) == 1:
-                p = localize(img, dbs[0], method=args.method, **kw, **({"refine": args.refine} if args.refine else {}))
+                p = localize(img, dbs[0], method=args.method, refine=args.refine, **kw)
             else:  # the members set up once (localize keeps only the last database's set-up)
                 members = members or [Localizer(db.model, db) for db in dbs]
                 p = localize_ensemble(img, members, **kw)

@@ -68,9 +68,10 @@ def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose",
         loc = Localizer(model, db)
 
         def run(chunk, frames):  # each query's own camera where the capture has one per image
-            full, cams = [load_color(f.color_path) for f in frames], [f.intrinsics for f in frames]
-            full, cams = (x + x[-1:] * (len(chunk) - len(x)) for x in (full, cams))  # padding rows repeat the last
-            return loc(chunk, refine=refine, refine_images=full, refine_intrinsics=cams, **kw)
+            pad = [None] * (len(chunk) - len(frames))  # the batch's padding rows: not refined (discarded)
+            full = [load_color(f.color_path) for f in frames] + pad
+            return loc(chunk, refine=refine, refine_images=full, refine_intrinsics=[f.intrinsics for f in frames] + pad,
+                       **kw)
 
         return run
 

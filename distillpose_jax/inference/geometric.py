@@ -99,8 +99,8 @@ def lift(uv: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, pose: np.nda
     as the frustum overlap does). Returns (mask of keypoints kept, points (M', 3))."""
     h, w = depth.shape
     k = intrinsics.scaled(w, h)
-    px = np.clip(np.round(uv).astype(int), 0, [w - 1, h - 1]) if len(uv) else np.zeros((0, 2), int)
-    d = depth[px[:, 1], px[:, 0]] if len(uv) else np.zeros(0, np.float32)
+    px = np.clip(np.round(uv).astype(int), 0, [w - 1, h - 1])
+    d = depth[px[:, 1], px[:, 0]]
     ok = d > 0
     x_cam = np.stack([(uv[ok, 0] - k.cx) / k.fx * d[ok], (uv[ok, 1] - k.cy) / k.fy * d[ok], d[ok]], 1)
     return ok, (x_cam @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
@@ -168,9 +168,9 @@ def solve_pnp(uv_q: np.ndarray, desc_q, desc_db: np.ndarray, points_db: np.ndarr
 
 def refine(images, candidates: np.ndarray, t: np.ndarray, q: np.ndarray, index: GeometryIndex,
            intrinsics=None, min_inliers: int = DEFAULT_MIN_INLIERS):
-    """For each query image (a stack (B, H, W, 3) or a list of B images of any size) and its candidate database
-    entries (B, k): PnP against each, the most inliers wins; where it has at least ``min_inliers``, (t, q) is
-    replaced. ``intrinsics``: the queries' camera (one ``Intrinsics``, or one per query, None = the database's
+    """For each query image (a stack (B, H, W, 3) or a list of B images of any size; None: a row not to refine,
+    e.g. a batch's padding) and its candidate database entries (B, k): PnP against each, the most inliers wins;
+    where it has at least ``min_inliers``, (t, q) is replaced. ``intrinsics``: the queries' camera (one ``Intrinsics``, or one per query, None = the database's
     scene camera), scaled to each image's size. Returns (t, q, inliers (B,))."""
     t, q = np.array(t, np.float64), np.array(q, np.float64)
     inliers = np.zeros(len(t), np.int64)
@@ -178,6 +178,8 @@ def refine(images, candidates: np.ndarray, t: np.ndarray, q: np.ndarray, index: 
     if len(per_query) != len(t):
         raise LocalizeError(f"{len(per_query)} query intrinsics for {len(t)} queries")
     for i, img in enumerate(images):
+        if img is None:
+            continue
         h, w = np.shape(img)[:2]
         cam = (per_query[i] or index.intrinsics).scaled(w, h)
         uv, desc = keypoints(img)

@@ -156,3 +156,17 @@ def test_refine_uses_each_querys_own_camera(monkeypatch):
     assert np.linalg.norm(t_hat[1] - t) > 0.05
     with pytest.raises(LocalizeError, match="1 query intrinsics for 2 queries"):
         geometric.refine(images, np.array([[0], [0]]), head_t, head_q, index_of(world, desc), intrinsics=[None])
+
+
+def test_refine_leaves_rows_without_an_image_to_the_head(monkeypatch):
+    """A None image (a batch's padding row) is not refined: the head's pose, 0 inliers, no keypoints computed."""
+    rng = np.random.default_rng(7)
+    _, _, world, uv, desc = correspondences(rng)
+    calls = []
+    monkeypatch.setattr(geometric, "keypoints", lambda img: calls.append(1) or (uv, desc))
+    head_t, head_q = np.ones((2, 3), np.float32), np.tile(np.array([1.0, 0, 0, 0], np.float32), (2, 1))
+    t, q, n = geometric.refine([np.zeros((480, 640, 3), np.uint8), None], np.array([[0], [0]]), head_t, head_q,
+                               index_of(world, desc))
+    assert len(calls) == 1 and n[1] == 0 and n[0] == len(world)
+    np.testing.assert_array_equal(t[1], head_t[1])
+    np.testing.assert_array_equal(q[1], head_q[1])
