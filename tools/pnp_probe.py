@@ -30,6 +30,7 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import cv2
 import jax.numpy as jnp
@@ -38,6 +39,7 @@ import scipy.stats
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from distillpose_jax import atomic  # noqa: E402
 from distillpose_jax.cli.common import scenes_for  # noqa: E402
 from distillpose_jax.geometry import compose_pose  # noqa: E402
 from distillpose_jax.data.images import network_images  # noqa: E402
@@ -147,9 +149,9 @@ def main(argv=None) -> None:
             print(f"{name} | {s['label']} | neighbour {fmt(row['neighbour'])} | head {fmt(row['head'])} | "
                   f"pnp {fmt(row['pnp'])} | used {100 * row['used']:.0f} % | thumbnail {fmt(row['thumbnail'])} | "
                   f"{row['seconds']} s", flush=True)
-            if args.json:
-                with open(args.json, "a") as fh:
-                    fh.write(json.dumps(row) + "\n")
+            if args.json:  # one line appended per row, the file replaced whole (atomic.write_text)
+                before = Path(args.json).read_text() if Path(args.json).is_file() else ""
+                atomic.write_text(args.json, before + json.dumps(row) + "\n")
 
 
 if __name__ == "__main__":
