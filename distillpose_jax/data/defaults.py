@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 import sys
 from pathlib import Path
 
@@ -32,20 +33,52 @@ def synthetic_key(cfg: SyntheticConfig) -> str:
 
 
 def ensure_synthetic(cfg: SyntheticConfig = SyntheticConfig(), verbose: bool = True) -> Path:
-    """Path of the synthetic dataset for ``cfg``, generating it on first use."""
+    """Path of the synthetic dataset for ``cfg``, generating it on first use.
+
+    Several processes may ask at once (the hosts of a multi-host run, parallel test workers): each generates
+    into its own ``.partial-HOST-PID`` folder and the first to finish renames it into place; the others find
+    the finished folder and drop their copy (the generation is deterministic, so the copies are equal).
+    """
     out = cache_root() / synthetic_key(cfg)
     if (out / COMPLETE_MARKER).is_file():
         if verbose:
             print(f"synthetic scenes: {out} (cached; $DISTILLPOSE_CACHE sets the folder)", file=sys.stderr)
         return out
-    if out.exists():
-        shutil.rmtree(out)  # a previous generation was interrupted
-    tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    if out.exists() and not (out / COMPLETE_MARKER).is_file():  # an older version's interrupted generation
+        shutil.rmtree(out, ignore_errors=True)
+    _remove_dead_partials(out)
+    tmp = out.with_name(f"{out.name}.partial-{socket.gethostname()}-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
     if verbose:
         print(f"generating the synthetic default dataset into {out} (once; $DISTILLPOSE_CACHE sets the folder)")
-    generate_dataset(tmp, cfg, verbose=verbose)
-    atomic.write_text(tmp / COMPLETE_MARKER, "ok\n")
-    tmp.rename(out)
+    try:
+        generate_dataset(tmp, cfg, verbose=verbose)
+        atomic.write_text(tmp / COMPLETE_MARKER, "ok\n")
+        try:
+            tmp.rename(out)
+        except OSError:
+            if not (out / COMPLETE_MARKER).is_file():  # not another process's finished copy: a real failure
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def _remove_dead_partials(out: Path) -> None:
+    """Remove the ``.partial-HOST-PID`` folders this host's interrupted generations left (their process is
+    gone); another host's, or a running process's, are left alone."""
+    prefix = f"{out.name}.partial-{socket.gethostname()}-"
+    for d in out.parent.glob(prefix + "*") if out.parent.is_dir() else ():
+        pid = d.name[len(prefix):]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True

@@ -73,13 +73,9 @@ def _params(workdir: Path):
 
 
 def test_two_processes_train_resume_and_match_one_process_with_two_devices(tmp_path):
+    # An empty data cache: both processes generate the synthetic scenes at once, as two hosts' first run does
+    # (each into its own partial folder; the first rename wins).
     cache = tmp_path / "cache"
-    # the reference: one process, two simulated devices (the same two-device mesh)
-    one = tmp_path / "one"
-    r = subprocess.run(_train_cmd(one) + ["--quiet"], env=_env(cache, XLA_FLAGS="--xla_force_host_platform_device_count=2"),
-                       capture_output=True, text=True, timeout=TIMEOUT_S)
-    assert r.returncode == 0, r.stderr[-3000:]
-
     two, logs = tmp_path / "two", tmp_path / "logs"
     logs.mkdir()
     procs = _launch_pair(two, cache, logs)
@@ -93,6 +89,13 @@ def test_two_processes_train_resume_and_match_one_process_with_two_devices(tmp_p
     assert first and first[-1] < STEPS, f"no checkpoint before the kill, or it finished already: {first}\n{_tail(logs)}"
 
     _wait(_launch_pair(two, cache, logs), logs)  # the same command again on both: resumes
+    assert list(cache.glob("synthetic-*")) and not list(cache.glob("*.partial-*"))  # one copy, no partial left
+
+    # the reference: one process, two simulated devices (the same two-device mesh)
+    one = tmp_path / "one"
+    r = subprocess.run(_train_cmd(one) + ["--quiet"], env=_env(cache, XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+                       capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert r.returncode == 0, r.stderr[-3000:]
     text0 = (logs / "p0.log").read_text(errors="replace")
     assert f"resuming {two} from step {first[-1]}" in text0
     # progress and lines from process 0 only; the done line once

@@ -76,3 +76,44 @@ def test_overlap_consecutive_high_opposite_low(tiny_synthetic):
     opposite = f.pose.copy()
     opposite[:3, :3] = f.pose[:3, :3] @ np.diag([-1.0, 1.0, -1.0])  # same centre, turned 180 deg about its y axis
     assert float(geometry.frustum_overlap(load_depth(f.depth_path), f.pose, opposite, K, size, 2)) < 0.05
+
+
+_TINY = SyntheticConfig(num_scenes=1, sequences_per_scene=2, n_train=1, frames_per_sequence=2, width=40, height=30, seed=7)
+
+
+def test_cache_generation_loses_a_race_to_another_process_without_harm(tmp_path, monkeypatch):
+    """Another process (a second host, a parallel worker) renames its copy into place while this one generates:
+    this one keeps the finished folder, drops its own copy, and leaves no partial folder behind."""
+    from distillpose_jax.data import defaults
+
+    monkeypatch.setenv("DISTILLPOSE_CACHE", str(tmp_path))
+    out = tmp_path / defaults.synthetic_key(_TINY)
+    real = defaults.generate_dataset
+
+    def generate_while_another_finishes(root, cfg, verbose=True):
+        real(root, cfg, verbose=False, workers=1)
+        real(out, cfg, verbose=False, workers=1)  # the other process's copy, complete, renamed into place
+        (out / defaults.COMPLETE_MARKER).write_text("ok\n")
+
+    monkeypatch.setattr(defaults, "generate_dataset", generate_while_another_finishes)
+    assert defaults.ensure_synthetic(_TINY, verbose=False) == out
+    assert (out / defaults.COMPLETE_MARKER).is_file() and len(load_dataset(out)["synth00"].train) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == [out.name]
+
+
+def test_cache_generation_removes_only_dead_partials(tmp_path, monkeypatch):
+    import os
+    import socket
+
+    from distillpose_jax.data import defaults
+
+    monkeypatch.setenv("DISTILLPOSE_CACHE", str(tmp_path))
+    key, host = defaults.synthetic_key(_TINY), socket.gethostname()
+    dead, live, other = (tmp_path / f"{key}.partial-{h}-{pid}" for h, pid in
+                         ((host, 2 ** 22 + 1), (host, os.getppid()), ("another-host", 2 ** 22 + 1)))
+    for d in (dead, live, other):
+        (d / "synth00").mkdir(parents=True)
+    out = defaults.ensure_synthetic(_TINY, verbose=False)
+    assert (out / defaults.COMPLETE_MARKER).is_file()
+    assert not dead.exists() and live.is_dir() and other.is_dir()
+
