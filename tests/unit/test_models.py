@@ -1,3 +1,5 @@
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -55,8 +57,9 @@ def test_stem_spatial_sizes_match_torchvision():
 def test_layerwise_and_distilled_outputs():
     x, y = images(2, 32, 1), images(2, 32, 2)
     m = LayerwiseModel()
-    v = jax.jit(m.init)(jax.random.key(0), x, y)  # jitted: ResNet34's init op by op takes longer than compiling it
-    out, upd = m.apply(v, x, y, train=True, mutable=["batch_stats"])
+    # jitted: ResNet34 op by op compiles each of its ops for each shape, which takes longer than one program
+    v = jax.jit(m.init)(jax.random.key(0), x, y)
+    out, upd = jax.jit(functools.partial(m.apply, train=True, mutable=["batch_stats"]))(v, x, y)
     assert len(out["poses"]) == 4
     for t, q in out["poses"]:
         chex.assert_shape([t, q], [(2, 3), (2, 4)])
@@ -65,13 +68,13 @@ def test_layerwise_and_distilled_outputs():
     assert not np.allclose(upd["batch_stats"]["encoder"]["bn1"]["mean"], v["batch_stats"]["encoder"]["bn1"]["mean"])
 
     d = DistilledModel(aux="PF")
-    dv = distill_variables(v, d.init(jax.random.key(1), x, y))
+    dv = distill_variables(v, jax.jit(d.init)(jax.random.key(1), x, y))
     np.testing.assert_array_equal(dv["params"]["P1"]["hidden"]["kernel"], v["params"]["P1"]["hidden"]["kernel"])
     assert "PF" in dv["params"] and "layer2_0" not in dv["params"]["encoder"]
-    dout = d.apply(dv, x, y)
+    dout = jax.jit(d.apply)(dv, x, y)
     chex.assert_shape(dout["aux"], (2, 2))
     # The distilled model computes exactly the layerwise model's stage-1 path in eval mode.
-    full = m.apply(v, x, y)
+    full = jax.jit(m.apply)(v, x, y)
     np.testing.assert_allclose(dout["features_q"], full["features_q"][0], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(dout["pose"][0], full["poses"][0][0], rtol=1e-5, atol=1e-5)
 
