@@ -22,7 +22,8 @@ def get_config():
                             hard_min_overlap=0.01, hard_max_overlap=0.3, stride=4),
         pretrain=OptimConfig(optimizer="adam", lr=1e-3, batch_size=4, steps=24),
         finetune=OptimConfig(optimizer="sgd", lr=1e-3, batch_size=4, steps=8),
-        # checkpoints at steps 12 and 24: each holds the full ResNet34 and its Adam moments (150 MB), and saving
-        # every 3 steps took 40 % of a tiny pretraining; tests that need another cadence set run.checkpoint_every
-        run=RunConfig(log_every=2, checkpoint_every=12, keep_checkpoints=2, eval_pairs=8),
+        # one checkpoint, at the end (step 24): each holds the full ResNet34 and its Adam moments (150 MB, about
+        # 2.5 s to write here), and saving every 3 steps took 40 % of a tiny pretraining; tests that need another
+        # cadence set run.checkpoint_every
+        run=RunConfig(log_every=2, checkpoint_every=24, keep_checkpoints=2, eval_pairs=8),
     )
