@@ -44,7 +44,7 @@ def ensure_synthetic(cfg: SyntheticConfig = SyntheticConfig(), verbose: bool = T
         if verbose:
             print(f"synthetic scenes: {out} (cached; $DISTILLPOSE_CACHE sets the folder)", file=sys.stderr)
         return out
-    if out.exists() and not (out / COMPLETE_MARKER).is_file():  # an older version's interrupted generation
+    if out.exists() and not (out / COMPLETE_MARKER).is_file():  # no marker: not a finished generation
         shutil.rmtree(out, ignore_errors=True)
     _remove_dead_partials(out)
     tmp = out.with_name(f"{out.name}.partial-{socket.gethostname()}-{os.getpid()}")
