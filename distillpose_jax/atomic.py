@@ -18,6 +18,8 @@ import errno
 import json
 import os
 import secrets
+import shutil
+import socket
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -57,6 +59,33 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     except BaseException:
         _remove(tmp)
         raise
+
+
+def partial_dir(out: Path) -> Path:
+    """This process's folder beside ``out`` to build a whole folder (or a file set) in before renaming it into
+    place: ``OUT.partial-HOST-PID``. Several processes may build the same ``out`` at once (the hosts of a
+    multi-host run, parallel workers on one cache); each has its own, the first rename wins."""
+    return out.with_name(f"{out.name}.partial-{socket.gethostname()}-{os.getpid()}")
+
+
+def remove_dead_partials(out: Path) -> None:
+    """Remove the ``partial_dir`` folders of ``out`` that this host's interrupted builds left (their process is
+    gone); another host's, or a running process's, are left alone."""
+    prefix = f"{out.name}.partial-{socket.gethostname()}-"
+    for d in out.parent.glob(prefix + "*") if out.parent.is_dir() else ():
+        pid = d.name[len(prefix):]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def _remove(tmp: Path) -> None:

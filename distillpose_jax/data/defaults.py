@@ -13,7 +13,6 @@ import hashlib
 import json
 import os
 import shutil
-import socket
 import sys
 from pathlib import Path
 
@@ -46,8 +45,8 @@ def ensure_synthetic(cfg: SyntheticConfig = SyntheticConfig(), verbose: bool = T
         return out
     if out.exists() and not (out / COMPLETE_MARKER).is_file():  # no marker: not a finished generation
         shutil.rmtree(out, ignore_errors=True)
-    _remove_dead_partials(out)
-    tmp = out.with_name(f"{out.name}.partial-{socket.gethostname()}-{os.getpid()}")
+    atomic.remove_dead_partials(out)
+    tmp = atomic.partial_dir(out)
     shutil.rmtree(tmp, ignore_errors=True)
     if verbose:
         print(f"generating the synthetic default dataset into {out} (once; $DISTILLPOSE_CACHE sets the folder)")
@@ -62,23 +61,3 @@ def ensure_synthetic(cfg: SyntheticConfig = SyntheticConfig(), verbose: bool = T
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return out
-
-
-def _remove_dead_partials(out: Path) -> None:
-    """Remove the ``.partial-HOST-PID`` folders this host's interrupted generations left (their process is
-    gone); another host's, or a running process's, are left alone."""
-    prefix = f"{out.name}.partial-{socket.gethostname()}-"
-    for d in out.parent.glob(prefix + "*") if out.parent.is_dir() else ():
-        pid = d.name[len(prefix):]
-        if pid.isdigit() and not _alive(int(pid)):
-            shutil.rmtree(d, ignore_errors=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        return True
-    return True

@@ -7,6 +7,7 @@ has no import cycle.
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -93,15 +94,22 @@ def cached_encoder_file(model) -> Path:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     m, v, layer = model.model, model.variables, model.layer
-    # Written under its final name in a side folder, then moved: a large model's external weights file is
-    # referenced by name from the .onnx, so it must never be renamed.
-    tmp_dir = path.parent / (path.stem + ".partial")
+    # Written under its final name in this process's side folder, then moved: a large model's external weights
+    # file is referenced by name from the .onnx, so it must never be renamed. Two processes exporting the same
+    # model at once each write their own folder; one that finds the file finished drops its copy (both are
+    # exports of the same weights, so a weights file replaced by the other's is the same data).
+    atomic.remove_dead_partials(path)
+    tmp_dir = atomic.partial_dir(path)
     tmp = tmp_dir / path.name
-    tmp_dir.mkdir(parents=True, exist_ok=True)
-    to_onnx(lambda x: m.apply(v, x, layer, method=type(m).embed_at), [("B", model.image_size, model.image_size, 3)],
-            return_mode="file", output_path=str(tmp), input_names=["images"], output_names=["descriptor"])
-    clean_onnx(tmp)
-    for f in sorted(tmp_dir.iterdir(), key=lambda f: f.name == path.name):  # the .onnx itself last
-        f.rename(path.parent / f.name)
-    tmp_dir.rmdir()
+    shutil.rmtree(tmp_dir, ignore_errors=True)
+    tmp_dir.mkdir(parents=True)
+    try:
+        to_onnx(lambda x: m.apply(v, x, layer, method=type(m).embed_at), [("B", model.image_size, model.image_size, 3)],
+                return_mode="file", output_path=str(tmp), input_names=["images"], output_names=["descriptor"])
+        clean_onnx(tmp)
+        if not path.is_file():
+            for f in sorted(tmp_dir.iterdir(), key=lambda f: f.name == path.name):  # the .onnx itself last
+                f.rename(path.parent / f.name)
+    finally:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
     return path
