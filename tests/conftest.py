@@ -1,3 +1,4 @@
+import fcntl
 import os
 import shutil
 import tempfile
@@ -61,33 +62,54 @@ def tiny_synthetic(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def tiny_cfg(tmp_path_factory):
-    """configs/tiny.py with the synthetic data cached in a temporary folder."""
+def shared_tmp(tmp_path_factory, worker_id):
+    """A folder the session's pytest-xdist workers share (this process's own without xdist): the tiny runs
+    below are built once for the whole session, not once per worker."""
+    base = tmp_path_factory.getbasetemp()
+    return base if worker_id == "master" else base.parent
+
+
+def build_once(path: Path, build) -> Path:
+    """``build(path)`` unless another worker of this session did: under an exclusive ``flock`` on
+    ``path.lock``, so a second worker waits for the first one's run and reuses it. A run cut short (no
+    ``.built`` marker) is removed and built again. The tests read the result; one that writes copies it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(f"{path}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        marker = path.parent / f"{path.name}.built"
+        if not marker.is_file():
+            shutil.rmtree(path, ignore_errors=True)
+            build(path)
+            marker.touch()
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_cfg(shared_tmp):
+    """configs/tiny.py with the synthetic data cached in a temporary folder (one for all workers: the cache is
+    safe for several processes at once, data/defaults.ensure_synthetic)."""
     from distillpose_jax.config import load_config
 
-    os.environ["DISTILLPOSE_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    os.environ["DISTILLPOSE_CACHE"] = str(shared_tmp / "cache")
     return load_config("tiny")
 
 
 @pytest.fixture(scope="session")
-def pretrained(tiny_cfg, tmp_path_factory):
-    """A tiny pretrain workdir (one epoch of configs/tiny.py)."""
+def pretrained(tiny_cfg, shared_tmp):
+    """A tiny pretrain workdir (one epoch of configs/tiny.py), shared by the session's workers."""
     from distillpose_jax.train import run_pretrain
 
-    wd = tmp_path_factory.mktemp("runs") / "pretrain"
-    run_pretrain(tiny_cfg, wd, progress=False)
-    return wd
+    return build_once(shared_tmp / "runs" / "pretrain", lambda wd: run_pretrain(tiny_cfg, wd, progress=False))
 
 
 @pytest.fixture(scope="session")
 def finetuned(tiny_cfg, pretrained):
-    """A tiny 'L1 (PL+PA+H)' workdir fine-tuned from ``pretrained``."""
+    """A tiny 'L1 (PL+PA+H)' workdir fine-tuned from ``pretrained``, shared by the session's workers."""
     from distillpose_jax.config import apply_overrides
     from distillpose_jax.train import run_finetune
 
-    wd = pretrained.parent / "finetune-PL+PA+H"
-    run_finetune(apply_overrides(tiny_cfg, ["aux.name=PA", "aux.homoscedastic=true"]), wd, pretrained, progress=False)
-    return wd
+    cfg = apply_overrides(tiny_cfg, ["aux.name=PA", "aux.homoscedastic=true"])
+    return build_once(pretrained.parent / "finetune-PL+PA+H", lambda wd: run_finetune(cfg, wd, pretrained, progress=False))
 
 
 # The longest tests first (from `pytest --durations`, docs/benchmarks.md "Test suite"), so that with two xdist

@@ -1,5 +1,6 @@
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -117,18 +118,20 @@ def test_nan_stops_with_the_step_and_keeps_the_last_checkpoint(tiny_cfg, tmp_pat
 
 
 def test_workdir_refuses_another_stage_or_config(tiny_cfg, pretrained, tmp_path):
+    wd = tmp_path / "pretrain"  # a copy: the session's pretraining is read by other tests at the same time
+    shutil.copytree(pretrained, wd)
     # A workdir of another stage, or trained with another config, is refused.
     with pytest.raises(checkpoint.WorkdirError, match="stage='pretrain'"):
-        run_finetune(apply_overrides(tiny_cfg, ["aux.name=PA"]), pretrained, pretrained, progress=False)
+        run_finetune(apply_overrides(tiny_cfg, ["aux.name=PA"]), wd, pretrained, progress=False)
     with pytest.raises(checkpoint.WorkdirError, match=r"different config \(pretrain.lr: 0.001 -> 0.5\)"):
-        run_pretrain(apply_overrides(tiny_cfg, ["pretrain.lr=0.5"]), pretrained, progress=False)
+        run_pretrain(apply_overrides(tiny_cfg, ["pretrain.lr=0.5"]), wd, progress=False)
     # Settings pretraining never reads do not make its workdir incompatible.
-    lines = (pretrained / "metrics.jsonl").read_text()
-    out = run_pretrain(apply_overrides(tiny_cfg, ["camnet.medium_min_rotation_deg=7", "finetune.lr=0.3"]), pretrained,
+    lines = (wd / "metrics.jsonl").read_text()
+    out = run_pretrain(apply_overrides(tiny_cfg, ["camnet.medium_min_rotation_deg=7", "finetune.lr=0.3"]), wd,
                        progress=False)
     assert out["step"] == 24 and set(out["val"]) >= {"P1_t", "P4_r"}
     # the finished run started again logs nothing: no second validation line, no second events file
-    assert (pretrained / "metrics.jsonl").read_text() == lines and len(list((pretrained / "tb").iterdir())) == 1
+    assert (wd / "metrics.jsonl").read_text() == lines and len(list((wd / "tb").iterdir())) == 1
 
 
 def test_cli_rejects_bad_combinations(tmp_path):
@@ -144,7 +147,6 @@ def test_cli_rejects_bad_combinations(tmp_path):
 def test_a_depth_free_scene_fine_tunes(pretrained, tiny_cfg, tiny_synthetic, tmp_path, capsys):
     """No depth at all: CamNet quadruplets and the validation pairs come from poses with the assumed depth,
     so fine-tuning (the stage that refused such a scene before) runs to its last step."""
-    import shutil
 
     data = tmp_path / "data"
     shutil.copytree(tiny_synthetic, data)
