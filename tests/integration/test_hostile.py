@@ -16,7 +16,7 @@ from distillpose_jax import build_database, load_model
 from distillpose_jax.checkpoint import restore_raw
 from distillpose_jax.config import apply_overrides
 from distillpose_jax.inference import LocalizeError
-from distillpose_jax.train import run_pretrain
+from distillpose_jax.train import run_finetune, run_pretrain
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow
@@ -131,10 +131,17 @@ def test_localize_keeps_good_images_and_refuses_colliding_pose_files(finetuned, 
     one_error_line(r, "2 --workdir but 1 --db: give one database per workdir, in the same order")
 
 
-def test_damaged_latest_checkpoint_falls_back_with_a_warning(tiny_cfg, tmp_path):
-    overrides = ["pretrain.steps=12", "run.checkpoint_every=4", "run.keep_checkpoints=3", "run.eval_every=6"]
+# The loop's mechanics (checkpoints, resume, stop requests, a removed workdir) are the stages' shared Trainer;
+# the tests below fine-tune from the session's pretraining, whose distilled state is 1 % of a pretraining's
+# (ResNet34 and its Adam moments: 150 MB, about 2.5 s a save here). Pretraining's own resume is
+# tests/integration/test_train.py::test_resume_equals_uninterrupted.
+FINETUNE = ["aux.name=PA", "aux.homoscedastic=true"]  # the session fixture's variant: its programs are cached
+
+
+def test_damaged_latest_checkpoint_falls_back_with_a_warning(tiny_cfg, pretrained, tmp_path):
+    overrides = [*FINETUNE, "finetune.steps=12", "run.checkpoint_every=4", "run.keep_checkpoints=3", "run.eval_every=6"]
     cfg = apply_overrides(tiny_cfg, overrides)
-    run_pretrain(cfg, tmp_path / "wd", progress=False)
+    run_finetune(cfg, tmp_path / "wd", pretrained, progress=False)
     steps = sorted(int(p.name) for p in (tmp_path / "wd" / "checkpoints").iterdir() if p.name.isdigit())
     assert steps == [4, 8, 12]
     for f in (tmp_path / "wd" / "checkpoints" / "12" / "state").rglob("*"):  # a bit flip in every data file
@@ -143,7 +150,7 @@ def test_damaged_latest_checkpoint_falls_back_with_a_warning(tiny_cfg, tmp_path)
             b[len(b) // 2] ^= 0x01
             f.write_bytes(bytes(b))
     shutil.rmtree(tmp_path / "wd" / "checkpoints" / "8" / "state")  # and the one before deleted
-    r = cli(["train", "--stage", "pretrain", "--config", "tiny", "--workdir", "wd", "--quiet",
+    r = cli(["train", "--stage", "finetune", "--from", str(pretrained), "--config", "tiny", "--workdir", "wd", "--quiet",
              *(a for o in overrides for a in ("--set", o))], tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     warnings = [line for line in r.stderr.splitlines() if line.startswith("warning:")]
@@ -153,9 +160,10 @@ def test_damaged_latest_checkpoint_falls_back_with_a_warning(tiny_cfg, tmp_path)
     assert meta["step"] == 12 and all(np.all(np.isfinite(x)) for x in __import__("jax").tree_util.tree_leaves(raw["params"]))
 
 
-def test_sigterm_checkpoints_and_a_second_run_is_locked_out(tiny_cfg, tmp_path):
-    args = [sys.executable, str(ROOT / "bin" / "train"), "--stage", "pretrain", "--config", "tiny", "--workdir", "wd",
-            "--quiet", "--set", "pretrain.steps=100000", "--set", "run.checkpoint_every=100000"]
+def test_sigterm_checkpoints_and_a_second_run_is_locked_out(tiny_cfg, pretrained, tmp_path):
+    args = [sys.executable, str(ROOT / "bin" / "train"), "--stage", "finetune", "--from", str(pretrained), "--config", "tiny",
+            "--workdir", "wd", "--quiet", "--set", "finetune.steps=100000", "--set", "run.checkpoint_every=100000",
+            *(a for o in FINETUNE for a in ("--set", o))]
     p = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 300
@@ -172,14 +180,15 @@ def test_sigterm_checkpoints_and_a_second_run_is_locked_out(tiny_cfg, tmp_path):
     assert steps and max(steps) > 0  # the interrupted step was checkpointed although checkpoint_every is huge
 
 
-def test_a_swallowed_sigterm_still_stops_training_with_a_checkpoint(tiny_cfg, tmp_path):
+def test_a_swallowed_sigterm_still_stops_training_with_a_checkpoint(tiny_cfg, pretrained, tmp_path):
     """The stop request outlives a KeyboardInterrupt lost in an ignored callback: the loop raises it itself."""
     from distillpose_jax import interrupt
 
     interrupt.request_stop()  # as the SIGTERM handler does, without its raise reaching the loop
     try:
         with pytest.raises(KeyboardInterrupt):
-            run_pretrain(apply_overrides(tiny_cfg, ["pretrain.steps=100000"]), tmp_path / "wd", progress=False)
+            run_finetune(apply_overrides(tiny_cfg, [*FINETUNE, "finetune.steps=100000"]), tmp_path / "wd", pretrained,
+                         progress=False)
     finally:
         interrupt.clear()
     steps = [int(d.name) for d in (tmp_path / "wd" / "checkpoints").iterdir() if d.name.isdigit()]
@@ -218,9 +227,10 @@ def test_a_file_size_limit_keeps_the_previous_database_and_names_it(finetuned, t
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".db.npz")) == []
 
 
-def test_a_workdir_deleted_while_training_stops_with_one_line(tiny_cfg, tmp_path):
-    args = [sys.executable, str(ROOT / "bin" / "train"), "--stage", "pretrain", "--config", "tiny", "--workdir", "wd",
-            "--quiet", "--set", "pretrain.steps=100000", "--set", "run.checkpoint_every=100000", "--set", "run.log_every=2"]
+def test_a_workdir_deleted_while_training_stops_with_one_line(tiny_cfg, pretrained, tmp_path):
+    args = [sys.executable, str(ROOT / "bin" / "train"), "--stage", "finetune", "--from", str(pretrained), "--config", "tiny",
+            "--workdir", "wd", "--quiet", "--set", "finetune.steps=100000", "--set", "run.checkpoint_every=100000",
+            "--set", "run.log_every=2", *(a for o in FINETUNE for a in ("--set", o))]
     p = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 300

@@ -95,11 +95,13 @@ def test_resume_equals_uninterrupted(tiny_cfg, tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_nan_stops_with_the_step_and_keeps_the_last_checkpoint(tiny_cfg, tmp_path, monkeypatch):
+def test_nan_stops_with_the_step_and_keeps_the_last_checkpoint(tiny_cfg, pretrained, tmp_path, monkeypatch):
+    # fine-tuning: the check is the stages' shared Trainer's, and a distilled checkpoint is 1 % of a pretraining's
     from distillpose_jax.data import pipeline
 
-    cfg = apply_overrides(tiny_cfg, ["run.log_every=1", "run.checkpoint_every=2", "run.eval_every=1000"])  # no mid-run validation batches
-    original = pipeline.PairSource.batch
+    cfg = apply_overrides(tiny_cfg, ["aux.name=PA", "aux.homoscedastic=true", "run.log_every=1", "run.checkpoint_every=2",
+                                     "run.eval_every=1000"])  # no mid-run validation batches
+    original = pipeline.QuadSource.batch
     calls = {"n": 0}
 
     def poisoned(self, indices, epoch):
@@ -109,9 +111,9 @@ def test_nan_stops_with_the_step_and_keeps_the_last_checkpoint(tiny_cfg, tmp_pat
             b["t"] = b["t"] * np.nan
         return b
 
-    monkeypatch.setattr(pipeline.PairSource, "batch", poisoned)
+    monkeypatch.setattr(pipeline.QuadSource, "batch", poisoned)
     with pytest.raises(TrainingDivergedError, match=r"by step 5: .*the last good checkpoint \(step 4\) is intact"):
-        run_pretrain(cfg, tmp_path / "nan", progress=False)
+        run_finetune(cfg, tmp_path / "nan", pretrained, progress=False)
     raw, meta = checkpoint.restore_raw(tmp_path / "nan")
     assert meta["step"] == 4
     assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(raw["params"]))

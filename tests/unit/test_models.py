@@ -57,8 +57,10 @@ def test_stem_spatial_sizes_match_torchvision():
 def test_layerwise_and_distilled_outputs():
     x, y = images(2, 32, 1), images(2, 32, 2)
     m = LayerwiseModel()
-    # jitted: ResNet34 op by op compiles each of its ops for each shape, which takes longer than one program
-    v = jax.jit(m.init)(jax.random.key(0), x, y)
+    # jitted: ResNet34 op by op compiles each of its ops for each shape, which takes longer than one program;
+    # on one pair, as test_steps.py's init: the same program, compiled once for both (the variables' shapes do not
+    # depend on the batch)
+    v = jax.jit(m.init)(jax.random.key(0), x[:1], y[:1])
     out, upd = jax.jit(functools.partial(m.apply, train=True, mutable=["batch_stats"]))(v, x, y)
     assert len(out["poses"]) == 4
     for t, q in out["poses"]:

@@ -50,7 +50,7 @@ def test_loss_decreases_on_a_fixed_batch():
                                 tx=steps.make_optimizer(OptimConfig(lr=1e-3)))
     step = jax.jit(lambda s, b: steps.pretrain_step(s, b, model=model, beta=1.0, augment_cfg=None))
     losses = []
-    for _ in range(30):
+    for _ in range(20):  # the loss is under half its start by step 12 (seen: 17.8 -> 8.1; 5.8 at step 20)
         state, m = step(state, batch)
         losses.append(float(m["loss"]))
     assert losses[-1] < 0.5 * losses[0], losses
