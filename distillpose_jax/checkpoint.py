@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -344,14 +345,26 @@ def save_variables(workdir: str | Path, variables: dict, cfg: Config, source: st
 
 def layerwise_model(cfg: Config, precision: str = "float32") -> LayerwiseModel:
     """The pretraining model; ``precision`` (an ``OptimConfig.precision``) is its encoder's compute dtype."""
-    return LayerwiseModel(head_hidden=(cfg.model.head_hidden,) * 4, dtype=jnp.dtype(precision))
+    return _module(LayerwiseModel, head_hidden=(cfg.model.head_hidden,) * 4, dtype=jnp.dtype(precision))
 
 
 def distilled_model(cfg: Config, precision: str = "float32") -> DistilledModel:
     """Stage 1 + P1, plus the auxiliary head when ``cfg.aux.name`` is a loss with one (PA, PF)."""
     head = cfg.aux.name if cfg.aux.name and get_aux(cfg.aux.name).head_outputs else None
-    return DistilledModel(head_hidden=cfg.model.head_hidden, aux=head, aux_hidden=cfg.model.aux_hidden,
-                          dtype=jnp.dtype(precision))
+    return _module(DistilledModel, head_hidden=cfg.model.head_hidden, aux=head, aux_hidden=cfg.model.aux_hidden,
+                   dtype=jnp.dtype(precision))
+
+
+def _module(cls, **settings):
+    """One (immutable) module per class and settings: a ``TrainState`` holds ``model.apply``, and bound methods
+    compare by their module's identity, so equal settings must give the same module for two runs of one
+    configuration to share their jitted steps (``train.trainer``)."""
+    return _module_once(cls, tuple(sorted(settings.items())))
+
+
+@functools.lru_cache(maxsize=64)
+def _module_once(cls, settings):
+    return cls(**dict(settings))
 
 
 def find_latest_pretrain(root: str | Path = "runs") -> Path:

@@ -9,7 +9,6 @@ workdir described in ``distillpose_jax.checkpoint`` and skips finished work.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import sys
 from pathlib import Path
@@ -189,8 +188,8 @@ def _pretrain(cfg: Config, workdir: Path, progress: bool, stop_after: int | None
         workdir=workdir, cfg=cfg, opt_cfg=cfg.pretrain, info=info,
         sampler=EpochSampler(len(source), cfg.pretrain.batch_size, cfg.run.seed), source=source, val_source=val,
         init_state_fn=init_state, init_key=jax.random.key(cfg.run.seed), items="pairs",
-        step_fn=functools.partial(steps.pretrain_step, model=model, beta=cfg.loss.beta, augment_cfg=aug),
-        eval_fn=functools.partial(steps.pretrain_eval_step, model=model), progress=progress)
+        step_fn=steps.bind(steps.pretrain_step, model=model, beta=cfg.loss.beta, augment_cfg=aug),
+        eval_fn=steps.bind(steps.pretrain_eval_step, model=model), progress=progress)
     return trainer.run(stop_after)
 
 
@@ -245,14 +244,14 @@ def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress:
                                   "aux": jnp.asarray(cfg.loss.init_log_var_aux, jnp.float32)}
         return steps.TrainState.create(apply_fn=model.apply, params=params, tx=tx, batch_stats=v["batch_stats"])
 
-    step = functools.partial(steps.finetune_step, model=model, aux=aux, homoscedastic=has_lv, beta=cfg.loss.beta,
+    step = steps.bind(steps.finetune_step, model=model, aux=aux, homoscedastic=has_lv, beta=cfg.loss.beta,
                              margin=cfg.loss.margin, aux_weight=cfg.loss.aux_weight, augment_cfg=aug,
                              freeze_batchnorm=cfg.finetune.freeze_batchnorm)
     trainer = Trainer(
         workdir=workdir, cfg=cfg, opt_cfg=cfg.finetune, info=info,
         sampler=EpochSampler(len(source), cfg.finetune.batch_size, cfg.run.seed), source=source, val_source=val,
         init_state_fn=init_state, init_key=jax.random.key(0), items="quadruplets", step_fn=step,
-        eval_fn=functools.partial(steps.distilled_eval_step, model=model), progress=progress)
+        eval_fn=steps.bind(steps.distilled_eval_step, model=model), progress=progress)
     return trainer.run(stop_after)
 
 

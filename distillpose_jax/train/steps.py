@@ -1,4 +1,4 @@
-"""Pure train and eval steps: ``(state, batch) -> (state, metrics)``; static settings bound with partial.
+"""Pure train and eval steps: ``(state, batch) -> (state, metrics)``; static settings bound with ``bind``.
 
 Batches (see ``data.pipeline``):
 * pairs: ``img_db, img_q`` (B, S, S, 3) uint8, ``t`` (B, 3), ``q`` (B, 4), ``seed`` (B,), ``mask`` (B,)
@@ -12,7 +12,9 @@ weight decay, and are reported in the metrics.
 
 from __future__ import annotations
 
-from typing import Any
+import dataclasses
+import functools
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -29,9 +31,36 @@ class TrainState(train_state.TrainState):
     batch_stats: Any = None
 
 
+@dataclasses.dataclass(frozen=True)
+class Bound:
+    """A step with its static settings, equal (and hashing equal) to another with the same step and settings:
+    unlike a ``functools.partial``, a second run of the same configuration in one process then finds its
+    jitted step already traced and compiled (``Trainer``)."""
+
+    fn: Callable
+    settings: tuple[tuple[str, Any], ...]
+
+    def __call__(self, *args):
+        return self.fn(*args, **dict(self.settings))
+
+
+def bind(fn: Callable, **settings) -> Bound:
+    """``fn`` with keyword ``settings`` bound; each must be hashable (modules, configs, numbers, strings), as
+    ``jax.jit`` hashes the function it compiles."""
+    for name, value in settings.items():
+        try:
+            hash(value)
+        except TypeError:
+            raise TypeError(f"{getattr(fn, '__name__', fn)}: setting {name!r} is not hashable "
+                            f"({type(value).__name__}); pass arrays in the batch or the state") from None
+    return Bound(fn, tuple(sorted(settings.items())))
+
+
+@functools.lru_cache(maxsize=64)
 def make_optimizer(opt_cfg, has_log_vars: bool = False) -> optax.GradientTransformation:
     """Adam or SGD (with momentum), optional warm-up and cosine decay, clipping, and decoupled weight decay (not on
-    the log-variances)."""
+    the log-variances). One object per setting (the transformation is pure): the optimizer is part of a
+    ``TrainState``'s structure, so runs of one configuration share their jitted steps."""
     lr = opt_cfg.lr
     if opt_cfg.schedule == "cosine":
         lr = optax.warmup_cosine_decay_schedule(0.0, opt_cfg.lr, max(opt_cfg.warmup_steps, 1), max(opt_cfg.steps, 2),

@@ -7,6 +7,7 @@ run ends with exactly the parameters of an uninterrupted one.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import sys
@@ -43,6 +44,17 @@ def _median_report(errs: list[dict]) -> dict:
     return {k: float(np.median(v[m])) for k, v in cat.items()}
 
 
+@functools.lru_cache(maxsize=16)
+def _jitted(fn, rep, data, step: bool):
+    """The jitted step (state in and out replicated, donated) or eval step of ``fn`` on this mesh: one per
+    ``steps.bind`` setting and mesh for the life of the process, so a second run of the same configuration
+    (a study's seeds, a resumed run) reuses its traced, compiled programs (another callable: one per object)."""
+    # ``rep`` for the whole state: a sharding given for a pytree prefix applies to every leaf under it
+    if step:
+        return jax.jit(fn, in_shardings=(rep, data), out_shardings=(rep, rep), donate_argnums=0)
+    return jax.jit(fn, in_shardings=(rep, data), out_shardings=rep)
+
+
 class Trainer:
     """Shared loop for both stages."""
 
@@ -66,9 +78,8 @@ class Trainer:
         self.abstract_state = jax.tree_util.tree_map(
             lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, self.state_sharding)
         self._init = jax.jit(init_state_fn)
-        self.step_fn = jax.jit(step_fn, in_shardings=(self.state_sharding, data), out_shardings=(self.state_sharding, rep),
-                               donate_argnums=0)
-        self.eval_fn = jax.jit(eval_fn, in_shardings=(self.state_sharding, data), out_shardings=rep)
+        self.step_fn = _jitted(step_fn, rep, data, step=True)
+        self.eval_fn = _jitted(eval_fn, rep, data, step=False)
         self.acc_fn = jax.jit(steps.sum_metrics)
 
     # ---------------------------------------------------------------- helpers

@@ -183,3 +183,35 @@ def test_weight_decay_is_decoupled_and_skips_the_log_variances(optimizer):
     step = g / (np.abs(g) + 1e-8) if optimizer == "adam" else g
     np.testing.assert_allclose(np.asarray(upd["model"]["w"]), -lr * (step + wd * w), rtol=1e-5, atol=1e-6)
     assert float(upd["log_vars"]["pose"]) == 0.0
+
+
+def test_equal_settings_share_one_jitted_step_and_others_do_not():
+    """A second run of one configuration in a process (a study's seeds, a resumed run) reuses the traced, compiled
+    step: equal settings bind equal steps, the same optimizer and the same module (a TrainState holds
+    ``model.apply``, whose equality is its module's identity)."""
+    from distillpose_jax import parallel
+    from distillpose_jax.checkpoint import distilled_model, layerwise_model
+    from distillpose_jax.config import apply_overrides, load_config
+    from distillpose_jax.train import trainer
+
+    cfg = load_config("tiny")
+    assert layerwise_model(cfg) is layerwise_model(cfg) and layerwise_model(cfg, "bfloat16") is not layerwise_model(cfg)
+    assert distilled_model(cfg) is not distilled_model(apply_overrides(cfg, ["aux.name=PA"]))
+    assert steps.make_optimizer(cfg.pretrain) is steps.make_optimizer(cfg.pretrain)
+    traces = []
+
+    def step(state, batch, *, k):
+        traces.append(k)
+        return state + 1, {"x": jnp.sum(batch["x"]) * k}
+
+    mesh = parallel.make_mesh()
+    rep, data = parallel.replicated(mesh), parallel.batch_sharded(mesh)
+    first, again, other = (trainer._jitted(steps.bind(step, k=k), rep, data, step=True) for k in (2.0, 2.0, 3.0))
+    assert first is again and first is not other
+    batch = {"x": np.ones((4,), np.float32)}
+    for fn in (first, again, first):
+        s, m = fn(jnp.zeros(()), batch)
+    other(jnp.zeros(()), batch)
+    assert traces == [2.0, 3.0] and float(s) == 1.0 and float(m["x"]) == 8.0
+    with pytest.raises(TypeError, match="step: setting 'k' is not hashable \\(ndarray\\); pass arrays in the batch or"):
+        steps.bind(step, k=np.ones(1))
