@@ -62,7 +62,7 @@ def test_reproduce_reduced_end_to_end(tmp_path):
     ensemble; a rerun resumes."""
     cmd = [str(ROOT / "bin" / "reproduce"), "--config", "tiny", "--out", "rep", "--variants", "PA+H",
            "--set", "data.holdout_fraction=0.2", "--set", "run.pretrain_seeds=2", "--set", "run.ensemble=true",
-           "--set", "pretrain.steps=8"]  # what is checked is the study's plumbing, not what 24 steps learn
+           "--set", "pretrain.steps=4"]  # what is checked is the study's plumbing, not what 24 steps learn
     r = run(cmd, tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     doc = json.loads((tmp_path / "rep" / "results.json").read_text())

@@ -81,13 +81,14 @@ def test_distill_stage_is_a_loadable_workdir(pretrained, tiny_cfg, tmp_path):
 
 
 def test_resume_equals_uninterrupted(tiny_cfg, tmp_path):
-    # half a pass (12 of 24 steps per pass): the resume lands mid-epoch, as the point is
-    cfg = apply_overrides(tiny_cfg, ["pretrain.steps=12", "run.checkpoint_every=1000", "run.eval_every=6"])
+    # a third of a pass (8 of 24 steps per pass): the resume lands mid-epoch, as the point is, and between
+    # two validations
+    cfg = apply_overrides(tiny_cfg, ["pretrain.steps=8", "run.checkpoint_every=1000", "run.eval_every=4"])
     full = run_pretrain(cfg, tmp_path / "a", progress=False)
-    part = run_pretrain(cfg, tmp_path / "b", progress=False, stop_after=5)  # stopped after 5 steps
-    assert part["interrupted"] and part["step"] == 5
+    part = run_pretrain(cfg, tmp_path / "b", progress=False, stop_after=3)  # stopped after 3 steps
+    assert part["interrupted"] and part["step"] == 3
     resumed = run_pretrain(cfg, tmp_path / "b", progress=False)
-    assert resumed["step"] == full["step"] == 12
+    assert resumed["step"] == full["step"] == 8
     chex_equal = jax.tree_util.tree_map(lambda a, b: np.array_equal(np.asarray(a), np.asarray(b)),
                                         full["state"].params, resumed["state"].params)
     assert all(jax.tree_util.tree_leaves(chex_equal))
