@@ -245,8 +245,8 @@ def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress:
         return steps.TrainState.create(apply_fn=model.apply, params=params, tx=tx, batch_stats=v["batch_stats"])
 
     step = steps.bind(steps.finetune_step, model=model, aux=aux, homoscedastic=has_lv, beta=cfg.loss.beta,
-                             margin=cfg.loss.margin, aux_weight=cfg.loss.aux_weight, augment_cfg=aug,
-                             freeze_batchnorm=cfg.finetune.freeze_batchnorm)
+                      margin=cfg.loss.margin, aux_weight=cfg.loss.aux_weight, augment_cfg=aug,
+                      freeze_batchnorm=cfg.finetune.freeze_batchnorm)
     trainer = Trainer(
         workdir=workdir, cfg=cfg, opt_cfg=cfg.finetune, info=info,
         sampler=EpochSampler(len(source), cfg.finetune.batch_size, cfg.run.seed), source=source, val_source=val,
