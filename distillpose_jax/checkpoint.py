@@ -355,16 +355,12 @@ def distilled_model(cfg: Config, precision: str = "float32") -> DistilledModel:
                    dtype=jnp.dtype(precision))
 
 
+@functools.lru_cache(maxsize=64)
 def _module(cls, **settings):
     """One (immutable) module per class and settings: a ``TrainState`` holds ``model.apply``, and bound methods
     compare by their module's identity, so equal settings must give the same module for two runs of one
     configuration to share their jitted steps (``train.trainer``)."""
-    return _module_once(cls, tuple(sorted(settings.items())))
-
-
-@functools.lru_cache(maxsize=64)
-def _module_once(cls, settings):
-    return cls(**dict(settings))
+    return cls(**settings)
 
 
 def find_latest_pretrain(root: str | Path = "runs") -> Path:
