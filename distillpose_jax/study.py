@@ -116,12 +116,6 @@ def evaluation_rows(scenes, store: ImageStore, *, pretrain=None, layers: Sequenc
     return rows
 
 
-def has_depth(scenes) -> bool:
-    """Whether every scene has database frames with depth files (the PnP row needs them; frames without simply
-    give PnP nothing to match)."""
-    return all(any(f.depth_path is not None for f in sc.train) for sc in scenes.values())
-
-
 def evaluation_sources(scenes, rows: Sequence[tuple[str, Callable]], workdirs: Sequence[str | Path]) -> dict:
     """What an evaluation's results come from, recorded in its ``results.json``: the data's fingerprint, the
     rows' labels (workdirs and extra-row settings) and each workdir's newest checkpoint (step and weights
@@ -168,7 +162,7 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
     n_seeds = cfg.run.pretrain_seeds
     seeds = f" x {n_seeds} seeds" if n_seeds > 1 else ""
     per_variant = n_seeds if cfg.run.ensemble else 1
-    pnp = bool(cfg.localize.refine) and has_depth(scenes)
+    pnp = bool(cfg.localize.refine)
     n_rows = 5 + len(variants) * (2 if cfg.run.ensemble else 1) + 1 + (3 + pnp) * (EXTRA_ROWS_FOR in variants)
     print(f"plan: pretraining {cfg.pretrain.steps} steps{seeds}, then {len(variants) * per_variant} fine-tuning run(s) "
           f"of {cfg.finetune.steps} steps each, then {n_rows} evaluated rows; every stage prints its ETA once it is "
@@ -188,7 +182,7 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
             ensembles[run_name(vcfg)] = [str(m) for m in members]
     store = ImageStore(scenes, cfg.data.image_size, progress=False)  # the training's image cache, shared by every row
     # Extra rows, not the paper's method, for the design card's variant: half a head step, the confidence gate
-    # the top-k fusion and PnP on the database's depth (where the scenes have depth).
+    # the top-k fusion and PnP on the database's 3-D points (depth, or triangulated where there is none).
     loc = cfg.localize
     extras = [(wd, kw) for wd, v in zip(ft_dirs, variants) if v == EXTRA_ROWS_FOR
               for kw in ({"head_step": loc.head_step}, {"gate": loc.gate}, {"top_k": loc.top_k})

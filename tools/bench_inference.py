@@ -233,12 +233,15 @@ def checkpoint_restore(repeats: int = 5) -> dict:
 
 
 def pnp_latency(workdir: str, data: str | None = None, queries: int = 20) -> dict:
-    """``localize(..., refine='pnp')`` against the paper's ``localize`` on a trained model's own scene (full-resolution
-    colour queries, a database with geometry): per-query latency of both, their ratio, and what the refinement
-    spends on the query's ORB keypoints alone (``geometric.keypoints``), side by side in one process."""
+    """``localize(..., refine='pnp')`` against the encoder alone and the paper's ``localize`` on a scene of
+    full-resolution colour frames (``data``; default the workdir's own), side by side in one process: per-query
+    latency of each, their ratios, what the refinement spends on the query's ORB keypoints alone
+    (``geometric.keypoints``), and the database's geometry build per frame (keypoints, points, vocabulary)."""
+    import time
+
     from distillpose_jax.cli.common import scenes_for
     from distillpose_jax.data.sevenscenes import load_color
-    from distillpose_jax.inference import Localizer, build_database, geometric, load_model
+    from distillpose_jax.inference import Localizer, build_database, geometric, load_model, preprocess
 
     model = load_model(workdir)
     _, scenes, _ = scenes_for(workdir, data)
@@ -246,17 +249,27 @@ def pnp_latency(workdir: str, data: str | None = None, queries: int = 20) -> dic
     for name, sc in scenes.items():
         if not sc.test:
             continue
-        loc = Localizer(model, build_database(model, sc.train, progress=False, geometry_intrinsics=sc.intrinsics))
+        plain_db = build_database(model, sc.train, progress=False)
+        start = time.perf_counter()
+        geo = geometric.build_geometry(sc.train, sc.color_camera, sc.intrinsics, use_depth=not sc.sparse_depth,
+                                       progress=False)
+        build = (time.perf_counter() - start) / len(sc.train)
+        plain_db.geometry = geo
+        loc = Localizer(model, plain_db)
         imgs = [load_color(f.color_path) for f in sc.test[:queries]]
+        small = [preprocess(im[None], model.image_size) for im in imgs]
         it = itertools.count()
 
         def one(refine):  # a different query each repeat: PnP's time depends on the image
             return loc(imgs[next(it) % len(imgs)], refine=refine).t
 
+        encoder = median_time(lambda: np.asarray(model.embed(small[next(it) % len(small)])), repeats=len(imgs))
         plain = median_time(lambda: one(None), repeats=len(imgs))
         refined = median_time(lambda: one("pnp"), repeats=len(imgs))
         orb = median_time(lambda: geometric.keypoints(imgs[next(it) % len(imgs)]), repeats=len(imgs))
         out[name] = {"queries": len(imgs), "image": list(imgs[0].shape[:2]), "database_frames": len(sc.train),
-                     "localize_ms": 1000 * plain, "localize_pnp_ms": 1000 * refined,
-                     "pnp_over_localize": refined / plain, "query_orb_ms": 1000 * orb}
+                     "points": geo.point_kind, "encoder_ms": 1000 * encoder, "localize_ms": 1000 * plain,
+                     "localize_pnp_ms": 1000 * refined, "pnp_over_encoder": refined / encoder,
+                     "pnp_over_localize": refined / plain, "query_orb_ms": 1000 * orb,
+                     "geometry_build_ms_per_frame": 1000 * build}
     return out

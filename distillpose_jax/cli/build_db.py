@@ -21,8 +21,8 @@ def main(argv=None) -> None:
     ap.add_argument("--encoder", default="jax", help="jax (default), onnx (ONNX Runtime float32), or an exported "
                     "encoder file such as EXPORT/encoder.int8.onnx (the database of an int8 deployment)")
     ap.add_argument("--geometry", action="store_true",
-                    help="also keep every frame's ORB keypoints with depth, for bin/localize --refine pnp "
-                         "(frames without depth get none)")
+                    help="also keep every frame's ORB keypoints, a bag of words and 3-D points (lifted with depth, "
+                         "triangulated from the poses where a frame has none), for bin/localize --refine pnp")
     args = ap.parse_args(argv)
     check_output_file(args.out, "--out")
     _, scenes, _ = scenes_for(args.workdir, args.data, args.scene)  # first line: which data
@@ -31,11 +31,11 @@ def main(argv=None) -> None:
     model = load_model(args.workdir, args.layer)
     sc = scenes[args.scene]
     db = build_database(model, sc.frames(args.split), scene=args.scene, batch_size=args.batch_size,
-                        encoder=args.encoder, geometry_intrinsics=sc.intrinsics if args.geometry else None)
+                        encoder=args.encoder, geometry=sc if args.geometry else None)
     db.save(args.out)
-    geo = "" if db.geometry is None else (f", geometry: {len(db.geometry.descriptors)} keypoints, "
-                                          f"{int(db.geometry.valid.sum())} with depth")
-    print(f"wrote {args.out}: {len(db)} frames, {db.descriptors.shape[1]}-d descriptors, model {db.fingerprint}{geo}")
+    print(f"wrote {args.out}: {len(db)} frames, {db.descriptors.shape[1]}-d descriptors, model {db.fingerprint}")
+    if db.geometry is not None:
+        print(db.geometry.report())
 
 
 cli = command(main)

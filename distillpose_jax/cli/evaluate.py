@@ -9,6 +9,7 @@ from distillpose_jax.cli.common import check_output_file, command, scenes_for
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.inference import LocalizeError
+from distillpose_jax.inference.geometric import PnPSettings
 from distillpose_jax.study import evaluation_rows, evaluation_sources
 
 
@@ -37,9 +38,18 @@ def main(argv=None) -> None:
                     help="extra row per --finetune workdir: '<row>, top-K fusion' applies the head to the K nearest "
                          "database frames and averages the K poses (not the paper's method)")
     ap.add_argument("--refine", choices=["pnp"],
-                    help="extra row per --finetune workdir: '<row>, PnP on database depth': ORB matches against the 3 "
-                         "nearest database frames' depth, then PnP; the head's pose where it finds under 30 inliers "
-                         "(a change of method, not the paper's)")
+                    help="extra row per --finetune workdir: '<row>, PnP on database depth' (or 'on triangulated points' "
+                         "where the frames have no depth): ORB matches against the frames a bag of words retrieves, "
+                         "PnP, again against the frames nearest that pose; the head's pose where under the minimum "
+                         "inliers (a change of method, not the paper's)")
+    default = PnPSettings()
+    ap.add_argument("--pnp-retrieval", choices=["bow", "descriptor"], default=default.retrieval,
+                    help=f"the PnP row's retrieval: the database's bag of words, or the model's nearest (default {default.retrieval})")
+    ap.add_argument("--pnp-candidates", type=int, default=default.candidates, metavar="K",
+                    help=f"database frames matched at once (default {default.candidates})")
+    ap.add_argument("--pnp-one-pass", action="store_true", help="no second pass against the frames nearest the first pose")
+    ap.add_argument("--pnp-min-inliers", type=int, default=default.min_inliers, metavar="N",
+                    help=f"under N inliers the head's pose is kept (default {default.min_inliers})")
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
@@ -54,8 +64,10 @@ def main(argv=None) -> None:
             raise LocalizeError(f"{name} must be in [0, 1], got {value}")
     if args.top_k is not None and args.top_k < 1:
         raise LocalizeError(f"--top-k must be >= 1, got {args.top_k}")
+    pnp = PnPSettings(args.pnp_retrieval, args.pnp_candidates, not args.pnp_one_pass, args.pnp_min_inliers).check()
     extras = [kw for kw, v in (({"head_step": args.head_step}, args.head_step), ({"gate": args.gate}, args.gate),
-                               ({"top_k": args.top_k}, args.top_k), ({"refine": args.refine}, args.refine))
+                               ({"top_k": args.top_k}, args.top_k),
+                               ({"refine": args.refine} | ({"refine_settings": pnp} if pnp != default else {}), args.refine))
               if v is not None]
     store = ImageStore(scenes, cfg.data.image_size)  # decoded once, shared by every row
     rows = evaluation_rows(scenes, store, pretrain=args.pretrain, layers=[int(x) for x in args.layer.split(",") if x],

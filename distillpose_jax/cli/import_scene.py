@@ -20,8 +20,9 @@ def main(argv=None) -> None:
     ap.add_argument("--max-difference", type=float, default=0.02, help="TUM: timestamp tolerance in seconds")
     ap.add_argument("--intrinsics", help="TUM: fx,fy,cx,cy (default: the benchmark's 525,525,319.5,239.5)")
     ap.add_argument("--images", help="COLMAP: the image folder (default: MODEL/../../images)")
-    ap.add_argument("--scale", type=float, default=1.0,
-                    help="COLMAP and nerfstudio: metres per unit of the capture's translations (default 1)")
+    ap.add_argument("--scale", type=float,
+                    help="COLMAP and nerfstudio: metres per unit of the capture's translations (default: unknown, "
+                         "and errors are reported in the capture's own units)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):

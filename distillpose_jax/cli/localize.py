@@ -4,7 +4,8 @@
 (``inference.localize_ensemble``): the members' poses averaged; each JSON entry then lists every member's
 neighbour. Every entry carries ``confidence`` in [0, 1] (``inference.confidence``; for an ensemble the members'
 mean). ``--refine pnp`` (one model, a database built with ``bin/build-db --geometry``) adds ``inliers``: the PnP
-inliers of the pose, 0 where the head's pose was kept (``inference.geometric``).
+inliers of the pose, 0 where the head's pose was kept (``inference.geometric``); each query is solved with its
+own camera (``--intrinsics``, or its ``STEM.intrinsics.json``), and an image of another aspect is refused.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 
 from distillpose_jax import atomic
 from distillpose_jax.cli.common import check_output_file, command
-from distillpose_jax.data.sevenscenes import DatasetError, load_color
+from distillpose_jax.data.sevenscenes import DatasetError, load_color, read_intrinsics_file
 from distillpose_jax.inference import (
     Database,
     Localizer,
@@ -44,8 +45,13 @@ def main(argv=None) -> None:
                     help="apply the head to the K nearest database frames and average the K poses (the 'top-K fusion' "
                          "variant, not the paper's method; default 1)")
     ap.add_argument("--refine", choices=["pnp"],
-                    help="PnP on the database's depth (a database built with bin/build-db --geometry): ORB matches "
-                         "against the 3 nearest frames; the head's pose where under 30 inliers; 'inliers' in the JSON")
+                    help="PnP on the database's 3-D points (a database built with bin/build-db --geometry): ORB matches "
+                         "against the frames its bag of words retrieves, then against those nearest that pose; the "
+                         "head's pose where under the minimum inliers; 'inliers' in the JSON")
+    ap.add_argument("--intrinsics", metavar="JSON",
+                    help="with --refine pnp: the queries' camera (fx, fy, cx, cy, width, height), scaled to each image; "
+                         "default: an image's own STEM.intrinsics.json beside it where there is one, else the "
+                         "database's colour camera")
     ap.add_argument("--json", help="write all poses to this JSON file")
     ap.add_argument("--pose-dir", help="write one 7-Scenes-style NAME.pose.txt (4x4 camera-to-world) per image here")
     ap.add_argument("images", nargs="+")
@@ -62,6 +68,9 @@ def main(argv=None) -> None:
                             "NN-Net's filtering")
     if len(args.workdir) != len(args.db):
         raise LocalizeError(f"{len(args.workdir)} --workdir but {len(args.db)} --db: give one database per workdir, in the same order")
+    if args.intrinsics and not args.refine:
+        raise LocalizeError("--intrinsics is the queries' camera for --refine pnp; without --refine it is not used")
+    given = read_intrinsics_file(args.intrinsics) if args.intrinsics else None
     if len(args.workdir) > 1 and args.refine:
         raise LocalizeError("--refine localizes with one model and its database, not an ensemble")
     if len(args.workdir) > 1 and args.method != "distillpose":
@@ -78,13 +87,19 @@ def main(argv=None) -> None:
             pose_names[name] = path
     layer = args.layer or (4 if args.method == "nnnet" else None)
     dbs = [Database.load(d, load_model(w, layer)) for w, d in zip(args.workdir, args.db)]
+    if args.refine:  # the database's own problem, said once, before any image
+        if dbs[0].geometry is None:
+            raise LocalizeError(f"{args.db[0]}: --refine pnp needs a database built with bin/build-db --geometry")
+        if dbs[0].geometry.point_kind == "none":
+            raise LocalizeError(f"{args.db[0]}: {dbs[0].geometry.report()}")
     results, failed, members = [], 0, None
     for path in args.images:
         try:
             img = load_color(path)
             kw = {} if args.method == "nnnet" else {"head_step": args.head_step, "gate": args.gate, "top_k": args.top_k}
             if len(dbs) == 1:
-                p = localize(img, dbs[0], method=args.method, refine=args.refine, **kw)
+                cam = (given or own_intrinsics(path)) if args.refine else None
+                p = localize(img, dbs[0], method=args.method, refine=args.refine, refine_intrinsics=cam, **kw)
             else:  # the members set up once (localize keeps only the last database's set-up)
                 members = members or [Localizer(db.model, db) for db in dbs]
                 p = localize_ensemble(img, members, **kw)
@@ -111,6 +126,18 @@ def main(argv=None) -> None:
     if failed:
         raise LocalizeError(f"{failed} of {len(args.images)} images could not be localized (see above); "
                             "the others' poses were written")
+
+
+def own_intrinsics(image_path: str):
+    """The image's own camera: ``STEM.intrinsics.json`` beside ``STEM.color.png`` (a capture's per-frame camera),
+    else None (the database's)."""
+    name = str(image_path)
+    for ext in (".color.png", ".color.jpg"):
+        if name.endswith(ext):
+            own = Path(name[: -len(ext)] + ".intrinsics.json")
+            return read_intrinsics_file(own) if own.is_file() else None
+    own = Path(image_path).with_suffix(".intrinsics.json")
+    return read_intrinsics_file(own) if own.is_file() else None
 
 
 def pose_file_name(image_path: str) -> str:

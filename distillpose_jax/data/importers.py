@@ -172,7 +172,8 @@ def decodable(frames: list, skipped: list, where: Path) -> list:
     return kept
 
 
-def _write_scene(out: Path, frames: list, cameras: dict, test_every: int, sparse_depth: bool = False) -> dict:
+def _write_scene(out: Path, frames: list, cameras: dict, test_every: int, sparse_depth: bool = False,
+                 units: str = "m") -> dict:
     """``frames``: (colour path, pose, depth in mm or None, camera key), their colour images ``decodable``;
     ``cameras``: key -> (pinhole Intrinsics after undistortion, Undistorter or None). The most common camera is
     the scene's (``intrinsics.json``); a frame with another one gets its own ``frame-XXXXXX.intrinsics.json``."""
@@ -196,8 +197,8 @@ def _write_scene(out: Path, frames: list, cameras: dict, test_every: int, sparse
             _write_frame(d, i, color, pose, depth, undistort, own)
     atomic.write_text(out / "TrainSplit.txt", "sequence1\n")
     atomic.write_text(out / "TestSplit.txt", "sequence2\n")
-    write_intrinsics(out, scene_intr, sparse_depth)
-    return {"train": len(seqs["seq-01"]), "test": len(seqs["seq-02"]), "cameras": len(counts),
+    write_intrinsics(out, scene_intr, sparse_depth, units)
+    return {"units": units, "train": len(seqs["seq-01"]), "test": len(seqs["seq-02"]), "cameras": len(counts),
             "frames_with_own_camera": own_cameras}
 
 
@@ -265,14 +266,17 @@ DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 CAMERA_MODELS = ("OPENCV", "OPENCV_FISHEYE")
 
 
-def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, scale: float = 1.0) -> dict:
+def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, scale: float | None = None) -> dict:
     """A nerfstudio dataset (``transforms.json`` + images) -> ``out`` in the 7-Scenes layout; returns the report.
 
     ``camera_model`` OPENCV (``k1 k2 p1 p2 [k3]``) or OPENCV_FISHEYE (``k1..k4``) with non-zero coefficients:
     the images (and depth) are undistorted into pinhole images by OpenCV and the new intrinsics written.
     ``scale``: metres per unit of the capture's translations (a capture from SfM has an arbitrary scale); depth
-    is already in metres through ``depth_unit_scale_factor`` and is not rescaled.
+    is already in metres through ``depth_unit_scale_factor`` and is not rescaled. Without ``scale`` and without
+    depth the scene's unit is unknown ("units" in its intrinsics.json: errors are reported in its own units).
     """
+    known_scale = scale is not None
+    scale = 1.0 if scale is None else scale
     if not (np.isfinite(scale) and scale > 0):
         raise DatasetError(f"--scale must be a positive number of metres per unit, got {scale}")
     src, out = Path(src), Path(out)
@@ -349,7 +353,8 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, sc
     if not frames:
         raise DatasetError(f"{tf}: no frame could be imported; skipped: {skipped[:3]}")
     frames = decodable(frames, skipped, tf)
-    counts = _write_scene(out, frames, cameras, test_every)
+    metric = known_scale or any(d is not None for _, _, d, _ in frames)
+    counts = _write_scene(out, frames, cameras, test_every, units="m" if metric else "units")
     distorted = [(model, co, pinhole) for (_, model, co), (pinhole, und) in cameras.items() if und is not None]
     note = "".join(f"; {model} distortion ({', '.join(f'{c}={v:g}' for c, v in co)}) removed by OpenCV: pinhole "
                    f"fx={p.fx:.2f} fy={p.fy:.2f} cx={p.cx:.2f} cy={p.cy:.2f}" for model, co, p in distorted[:3])
@@ -361,7 +366,8 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, sc
     has_depth = any(d is not None for _, _, d, _ in frames)
     convention = ("camera-to-world OpenGL axes -> OpenCV (c2w @ diag(1, -1, -1, 1))"
                   + ("; depth to millimetres" if has_depth else "; no depth")
-                  + (f"; translations x {scale:g} m per unit" if scale != 1.0 else "") + note)
+                  + (f"; translations x {scale:g} m per unit" if known_scale else
+                     "" if metric else "; scale unknown (no --scale, no depth): errors in the capture's units") + note)
     return {"format": "nerfstudio", "frames": len(frames), **counts, "skipped": skipped, "convention": convention}
 
 
@@ -416,7 +422,7 @@ COLMAP_PINHOLE = {"PINHOLE": lambda p: (p[0], p[1], p[2], p[3]), "SIMPLE_PINHOLE
 
 
 def import_colmap(src: str | Path, out: str | Path, test_every: int = 10, images: str | Path | None = None,
-                  scale: float = 1.0) -> dict:
+                  scale: float | None = None) -> dict:
     """A COLMAP sparse model folder -> ``out`` in the 7-Scenes layout with sparse depth; returns the report.
 
     ``images``: the image folder the model's image names are relative to (default: ``src/../../images``,
@@ -431,6 +437,8 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int = 10, images
     if len(found) < 3:
         missing = sorted({"cameras", "images", "points3D"} - set(found))
         raise DatasetError(f"{src}: {', '.join(m + '.bin/.txt' for m in missing)} not found (a COLMAP sparse model)")
+    known_scale = scale is not None  # an SfM model's scale is arbitrary unless the user gives it
+    scale = 1.0 if scale is None else scale
     if not (np.isfinite(scale) and scale > 0):
         raise DatasetError(f"--scale must be a positive number of metres per model unit, got {scale}")
     try:
@@ -480,9 +488,11 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int = 10, images
     if not frames:
         raise DatasetError(f"{src}: no registered image; skipped: {skipped[:3]}")
     frames = decodable(frames, skipped, src)
-    counts = _write_scene(out, frames, cameras, test_every, sparse_depth=True)
+    counts = _write_scene(out, frames, cameras, test_every, sparse_depth=True, units="m" if known_scale else "units")
     return {"format": "colmap", "frames": len(frames), **counts, "skipped": skipped,
-            "convention": f"COLMAP world-to-camera inverted to camera-to-world, times scale {scale:g} m per unit; "
+            "convention": "COLMAP world-to-camera inverted to camera-to-world"
+                          + (f", times scale {scale:g} m per unit; " if known_scale else
+                             " (scale unknown without --scale: errors in the model's units); ") +
                           "cx, cy - 0.5 (COLMAP pixel centres at +0.5); sparse depth from the observed 3D points "
                           f"(median {int(np.median(n_obs))} per frame)"
                           + (f"; {counts['cameras']} cameras: {counts['frames_with_own_camera']} frames carry their "

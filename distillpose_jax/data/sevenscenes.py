@@ -7,10 +7,12 @@ Layout (per scene folder)::
     scene/seq-XX/frame-XXXXXX.color.png   RGB (or .color.jpg, as a capture's JPEGs are imported)
     scene/seq-XX/frame-XXXXXX.depth.png   uint16 millimetres, 0 and 65535 invalid
     scene/seq-XX/frame-XXXXXX.pose.txt    4x4 camera-to-world, metres
-    scene/intrinsics.json             optional: {"fx","fy","cx","cy","width","height"[, "depth": "sparse"]}
+    scene/intrinsics.json             optional: {"fx","fy","cx","cy","width","height"[, "depth": "sparse"][, "color": {...}]}
     scene/seq-XX/frame-XXXXXX.intrinsics.json   optional, per frame: the same fields (one camera per image,
                                       as COLMAP and nerfstudio captures have); overrides the scene's for that frame
 
+``"color"`` (the same six fields) is the colour camera where it is not the depth camera's (a depth map not
+registered to its colour image, as in 7-Scenes); without it the two are one camera, as an importer writes them.
 ``"depth": "sparse"`` marks depth maps that hold values only at a few pixels (the observed 3D points of a
 COLMAP model, written by ``bin/import-scene --from colmap``); mining then pools each sampling cell instead
 of reading one pixel of it.
@@ -70,6 +72,12 @@ class Intrinsics:
 
 # The 7-Scenes depth camera: fx = fy = 585, cx = 320, cy = 240 at 640x480 (the one place these numbers live).
 SEVEN_SCENES_INTRINSICS = Intrinsics(585.0, 585.0, 320.0, 240.0, 640, 480)
+# The 7-Scenes colour camera, which 7-Scenes does not ship (its colour and depth images are not registered): the
+# Kinect's usual 525 px, chosen on fold a of the development recording among 525 / 540 / 555 / 585 px by the share of
+# queries PnP puts within 10 cm / 10 deg (93 / 92 / 91 / 81 %, docs/results.md, "The colour camera"). Used where
+# colour pixels are rays (the geometric path: lifting, triangulation, the query's PnP); the frustum overlap and
+# everything trained reads depth with the depth camera.
+SEVEN_SCENES_COLOR_INTRINSICS = Intrinsics(525.0, 525.0, 320.0, 240.0, 640, 480)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,6 +110,13 @@ class Scene:
     train: list[Frame]
     test: list[Frame]
     sparse_depth: bool = False  # depth only at the observed points of a sparse model (intrinsics.json "depth")
+    # The colour camera where it is not ``intrinsics`` (the depth camera): 7-Scenes' 525 px, or intrinsics.json "color".
+    color_intrinsics: Intrinsics | None = None
+    # The poses' unit: "m", or "units" where the capture's scale is unknown (intrinsics.json "units": an SfM model
+    # imported without --scale); errors are then reported in the capture's own units, never as metres.
+    units: str = "m"
+    # No intrinsics.json: the 7-Scenes layout with its own cameras (the paper's figures apply to its scenes).
+    seven_scenes_layout: bool = True
 
     def frames(self, split: str) -> list[Frame]:
         if split not in SPLIT_FILES:
@@ -114,6 +129,12 @@ class Scene:
     def frame_intrinsics(self, frame: Frame) -> Intrinsics:
         """The frame's own camera where it has one, else the scene's."""
         return frame.intrinsics or self.intrinsics
+
+    @property
+    def color_camera(self) -> Intrinsics:
+        """The scene's colour camera: where colour pixels are rays (a frame's own camera, where it has one, is
+        both its colour and its depth camera)."""
+        return self.color_intrinsics or self.intrinsics
 
 
 def poses_to_quats(poses: np.ndarray) -> np.ndarray:
@@ -213,6 +234,18 @@ def read_intrinsics(scene_dir: str | os.PathLike, default: Intrinsics | None = N
     return read_intrinsics_file(path)
 
 
+def read_color_intrinsics(scene_dir: str | os.PathLike) -> Intrinsics | None:
+    """The scene's colour camera where it is not its depth camera: ``intrinsics.json``'s ``"color"`` entry, the
+    7-Scenes colour camera for a folder without ``intrinsics.json``; None (one camera) otherwise."""
+    path = Path(scene_dir) / "intrinsics.json"
+    if not path.is_file():
+        return SEVEN_SCENES_COLOR_INTRINSICS
+    d = json.loads(path.read_text())  # read_intrinsics_file has checked it is JSON
+    if not isinstance(d, dict) or "color" not in d:
+        return None
+    return intrinsics_from_dict(d["color"], f"{path}: \"color\"")
+
+
 def read_intrinsics_file(path: str | os.PathLike) -> Intrinsics:
     """One intrinsics JSON (a scene's or a frame's), checked field by field; the error names the file."""
     path = Path(path)
@@ -220,6 +253,11 @@ def read_intrinsics_file(path: str | os.PathLike) -> Intrinsics:
         d = json.loads(path.read_text())
     except ValueError as e:
         raise DatasetError(f"{path}: not JSON ({e})") from None
+    return intrinsics_from_dict(d, str(path))
+
+
+def intrinsics_from_dict(d, path: str) -> Intrinsics:
+    """fx, fy, cx, cy, width, height of a JSON object, checked field by field; ``path`` names where it is."""
     if not isinstance(d, dict):
         raise DatasetError(f"{path}: expected a JSON object with fx, fy, cx, cy, width, height")
     missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in d]
@@ -239,14 +277,25 @@ def read_intrinsics_file(path: str | os.PathLike) -> Intrinsics:
     return intr
 
 
-def write_intrinsics(scene_dir: str | os.PathLike, intr: Intrinsics, sparse_depth: bool = False) -> None:
-    d = dataclasses.asdict(intr) | ({"depth": "sparse"} if sparse_depth else {})
+def write_intrinsics(scene_dir: str | os.PathLike, intr: Intrinsics, sparse_depth: bool = False, units: str = "m") -> None:
+    d = dataclasses.asdict(intr) | ({"depth": "sparse"} if sparse_depth else {}) | ({"units": units} if units != "m" else {})
     atomic.write_json(Path(scene_dir) / "intrinsics.json", d, indent=1)
 
 
 def write_frame_intrinsics(stem: str | os.PathLike, intr: Intrinsics) -> None:
     """``STEM.intrinsics.json`` (``STEM`` = ``.../seq-XX/frame-XXXXXX``): one frame's own camera."""
     atomic.write_json(f"{stem}.intrinsics.json", dataclasses.asdict(intr), indent=1)
+
+
+def read_units(scene_dir: str | os.PathLike) -> str:
+    """``intrinsics.json``'s ``"units"``: "m" (default) or "units" (a capture of unknown scale)."""
+    path = Path(scene_dir) / "intrinsics.json"
+    if not path.is_file():
+        return "m"
+    units = json.loads(path.read_text()).get("units", "m")
+    if units not in ("m", "units"):
+        raise DatasetError(f"{path}: \"units\" must be \"m\" or \"units\" (unknown scale), got {units!r}")
+    return units
 
 
 def read_depth_kind(scene_dir: str | os.PathLike) -> bool:
@@ -304,11 +353,13 @@ def load_scene(root: str | os.PathLike, scene: str, intrinsics: Intrinsics | Non
     if not scene_dir.is_dir():
         raise DatasetError(f"{scene_dir}: scene folder not found")
     intr = intrinsics or read_intrinsics(scene_dir)
+    color = None if intrinsics else read_color_intrinsics(scene_dir)
     splits = {}
     for split, fname in SPLIT_FILES.items():
         splits[split] = [f for seq in read_split(scene_dir / fname) for f in load_sequence(scene_dir, scene, seq)]
     return Scene(name=scene, root=str(scene_dir), intrinsics=intr, train=splits["train"], test=splits["test"],
-                 sparse_depth=read_depth_kind(scene_dir))
+                 sparse_depth=read_depth_kind(scene_dir), color_intrinsics=color, units=read_units(scene_dir),
+                 seven_scenes_layout=not (scene_dir / "intrinsics.json").is_file())
 
 
 def list_scenes(root: str | os.PathLike) -> list[str]:

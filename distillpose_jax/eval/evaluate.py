@@ -26,15 +26,29 @@ from distillpose_jax.inference import (
     localize_batch,
     localize_ensemble,
 )
+from distillpose_jax.inference.geometric import PnPSettings
 from distillpose_jax.inference.search import nearest_neighbours
 
 THUMB_SIZE = (32, 24)
 
 
+class RowRefused(LocalizeError):
+    """A row that cannot say what its name claims (a PnP row over a database without 3-D points): the evaluation
+    leaves it out and says why, never the head's numbers under the PnP label."""
+
+
+def pnp_points(scenes: dict[str, Scene]) -> str:
+    """What the PnP row's 3-D points will be, from the scenes' files: 'database depth' where every database frame
+    has dense depth, 'triangulated points' where none has, else 'depth and triangulated points'."""
+    has = [f.depth_path is not None and not sc.sparse_depth for sc in scenes.values() for f in sc.train]
+    return "database depth" if all(has) else "triangulated points" if not any(has) else "depth and triangulated points"
+
+
 def variant_name(name: str, head_step: float = 1.0, gate: float | None = None, top_k: int = 1,
-                 refine: str | None = None) -> str:
+                 refine: str | None = None, points: str = "database depth", pnp: PnPSettings | None = None) -> str:
     """'L1 (PL+PA+H)' -> 'L1 (PL+PA+H), half step' / ', gated' / ', step 0.3' / ', top-10 fusion' / ', PnP on
-    database depth': the extra rows' names."""
+    database depth' / ', PnP on triangulated points' (``points``; ``pnp``'s settings other than the default
+    follow in brackets): the extra rows' names."""
     parts = [name]
     if top_k != 1:
         parts.append(f"top-{top_k} fusion")
@@ -43,26 +57,36 @@ def variant_name(name: str, head_step: float = 1.0, gate: float | None = None, t
     if gate is not None:
         parts.append("gated")
     if refine == "pnp":
-        parts.append("PnP on database depth")
+        pnp, default = pnp or PnPSettings(), PnPSettings()
+        notes = [f"{pnp.retrieval} retrieval" if pnp.retrieval != default.retrieval else "",
+                 f"{pnp.candidates} candidates" if pnp.candidates != default.candidates else "",
+                 "one pass" if pnp.second_pass != default.second_pass else "",
+                 f"{pnp.min_inliers} inliers" if pnp.min_inliers != default.min_inliers else ""]
+        notes = [n for n in notes if n]
+        parts.append(f"PnP on {points}" + (f" ({', '.join(notes)})" if notes else ""))
     return ", ".join(parts)
 
 
 def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose", batch_size: int = 32,
                    progress: bool = True, name: str | None = None, store=None, head_step: float = 1.0,
-                   gate: float | None = None, top_k: int = 1, refine: str | None = None) -> RowResult:
+                   gate: float | None = None, top_k: int = 1, refine: str | None = None,
+                   refine_settings: PnPSettings | None = None) -> RowResult:
     """One row: for each scene build the database from its training frames and localize its test frames.
 
     ``store``: an ``ImageStore`` of these scenes; rows then read its memmap instead of decoding every PNG
     again (the same resize, so the same pixels). ``head_step``, ``gate`` and ``top_k``: the extra variants of
     ``localize`` (the row is then named by ``variant_name``). ``refine='pnp'``: the database also keeps its frames'
-    geometry, and PnP sees the queries' full-resolution colour images (``inference.geometric``).
+    geometry (depth, or points triangulated where there is none), and PnP sees the queries' full-resolution colour
+    images (``inference.geometric``; ``refine_settings`` its settings).
     """
-    name = name or variant_name(model.name, head_step, gate, top_k, refine)
+    name = name or variant_name(model.name, head_step, gate, top_k, refine, pnp_points(scenes), refine_settings)
     kw = {} if method == "nnnet" else {"head_step": head_step, "gate": gate, "top_k": top_k}
 
     def localizer(scene):
         db = build_database(model, scene.train, batch_size=batch_size, progress=False, store=store,
-                            geometry_intrinsics=scene.intrinsics if refine else None)
+                            geometry=scene if refine else None)
+        if refine and db.geometry.point_kind == "none":
+            raise RowRefused(f"scene {scene.name}: {db.geometry.report()}")
         if not refine:
             return lambda chunk, frames: localize_batch(chunk, db, method=method, **kw)
         loc = Localizer(model, db)
@@ -71,7 +95,7 @@ def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose",
             pad = [None] * (len(chunk) - len(frames))  # the batch's padding rows: not refined (discarded)
             full = [load_color(f.color_path) for f in frames] + pad
             return loc(chunk, refine=refine, refine_images=full, refine_intrinsics=[f.intrinsics for f in frames] + pad,
-                       **kw)
+                       refine_settings=refine_settings, **kw)
 
         return run
 
@@ -165,5 +189,8 @@ def run_evaluation(rows_spec: list[tuple[str, Callable[[], RowResult]]], scenes:
     rows = []
     for i, (label, fn) in enumerate(rows_spec):
         print(f"row {i + 1}/{len(rows_spec)}: {label}", file=sys.stderr)
-        rows.append(fn())
+        try:
+            rows.append(fn())
+        except RowRefused as e:
+            print(f"row {i + 1}/{len(rows_spec)}: left out: {e}", file=sys.stderr)
     return write_report(rows, scenes, root, json_path, plot_dir, tb_dir, sources), rows

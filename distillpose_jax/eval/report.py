@@ -17,7 +17,13 @@ from distillpose_jax.eval.tables import markdown_tables
 
 
 def is_seven_scenes(scenes: dict[str, Scene]) -> bool:
-    return bool(scenes) and set(scenes) <= set(SCENES)
+    """7-Scenes' own scenes in its own layout (a capture imported as 'office' has its intrinsics.json and is not)."""
+    return bool(scenes) and set(scenes) <= set(SCENES) and all(sc.seven_scenes_layout for sc in scenes.values())
+
+
+def scene_units(scenes: dict[str, Scene]) -> str:
+    """"m" where every scene's poses are in metres, else "units"."""
+    return "m" if all(sc.units == "m" for sc in scenes.values()) else "units"
 
 
 def row_tag(name: str) -> str:
@@ -48,7 +54,7 @@ def write_report(rows: list[RowResult], scenes: dict[str, Scene], root: str, jso
     """The Markdown tables (returned; the paper's averages beside ours on 7-Scenes), and with the paths given,
     the JSON (with ``sources``, what the rows came from: ``study.evaluation_sources``), the plots and
     TensorBoard events."""
-    md = markdown_tables(rows, with_paper=is_seven_scenes(scenes))
+    md = markdown_tables(rows, with_paper=is_seven_scenes(scenes), units=scene_units(scenes))
     if json_path:
         doc = {"dataset": str(root), "scenes": list(rows[0].scenes) if rows else [], "rows": [r.to_json() for r in rows]}
         if sources is not None:

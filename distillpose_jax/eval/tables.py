@@ -6,8 +6,8 @@ from distillpose_jax.eval.metrics import THRESHOLDS, RowResult
 from distillpose_jax.eval.paper import paper_value
 
 
-def _cell(v: dict) -> str:
-    return f"{v['t_median_m']:.2f}m, {v['r_median_deg']:.2f}°"
+def _cell(v: dict, units: str = "m") -> str:
+    return f"{v['t_median_m']:.2f}{'m' if units == 'm' else ' ' + units}, {v['r_median_deg']:.2f}°"
 
 
 def _table(title: str, header: list[str], rows: list[list[str]]) -> list[str]:
@@ -16,9 +16,12 @@ def _table(title: str, header: list[str], rows: list[list[str]]) -> list[str]:
         ["| " + " | ".join(cells) + " |" for cells in rows]
 
 
-def markdown_tables(rows: list[RowResult], with_paper: bool) -> str:
+def markdown_tables(rows: list[RowResult], with_paper: bool, units: str = "m") -> str:
+    """``units``: the poses' unit, "m" or "units" (a capture of unknown scale: translations in its own units, the
+    centimetre thresholds then in those units too, and said so)."""
     scenes = list(rows[0].scenes) if rows else []
-    out = []
+    out = [] if units == "m" else ["Translations are in the capture's own units (its scale is unknown), not metres; "
+                                   "so are the thresholds' 'cm'.\n"]
     for part, title in (("retrieval", "Information Retrieval Median Localization Error"),
                         ("regression", "Pose Regression Median Localization Error")):
         header = ["Row"] + scenes + ["Average"] + (["Paper average"] if with_paper else [])
@@ -26,7 +29,7 @@ def markdown_tables(rows: list[RowResult], with_paper: bool) -> str:
         out.append("| " + " | ".join(header) + " |")
         out.append("|" + "---|" * len(header))
         for r in rows:
-            cells = [r.name] + [_cell(r.scenes[s][part]) for s in scenes] + [_cell(r.average()[part])]
+            cells = [r.name] + [_cell(r.scenes[s][part], units) for s in scenes] + [_cell(r.average()[part], units)]
             if with_paper:
                 pv = paper_value(part, r.name.replace("NN-Net (ours)", "NN-Net"), "average")
                 cells.append(f"{pv[0]:.2f}m, {pv[1]:.2f}°" if pv else "-")
@@ -40,14 +43,15 @@ def markdown_tables(rows: list[RowResult], with_paper: bool) -> str:
     def gain(r):
         g = r.average()["head_gain"]
         return [r.name, f"{100 * g['better_fraction']:.0f}%", f"{100 * g['t_better_fraction']:.0f}%",
-                f"{100 * g['r_better_fraction']:.0f}%", f"{g['median_delta_t_m']:+.3f} m", f"{g['median_delta_r_deg']:+.2f}°"]
+                f"{100 * g['r_better_fraction']:.0f}%", f"{g['median_delta_t_m']:+.3f} {units}", f"{g['median_delta_r_deg']:+.2f}°"]
 
     out += _table("Head gain: what the relative-pose head does to the retrieved neighbour's pose (mean over scenes)",
                   ["Row", "better (t/0.1 m + r/10°)", "t better", "r better", "median Δt", "median Δr"], [gain(r) for r in rows])
 
     def ranking(r):
         c = r.average()["confidence"]
-        return [r.name, f"{c['t_median_m']:.3f} m, {c['r_median_deg']:.2f}°", f"{c['t_median_all_m']:.3f} m, {c['r_median_all_deg']:.2f}°"]
+        return [r.name, f"{c['t_median_m']:.3f} {units}, {c['r_median_deg']:.2f}°",
+                f"{c['t_median_all_m']:.3f} {units}, {c['r_median_all_deg']:.2f}°"]
 
     ranked = [r for r in rows if "confidence" in r.average()]
     if ranked:

@@ -16,9 +16,11 @@ from tqdm import tqdm
 from distillpose_jax import atomic, parallel
 from distillpose_jax import geometry
 from distillpose_jax.data.images import network_images, pad_rows
-from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Intrinsics
+from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Intrinsics, Scene
 from distillpose_jax.inference.confidence import DEFAULT_WINDOW, calibration_distances, sequence_groups
+from distillpose_jax.inference import geometric
 from distillpose_jax.inference.geometric import GeometryIndex, build_geometry
+from distillpose_jax.inference.vocabulary import Vocabulary
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
 from distillpose_jax.inference.onnx import onnx_file_encoder
 
@@ -71,7 +73,7 @@ class Database:
     # computed from the descriptors and names when absent (databases of older files, or built from arrays).
     calibration: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
     calibration_window: int = DEFAULT_WINDOW
-    # ORB keypoints with depth and their world points (``inference.geometric``) for ``refine='pnp'``; None = none.
+    # ORB keypoints, their words and world points (``inference.geometric``) for ``refine='pnp'``; None = none.
     geometry: GeometryIndex | None = dataclasses.field(default=None, repr=False, compare=False)
 
     def __len__(self) -> int:
@@ -91,9 +93,12 @@ class Database:
         extra = {}
         if self.geometry is not None:
             g = self.geometry
-            meta["geometry"] = {"features": g.features, "intrinsics": dataclasses.astuple(g.intrinsics)}
+            meta["geometry"] = {"format": g.format, "intrinsics": dataclasses.astuple(g.intrinsics),
+                                "branching": g.vocabulary.branching, "levels": len(g.vocabulary.centers)}
             extra = {"geometry_offsets": g.offsets.astype(np.int64), "geometry_descriptors": g.descriptors,
-                     "geometry_points": g.points.astype(np.float32), "geometry_valid": g.valid}
+                     "geometry_points": g.points.astype(np.float32), "geometry_valid": g.valid,
+                     "geometry_words": g.words.astype(np.int32), "geometry_sources": g.sources.astype(np.uint8)}
+            extra |= {f"geometry_vocabulary_{i}": c for i, c in enumerate(g.vocabulary.centers)}
         atomic.savez(path, descriptors=self.descriptors.astype(np.float32), t=self.t.astype(np.float64),
                      q=self.q.astype(np.float64), calibration=self.confidence_calibration().astype(np.float64),
                      meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **extra)
@@ -112,7 +117,7 @@ class Database:
                 meta = json.loads(z["meta"].tobytes().decode())
                 desc, t, q = z["descriptors"], z["t"], z["q"]
                 cal = z["calibration"] if "calibration" in z.files else None
-                geo = ({k: z[f"geometry_{k}"] for k in ("offsets", "descriptors", "points", "valid")}
+                geo = ({k[len("geometry_"):]: z[k] for k in z.files if k.startswith("geometry_")}
                        if "geometry_offsets" in z.files else None)
         except Exception as e:  # noqa: BLE001 - zip, pickle and JSON errors all mean: not a database
             first = (str(e).splitlines() or [type(e).__name__])[0][:120]
@@ -149,16 +154,7 @@ class Database:
             raise LocalizeError(f"{path}: calibration_window must be a non-negative integer, got {window!r}")
         geo_index = None
         if geo is not None or "geometry" in meta:
-            g = meta.get("geometry")
-            if geo is None or not isinstance(g, dict) or not isinstance(g.get("intrinsics"), list) or len(g["intrinsics"]) != 6:
-                raise LocalizeError(f"{path}: geometry arrays and meta 'geometry' (features, intrinsics) must come together")
-            fx, fy, cx, cy, w, h = g["intrinsics"]
-            if not all(isinstance(v, (int, float)) and np.isfinite(v) and v > 0 for v in (fx, fy, cx, cy, w, h)):
-                raise LocalizeError(f"{path}: geometry intrinsics must be 6 positive numbers, got {g['intrinsics']!r}")
-            geo_index = GeometryIndex(geo["offsets"], geo["descriptors"], geo["points"], geo["valid"],
-                                     Intrinsics(float(fx), float(fy), float(cx), float(cy), int(w), int(h)),
-                                     str(g.get("features")))
-            geo_index.check(n, str(path))
+            geo_index = _load_geometry(geo, meta.get("geometry"), n, str(path))
         db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1), model,
                  calibration=cal, calibration_window=window, geometry=geo_index)
         if model is not None:
@@ -175,9 +171,33 @@ class Database:
                                 f"{model.fingerprint} ({model.name}); rebuild it with bin/build-db")
 
 
+def _load_geometry(arrays: dict | None, meta, n: int, where: str) -> GeometryIndex:
+    """The geometry block of a database file, checked (``GeometryIndex.check``); one line naming ``where``."""
+    if arrays is None or not isinstance(meta, dict) or not isinstance(meta.get("intrinsics"), list) or len(meta["intrinsics"]) != 6:
+        raise LocalizeError(f"{where}: geometry arrays and meta 'geometry' (format, intrinsics) must come together")
+    if meta.get("format") != geometric.FORMAT:
+        raise LocalizeError(f"{where}: geometry format {meta.get('format', meta.get('features'))!r}, this version reads "
+                            f"{geometric.FORMAT!r} (rebuild it with bin/build-db --geometry)")
+    fx, fy, cx, cy, w, h = meta["intrinsics"]
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0 for v in (fx, fy, cx, cy, w, h)):
+        raise LocalizeError(f"{where}: geometry intrinsics must be 6 positive numbers, got {meta['intrinsics']!r}")
+    k, levels = meta.get("branching"), meta.get("levels")
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in (k, levels)):
+        raise LocalizeError(f"{where}: geometry branching and levels must be positive integers, got {k!r}, {levels!r}")
+    needed = ["offsets", "descriptors", "points", "valid", "words", "sources"] + [f"vocabulary_{i}" for i in range(levels)]
+    missing = [f"geometry_{m}" for m in needed if m not in arrays]
+    if missing:
+        raise LocalizeError(f"{where}: geometry lacks {', '.join(missing)}")
+    index = GeometryIndex(arrays["offsets"], arrays["descriptors"], arrays["points"], arrays["valid"],
+                          Intrinsics(float(fx), float(fy), float(cx), float(cy), int(w), int(h)), arrays["words"],
+                          Vocabulary([arrays[f"vocabulary_{i}"] for i in range(levels)], k), arrays["sources"])
+    index.check(n, where)
+    return index
+
+
 def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequence[str] | None = None,
                    scene: str = "", batch_size: int = 64, progress: bool = True, store=None,
-                   encoder: str = "jax", geometry_intrinsics: Intrinsics | None = None) -> Database:
+                   encoder: str = "jax", geometry: Scene | None = None) -> Database:
     """Encode reference frames (``Frame`` objects, or uint8 images with ``poses`` = (t, q)) in batches.
 
     Batches are sharded across all devices. ``store``: an ``ImageStore`` holding the frames at the model's
@@ -185,8 +205,9 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
     ``encoder``: ``"jax"`` (the reference), ``"onnx"`` (ONNX Runtime, float32), or the path of an exported
     ONNX encoder of this model, e.g. ``encoder.int8.onnx``: a database for int8 queries should be built by
     the int8 encoder too (docs/benchmarks.md measures why).
-    ``geometry_intrinsics``: the scene's intrinsics; the database then also keeps every frame's ORB keypoints with depth
-    (``inference.geometric.build_geometry``) for ``localize(..., refine='pnp')``. Frames only.
+    ``geometry``: the frames' ``Scene`` (its cameras, whether its depth is sparse); the database then also keeps every
+    frame's ORB keypoints, their words and 3-D points, lifted with depth or triangulated where a frame has none
+    (``inference.geometric.build_geometry``), for ``localize(..., refine='pnp')``. Frames only.
     """
     items = list(frames_or_images) if not isinstance(frames_or_images, np.ndarray) else frames_or_images
     if len(items) == 0:
@@ -221,10 +242,11 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
         imgs = pad_rows(imgs, batch_size)
         out.append(np.asarray(embed(imgs))[:n])
     geo = None
-    if geometry_intrinsics is not None:
+    if geometry is not None:
         if not is_frames:
             raise LocalizeError("geometry needs frames (colour and depth files), not image arrays")
-        geo = build_geometry(items, geometry_intrinsics, progress=progress)
+        geo = build_geometry(items, geometry.color_camera, geometry.intrinsics, use_depth=not geometry.sparse_depth,
+                             progress=progress)
     return Database(np.concatenate(out).astype(np.float32), t, q, list(names), scene, model.fingerprint, model.layer,
                     model, geometry=geo)
 

@@ -89,13 +89,14 @@ class Localizer:
 
     def __call__(self, query, method: str = "distillpose", backend: str = "jax", head_step: float = 1.0,
                  gate: float | None = None, top_k: int = 1, refine: str | None = None, refine_images=None,
-                 refine_intrinsics=None) -> Pose:
+                 refine_intrinsics=None, refine_settings: geometric.PnPSettings | None = None) -> Pose:
         model, db = self.model, self.db
         if refine not in (None, "pnp"):
             raise LocalizeError(f"refine must be None or 'pnp', got {refine!r}")
         if refine and db.geometry is None:
             raise LocalizeError("refine='pnp' needs a database with geometry (bin/build-db --geometry, or "
-                                "build_database(..., geometry_intrinsics=...)) of frames with depth")
+                                "build_database(..., geometry=scene))")
+        pnp = (refine_settings or geometric.PnPSettings()).check()
         single = np.asarray(query).ndim == 3
         imgs = preprocess(query, model.image_size)
         embed = self.encoder(backend)
@@ -111,7 +112,7 @@ class Localizer:
                 raise LocalizeError("head_step, gate, top_k and refine are variants of method 'distillpose', not of NN-Net's filtering")
             out = localize_nnnet(imgs, db, model, self.arrays, embed=embed)
         elif method == "distillpose":
-            n_cand = min(geometric.DEFAULT_CANDIDATES, len(db)) if refine else 1
+            n_cand = min(pnp.candidates, len(db)) if refine and pnp.retrieval == "descriptor" else 1
             fn = _localize_fn(model.model, model.layer, model.frame, embed is None, head_step,
                               None if gate is None else float(gate), min(int(top_k), len(db)), n_cand)
             x = imgs if embed is None else np.asarray(embed(imgs), np.float32)
@@ -122,7 +123,7 @@ class Localizer:
                 full = [full] if np.ndim(full[0]) == 2 else list(full)  # one (H, W, 3) image, or B of them
                 if len(full) != len(t):
                     raise LocalizeError(f"refine_images has {len(full)} images for {len(t)} queries")
-                t, q, inliers = geometric.refine(full, cand, t, q, db.geometry, refine_intrinsics)
+                t, q, inliers = geometric.refine(full, t, q, db.geometry, db.t, db.q, cand, refine_intrinsics, pnp)
             out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx], conf, inliers)
         else:
             raise LocalizeError(f"method must be 'distillpose' or 'nnnet', got {method!r}")
@@ -141,7 +142,7 @@ _last: list[Localizer] = []  # the last (model, database) pair's Localizer: a lo
 
 def localize(query, db: Database, method: str = "distillpose", model: LoadedModel | None = None,
              backend: str = "jax", head_step: float = 1.0, gate: float | None = None, top_k: int = 1,
-             refine: str | None = None, refine_intrinsics=None) -> Pose:
+             refine: str | None = None, refine_intrinsics=None, refine_settings=None) -> Pose:
     """Absolute camera pose of one query (H, W, 3) or a stack (B, H, W, 3) against ``db``, with ``model`` or
     the model the database was built or loaded with (a thin wrapper of ``Localizer``).
 
@@ -159,10 +160,12 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
     the k composed poses (``geometry.mean_pose``; NN-Net also fuses several neighbours). ``index``, ``name``,
     ``distance``, the neighbour's pose and the confidence stay those of the nearest entry.
     ``refine='pnp'`` (a change of method, needs a database with geometry): ORB matches of the full-resolution
-    query against its 3 nearest entries' depth, then RANSAC PnP (``inference.geometric``); where it finds at
-    least 30 inliers the pose is PnP's, elsewhere the head's; ``Pose.inliers`` says which and how well.
+    query against the database frames its bag of words retrieves, then RANSAC PnP on their 3-D points, again
+    against the frames nearest that pose (``inference.geometric``); where it finds at least 30 inliers the pose is
+    PnP's, elsewhere the head's; ``Pose.inliers`` says which and how well. ``refine_settings``: a
+    ``geometric.PnPSettings`` (retrieval, candidates, second pass, minimum inliers).
     ``refine_intrinsics``: the query's camera (an ``Intrinsics``, or one per query of a stack; default the
-    database's scene camera), scaled to the image's size.
+    database's scene colour camera), scaled to the image's size; an image of another aspect is refused.
     """
     model = model or db.model
     if model is None:
@@ -170,7 +173,8 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
                             "localize(..., model=model)")
     if not (_last and _last[0].model is model and _last[0].db is db):
         _last[:] = [Localizer(model, db)]
-    return _last[0](query, method, backend, head_step, gate, top_k, refine, refine_intrinsics=refine_intrinsics)
+    return _last[0](query, method, backend, head_step, gate, top_k, refine, refine_intrinsics=refine_intrinsics,
+                    refine_settings=refine_settings)
 
 
 def localize_batch(queries, db: Database, method: str = "distillpose", model: LoadedModel | None = None,

@@ -65,11 +65,13 @@ def test_torch_training_peer_runs_when_torch_is_installed():
     assert pretrain_step_rate(2, 32, one_step) == 4.0 and np.isfinite(steps).all() and len(steps) == 1
 
 
-def test_pnp_section_times_both_paths_on_the_workdir_scene(finetuned):
+def test_pnp_section_times_the_paths_on_real_frames(finetuned, sample_root):
     from tools.bench_inference import pnp_latency
 
-    res = pnp_latency(str(finetuned), queries=3)
-    assert set(res) == {"synth00", "synth01"}
-    for r in res.values():
-        assert r["queries"] == 3 and r["localize_ms"] > 0 and r["localize_pnp_ms"] > 0 and r["query_orb_ms"] > 0
-        assert r["pnp_over_localize"] == pytest.approx(r["localize_pnp_ms"] / r["localize_ms"])
+    res = pnp_latency(str(finetuned), str(sample_root), queries=3)
+    assert set(res) == {"redkitchen"}
+    r = res["redkitchen"]
+    assert r["queries"] == 3 and r["image"] == [480, 640] and r["points"] == "database depth"
+    assert min(r["encoder_ms"], r["localize_ms"], r["localize_pnp_ms"], r["query_orb_ms"], r["geometry_build_ms_per_frame"]) > 0
+    assert r["pnp_over_localize"] == pytest.approx(r["localize_pnp_ms"] / r["localize_ms"])
+    assert r["pnp_over_encoder"] == pytest.approx(r["localize_pnp_ms"] / r["encoder_ms"])

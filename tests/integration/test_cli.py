@@ -69,7 +69,7 @@ def test_reproduce_reduced_end_to_end(tmp_path):
     names = [row["name"] for row in doc["rows"]]
     assert names == ["NN-Net (ours)", "L4 (PL)", "L3 (PL)", "L2 (PL)", "L1 (PL)", "L1 (PL+PA+H)",
                      "L1 (PL+PA+H), half step", "L1 (PL+PA+H), gated", "L1 (PL+PA+H), top-10 fusion",
-                     "L1 (PL+PA+H), PnP on database depth", "L1 (PL+PA+H), ensemble of 2", "Thumbnail (floor)"]
+                     "L1 (PL+PA+H), ensemble of 2", "Thumbnail (floor)"]  # PnP: left out, the renders have no ORB keypoints
     assert (tmp_path / "rep" / "plots" / "error_vs_rejection.png").is_file()
     assert "80 % most confident" in (tmp_path / "rep" / "tables.md").read_text()
     summary = json.loads((tmp_path / "rep" / "summary.json").read_text())

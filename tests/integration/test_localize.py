@@ -10,7 +10,9 @@ import pytest
 from reference import assert_localize_matches_reference
 
 from distillpose_jax import Database, build_database, load_model, localize
+from distillpose_jax import atomic
 from distillpose_jax.data import load_color
+from distillpose_jax.data.sevenscenes import load_scene
 from distillpose_jax.inference import LocalizeError, Localizer, localize_ensemble
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -69,19 +71,22 @@ def test_localize_ensemble_is_the_mean_of_its_members(model, db, pretrained, sce
         localize_ensemble(stack, [])
 
 
-def test_pnp_refine_through_localize_and_its_refusals(model, db, scene, tmp_path):
-    """``refine='pnp'`` against a database with geometry (saved and loaded): the paper's nearest neighbour and
-    confidence unchanged, the pose PnP's where it has 30 inliers and the head's elsewhere; refused without
-    geometry and for NN-Net."""
-    geo_db = build_database(model, scene.train, progress=False, batch_size=8, geometry_intrinsics=scene.intrinsics)
-    assert geo_db.geometry is not None and len(geo_db.geometry) == len(scene.train)
+def test_pnp_refine_through_localize_and_its_refusals(model, db, sample_root, tmp_path):
+    """``refine='pnp'`` against a database with geometry (saved and loaded) of real 7-Scenes frames: the paper's
+    nearest neighbour and confidence unchanged, the pose PnP's where it has 30 inliers and the head's elsewhere;
+    refused without geometry and for NN-Net."""
+    real = load_scene(sample_root, "redkitchen")
+    plain_db = build_database(model, real.train, progress=False, batch_size=8)
+    geo_db = build_database(model, real.train, progress=False, batch_size=8, geometry=real)
+    assert geo_db.geometry is not None and len(geo_db.geometry) == len(real.train)
+    assert geo_db.geometry.point_kind == "database depth"
     geo_db = Database.load(geo_db.save(tmp_path / "db.npz"), model)
-    stack = np.stack([load_color(f.color_path) for f in scene.test[:6]])
-    plain = localize(stack, db)
+    stack = np.stack([load_color(f.color_path) for f in real.test])
+    plain = localize(stack, plain_db)
     refined = localize(stack, geo_db, refine="pnp")
     np.testing.assert_array_equal(refined.index, plain.index)
     np.testing.assert_allclose(refined.confidence, plain.confidence, rtol=1e-6)
-    assert refined.inliers.shape == (6,) and refined.inliers.dtype.kind == "i"
+    assert refined.inliers.shape == (len(real.test),) and refined.inliers.dtype.kind == "i" and refined.inliers.max() >= 30
     kept = refined.inliers < 30
     np.testing.assert_allclose(refined.t[kept], plain.t[kept], rtol=1e-6, atol=1e-6)
     one = localize(stack[0], geo_db, refine="pnp")
@@ -113,10 +118,11 @@ def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
     assert "Information Retrieval Median Localization Error" in r.stdout and "| L1 (PL+PA+H) |" in r.stdout
     doc = json.loads(out.read_text())
     names = [row["name"] for row in doc["rows"]]
+    # the tiny 80x60 renders give ORB no keypoints: the PnP row is left out, and said so, not the head's numbers
     assert names == ["NN-Net (ours)", "L1 (PL)", "L4 (PL)", "L1 (PL+PA+H)", "L1 (PL+PA+H), half step",
-                     "L1 (PL+PA+H), gated", "L1 (PL+PA+H), top-3 fusion", "L1 (PL+PA+H), PnP on database depth",
-                     "L1 (PL+PA+H), ensemble of 2", "Thumbnail (floor)"]
-    single, twice = doc["rows"][3], doc["rows"][8]  # an ensemble of one model twice is that model
+                     "L1 (PL+PA+H), gated", "L1 (PL+PA+H), top-3 fusion", "L1 (PL+PA+H), ensemble of 2", "Thumbnail (floor)"]
+    assert "left out: scene synth00: geometry: 24 frames, 0 ORB keypoints" in r.stderr
+    single, twice = doc["rows"][3], doc["rows"][7]  # an ensemble of one model twice is that model
     assert twice["kind"] == "ensemble"
     for part in ("retrieval", "regression"):
         for k in ("t_median_m", "r_median_deg"):
@@ -141,8 +147,8 @@ def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
                 assert c["t_median_all_m"] == pytest.approx(s["regression"]["t_median_m"])
                 assert len(s["rejection"]["t_median_m"]) == 10 and s["rejection"]["t_median_m"][0] == pytest.approx(c["t_median_all_m"])
     # the half step never moves farther from its neighbour than the head, and uses the same neighbour
-    half, pnp = doc["rows"][4], doc["rows"][7]
-    assert half["average"]["retrieval"] == single["average"]["retrieval"] == pnp["average"]["retrieval"]
+    half = doc["rows"][4]
+    assert half["average"]["retrieval"] == single["average"]["retrieval"]
     # TensorBoard's own reader sees the same figures and every plot as an image
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -161,14 +167,17 @@ def test_evaluate_json_schema(pretrained, finetuned, tmp_path):
 
 
 
-def test_build_db_geometry_and_localize_refine_cli(finetuned, scene, tmp_path, capsys):
-    """bin/build-db --geometry, then bin/localize --refine pnp: the JSON carries each pose's inliers (in process)."""
+def test_build_db_geometry_and_localize_refine_cli(finetuned, sample_root, tmp_path, capsys):
+    """bin/build-db --geometry on real 7-Scenes frames, then bin/localize --refine pnp: the JSON carries each pose's
+    inliers (in process); a query's own camera beside it is used, and one of another aspect is refused."""
     from distillpose_jax.cli import build_db as build_db_cli
     from distillpose_jax.cli import localize as localize_cli
 
-    build_db_cli.main(["--workdir", str(finetuned), "--scene", "synth00", "--out", str(tmp_path / "db.npz"), "--geometry"])
-    assert "with depth" in capsys.readouterr().out
-    images = [f.color_path for f in scene.test[:2]]
+    build_db_cli.main(["--workdir", str(finetuned), "--data", str(sample_root), "--scene", "redkitchen",
+                       "--out", str(tmp_path / "db.npz"), "--geometry"])
+    assert "frames from depth, 0 triangulated" in capsys.readouterr().out
+    real = load_scene(sample_root, "redkitchen")
+    images = [f.color_path for f in real.test[:2]]
     localize_cli.main(["--workdir", str(finetuned), "--db", str(tmp_path / "db.npz"), "--refine", "pnp",
                        "--json", str(tmp_path / "poses.json"), *images])
     assert "PnP inliers" in capsys.readouterr().out
@@ -177,3 +186,22 @@ def test_build_db_geometry_and_localize_refine_cli(finetuned, scene, tmp_path, c
     with pytest.raises(LocalizeError, match="--refine localizes with one model and its database, not an ensemble"):
         localize_cli.main(["--workdir", str(finetuned), "--db", str(tmp_path / "db.npz"), "--workdir", str(finetuned),
                            "--db", str(tmp_path / "db.npz"), "--refine", "pnp", *images])
+    # a centre crop is another camera: refused in one line for that image, the other still localized
+    import cv2
+
+    crop = tmp_path / "crop.color.png"
+    cv2.imwrite(str(crop), cv2.imread(images[0])[:, 80:560])
+    with pytest.raises(LocalizeError, match="1 of 2 images could not be localized"):
+        localize_cli.main(["--workdir", str(finetuned), "--db", str(tmp_path / "db.npz"), "--refine", "pnp",
+                           "--json", str(tmp_path / "crop.json"), str(crop), images[1]])
+    err = capsys.readouterr().err
+    assert "image 480x480 does not have its camera's aspect (640x480): give the query its own intrinsics" in err
+    # ... unless it comes with its own camera (the crop's: the same focal, the principal point moved)
+    atomic.write_json(tmp_path / "crop.intrinsics.json", {"fx": 525.0, "fy": 525.0, "cx": 240.0, "cy": 240.0,
+                                                          "width": 480, "height": 480})
+    localize_cli.main(["--workdir", str(finetuned), "--db", str(tmp_path / "db.npz"), "--refine", "pnp",
+                       "--json", str(tmp_path / "crop.json"), str(crop)])
+    assert json.loads((tmp_path / "crop.json").read_text())[0]["inliers"] >= 0
+    with pytest.raises(LocalizeError, match="--intrinsics is the queries' camera for --refine pnp"):
+        localize_cli.main(["--workdir", str(finetuned), "--db", str(tmp_path / "db.npz"), "--intrinsics",
+                           str(tmp_path / "crop.intrinsics.json"), images[1]])

@@ -37,3 +37,33 @@ def test_head_gain_reaches_the_tables():
     assert m["head_gain"]["better_fraction"] == 1.0 and m["retrieval_thresholds"]["25cm_10deg"] == 1.0
     md = markdown_tables([RowResult("L1 (PL+PA+H)", "distilled", "", {"s": m}, {"s": raw})], with_paper=False)
     assert "**Head gain" in md and "| L1 (PL+PA+H) | 100% | 100% | 0% | -0.100 m | +0.00° |" in md
+
+
+def test_a_capture_of_unknown_scale_is_reported_in_its_units(tmp_path):
+    """intrinsics.json "units": "units" (an SfM model without --scale): the tables say so and never print metres;
+    a scene named like a 7-Scenes scene but with its own intrinsics.json gets no paper column; a bad unit is
+    refused in one line."""
+    import pytest
+
+    from distillpose_jax import atomic
+    from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics, read_units, write_intrinsics
+    from distillpose_jax.eval.report import is_seven_scenes, scene_units
+
+    t = np.zeros((3, 3))
+    q = np.tile([1.0, 0, 0, 0], (3, 1))
+    m, raw = scene_metrics(t, q, t + [0.2, 0, 0], q, t + [0.1, 0, 0], q)
+    md = markdown_tables([RowResult("L1 (PL+PA+H)", "distilled", "", {"s": m}, {"s": raw})], with_paper=False, units="units")
+    assert md.startswith("Translations are in the capture's own units (its scale is unknown), not metres")
+    assert "0.10 units, 0.00°" in md and "-0.100 units" in md and "0.10m" not in md
+    write_intrinsics(tmp_path, Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480), units="units")
+    assert read_units(tmp_path) == "units"
+
+    class Scene:
+        units, seven_scenes_layout = "units", False
+
+    assert scene_units({"office": Scene()}) == "units" and not is_seven_scenes({"office": Scene()})
+    atomic.write_json(tmp_path / "intrinsics.json", {"fx": 1, "fy": 1, "cx": 0, "cy": 0, "width": 2, "height": 2,
+                                                     "units": "feet"})
+    with pytest.raises(DatasetError) as e:
+        read_units(tmp_path)
+    assert str(e.value) == f'{tmp_path / "intrinsics.json"}: "units" must be "m" or "units" (unknown scale), got \'feet\''

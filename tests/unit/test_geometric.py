@@ -1,5 +1,6 @@
-"""PnP after retrieval (``inference.geometric``): exact on synthetic correspondences, its fallback to the head,
-the database's geometry block (round trip and one test per bad-input class), and real 7-Scenes frames."""
+"""PnP after retrieval (``inference.geometric``): exact on synthetic correspondences, the bag-of-words retrieval and
+the pose-graph second pass, its fallback to the head, the query's camera, the database's geometry block (round trip
+and one test per bad-input class), and real 7-Scenes frames with and without their depth."""
 
 import dataclasses
 
@@ -7,11 +8,14 @@ import numpy as np
 import pytest
 
 from distillpose_jax import geometry
-from distillpose_jax.data.sevenscenes import SEVEN_SCENES_INTRINSICS, load_color, load_scene
+from distillpose_jax.data.sevenscenes import SEVEN_SCENES_COLOR_INTRINSICS, SEVEN_SCENES_INTRINSICS, Intrinsics, load_color, load_scene
 from distillpose_jax.inference import LocalizeError
 from distillpose_jax.inference import geometric
 from distillpose_jax.inference.database import Database
-from distillpose_jax.inference.geometric import GeometryIndex
+from distillpose_jax.inference.geometric import DEPTH, NONE, GeometryIndex, PnPSettings
+from distillpose_jax.inference.vocabulary import Vocabulary
+
+CAM = SEVEN_SCENES_INTRINSICS
 
 
 def random_pose(rng):
@@ -26,136 +30,135 @@ def correspondences(rng, n=200):
     r = np.asarray(geometry.quat_to_rotmat(q))
     x_cam = np.stack([rng.uniform(-1.5, 1.5, n), rng.uniform(-1.0, 1.0, n), rng.uniform(1.0, 4.0, n)], 1)
     world = x_cam @ r.T + t
-    k = SEVEN_SCENES_INTRINSICS
-    uv = np.stack([k.fx * x_cam[:, 0] / x_cam[:, 2] + k.cx, k.fy * x_cam[:, 1] / x_cam[:, 2] + k.cy], 1)
+    uv = np.stack([CAM.fx * x_cam[:, 0] / x_cam[:, 2] + CAM.cx, CAM.fy * x_cam[:, 1] / x_cam[:, 2] + CAM.cy], 1)
     desc = rng.integers(0, 256, (n, 32), dtype=np.uint8)
     return t, q, world.astype(np.float32), uv.astype(np.float32), desc
 
 
-def test_solve_pnp_recovers_the_pose_of_exact_correspondences():
+def index_of(world, desc, offsets=None, valid=None):
+    """A geometry index of frames holding these points (one frame by default), its own vocabulary."""
+    offsets = np.array([0, len(world)]) if offsets is None else np.asarray(offsets)
+    valid = np.ones(len(world), bool) if valid is None else valid
+    vocab = Vocabulary.train(desc)
+    sources = np.array([DEPTH if valid[a:b].any() else NONE for a, b in zip(offsets[:-1], offsets[1:])], np.uint8)
+    return GeometryIndex(offsets, desc, np.where(valid[:, None], world, 0).astype(np.float32), valid, CAM,
+                         vocab.words(desc), vocab, sources)
+
+
+def test_pose_from_points_recovers_the_pose_of_exact_correspondences():
     rng = np.random.default_rng(0)
     t, q, world, uv, desc = correspondences(rng)
-    valid = np.ones(len(world), bool)
-    n, t_hat, q_hat = geometric.solve_pnp(uv, desc, desc, world, valid, SEVEN_SCENES_INTRINSICS.K)
+    n, t_hat, q_hat = geometric.pose_from_points(world, uv, CAM.K)
     assert n == len(world)
     np.testing.assert_allclose(t_hat, t, atol=1e-3)
     assert float(geometry.rotation_error_deg(q_hat, q)) < 0.05
+    assert geometric.pose_from_points(world[:5], uv[:5], CAM.K) == (0, None, None)
 
 
-def test_solve_pnp_ignores_keypoints_without_depth_and_fails_cleanly():
+def test_quaternion_of_rotation_vector_matches_the_rotation_matrix_path():
+    import cv2
+
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        rvec = rng.normal(size=3) * rng.uniform(0, 3)
+        q = geometric.quaternion_of_rotation_vector(rvec)
+        ref = np.asarray(geometry.quat_canonical(geometry.rotmat_to_quat(cv2.Rodrigues(rvec)[0])))
+        np.testing.assert_allclose(q, ref, atol=1e-6)
+        assert q[0] >= 0
+
+
+def test_solve_pnp_ignores_keypoints_without_points_and_fails_cleanly():
     rng = np.random.default_rng(1)
     _, _, world, uv, desc = correspondences(rng)
     valid = np.zeros(len(world), bool)
-    valid[:5] = True  # fewer than PnP's minimum with depth
-    assert geometric.solve_pnp(uv, desc, desc, world, valid, SEVEN_SCENES_INTRINSICS.K) == (0, None, None)
-    assert geometric.solve_pnp(uv, None, desc, world, valid, SEVEN_SCENES_INTRINSICS.K) == (0, None, None)
+    valid[:5] = True  # fewer than PnP's minimum with points
+    index = index_of(world, desc, valid=valid)
+    assert geometric.solve_pnp(uv, desc, index, [0], CAM.K) == (0, None, None)
+    assert geometric.solve_pnp(uv, None, index, [0], CAM.K) == (0, None, None)
 
 
-def index_of(world, desc):
-    return GeometryIndex(np.array([0, len(world)]), desc, world, np.ones(len(world), bool), SEVEN_SCENES_INTRINSICS)
-
-
-def test_refine_keeps_the_head_pose_below_min_inliers(monkeypatch):
+def test_refine_retrieves_by_bag_of_words_and_keeps_the_head_below_min_inliers(monkeypatch):
+    """Three frames of unrelated points and the query's own frame: the bag of words finds it, PnP recovers the
+    pose; above the inliers found the head's pose is kept, the inliers still reported."""
     rng = np.random.default_rng(2)
     t, q, world, uv, desc = correspondences(rng)
+    others = [correspondences(rng)[2:] for _ in range(3)]  # (world, uv, desc) of other frames
+    all_world = np.concatenate([o[0] for o in others] + [world])
+    all_desc = np.concatenate([o[2] for o in others] + [desc])
+    index = index_of(all_world, all_desc, offsets=[0, 200, 400, 600, 800])
     monkeypatch.setattr(geometric, "keypoints", lambda img: (uv, desc))  # the image's ORB, replaced by the truth
     head_t, head_q = np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0, 0]], np.float32)
+    db_t, db_q = np.zeros((4, 3)), np.tile([1.0, 0, 0, 0], (4, 1))
     image = np.zeros((480, 640, 3), np.uint8)
-    t1, q1, n1 = geometric.refine([image], np.array([[0]]), head_t, head_q, index_of(world, desc))
+    t1, q1, n1 = geometric.refine([image], head_t, head_q, index, db_t, db_q)
     np.testing.assert_allclose(t1[0], t, atol=1e-3)
-    assert n1[0] == len(world)
-    t2, q2, n2 = geometric.refine([image], np.array([[0]]), head_t, head_q, index_of(world, desc),
-                                  min_inliers=len(world) + 1)
+    assert n1[0] > 0.8 * len(world)  # matched within vocabulary nodes: a descriptor alone in its node is not
+    t2, q2, n2 = geometric.refine([image], head_t, head_q, index, db_t, db_q,
+                                  settings=PnPSettings(min_inliers=int(n1[0]) + 1))
     np.testing.assert_array_equal(t2, head_t)
     np.testing.assert_array_equal(q2, head_q)
-    assert n2[0] == len(world)
+    assert n2[0] == n1[0]
+    # the model's candidates instead: a wrong frame gives nothing, and without candidates it is refused
+    _, _, n3 = geometric.refine([image], head_t, head_q, index, db_t, db_q, candidates=np.array([[0]]),
+                                settings=PnPSettings(retrieval="descriptor", candidates=1))
+    assert n3[0] < 30
+    with pytest.raises(LocalizeError, match="PnP retrieval 'descriptor' needs the model's candidates"):
+        geometric.refine([image], head_t, head_q, index, db_t, db_q, settings=PnPSettings(retrieval="descriptor"))
 
 
-def small_db(geo):
-    n = len(geo)
-    return Database(np.zeros((n, 4), np.float32), np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)),
-                    [f"seq-01/frame-{i:06d}" for i in range(n)], "s", "fp", geometry=geo)
+def test_nearest_by_pose_matches_a_slow_reference():
+    rng = np.random.default_rng(12)
+    db_t = rng.normal(size=(40, 3))
+    db_q = np.stack([random_pose(rng)[1] for _ in range(40)])
+    t, q = random_pose(rng)
+    score = [float(np.linalg.norm(db_t[i] - t)) / 0.1 + float(geometry.rotation_error_deg(db_q[i], q)) / 10 for i in range(40)]
+    np.testing.assert_array_equal(geometric.nearest_by_pose(t, q, db_t, db_q, 5), np.argsort(score)[:5])
 
 
-def test_database_geometry_round_trip(tmp_path):
-    rng = np.random.default_rng(3)
-    _, _, world, _, desc = correspondences(rng, 50)
-    geo = GeometryIndex(np.array([0, 20, 20, 50]), desc, world, rng.random(50) > 0.3, SEVEN_SCENES_INTRINSICS)
-    small_db(geo).save(tmp_path / "db.npz")
-    back = Database.load(tmp_path / "db.npz").geometry
-    for field in ("offsets", "descriptors", "points", "valid"):
-        np.testing.assert_array_equal(getattr(back, field), getattr(geo, field))
-    assert back.intrinsics == geo.intrinsics and back.features == geometric.FEATURES
-    d, p, v = back.frame(1)
-    assert d.shape == (0, 32) and p.shape == (0, 3) and v.shape == (0,)
-
-
-@pytest.mark.parametrize("change, message", [
-    ({"offsets": np.array([0, 20, 10, 50])}, "geometry offsets must be 4 non-decreasing integers"),
-    ({"descriptors": np.zeros((50, 16), np.uint8)}, "geometry descriptors must be uint8 (M, 32) ORB, got uint8 (50, 16)"),
-    ({"points": np.full((50, 3), np.nan, np.float32)}, "geometry points must be 50 finite float (x, y, z)"),
-    ({"valid": np.ones(50, np.uint8)}, "geometry valid must be 50 booleans, got uint8 (50,)"),
-    ({"features": "sift-2000"}, "geometry features 'sift-2000', this version reads 'orb-2000'"),
+@pytest.mark.parametrize("settings, message", [
+    (PnPSettings(retrieval="thumbnail"), "PnP retrieval must be 'bow' or 'descriptor', got 'thumbnail'"),
+    (PnPSettings(candidates=0), "PnP candidates must be an integer >= 1, got 0"),
+    (PnPSettings(min_inliers=2.5), "PnP min_inliers must be an integer >= 1, got 2.5"),
 ])
-def test_database_geometry_bad_input_names_the_file(tmp_path, change, message):
-    rng = np.random.default_rng(4)
-    _, _, world, _, desc = correspondences(rng, 50)
-    geo = GeometryIndex(np.array([0, 20, 20, 50]), desc, world, np.ones(50, bool), SEVEN_SCENES_INTRINSICS)
-    path = tmp_path / "db.npz"
-    small_db(dataclasses.replace(geo, **change)).save(path)
+def test_pnp_settings_are_checked(settings, message):
     with pytest.raises(LocalizeError) as e:
-        Database.load(path)
-    assert str(e.value).startswith(f"{path}: ") and message in str(e.value)
+        settings.check()
+    assert str(e.value) == message
 
 
-def test_database_geometry_arrays_without_meta_are_refused(tmp_path):
-    rng = np.random.default_rng(5)
-    _, _, world, _, desc = correspondences(rng, 10)
-    path = tmp_path / "db.npz"
-    small_db(GeometryIndex(np.array([0, 10]), desc, world, np.ones(10, bool), SEVEN_SCENES_INTRINSICS)).save(path)
-    z = dict(np.load(path))
-    meta = z["meta"].tobytes().decode().replace('"geometry"', '"geometry_old"')
-    z["meta"] = np.frombuffer(meta.encode(), np.uint8)
-    np.savez(path, **z)
-    with pytest.raises(LocalizeError, match="geometry arrays and meta 'geometry' .* must come together"):
-        Database.load(path)
-
-
-def test_pnp_on_real_7scenes_frames_beats_the_neighbour(sample_root):
-    """Real RedKitchen frames 20-50 frames apart: each seq-01 frame against its neighbours in the sequence, lifted
-    with their depth. PnP finds the frame's pose far closer than the neighbour's own pose."""
-    sc = load_scene(sample_root, "redkitchen")
-    frames = sorted([f for f in sc.train + sc.test if f.sequence == "seq-01"], key=lambda f: f.index)
-    geo = geometric.build_geometry(frames, sc.intrinsics, progress=False)
-    assert len(geo) == len(frames) and geo.valid.mean() > 0.5
-
-    errs, base = [], []
-    for i in range(1, len(frames) - 1):
-        cand = np.array([[i - 1, i + 1]])
-        ref = frames[i - 1]
-        t, q, n = geometric.refine([load_color(frames[i].color_path)], cand, ref.t[None], ref.q[None], geo)
-        errs.append(float(np.linalg.norm(t[0] - frames[i].t)))
-        base.append(float(np.linalg.norm(ref.t - frames[i].t)))
-    assert np.median(errs) < 0.5 * np.median(base), (errs, base)
+def test_a_query_of_another_aspect_is_refused_and_a_database_without_points_too(monkeypatch):
+    rng = np.random.default_rng(13)
+    _, _, world, uv, desc = correspondences(rng)
+    monkeypatch.setattr(geometric, "keypoints", lambda img: (uv, desc))
+    index = index_of(world, desc)
+    head_t, head_q = np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0, 0]], np.float32)
+    db = (np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
+    with pytest.raises(LocalizeError) as e:
+        geometric.refine([np.zeros((480, 480, 3), np.uint8)], head_t, head_q, index, *db)
+    assert str(e.value) == ("query 0: image 480x480 does not have its camera's aspect (640x480): give the query its "
+                            "own intrinsics (a crop or a rotated photo is another camera)")
+    empty = index_of(world, desc, valid=np.zeros(len(world), bool))
+    assert empty.point_kind == "none" and "PnP cannot localize against this database" in empty.report()
+    with pytest.raises(LocalizeError, match="the database's geometry has no 3-D points"):
+        geometric.refine([np.zeros((480, 640, 3), np.uint8)], head_t, head_q, empty, *db)
 
 
 def test_refine_uses_each_querys_own_camera(monkeypatch):
     """One camera per query (a capture with per-image intrinsics): None means the database's scene camera, a
     wrong one gives a wrong pose, and a list of the wrong length is refused."""
-    from distillpose_jax.data.sevenscenes import Intrinsics
-
     rng = np.random.default_rng(6)
     t, q, world, uv, desc = correspondences(rng)
     monkeypatch.setattr(geometric, "keypoints", lambda img: (uv, desc))
     head_t, head_q = np.zeros((2, 3), np.float32), np.tile(np.array([1.0, 0, 0, 0], np.float32), (2, 1))
     images = [np.zeros((480, 640, 3), np.uint8)] * 2
     other = Intrinsics(400.0, 400.0, 320.0, 240.0, 640, 480)
-    t_hat, _, _ = geometric.refine(images, np.array([[0], [0]]), head_t, head_q, index_of(world, desc),
-                                   intrinsics=[None, other], min_inliers=1)
+    db = (np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
+    t_hat, _, _ = geometric.refine(images, head_t, head_q, index_of(world, desc), *db, intrinsics=[None, other],
+                                   settings=PnPSettings(min_inliers=1))
     np.testing.assert_allclose(t_hat[0], t, atol=1e-3)
     assert np.linalg.norm(t_hat[1] - t) > 0.05
     with pytest.raises(LocalizeError, match="1 query intrinsics for 2 queries"):
-        geometric.refine(images, np.array([[0], [0]]), head_t, head_q, index_of(world, desc), intrinsics=[None])
+        geometric.refine(images, head_t, head_q, index_of(world, desc), *db, intrinsics=[None])
 
 
 def test_refine_leaves_rows_without_an_image_to_the_head(monkeypatch):
@@ -165,8 +168,101 @@ def test_refine_leaves_rows_without_an_image_to_the_head(monkeypatch):
     calls = []
     monkeypatch.setattr(geometric, "keypoints", lambda img: calls.append(1) or (uv, desc))
     head_t, head_q = np.ones((2, 3), np.float32), np.tile(np.array([1.0, 0, 0, 0], np.float32), (2, 1))
-    t, q, n = geometric.refine([np.zeros((480, 640, 3), np.uint8), None], np.array([[0], [0]]), head_t, head_q,
-                               index_of(world, desc))
-    assert len(calls) == 1 and n[1] == 0 and n[0] == len(world)
+    t, q, n = geometric.refine([np.zeros((480, 640, 3), np.uint8), None], head_t, head_q, index_of(world, desc),
+                               np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
+    assert len(calls) == 1 and n[1] == 0 and n[0] > 0.8 * len(world)
     np.testing.assert_array_equal(t[1], head_t[1])
     np.testing.assert_array_equal(q[1], head_q[1])
+
+
+def test_lift_reads_depth_along_the_colour_cameras_ray():
+    """Colour camera 525 px, depth camera 585 px (7-Scenes): a wall 2 m away lifts every colour keypoint onto
+    the colour camera's ray at 2 m, and an invalid depth pixel gives no point."""
+    depth = np.full((480, 640), 2.0, np.float32)
+    depth[:, :10] = 0.0
+    uv = np.array([[320.0, 240.0], [100.0, 50.0], [600.0, 400.0], [2.0, 240.0]], np.float32)
+    ok, world = geometric.lift(uv, depth, SEVEN_SCENES_COLOR_INTRINSICS, SEVEN_SCENES_INTRINSICS, np.eye(4))
+    k = SEVEN_SCENES_COLOR_INTRINSICS
+    ray = np.stack([(uv[:, 0] - k.cx) / k.fx, (uv[:, 1] - k.cy) / k.fy, np.ones(4)], 1) * 2.0
+    np.testing.assert_array_equal(ok, [True, True, True, False])
+    np.testing.assert_allclose(world, ray[:3], atol=1e-5)
+
+
+def small_db(geo):
+    n = len(geo)
+    return Database(np.zeros((n, 4), np.float32), np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)),
+                    [f"seq-01/frame-{i:06d}" for i in range(n)], "s", "fp", geometry=geo)
+
+
+def geo_of_three(rng):
+    _, _, world, _, desc = correspondences(rng, 50)
+    valid = rng.random(50) > 0.3
+    return index_of(world, desc, offsets=[0, 20, 20, 50], valid=valid)
+
+
+def test_database_geometry_round_trip(tmp_path):
+    geo = geo_of_three(np.random.default_rng(3))
+    small_db(geo).save(tmp_path / "db.npz")
+    back = Database.load(tmp_path / "db.npz").geometry
+    for field in ("offsets", "descriptors", "points", "valid", "words", "sources"):
+        np.testing.assert_array_equal(getattr(back, field), getattr(geo, field))
+    for a, b in zip(back.vocabulary.centers, geo.vocabulary.centers):
+        np.testing.assert_array_equal(a, b)
+    assert back.intrinsics == geo.intrinsics and back.format == geometric.FORMAT
+    d, p, v = back.frame(1)
+    assert d.shape == (0, 32) and p.shape == (0, 3) and v.shape == (0,)
+    np.testing.assert_array_equal(back.bow.scores(geo.words[:20]), geo.bow.scores(geo.words[:20]))
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda g: {"offsets": np.array([0, 20, 10, 50])}, "geometry offsets must be 4 non-decreasing integers"),
+    (lambda g: {"descriptors": np.zeros((50, 16), np.uint8)}, "geometry descriptors must be uint8 (M, 32) ORB, got uint8 (50, 16)"),
+    (lambda g: {"points": np.full((50, 3), np.nan, np.float32)}, "geometry points must be 50 finite float (x, y, z)"),
+    (lambda g: {"points": g.points * 1e30}, "geometry points reach"),
+    (lambda g: {"valid": np.ones(50, np.uint8)}, "geometry valid must be 50 booleans, got uint8 (50,)"),
+    (lambda g: {"valid": np.ones(50, bool), "points": np.where(g.valid[:, None], g.points, 0)},
+     "keypoints whose points are unset (0, 0, 0)"),
+    (lambda g: {"words": g.words + 5000}, "geometry words must be 50 integers in [0, 4096)"),
+    (lambda g: {"sources": np.array([0, 7, 1], np.uint8)}, "geometry sources must be 3 codes 0 / 1 / 2"),
+    (lambda g: {"vocabulary": Vocabulary([g.vocabulary.centers[0][:10]] + g.vocabulary.centers[1:])},
+     "vocabulary level 0 must be uint8 (64, 32)"),
+    (lambda g: {"format": "orb-2000"}, "geometry format 'orb-2000', this version reads 'orb-2000/bow-v1' (rebuild it"),
+])
+def test_database_geometry_bad_input_names_the_file(tmp_path, change, message):
+    geo = geo_of_three(np.random.default_rng(4))
+    path = tmp_path / "db.npz"
+    small_db(dataclasses.replace(geo, **change(geo))).save(path)
+    with pytest.raises(LocalizeError) as e:
+        Database.load(path)
+    assert str(e.value).startswith(f"{path}: ") and message in str(e.value)
+
+
+def test_database_geometry_arrays_without_meta_are_refused(tmp_path):
+    path = tmp_path / "db.npz"
+    small_db(geo_of_three(np.random.default_rng(5))).save(path)
+    z = dict(np.load(path))
+    meta = z["meta"].tobytes().decode().replace('"geometry"', '"geometry_old"')
+    z["meta"] = np.frombuffer(meta.encode(), np.uint8)
+    np.savez(path, **z)
+    with pytest.raises(LocalizeError, match="geometry arrays and meta 'geometry' .* must come together"):
+        Database.load(path)
+
+
+def test_pnp_on_real_7scenes_frames_beats_the_neighbour(sample_root):
+    """Real RedKitchen frames 20-50 frames apart, their keypoints lifted with their depth: each seq-01 frame
+    against its two neighbours in the sequence (given as the candidates; one pass, as the frame itself is in the
+    database). PnP finds the frame's pose far closer than the neighbour's own pose."""
+    sc = load_scene(sample_root, "redkitchen")
+    frames = sorted([f for f in sc.train + sc.test if f.sequence == "seq-01"], key=lambda f: f.index)
+    geo = geometric.build_geometry(frames, sc.color_camera, sc.intrinsics, progress=False)
+    assert len(geo) == len(frames) and geo.point_kind == "database depth" and geo.valid.mean() > 0.5
+    db_t, db_q = np.stack([f.t for f in frames]), np.stack([f.q for f in frames])
+    one_pass = PnPSettings(retrieval="descriptor", candidates=2, second_pass=False)
+    errs, base = [], []
+    for i in range(1, len(frames) - 1):
+        ref = frames[i - 1]
+        t, q, n = geometric.refine([load_color(frames[i].color_path)], ref.t[None], ref.q[None], geo, db_t, db_q,
+                                   candidates=np.array([[i - 1, i + 1]]), settings=one_pass)
+        errs.append(float(np.linalg.norm(t[0] - frames[i].t)))
+        base.append(float(np.linalg.norm(ref.t - frames[i].t)))
+    assert np.median(errs) < 0.5 * np.median(base), (errs, base)

@@ -177,3 +177,22 @@ def test_per_frame_intrinsics_are_read_checked_and_fingerprinted(tiny_synthetic,
     bad.write_text(json.dumps({"fx": 1.0}))
     with pytest.raises(DatasetError, match=re.escape(f"{bad}: expected JSON with fx, fy, cx, cy, width, height (missing fy")):
         load_dataset(data)
+
+
+def test_the_7scenes_layout_has_a_colour_camera_and_intrinsics_json_its_own(sample_root, tmp_path):
+    """Without intrinsics.json: depth 585 px, colour 525 px (7-Scenes does not register them); with one, one camera
+    unless it names "color"."""
+    from distillpose_jax import atomic
+    from distillpose_jax.data.sevenscenes import SEVEN_SCENES_COLOR_INTRINSICS, SEVEN_SCENES_INTRINSICS, read_color_intrinsics
+
+    sc = load_scene(sample_root, "redkitchen")
+    assert sc.intrinsics == SEVEN_SCENES_INTRINSICS and sc.color_camera == SEVEN_SCENES_COLOR_INTRINSICS
+    assert sc.seven_scenes_layout and sc.units == "m"
+    cam = {"fx": 500.0, "fy": 500.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480}
+    atomic.write_json(tmp_path / "intrinsics.json", cam)
+    assert read_color_intrinsics(tmp_path) is None
+    atomic.write_json(tmp_path / "intrinsics.json", cam | {"color": cam | {"fx": 510.0}})
+    assert read_color_intrinsics(tmp_path).fx == 510.0
+    atomic.write_json(tmp_path / "intrinsics.json", cam | {"color": cam | {"fx": -1}})
+    with pytest.raises(DatasetError, match='intrinsics.json: "color": fx, fy, width and height must be positive'):
+        read_color_intrinsics(tmp_path)

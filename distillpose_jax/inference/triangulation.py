@@ -1,0 +1,133 @@
+"""3-D points of database keypoints without depth: triangulated from the frames' known poses (COLMAP's triangulator).
+
+As hloc triangulates a model from known poses: each frame is matched with up to ``PARTNERS`` frames that look the
+same way from near and far (a pose graph: viewing directions within ``MAX_ANGLE_DEG``, baselines from
+``MIN_BASELINE`` to ``MAX_BASELINE`` of the camera-to-subject distance, spread over that range), the ORB
+matches that pass Lowe's ratio test and lie within ``EPIPOLAR_PX`` of their epipolar line (the poses say where
+they must be), and pycolmap's ``IncrementalTriangulator`` builds, merges and completes the tracks with the poses
+held fixed. A keypoint gets a point where its track has at least ``MIN_TRACK`` views, a mean reprojection error of
+at most ``MAX_ERROR_PX`` and COLMAP's 1.5 deg triangulation angle. Scale-free: distances are fractions of the
+camera-to-subject distance (the median depth where some frames have depth, else where the optical axes meet).
+
+Settings chosen on fold a of the development recording without depth (docs/results.md, "Without depth"): the
+epipolar and reprojection limits at 4 px rather than 2 (7-Scenes' poses leave true matches a median 0.9 px off
+their epipolar lines, many beyond 2 px), three views rather than two; a fixed-pose bundle adjustment of the
+points, 20 partners and a 4 deg minimum angle changed the PnP figures by at most 2 points and were left out.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from tqdm import tqdm
+
+from distillpose_jax.data.sevenscenes import Intrinsics
+from distillpose_jax.inference.features import ratio_matches
+from distillpose_jax.inference.model import LocalizeError
+
+PARTNERS = 10
+MAX_ANGLE_DEG = 35.0
+MIN_BASELINE, MAX_BASELINE = 0.015, 0.75  # of the camera-to-subject distance
+EPIPOLAR_PX = 4.0  # at 640 px wide, scaled with the image
+MAX_ERROR_PX = 4.0
+MIN_TRACK = 3
+MIN_MATCHES = 8
+
+
+def partners(poses: np.ndarray, scale: float, n: int = PARTNERS) -> list[np.ndarray]:
+    """For each frame, up to ``n`` frames to match it with: viewing directions within ``MAX_ANGLE_DEG``,
+    baselines in [MIN_BASELINE, MAX_BASELINE] x ``scale``, ranked by baseline / (scale / 13) + angle / 10 deg
+    (the ground-truth neighbour score's 0.1 m : 10 deg at 7-Scenes' 1.3 m) and taken evenly over that ranking,
+    so that each frame meets near partners (many matches) and far ones (wide angles)."""
+    c, z = poses[:, :3, 3], poses[:, :3, 2]
+    out = []
+    for a in range(len(poses)):
+        base = np.linalg.norm(c - c[a], axis=1) / scale
+        ang = np.degrees(np.arccos(np.clip(z @ z[a], -1, 1)))
+        idx = np.flatnonzero((ang <= MAX_ANGLE_DEG) & (base >= MIN_BASELINE) & (base <= MAX_BASELINE))
+        idx = idx[np.argsort(13.0 * base[idx] + ang[idx] / 10.0, kind="stable")]
+        if len(idx) > n:
+            idx = idx[np.unique(np.round(np.linspace(0, len(idx) - 1, n)).astype(int))]
+        out.append(idx)
+    return out
+
+
+def _fundamental(pose_a: np.ndarray, pose_b: np.ndarray, ka: np.ndarray, kb: np.ndarray) -> np.ndarray:
+    """F with x_b^T F x_a = 0 for camera-to-world poses."""
+    rel = np.linalg.inv(pose_b) @ pose_a
+    r, t = rel[:3, :3], rel[:3, 3]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    return np.linalg.inv(kb).T @ tx @ r @ np.linalg.inv(ka)
+
+
+def _sampson(f: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    ha, hb = np.hstack([xa, np.ones((len(xa), 1))]), np.hstack([xb, np.ones((len(xb), 1))])
+    fa, fb = ha @ f.T, hb @ f
+    return np.sum(hb * fa, 1) ** 2 / (fa[:, 0] ** 2 + fa[:, 1] ** 2 + fb[:, 0] ** 2 + fb[:, 1] ** 2 + 1e-12)
+
+
+def _pycolmap():
+    try:
+        import pycolmap
+    except ImportError:
+        raise LocalizeError("triangulating database frames without depth needs pycolmap "
+                            "(pip install 'distillpose_jax[colmap]')") from None
+    return pycolmap
+
+
+def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], poses: np.ndarray,
+                cameras: list[Intrinsics], scale: float, progress: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per frame (keypoints ``uv[i]`` (M_i, 2) in pixels of its camera ``cameras[i]`` at the image's size,
+    ``descriptors[i]``, camera-to-world ``poses[i]``): (valid (M_i,) bool, points (M_i, 3) float32 world)."""
+    pycolmap = _pycolmap()
+    n = len(uv)
+    rec = pycolmap.Reconstruction()
+    cam_ids: dict[Intrinsics, int] = {}
+    for cam in cameras:
+        if cam not in cam_ids:
+            cam_ids[cam] = len(cam_ids) + 1
+            rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=cam.width, height=cam.height,
+                                                            params=[cam.fx, cam.fy, cam.cx, cam.cy], camera_id=cam_ids[cam]))
+    for i in range(n):
+        img = pycolmap.Image(name=str(i), keypoints=np.asarray(uv[i], np.float64).reshape(-1, 2),
+                             camera_id=cam_ids[cameras[i]], image_id=i + 1)
+        rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(np.linalg.inv(poses[i])[:3]))
+    graph = pycolmap.CorrespondenceGraph()
+    for i in range(n):
+        graph.add_image(i + 1, len(uv[i]))
+    pairs = sorted({(min(a, int(b)), max(a, int(b))) for a, bs in enumerate(partners(poses, scale)) for b in bs})
+    for a, b in tqdm(pairs, desc="triangulation: matching frame pairs", unit="pair", disable=not progress,
+                     file=sys.stderr):
+        m = ratio_matches(descriptors[a], descriptors[b])
+        if len(m) < MIN_MATCHES:
+            continue
+        ka, kb = cameras[a].K, cameras[b].K
+        px = EPIPOLAR_PX * cameras[a].width / 640.0
+        m = m[_sampson(_fundamental(poses[a], poses[b], ka, kb), uv[a][m[:, 0]], uv[b][m[:, 1]]) < px ** 2]
+        if len(m) < MIN_MATCHES:
+            continue
+        tvg = pycolmap.TwoViewGeometry()
+        tvg.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+        tvg.inlier_matches = m.astype(np.uint32)
+        graph.add_two_view_geometry(a + 1, b + 1, tvg)
+    graph.finalize()
+    options = pycolmap.IncrementalTriangulatorOptions()
+    options.random_seed = 0
+    tri = pycolmap.IncrementalTriangulator(graph, rec)
+    for i in range(n):
+        tri.triangulate_image(options, i + 1)
+    tri.complete_all_tracks(options)
+    tri.merge_all_tracks(options)
+    out = []
+    for i in range(n):
+        image = rec.image(i + 1)
+        valid, pts = np.zeros(len(uv[i]), bool), np.zeros((len(uv[i]), 3), np.float32)
+        max_err = MAX_ERROR_PX * cameras[i].width / 640.0
+        for k, p2 in enumerate(image.points2D):
+            if p2.has_point3D():
+                p3 = rec.points3D[p2.point3D_id]
+                if p3.track.length() >= MIN_TRACK and p3.error <= max_err:
+                    valid[k], pts[k] = True, p3.xyz
+        out.append((valid, pts))
+    return out

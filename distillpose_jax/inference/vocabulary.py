@@ -1,0 +1,162 @@
+"""A bag of binary words over a database's own ORB descriptors: the geometric path's retrieval.
+
+The paper's retrieval (the stage-1 descriptor's nearest neighbour) finds frames that look alike as a whole; where
+the database lacks the query's own viewpoint it ranks the frames that see the same surfaces from elsewhere far down
+(docs/results.md, "Retrieval for geometry"). ORB-SLAM relocalizes with a bag of binary words (DBoW2, Galvez-Lopez
+and Tardos 2012), and so does this: a vocabulary tree of ``BRANCHING`` ^ ``LEVELS`` words learnt by k-majority on
+the database's descriptors (a capture has no generic vocabulary to download), each frame a tf-idf histogram of
+its words, and the score DBoW2's L1 score ``s(a, b) = 1 - |a - b|_1 / 2`` of L1-normalised histograms, which for
+non-negative vectors is ``sum_w min(a_w, b_w)`` over the words both hold (an inverted file).
+
+64 x 2 (4,096 words) was chosen on fold a of the development recording at ``--gap 30`` against 16 x 3, 10 x 4 and
+32 x 2: 91 % of the queries within 10 cm / 10 deg by PnP on its 3 best frames, against 86 / 86 / 82 %, and the
+fastest to quantize (two levels).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from distillpose_jax.inference.model import LocalizeError
+
+BRANCHING = 64
+LEVELS = 2
+SAMPLE = 100_000  # descriptors the vocabulary learns from (a random sample of the database's)
+ITERATIONS = 5  # k-majority rounds per node
+SEED = 0
+
+
+def _bits(descriptors: np.ndarray) -> np.ndarray:
+    return np.unpackbits(np.asarray(descriptors, np.uint8), axis=1).astype(np.float32)
+
+
+def _nearest(bits: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """Index of the Hamming-nearest centre (bits, 0/1 floats) of each row: |c| - 2 b.c (|b| is the row's own)."""
+    return np.argmin(centers.sum(1)[None] - 2.0 * bits @ centers.T, axis=1)
+
+
+def _k_majority(bits: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """k binary centres of ``bits`` (n >= k rows): k-means with the bitwise majority as the centre."""
+    centers = bits[rng.choice(len(bits), k, replace=False)].copy()
+    for _ in range(ITERATIONS):
+        a = _nearest(bits, centers)
+        for j in range(k):
+            members = bits[a == j]
+            centers[j] = members.mean(0) > 0.5 if len(members) else bits[rng.integers(len(bits))]
+    return centers
+
+
+@dataclasses.dataclass
+class Vocabulary:
+    """``centers[l]``: the ``BRANCHING`` ^ (l + 1) binary centres of level l, packed (uint8, 32 bytes each); the
+    children of node n of level l are rows n * k .. n * k + k - 1 of level l + 1."""
+
+    centers: list[np.ndarray]
+    branching: int = BRANCHING
+    _unpacked: list | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    @property
+    def n_words(self) -> int:
+        return self.branching ** len(self.centers)
+
+    @classmethod
+    def empty(cls, branching: int = BRANCHING, levels: int = LEVELS) -> "Vocabulary":
+        """The vocabulary of a database without descriptors (its images too small or blank for ORB)."""
+        return cls([np.zeros((branching ** (level + 1), 32), np.uint8) for level in range(levels)], branching)
+
+    @classmethod
+    def train(cls, descriptors: np.ndarray, branching: int = BRANCHING, levels: int = LEVELS, seed: int = SEED) -> "Vocabulary":
+        """Learn the tree from (a sample of) ``descriptors`` (M, 32) uint8; a node with fewer descriptors than
+        ``branching`` repeats its own centre."""
+        rng = np.random.default_rng(seed)
+        d = np.asarray(descriptors, np.uint8)
+        if len(d) == 0:
+            raise ValueError("a vocabulary needs descriptors")
+        bits = _bits(d[rng.choice(len(d), min(SAMPLE, len(d)), replace=False)])
+        nodes, centers = [np.arange(len(bits))], []
+        for _ in range(levels):
+            level, children = np.zeros((len(nodes) * branching, 256), np.float32), []
+            for n, idx in enumerate(nodes):
+                if len(idx) >= branching:
+                    c = _k_majority(bits[idx], branching, rng)
+                    a = _nearest(bits[idx], c)
+                else:  # too few to split: every child is the parent's majority
+                    c = np.repeat((bits[idx].mean(0) > 0.5 if len(idx) else np.zeros(256))[None], branching, 0)
+                    a = np.zeros(len(idx), np.int64)
+                level[n * branching:(n + 1) * branching] = c
+                children += [idx[a == j] for j in range(branching)]
+            centers.append(np.packbits(level.astype(np.uint8), axis=1))
+            nodes = children
+        return cls(centers, branching)
+
+    def words(self, descriptors: np.ndarray) -> np.ndarray:
+        """The word (leaf) of each descriptor (M,) int32, descending the tree level by level: at each level the
+        Hamming-nearest of the node's children (exact popcounts of 64-bit columns; ties to the first child)."""
+        d = np.ascontiguousarray(np.asarray(descriptors, np.uint8).reshape(-1, 32))
+        cols = np.ascontiguousarray(d.view(np.uint64).T)  # (4, M)
+        k = self.branching
+        if self._unpacked is None:  # per level: the centres' 64-bit columns (4, nodes * k)
+            self._unpacked = [np.ascontiguousarray(np.ascontiguousarray(c).view(np.uint64).T) for c in self.centers]
+        node = np.zeros(len(d), np.int64)
+        children = np.arange(k)
+        for level in self._unpacked:
+            idx = node[:, None] * k + children[None]  # (M, k) the node's children
+            dist = np.bitwise_count(cols[0][:, None] ^ level[0][idx]).astype(np.int32)
+            for w in range(1, 4):
+                dist += np.bitwise_count(cols[w][:, None] ^ level[w][idx])
+            node = node * k + np.argmin(dist, axis=1)
+        return node.astype(np.int32)
+
+    def check(self, where: str) -> None:
+        k = self.branching
+        for level, c in enumerate(self.centers):
+            if c.dtype != np.uint8 or c.shape != (k ** (level + 1), 32):
+                raise LocalizeError(f"{where}: vocabulary level {level} must be uint8 ({k ** (level + 1)}, 32), "
+                                 f"got {c.dtype} {c.shape}")
+
+
+@dataclasses.dataclass
+class BowIndex:
+    """Every database frame as an L1-normalised tf-idf histogram, held as an inverted file: for word w,
+    ``frames[ptr[w]:ptr[w+1]]`` hold it with weights ``weights[...]``."""
+
+    idf: np.ndarray
+    ptr: np.ndarray
+    frames: np.ndarray
+    weights: np.ndarray
+    n_frames: int
+
+    @classmethod
+    def build(cls, words: np.ndarray, offsets: np.ndarray, n_words: int) -> "BowIndex":
+        """From every keypoint's word (M,) and the frames' keypoint ``offsets`` (N + 1,)."""
+        n = len(offsets) - 1
+        frame_of = np.repeat(np.arange(n), np.diff(offsets))
+        pair = np.unique(frame_of.astype(np.int64) * n_words + words)  # (frame, word) present
+        counts = np.bincount(np.searchsorted(pair, frame_of.astype(np.int64) * n_words + words), minlength=len(pair))
+        f, w = pair // n_words, pair % n_words
+        df = np.bincount(w, minlength=n_words)
+        idf = np.log(max(n, 1) / np.maximum(df, 1)).astype(np.float32)
+        tf = counts * idf[w]
+        norm = np.bincount(f, weights=tf, minlength=n)
+        weight = (tf / np.maximum(norm[f], 1e-12)).astype(np.float32)
+        order = np.lexsort((f, w))
+        ptr = np.concatenate([[0], np.cumsum(np.bincount(w, minlength=n_words))]).astype(np.int64)
+        return cls(idf, ptr, f[order].astype(np.int32), weight[order], n)
+
+    def scores(self, words: np.ndarray) -> np.ndarray:
+        """DBoW2's L1 score (N,) of every frame against a query's words (sum of min over shared words)."""
+        if len(words) == 0:
+            return np.zeros(self.n_frames, np.float32)
+        uw, counts = np.unique(words, return_counts=True)
+        v = counts * self.idf[uw]
+        total = v.sum()
+        if total <= 0:
+            return np.zeros(self.n_frames, np.float32)
+        v = v / total
+        lo, hi = self.ptr[uw], self.ptr[uw + 1]
+        lengths = hi - lo
+        idx = np.repeat(lo - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths) + np.arange(lengths.sum())
+        shared = np.minimum(self.weights[idx], np.repeat(v, lengths))
+        return np.bincount(self.frames[idx], weights=shared, minlength=self.n_frames).astype(np.float32)

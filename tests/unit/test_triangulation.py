@@ -1,0 +1,69 @@
+"""3-D points without depth (``inference.triangulation``, ``data.viewing``): exact points from exact views, the
+minimum track length, epipolar rejection of a wrong match, and the camera-to-subject distance."""
+
+import numpy as np
+import pytest
+
+from distillpose_jax.data.sevenscenes import Intrinsics
+from distillpose_jax.data.viewing import subject_distance
+from distillpose_jax.inference import triangulation
+
+pytest.importorskip("pycolmap")
+CAM = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+
+
+def look_at(centre, target):
+    z = target - centre
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, -1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+    pose[:3, 3] = centre
+    return pose
+
+
+def ring(n=8, radius=2.0, arc=0.8):
+    """Cameras on an arc of a circle round the origin, each looking at it."""
+    angles = np.linspace(-arc / 2, arc / 2, n)
+    return np.stack([look_at(np.array([radius * np.sin(a), 0.0, -radius * np.cos(a)]), np.zeros(3)) for a in angles])
+
+
+def project(points, pose):
+    x = (points - pose[:3, 3]) @ pose[:3, :3]
+    return np.stack([CAM.fx * x[:, 0] / x[:, 2] + CAM.cx, CAM.fy * x[:, 1] / x[:, 2] + CAM.cy], 1)
+
+
+def test_subject_distance_is_where_the_axes_meet():
+    assert subject_distance(ring(10, radius=2.0)) == pytest.approx(2.0, rel=1e-6)
+    parallel = np.stack([np.eye(4)] * 3)
+    parallel[:, 0, 3] = [0.0, 1.0, 2.0]
+    assert subject_distance(parallel) is None
+
+
+def test_exact_views_triangulate_to_the_points_and_short_tracks_get_none():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.5, 0.5, (300, 3))
+    poses = ring()
+    desc = rng.integers(0, 256, (300, 32), dtype=np.uint8)
+    uv = [project(points, p).astype(np.float32) for p in poses]
+    descs = [desc.copy() for _ in poses]
+    descs[0][:10] = rng.integers(0, 256, (10, 32), dtype=np.uint8)  # seen by frame 0 under other descriptors
+    out = triangulation.triangulate(uv, descs, poses, [CAM] * len(poses), scale=2.0, progress=False)
+    for i, (valid, pts) in enumerate(out):
+        assert valid[10:].mean() > 0.95
+        np.testing.assert_allclose(pts[valid], points[valid], atol=1e-4)
+    assert not out[0][0][:10].any()  # unmatched in frame 0: no point for its keypoints there
+
+
+def test_a_match_off_its_epipolar_line_gets_no_point():
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-0.5, 0.5, (200, 3))
+    poses = ring(6)
+    desc = rng.integers(0, 256, (200, 32), dtype=np.uint8)
+    uv = [project(points, p).astype(np.float32) for p in poses]
+    for k in range(1, 6):  # keypoint 0 is somewhere else entirely in every other frame
+        uv[k][0] = [20.0 + 90 * k, 400.0]
+    out = triangulation.triangulate(uv, [desc] * 6, poses, [CAM] * 6, scale=2.0, progress=False)
+    assert not out[0][0][0]
+    assert out[0][0][1:].mean() > 0.95

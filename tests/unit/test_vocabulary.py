@@ -1,0 +1,59 @@
+"""The bag of binary words (``inference.vocabulary``): the tree's quantization against a brute-force descent,
+the inverted file's scores against dense tf-idf vectors, and retrieval of a frame by its own descriptors."""
+
+import numpy as np
+
+from distillpose_jax.inference.vocabulary import BowIndex, Vocabulary
+
+
+def hamming(a, b):
+    return np.unpackbits(a[:, None, :] ^ b[None, :, :], axis=2).sum(2)
+
+
+def test_words_match_a_brute_force_descent_and_training_is_deterministic():
+    rng = np.random.default_rng(0)
+    d = rng.integers(0, 256, (3000, 32), dtype=np.uint8)
+    v = Vocabulary.train(d)
+    assert [c.shape for c in v.centers] == [(64, 32), (4096, 32)] and v.n_words == 4096
+    words = v.words(d[:300])
+    for i in range(300):
+        node = 0
+        for level in v.centers:
+            kids = level[node * 64:(node + 1) * 64]
+            node = node * 64 + int(np.argmin(hamming(d[i:i + 1], kids)[0]))
+        assert words[i] == node
+    again = Vocabulary.train(d)
+    for a, b in zip(v.centers, again.centers):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_scores_equal_the_dense_l1_score():
+    """sum_w min(a_w, b_w) of L1-normalised tf-idf histograms, i.e. DBoW2's 1 - |a - b|_1 / 2."""
+    rng = np.random.default_rng(1)
+    n_words, offsets = 50, np.array([0, 30, 30, 90, 140])
+    words = rng.integers(0, n_words, 140)
+    index = BowIndex.build(words, offsets, n_words)
+    hist = np.stack([np.bincount(words[a:b], minlength=n_words) for a, b in zip(offsets[:-1], offsets[1:])]).astype(float)
+    idf = np.log(4 / np.maximum((hist > 0).sum(0), 1))
+    dense = hist * idf
+    dense /= np.maximum(dense.sum(1, keepdims=True), 1e-12)
+    query = rng.integers(0, n_words, 40)
+    v = np.bincount(query, minlength=n_words) * idf
+    v /= v.sum()
+    expected = np.minimum(dense, v[None]).sum(1)
+    np.testing.assert_allclose(index.scores(query), expected, rtol=1e-5)
+    np.testing.assert_allclose(expected, 1 - 0.5 * np.abs(dense - v[None]).sum(1) - 0.5 * (1 - dense.sum(1)), atol=1e-6)
+    assert index.scores(np.zeros(0, np.int32)).tolist() == [0.0] * 4
+
+
+def test_a_frame_retrieves_itself_among_others():
+    rng = np.random.default_rng(2)
+    frames = [rng.integers(0, 256, (1000, 32), dtype=np.uint8) for _ in range(8)]  # enough for both levels
+    d = np.concatenate(frames)
+    v = Vocabulary.train(d)
+    index = BowIndex.build(v.words(d), np.arange(0, 8001, 1000), v.n_words)
+    for i, f in enumerate(frames):
+        noisy = f.copy()
+        flip = rng.random(noisy.shape) < 0.02  # a few bits differ, as between two views
+        noisy[flip] ^= 1
+        assert int(np.argmax(index.scores(v.words(noisy[:200])))) == i

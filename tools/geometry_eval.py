@@ -1,0 +1,124 @@
+"""The geometric path alone on a scene, beside its baselines: what docs/results.md's "Retrieval for geometry" rows come from.
+
+    python tools/geometry_eval.py --data /tmp/folds/b-gap --json b-gap.json                  # the shipped settings
+    python tools/geometry_eval.py --data /tmp/folds/b-gap --retrieval truth                   # the ceiling
+    python tools/geometry_eval.py --data /tmp/folds/b-gap --retrieval thumbnail --one-pass    # the old candidates
+
+Database: the scene's training frames, built as ``bin/build-db --geometry`` builds them (depth where a frame has
+it, triangulated points where not; ``inference.geometric.build_geometry``); queries: its test frames at full
+resolution, localized by ``inference.geometric.refine``. No trained model: where PnP finds fewer than the minimum
+inliers the pose is the thumbnail's nearest frame's (the floor every row must beat), so the figures are the
+geometric path's own. ``--retrieval``: ``bow`` (the database's bag of words, the shipped default), ``thumbnail``
+(a 32x24 thumbnail's nearest frames as the candidates) or ``truth`` (the frames nearest the query's true pose: a
+ceiling for any retrieval, not a result). Prints the medians and the shares within 5 cm / 5 deg, 10 cm / 10 deg and
+25 cm / 10 deg of PnP, the thumbnail and the ground-truth-nearest frame, how often PnP was used, its time per query
+and the build's per frame, the recall at 1 / 3 / 10 of a usable frame (one within 0.5 m and 30 deg of the
+query) by the bag of words and by the thumbnail, and the median error as a share of the camera-to-subject distance
+(``data.viewing``: the scale a capture of unknown units can be judged by).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from distillpose_jax import atomic  # noqa: E402
+from distillpose_jax.data.sevenscenes import list_scenes, load_color, load_scene  # noqa: E402
+from distillpose_jax.data.viewing import subject_distance  # noqa: E402
+from distillpose_jax.eval.evaluate import thumbnail  # noqa: E402
+from distillpose_jax.inference import geometric  # noqa: E402
+
+
+def errors(t, q, t_true, q_true):
+    cos = np.clip(np.abs(np.sum(np.asarray(q, np.float64) * q_true, 1)), 0, 1)
+    return np.linalg.norm(np.asarray(t, np.float64) - t_true, axis=1), np.degrees(2 * np.arccos(cos))
+
+
+def summary(e_t, e_r) -> dict:
+    return {"t_median": float(np.median(e_t)), "r_median_deg": float(np.median(e_r)),
+            "within_5cm_5deg": float(np.mean((e_t < 0.05) & (e_r < 5))),
+            "within_10cm_10deg": float(np.mean((e_t < 0.10) & (e_r < 10))),
+            "within_25cm_10deg": float(np.mean((e_t < 0.25) & (e_r < 10)))}
+
+
+def evaluate_scene(scene, retrieval: str, settings: geometric.PnPSettings) -> dict:
+    db, queries = scene.train, scene.test
+    db_t, db_q = np.stack([f.t for f in db]), np.stack([f.q for f in db])
+    t_true, q_true = np.stack([f.t for f in queries]), np.stack([f.q for f in queries])
+    start = time.perf_counter()
+    geo = geometric.build_geometry(db, scene.color_camera, scene.intrinsics, use_depth=not scene.sparse_depth)
+    build_s = time.perf_counter() - start
+    print(geo.report(), file=sys.stderr)
+    images = [load_color(f.color_path) for f in queries]
+    th_db = thumbnail([load_color(f.color_path) for f in db])
+    th_q = thumbnail(images)
+    by_thumb = np.argsort(-(th_q @ th_db.T), axis=1, kind="stable")
+    truth = np.stack([geometric.nearest_by_pose(t, q, db_t, db_q, len(db)) for t, q in zip(t_true, q_true)])
+    cand = {"bow": None, "thumbnail": by_thumb, "truth": truth}[retrieval]
+    if retrieval != "bow":
+        settings = geometric.PnPSettings("descriptor", settings.candidates, settings.second_pass, settings.min_inliers)
+    fallback_t, fallback_q = db_t[by_thumb[:, 0]], db_q[by_thumb[:, 0]]
+    start = time.perf_counter()
+    t, q, inliers = geometric.refine(images, fallback_t, fallback_q, geo, db_t, db_q, cand, [f.intrinsics for f in queries],
+                                     settings)
+    query_ms = (time.perf_counter() - start) / len(queries) * 1e3
+    usable = lambda order: np.array([[np.linalg.norm(db_t[j] - tt) < 0.5 and e < 30 for j, e in  # noqa: E731
+                                      zip(o, errors(db_t[o], db_q[o], tt[None], qq[None])[1])]
+                                     for o, tt, qq in zip(order, t_true, q_true)])
+    by_bow = np.stack([np.argsort(-geo.bow.scores(geo.vocabulary.words(d if d is not None else np.zeros((0, 32), np.uint8))),
+                                  kind="stable")[:10] for d in (geometric.keypoints(im)[1] for im in images)])
+    recall = {name: {k: float(usable(order[:, :k]).any(1).mean()) for k in (1, 3, 10)}
+              for name, order in (("bow", by_bow), ("thumbnail", by_thumb[:, :10]))}
+    scale = subject_distance(np.stack([f.pose for f in db]))
+    e_t = errors(t, q, t_true, q_true)[0]
+    return {"scene": scene.name, "units": scene.units, "subject_distance": scale,
+            "pnp_t_median_over_subject_distance": float(np.median(e_t) / scale) if scale else None, "database_frames": len(db), "queries": len(queries),
+            "points": geo.point_kind, "retrieval": retrieval, "settings": dataclasses.asdict(settings),
+            "pnp": summary(*errors(t, q, t_true, q_true)), "pnp_used": float(np.mean(inliers >= settings.min_inliers)),
+            "thumbnail": summary(*errors(fallback_t, fallback_q, t_true, q_true)),
+            "truth_nearest": summary(*errors(db_t[truth[:, 0]], db_q[truth[:, 0]], t_true, q_true)),
+            "usable_frame_recall": recall, "query_ms": query_ms, "build_ms_per_frame": build_s / len(db) * 1e3}
+
+
+def fmt(s: dict, units: str) -> str:
+    return (f"{s['t_median']:.3f} {units}, {s['r_median_deg']:.2f} deg; {100 * s['within_5cm_5deg']:.0f} / "
+            f"{100 * s['within_10cm_10deg']:.0f} / {100 * s['within_25cm_10deg']:.0f} %")
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True, help="a dataset root in the 7-Scenes layout")
+    ap.add_argument("--scene", help="default: every scene under --data")
+    ap.add_argument("--retrieval", choices=["bow", "thumbnail", "truth"], default="bow")
+    default = geometric.PnPSettings()
+    ap.add_argument("--candidates", type=int, default=default.candidates)
+    ap.add_argument("--one-pass", action="store_true")
+    ap.add_argument("--min-inliers", type=int, default=default.min_inliers)
+    ap.add_argument("--json", help="write the figures here")
+    args = ap.parse_args(argv)
+    settings = geometric.PnPSettings("bow", args.candidates, not args.one_pass, args.min_inliers).check()
+    results = []
+    for name in [args.scene] if args.scene else list_scenes(args.data):
+        r = evaluate_scene(load_scene(args.data, name), args.retrieval, settings)
+        u = "m" if r["units"] == "m" else "units"
+        print(f"{args.data} {name} ({r['points']}, {args.retrieval} retrieval): PnP {fmt(r['pnp'], u)} "
+              f"(used {100 * r['pnp_used']:.0f} %); thumbnail {fmt(r['thumbnail'], u)}; truth-nearest frame "
+              f"{fmt(r['truth_nearest'], u)}; usable frame in bow top 1/3/10 "
+              f"{'/'.join(f'{100 * v:.0f}' for v in r['usable_frame_recall']['bow'].values())} %, thumbnail "
+              f"{'/'.join(f'{100 * v:.0f}' for v in r['usable_frame_recall']['thumbnail'].values())} %; "
+              f"{r['query_ms']:.1f} ms a query, build {r['build_ms_per_frame']:.0f} ms a frame; camera-to-subject "
+              f"{r['subject_distance']:.3f} {u}, PnP's median error {100 * (r['pnp_t_median_over_subject_distance'] or 0):.1f} % of it")
+        results.append(r)
+    if args.json:
+        atomic.write_json(args.json, results, indent=1)
+
+
+if __name__ == "__main__":
+    main()
