@@ -22,7 +22,7 @@ from pathlib import Path
 from distillpose_jax.auxiliary import AUX_NAMES
 from distillpose_jax.data.mining import CamNetConfig, NNNetPairConfig
 from distillpose_jax.data.synthetic import SyntheticConfig
-from distillpose_jax.errors import UserError
+from distillpose_jax.errors import ConfigError, check_range
 
 OPTIMIZERS = ("adam", "sgd")
 PACKAGE_CONFIGS = Path(__file__).resolve().parent / "configs"
@@ -157,8 +157,6 @@ STAGE_KEYS = {
 }
 
 
-class ConfigError(UserError):
-    pass
 
 
 def _field_names(obj) -> list[str]:
@@ -216,6 +214,10 @@ def apply_overrides(cfg: Config, sets: list[str]) -> Config:
 
 
 def validate(cfg: Config) -> Config:
+    cfg.nnnet.check()
+    cfg.camnet.check()
+    cfg.data.synthetic.check()
+    check_range("augment", cfg.augment, floats={"blur_prob": (0, 1), "color_jitter": (0, 1)})
     if cfg.data.frame not in ("world", "camera"):
         raise ConfigError(f"data.frame must be 'world' or 'camera', got {cfg.data.frame!r}")
     for name in ("pretrain", "finetune"):
@@ -232,6 +234,9 @@ def validate(cfg: Config) -> Config:
             raise ConfigError(f"{name}.warmup_steps must be >= 0, got {o.warmup_steps}")
         if o.schedule not in ("constant", "cosine"):
             raise ConfigError(f"{name}.schedule must be 'constant' or 'cosine', got {o.schedule!r}")
+        if o.schedule == "cosine" and o.warmup_steps >= o.steps:
+            raise ConfigError(f"{name}.warmup_steps ({o.warmup_steps}) must be fewer than {name}.steps ({o.steps}): the "
+                              f"cosine decay needs steps after the warm-up (--set {name}.warmup_steps=N, N < {o.steps})")
         if o.precision not in PRECISIONS:
             raise ConfigError(f"{name}.precision must be one of {', '.join(PRECISIONS)}, got {o.precision!r}")
     if cfg.pretrain.freeze_batchnorm:

@@ -14,3 +14,23 @@ class UserError(ValueError):
 
 class LocalizeError(UserError):
     """Bad query, database or model combination; the message says which and why."""
+
+
+class ConfigError(UserError):
+    """A bad setting (config file, ``--set``, flag); lives here so that each config group's own ``check`` (in
+    ``data.mining``, ``data.synthetic``) raises it without importing ``config``."""
+
+
+def check_range(group: str, obj, ints: dict = (), floats: dict = ()) -> None:
+    """One line for the first field of ``obj`` out of its range: ``ints`` / ``floats`` map a field name to
+    (low, high), either None for unbounded; floats must also be finite. ``group`` names the config group."""
+    import math
+
+    for names, kind in ((ints, "an integer"), (floats, "a finite number")):
+        for name, (lo, hi) in dict(names).items():
+            v = getattr(obj, name)
+            ok = (isinstance(v, int) and not isinstance(v, bool)) if kind == "an integer" else (
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
+            if not ok or (lo is not None and v < lo) or (hi is not None and v > hi):
+                span = f"in [{lo:g}, {hi:g}]" if lo is not None and hi is not None else f">= {lo:g}" if lo is not None else f"<= {hi:g}"
+                raise ConfigError(f"{group}.{name} must be {kind} {span}, got {v!r}")

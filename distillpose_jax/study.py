@@ -18,7 +18,7 @@ from typing import Callable, Sequence
 from distillpose_jax import atomic
 from distillpose_jax.checkpoint import checkpoint_id, default_workdir, run_name, variant
 from distillpose_jax.config import AuxConfig, Config, ConfigError
-from distillpose_jax.data.mining import mine_camnet_quadruplets
+from distillpose_jax.data.mining import MIN_TRAIN_FRAMES, camnet_report, make_nnnet_pairs, mine_camnet_quadruplets
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.data.resolve import holdout_view, load_scenes
 from distillpose_jax.data.sevenscenes import data_fingerprint
@@ -46,20 +46,44 @@ def select_variants(spec: str | None) -> list[AuxConfig]:
     return [v for n, v in names.items() if n in wanted or n.removeprefix("PL+") in wanted]
 
 
-def check_finetuning_data(root, scenes, cfg: Config) -> None:
-    """Refuse, before any training, a study whose fine-tuning would stop for lack of CamNet quadruplets: mine
-    them once as the stage will (seconds; the stage mines them again into its workdir) and compare the count
-    with one batch. Mining says, before the long work, when frames assume a depth."""
-    if cfg.data.quadruplets:
-        return
-    quads, _ = mine_camnet_quadruplets(holdout_view(scenes, cfg.data.holdout_fraction), cfg.camnet, progress=False)
-    if len(quads) < cfg.finetune.batch_size:
-        depth_hint = (f"; without depth, set camnet.assumed_depth_m to the capture's distance from camera to "
-                      f"subject (now {cfg.camnet.assumed_depth_m:g})"
-                      if any(f.depth_path is None for sc in scenes.values() for f in sc.train) else "")
-        raise ConfigError(f"{root}: CamNet mining finds {len(quads)} quadruplets, fewer than one fine-tuning "
-                          f"batch of {cfg.finetune.batch_size}, so this study would stop after pretraining; lower "
-                          f"finetune.batch_size, relax the camnet.* overlap thresholds or add frames{depth_hint}")
+MIN_BATCH = 4  # the smallest batch a capture's few pairs or quadruplets are trained in
+
+
+def fit_to_data(root, scenes, cfg: Config, report: bool = False) -> Config:
+    """The study's config fitted to its data, before any training: mine the NN-Net pairs and CamNet quadruplets
+    once as the stages will (seconds; each stage mines them again into its workdir; every threshold the miners
+    adapt is printed there) and, where a capture has fewer than a batch, shrink that batch to what there is, with
+    a note; below ``MIN_BATCH`` refuse, naming what the capture lacks. ``report``: also print how many pairs and
+    quadruplets the (adapted) thresholds yield, scene by scene (``bin/reproduce --dry-run``)."""
+    train_scenes = holdout_view(scenes, cfg.data.holdout_fraction)
+    sizes = {}
+    if not cfg.data.nnnet_pairs:
+        pairs = make_nnnet_pairs(train_scenes, cfg.nnnet, progress=False)
+        sizes["pretrain"] = (len(pairs), "NN-Net pairs")
+        if report:
+            for name in train_scenes:
+                n = sum(s == name for s in pairs.scenes)
+                print(f"{name}: {n} NN-Net pairs from {len(train_scenes[name].train)} training frames", file=sys.stderr)
+    if not cfg.data.quadruplets:
+        quads, rep = mine_camnet_quadruplets(train_scenes, cfg.camnet, progress=False)
+        sizes["finetune"] = (len(quads), "CamNet quadruplets")
+        if report:
+            for line in camnet_report(rep):
+                print(line, file=sys.stderr)
+    for stage, (n, what) in sizes.items():
+        batch = getattr(cfg, stage).batch_size
+        if n >= batch:
+            continue
+        frames = sum(len(sc.train) for sc in train_scenes.values())
+        if n < MIN_BATCH:
+            raise ConfigError(f"{root}: {what} mining finds {n} in {frames} training frames, fewer than the smallest "
+                              f"batch of {MIN_BATCH}: this capture is too small to train"
+                              + (f" (a capture needs at least about {MIN_TRAIN_FRAMES} training frames)" if frames < MIN_TRAIN_FRAMES
+                                 else "; relax the thresholds printed above or add frames"))
+        print(f"note: {stage}.batch_size {batch} -> {n}: the capture has only {n} {what} "
+              f"(--set {stage}.batch_size=N overrides)", file=sys.stderr)
+        cfg = dataclasses.replace(cfg, **{stage: dataclasses.replace(getattr(cfg, stage), batch_size=n)})
+    return cfg
 
 
 def pretrain_stage(cfg: Config, out: Path, timed) -> tuple[Path, list[Path]]:
@@ -138,9 +162,11 @@ def finished_evaluation(out: Path, sources: dict) -> str | None:
     return tables.partition("\n\n")[2]
 
 
-def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARIANTS, config_name: str = "") -> dict:
+def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARIANTS, config_name: str = "",
+              dry_run: bool = False) -> dict:
     """Run (or resume) the whole study into ``out``: workdirs, ``tables.md``, ``results.json``, plots,
     TensorBoard events and ``summary.json`` (returned, with the tables' Markdown under ``"markdown"``).
+    ``dry_run``: stop after the data, the pairs and quadruplets each threshold yields, and the plan.
 
     The rows: NN-Net (world frame only), L4..L1 (PL), every variant of ``variants``; for L1 (PL+PA+H) the extra
     rows of ``cfg.localize`` (half step, gated, top-k fusion); with ``run.ensemble`` each variant's ensemble
@@ -158,7 +184,7 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
         return result
 
     root, scenes = timed("data", lambda: load_scenes(cfg.data))
-    timed("checking that fine-tuning will have quadruplets", lambda: check_finetuning_data(root, scenes, cfg))
+    cfg = timed("pairs and quadruplets for one batch each", lambda: fit_to_data(root, scenes, cfg, report=dry_run))
     n_seeds = cfg.run.pretrain_seeds
     seeds = f" x {n_seeds} seeds" if n_seeds > 1 else ""
     per_variant = n_seeds if cfg.run.ensemble else 1
@@ -167,6 +193,8 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
     print(f"plan: pretraining {cfg.pretrain.steps} steps{seeds}, then {len(variants) * per_variant} fine-tuning run(s) "
           f"of {cfg.finetune.steps} steps each, then {n_rows} evaluated rows; every stage prints its ETA once it is "
           "running", file=sys.stderr)
+    if dry_run:
+        return {"config": config_name, "data": str(root), "timings_s": timings, "dry_run": True, "markdown": ""}
     pre, pre_dirs = pretrain_stage(cfg, out, timed)
     ft_dirs, ensembles = [], {}
     for v in variants:

@@ -63,7 +63,7 @@ def evaluate_scene(scene, retrieval: str, settings: geometric.PnPSettings) -> di
     truth = np.stack([geometric.nearest_by_pose(t, q, db_t, db_q, len(db)) for t, q in zip(t_true, q_true)])
     cand = {"bow": None, "thumbnail": by_thumb, "truth": truth}[retrieval]
     if retrieval != "bow":
-        settings = geometric.PnPSettings("descriptor", settings.candidates, settings.second_pass, settings.min_inliers)
+        settings = dataclasses.replace(settings, retrieval="descriptor")
     fallback_t, fallback_q = db_t[by_thumb[:, 0]], db_q[by_thumb[:, 0]]
     start = time.perf_counter()
     t, q, inliers = geometric.refine(images, fallback_t, fallback_q, geo, db_t, db_q, cand, [f.intrinsics for f in queries],
@@ -101,9 +101,10 @@ def main(argv=None) -> None:
     ap.add_argument("--candidates", type=int, default=default.candidates)
     ap.add_argument("--one-pass", action="store_true")
     ap.add_argument("--min-inliers", type=int, default=default.min_inliers)
+    ap.add_argument("--query-features", type=int, default=default.query_features)
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args(argv)
-    settings = geometric.PnPSettings("bow", args.candidates, not args.one_pass, args.min_inliers).check()
+    settings = geometric.PnPSettings("bow", args.candidates, not args.one_pass, args.min_inliers, args.query_features).check()
     results = []
     for name in [args.scene] if args.scene else list_scenes(args.data):
         r = evaluate_scene(load_scene(args.data, name), args.retrieval, settings)

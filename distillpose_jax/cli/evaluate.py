@@ -50,6 +50,8 @@ def main(argv=None) -> None:
     ap.add_argument("--pnp-one-pass", action="store_true", help="no second pass against the frames nearest the first pose")
     ap.add_argument("--pnp-min-inliers", type=int, default=default.min_inliers, metavar="N",
                     help=f"under N inliers the head's pose is kept (default {default.min_inliers})")
+    ap.add_argument("--pnp-query-features", type=int, default=default.query_features, metavar="N",
+                    help=f"the query's ORB keypoints (default {default.query_features}; 1000 is faster and less accurate)")
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
@@ -64,7 +66,8 @@ def main(argv=None) -> None:
             raise LocalizeError(f"{name} must be in [0, 1], got {value}")
     if args.top_k is not None and args.top_k < 1:
         raise LocalizeError(f"--top-k must be >= 1, got {args.top_k}")
-    pnp = PnPSettings(args.pnp_retrieval, args.pnp_candidates, not args.pnp_one_pass, args.pnp_min_inliers).check()
+    pnp = PnPSettings(args.pnp_retrieval, args.pnp_candidates, not args.pnp_one_pass, args.pnp_min_inliers,
+                      args.pnp_query_features).check()
     extras = [kw for kw, v in (({"head_step": args.head_step}, args.head_step), ({"gate": args.gate}, args.gate),
                                ({"top_k": args.top_k}, args.top_k),
                                ({"refine": args.refine} | ({"refine_settings": pnp} if pnp != default else {}), args.refine))

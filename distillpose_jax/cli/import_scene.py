@@ -16,7 +16,8 @@ def main(argv=None) -> None:
     ap.add_argument("--from", dest="fmt", required=True, choices=sorted(IMPORTERS))
     ap.add_argument("src", help="TUM sequence folder, nerfstudio folder / transforms.json, or COLMAP model folder (sparse/0)")
     ap.add_argument("--out", required=True, help="ROOT/SCENE to write (then train with --data ROOT)")
-    ap.add_argument("--test-every", type=int, default=10, help="every N-th frame (capture order) becomes a query")
+    ap.add_argument("--test-every", type=int, help="every N-th frame (capture order) becomes a query (default 10, "
+                    "fewer for a capture of under 30 frames so that it has queries)")
     ap.add_argument("--max-difference", type=float, default=0.02, help="TUM: timestamp tolerance in seconds")
     ap.add_argument("--intrinsics", help="TUM: fx,fy,cx,cy (default: the benchmark's 525,525,319.5,239.5)")
     ap.add_argument("--images", help="COLMAP: the image folder (default: MODEL/../../images)")
@@ -49,6 +50,9 @@ def main(argv=None) -> None:
     cams = f"; {report['cameras']} cameras" if report.get("cameras", 1) > 1 else ""
     print(f"wrote {out}: {report['frames']} frames ({report['train']} train in seq-01, {report['test']} test in "
           f"seq-02{cams}{skipped})")
+    if report.get("test_every_chosen") and report["test_every"] != 10:
+        print(f"note: every {report['test_every']}th frame is a query (the default 10 would leave this capture of "
+              f"{report['frames']} frames too few; --test-every sets it)")
     print(f"convention: {report['convention']}")
     for line in report["skipped"]:
         print(f"skipped {line}")

@@ -25,11 +25,16 @@ def main(argv=None) -> None:
                     help="CPU-sized schedule: config 'real' with --data, 'default' on the synthetic default; else 'paper'")
     add_config_flags(ap)
     ap.add_argument("--variants", help="comma-separated subset, e.g. PL,PA+H,ATL (default: all eleven)")
+    ap.add_argument("--dry-run", action="store_true", help="print the data, how many NN-Net pairs and CamNet "
+                    "quadruplets each scene's thresholds yield (adapted ones said so), the batch sizes and the plan; train nothing")
     args = ap.parse_args(argv)
     args.config = args.config or (("real" if args.data else "default") if args.quick else "paper")
     print(f"config: {args.config}", file=sys.stderr)
     cfg = config_from_flags(args)
-    summary = run_study(cfg, args.out, select_variants(args.variants), args.config)
+    summary = run_study(cfg, args.out, select_variants(args.variants), args.config, dry_run=args.dry_run)
+    if summary.get("dry_run"):
+        print("dry run: nothing trained")
+        return
     print(summary["markdown"])
     print("stage timings (s): " + ", ".join(f"{k} {v}" for k, v in summary["timings_s"].items()))
     print(f"results: {summary['tables']}, {summary['json']}, plots in {summary['plots']}")

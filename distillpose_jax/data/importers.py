@@ -56,7 +56,25 @@ TUM_DEFAULT_INTRINSICS = (525.0, 525.0, 319.5, 239.5)  # the TUM benchmark's ROS
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
+def _list_tum_folder(folder: Path) -> list[tuple[float, list[str]]]:
+    """A TUM list read off a folder of timestamped files (``rgb/1305031102.175304.png``) where ``rgb.txt`` is
+    missing: each image's timestamp is its name."""
+    out = []
+    for f in sorted(folder.iterdir()):
+        try:
+            stamp = float(f.stem)
+        except ValueError:
+            continue
+        if f.suffix.lower() in (".png", ".jpg", ".jpeg"):
+            out.append((stamp, [f"{folder.name}/{f.name}"]))
+    return out
+
+
 def _read_tum_list(path: Path, columns: int) -> list[tuple[float, list[str]]]:
+    if not path.is_file() and columns == 2 and path.with_suffix("").is_dir():  # rgb/ or depth/ without its list
+        listed = _list_tum_folder(path.with_suffix(""))
+        if listed:
+            return listed
     if not path.is_file():
         raise DatasetError(f"{path}: not found (a TUM RGB-D sequence has rgb.txt, depth.txt and groundtruth.txt)")
     out = []
@@ -110,6 +128,30 @@ def associate(first: list[float], second: list[float], max_difference: float) ->
     return sorted(pairs)
 
 
+def _colmap_camera(cid, cam, src: Path):
+    """(pinhole Intrinsics, Undistorter or None) of a COLMAP camera, its numbers checked; OpenCV convention
+    (COLMAP puts pixel centres at +0.5)."""
+    name, p = cam.model_name, [float(v) for v in cam.params]
+    if name not in COLMAP_PINHOLE and name not in COLMAP_DISTORTED:
+        raise DatasetError(f"{src}: camera {cid} is {name}, which this importer cannot undistort (PINHOLE, "
+                           f"SIMPLE_PINHOLE, {', '.join(COLMAP_DISTORTED)}); run colmap image_undistorter first")
+    w, h = int(cam.width), int(cam.height)
+    fx, fy, cx, cy, *rest = (COLMAP_PINHOLE[name](p) if name in COLMAP_PINHOLE else COLMAP_DISTORTED[name](p))
+    if not (all(np.isfinite([fx, fy, cx, cy])) and fx > 0 and fy > 0 and w > 0 and h > 0):
+        raise DatasetError(f"{src}: camera {cid} ({name}) has fx={fx:g} fy={fy:g} cx={cx:g} cy={cy:g} {w}x{h}: focal "
+                           "lengths and size must be positive and finite")
+    if not rest:
+        return Intrinsics(fx, fy, cx - 0.5, cy - 0.5, w, h), None
+    model, coeffs = rest
+    bad = {k: v for k, v in coeffs.items() if not np.isfinite(v) or abs(v) > MAX_DISTORTION}
+    if bad:
+        raise DatasetError(f"{src}: camera {cid} ({name}) has distortion {', '.join(f'{k}={v:g}' for k, v in bad.items())}, "
+                           f"beyond |{MAX_DISTORTION:g}|: not a lens this importer can undistort")
+    K = np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]], np.float64)
+    und = Undistorter(model, K, coeffs, (w, h))
+    return Intrinsics(float(und.K[0, 0]), float(und.K[1, 1]), float(und.K[0, 2]), float(und.K[1, 2]), w, h), und
+
+
 class Undistorter:
     """Maps a distorted camera (OpenCV's radial-tangential ``k1 k2 p1 p2 [k3]``, or its fisheye model ``k1..k4``)
     to a pinhole one with the same size, by OpenCV's own undistortion maps: ``K`` is the new pinhole matrix,
@@ -123,7 +165,7 @@ class Undistorter:
             self.K = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(K, d, (w, h), np.eye(3), balance=0.0)
             self.maps = cv2.fisheye.initUndistortRectifyMap(K, d, np.eye(3), self.K, (w, h), cv2.CV_32FC1)
         else:
-            d = np.array([coeffs.get(k, 0.0) for k in ("k1", "k2", "p1", "p2", "k3")], np.float64)
+            d = np.array([coeffs.get(k, 0.0) for k in ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")], np.float64)
             self.K = cv2.getOptimalNewCameraMatrix(K, d, (w, h), 0.0)[0]
             self.maps = cv2.initUndistortRectifyMap(K, d, None, self.K, (w, h), cv2.CV_32FC1)
 
@@ -133,7 +175,8 @@ class Undistorter:
 
 
 def _write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, depth_mm: np.ndarray | None,
-                 undistort: Undistorter | None = None, own: Intrinsics | None = None) -> None:
+                 undistort: Undistorter | None = None, own: Intrinsics | None = None,
+                 depth_undistorted: bool = False) -> None:
     """One frame. Colour keeps its encoding where it can: a PNG or JPEG source is copied byte for byte; an
     undistorted JPEG is written as JPEG (quality 95), anything else as PNG. ``own``: this frame's camera where
     it is not the scene's (``frame-XXXXXX.intrinsics.json``)."""
@@ -150,7 +193,7 @@ def _write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, d
         atomic.imwrite(str(stem) + ext, undistort(img) if undistort is not None else img,
                        [cv2.IMWRITE_JPEG_QUALITY, 95] if ext == ".color.jpg" else None)
     if depth_mm is not None:
-        d = depth_mm.copy() if undistort is None else undistort(depth_mm, nearest=True)
+        d = depth_mm.copy() if undistort is None or depth_undistorted else undistort(depth_mm, nearest=True)
         d[d == 0] = 65535
         atomic.imwrite(str(stem) + ".depth.png", d)
     atomic.savetxt(str(stem) + ".pose.txt", pose, fmt="%.12e")
@@ -158,29 +201,49 @@ def _write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, d
         write_frame_intrinsics(stem, own)
 
 
-def decodable(frames: list, skipped: list, where: Path) -> list:
+def decodable(frames: list, skipped: list, where: Path, sizes: dict | None = None) -> list:
     """``frames`` whose colour image decodes (checked at 1/8 size, which is cheap); each other one is a frame
-    the capture lost, like an absent one: appended to ``skipped`` with the reason, not fatal. None left is."""
+    the capture lost, like an absent one: appended to ``skipped`` with the reason, not fatal. None left is.
+    ``sizes``: camera key -> (width, height) the model says each image has; an image of another size is refused
+    in one line naming both (a model's images taken from the wrong folder are silently wrong otherwise)."""
     kept = []
     for fr in frames:
-        if cv2.imread(str(fr[0]), cv2.IMREAD_REDUCED_COLOR_8) is None:
+        img = cv2.imread(str(fr[0]), cv2.IMREAD_UNCHANGED if sizes else cv2.IMREAD_REDUCED_COLOR_8)
+        if img is None:
             skipped.append(f"{fr[0]}: unreadable colour image")
-        else:
-            kept.append(fr)
+            continue
+        if sizes and (img.shape[1], img.shape[0]) != tuple(sizes[fr[-1]]):
+            w, h = sizes[fr[-1]]
+            raise DatasetError(f"{fr[0]}: image is {img.shape[1]}x{img.shape[0]}, but its camera {fr[-1]} in {where} is "
+                               f"{w}x{h}: the model's images are elsewhere (--images DIR; an undistorted model's are "
+                               "PROJECT/dense/images)")
+        kept.append(fr)
     if frames and not kept:
         raise DatasetError(f"{where}: no colour image could be decoded; skipped: {skipped[-3:]}")
     return kept
 
 
-def _write_scene(out: Path, frames: list, cameras: dict, test_every: int, sparse_depth: bool = False,
-                 units: str = "m") -> dict:
+def auto_test_every(n_frames: int) -> int:
+    """Every how many frames a query where the user gave no --test-every: 10, or fewer for a small capture so
+    that it still has queries (7 frames: every 2nd; 16: every 5th)."""
+    return min(10, max(2, n_frames // 3))
+
+
+def _write_scene(out: Path, frames: list, cameras: dict, test_every: int | None, sparse_depth: bool = False,
+                 units: str = "m", depth_undistorted: bool = False) -> dict:
     """``frames``: (colour path, pose, depth in mm or None, camera key), their colour images ``decodable``;
     ``cameras``: key -> (pinhole Intrinsics after undistortion, Undistorter or None). The most common camera is
     the scene's (``intrinsics.json``); a frame with another one gets its own ``frame-XXXXXX.intrinsics.json``."""
-    if test_every < 2:
-        raise DatasetError(f"--test-every must be >= 2 (every N-th frame becomes a query), got {test_every}")
     if not frames:
         raise DatasetError(f"{out}: no frame to write")
+    chosen = test_every is None
+    test_every = auto_test_every(len(frames)) if chosen else test_every
+    if test_every < 2:
+        raise DatasetError(f"--test-every must be >= 2 (every N-th frame becomes a query), got {test_every}")
+    if len(frames) < test_every:
+        raise DatasetError(f"--test-every {test_every} with {len(frames)} frames would make no query: give at most "
+                           f"--test-every {max(len(frames), 2)}" + ("" if len(frames) >= 2 else
+                                                                    " (and a capture needs at least 2 frames)"))
     counts = collections.Counter(key for *_, key in frames)
     scene_intr = cameras[counts.most_common(1)[0][0]][0]
     seqs = {"seq-01": [], "seq-02": []}
@@ -194,20 +257,21 @@ def _write_scene(out: Path, frames: list, cameras: dict, test_every: int, sparse
             intr, undistort = cameras[key]
             own = intr if intr != scene_intr else None
             own_cameras += own is not None
-            _write_frame(d, i, color, pose, depth, undistort, own)
+            _write_frame(d, i, color, pose, depth, undistort, own, depth_undistorted)
     atomic.write_text(out / "TrainSplit.txt", "sequence1\n")
     atomic.write_text(out / "TestSplit.txt", "sequence2\n")
     write_intrinsics(out, scene_intr, sparse_depth, units)
-    return {"units": units, "train": len(seqs["seq-01"]), "test": len(seqs["seq-02"]), "cameras": len(counts),
+    return {"units": units, "test_every": test_every, "test_every_chosen": chosen, "train": len(seqs["seq-01"]), "test": len(seqs["seq-02"]), "cameras": len(counts),
             "frames_with_own_camera": own_cameras}
 
 
-def import_tum(src: str | Path, out: str | Path, test_every: int = 10, max_difference: float = 0.02,
+def import_tum(src: str | Path, out: str | Path, test_every: int | None = None, max_difference: float = 0.02,
                intrinsics: tuple[float, float, float, float] = TUM_DEFAULT_INTRINSICS) -> dict:
     """A TUM RGB-D sequence folder -> ``out`` in the 7-Scenes layout; returns the report."""
     src, out = Path(src), Path(out)
     rgb = _read_tum_list(src / "rgb.txt", 2)
-    has_depth = (src / "depth.txt").is_file()  # an RGB-only recording with ground truth is a depth-free scene
+    # an RGB-only recording with ground truth is a depth-free scene
+    has_depth = (src / "depth.txt").is_file() or bool((src / "depth").is_dir() and _list_tum_folder(src / "depth"))
     depth = _read_tum_list(src / "depth.txt", 2) if has_depth else []
     gt = _read_tum_list(src / "groundtruth.txt", 8)
     _check_ground_truth(gt, src / "groundtruth.txt")
@@ -266,7 +330,7 @@ DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 CAMERA_MODELS = ("OPENCV", "OPENCV_FISHEYE")
 
 
-def import_nerfstudio(src: str | Path, out: str | Path, test_every: int = 10, scale: float | None = None) -> dict:
+def import_nerfstudio(src: str | Path, out: str | Path, test_every: int | None = None, scale: float | None = None) -> dict:
     """A nerfstudio dataset (``transforms.json`` + images) -> ``out`` in the 7-Scenes layout; returns the report.
 
     ``camera_model`` OPENCV (``k1 k2 p1 p2 [k3]``) or OPENCV_FISHEYE (``k1..k4``) with non-zero coefficients:
@@ -419,9 +483,23 @@ def _json_number(v, where: str) -> float:
 
 
 COLMAP_PINHOLE = {"PINHOLE": lambda p: (p[0], p[1], p[2], p[3]), "SIMPLE_PINHOLE": lambda p: (p[0], p[0], p[1], p[2])}
+# COLMAP's distorted camera models as (fx, fy, cx, cy, OpenCV model, coefficients): the radial-tangential ones are
+# OpenCV's own model with some coefficients zero, the fisheye ones OpenCV's equidistant fisheye (COLMAP's
+# RADIAL_FISHEYE / SIMPLE_RADIAL_FISHEYE are OPENCV_FISHEYE with k3 = k4 = 0, resp. k2 = k3 = k4 = 0).
+COLMAP_DISTORTED = {
+    "SIMPLE_RADIAL": lambda p: (p[0], p[0], p[1], p[2], "OPENCV", {"k1": p[3]}),
+    "RADIAL": lambda p: (p[0], p[0], p[1], p[2], "OPENCV", {"k1": p[3], "k2": p[4]}),
+    "OPENCV": lambda p: (p[0], p[1], p[2], p[3], "OPENCV", dict(zip(("k1", "k2", "p1", "p2"), p[4:8]))),
+    "FULL_OPENCV": lambda p: (p[0], p[1], p[2], p[3], "OPENCV",
+                              dict(zip(("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"), p[4:12]))),
+    "SIMPLE_RADIAL_FISHEYE": lambda p: (p[0], p[0], p[1], p[2], "OPENCV_FISHEYE", {"k1": p[3]}),
+    "RADIAL_FISHEYE": lambda p: (p[0], p[0], p[1], p[2], "OPENCV_FISHEYE", {"k1": p[3], "k2": p[4]}),
+    "OPENCV_FISHEYE": lambda p: (p[0], p[1], p[2], p[3], "OPENCV_FISHEYE", dict(zip(("k1", "k2", "k3", "k4"), p[4:8]))),
+}
+MAX_DISTORTION = 1.0  # |k| beyond this is not a lens (k1 = 1e6 gave a focal of 6.8e7 after undistortion)
 
 
-def import_colmap(src: str | Path, out: str | Path, test_every: int = 10, images: str | Path | None = None,
+def import_colmap(src: str | Path, out: str | Path, test_every: int | None = None, images: str | Path | None = None,
                   scale: float | None = None) -> dict:
     """A COLMAP sparse model folder -> ``out`` in the 7-Scenes layout with sparse depth; returns the report.
 
@@ -451,13 +529,13 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int = 10, images
     cams = {cid: cam for cid, cam in rec.cameras.items()}
     if not cams:
         raise DatasetError(f"{src}: the model has no camera")
-    cameras = {}  # camera id -> (pinhole Intrinsics, no undistortion): COLMAP often has one camera per image
+    cameras = {}  # camera id -> (pinhole Intrinsics, Undistorter or None): COLMAP often has one camera per image
+    distorted = []
     for cid, cam in cams.items():
-        if cam.model_name not in COLMAP_PINHOLE:
-            raise DatasetError(f"{src}: camera {cid} is {cam.model_name}; only undistorted PINHOLE / SIMPLE_PINHOLE "
-                               "models can be imported (run colmap image_undistorter first)")
-        fx, fy, cx, cy = (float(v) for v in COLMAP_PINHOLE[cam.model_name](cam.params))
-        cameras[cid] = (Intrinsics(fx, fy, cx - 0.5, cy - 0.5, int(cam.width), int(cam.height)), None)
+        cameras[cid] = _colmap_camera(cid, cam, src)
+        if cameras[cid][1] is not None:
+            distorted.append(f"camera {cid} {cam.model_name} ({', '.join(f'{v:.4g}' for v in cam.params[3:])}) "
+                             f"-> pinhole fx={cameras[cid][0].fx:.2f} fy={cameras[cid][0].fy:.2f}")
     points = {pid: np.asarray(p.xyz, np.float64) for pid, p in rec.points3D.items()}
     frames, skipped, n_obs = [], [], []
     for img in sorted(rec.images.values(), key=lambda im: im.name):
@@ -468,18 +546,25 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int = 10, images
         if not color.is_file():  # absent frames are normal: skipped and listed
             skipped.append(f"{img.name}: not found in {img_dir}")
             continue
-        intr = cameras[img.camera_id][0]
+        intr = cameras[img.camera_id][0]  # the output (pinhole, undistorted) camera: depth is written in its pixels
         cw = np.asarray(img.cam_from_world().matrix(), np.float64)  # 3x4 world -> camera
+        if not np.all(np.isfinite(cw)) or abs(np.linalg.det(cw[:, :3]) - 1.0) > 1e-3:
+            raise DatasetError(f"{src}: image {img.name}'s rotation is not a rotation (det {np.linalg.det(cw[:, :3]):.4g}; "
+                               "a quaternion that is not unit?)")
         r_cw, t_cw = cw[:, :3], cw[:, 3]
         pose = np.eye(4)
         pose[:3, :3] = r_cw.T
         pose[:3, 3] = -r_cw.T @ t_cw * scale
         depth = np.zeros((intr.height, intr.width), np.float64)
-        obs = [(p2.xy, points[p2.point3D_id]) for p2 in img.points2D if p2.has_point3D() and p2.point3D_id in points]
-        for xy, xyz in obs:
-            z = (r_cw[2] @ xyz + t_cw[2]) * scale
-            u, v = int(np.floor(xy[0])), int(np.floor(xy[1]))  # COLMAP: pixel (u, v) covers [u, u + 1)
-            if z > 0 and 0 <= u < intr.width and 0 <= v < intr.height:
+        obs = [points[p2.point3D_id] for p2 in img.points2D if p2.has_point3D() and p2.point3D_id in points]
+        for xyz in obs:  # projected by the output camera: exact for undistorted and distorted models alike
+            x_cam = r_cw @ xyz + t_cw
+            z = x_cam[2] * scale
+            if x_cam[2] <= 0:
+                continue
+            u = int(np.floor(intr.fx * x_cam[0] / x_cam[2] + intr.cx + 0.5))  # OpenCV pixel u covers [u - 0.5, u + 0.5)
+            v = int(np.floor(intr.fy * x_cam[1] / x_cam[2] + intr.cy + 0.5))
+            if 0 <= u < intr.width and 0 <= v < intr.height:
                 mm = z * 1000.0
                 if mm < 65535 and (depth[v, u] == 0 or mm < depth[v, u]):
                     depth[v, u] = mm
@@ -487,14 +572,17 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int = 10, images
         frames.append((color, pose, np.round(depth).astype(np.uint16), img.camera_id))
     if not frames:
         raise DatasetError(f"{src}: no registered image; skipped: {skipped[:3]}")
-    frames = decodable(frames, skipped, src)
-    counts = _write_scene(out, frames, cameras, test_every, sparse_depth=True, units="m" if known_scale else "units")
+    frames = decodable(frames, skipped, src, {cid: (cam.width, cam.height) for cid, cam in cams.items()})
+    counts = _write_scene(out, frames, cameras, test_every, sparse_depth=True, units="m" if known_scale else "units",
+                          depth_undistorted=True)
     return {"format": "colmap", "frames": len(frames), **counts, "skipped": skipped,
             "convention": "COLMAP world-to-camera inverted to camera-to-world"
                           + (f", times scale {scale:g} m per unit; " if known_scale else
                              " (scale unknown without --scale: errors in the model's units); ") +
                           "cx, cy - 0.5 (COLMAP pixel centres at +0.5); sparse depth from the observed 3D points "
                           f"(median {int(np.median(n_obs))} per frame)"
+                          + "".join(f"; {d} removed by OpenCV" for d in distorted[:3])
+                          + (f"; and {len(distorted) - 3} more distorted cameras" if len(distorted) > 3 else "")
                           + (f"; {counts['cameras']} cameras: {counts['frames_with_own_camera']} frames carry their "
                              "own (frame-XXXXXX.intrinsics.json)" if counts["frames_with_own_camera"] else "")}
 

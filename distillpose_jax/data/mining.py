@@ -28,6 +28,8 @@ from tqdm import tqdm
 from distillpose_jax import geometry
 from distillpose_jax.data.images import pad_rows
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets, pair_labels
+from distillpose_jax.data.viewing import subject_distance
+from distillpose_jax.errors import ConfigError, check_range
 from distillpose_jax.data.sevenscenes import DatasetError, Scene, load_depth
 
 
@@ -46,7 +48,23 @@ class NNNetPairConfig:
     near_max_translation_m: float = 0.35
     stride: int = 8
     seed: int = 0
-    assumed_depth_m: float = 2.0  # only for datasets without depth
+    # Only for frames without depth: the depth their overlaps assume. 0: derived per scene (``assumed_depth``: the
+    # median depth of its frames with depth, else where the cameras' optical axes meet, ``data.viewing``).
+    assumed_depth_m: float = 0.0
+    # Small or unusual captures: where fewer than ``min_frame_fraction`` of the frames have a valid partner, the
+    # overlap thresholds move (max_overlap up to 0.98, min_overlap down to 0.05) until that many do, each change
+    # printed; nnnet.adapt=false keeps the configured values.
+    adapt: bool = True
+    min_frame_fraction: float = 0.5
+
+    def check(self) -> None:
+        check_range("nnnet", self, ints={"pairs_per_frame": (1, None), "candidates": (1, None), "near_pairs_per_frame": (0, None),
+                                         "stride": (1, None)},
+                    floats={"min_overlap": (0, 1), "max_overlap": (0, 1), "min_translation_m": (0, None),
+                            "min_rotation_deg": (0, 180), "near_max_translation_m": (0, None), "assumed_depth_m": (0, None),
+                            "min_frame_fraction": (0, 1)})
+        if self.min_overlap > self.max_overlap:
+            raise ConfigError(f"nnnet.min_overlap ({self.min_overlap}) must not exceed nnnet.max_overlap ({self.max_overlap})")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,7 +78,7 @@ class CamNetConfig:
     hard_max_overlap: float = 0.25
     stride: int = 8
     seed: int = 0
-    assumed_depth_m: float = 2.0  # only for frames without depth (as NNNetPairConfig.assumed_depth_m)
+    assumed_depth_m: float = 0.0  # only for frames without depth (as NNNetPairConfig.assumed_depth_m; 0: derived)
     # Handheld footage rarely holds pairs that overlap by > 30 % and are rotated by > 60 deg. With ``adapt``,
     # a scene where fewer than ``min_anchor_fraction`` of the anchors have a medium partner gets the medium
     # rotation threshold lowered (never below ``min_medium_rotation_deg``) to the value where that fraction
@@ -68,6 +86,37 @@ class CamNetConfig:
     adapt: bool = True
     min_anchor_fraction: float = 0.5
     min_medium_rotation_deg: float = 10.0
+
+    def check(self) -> None:
+        check_range("camnet", self, ints={"candidates": (1, None), "stride": (1, None)},
+                    floats={"easy_min_overlap": (0, 1), "easy_max_rotation_deg": (0, 180), "medium_min_overlap": (0, 1),
+                            "medium_min_rotation_deg": (0, 180), "hard_min_overlap": (0, 1), "hard_max_overlap": (0, 1),
+                            "assumed_depth_m": (0, None), "min_anchor_fraction": (0, 1), "min_medium_rotation_deg": (0, 180)})
+        if self.hard_min_overlap > self.hard_max_overlap:
+            raise ConfigError(f"camnet.hard_min_overlap ({self.hard_min_overlap}) must not exceed camnet.hard_max_overlap "
+                              f"({self.hard_max_overlap})")
+
+
+MIN_TRAIN_FRAMES = 20  # a capture with fewer training frames cannot give the pairs and quadruplets of one batch
+FALLBACK_DEPTH_M = 2.0  # where nothing else says: every camera looks the same way and no frame has depth
+
+
+def assumed_depth(scene: Scene, setting: float) -> tuple[float, str]:
+    """(depth, where it came from) that frames without depth assume: ``setting`` where it is set (> 0), else the
+    median depth of the scene's training frames that have depth, else where their optical axes meet (the
+    camera-to-subject distance, ``data.viewing.subject_distance``), else ``FALLBACK_DEPTH_M``. In the poses' units."""
+    if setting > 0:
+        return float(setting), "the setting"
+    with_depth = [f for f in scene.train if f.depth_path is not None]
+    if with_depth and not scene.sparse_depth:
+        meds = [float(np.median(d[d > 0])) for d in (load_depth(f.depth_path) for f in with_depth[:: max(1, len(with_depth) // 20)])
+                if np.any(d > 0)]
+        if meds:
+            return float(np.median(meds)), "the median depth of the frames with depth"
+    dist = subject_distance(np.stack([f.pose for f in scene.train])) if len(scene.train) >= 2 else None
+    if dist is not None and np.isfinite(dist) and dist > 0:
+        return dist, "where the cameras' optical axes meet"
+    return FALLBACK_DEPTH_M, "a fallback: the poses do not say (every camera looks the same way)"
 
 
 def scene_depths(scene: Scene, stride: int, assumed_depth_m: float | None = None, progress: bool = True,
@@ -87,17 +136,23 @@ def scene_depths(scene: Scene, stride: int, assumed_depth_m: float | None = None
             "(assumed_depth_m)"
         )
     out = np.empty((len(frames),) + shape, np.float32)
-    for i, f in enumerate(tqdm(frames, desc=f"{scene.name}: loading depth", unit="frame", disable=not progress,
-                               file=sys.stderr)):
+    if assumed_depth_m is not None and any(f.depth_path is None for f in frames):
+        assumed_depth_m = assumed_depth(scene, assumed_depth_m)[0]
+    loading = [f for f in frames if f.depth_path is not None]  # a bar only where there is depth to load
+    bar = tqdm(total=len(loading), desc=f"{scene.name}: loading depth", unit="frame",
+               disable=not progress or not loading, file=sys.stderr)
+    for i, f in enumerate(frames):
         if f.depth_path is None:  # only this frame's overlaps assume a depth; the others keep their own
             out[i] = assumed_depth_m
             continue
+        bar.update()
         d = load_depth(f.depth_path)
         own = scene.frame_intrinsics(f)
         if d.shape != (own.height, own.width):
             raise DatasetError(f"{f.depth_path}: depth is {d.shape[1]}x{d.shape[0]}, intrinsics say {own.width}x{own.height}")
         d = reference_grid_depth(d, intr.width, intr.height, scene.sparse_depth)
         out[i] = pool_sparse_depth(d, stride) if scene.sparse_depth else d[::stride, ::stride]
+    bar.close()
     return out
 
 
@@ -132,14 +187,21 @@ def training_depths(scene: Scene, stride: int, assumed_depth_m: float, progress:
 
 
 def say_assumed_depth(scene: Scene, assumed_depth_m: float) -> None:
-    """A note for a depth-free scene; a warning, shown under --quiet too, when only some frames lack depth."""
-    missing = sum(f.depth_path is None for f in scene.train)
-    if missing == len(scene.train):
-        print(f"note: {scene.name}: no depth, pose-based overlaps with an assumed depth of {assumed_depth_m} m",
+    """A note for a depth-free scene (the depth assumed, and where it came from); a warning, shown under --quiet
+    too, naming the first frames when only some lack depth."""
+    missing = [f for f in scene.train if f.depth_path is None]
+    if not missing:
+        return
+    depth, source = assumed_depth(scene, assumed_depth_m)
+    units = "m" if scene.units == "m" else "units"
+    if len(missing) == len(scene.train):
+        print(f"note: {scene.name}: no depth, pose-based overlaps with an assumed depth of {depth:.3g} {units} "
+              f"({source}; --set nnnet.assumed_depth_m / camnet.assumed_depth_m overrides)", file=sys.stderr)
+    else:  # the pairs of these frames rest on an assumption
+        names = ", ".join(f.name for f in missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
+        print(f"warning: {scene.name}: {len(missing)} of {len(scene.train)} training frames have no depth.png ({names}); "
+              f"their overlaps assume a depth of {depth:.3g} {units} ({source}), the other frames use their own depth",
               file=sys.stderr)
-    elif missing:  # the pairs of these frames rest on an assumption
-        print(f"warning: {scene.name}: {missing} of {len(scene.train)} training frames have no depth.png; their "
-              f"overlaps assume a depth of {assumed_depth_m} m, the other frames use their own depth", file=sys.stderr)
 
 
 def pool_sparse_depth(depth: np.ndarray, stride: int) -> np.ndarray:
@@ -218,6 +280,39 @@ def candidate_stats(scene: Scene, depths: np.ndarray, rng: np.random.Generator, 
     return cand, th1, th2, rot, trans
 
 
+def relax(x: np.ndarray, current: float, fraction: float, bound: float, above: bool) -> float:
+    """A threshold moved just far enough (never past ``bound``, never tightened) that ``fraction`` of the anchors
+    pass it: anchor i passes iff ``x[i] > t`` (``above``) or ``x[i] < t``, ``x[i]`` its best candidate's value
+    (-inf / inf where it has none). Rounded outward to 0.01."""
+    passing = np.mean(x > current) if above else np.mean(x < current)
+    if passing >= fraction or not len(x):
+        return current
+    if above:
+        t = float(np.quantile(np.where(np.isfinite(x), x, -1e9), 1.0 - fraction))
+        return float(np.clip(np.floor(t * 100.0 - 1e-6) / 100.0, bound, current))
+    t = float(np.quantile(np.where(np.isfinite(x), x, 1e9), fraction))
+    return float(np.clip(np.ceil(t * 100.0 + 1e-6) / 100.0, current, bound))
+
+
+NNNET_BOUNDS = {"max_overlap": 0.98, "min_overlap": 0.05}
+
+
+def adapted_nnnet(lo: np.ndarray, hi: np.ndarray, dup: np.ndarray, cfg: NNNetPairConfig) -> tuple[float, float]:
+    """(min_overlap, max_overlap) for one scene: the configured ones where ``min_frame_fraction`` of its frames
+    have a valid partner, else max_overlap raised (close, overlapping frames: a small or slow capture) and then
+    min_overlap lowered (wide baselines) as far as ``relax`` needs, within ``NNNET_BOUNDS``."""
+    if not cfg.adapt:
+        return cfg.min_overlap, cfg.max_overlap
+    f = cfg.min_frame_fraction
+    best_hi = np.min(np.where((lo >= cfg.min_overlap) & ~dup, hi, np.inf), axis=1)
+    max_overlap = relax(best_hi, cfg.max_overlap + 1e-9, f, NNNET_BOUNDS["max_overlap"], above=False)
+    max_overlap = cfg.max_overlap if max_overlap <= cfg.max_overlap + 1e-9 else max_overlap
+    best_lo = np.max(np.where((hi <= max_overlap) & ~dup, lo, -np.inf), axis=1)
+    min_overlap = relax(best_lo, cfg.min_overlap - 1e-9, f, NNNET_BOUNDS["min_overlap"], above=True)
+    min_overlap = cfg.min_overlap if min_overlap >= cfg.min_overlap - 1e-9 else min_overlap
+    return min_overlap, max_overlap
+
+
 def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairConfig(), progress: bool = True,
                      query_split: str = "train") -> PairList:
     """NN-Net-style pairs: per training frame, partners with sufficiently overlapping views.
@@ -248,7 +343,23 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
         lo = np.minimum(th1, th2)
         hi = np.maximum(th1, th2)
         dup = (trans < cfg.min_translation_m) & (rot < cfg.min_rotation_deg)
-        valid = (lo >= cfg.min_overlap) & (hi <= cfg.max_overlap) & ~dup
+        min_overlap, max_overlap = adapted_nnnet(lo, hi, dup, cfg)
+        if (min_overlap, max_overlap) != (cfg.min_overlap, cfg.max_overlap):
+            at = int(np.sum(np.any((lo >= cfg.min_overlap) & (hi <= cfg.max_overlap) & ~dup, axis=1)))
+            changes = [f"{k} {a:g} -> {b:g}" for k, a, b in (("min_overlap", cfg.min_overlap, min_overlap),
+                                                             ("max_overlap", cfg.max_overlap, max_overlap)) if a != b]
+            print(f"note: {name}: NN-Net thresholds adapted to the scene: {', '.join(changes)} (at the configured ones "
+                  f"{at} of {len(anchors)} frames had a partner; nnnet.adapt=false keeps them)", file=sys.stderr)
+        valid = (lo >= min_overlap) & (hi <= max_overlap) & ~dup
+        if not valid.any():
+            raise DatasetError(
+                f"{scene.root}: no valid NN-Net pairs among {len(anchors)} frames x {cand.shape[1]} candidates: "
+                f"{int(np.sum(lo >= min_overlap))} overlap by at least nnnet.min_overlap={min_overlap:g} both ways, "
+                f"{int(np.sum((lo >= min_overlap) & (hi <= max_overlap)))} of those not both above nnnet.max_overlap="
+                f"{max_overlap:g}, {int(np.sum(valid))} not near-duplicates (nnnet.min_translation_m="
+                f"{cfg.min_translation_m:g}, nnnet.min_rotation_deg={cfg.min_rotation_deg:g})"
+                + (f"; {len(scene.train)} training frames are too few to train on: a capture needs at least "
+                   f"{MIN_TRAIN_FRAMES}" if len(scene.train) < MIN_TRAIN_FRAMES else ""))
         near = valid & (trans <= cfg.near_max_translation_m)
         # Inverse-density weights over a 2D histogram of (|t|, rotation) among valid candidates.
         t_bins = np.quantile(trans[valid], np.linspace(0, 1, 6)[1:-1]) if valid.any() else np.zeros(4)
@@ -276,7 +387,7 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
                 q_frames.append(f)
                 overlaps.append(lo[i, j])
     if not db:
-        raise DatasetError("no valid NN-Net pairs: every candidate failed the overlap/duplicate criteria (check the thresholds)")
+        raise DatasetError("no valid NN-Net pairs: every candidate failed the overlap/duplicate criteria")
     t, q = pair_labels(db_frames, q_frames)
     return PairList(db, query, names, t, q, np.asarray(overlaps, np.float64))
 
@@ -299,6 +410,32 @@ def adapted_thresholds(lo: np.ndarray, rot: np.ndarray, cfg: CamNetConfig) -> tu
     return r, min(easy, r)
 
 
+def adapted_overlaps(lo, hi, rot, cfg: CamNetConfig, medium_rot: float, easy_rot: float) -> dict:
+    """The overlap thresholds for one scene, after the rotations: where fewer than ``min_anchor_fraction`` of the
+    anchors have an easy (medium) partner, ``easy_min_overlap`` (``medium_min_overlap``) is lowered, not below
+    ``hard_max_overlap``; where too few have a hard one (every candidate overlaps a lot: a small capture, or
+    views converging on one object), ``hard_max_overlap`` is raised, staying below the easy and medium minima."""
+    out = {"easy_min_overlap": cfg.easy_min_overlap, "medium_min_overlap": cfg.medium_min_overlap,
+           "hard_max_overlap": cfg.hard_max_overlap}
+    if not cfg.adapt:
+        return out
+    f = cfg.min_anchor_fraction
+    best = {key: np.max(np.where(rot_ok, lo, -np.inf), axis=1)
+            for key, rot_ok in (("easy_min_overlap", rot < easy_rot), ("medium_min_overlap", rot > medium_rot))}
+    for key in best:
+        out[key] = relax(best[key], out[key], f, max(cfg.hard_max_overlap, cfg.hard_min_overlap) + 0.01, above=True)
+    hard = relax(np.min(np.where(lo > cfg.hard_min_overlap, hi, np.inf), axis=1), cfg.hard_max_overlap, f, 0.9, above=False)
+    if hard >= min(out.values()) - 0.01 and hard > cfg.hard_max_overlap:
+        # every pair overlaps a lot (views converging on one object): the easy and medium minima move above the
+        # hard maximum where their kinds keep their anchors, so that hard stays the least overlapping kind
+        for key in best:
+            if np.mean(best[key] > hard + 0.01) >= f:
+                out[key] = max(out[key], round(hard + 0.01, 2))
+        hard = min(hard, min(out["easy_min_overlap"], out["medium_min_overlap"]) - 0.01)
+    out["hard_max_overlap"] = max(cfg.hard_max_overlap, round(hard, 2))
+    return out
+
+
 def camnet_report(report: dict) -> list[str]:
     """One line per scene: anchors kept, anchors lacking each kind, and thresholds adapted to the scene."""
     lines = []
@@ -310,6 +447,8 @@ def camnet_report(report: dict) -> list[str]:
                      f"{r['medium_min_rotation_deg']:g} deg and easy ceiling -> {r['easy_max_rotation_deg']:g} deg "
                      f"(at {r['configured_medium_min_rotation_deg']:g} deg only {r['medium_at_configured']} anchors had a "
                      "medium partner; camnet.adapt=false keeps the configured values)")
+        if r.get("overlaps_adapted"):
+            line += f"; overlaps adapted: {', '.join(r['overlaps_adapted'])} (camnet.adapt=false keeps the configured values)"
         lines.append(line)
     return lines
 
@@ -364,17 +503,19 @@ def _mine_quadruplets(scenes: dict[str, Scene], cfg: CamNetConfig, progress: boo
         cand, th1, th2, rot, _ = candidate_stats(scene, depths, rng, cfg.candidates, cfg.stride, progress)
         lo, hi = np.minimum(th1, th2), np.maximum(th1, th2)
         medium_rot, easy_rot = adapted_thresholds(lo, rot, cfg)
+        eff = adapted_overlaps(lo, hi, rot, cfg, medium_rot, easy_rot)
         masks = {
-            "easy": (lo > cfg.easy_min_overlap) & (rot < easy_rot),
-            "medium": (lo > cfg.medium_min_overlap) & (rot > medium_rot),
-            "hard": (lo > cfg.hard_min_overlap) & (hi < cfg.hard_max_overlap),
+            "easy": (lo > eff["easy_min_overlap"]) & (rot < easy_rot),
+            "medium": (lo > eff["medium_min_overlap"]) & (rot > medium_rot),
+            "hard": (lo > cfg.hard_min_overlap) & (hi < eff["hard_max_overlap"]),
         }
         at_configured = int(np.sum(np.any((lo > cfg.medium_min_overlap) & (rot > cfg.medium_min_rotation_deg), axis=1)))
         skipped[name] = {"anchors": 0, **{k: 0 for k in KINDS}, "total": len(scene.train),
                          "adapted": medium_rot != cfg.medium_min_rotation_deg or easy_rot != cfg.easy_max_rotation_deg,
                          "medium_min_rotation_deg": medium_rot, "easy_max_rotation_deg": easy_rot,
                          "configured_medium_min_rotation_deg": cfg.medium_min_rotation_deg,
-                         "medium_at_configured": at_configured}
+                         "medium_at_configured": at_configured, **eff,
+                         "overlaps_adapted": [f"{k} {getattr(cfg, k):g} -> {v:g}" for k, v in eff.items() if v != getattr(cfg, k)]}
         for i, f in enumerate(scene.train):
             choice = {}
             for k in KINDS:

@@ -32,6 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from distillpose_jax import atomic
+from distillpose_jax.errors import ConfigError, check_range
 from distillpose_jax.data.sevenscenes import (
     SEVEN_SCENES_INTRINSICS,
     Intrinsics,
@@ -60,6 +61,15 @@ class SyntheticConfig:
     seed: int = 0
     max_depth_m: float = 4.5
     hole_fraction: float = 0.02
+
+    def check(self) -> None:
+        check_range("data.synthetic", self, ints={"num_scenes": (1, None), "sequences_per_scene": (2, None), "n_train": (1, None),
+                                                  "frames_per_sequence": (1, None), "frame_stride": (1, None),
+                                                  "width": (16, None), "height": (16, None)},
+                    floats={"max_depth_m": (0.1, 65.0), "hole_fraction": (0, 1)})
+        if self.n_train >= self.sequences_per_scene:
+            raise ConfigError(f"data.synthetic.n_train ({self.n_train}) must be fewer than data.synthetic.sequences_per_scene "
+                              f"({self.sequences_per_scene}): the rest are the test sequences")
 
     @property
     def intrinsics(self) -> Intrinsics:

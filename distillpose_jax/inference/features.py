@@ -20,7 +20,7 @@ RATIO = 0.8  # Lowe's ratio test
 MIN_SIDE = 2 * 31 + 1
 
 
-def keypoints(image_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+def keypoints(image_rgb: np.ndarray, n_features: int = N_FEATURES) -> tuple[np.ndarray, np.ndarray | None]:
     """ORB keypoints (M, 2) in pixels and descriptors (M, 32) uint8 (None where the image has none, as an image
     smaller than ORB's patch has)."""
     img = np.asarray(image_rgb)
@@ -28,7 +28,7 @@ def keypoints(image_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         raise LocalizeError(f"PnP needs uint8 RGB images (H, W, 3), got {img.dtype} {img.shape}")
     if min(img.shape[:2]) < MIN_SIDE:
         return np.zeros((0, 2), np.float32), None
-    kps, desc = cv2.ORB_create(N_FEATURES).detectAndCompute(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), None)
+    kps, desc = cv2.ORB_create(n_features).detectAndCompute(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), None)
     return np.array([k.pt for k in kps], np.float32).reshape(-1, 2), desc
 
 

@@ -56,17 +56,20 @@ class PnPSettings:
 
     ``retrieval``: ``"bow"`` (the database's bag of words) or ``"descriptor"`` (the model's nearest neighbours, the
     row before the bag of words); ``candidates``: frames matched at once; ``second_pass``: match again the frames
-    nearest the first pose; ``min_inliers``: under this the head's pose is kept."""
+    nearest the first pose; ``min_inliers``: under this the head's pose is kept; ``query_features``: the query's ORB
+    keypoints (the database keeps 2,000 a frame): on fold a 1,000 took 18 / 16 ms a query against 24 / 23 ms for
+    2,000, at 89 / 97 % within 10 cm / 10 deg against 95 / 97 % (with and without the gap)."""
 
     retrieval: str = "bow"
     candidates: int = 3
     second_pass: bool = True
     min_inliers: int = 30
+    query_features: int = features.N_FEATURES
 
     def check(self) -> "PnPSettings":
         if self.retrieval not in ("bow", "descriptor"):
             raise LocalizeError(f"PnP retrieval must be 'bow' or 'descriptor', got {self.retrieval!r}")
-        for name in ("candidates", "min_inliers"):
+        for name in ("candidates", "min_inliers", "query_features"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise LocalizeError(f"PnP {name} must be an integer >= 1, got {v!r}")
@@ -328,7 +331,7 @@ def refine(images, t: np.ndarray, q: np.ndarray, index: GeometryIndex, db_t: np.
             continue
         cam = query_camera(np.shape(img), per_query[i] or index.intrinsics, i)
         px = REPROJECTION_PX * cam.width / 640.0
-        uv, desc = keypoints(img)
+        uv, desc = keypoints(img, settings.query_features)
         if desc is None or len(uv) < 6:
             continue
         words = index.vocabulary.words(desc)

@@ -46,6 +46,11 @@ def test_overrides_and_validation():
         apply_overrides(cfg, ["localize.gate=nan"])
     with pytest.raises(ConfigError, match=r"localize.top_k must be >= 1, got 0"):
         apply_overrides(cfg, ["localize.top_k=0"])
+    real = load_config("real")  # a short run of the real recipe: refused in one line, not an optax traceback
+    with pytest.raises(ConfigError) as e:
+        apply_overrides(real, ["pretrain.steps=40"])
+    assert str(e.value) == (f"pretrain.warmup_steps ({real.pretrain.warmup_steps}) must be fewer than pretrain.steps (40): "
+                            "the cosine decay needs steps after the warm-up (--set pretrain.warmup_steps=N, N < 40)")
 
 
 def test_real_config_docstring_lists_every_difference_from_the_default():
@@ -138,3 +143,19 @@ def test_bad_config_files_are_one_line(tmp_path, monkeypatch):
     (tmp_path / "raises.py").write_text("def get_config():\n    raise KeyError('x')\n")
     with pytest.raises(ConfigError, match="raises.py: get_config\\(\\) failed \\(KeyError"):
         load_config("raises.py")
+
+
+@pytest.mark.parametrize("override, message", [
+    ("nnnet.stride=0", "nnnet.stride must be an integer >= 1, got 0"),
+    ("augment.blur_prob=2", "augment.blur_prob must be a finite number in [0, 1], got 2.0"),
+    ("nnnet.assumed_depth_m=-1", "nnnet.assumed_depth_m must be a finite number >= 0, got -1.0"),
+    ("camnet.assumed_depth_m=nan", "camnet.assumed_depth_m must be a finite number >= 0, got nan"),
+    ("camnet.hard_min_overlap=0.5", "camnet.hard_min_overlap (0.5) must not exceed camnet.hard_max_overlap (0.3)"),
+    ("nnnet.min_overlap=1.5", "nnnet.min_overlap must be a finite number in [0, 1], got 1.5"),
+    ("data.synthetic.n_train=5", "data.synthetic.n_train (5) must be fewer than data.synthetic.sequences_per_scene (3): "
+                                 "the rest are the test sequences"),
+])
+def test_every_config_group_checks_its_ranges(override, message):
+    with pytest.raises(ConfigError) as e:
+        apply_overrides(load_config("tiny"), [override])
+    assert str(e.value) == message

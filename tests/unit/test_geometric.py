@@ -86,7 +86,7 @@ def test_refine_retrieves_by_bag_of_words_and_keeps_the_head_below_min_inliers(m
     all_world = np.concatenate([o[0] for o in others] + [world])
     all_desc = np.concatenate([o[2] for o in others] + [desc])
     index = index_of(all_world, all_desc, offsets=[0, 200, 400, 600, 800])
-    monkeypatch.setattr(geometric, "keypoints", lambda img: (uv, desc))  # the image's ORB, replaced by the truth
+    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (uv, desc))  # the image's ORB, replaced by the truth
     head_t, head_q = np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0, 0]], np.float32)
     db_t, db_q = np.zeros((4, 3)), np.tile([1.0, 0, 0, 0], (4, 1))
     image = np.zeros((480, 640, 3), np.uint8)
@@ -129,7 +129,7 @@ def test_pnp_settings_are_checked(settings, message):
 def test_a_query_of_another_aspect_is_refused_and_a_database_without_points_too(monkeypatch):
     rng = np.random.default_rng(13)
     _, _, world, uv, desc = correspondences(rng)
-    monkeypatch.setattr(geometric, "keypoints", lambda img: (uv, desc))
+    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (uv, desc))
     index = index_of(world, desc)
     head_t, head_q = np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0, 0]], np.float32)
     db = (np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
@@ -148,7 +148,7 @@ def test_refine_uses_each_querys_own_camera(monkeypatch):
     wrong one gives a wrong pose, and a list of the wrong length is refused."""
     rng = np.random.default_rng(6)
     t, q, world, uv, desc = correspondences(rng)
-    monkeypatch.setattr(geometric, "keypoints", lambda img: (uv, desc))
+    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (uv, desc))
     head_t, head_q = np.zeros((2, 3), np.float32), np.tile(np.array([1.0, 0, 0, 0], np.float32), (2, 1))
     images = [np.zeros((480, 640, 3), np.uint8)] * 2
     other = Intrinsics(400.0, 400.0, 320.0, 240.0, 640, 480)
@@ -166,7 +166,7 @@ def test_refine_leaves_rows_without_an_image_to_the_head(monkeypatch):
     rng = np.random.default_rng(7)
     _, _, world, uv, desc = correspondences(rng)
     calls = []
-    monkeypatch.setattr(geometric, "keypoints", lambda img: calls.append(1) or (uv, desc))
+    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: calls.append(1) or (uv, desc))
     head_t, head_q = np.ones((2, 3), np.float32), np.tile(np.array([1.0, 0, 0, 0], np.float32), (2, 1))
     t, q, n = geometric.refine([np.zeros((480, 640, 3), np.uint8), None], head_t, head_q, index_of(world, desc),
                                np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))

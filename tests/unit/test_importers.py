@@ -262,18 +262,91 @@ def test_colmap_bad_inputs(tiny_synthetic, tmp_path):
     (tmp_path / "proj" / "images" / "0002.png").unlink()  # an absent image is skipped and listed, not fatal
     report = import_colmap(model, tmp_path / "o3")
     assert report["frames"] == 3 and report["skipped"] == [f"0002.png: not found in {tmp_path / 'proj' / 'images'}"]
-    _write_colmap(scene, frames[:2], tmp_path / "radial", model="SIMPLE_RADIAL")
-    with pytest.raises(DatasetError, match=r"camera 1 is SIMPLE_RADIAL; only undistorted PINHOLE / SIMPLE_PINHOLE "
-                                           r"models can be imported \(run colmap image_undistorter first\)$"):
-        import_colmap(tmp_path / "radial" / "sparse" / "0", tmp_path / "o4")
     with pytest.raises(DatasetError, match=r"nowhere: image folder not found \(pass --images DIR\)$"):
         import_colmap(model, tmp_path / "o5", images=tmp_path / "nowhere")
+    # images of another size than the model's cameras (an undistorted model read with the originals): one line
+    import cv2
+
+    big = tmp_path / "big"
+    big.mkdir()
+    for f in sorted((tmp_path / "proj" / "images").iterdir()):
+        cv2.imwrite(str(big / f.name), cv2.resize(cv2.imread(str(f)), None, fx=2, fy=2))
+    i = scene.intrinsics
+    with pytest.raises(DatasetError) as e:
+        import_colmap(model, tmp_path / "o6", images=big)
+    assert str(e.value) == (f"{big / '0000.png'}: image is {2 * i.width}x{2 * i.height}, but its camera 1 in {model} is "
+                            f"{i.width}x{i.height}: the model's images are elsewhere (--images DIR; an undistorted "
+                            "model's are PROJECT/dense/images)")
+    with pytest.raises(DatasetError, match=r"^--test-every 10 with 3 frames would make no query: give at most --test-every 3$"):
+        import_colmap(model, tmp_path / "o7", test_every=10)
+
+
+@pytest.mark.parametrize("model, params", [("SIMPLE_RADIAL", [0.05]), ("RADIAL", [0.05, -0.01]),
+                                           ("OPENCV", [0.05, -0.01, 0.001, -0.001]),
+                                           ("FULL_OPENCV", [0.05, -0.01, 0.001, -0.001, 0.002, 0.0, 0.0, 0.0]),
+                                           ("SIMPLE_RADIAL_FISHEYE", [0.03]), ("OPENCV_FISHEYE", [0.03, -0.01, 0.0, 0.0])])
+def test_colmap_distorted_cameras_are_undistorted_by_opencv(tiny_synthetic, tmp_path, model, params):
+    """COLMAP's distortion models are undistorted on import with OpenCV's maps, one per camera, said in the report:
+    the colour image equals cv2's own remap of the source, and the pinhole camera is the new one."""
+    import cv2
+
+    from distillpose_jax.data.importers import COLMAP_DISTORTED, Undistorter
+
+    scene, frames = _frames(tiny_synthetic)
+    _write_colmap(scene, frames[:4], tmp_path / "proj", model="PINHOLE")
+    pycolmap = pytest.importorskip("pycolmap")
+    rec = pycolmap.Reconstruction(str(tmp_path / "proj" / "sparse" / "0"))
+    i = scene.intrinsics
+    single = model in ("SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEYE")
+    base = [i.fx, i.cx + 0.5, i.cy + 0.5] if single else [i.fx, i.fy, i.cx + 0.5, i.cy + 0.5]
+    cam = rec.cameras[1]
+    rec.cameras[1] = pycolmap.Camera(camera_id=1, model=model, width=cam.width, height=cam.height, params=np.array(base + params))
+    rec.write_text(str(tmp_path / "proj" / "sparse" / "0"))
+    report = import_colmap(tmp_path / "proj" / "sparse" / "0", tmp_path / "root" / "u", test_every=4)
+    assert f"camera 1 {model}" in report["convention"] and "removed by OpenCV" in report["convention"]
+    fx, fy, cx, cy, ocv, coeffs = COLMAP_DISTORTED[model](base + params)
+    und = Undistorter(ocv, np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1.0]]), coeffs, (i.width, i.height))
+    back = load_scene(tmp_path / "root", "u")
+    assert back.intrinsics.fx == pytest.approx(und.K[0, 0]) and back.intrinsics.cx == pytest.approx(und.K[0, 2])
+    src = cv2.imread(str(tmp_path / "proj" / "images" / "0000.png"))
+    got = cv2.imread(back.train[0].color_path)
+    np.testing.assert_array_equal(got, und(src))
+
+
+def test_colmap_cameras_and_poses_that_cannot_be_right_are_refused(tiny_synthetic, tmp_path):
+    pycolmap = pytest.importorskip("pycolmap")
+    scene, frames = _frames(tiny_synthetic)
+    _write_colmap(scene, frames[:3], tmp_path / "proj")
+    model = tmp_path / "proj" / "sparse" / "0"
+    rec = pycolmap.Reconstruction(str(model))
+    i = scene.intrinsics
+    for params, kind, message in (([0.0, i.fy, i.cx, i.cy], "PINHOLE", "camera 1 (PINHOLE) has fx=0 "),
+                                  ([i.fx, i.cx, i.cy, 1e6], "SIMPLE_RADIAL", "camera 1 (SIMPLE_RADIAL) has distortion k1=1e+06, beyond |1|")):
+        rec.cameras[1] = pycolmap.Camera(camera_id=1, model=kind, width=i.width, height=i.height, params=np.array(params))
+        rec.write_text(str(model))
+        with pytest.raises(DatasetError) as e:
+            import_colmap(model, tmp_path / f"o-{kind}")
+        assert str(e.value).startswith(f"{model}: {message}")
+
+
+def test_tum_folder_without_rgb_txt_is_listed_by_its_file_names(tiny_synthetic, tmp_path):
+    scene, frames = _frames(tiny_synthetic)
+    _write_tum(scene, frames[:6], tmp_path / "tum")
+    (tmp_path / "tum" / "rgb.txt").unlink()
+    (tmp_path / "tum" / "depth.txt").unlink()
+    report = import_tum(tmp_path / "tum", tmp_path / "root" / "listed", test_every=3)
+    assert report["frames"] == 6  # rgb/ and depth/ listed by their timestamped names
+    back = load_scene(tmp_path / "root", "listed")
+    assert all(f.depth_path is not None for f in back.train + back.test)
+    for a, b in zip([f for k, f in enumerate(frames[:6]) if k % 3 != 2], back.train):
+        np.testing.assert_allclose(b.pose, a.pose, atol=1e-6)
 
 
 def test_tum_without_depth_imports_as_a_depth_free_scene(tiny_synthetic, tmp_path):
     scene, frames = _frames(tiny_synthetic)
     _write_tum(scene, frames[:6], tmp_path / "tum")
     (tmp_path / "tum" / "depth.txt").unlink()
+    shutil.rmtree(tmp_path / "tum" / "depth")  # (a depth/ folder without its list would be listed by its names)
     report = import_tum(tmp_path / "tum", tmp_path / "root" / "rgbonly", test_every=3)
     assert report["frames"] == 6 and "no depth.txt: a depth-free scene" in report["convention"]
     back = load_scene(tmp_path / "root", "rgbonly")

@@ -176,7 +176,11 @@ def test_a_depth_free_scene_mines_pairs_and_quadruplets_from_poses(tiny_syntheti
     scenes = load_dataset(tmp_path)
     quads, _ = mining.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)
     assert len(quads) > 0
-    assert "note: synth00: no depth, pose-based overlaps with an assumed depth of 2.0 m" in capsys.readouterr().err
+    err = capsys.readouterr().err  # the depth assumed is derived from the poses, and said so with its source
+    depth = mining.assumed_depth(scenes["synth00"], 0.0)[0]
+    assert (f"note: synth00: no depth, pose-based overlaps with an assumed depth of {depth:.3g} m (where the cameras' "
+            "optical axes meet; --set nnnet.assumed_depth_m / camnet.assumed_depth_m overrides)") in err
+    assert mining.assumed_depth(scenes["synth00"], 2.5) == (2.5, "the setting")
     lst = mining.make_nnnet_pairs(scenes, mining.NNNetPairConfig(candidates=20, min_overlap=0.1, stride=4), progress=False)
     assert len(lst) > 0
     # the assumed depth is the plane the overlaps are computed on: another plane, other overlaps

@@ -2,7 +2,6 @@
 
 import dataclasses
 import json
-import re
 import shutil
 
 import jax
@@ -275,15 +274,22 @@ def test_a_missing_optional_dependency_is_one_line_naming_its_extra(capsys):
         run(needs_other)
 
 
-def test_a_study_without_enough_quadruplets_is_refused_before_pretraining(tiny_synthetic, tmp_path):
-    from distillpose_jax.study import check_finetuning_data
+def test_a_study_fits_its_batches_to_a_small_capture_or_refuses_it_before_pretraining(tiny_synthetic, capsys):
     from distillpose_jax.config import apply_overrides, load_config
+    from distillpose_jax.study import fit_to_data
 
     scenes = load_dataset(tiny_synthetic)
     cfg = load_config("tiny")
-    check_finetuning_data(tiny_synthetic, scenes, cfg)  # enough: nothing to refuse
+    assert fit_to_data(tiny_synthetic, scenes, cfg) == cfg  # enough: nothing changes
+    big = apply_overrides(cfg, ["finetune.batch_size=1000"])  # more than the capture's quadruplets: shrunk, said so
+    fitted = fit_to_data(tiny_synthetic, scenes, big)
+    assert 4 <= fitted.finetune.batch_size < 1000
+    assert (f"note: finetune.batch_size 1000 -> {fitted.finetune.batch_size}: the capture has only "
+            f"{fitted.finetune.batch_size} CamNet quadruplets (--set finetune.batch_size=N overrides)") in capsys.readouterr().err
     strict = apply_overrides(cfg, ["camnet.hard_max_overlap=0.02", "camnet.adapt=false"])  # no hard partner anywhere
-    with pytest.raises(ConfigError, match=re.escape(f"{tiny_synthetic}: CamNet mining finds 0 quadruplets, fewer than "
-                                                    "one fine-tuning batch of 4, so this study would stop after "
-                                                    "pretraining")):
-        check_finetuning_data(tiny_synthetic, scenes, strict)
+    with pytest.raises(ConfigError) as e:
+        fit_to_data(tiny_synthetic, scenes, strict)
+    frames = sum(len(sc.train) for sc in scenes.values())
+    assert str(e.value) == (f"{tiny_synthetic}: CamNet quadruplets mining finds 0 in {frames} training frames, fewer than "
+                            "the smallest batch of 4: this capture is too small to train; relax the thresholds printed "
+                            "above or add frames")
