@@ -29,6 +29,52 @@ def median_time(fn, repeats: int = 10, warmup: int = 2) -> float:
     return float(np.median(times))
 
 
+# The vector extensions a figure here depends on (lscpu / /proc/cpuinfo names): fp32 GEMM (avx2, fma, avx512f),
+# bfloat16 (avx512_bf16, amx_bf16) and int8 (avx_vnni, avx512_vnni, amx_int8) units.
+CPU_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8")
+BF16_UNITS = ("avx512_bf16", "amx_bf16")
+INT8_UNITS = ("avx2", "avx512_vnni", "avx_vnni", "amx_int8")  # AVX2 has 8-bit multiply-adds (vpmaddubsw), no VNNI
+PROBE_N = 512  # low-precision products are first timed at this size
+PROBE_BUDGET_S = 5.0  # and run at full size only where that is predicted to take at most this long
+
+
+def cpu_info() -> dict:
+    """The CPU every figure of a report was measured on: model name, core count and which of ``CPU_FLAGS`` it has
+    (read from /proc/cpuinfo; elsewhere the platform's processor string and no flags)."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and model in ("", platform.machine(), platform.processor()):
+                    model = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+    except OSError:
+        pass
+    import os
+
+    have = [f for f in CPU_FLAGS if f in flags]
+    return {"model": model, "cores": os.cpu_count(), "flags": have,
+            "summary": f"{model}, {os.cpu_count()} cores, " + (" ".join(have) if have else "no AVX2") +
+                       ("" if any(f in flags for f in BF16_UNITS) else "; no bfloat16 units") +
+                       ("" if any(f in flags for f in INT8_UNITS) else "; no int8 dot-product units")}
+
+
+def sized_probe(run_at, n: int, units: tuple[str, ...], cpu: dict) -> float | str:
+    """GFLOP/s of ``run_at(m)`` (returns a thunk of one m x m product) at ``n``, first timed at ``PROBE_N``: where the
+    CPU lacks ``units`` or the full size would take more than ``PROBE_BUDGET_S`` (7 products), the small figure
+    stands with the reason, e.g. torch's bfloat16 product on an AVX2-only CPU (about 1 GFLOP/s: 22 minutes)."""
+    rate = lambda m, t: 2 * m**3 / t / 1e9  # noqa: E731
+    small = rate(PROBE_N, median_time(run_at(PROBE_N), repeats=3, warmup=1))
+    predicted = 7 * 2 * n**3 / (small * 1e9)
+    if not any(u in cpu["flags"] for u in units):
+        return f"skipped at {n}: this CPU has none of {', '.join(units)}; {small:.1f} GFLOP/s at {PROBE_N}"
+    if predicted > PROBE_BUDGET_S:
+        return f"skipped at {n}: {small:.1f} GFLOP/s at {PROBE_N} predicts {predicted:.0f} s"
+    return rate(n, median_time(run_at(n), repeats=5))
+
+
 def device_name() -> str:
     d = jax.devices()[0]
     return f"{d.platform}:{getattr(d, 'device_kind', '')} x{jax.device_count()} ({platform.processor() or platform.machine()})"
@@ -55,33 +101,48 @@ def ort_matmul(n: int, a_type: int, b_type: int, op: str = "MatMul"):
     return ort_session(m.SerializeToString())
 
 
-def gemm_peaks(n: int = 4096) -> dict:
+def gemm_peaks(n: int = 4096, cpu: dict | None = None) -> dict:
     """Square GEMM rates in the same process: float32 from numpy (its BLAS), jax.jit and ONNX Runtime; the peak
     every fraction in this report is taken against is the best of the three. bfloat16 (jax, torch when
     installed) and int8 (ONNX Runtime MatMulInteger, uint8 x int8 -> int32) show what the low-precision units
-    reach here. GFLOP/s (GOP/s for int8) = 2 n^3 / time."""
+    reach here, each sized first (``sized_probe``): on a CPU without those units, or where the full product would
+    take long, the small product's rate stands with the reason. GFLOP/s (GOP/s for int8) = 2 n^3 / time."""
+    cpu = cpu or cpu_info()
     rng = np.random.default_rng(0)
     a = rng.standard_normal((n, n), dtype=np.float32)
     rate = lambda t: 2 * n**3 / t / 1e9  # noqa: E731
-    out = {"n": n, "float32": {}, "bfloat16": {}, "int8": {}}
+    out = {"n": n, "cpu": cpu["summary"], "float32": {}, "bfloat16": {}, "int8": {}}
     out["float32"]["numpy"] = rate(median_time(lambda: a @ a, repeats=5))
     out["float32"]["jax"] = jax_matmul_gflops(n)
-    out["bfloat16"]["jax"] = jax_matmul_gflops(n, jnp.bfloat16)
+
+    def jax_bf16(m):
+        x = jax.random.normal(jax.random.key(0), (m, m), jnp.float32).astype(jnp.bfloat16)
+        f = jax.jit(lambda x: x @ x)
+        return lambda: f(x)
+
+    out["bfloat16"]["jax"] = sized_probe(jax_bf16, n, BF16_UNITS, cpu)
     try:
         from onnx import TensorProto
 
         sess = ort_matmul(n, TensorProto.FLOAT, TensorProto.FLOAT)
         out["float32"]["onnxruntime"] = rate(median_time(lambda: sess.run(None, {"A": a, "B": a})[0], repeats=5))
-        s8 = ort_matmul(n, TensorProto.UINT8, TensorProto.INT8, "MatMulInteger")
-        au, bs = rng.integers(0, 256, (n, n), dtype=np.uint8), rng.integers(-128, 128, (n, n), dtype=np.int8)
-        out["int8"]["onnxruntime"] = rate(median_time(lambda: s8.run(None, {"A": au, "B": bs})[0], repeats=5))
+
+        def ort_int8(m):
+            s8 = ort_matmul(m, TensorProto.UINT8, TensorProto.INT8, "MatMulInteger")
+            au, bs = rng.integers(0, 256, (m, m), dtype=np.uint8), rng.integers(-128, 128, (m, m), dtype=np.int8)
+            return lambda: s8.run(None, {"A": au, "B": bs})[0]
+
+        out["int8"]["onnxruntime"] = sized_probe(ort_int8, n, INT8_UNITS, cpu)
     except ImportError as e:
         out["float32"]["onnxruntime"] = f"skipped: {e}"
     try:
         import torch
 
-        tb = torch.from_numpy(a).to(torch.bfloat16)
-        out["bfloat16"]["torch"] = rate(median_time(lambda: tb @ tb, repeats=5))
+        def torch_bf16(m):
+            tb = torch.from_numpy(a[:m, :m].copy()).to(torch.bfloat16)
+            return lambda: tb @ tb
+
+        out["bfloat16"]["torch"] = sized_probe(torch_bf16, n, BF16_UNITS, cpu)
     except ImportError:
         out["bfloat16"]["torch"] = "skipped: torch not installed"
     best = max((v, k) for k, v in out["float32"].items() if isinstance(v, float))

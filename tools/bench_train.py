@@ -66,13 +66,20 @@ def train_step_rates(pre_batch: int, ft_batch: int, size: int, precision: str = 
     return out
 
 
-def training_throughput(cfg) -> dict:
-    """The default config's batches, float32 and bfloat16 mixed precision, at 32x32 and 64x64; with torch
-    installed, the same pretraining step in PyTorch eager (channels-last, Adam) beside ours."""
+def training_throughput(cfg, cpu: dict | None = None) -> dict:
+    """The default config's batches, float32 and bfloat16 mixed precision (bfloat16 only on a CPU with bfloat16
+    units: without them XLA computes it in float32 and the figure says nothing about the precision), at 32x32 and
+    64x64; with torch installed, the same pretraining step in PyTorch eager (channels-last, Adam) beside ours."""
+    from tools.bench_common import BF16_UNITS
+
     out = {}
     b = cfg.pretrain.batch_size
+    precisions = ("float32", "bfloat16")
+    if cpu is not None and jax.default_backend() == "cpu" and not any(u in cpu["flags"] for u in BF16_UNITS):
+        precisions = ("float32",)
+        out["bfloat16"] = f"skipped: this CPU has none of {', '.join(BF16_UNITS)}"
     for size in sorted({cfg.data.image_size, 64}):
-        for precision in ("float32", "bfloat16"):
+        for precision in precisions:
             out.update(train_step_rates(b, cfg.finetune.batch_size, size, precision, cfg.augment))
         try:
             from tools.torch_reference import pretrain_step_rate

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 
 import jax
 
 from distillpose_jax import atomic
 from distillpose_jax.cli.common import command
 from distillpose_jax.config import load_config
-from tools.bench_common import device_name, gemm_peaks, param_counts
+from tools.bench_common import cpu_info, device_name, gemm_peaks, param_counts
 from tools.bench_inference import (
     checkpoint_restore,
     encoder_throughput,
@@ -35,6 +36,7 @@ def _multihost() -> dict:
 
 
 SECTIONS = ("latency", "encoder", "search", "restore", "train", "pipeline", "mining", "gpu", "int8", "pnp", "multihost")
+PEAK_SECTIONS = {"encoder"}  # the sections that report a fraction of the machine's measured GEMM peak
 
 
 def main(argv=None) -> None:
@@ -60,19 +62,30 @@ def main(argv=None) -> None:
         if name in only and not args.workdir:
             raise SystemExit(f"error: section {name} needs --workdir (a fine-tuned workdir and its scene)")
     cfg = load_config()
-    res = {"device": device_name(), "jax": jax.__version__}
+    cpu = cpu_info()
+    res = {"device": device_name(), "cpu": cpu, "jax": jax.__version__}
+    print(f"cpu: {cpu['summary']} (every figure below was measured on it)", flush=True)
     res["params"] = param_counts()
-    res["gemm"] = gemm_peaks()
-    print("gemm: " + json.dumps(res["gemm"]), flush=True)
-    peak = res["gemm"]["peak_gflops"]
+    peak = None
+    if only & PEAK_SECTIONS - skip:  # the peak study only where a section reports a fraction of it
+        start = time.perf_counter()
+        res["gemm"] = gemm_peaks(cpu=cpu)
+        res["section_seconds"] = {"gemm": round(time.perf_counter() - start, 1)}
+        print("gemm: " + json.dumps(res["gemm"]), flush=True)
+        peak = res["gemm"]["peak_gflops"]
     sections = [("latency", lambda: localize_latency()), ("encoder", lambda: encoder_throughput(peak=peak)),
-                ("search", nn_search), ("restore", checkpoint_restore), ("train", lambda: training_throughput(cfg)), ("pipeline", lambda: pipeline_throughput(cfg)),
+                ("search", nn_search), ("restore", checkpoint_restore), ("train", lambda: training_throughput(cfg, cpu)), ("pipeline", lambda: pipeline_throughput(cfg)),
                 ("mining", mining_throughput), ("gpu", gpu_section),
                 ("int8", lambda: int8_study(args.workdir, args.data)), ("pnp", lambda: pnp_latency(args.workdir, args.data)),
                 ("multihost", _multihost)]
+    took = res.setdefault("section_seconds", {})
     for name, fn in sections:
         if name in only and name not in skip:
+            start = time.perf_counter()
             res[name] = fn()
+            took[name] = round(time.perf_counter() - start, 1)
+            if isinstance(res[name], dict):
+                res[name]["cpu"] = cpu["summary"]
             print(f"{name}: " + json.dumps(res[name]), flush=True)
     if args.xla_flags:
         from tools.benchmark_xla import xla_flag_study  # on request only: a fresh process per flag set

@@ -38,13 +38,38 @@ def test_gpu_section_skips_on_cpu_and_runs_small_when_forced():
 
 
 def test_gemm_peak_is_the_best_of_the_float32_backends():
-    from tools.bench_common import gemm_peaks
+    from tools.bench_common import CPU_FLAGS, gemm_peaks
 
-    res = gemm_peaks(256)
+    every_unit = {"flags": list(CPU_FLAGS), "summary": "a CPU with every unit"}
+    res = gemm_peaks(256, cpu=every_unit)
     rates = {k: v for k, v in res["float32"].items() if isinstance(v, float)}
     assert {"numpy", "jax", "onnxruntime"} <= set(rates) and all(v > 0 for v in rates.values())
     assert res["peak_gflops"] == max(rates.values()) and res["peak_from"] in rates
-    assert res["bfloat16"]["jax"] > 0 and res["int8"]["onnxruntime"] > 0
+    assert res["bfloat16"]["jax"] > 0 and res["int8"]["onnxruntime"] > 0 and res["cpu"] == "a CPU with every unit"
+    # a CPU without bfloat16 and int8 units: those products are timed small and skipped at size, with the reason
+    res = gemm_peaks(256, cpu={"flags": ["avx2", "fma"], "summary": "AVX2 only"})
+    assert res["bfloat16"]["jax"].startswith("skipped at 256: this CPU has none of avx512_bf16, amx_bf16; ")
+    assert res["int8"]["onnxruntime"] > 0  # AVX2 multiplies bytes (no VNNI): measured at size
+    assert isinstance(res["peak_gflops"], float)
+
+
+def test_a_slow_low_precision_probe_is_skipped_at_size():
+    import time
+
+    from tools.bench_common import sized_probe
+
+    slow = sized_probe(lambda m: (lambda: time.sleep(0.02)), 4096, ("avx2",), {"flags": ["avx2"]})
+    assert slow.startswith("skipped at 4096: ") and " predicts " in slow
+
+
+def test_cpu_info_names_the_model_and_its_units():
+    from tools.bench_common import cpu_info
+
+    from tools.bench_common import CPU_FLAGS
+
+    info = cpu_info()
+    assert info["model"] and info["cores"] >= 1 and set(info["flags"]) <= set(CPU_FLAGS)
+    assert info["model"] in info["summary"]
 
 
 def test_torch_training_peer_runs_when_torch_is_installed():
