@@ -19,7 +19,9 @@ import json
 import os
 import secrets
 import shutil
+import signal
 import socket
+import threading
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -76,6 +78,46 @@ def remove_dead_partials(out: Path) -> None:
         pid = d.name[len(prefix):]
         if pid.isdigit() and not _alive(int(pid)):
             shutil.rmtree(d, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM held back (delivered when the block ends) for the few system calls that must not be
+    split, such as ``replace_dir``'s two renames; a no-op off the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def replace_dir(partial: Path, out: Path) -> Path:
+    """Put the finished folder ``partial`` (``partial_dir(out)``) at ``out``, replacing a previous ``out`` whole:
+    a reader sees the old folder or the new one, never a mix. Two renames with SIGINT and SIGTERM deferred
+    between them, then the old folder is removed; one left by a SIGKILL between the renames is put back by
+    ``restore_dir``."""
+    partial, out = Path(partial), Path(out)
+    old = out.with_name(f"{out.name}.previous-{os.getpid()}")
+    with signals_deferred():
+        if out.exists():
+            os.rename(out, old)
+        os.rename(partial, out)
+    shutil.rmtree(old, ignore_errors=True)
+    return out
+
+
+def restore_dir(out: Path) -> None:
+    """Where ``out`` is missing because a ``replace_dir`` was killed between its renames, its previous folder
+    goes back; leftover previous folders beside a present ``out`` are removed."""
+    out = Path(out)
+    previous = sorted(out.parent.glob(f"{out.name}.previous-*")) if out.parent.is_dir() else []
+    if previous and not out.exists():
+        os.rename(previous.pop(), out)
+    for d in previous:
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def _alive(pid: int) -> bool:

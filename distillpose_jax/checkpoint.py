@@ -22,6 +22,7 @@ import fcntl
 import functools
 import hashlib
 import json
+import logging
 import os
 import sys
 from pathlib import Path
@@ -32,6 +33,19 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from distillpose_jax import atomic, parallel
+
+
+class _OrbaxNoise(logging.Filter):
+    """Orbax's absl warnings that say nothing to a user of this project: its own deprecated ``read`` option (used
+    by Orbax itself when restoring) and the metadata file a weights-only restore does not need."""
+
+    QUIET = ("`read` option is deprecated", "Metadata file does not exist")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not any(q in record.getMessage() for q in self.QUIET)
+
+
+logging.getLogger("absl").addFilter(_OrbaxNoise())
 from distillpose_jax.auxiliary import get as get_aux
 from distillpose_jax.config import STAGE_KEYS, Config, ConfigError, from_dict, to_dict
 from distillpose_jax.models import DistilledModel, LayerwiseModel

@@ -39,11 +39,21 @@ def maybe_initialize_distributed() -> bool:
     CPU processes exchange their collectives through gloo (the CPU client's default is none).
     """
     env = os.environ
-    explicit = env.get("JAX_COORDINATOR_ADDRESS") and env.get("JAX_NUM_PROCESSES", "1") != "1"
-    detected = env.get("SLURM_JOB_ID") and int(env.get("SLURM_NTASKS", "1") or 1) > 1 or env.get("TPU_WORKER_HOSTNAMES")
+    address = env.get("JAX_COORDINATOR_ADDRESS", "")
+    multi = env.get("JAX_NUM_PROCESSES", "1") not in ("", "1") or env.get("JAX_PROCESS_ID", "0") not in ("", "0")
+    if multi and not address:
+        raise DistributedSetupError(f"JAX_NUM_PROCESSES={env.get('JAX_NUM_PROCESSES')!r} and JAX_PROCESS_ID="
+                                    f"{env.get('JAX_PROCESS_ID')!r} name a multi-process run, but JAX_COORDINATOR_ADDRESS "
+                                    "(host:port of process 0) is not set")
+    explicit = address and env.get("JAX_NUM_PROCESSES", "1") != "1"
+    ntasks = env.get("SLURM_NTASKS", "1") or "1"
+    if env.get("SLURM_JOB_ID") and not ntasks.isdigit():
+        raise DistributedSetupError(f"SLURM_NTASKS={ntasks!r} must be a whole number of tasks")
+    detected = env.get("SLURM_JOB_ID") and int(ntasks) > 1 or env.get("TPU_WORKER_HOSTNAMES")
     if not (explicit or detected) or jax.distributed.is_initialized():
         return False
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    timeout = coordinator_timeout()
     if explicit:
         try:
             n, pid = int(env["JAX_NUM_PROCESSES"]), int(env.get("JAX_PROCESS_ID", ""))
@@ -52,10 +62,59 @@ def maybe_initialize_distributed() -> bool:
                              f"{env.get('JAX_PROCESS_ID')!r} must both be integers (0 <= id < count)") from None
         if not 0 <= pid < n:
             raise DistributedSetupError(f"JAX_PROCESS_ID={pid} is outside 0..{n - 1} (JAX_NUM_PROCESSES={n})")
-        jax.distributed.initialize(env["JAX_COORDINATOR_ADDRESS"], num_processes=n, process_id=pid)
+        host, port = coordinator_host_port(address)
+        if pid != 0:  # process 0 serves the coordinator; the others wait for it, with progress, then say so
+            wait_for_coordinator(host, port, timeout)
+        jax.distributed.initialize(address, num_processes=n, process_id=pid, initialization_timeout=int(timeout))
     else:
-        jax.distributed.initialize()
+        jax.distributed.initialize(initialization_timeout=int(timeout))
     return True
+
+
+def coordinator_timeout() -> float:
+    """``DISTILLPOSE_COORDINATOR_TIMEOUT_S`` (default 120): how long a process waits for the coordinator."""
+    raw = os.environ.get("DISTILLPOSE_COORDINATOR_TIMEOUT_S", "120")
+    try:
+        value = float(raw)
+    except ValueError:
+        value = -1.0
+    if not (value > 0 and value < 1e6):
+        raise DistributedSetupError(f"DISTILLPOSE_COORDINATOR_TIMEOUT_S={raw!r} must be a positive number of seconds")
+    return value
+
+
+def coordinator_host_port(address: str) -> tuple[str, int]:
+    """(host, port) of ``JAX_COORDINATOR_ADDRESS``, refused in one line unless it is host:port."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise DistributedSetupError(f"JAX_COORDINATOR_ADDRESS={address!r} must be host:port (the port of process 0's "
+                                    "coordinator, e.g. host0:12345)")
+    return host.strip("[]"), int(port)
+
+
+def wait_for_coordinator(host: str, port: int, timeout: float) -> None:
+    """Until the coordinator accepts a connection, at most ``timeout`` s, a line every 10 s; then one error line
+    naming the address (instead of JAX's silent wait and its abort with a C++ stack)."""
+    import socket
+    import sys
+    import time
+
+    start, said = time.monotonic(), 0.0
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=2.0):
+                return
+        except OSError:
+            pass
+        waited = time.monotonic() - start
+        if waited >= timeout:
+            raise DistributedSetupError(f"the coordinator {host}:{port} (JAX_COORDINATOR_ADDRESS) did not answer within "
+                                        f"{timeout:g} s; is process 0 running there? (DISTILLPOSE_COORDINATOR_TIMEOUT_S "
+                                        "sets the wait)")
+        if waited - said >= 10.0:
+            said = waited
+            print(f"waiting for the coordinator {host}:{port}: {waited:.0f} of {timeout:g} s", file=sys.stderr, flush=True)
+        time.sleep(0.5)
 
 
 # What a fresh process's environment must not inherit from the caller's: the multi-process and device settings.

@@ -70,7 +70,7 @@ def shared_tmp(tmp_path_factory, worker_id):
 
 
 def build_once(path: Path, build) -> Path:
-    """``build(path)`` unless another worker of this session did: under an exclusive ``flock`` on
+    """``build(path)`` unless another worker of this test run did: under an exclusive ``flock`` on
     ``path.lock``, so a second worker waits for the first one's run and reuses it. A run cut short (no
     ``.built`` marker) is removed and built again. The tests read the result; one that writes copies it."""
     path.parent.mkdir(parents=True, exist_ok=True)

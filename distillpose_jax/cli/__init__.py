@@ -1,0 +1,20 @@
+"""The commands (``bin/*``, ``distillpose-*``): each module parses flags and calls the package.
+
+Importing this package first (every command does, before its own heavy imports such as jax) records a SIGTERM
+that arrives during start-up (``interrupt.request_stop``) instead of the default silent exit 143; ``cli.common.run``
+then ends the command as the contract says, "interrupted" and exit status 130, before any work. The handler only
+records: raising inside an extension module's initialisation can abort the interpreter.
+"""
+
+import signal
+import threading
+
+from distillpose_jax.interrupt import request_stop
+
+
+def _early_sigterm(signum, frame):
+    request_stop()
+
+
+if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+    signal.signal(signal.SIGTERM, _early_sigterm)

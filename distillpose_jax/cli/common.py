@@ -21,7 +21,7 @@ from distillpose_jax.config import (
 from distillpose_jax.data.resolve import load_scenes
 from distillpose_jax.data.sevenscenes import data_fingerprint
 from distillpose_jax.errors import UserError
-from distillpose_jax.interrupt import request_stop
+from distillpose_jax.interrupt import request_stop, stop_requested
 
 # Optional dependencies (pyproject extras): a command that needs one says how to install it, in one line.
 OPTIONAL_MODULES = {"pycolmap": "pip install -e '.[colmap]'", "onnxruntime": "pip install -e '.[export]'",
@@ -34,7 +34,11 @@ def run(main, argv=None) -> None:
     # SIGTERM (a scheduler's preemption) ends a run like Ctrl-C: training writes its checkpoint first.
     previous = signal.signal(signal.SIGTERM, _sigterm)
     try:
+        if stop_requested():  # a SIGTERM during start-up (recorded by ``distillpose_jax.cli``): no work begins
+            raise KeyboardInterrupt
         main(argv)
+        if stop_requested():  # a SIGTERM whose KeyboardInterrupt Python swallowed (in a __del__ or a GC callback)
+            raise KeyboardInterrupt
     except UserError as e:  # every error a user can fix (distillpose_jax.errors)
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
@@ -56,7 +60,7 @@ def run(main, argv=None) -> None:
         signal.signal(signal.SIGTERM, previous)
 
 
-WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EACCES, errno.EROFS)
+WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EACCES, errno.EROFS, errno.EIO)
 _HINTS = {errno.ENOSPC: "the disk is full; free space and run the command again",
           errno.EDQUOT: "the disk quota is used up; free space and run the command again",
           errno.EFBIG: "the file-size limit (ulimit -f) was reached"}

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from distillpose_jax.cli.common import check_output_file, command, scenes_for
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.eval.evaluate import run_evaluation
+from distillpose_jax.config import ConfigError
 from distillpose_jax.inference import LocalizeError
 from distillpose_jax.inference.geometric import PnPSettings
 from distillpose_jax.study import evaluation_rows, evaluation_sources
@@ -55,10 +57,21 @@ def main(argv=None) -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
+    for flag, folder in (("--plots", args.plots), ("--tensorboard", args.tensorboard)):
+        if folder and Path(folder).exists() and not Path(folder).is_dir():
+            raise ConfigError(f"{folder}: {flag} names a folder to write into, and this is a file")
+    try:
+        layers = [int(x) for x in args.layer.split(",") if x.strip()]
+    except ValueError:
+        layers = []
+    if not layers or any(not 1 <= x <= 4 for x in layers):
+        raise ConfigError(f"--layer must be comma-separated heads among 1, 2, 3, 4, got {args.layer!r}")
+    if args.batch_size < 1:
+        raise ConfigError(f"--batch-size must be >= 1, got {args.batch_size}")
     named = args.finetune + ([args.pretrain] if args.pretrain else []) + [wd for group in args.ensemble for wd in group]
     first = named[0] if named else None
     if first is None:
-        raise SystemExit("evaluate: give --finetune WORKDIR ..., --pretrain WORKDIR and/or --ensemble WORKDIR ...")
+        raise ConfigError("nothing to evaluate: give --finetune WORKDIR ..., --pretrain WORKDIR and/or --ensemble WORKDIR ...")
     root, scenes, cfg = scenes_for(first, args.data, args.scenes)
 
     for name, value in (("--head-step", args.head_step), ("--gate", args.gate)):
@@ -73,7 +86,7 @@ def main(argv=None) -> None:
                                ({"refine": args.refine} | ({"refine_settings": pnp} if pnp != default else {}), args.refine))
               if v is not None]
     store = ImageStore(scenes, cfg.data.image_size)  # decoded once, shared by every row
-    rows = evaluation_rows(scenes, store, pretrain=args.pretrain, layers=[int(x) for x in args.layer.split(",") if x],
+    rows = evaluation_rows(scenes, store, pretrain=args.pretrain, layers=layers,
                            nnnet=not args.no_nnnet, finetune=[(wd, kw) for wd in args.finetune for kw in [{}] + extras],
                            ensembles=args.ensemble, thumbnail=not args.no_thumbnail, batch_size=args.batch_size)
     sources = evaluation_sources(scenes, rows, named) if args.json else None

@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import shutil
+import sys
+from pathlib import Path
 
 import numpy as np
 
+from distillpose_jax import atomic
+from distillpose_jax.interrupt import stop_requested
 from distillpose_jax.cli.common import command, scenes_for
 from distillpose_jax.config import ConfigError
 from distillpose_jax.data.pipeline import network_images, resize_for_network
@@ -26,20 +31,41 @@ def main(argv=None) -> None:
     ap.add_argument("--data", help="--int8: dataset to calibrate on (default: the one the model was trained on)")
     ap.add_argument("--scenes", help="--int8: comma-separated subset of scenes")
     args = ap.parse_args(argv)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out}: exists and is not a folder; --out names the folder to write the ONNX files into")
     model = load_model(args.workdir)
     real = [resize_for_network(load_color(p), model.image_size) for p in args.check_images]
-    meta = export(model, args.out, np.stack(real) if real else None)
-    print(f"wrote {args.out}/encoder.onnx, head.onnx, model.json; max |ONNX - JAX| = {meta['max_abs_diff']} "
-          f"on {meta['checked_images']} images")
-    if args.int8:
+    calib = None
+    if args.int8:  # checked before any export
         _, scenes, _ = scenes_for(args.workdir, args.data, args.scenes)
         frames = [f for sc in scenes.values() for f in sc.train]
         if args.calibration < 1 or not frames:
             raise ConfigError(f"--calibration must be >= 1 and the data must have training frames, got "
                               f"{args.calibration} and {len(frames)} frames")
         calib = network_images([frames[i] for i in evenly_spaced(len(frames), args.calibration)], model.image_size)
-        info = quantize_encoder(args.out, calib)
-        print(f"wrote {args.out}/encoder.int8.onnx: calibrated on {info['calibration_images']} database images; "
+    # The whole export (encoder, head, model.json, the int8 encoder) is built in a folder beside --out and
+    # swapped in whole: an interrupted or failed export leaves the previous one as it was, and nothing else.
+    atomic.restore_dir(out)
+    atomic.remove_dead_partials(out)
+    partial = atomic.partial_dir(out)
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        meta = export(model, partial, np.stack(real) if real else None)
+        info = quantize_encoder(partial, calib) if calib is not None else None
+        if stop_requested():  # a SIGTERM swallowed during the export: the previous export stays
+            raise KeyboardInterrupt
+        stale = (out / "encoder.int8.onnx").is_file() and not (partial / "encoder.int8.onnx").is_file()
+        atomic.replace_dir(partial, out)
+        if stale:  # made from the previous encoder: it does not outlive it
+            print(f"note: removed {out / 'encoder.int8.onnx'} of the previous export (bin/export --int8 makes it again)",
+                  file=sys.stderr)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
+    print(f"wrote {out}/encoder.onnx, head.onnx, model.json; max |ONNX - JAX| = {meta['max_abs_diff']} "
+          f"on {meta['checked_images']} images")
+    if info:
+        print(f"wrote {out}/encoder.int8.onnx: calibrated on {info['calibration_images']} database images; "
               f"descriptor error vs float32 median {info['descriptor_rel_err_median']:.2%}, "
               f"max {info['descriptor_rel_err_max']:.2%}")
 

@@ -4,8 +4,12 @@
 from __future__ import annotations
 
 import argparse
+import math
+import shutil
 from pathlib import Path
 
+from distillpose_jax import atomic
+from distillpose_jax.interrupt import stop_requested
 from distillpose_jax.cli.common import command
 from distillpose_jax.config import ConfigError
 from distillpose_jax.data.importers import IMPORTERS, TUM_DEFAULT_INTRINSICS
@@ -26,6 +30,8 @@ def main(argv=None) -> None:
                          "and errors are reported in the capture's own units)")
     args = ap.parse_args(argv)
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out}: exists and is not a folder; --out names the scene folder to write")
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"{out}: exists and is not empty; import into a new folder")
     kw = {"test_every": args.test_every}
@@ -38,6 +44,8 @@ def main(argv=None) -> None:
                 vals = ()
             if len(vals) != 4:
                 raise ConfigError(f"--intrinsics expects fx,fy,cx,cy, got {args.intrinsics!r}")
+            if not all(math.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
+                raise ConfigError(f"--intrinsics: fx and fy must be positive and every value finite, got {args.intrinsics!r}")
             kw["intrinsics"] = vals
         else:
             kw["intrinsics"] = TUM_DEFAULT_INTRINSICS
@@ -45,7 +53,21 @@ def main(argv=None) -> None:
         kw.update(images=args.images, scale=args.scale)
     if args.fmt == "nerfstudio":
         kw.update(scale=args.scale)
-    report = IMPORTERS[args.fmt](args.src, out, **kw)
+    # Built in a folder beside --out and renamed into place whole: a failed or interrupted import leaves no half
+    # scene (which would load with the default camera), and a retry starts clean.
+    atomic.restore_dir(out)
+    atomic.remove_dead_partials(out)
+    partial = atomic.partial_dir(out)
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        report = IMPORTERS[args.fmt](args.src, partial, **kw)
+        if stop_requested():
+            raise KeyboardInterrupt
+        if out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # an empty --out folder the user made: replaced by the scene
+        atomic.replace_dir(partial, out)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
     skipped = f"; {len(report['skipped'])} skipped, listed below" if report["skipped"] else ""
     cams = f"; {report['cameras']} cameras" if report.get("cameras", 1) > 1 else ""
     print(f"wrote {out}: {report['frames']} frames ({report['train']} train in seq-01, {report['test']} test in "

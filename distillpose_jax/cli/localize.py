@@ -19,6 +19,7 @@ import numpy as np
 from distillpose_jax import atomic
 from distillpose_jax.cli.common import check_output_file, command
 from distillpose_jax.data.sevenscenes import DatasetError, load_color, read_intrinsics_file
+from distillpose_jax.inference.confidence import calibration_note
 from distillpose_jax.inference import (
     Database,
     Localizer,
@@ -87,6 +88,9 @@ def main(argv=None) -> None:
             pose_names[name] = path
     layer = args.layer or (4 if args.method == "nnnet" else None)
     dbs = [Database.load(d, load_model(w, layer)) for w, d in zip(args.workdir, args.db)]
+    note = calibration_note(len(dbs[0]))
+    if note:
+        print(note, file=sys.stderr)
     if args.refine:  # the database's own problem, said once, before any image
         if dbs[0].geometry is None:
             raise LocalizeError(f"{args.db[0]}: --refine pnp needs a database built with bin/build-db --geometry")

@@ -329,7 +329,7 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
     training frames as database images.
     """
     rng = np.random.default_rng(cfg.seed)
-    db, query, names = [], [], []
+    db, query, names, why = [], [], [], []
     db_frames, q_frames, overlaps = [], [], []
     for name, scene in scenes.items():
         depths = training_depths(scene, cfg.stride, cfg.assumed_depth_m, progress)
@@ -351,15 +351,14 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
             print(f"note: {name}: NN-Net thresholds adapted to the scene: {', '.join(changes)} (at the configured ones "
                   f"{at} of {len(anchors)} frames had a partner; nnnet.adapt=false keeps them)", file=sys.stderr)
         valid = (lo >= min_overlap) & (hi <= max_overlap) & ~dup
-        if not valid.any():
-            raise DatasetError(
-                f"{scene.root}: no valid NN-Net pairs among {len(anchors)} frames x {cand.shape[1]} candidates: "
-                f"{int(np.sum(lo >= min_overlap))} overlap by at least nnnet.min_overlap={min_overlap:g} both ways, "
-                f"{int(np.sum((lo >= min_overlap) & (hi <= max_overlap)))} of those not both above nnnet.max_overlap="
-                f"{max_overlap:g}, {int(np.sum(valid))} not near-duplicates (nnnet.min_translation_m="
-                f"{cfg.min_translation_m:g}, nnnet.min_rotation_deg={cfg.min_rotation_deg:g})"
-                + (f"; {len(scene.train)} training frames are too few to train on: a capture needs at least "
-                   f"{MIN_TRAIN_FRAMES}" if len(scene.train) < MIN_TRAIN_FRAMES else ""))
+        if not valid.any():  # said if no scene has any (validation pairs may lack one scene's)
+            why.append(f"{scene.root}: no valid NN-Net pairs among {len(anchors)} frames x {cand.shape[1]} candidates: "
+                       f"{int(np.sum(lo >= min_overlap))} overlap by at least nnnet.min_overlap={min_overlap:g} both ways, "
+                       f"{int(np.sum((lo >= min_overlap) & (hi <= max_overlap)))} of those not both above nnnet.max_overlap="
+                       f"{max_overlap:g}, {int(np.sum(valid))} not near-duplicates (nnnet.min_translation_m="
+                       f"{cfg.min_translation_m:g}, nnnet.min_rotation_deg={cfg.min_rotation_deg:g})"
+                       + (f"; {len(scene.train)} training frames are too few to train on: a capture needs at least "
+                          f"{MIN_TRAIN_FRAMES}" if len(scene.train) < MIN_TRAIN_FRAMES else ""))
         near = valid & (trans <= cfg.near_max_translation_m)
         # Inverse-density weights over a 2D histogram of (|t|, rotation) among valid candidates.
         t_bins = np.quantile(trans[valid], np.linspace(0, 1, 6)[1:-1]) if valid.any() else np.zeros(4)
@@ -387,7 +386,7 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
                 q_frames.append(f)
                 overlaps.append(lo[i, j])
     if not db:
-        raise DatasetError("no valid NN-Net pairs: every candidate failed the overlap/duplicate criteria")
+        raise DatasetError("; ".join(why) or "no valid NN-Net pairs: there are no frames to pair")
     t, q = pair_labels(db_frames, q_frames)
     return PairList(db, query, names, t, q, np.asarray(overlaps, np.float64))
 

@@ -40,7 +40,7 @@ from distillpose_jax import geometry
 from distillpose_jax.data.defaults import cache_root
 from distillpose_jax.data.images import network_images, pad_rows, resize_for_network  # noqa: F401 (also from here)
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets, pair_labels
-from distillpose_jax.data.sevenscenes import DatasetError, Frame, Scene, load_color
+from distillpose_jax.data.sevenscenes import DatasetError, Frame, Scene, checked_color
 
 
 def _file_stamp(path) -> str:
@@ -263,21 +263,6 @@ class EpochSampler:
     def position(self, global_step: int) -> tuple[int, int]:
         """(epoch, step in epoch) of a global step: what a checkpoint needs to resume the data exactly."""
         return divmod(global_step, self.steps_per_epoch)
-
-
-def checked_color(frame: Frame, sizes: dict | None) -> np.ndarray:
-    """The frame's RGB image, refused (one line naming the file) when its size is not the scene's
-    (``sizes``: scene -> (height, width) of its intrinsics): a 1x1, 160x120 or portrait image in a 640x480
-    scene would otherwise be squashed to the network size silently."""
-    img = load_color(frame.color_path)
-    if frame.intrinsics is not None:  # the frame's own camera
-        want, whose = (frame.intrinsics.height, frame.intrinsics.width), "its own intrinsics"
-    else:
-        want, whose = (sizes or {}).get(frame.scene), "the scene's intrinsics"
-    if want is not None and img.shape[:2] != tuple(want):
-        raise DatasetError(f"{frame.color_path}: colour image is {img.shape[1]}x{img.shape[0]}, {whose} "
-                           f"say {want[1]}x{want[0]}")
-    return img
 
 
 def padded_batches(n: int, batch_size: int):

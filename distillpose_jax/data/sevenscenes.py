@@ -216,6 +216,21 @@ def load_color(path: str | os.PathLike) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+def checked_color(frame: Frame, sizes: dict | None) -> np.ndarray:
+    """The frame's RGB image, refused (one line naming the file) when its size is not the scene's
+    (``sizes``: scene -> (height, width) of its intrinsics): a 1x1, 160x120 or portrait image in a 640x480
+    scene would otherwise be squashed to the network size silently."""
+    img = load_color(frame.color_path)
+    if frame.intrinsics is not None:  # the frame's own camera
+        want, whose = (frame.intrinsics.height, frame.intrinsics.width), "its own intrinsics"
+    else:
+        want, whose = (sizes or {}).get(frame.scene), "the scene's intrinsics"
+    if want is not None and img.shape[:2] != tuple(want):
+        raise DatasetError(f"{frame.color_path}: colour image is {img.shape[1]}x{img.shape[0]}, {whose} "
+                           f"say {want[1]}x{want[0]}")
+    return img
+
+
 def load_depth(path: str | os.PathLike) -> np.ndarray:
     """Depth in metres, float32 (H, W); invalid pixels (0 and 65535 in the file) are 0."""
     raw = _imread(path, cv2.IMREAD_UNCHANGED)

@@ -56,7 +56,7 @@ def plot_trajectories(row: RowResult, scenes: dict[str, Scene], out_dir: Path) -
         mean = train.mean(0)
         _, _, vt = np.linalg.svd(train - mean, full_matrices=False)
         proj = lambda x: (x - mean) @ vt[:2].T  # noqa: E731
-        fig, ax = plt.subplots(figsize=(6, 5))
+        fig, ax = plt.subplots(figsize=(8.5, 5))
         ax.plot(*proj(train).T, ".", color="0.8", ms=2, label="database (train)")
         seqs = raw.get("sequence", np.zeros(len(raw["t_true"]), int))
         for k, seq in enumerate(dict.fromkeys(seqs.tolist())):  # one line per test sequence, never joined across
@@ -65,7 +65,10 @@ def plot_trajectories(row: RowResult, scenes: dict[str, Scene], out_dir: Path) -
         ax.plot(*proj(raw["t_nn"]).T, "x", color="tab:orange", ms=3, label="retrieved neighbour")
         ax.plot(*proj(raw["t_hat"]).T, ".", color="tab:blue", ms=3, label=f"predicted ({row.name})")
         ax.set_aspect("equal")
-        ax.legend(fontsize=7)
+        units = "m" if getattr(scenes[sname], "units", "m") == "m" else "the capture's units"
+        ax.set_xlabel(f"first principal axis of the database cameras ({units})")
+        ax.set_ylabel(f"second principal axis ({units})")
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)  # beside, not on, the points
         ax.set_title(f"{sname}: top-down trajectory")
         fig.tight_layout()
         p = out_dir / f"trajectory_{sname}.png"

@@ -14,6 +14,7 @@ from distillpose_jax.data.sevenscenes import SCENES, Scene
 from distillpose_jax.eval.metrics import RowResult
 from distillpose_jax.eval.plots import plot_cdfs, plot_head_scatter, plot_rejection, plot_trajectories
 from distillpose_jax.eval.tables import markdown_tables
+from distillpose_jax.inference.confidence import MIN_CALIBRATION, calibration_note
 
 
 def is_seven_scenes(scenes: dict[str, Scene]) -> bool:
@@ -55,6 +56,10 @@ def write_report(rows: list[RowResult], scenes: dict[str, Scene], root: str, jso
     the JSON (with ``sources``, what the rows came from: ``study.evaluation_sources``), the plots and
     TensorBoard events."""
     md = markdown_tables(rows, with_paper=is_seven_scenes(scenes), units=scene_units(scenes))
+    small = [f"{name} ({len(sc.train)})" for name, sc in scenes.items() if calibration_note(len(sc.train))]
+    if small:
+        md += (f"\nThe confidence of {', '.join(small)} is calibrated on fewer than {MIN_CALIBRATION} database frames: "
+               "its ranking still holds, its values say little.\n")
     if json_path:
         doc = {"dataset": str(root), "scenes": list(rows[0].scenes) if rows else [], "rows": [r.to_json() for r in rows]}
         if sources is not None:

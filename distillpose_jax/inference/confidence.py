@@ -57,6 +57,21 @@ def calibration_distances(descriptors, groups=None, window: int = DEFAULT_WINDOW
     return np.sort(np.concatenate(out)) if out else np.zeros(0)
 
 
+def calibrated_entries(groups, window: int = DEFAULT_WINDOW) -> int:
+    """How many entries ``calibration_distances`` keeps for these groups: those with a candidate outside their
+    temporal window (another group, or a position in their own more than ``window`` away). What a database's
+    stored calibration must hold, known from its names alone."""
+    groups = np.asarray(groups, np.int64)
+    n, kept = len(groups), 0
+    for g in np.unique(groups):
+        size = int(np.sum(groups == g))
+        if size < n:  # other groups exist: every entry has a candidate
+            kept += size
+        else:  # one group: entry p has one where some position differs by more than the window
+            kept += int(np.sum(np.maximum(np.arange(size), size - 1 - np.arange(size)) > window))
+    return kept
+
+
 def confidence(distance, calibration):
     """Fraction of ``calibration`` distances (sorted, ascending) at or above ``distance``: in [0, 1], jittable.
 
@@ -67,3 +82,14 @@ def confidence(distance, calibration):
         return jnp.zeros(jnp.shape(distance), jnp.float32)
     below = jnp.searchsorted(cal, jnp.asarray(distance, cal.dtype), side="left")
     return (1.0 - below / n).astype(jnp.float32)
+
+
+MIN_CALIBRATION = 30  # fewer database frames than this: the confidence still ranks queries, its values say little
+
+
+def calibration_note(n_frames: int) -> str | None:
+    """The line to print where a database is too small for the confidence's values to mean much."""
+    if n_frames >= MIN_CALIBRATION:
+        return None
+    return (f"note: the confidence is calibrated on only {n_frames} database frames (under {MIN_CALIBRATION}): it "
+            "still ranks queries, but its values (often all near 0 or 1) say little")

@@ -17,7 +17,7 @@ from distillpose_jax import atomic, parallel
 from distillpose_jax import geometry
 from distillpose_jax.data.images import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Intrinsics, Scene
-from distillpose_jax.inference.confidence import DEFAULT_WINDOW, calibration_distances, sequence_groups
+from distillpose_jax.inference.confidence import DEFAULT_WINDOW, calibrated_entries, calibration_distances, sequence_groups
 from distillpose_jax.inference import geometric
 from distillpose_jax.inference.geometric import GeometryIndex, build_geometry
 from distillpose_jax.inference.vocabulary import Vocabulary
@@ -146,12 +146,24 @@ class Database:
         if n and np.max(np.abs(norms - 1.0)) > 1e-3:
             bad = int(np.argmax(np.abs(norms - 1.0)))
             raise LocalizeError(f"{path}: quaternion of entry {bad} ({meta['names'][bad]}) has norm {norms[bad]:.4g}, not 1")
-        if cal is not None and (cal.ndim != 1 or len(cal) > n or not np.all(np.isfinite(cal)) or np.any(np.diff(cal) < 0)
-                                or (len(cal) and cal[0] < 0)):
-            raise LocalizeError(f"{path}: calibration must be at most {n} sorted, finite, non-negative distances")
         window = meta.get("calibration_window", DEFAULT_WINDOW)
         if not isinstance(window, int) or isinstance(window, bool) or window < 0:
             raise LocalizeError(f"{path}: calibration_window must be a non-negative integer, got {window!r}")
+        if cal is not None:
+            want = calibrated_entries(sequence_groups(meta["names"]), window)
+            if (cal.ndim != 1 or len(cal) != want or not np.all(np.isfinite(cal)) or np.any(np.diff(cal) < 0)
+                    or (len(cal) and cal[0] < 0)
+                    or (len(cal) and cal[-1] > 2 * MAX_DESCRIPTOR * np.sqrt(max(desc.shape[1], 1)))):
+                raise LocalizeError(f"{path}: calibration must be {want} sorted, finite, non-negative distances (one per "
+                                    "entry with a neighbour outside its window) no longer than two descriptors can be apart")
+        if len(set(meta["names"])) != n:
+            dup = next(x for x in meta["names"] if meta["names"].count(x) > 1)
+            raise LocalizeError(f"{path}: frame name {dup!r} appears more than once")
+        layer = meta.get("layer", 1)
+        if isinstance(layer, bool) or not isinstance(layer, int) or not 1 <= layer <= 4:
+            raise LocalizeError(f"{path}: layer must be an integer 1..4, got {layer!r}")
+        if not isinstance(meta["scene"], str) or not isinstance(meta["fingerprint"], str):
+            raise LocalizeError(f"{path}: scene and fingerprint must be strings, got {meta['scene']!r}, {meta['fingerprint']!r}")
         geo_index = None
         if geo is not None or "geometry" in meta:
             geo_index = _load_geometry(geo, meta.get("geometry"), n, str(path))

@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Intrinsics, load_color, load_depth
+from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Intrinsics, checked_color, load_depth
 from distillpose_jax.data.viewing import subject_distance
 from distillpose_jax.inference import features, triangulation
 from distillpose_jax.inference.features import keypoints, ratio_matches
@@ -193,15 +193,20 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
     ``depth_camera``: the scene's depth camera (default the colour camera: registered depth)."""
     depth_camera = depth_camera or color_camera
     uvs, descs, cams, pts, valid, sources = [], [], [], [], [], []
+    sizes = {f.scene: (color_camera.height, color_camera.width) for f in frames}
     for f in tqdm(frames, desc="database geometry: ORB keypoints", unit="frame", disable=not progress, file=sys.stderr):
-        img = load_color(f.color_path)
+        img = checked_color(f, sizes)  # a colour image of another size than its camera: refused, naming the file
         uv, desc = keypoints(img)
         desc = desc if desc is not None else np.zeros((0, 32), np.uint8)
         h, w = img.shape[:2]
         cam = (f.intrinsics or color_camera).scaled(w, h)
         ok, full = np.zeros(len(uv), bool), np.zeros((len(uv), 3), np.float32)
         if use_depth and f.depth_path is not None and len(uv):
-            ok, world = lift(uv, load_depth(f.depth_path), cam, f.intrinsics or depth_camera, f.pose)
+            depth, dcam = load_depth(f.depth_path), f.intrinsics or depth_camera
+            if depth.shape != (dcam.height, dcam.width):
+                raise LocalizeError(f"{f.depth_path}: depth is {depth.shape[1]}x{depth.shape[0]}, its camera says "
+                                    f"{dcam.width}x{dcam.height}")
+            ok, world = lift(uv, depth, cam, dcam, f.pose)
             full[ok] = world
         uvs.append(uv), descs.append(desc), cams.append(cam), pts.append(full), valid.append(ok)
         sources.append(DEPTH if ok.any() else NONE)

@@ -80,7 +80,13 @@ def onnx_file_encoder(path: str | Path, fingerprint: str | None = None):
         if found != fingerprint:
             what = f"exported from model {found}" if found else "records no model fingerprint (exported before they were recorded?)"
             raise LocalizeError(f"{path}: {what}, but the model in use is {fingerprint}; export it again with bin/export")
-    return session_encoder(ort_session(path))
+    session = ort_session(path)
+    inputs = session.get_inputs()
+    if len(inputs) != 1 or len(inputs[0].shape) != 4:  # head.onnx (two feature inputs) given as the encoder
+        names = ", ".join(f"{i.name} {list(i.shape)}" for i in inputs)
+        raise LocalizeError(f"{path}: not an encoder (one image input (B, S, S, 3)); its inputs are {names} "
+                            "(bin/export writes the encoder as encoder.onnx or encoder.int8.onnx)")
+    return session_encoder(session)
 
 
 

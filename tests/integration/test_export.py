@@ -119,3 +119,31 @@ def test_int8_export_calibrates_on_the_scene_and_serves_both_paths(finetuned, tm
     r = subprocess.run([sys.executable, str(root / "bin" / "export"), "--workdir", str(finetuned), "--out", str(out)],
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0 and "removed" in r.stderr and not (out / "encoder.int8.onnx").exists()
+
+
+def test_bin_export_is_all_or_nothing(finetuned, tmp_path, monkeypatch):
+    """bin/export builds the whole export beside --out and swaps it in: an export that fails half-way (here after
+    the encoder is written) leaves the previous export byte for byte, and nothing else beside it."""
+    from distillpose_jax.cli import export as export_cli
+
+    out = tmp_path / "onnx"
+    export_cli.main(["--workdir", str(finetuned), "--out", str(out)])
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert set(before) == {"encoder.onnx", "head.onnx", "model.json"}
+    real_export = export_cli.export
+
+    def dies_after_the_encoder(model, folder, check_images=None):
+        real_export(model, folder, check_images)
+        (folder / "head.onnx").unlink()
+        raise RuntimeError("killed between the files")
+
+    monkeypatch.setattr(export_cli, "export", dies_after_the_encoder)
+    with pytest.raises(RuntimeError, match="killed between the files"):
+        export_cli.main(["--workdir", str(finetuned), "--out", str(out)])
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert [p.name for p in tmp_path.iterdir()] == ["onnx"]
+    # the head given where an encoder is wanted: one line, not an ONNX Runtime traceback
+    from distillpose_jax.inference.onnx import onnx_file_encoder
+
+    with pytest.raises(LocalizeError, match=r"head.onnx: not an encoder \(one image input \(B, S, S, 3\)\); its inputs are f_db"):
+        onnx_file_encoder(out / "head.onnx", load_model(finetuned).fingerprint)

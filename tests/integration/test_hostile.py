@@ -244,3 +244,15 @@ def test_a_workdir_deleted_while_training_stops_with_one_line(tiny_cfg, pretrain
     one_error_line(subprocess.CompletedProcess(args, p.returncode, "", err),
                    "wd: the workdir (or its run.json) was removed while training; stopped without writing into it")
     assert not (tmp_path / "wd").exists()
+
+
+def test_a_sigterm_during_start_up_exits_130_with_a_message(tmp_path):
+    """Before the command's own handler is installed (while jax and the package import), a SIGTERM is recorded
+    and the command ends with 'interrupted' and status 130 before doing any work, not a silent 143."""
+    cmd = [sys.executable, str(ROOT / "bin" / "reproduce"), "--config", "tiny", "--out", str(tmp_path / "rep")]
+    p = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.5)  # the interpreter is up, jax is still importing (whenever it lands, the contract holds)
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err[-2000:]
+    assert err.rstrip().endswith("interrupted")

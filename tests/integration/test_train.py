@@ -160,4 +160,5 @@ def test_a_depth_free_scene_fine_tunes(pretrained, tiny_cfg, tiny_synthetic, tmp
     assert out["step"] == cfg.finetune.steps and np.isfinite(out["val"]["P1_t"])
     quads = [q for q in (tmp_path / "ft" / "camnet_quadruplets.txt").read_text().splitlines() if not q.startswith("#")]
     assert quads
-    assert "no depth, pose-based overlaps with an assumed depth of 2.0 m" in capsys.readouterr().err
+    err = capsys.readouterr().err  # the depth assumed is derived from the poses and said so
+    assert "no depth, pose-based overlaps with an assumed depth of " in err and "(where the cameras' optical axes meet" in err

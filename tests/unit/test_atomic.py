@@ -6,6 +6,7 @@ error, naming the destination; the previous file byte-identical; no temporary le
 """
 
 import errno
+import os
 import re
 from pathlib import Path
 
@@ -156,3 +157,35 @@ def test_a_failed_image_cache_build_publishes_nothing(tiny_synthetic, tmp_path, 
         ImageStore(scenes, 32, cache_dir=tmp_path, progress=False)
     assert e.value.errno == code and e.value.filename.endswith("-32.u8")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_replace_dir_swaps_a_folder_whole_and_a_kill_between_its_renames_is_restored(tmp_path, monkeypatch):
+    out = tmp_path / "export"
+    out.mkdir()
+    (out / "a.onnx").write_text("old a")
+    (out / "b.onnx").write_text("old b")
+    partial = atomic.partial_dir(out)
+    partial.mkdir()
+    (partial / "a.onnx").write_text("new a")
+    atomic.replace_dir(partial, out)
+    assert sorted(p.name for p in out.iterdir()) == ["a.onnx"] and (out / "a.onnx").read_text() == "new a"
+    assert [p.name for p in tmp_path.iterdir()] == ["export"]
+    # killed between the two renames: the previous folder is beside, the target missing; restore_dir puts it back
+    partial.mkdir()
+    (partial / "a.onnx").write_text("newer a")
+    calls = []
+
+    def rename_then_die(src, dst):
+        calls.append(src)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # what a kill -9 would leave
+        os.replace(src, dst)
+
+    monkeypatch.setattr(atomic.os, "rename", rename_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        atomic.replace_dir(partial, out)
+    monkeypatch.undo()
+    assert not out.exists()
+    atomic.restore_dir(out)
+    assert (out / "a.onnx").read_text() == "new a"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["export", partial.name]

@@ -201,10 +201,31 @@ def test_calibration_round_trips_and_is_checked(model, db, tmp_path):
         members = {k: z[k] for k in z.files if k != "calibration"}
     np.savez(tmp_path / "old.npz", **members)
     np.testing.assert_allclose(Database.load(tmp_path / "old.npz", model).confidence_calibration(), back.calibration)
-    for bad in (np.array([2.0, 1.0]), np.array([np.nan]), np.array([-1.0, 0.5]), np.ones((2, 2))):
+    for bad in (np.array([2.0, 1.0]), np.array([np.nan]), np.array([-1.0, 0.5]), np.ones((2, 2)), np.zeros(0),
+                np.array([0.5, 1e30])):  # emptied or 1e30: every confidence pinned at 0 or 1
         np.savez(tmp_path / "bad.npz", **{**members, "calibration": bad})
-        with pytest.raises(LocalizeError, match="calibration must be at most 24 sorted, finite, non-negative distances"):
+        with pytest.raises(LocalizeError, match=r"calibration must be \d+ sorted, finite, non-negative distances \(one "
+                                                r"per entry with a neighbour outside its window\) no longer than two "
+                                                "descriptors can be apart"):
             Database.load(tmp_path / "bad.npz", model)
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda m: m | {"names": m["names"][:-1] + m["names"][:1]}, "frame name '.*' appears more than once"),
+    (lambda m: m | {"layer": "abc"}, "layer must be an integer 1..4, got 'abc'"),
+    (lambda m: m | {"scene": 7}, "scene and fingerprint must be strings, got 7, "),
+])
+def test_database_meta_is_checked(model, db, tmp_path, change, message):
+    import json
+
+    path = db.save(tmp_path / "db.npz")
+    with np.load(path) as z:
+        members = {k: z[k] for k in z.files}
+    meta = change(json.loads(members["meta"].tobytes().decode()))
+    members["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    np.savez(tmp_path / "bad.npz", **members)
+    with pytest.raises(LocalizeError, match=f"bad.npz: {message}"):
+        Database.load(tmp_path / "bad.npz", model)
 
 
 def test_confidence_ranking_and_rejection_curve():

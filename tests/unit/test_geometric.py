@@ -266,3 +266,26 @@ def test_pnp_on_real_7scenes_frames_beats_the_neighbour(sample_root):
         errs.append(float(np.linalg.norm(t[0] - frames[i].t)))
         base.append(float(np.linalg.norm(ref.t - frames[i].t)))
     assert np.median(errs) < 0.5 * np.median(base), (errs, base)
+
+
+def test_build_db_geometry_refuses_frames_that_do_not_fit_their_cameras(sample_root, tmp_path):
+    """A colour frame of another size than its camera, a depth map of another size than its camera: refused in one
+    line naming the file (evaluate and make-pairs refuse exactly these), not lifted with a wrong camera."""
+    import shutil
+
+    import cv2
+
+    from distillpose_jax.data.sevenscenes import DatasetError
+
+    shutil.copytree(sample_root / "redkitchen", tmp_path / "redkitchen")
+    sc = load_scene(tmp_path, "redkitchen")
+    f = sc.train[0]
+    cv2.imwrite(f.color_path, cv2.imread(f.color_path)[:, :600])
+    with pytest.raises(DatasetError) as e:
+        geometric.build_geometry(sc.train[:2], sc.color_camera, sc.intrinsics, progress=False)
+    assert str(e.value) == f"{f.color_path}: colour image is 600x480, the scene's intrinsics say 640x480"
+    g = sc.train[1]
+    cv2.imwrite(g.depth_path, cv2.imread(g.depth_path, cv2.IMREAD_UNCHANGED)[::2, ::2])
+    with pytest.raises(LocalizeError) as e:
+        geometric.build_geometry(sc.train[1:2], sc.color_camera, sc.intrinsics, progress=False)
+    assert str(e.value) == f"{g.depth_path}: depth is 320x240, its camera says 640x480"

@@ -477,3 +477,38 @@ def test_colmap_one_camera_per_image(tiny_synthetic, tmp_path):
         got = back.frame_intrinsics(b)
         assert (got.fx, got.fy, got.cx, got.cy, got.width, got.height) == pytest.approx(want[names[k]])
         assert load_depth(b.depth_path).shape == (got.height, got.width)  # sparse depth on the image's own camera
+
+
+def test_import_scene_is_all_or_nothing(tiny_synthetic, tmp_path, monkeypatch):
+    """A bad --intrinsics, a full disk in the middle, an --out that is a file: nothing is left behind (no half
+    scene that loads with the default camera), and the same command then works."""
+    import errno
+
+    from distillpose_jax import config
+    from distillpose_jax.cli import import_scene
+    from distillpose_jax.data import importers
+
+    scene, frames = _frames(tiny_synthetic)
+    _write_tum(scene, frames[:6], tmp_path / "tum")
+    out = tmp_path / "root" / "mine"
+    with pytest.raises(config.ConfigError) as e:
+        import_scene.main(["--from", "tum", str(tmp_path / "tum"), "--out", str(out), "--intrinsics", "nan,525,320,240"])
+    assert str(e.value) == "--intrinsics: fx and fy must be positive and every value finite, got 'nan,525,320,240'"
+    real_write, calls = importers._write_frame, []
+
+    def full_disk(*a, **kw):
+        calls.append(1)
+        if len(calls) == 3:
+            raise OSError(errno.ENOSPC, "No space left on device", str(a[0]))
+        return real_write(*a, **kw)
+
+    monkeypatch.setattr(importers, "_write_frame", full_disk)
+    with pytest.raises(OSError):
+        import_scene.main(["--from", "tum", str(tmp_path / "tum"), "--out", str(out), "--test-every", "3"])
+    assert not out.exists() and list((tmp_path / "root").iterdir()) == []
+    monkeypatch.undo()
+    import_scene.main(["--from", "tum", str(tmp_path / "tum"), "--out", str(out), "--test-every", "3"])
+    assert load_scene(tmp_path / "root", "mine").intrinsics.fx == 525.0 and len(list((tmp_path / "root").iterdir())) == 1
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(config.ConfigError, match="afile: exists and is not a folder; --out names the scene folder to write"):
+        import_scene.main(["--from", "tum", str(tmp_path / "tum"), "--out", str(tmp_path / "afile")])

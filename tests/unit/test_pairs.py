@@ -481,3 +481,26 @@ def test_quadruplet_mining_is_done_once_for_the_same_inputs(tiny_synthetic, tmp_
     mining.mine_camnet_quadruplets(nodepth, cfg, progress=False)
     mining.mine_camnet_quadruplets(nodepth, cfg, progress=False)
     assert capsys.readouterr().err.count("no depth, pose-based overlaps") == 2 * len(nodepth)
+
+
+def test_thresholds_relax_just_enough_and_never_tighten():
+    x = np.array([0.9, 0.8, 0.7, 0.6, -np.inf])  # each anchor's best candidate overlap
+    assert mining.relax(x, 0.5, 0.5, 0.05, above=True) == 0.5  # 4 of 5 pass already: unchanged
+    t = mining.relax(x, 0.85, 0.6, 0.05, above=True)  # lowered until 3 of 5 pass
+    assert t == 0.65 and np.mean(x > t) == 0.6
+    assert mining.relax(x, 0.95, 0.6, 0.8, above=True) == 0.8  # never past its bound
+    hi = np.array([0.95, 0.97, 0.99, np.inf])  # every candidate of a slow capture overlaps a lot
+    assert mining.relax(hi, 0.85, 0.5, 0.98, above=False) == 0.98  # raised, capped at the bound
+
+
+def test_nnnet_thresholds_adapt_to_a_capture_whose_frames_all_overlap(capsys, tiny_synthetic):
+    cfg = mining.NNNetPairConfig(candidates=20, min_overlap=0.1, max_overlap=0.15, stride=4)
+    scenes = load_dataset(tiny_synthetic)
+    lst = mining.make_nnnet_pairs(scenes, cfg, progress=False)
+    err = capsys.readouterr().err
+    assert len(lst) > 0 and "NN-Net thresholds adapted to the scene: max_overlap 0.15 -> " in err
+    assert "nnnet.adapt=false keeps them" in err
+    with pytest.raises(DatasetError, match=r"synth00: no valid NN-Net pairs among \d+ frames x 20 candidates: \d+ overlap "
+                                           r"by at least nnnet.min_overlap=0.1 both ways, 0 of those not both above "
+                                           r"nnnet.max_overlap=0.1, 0 not near-duplicates"):
+        mining.make_nnnet_pairs(scenes, dataclasses.replace(cfg, adapt=False, max_overlap=0.1), progress=False)

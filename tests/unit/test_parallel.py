@@ -57,9 +57,44 @@ def test_coordinator_environment_is_passed_on(monkeypatch):
     monkeypatch.setattr(jax.distributed, "is_initialized", lambda: False)
     monkeypatch.setattr(jax.distributed, "initialize", lambda *a, **k: seen.append((a, k)))
     monkeypatch.setattr(jax.config, "update", lambda *a: flags.append(a))
+    waited = []
+    monkeypatch.setattr(parallel, "wait_for_coordinator", lambda *a: waited.append(a))
     assert parallel.maybe_initialize_distributed() is True
-    assert seen == [(("10.0.0.1:1234",), {"num_processes": 4, "process_id": 3})]
+    assert seen == [(("10.0.0.1:1234",), {"num_processes": 4, "process_id": 3, "initialization_timeout": 120})]
+    assert waited == [("10.0.0.1", 1234, 120.0)]  # a process other than 0 waits for the coordinator first
     assert ("jax_cpu_collectives_implementation", "gloo") in flags
+
+
+@pytest.mark.parametrize("env, message", [
+    ({"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1"},
+     "JAX_NUM_PROCESSES='2' and JAX_PROCESS_ID='1' name a multi-process run, but JAX_COORDINATOR_ADDRESS (host:port of "
+     "process 0) is not set"),
+    ({"SLURM_JOB_ID": "7", "SLURM_NTASKS": "abc"}, "SLURM_NTASKS='abc' must be a whole number of tasks"),
+    ({"JAX_COORDINATOR_ADDRESS": "host0", "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1"},
+     "JAX_COORDINATOR_ADDRESS='host0' must be host:port (the port of process 0's coordinator, e.g. host0:12345)"),
+    ({"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1",
+      "DISTILLPOSE_COORDINATOR_TIMEOUT_S": "soon"}, "DISTILLPOSE_COORDINATOR_TIMEOUT_S='soon' must be a positive number of seconds"),
+])
+def test_cluster_settings_that_cannot_work_are_one_line(monkeypatch, env, message):
+    for k in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID", "SLURM_JOB_ID", "SLURM_NTASKS",
+              "TPU_WORKER_HOSTNAMES", "DISTILLPOSE_COORDINATOR_TIMEOUT_S"):
+        monkeypatch.delenv(k, raising=False)
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setattr(jax.distributed, "is_initialized", lambda: False)
+    monkeypatch.setattr(jax.distributed, "initialize", lambda *a, **k: pytest.fail("must not initialise"))
+    monkeypatch.setattr(jax.config, "update", lambda *a: None)
+    with pytest.raises(parallel.DistributedSetupError) as e:
+        parallel.maybe_initialize_distributed()
+    assert str(e.value) == message
+
+
+def test_an_unreachable_coordinator_is_one_line_after_a_bounded_wait():
+    port = parallel.free_port()  # nothing listens there
+    with pytest.raises(parallel.DistributedSetupError) as e:
+        parallel.wait_for_coordinator("127.0.0.1", port, 1.0)
+    assert str(e.value) == (f"the coordinator 127.0.0.1:{port} (JAX_COORDINATOR_ADDRESS) did not answer within 1 s; is "
+                            "process 0 running there? (DISTILLPOSE_COORDINATOR_TIMEOUT_S sets the wait)")
 
 
 def test_host_get_reads_plain_and_replicated_arrays():

@@ -293,3 +293,26 @@ def test_a_study_fits_its_batches_to_a_small_capture_or_refuses_it_before_pretra
     assert str(e.value) == (f"{tiny_synthetic}: CamNet quadruplets mining finds 0 in {frames} training frames, fewer than "
                             "the smallest batch of 4: this capture is too small to train; relax the thresholds printed "
                             "above or add frames")
+
+
+@pytest.mark.parametrize("argv, message", [
+    ([], "nothing to evaluate: give --finetune WORKDIR ..., --pretrain WORKDIR and/or --ensemble WORKDIR ..."),
+    (["--finetune", "w", "--layer", "abc"], "--layer must be comma-separated heads among 1, 2, 3, 4, got 'abc'"),
+    (["--finetune", "w", "--layer", "5"], "--layer must be comma-separated heads among 1, 2, 3, 4, got '5'"),
+    (["--finetune", "w", "--batch-size", "0"], "--batch-size must be >= 1, got 0"),
+])
+def test_bin_evaluate_flags_are_checked_before_any_work(argv, message):
+    from distillpose_jax.cli import evaluate as evaluate_cli
+
+    with pytest.raises(ConfigError) as e:
+        evaluate_cli.main(argv)
+    assert str(e.value) == message
+
+
+def test_bin_evaluate_plots_naming_a_file_is_refused_up_front(tmp_path):
+    from distillpose_jax.cli import evaluate as evaluate_cli
+
+    (tmp_path / "plots").write_text("a file")
+    with pytest.raises(ConfigError) as e:
+        evaluate_cli.main(["--finetune", "w", "--plots", str(tmp_path / "plots")])
+    assert str(e.value) == f"{tmp_path / 'plots'}: --plots names a folder to write into, and this is a file"
