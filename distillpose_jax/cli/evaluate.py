@@ -54,6 +54,9 @@ def main(argv=None) -> None:
                     help=f"under N inliers the head's pose is kept (default {default.min_inliers})")
     ap.add_argument("--pnp-query-features", type=int, default=default.query_features, metavar="N",
                     help=f"the query's ORB keypoints (default {default.query_features}; 1000 is faster and less accurate)")
+    ap.add_argument("--pnp-min-angle", type=int, default=default.min_angle_deg, metavar="DEG",
+                    help=f"each solve starts with the triangulated points whose rays meet at DEG or wider, all only "
+                         f"where those give too few inliers (default {default.min_angle_deg}; 0: all at once)")
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
@@ -80,7 +83,7 @@ def main(argv=None) -> None:
     if args.top_k is not None and args.top_k < 1:
         raise LocalizeError(f"--top-k must be >= 1, got {args.top_k}")
     pnp = PnPSettings(args.pnp_retrieval, args.pnp_candidates, not args.pnp_one_pass, args.pnp_min_inliers,
-                      args.pnp_query_features).check()
+                      args.pnp_query_features, args.pnp_min_angle).check()
     extras = [kw for kw, v in (({"head_step": args.head_step}, args.head_step), ({"gate": args.gate}, args.gate),
                                ({"top_k": args.top_k}, args.top_k),
                                ({"refine": args.refine} | ({"refine_settings": pnp} if pnp != default else {}), args.refine))

@@ -97,7 +97,8 @@ class Database:
                                 "branching": g.vocabulary.branching, "levels": len(g.vocabulary.centers)}
             extra = {"geometry_offsets": g.offsets.astype(np.int64), "geometry_descriptors": g.descriptors,
                      "geometry_points": g.points.astype(np.float32), "geometry_valid": g.valid,
-                     "geometry_words": g.words.astype(np.int32), "geometry_sources": g.sources.astype(np.uint8)}
+                     "geometry_words": g.words.astype(np.int32), "geometry_sources": g.sources.astype(np.uint8),
+                     "geometry_angles": g.angles.astype(np.uint8)}
             extra |= {f"geometry_vocabulary_{i}": c for i, c in enumerate(g.vocabulary.centers)}
         atomic.savez(path, descriptors=self.descriptors.astype(np.float32), t=self.t.astype(np.float64),
                      q=self.q.astype(np.float64), calibration=self.confidence_calibration().astype(np.float64),
@@ -196,13 +197,14 @@ def _load_geometry(arrays: dict | None, meta, n: int, where: str) -> GeometryInd
     k, levels = meta.get("branching"), meta.get("levels")
     if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in (k, levels)):
         raise LocalizeError(f"{where}: geometry branching and levels must be positive integers, got {k!r}, {levels!r}")
-    needed = ["offsets", "descriptors", "points", "valid", "words", "sources"] + [f"vocabulary_{i}" for i in range(levels)]
+    needed = ["offsets", "descriptors", "points", "valid", "words", "sources", "angles"] + [f"vocabulary_{i}" for i in range(levels)]
     missing = [f"geometry_{m}" for m in needed if m not in arrays]
     if missing:
         raise LocalizeError(f"{where}: geometry lacks {', '.join(missing)}")
     index = GeometryIndex(arrays["offsets"], arrays["descriptors"], arrays["points"], arrays["valid"],
                           Intrinsics(float(fx), float(fy), float(cx), float(cy), int(w), int(h)), arrays["words"],
-                          Vocabulary([arrays[f"vocabulary_{i}"] for i in range(levels)], k), arrays["sources"])
+                          Vocabulary([arrays[f"vocabulary_{i}"] for i in range(levels)], k), arrays["sources"],
+                          arrays["angles"])
     index.check(n, where)
     return index
 

@@ -41,13 +41,14 @@ from distillpose_jax.inference.model import LocalizeError
 from distillpose_jax.inference.vocabulary import BowIndex, Vocabulary
 
 # What a database's geometry block holds; recorded in it and checked on load (older blocks: rebuild).
-FORMAT = f"{features.FEATURES}/bow-v1"
+FORMAT = f"{features.FEATURES}/bow-v2"
 REPROJECTION_PX = 8.0  # RANSAC threshold at 640 px wide, scaled with the query's width
 ITERATIONS = 1000
 ASPECT_TOLERANCE = 0.01  # a query's width / height against its camera's
 # Per frame, where its points came from (``GeometryIndex.sources``).
 NONE, DEPTH, TRIANGULATED = 0, 1, 2
 MIN_POINTS = 30  # a frame with fewer points is counted as too few for PnP in the build report
+SENSOR_ANGLE = 180  # the ``angles`` entry of a point lifted with depth: no triangulation angle limits it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,13 +59,16 @@ class PnPSettings:
     row before the bag of words); ``candidates``: frames matched at once; ``second_pass``: match again the frames
     nearest the first pose; ``min_inliers``: under this the head's pose is kept; ``query_features``: the query's ORB
     keypoints (the database keeps 2,000 a frame): on fold a 1,000 took 18 / 16 ms a query against 24 / 23 ms for
-    2,000, at 89 / 97 % within 10 cm / 10 deg against 95 / 97 % (with and without the gap)."""
+    2,000, at 89 / 97 % within 10 cm / 10 deg against 95 / 97 % (with and without the gap); ``min_angle_deg``:
+    each solve first uses only the points whose rays meet at least this wide (triangulated points from narrow
+    rays are the least certain in depth), all of them where those give under ``min_inliers`` (0: all at once)."""
 
     retrieval: str = "bow"
     candidates: int = 3
     second_pass: bool = True
     min_inliers: int = 30
     query_features: int = features.N_FEATURES
+    min_angle_deg: int = 12
 
     def check(self) -> "PnPSettings":
         if self.retrieval not in ("bow", "descriptor"):
@@ -73,6 +77,9 @@ class PnPSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise LocalizeError(f"PnP {name} must be an integer >= 1, got {v!r}")
+        v = self.min_angle_deg
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= SENSOR_ANGLE:
+            raise LocalizeError(f"PnP min_angle_deg must be an integer in [0, {SENSOR_ANGLE}], got {v!r}")
         return self
 
 
@@ -81,7 +88,8 @@ class GeometryIndex:
     """Per database frame i: the ORB descriptors ``descriptors[offsets[i]:offsets[i+1]]`` (uint8, 32 bytes) of
     all its keypoints, their vocabulary ``words``, whether each has a world point (``valid``) and, where it has,
     the point (``points``, float32, the poses' units; zeros elsewhere); ``sources[i]`` says where frame i's points
-    came from (NONE, DEPTH, TRIANGULATED). All keypoints are matched, so that Lowe's ratio test sees the whole
+    came from (NONE, DEPTH, TRIANGULATED); ``angles`` (uint8) the widest angle in degrees between two rays of each
+    triangulated point (``SENSOR_ANGLE`` for one lifted with depth, 0 without a point). All keypoints are matched, so that Lowe's ratio test sees the whole
     image; only those with points enter PnP. ``intrinsics``: the camera the queries are assumed to have (the
     scene's colour camera), at its own resolution."""
 
@@ -93,15 +101,17 @@ class GeometryIndex:
     words: np.ndarray
     vocabulary: Vocabulary
     sources: np.ndarray
+    angles: np.ndarray
     format: str = FORMAT
     _bow: BowIndex | None = dataclasses.field(default=None, repr=False, compare=False)
 
     def __len__(self) -> int:
         return len(self.offsets) - 1
 
-    def frame(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def frame(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Frame i's descriptors, points, valid and angles."""
         a, b = int(self.offsets[i]), int(self.offsets[i + 1])
-        return self.descriptors[a:b], self.points[a:b], self.valid[a:b]
+        return self.descriptors[a:b], self.points[a:b], self.valid[a:b], self.angles[a:b]
 
     @property
     def bow(self) -> BowIndex:
@@ -166,6 +176,10 @@ class GeometryIndex:
         s = self.sources
         if s.dtype.kind not in "iu" or s.shape != (n,) or not np.all(np.isin(s, (NONE, DEPTH, TRIANGULATED))):
             raise LocalizeError(f"{where}: geometry sources must be {n} codes 0 / 1 / 2, got {s.dtype} {s.shape}")
+        a = self.angles
+        if a.dtype != np.uint8 or a.shape != (len(d),) or (a.size and a.max() > SENSOR_ANGLE):
+            raise LocalizeError(f"{where}: geometry angles must be {len(d)} uint8 degrees in [0, {SENSOR_ANGLE}], "
+                                f"got {a.dtype} {a.shape}")
 
 
 def lift(uv: np.ndarray, depth: np.ndarray, color: Intrinsics, depth_camera: Intrinsics, pose: np.ndarray
@@ -192,7 +206,7 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
     ``color_camera``: the scene's colour camera (a frame's own camera overrides it, as colour and depth camera);
     ``depth_camera``: the scene's depth camera (default the colour camera: registered depth)."""
     depth_camera = depth_camera or color_camera
-    uvs, descs, cams, pts, valid, sources = [], [], [], [], [], []
+    uvs, descs, cams, pts, valid, sources, angles = [], [], [], [], [], [], []
     sizes = {f.scene: (color_camera.height, color_camera.width) for f in frames}
     for f in tqdm(frames, desc="database geometry: ORB keypoints", unit="frame", disable=not progress, file=sys.stderr):
         img = checked_color(f, sizes)  # a colour image of another size than its camera: refused, naming the file
@@ -209,19 +223,20 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
             ok, world = lift(uv, depth, cam, dcam, f.pose)
             full[ok] = world
         uvs.append(uv), descs.append(desc), cams.append(cam), pts.append(full), valid.append(ok)
+        angles.append(np.where(ok, SENSOR_ANGLE, 0).astype(np.uint8))
         sources.append(DEPTH if ok.any() else NONE)
     missing = [i for i, f in enumerate(frames) if not (use_depth and f.depth_path is not None)]
     if missing and len(frames) >= 2:
         poses = np.stack([f.pose for f in frames])
         triangulated = triangulation.triangulate(uvs, descs, poses, cams, _scene_scale(poses, pts, valid), progress)
         for i in missing:
-            valid[i], pts[i] = triangulated[i]
+            valid[i], pts[i], angles[i] = triangulated[i]
             sources[i] = TRIANGULATED if valid[i].any() else NONE
     offsets = np.concatenate([[0], np.cumsum([len(u) for u in uvs])]).astype(np.int64)
     all_desc = np.concatenate(descs)
     vocab = Vocabulary.train(all_desc) if len(all_desc) else Vocabulary.empty()  # no keypoints: an index of nothing
     return GeometryIndex(offsets, all_desc, np.concatenate(pts), np.concatenate(valid), color_camera,
-                         vocab.words(all_desc), vocab, np.asarray(sources, np.uint8))
+                         vocab.words(all_desc), vocab, np.asarray(sources, np.uint8), np.concatenate(angles))
 
 
 def _scene_scale(poses: np.ndarray, pts: list[np.ndarray], valid: list[np.ndarray]) -> float:
@@ -267,33 +282,44 @@ def pose_from_points(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, repro
 
 
 def solve_pnp(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[int], K: np.ndarray,
-              reprojection_px: float = REPROJECTION_PX, words_q=None, cache=None) -> tuple[int, np.ndarray | None, np.ndarray | None]:
+              reprojection_px: float = REPROJECTION_PX, words_q=None, cache=None, min_angle_deg: int = 0,
+              min_inliers: int = 1) -> tuple[int, np.ndarray | None, np.ndarray | None]:
     """(inliers, t, q) of the query's camera-to-world pose from its matches to the given database frames'
     keypoints with points, all in one PnP; (0, None, None) where PnP finds no pose. With the query's vocabulary
     ``words_q`` a query descriptor meets only the frame's descriptors of its own first-level node
     (``features.node_matches``): on fold a 95 / 97 % within 10 cm / 10 deg (with and without the gap) against
     90 / 98 % for all against all (``ratio_matches``), in a third of the time; finer nodes lost matches (88 / 95 %
-    at 256). ``cache``: a dict of frames already matched with this query."""
-    world, pixels = [], []
+    at 256). ``cache``: a dict of frames already matched with this query. With ``min_angle_deg`` the points whose
+    rays meet at least that wide are solved first, and all of them only where those give under ``min_inliers``:
+    on fold a without depth 58 / 66 % within 10 cm / 10 deg (with and without the gap) for 12 deg alone, 45 / 78 %
+    for all points, and for the two in turn the figures in docs/results.md."""
+    world, pixels, angles = [], [], []
     for j in frames:
         if cache is not None and int(j) in cache:
-            w, px = cache[int(j)]
+            w, px, ang = cache[int(j)]
         else:
-            d, p, v = index.frame(int(j))
+            d, p, v, ang = index.frame(int(j))
             if words_q is None:
                 m = ratio_matches(desc_q, d)
             else:  # within the vocabulary's first-level nodes (64), as ORB-SLAM matches within DBoW2's nodes
                 a, per_node = int(index.offsets[int(j)]), index.vocabulary.n_words // index.vocabulary.branching
                 m = features.node_matches(desc_q, words_q // per_node, d, index.words[a:a + len(d)] // per_node)
             m = m[v[m[:, 1]]] if len(m) else m
-            w, px = p[m[:, 1]], uv_q[m[:, 0]]
+            w, px, ang = p[m[:, 1]], uv_q[m[:, 0]], ang[m[:, 1]]
             if cache is not None:
-                cache[int(j)] = (w, px)
+                cache[int(j)] = (w, px, ang)
         world.append(w)
         pixels.append(px)
+        angles.append(ang)
     if not world:
         return 0, None, None
-    return pose_from_points(np.concatenate(world), np.concatenate(pixels), K, reprojection_px)
+    world, pixels, angles = np.concatenate(world), np.concatenate(pixels), np.concatenate(angles)
+    wide = angles >= min_angle_deg
+    if not wide.all():
+        found = pose_from_points(world[wide], pixels[wide], K, reprojection_px)
+        if found[0] >= min_inliers:
+            return found
+    return pose_from_points(world, pixels, K, reprojection_px)
 
 
 def nearest_by_pose(t: np.ndarray, q: np.ndarray, db_t: np.ndarray, db_q: np.ndarray, k: int) -> np.ndarray:
@@ -347,11 +373,13 @@ def refine(images, t: np.ndarray, q: np.ndarray, index: GeometryIndex, db_t: np.
                 raise LocalizeError("PnP retrieval 'descriptor' needs the model's candidates")
             first = np.asarray(candidates[i]).reshape(-1)[:k]
         cache = {}
-        best = solve_pnp(uv, desc, index, first, cam.K, px, words, cache)
+        solve = lambda frames: solve_pnp(uv, desc, index, frames, cam.K, px, words, cache,  # noqa: E731
+                                         settings.min_angle_deg, settings.min_inliers)
+        best = solve(first)
         if settings.second_pass and best[0] >= settings.min_inliers:
             near = nearest_by_pose(best[1], best[2], db_t, db_q, k)
             if set(near.tolist()) != set(first.tolist()):
-                again = solve_pnp(uv, desc, index, near, cam.K, px, words, cache)
+                again = solve(near)
                 if again[0] >= settings.min_inliers:
                     best = again
         inliers[i] = best[0]

@@ -6,8 +6,10 @@ same way from near and far (a pose graph: viewing directions within ``MAX_ANGLE_
 matches that pass Lowe's ratio test and lie within ``EPIPOLAR_PX`` of their epipolar line (the poses say where
 they must be), and pycolmap's ``IncrementalTriangulator`` builds, merges and completes the tracks with the poses
 held fixed. A keypoint gets a point where its track has at least ``MIN_TRACK`` views, a mean reprojection error of
-at most ``MAX_ERROR_PX`` and COLMAP's 1.5 deg triangulation angle. Scale-free: distances are fractions of the
-camera-to-subject distance (the median depth where some frames have depth, else where the optical axes meet).
+at most ``MAX_ERROR_PX`` and COLMAP's 1.5 deg triangulation angle; each point also carries its track's widest
+angle between two rays (``angles``), which PnP uses to prefer the well-conditioned points
+(``geometric.PnPSettings.min_angle_deg``). Scale-free: distances are fractions of the camera-to-subject distance
+(the median depth where some frames have depth, else where the optical axes meet).
 
 Settings chosen on fold a of the development recording without depth (docs/results.md, "Without depth"): the
 epipolar and reprojection limits at 4 px rather than 2 (7-Scenes' poses leave true matches a median 0.9 px off
@@ -77,9 +79,11 @@ def _pycolmap():
 
 
 def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], poses: np.ndarray,
-                cameras: list[Intrinsics], scale: float, progress: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
+                cameras: list[Intrinsics], scale: float, progress: bool = True
+                ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Per frame (keypoints ``uv[i]`` (M_i, 2) in pixels of its camera ``cameras[i]`` at the image's size,
-    ``descriptors[i]``, camera-to-world ``poses[i]``): (valid (M_i,) bool, points (M_i, 3) float32 world)."""
+    ``descriptors[i]``, camera-to-world ``poses[i]``): (valid (M_i,) bool, points (M_i, 3) float32 world,
+    angles (M_i,) uint8: the widest angle in whole degrees between two of the point's rays, 0 where no point)."""
     pycolmap = _pycolmap()
     n = len(uv)
     rec = pycolmap.Reconstruction()
@@ -119,15 +123,28 @@ def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], pose
         tri.triangulate_image(options, i + 1)
     tri.complete_all_tracks(options)
     tri.merge_all_tracks(options)
+    centres = poses[:, :3, 3]
+    widest: dict[int, int] = {}
     out = []
     for i in range(n):
         image = rec.image(i + 1)
         valid, pts = np.zeros(len(uv[i]), bool), np.zeros((len(uv[i]), 3), np.float32)
+        angles = np.zeros(len(uv[i]), np.uint8)
         max_err = MAX_ERROR_PX * cameras[i].width / 640.0
         for k, p2 in enumerate(image.points2D):
             if p2.has_point3D():
                 p3 = rec.points3D[p2.point3D_id]
                 if p3.track.length() >= MIN_TRACK and p3.error <= max_err:
                     valid[k], pts[k] = True, p3.xyz
-        out.append((valid, pts))
+                    if p2.point3D_id not in widest:
+                        widest[p2.point3D_id] = widest_angle(centres[[e.image_id - 1 for e in p3.track.elements]], p3.xyz)
+                    angles[k] = widest[p2.point3D_id]
+        out.append((valid, pts, angles))
     return out
+
+
+def widest_angle(centres: np.ndarray, point: np.ndarray) -> int:
+    """The widest angle (whole degrees, 0-180) between two rays from the camera ``centres`` (N, 3) to ``point``."""
+    rays = centres - point
+    rays = rays / np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+    return int(round(float(np.degrees(np.arccos(np.clip(np.min(rays @ rays.T), -1.0, 1.0))))))

@@ -35,14 +35,16 @@ def correspondences(rng, n=200):
     return t, q, world.astype(np.float32), uv.astype(np.float32), desc
 
 
-def index_of(world, desc, offsets=None, valid=None):
-    """A geometry index of frames holding these points (one frame by default), its own vocabulary."""
+def index_of(world, desc, offsets=None, valid=None, angles=None):
+    """A geometry index of frames holding these points (one frame by default), its own vocabulary; points lifted
+    with depth unless ``angles`` (triangulated points' widest angles) says otherwise."""
     offsets = np.array([0, len(world)]) if offsets is None else np.asarray(offsets)
     valid = np.ones(len(world), bool) if valid is None else valid
     vocab = Vocabulary.train(desc)
     sources = np.array([DEPTH if valid[a:b].any() else NONE for a, b in zip(offsets[:-1], offsets[1:])], np.uint8)
     return GeometryIndex(offsets, desc, np.where(valid[:, None], world, 0).astype(np.float32), valid, CAM,
-                         vocab.words(desc), vocab, sources)
+                         vocab.words(desc), vocab, sources,
+                         np.where(valid, geometric.SENSOR_ANGLE, 0).astype(np.uint8) if angles is None else angles)
 
 
 def test_pose_from_points_recovers_the_pose_of_exact_correspondences():
@@ -75,6 +77,22 @@ def test_solve_pnp_ignores_keypoints_without_points_and_fails_cleanly():
     index = index_of(world, desc, valid=valid)
     assert geometric.solve_pnp(uv, desc, index, [0], CAM.K) == (0, None, None)
     assert geometric.solve_pnp(uv, None, index, [0], CAM.K) == (0, None, None)
+
+
+def test_solve_pnp_solves_on_the_wide_angle_points_first_and_on_all_where_they_are_too_few():
+    """Half the points triangulated from narrow rays and 30 cm off along the view: with enough wide points the
+    pose is theirs (exact); with too few (under min_inliers) it comes from all of them."""
+    rng = np.random.default_rng(2)
+    t, q, world, uv, desc = correspondences(rng, 200)
+    narrow = np.arange(200) % 2 == 1
+    off = world.copy()
+    off[narrow] += np.array([0.0, 0.0, 0.3], np.float32) * rng.standard_normal((int(narrow.sum()), 1)).astype(np.float32)
+    angles = np.where(narrow, 3, 20).astype(np.uint8)
+    index = index_of(off, desc, angles=angles)
+    n, t_hat, _ = geometric.solve_pnp(uv, desc, index, [0], CAM.K, min_angle_deg=12, min_inliers=30)
+    assert n >= 95 and np.linalg.norm(t_hat - t) < 1e-3
+    n_all, _, _ = geometric.solve_pnp(uv, desc, index, [0], CAM.K, min_angle_deg=12, min_inliers=150)
+    assert n_all > n  # too few wide inliers for 150: solved on all, the narrow ones' inliers counted too
 
 
 def test_refine_retrieves_by_bag_of_words_and_keeps_the_head_below_min_inliers(monkeypatch):
@@ -119,6 +137,7 @@ def test_nearest_by_pose_matches_a_slow_reference():
     (PnPSettings(retrieval="thumbnail"), "PnP retrieval must be 'bow' or 'descriptor', got 'thumbnail'"),
     (PnPSettings(candidates=0), "PnP candidates must be an integer >= 1, got 0"),
     (PnPSettings(min_inliers=2.5), "PnP min_inliers must be an integer >= 1, got 2.5"),
+    (PnPSettings(min_angle_deg=200), "PnP min_angle_deg must be an integer in [0, 180], got 200"),
 ])
 def test_pnp_settings_are_checked(settings, message):
     with pytest.raises(LocalizeError) as e:
@@ -204,13 +223,13 @@ def test_database_geometry_round_trip(tmp_path):
     geo = geo_of_three(np.random.default_rng(3))
     small_db(geo).save(tmp_path / "db.npz")
     back = Database.load(tmp_path / "db.npz").geometry
-    for field in ("offsets", "descriptors", "points", "valid", "words", "sources"):
+    for field in ("offsets", "descriptors", "points", "valid", "words", "sources", "angles"):
         np.testing.assert_array_equal(getattr(back, field), getattr(geo, field))
     for a, b in zip(back.vocabulary.centers, geo.vocabulary.centers):
         np.testing.assert_array_equal(a, b)
     assert back.intrinsics == geo.intrinsics and back.format == geometric.FORMAT
-    d, p, v = back.frame(1)
-    assert d.shape == (0, 32) and p.shape == (0, 3) and v.shape == (0,)
+    d, p, v, a = back.frame(1)
+    assert d.shape == (0, 32) and p.shape == (0, 3) and v.shape == (0,) and a.shape == (0,)
     np.testing.assert_array_equal(back.bow.scores(geo.words[:20]), geo.bow.scores(geo.words[:20]))
 
 
@@ -226,7 +245,8 @@ def test_database_geometry_round_trip(tmp_path):
     (lambda g: {"sources": np.array([0, 7, 1], np.uint8)}, "geometry sources must be 3 codes 0 / 1 / 2"),
     (lambda g: {"vocabulary": Vocabulary([g.vocabulary.centers[0][:10]] + g.vocabulary.centers[1:])},
      "vocabulary level 0 must be uint8 (64, 32)"),
-    (lambda g: {"format": "orb-2000"}, "geometry format 'orb-2000', this version reads 'orb-2000/bow-v1' (rebuild it"),
+    (lambda g: {"angles": np.full(50, 200, np.uint8)}, "geometry angles must be 50 uint8 degrees in [0, 180], got uint8 (50,)"),
+    (lambda g: {"format": "orb-2000"}, "geometry format 'orb-2000', this version reads 'orb-2000/bow-v2' (rebuild it"),
 ])
 def test_database_geometry_bad_input_names_the_file(tmp_path, change, message):
     geo = geo_of_three(np.random.default_rng(4))

@@ -50,9 +50,13 @@ def test_exact_views_triangulate_to_the_points_and_short_tracks_get_none():
     descs = [desc.copy() for _ in poses]
     descs[0][:10] = rng.integers(0, 256, (10, 32), dtype=np.uint8)  # seen by frame 0 under other descriptors
     out = triangulation.triangulate(uv, descs, poses, [CAM] * len(poses), scale=2.0, progress=False)
-    for i, (valid, pts) in enumerate(out):
+    centres = poses[:, :3, 3]
+    for i, (valid, pts, angles) in enumerate(out):
         assert valid[10:].mean() > 0.95
         np.testing.assert_allclose(pts[valid], points[valid], atol=1e-4)
+        assert angles.dtype == np.uint8 and not angles[~valid].any()
+        k = np.flatnonzero(valid)[-1]  # seen by every frame: its widest angle is between the two ends of the arc
+        assert angles[k] == triangulation.widest_angle(centres[[0, -1]], points[k])
     assert not out[0][0][:10].any()  # unmatched in frame 0: no point for its keypoints there
 
 
@@ -67,3 +71,10 @@ def test_a_match_off_its_epipolar_line_gets_no_point():
     out = triangulation.triangulate(uv, [desc] * 6, poses, [CAM] * 6, scale=2.0, progress=False)
     assert not out[0][0][0]
     assert out[0][0][1:].mean() > 0.95
+
+
+def test_widest_angle_is_the_widest_pair_of_rays():
+    point = np.zeros(3)
+    centres = np.array([[1.0, 0, 0], [0, 1.0, 0], [np.cos(0.1), np.sin(0.1), 0]])  # 90 deg apart, and one between
+    assert triangulation.widest_angle(centres, point) == 90
+    assert triangulation.widest_angle(centres[[0, 2]], point) == round(np.degrees(0.1))
