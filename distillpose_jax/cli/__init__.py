@@ -3,10 +3,14 @@
 Importing this package first (every command does, before its own heavy imports such as jax) records a SIGTERM
 that arrives during start-up (``interrupt.request_stop``) instead of the default silent exit 143; ``cli.common.run``
 then ends the command as the contract says, "interrupted" and exit status 130, before any work. The handler only
-records: raising inside an extension module's initialisation can abort the interpreter.
+records: raising inside an extension module's initialisation can abort the interpreter. Not in a worker process
+(``multiprocessing``'s spawn imports the command's module again, as ``__mp_main__``): ``Pool.terminate`` stops
+workers by SIGTERM, and a worker that only recorded it would hang its parent.
 """
 
+import multiprocessing
 import signal
+import sys
 import threading
 
 from distillpose_jax.interrupt import request_stop
@@ -16,5 +20,6 @@ def _early_sigterm(signum, frame):
     request_stop()
 
 
-if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+if (threading.current_thread() is threading.main_thread() and multiprocessing.parent_process() is None
+        and "__mp_main__" not in sys.modules and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL):
     signal.signal(signal.SIGTERM, _early_sigterm)

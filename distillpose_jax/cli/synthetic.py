@@ -1,11 +1,16 @@
-"""``bin/make-synthetic``: write procedural scenes in the 7-Scenes layout."""
+"""``bin/make-synthetic``: write procedural scenes in the 7-Scenes layout (all or nothing: built beside ``--out``
+and renamed into place, so a failed or interrupted run leaves a previous ``--out`` whole and nothing else)."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import shutil
+from pathlib import Path
 
+from distillpose_jax import atomic
 from distillpose_jax.cli.common import command
+from distillpose_jax.errors import ConfigError
 from distillpose_jax.data.sevenscenes import load_dataset
 from distillpose_jax.data.synthetic import SyntheticConfig, generate_dataset
 
@@ -30,8 +35,19 @@ def main(argv=None) -> None:
     p.add_argument("--workers", type=int, default=None, help="render processes (default: one per core)")
     args = p.parse_args(argv)
     cfg = SyntheticConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(SyntheticConfig)})
-    generate_dataset(args.out, cfg, workers=args.workers)
-    print(summarize(args.out))
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out}: --out names a folder to write the scenes into, and this is a file")
+    atomic.restore_dir(out)
+    atomic.remove_dead_partials(out)
+    partial = atomic.partial_dir(out)
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        generate_dataset(partial, cfg, workers=args.workers)
+        atomic.replace_dir(partial, out)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
+    print(summarize(out))
 
 
 

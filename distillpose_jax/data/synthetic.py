@@ -367,5 +367,5 @@ def generate_dataset(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), 
                     bar.update(n)
     atomic.write_json(out / "synthetic.json", dataclasses.asdict(cfg), indent=1)
     if verbose:
-        print(f"wrote {total} frames of {cfg.num_scenes} scenes to {out} in {time.perf_counter() - start:.1f} s")
+        print(f"wrote {total} frames of {cfg.num_scenes} scenes in {time.perf_counter() - start:.1f} s")
     return out

@@ -1,6 +1,7 @@
 """A hostile or careless user: each bad input class gets one line `error: ...`, exit status 2, nothing lost."""
 
 import json
+import re
 import os
 import shutil
 import signal
@@ -256,3 +257,21 @@ def test_a_sigterm_during_start_up_exits_130_with_a_message(tmp_path):
     out, err = p.communicate(timeout=120)
     assert p.returncode == 130, err[-2000:]
     assert err.rstrip().endswith("interrupted")
+
+
+def test_make_synthetic_under_a_file_size_limit_keeps_the_previous_scenes(tmp_path):
+    """bin/make-synthetic builds beside --out: a write failing in a render worker (``ulimit -f``) is one line, exit 2,
+    with the previous scenes whole and no partial folder left; the workers stop (the early SIGTERM handler is the
+    main process's only, so Pool.terminate ends them)."""
+    args = ["--out", "synth", "--num-scenes", "2", "--sequences-per-scene", "2", "--n-train", "1",
+            "--frames-per-sequence", "10", "--width", "160", "--height", "120", "--workers", "2"]
+    assert cli(["make-synthetic", *args[:2], "--num-scenes", "1", *args[4:]], tmp_path).returncode == 0
+    before = sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "synth").rglob("*"))
+    r = subprocess.run(["bash", "-c", 'ulimit -f 4; exec "$0" "$@"', sys.executable, str(ROOT / "bin" / "make-synthetic"),
+                        *args], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and re.fullmatch(r"error: synth\.partial-[^/]+/synth0\d/seq-0\d/frame-\d{6}\.(color|depth)"
+                                             r"\.png: OpenCV could not write the image", errors[0]), r.stderr[-2000:]
+    assert sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "synth").rglob("*")) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["synth"]
