@@ -5,7 +5,8 @@
 
 Same pipeline as ``distillpose_jax.localize``: resize (INTER_AREA) to the model size, encode, L2 nearest
 neighbour over the database descriptors, the head on [f_db, f_q], compose with the neighbour's pose
-(world frame: t = t_db + t_rel, q = q_db q_rel; camera frame: t = t_db + R_db t_rel).
+(world frame: t = t_db + t_rel, q = q_db q_rel; camera frame: t = t_db + R_db t_rel). From the command line a
+bad export, database or image is one line ``error: ...`` (exit status 2; the other images are still localized).
 """
 
 from __future__ import annotations
@@ -66,13 +67,30 @@ class OnnxLocalizer:
         return self.t[i] + t_rel, (q if q[0] >= 0 else -q), self.names[i]
 
 
-if __name__ == "__main__":
+def main(argv: list[str]) -> int:
     import cv2
 
-    args = sys.argv[1:]
-    int8 = "--int8" in args
-    args = [a for a in args if a != "--int8"]
-    loc = OnnxLocalizer(args[0], args[1], "encoder.int8.onnx" if int8 else "encoder.onnx")
+    int8 = "--int8" in argv
+    args = [a for a in argv if a != "--int8"]
+    if len(args) < 3:
+        print("usage: python onnx_localize.py [--int8] EXPORT_DIR DB.npz IMAGE ...", file=sys.stderr)
+        return 2
+    try:
+        loc = OnnxLocalizer(args[0], args[1], "encoder.int8.onnx" if int8 else "encoder.onnx")
+    except (OSError, ValueError, KeyError, RuntimeError) as e:  # ONNX Runtime's load errors are RuntimeErrors
+        print(f"error: {args[0]}, {args[1]}: {e}", file=sys.stderr)
+        return 2
+    status = 0
     for path in args[2:]:
-        t, q, name = loc(cv2.cvtColor(cv2.imread(path), cv2.COLOR_BGR2RGB))
+        bgr = cv2.imread(path)
+        if bgr is None or bgr.ndim != 3:
+            print(f"error: {path}: not a readable colour image", file=sys.stderr)
+            status = 2
+            continue
+        t, q, name = loc(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
         print(f"{path}: t = {np.round(t, 4).tolist()} q = {np.round(q, 4).tolist()} (neighbour {name})")
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,5 +1,10 @@
 """ONNX export and the ONNX Runtime backends give the JAX answers (trained tiny models)."""
 
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -16,6 +21,7 @@ pytestmark = pytest.mark.slow
 
 
 def test_export_round_trip_random_and_real_images(finetuned, tmp_path, sample_root):
+    from distillpose_jax.inference import onnx_localize
     from distillpose_jax.inference.export import export
     from distillpose_jax.inference.onnx_localize import OnnxLocalizer
 
@@ -35,6 +41,22 @@ def test_export_round_trip_random_and_real_images(finetuned, tmp_path, sample_ro
     assert name == ref.name
     np.testing.assert_allclose(t, ref.t, atol=1e-4)
     np.testing.assert_allclose(np.abs(q @ ref.q), 1.0, atol=1e-5)
+    # As a script: a bad image is one line and the others still localize; a database of another model is refused.
+    script = [sys.executable, str(Path(onnx_localize.__file__))]
+    cv2.imwrite(str(tmp_path / "q.png"), cv2.cvtColor(query, cv2.COLOR_RGB2BGR))
+    (tmp_path / "bad.png").write_bytes(b"not a png")
+    r = subprocess.run([*script, str(tmp_path / "onnx"), str(tmp_path / "db.npz"), str(tmp_path / "bad.png"),
+                        str(tmp_path / "q.png")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert [x for x in r.stderr.splitlines() if x.startswith("error: ")] == [f"error: {tmp_path / 'bad.png'}: not a readable colour image"]
+    assert r.stdout.startswith(f"{tmp_path / 'q.png'}: t = ") and f"(neighbour {ref.name})" in r.stdout
+    other = dataclasses.replace(db, fingerprint="0" * 16)
+    other.save(tmp_path / "other.npz")
+    r = subprocess.run([*script, str(tmp_path / "onnx"), str(tmp_path / "other.npz"), str(tmp_path / "q.png")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and r.stdout == "", r.stderr
+    assert r.stderr.startswith(f"error: {tmp_path / 'onnx'}, {tmp_path / 'other.npz'}: {tmp_path / 'other.npz'} was built "
+                               "by model 0000000000000000, the export is ")
 
 
 def _scene_and_queries(workdir):

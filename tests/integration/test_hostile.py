@@ -31,6 +31,15 @@ def cli(args, cwd, env_cache=None, **kw):
                           cwd=cwd, env=env, timeout=600, **kw)
 
 
+def sigterm_caught(pid: int) -> bool:
+    """Whether process ``pid`` has a SIGTERM handler (Linux: the SigCgt mask of /proc/PID/status)."""
+    try:
+        caught = next(line for line in Path(f"/proc/{pid}/status").read_text().splitlines() if line.startswith("SigCgt:"))
+    except (OSError, StopIteration):
+        return False
+    return bool(int(caught.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+
+
 def one_error_line(r, expected: str):
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
     errors = [line for line in r.stderr.splitlines() if line.startswith("error: ")]
@@ -252,7 +261,11 @@ def test_a_sigterm_during_start_up_exits_130_with_a_message(tmp_path):
     and the command ends with 'interrupted' and status 130 before doing any work, not a silent 143."""
     cmd = [sys.executable, str(ROOT / "bin" / "reproduce"), "--config", "tiny", "--out", str(tmp_path / "rep")]
     p = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(0.5)  # the interpreter is up, jax is still importing (whenever it lands, the contract holds)
+    # Once the package's handler is installed (the kernel lists SIGTERM as caught) and while jax is still importing;
+    # before it, in the interpreter's own start-up, no Python code can catch a signal.
+    deadline = time.time() + 60
+    while time.time() < deadline and not sigterm_caught(p.pid):
+        time.sleep(0.005)
     p.send_signal(signal.SIGTERM)
     out, err = p.communicate(timeout=120)
     assert p.returncode == 130, err[-2000:]
