@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import shutil
 import errno
 import os
 import signal
 import sys
 from pathlib import Path
+from typing import Iterator
+
+from distillpose_jax import atomic
 
 from distillpose_jax.checkpoint import read_run
 from distillpose_jax.config import (
@@ -82,6 +87,24 @@ def _sigterm(signum, frame):
 def command(main):
     """The console-script entry point of a ``main(argv)``: ``[project.scripts]`` and ``bin/*`` call it."""
     return lambda argv=None: run(main, argv)
+
+
+@contextlib.contextmanager
+def whole_folder(out: Path) -> Iterator[Path]:
+    """A folder to build a command's several-file output in (``atomic.partial_dir``), put at ``out`` whole when the
+    block ends cleanly (``atomic.replace_dir``, whatever ``out`` held before); on an error, or a SIGTERM whose
+    KeyboardInterrupt was swallowed during the work, ``out`` is left as it was and the partial folder removed."""
+    atomic.restore_dir(out)
+    atomic.remove_dead_partials(out)
+    partial = atomic.partial_dir(out)
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        yield partial
+        if stop_requested():
+            raise KeyboardInterrupt
+        atomic.replace_dir(partial, out)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
 
 
 def check_output_file(path: str | None, flag: str) -> None:

@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from distillpose_jax import atomic
-from distillpose_jax.interrupt import stop_requested
-from distillpose_jax.cli.common import command, scenes_for
+from distillpose_jax.cli.common import command, scenes_for, whole_folder
 from distillpose_jax.config import ConfigError
 from distillpose_jax.data.pipeline import network_images, resize_for_network
 from distillpose_jax.data.sevenscenes import load_color
@@ -46,22 +43,13 @@ def main(argv=None) -> None:
         calib = network_images([frames[i] for i in evenly_spaced(len(frames), args.calibration)], model.image_size)
     # The whole export (encoder, head, model.json, the int8 encoder) is built in a folder beside --out and
     # swapped in whole: an interrupted or failed export leaves the previous one as it was, and nothing else.
-    atomic.restore_dir(out)
-    atomic.remove_dead_partials(out)
-    partial = atomic.partial_dir(out)
-    shutil.rmtree(partial, ignore_errors=True)
-    try:
+    with whole_folder(out) as partial:
         meta = export(model, partial, np.stack(real) if real else None)
         info = quantize_encoder(partial, calib) if calib is not None else None
-        if stop_requested():  # a SIGTERM swallowed during the export: the previous export stays
-            raise KeyboardInterrupt
         stale = (out / "encoder.int8.onnx").is_file() and not (partial / "encoder.int8.onnx").is_file()
-        atomic.replace_dir(partial, out)
-        if stale:  # made from the previous encoder: it does not outlive it
-            print(f"note: removed {out / 'encoder.int8.onnx'} of the previous export (bin/export --int8 makes it again)",
-                  file=sys.stderr)
-    finally:
-        shutil.rmtree(partial, ignore_errors=True)
+    if stale:  # made from the previous encoder: it does not outlive it
+        print(f"note: removed {out / 'encoder.int8.onnx'} of the previous export (bin/export --int8 makes it again)",
+              file=sys.stderr)
     print(f"wrote {out}/encoder.onnx, head.onnx, model.json; max |ONNX - JAX| = {meta['max_abs_diff']} "
           f"on {meta['checked_images']} images")
     if info:

@@ -5,12 +5,9 @@ from __future__ import annotations
 
 import argparse
 import math
-import shutil
 from pathlib import Path
 
-from distillpose_jax import atomic
-from distillpose_jax.interrupt import stop_requested
-from distillpose_jax.cli.common import command
+from distillpose_jax.cli.common import command, whole_folder
 from distillpose_jax.config import ConfigError
 from distillpose_jax.data.importers import IMPORTERS, TUM_DEFAULT_INTRINSICS
 
@@ -54,20 +51,9 @@ def main(argv=None) -> None:
     if args.fmt == "nerfstudio":
         kw.update(scale=args.scale)
     # Built in a folder beside --out and renamed into place whole: a failed or interrupted import leaves no half
-    # scene (which would load with the default camera), and a retry starts clean.
-    atomic.restore_dir(out)
-    atomic.remove_dead_partials(out)
-    partial = atomic.partial_dir(out)
-    shutil.rmtree(partial, ignore_errors=True)
-    try:
+    # scene (which would load with the default camera), and a retry starts clean; an empty --out is replaced.
+    with whole_folder(out) as partial:
         report = IMPORTERS[args.fmt](args.src, partial, **kw)
-        if stop_requested():
-            raise KeyboardInterrupt
-        if out.is_dir() and not any(out.iterdir()):
-            out.rmdir()  # an empty --out folder the user made: replaced by the scene
-        atomic.replace_dir(partial, out)
-    finally:
-        shutil.rmtree(partial, ignore_errors=True)
     skipped = f"; {len(report['skipped'])} skipped, listed below" if report["skipped"] else ""
     cams = f"; {report['cameras']} cameras" if report.get("cameras", 1) > 1 else ""
     print(f"wrote {out}: {report['frames']} frames ({report['train']} train in seq-01, {report['test']} test in "

@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import shutil
 from pathlib import Path
 
-from distillpose_jax import atomic
-from distillpose_jax.cli.common import command
+from distillpose_jax.cli.common import command, whole_folder
 from distillpose_jax.errors import ConfigError
 from distillpose_jax.data.sevenscenes import load_dataset
 from distillpose_jax.data.synthetic import SyntheticConfig, generate_dataset
@@ -38,15 +36,8 @@ def main(argv=None) -> None:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{out}: --out names a folder to write the scenes into, and this is a file")
-    atomic.restore_dir(out)
-    atomic.remove_dead_partials(out)
-    partial = atomic.partial_dir(out)
-    shutil.rmtree(partial, ignore_errors=True)
-    try:
+    with whole_folder(out) as partial:
         generate_dataset(partial, cfg, workers=args.workers)
-        atomic.replace_dir(partial, out)
-    finally:
-        shutil.rmtree(partial, ignore_errors=True)
     print(summarize(out))
 
 
