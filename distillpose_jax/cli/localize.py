@@ -136,11 +136,9 @@ def own_intrinsics(image_path: str):
     """The image's own camera: ``STEM.intrinsics.json`` beside ``STEM.color.png`` (a capture's per-frame camera),
     else None (the database's)."""
     name = str(image_path)
-    for ext in (".color.png", ".color.jpg"):
-        if name.endswith(ext):
-            own = Path(name[: -len(ext)] + ".intrinsics.json")
-            return read_intrinsics_file(own) if own.is_file() else None
-    own = Path(image_path).with_suffix(".intrinsics.json")
+    stem = next((name[: -len(ext)] for ext in (".color.png", ".color.jpg") if name.endswith(ext)),
+                str(Path(name).with_suffix("")))
+    own = Path(stem + ".intrinsics.json")
     return read_intrinsics_file(own) if own.is_file() else None
 
 
