@@ -119,8 +119,9 @@ class LocalizeConfig:
     lies farther from the database than that fraction of the database's own frames do from each other).
     ``top_k``: the '<row>, top-10 fusion' row applies the head to the query's k nearest database frames and
     averages the k composed poses (chosen on fold a, docs/results.md, "Unseen frames").
-    ``refine``: ``"pnp"`` adds the '<row>, PnP on database depth' row where the scenes have depth (ORB matches
-    against the 3 nearest database frames' depth, then PnP; ``inference.geometric``; chosen on fold a,
+    ``refine``: ``"pnp"`` adds the '<row>, PnP on database depth' row where the scenes have depth, '<row>, PnP on
+    triangulated points' where they have none (ORB matches against the frames a bag of words retrieves, then PnP;
+    ``inference.geometric``; chosen on fold a,
     docs/results.md, "Geometry after retrieval"); ``""``: no such row.
     """
 

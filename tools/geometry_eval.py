@@ -64,6 +64,7 @@ def evaluate_scene(scene, retrieval: str, settings: geometric.PnPSettings) -> di
     cand = {"bow": None, "thumbnail": by_thumb, "truth": truth}[retrieval]
     if retrieval != "bow":
         settings = dataclasses.replace(settings, retrieval="descriptor")
+    settings = settings.for_points(geo.point_kind)  # what refine uses, recorded with the figures
     fallback_t, fallback_q = db_t[by_thumb[:, 0]], db_q[by_thumb[:, 0]]
     start = time.perf_counter()
     t, q, inliers = geometric.refine(images, fallback_t, fallback_q, geo, db_t, db_q, cand, [f.intrinsics for f in queries],
@@ -98,9 +99,9 @@ def main(argv=None) -> None:
     ap.add_argument("--scene", help="default: every scene under --data")
     ap.add_argument("--retrieval", choices=["bow", "thumbnail", "truth"], default="bow")
     default = geometric.PnPSettings()
-    ap.add_argument("--candidates", type=int, default=default.candidates)
+    ap.add_argument("--candidates", type=int, default=default.candidates, help="default by the points (BY_POINTS)")
     ap.add_argument("--one-pass", action="store_true")
-    ap.add_argument("--min-inliers", type=int, default=default.min_inliers)
+    ap.add_argument("--min-inliers", type=int, default=default.min_inliers, help="default by the points (BY_POINTS)")
     ap.add_argument("--query-features", type=int, default=default.query_features)
     ap.add_argument("--min-angle", type=int, default=default.min_angle_deg, help="0: every point at once")
     ap.add_argument("--json", help="write the figures here")

@@ -11,7 +11,7 @@ from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.config import ConfigError
 from distillpose_jax.inference import LocalizeError
-from distillpose_jax.inference.geometric import PnPSettings
+from distillpose_jax.inference.geometric import BY_POINTS, PnPSettings
 from distillpose_jax.study import evaluation_rows, evaluation_sources
 
 
@@ -47,11 +47,13 @@ def main(argv=None) -> None:
     default = PnPSettings()
     ap.add_argument("--pnp-retrieval", choices=["bow", "descriptor"], default=default.retrieval,
                     help=f"the PnP row's retrieval: the database's bag of words, or the model's nearest (default {default.retrieval})")
+    by_points = ", ".join(f"{k} with {kind}" for kind, (k, _) in BY_POINTS.items())
     ap.add_argument("--pnp-candidates", type=int, default=default.candidates, metavar="K",
-                    help=f"database frames matched at once (default {default.candidates})")
+                    help=f"database frames matched at once (default by the database's points: {by_points})")
     ap.add_argument("--pnp-one-pass", action="store_true", help="no second pass against the frames nearest the first pose")
     ap.add_argument("--pnp-min-inliers", type=int, default=default.min_inliers, metavar="N",
-                    help=f"under N inliers the head's pose is kept (default {default.min_inliers})")
+                    help="under N inliers the head's pose is kept (default by the database's points: "
+                         + ", ".join(f"{n} with {kind}" for kind, (_, n) in BY_POINTS.items()) + ")")
     ap.add_argument("--pnp-query-features", type=int, default=default.query_features, metavar="N",
                     help=f"the query's ORB keypoints (default {default.query_features}; 1000 is faster and less accurate)")
     ap.add_argument("--pnp-min-angle", type=int, default=default.min_angle_deg, metavar="DEG",

@@ -49,6 +49,12 @@ ASPECT_TOLERANCE = 0.01  # a query's width / height against its camera's
 NONE, DEPTH, TRIANGULATED = 0, 1, 2
 MIN_POINTS = 30  # a frame with fewer points is counted as too few for PnP in the build report
 SENSOR_ANGLE = 180  # the ``angles`` entry of a point lifted with depth: no triangulation angle limits it
+# (candidates, min_inliers) by the database's points. Triangulated frames hold about half the points, and less
+# certain ones (a median 806 a frame on fold a against 1,496 with depth): more frames at once and a lower bar. Chosen on
+# fold a without depth at --gap 30 (within 10 cm / 10 deg): (3, 30) 61 %, (4, 20) 68 %, (5, 20) 69 %, (6, 20)
+# 71 %, (5, 30) 65 %; without the gap 84 % for (3, 30) and (5, 20); the fewest candidates within 2 points of the
+# best, as each costs about 4 ms a query (docs/results.md, "Without depth").
+BY_POINTS = {"database depth": (3, 30), "triangulated": (5, 20)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,16 +63,18 @@ class PnPSettings:
 
     ``retrieval``: ``"bow"`` (the database's bag of words) or ``"descriptor"`` (the model's nearest neighbours, the
     row before the bag of words); ``candidates``: frames matched at once; ``second_pass``: match again the frames
-    nearest the first pose; ``min_inliers``: under this the head's pose is kept; ``query_features``: the query's ORB
-    keypoints (the database keeps 2,000 a frame): on fold a 1,000 took 18 / 16 ms a query against 24 / 23 ms for
-    2,000, at 89 / 97 % within 10 cm / 10 deg against 95 / 97 % (with and without the gap); ``min_angle_deg``:
-    each solve first uses only the points whose rays meet at least this wide (triangulated points from narrow
-    rays are the least certain in depth), all of them where those give under ``min_inliers`` (0: all at once)."""
+    nearest the first pose; ``min_inliers``: under this the head's pose is kept; ``candidates`` and
+    ``min_inliers`` left None follow the database's points (``BY_POINTS``, ``for_points``); ``query_features``:
+    the query's ORB keypoints (the database keeps 2,000 a frame): on fold a 1,000 took 18 / 16 ms a query against
+    24 / 23 ms for 2,000, at 89 / 97 % within 10 cm / 10 deg against 95 / 97 % (with and without the gap);
+    ``min_angle_deg``: each solve first uses only the points whose rays meet at least this wide (triangulated
+    points from narrow rays are the least certain in depth), all of them where those give under ``min_inliers``
+    (0: all at once)."""
 
     retrieval: str = "bow"
-    candidates: int = 3
+    candidates: int | None = None
     second_pass: bool = True
-    min_inliers: int = 30
+    min_inliers: int | None = None
     query_features: int = features.N_FEATURES
     min_angle_deg: int = 12
 
@@ -75,12 +83,21 @@ class PnPSettings:
             raise LocalizeError(f"PnP retrieval must be 'bow' or 'descriptor', got {self.retrieval!r}")
         for name in ("candidates", "min_inliers", "query_features"):
             v = getattr(self, name)
+            if v is None and name != "query_features":
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise LocalizeError(f"PnP {name} must be an integer >= 1, got {v!r}")
         v = self.min_angle_deg
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= SENSOR_ANGLE:
             raise LocalizeError(f"PnP min_angle_deg must be an integer in [0, {SENSOR_ANGLE}], got {v!r}")
         return self
+
+    def for_points(self, point_kind: str) -> "PnPSettings":
+        """These settings with ``candidates`` and ``min_inliers`` left None set for a database whose points are
+        ``point_kind`` (``GeometryIndex.point_kind``): sensor depth, or any triangulated points."""
+        candidates, min_inliers = BY_POINTS["database depth" if point_kind == "database depth" else "triangulated"]
+        return dataclasses.replace(self, candidates=candidates if self.candidates is None else self.candidates,
+                                   min_inliers=min_inliers if self.min_inliers is None else self.min_inliers)
 
 
 @dataclasses.dataclass
@@ -344,10 +361,11 @@ def refine(images, t: np.ndarray, q: np.ndarray, index: GeometryIndex, db_t: np.
     """For each query image (a stack (B, H, W, 3) or a list of B images of any size; None: a row not to refine,
     e.g. a batch's padding): PnP against its retrieved frames (the bag of words', or ``candidates`` (B, k) where
     ``settings.retrieval`` is 'descriptor'), then against the frames nearest that pose; where the pose has at
-    least ``settings.min_inliers`` inliers, (t, q) is replaced. ``intrinsics``: the queries' camera (one
+    least ``settings.min_inliers`` inliers, (t, q) is replaced (settings left None follow the database's points,
+    ``PnPSettings.for_points``). ``intrinsics``: the queries' camera (one
     ``Intrinsics``, or one per query; None = the database's), scaled to each image's size. ``db_t``, ``db_q``:
     the database frames' poses. Returns (t, q, inliers (B,))."""
-    settings.check()
+    settings = settings.check().for_points(index.point_kind)
     if index.point_kind == "none":
         raise LocalizeError("the database's geometry has no 3-D points (no depth, and too few frames seeing the same "
                             "surfaces to triangulate): PnP cannot localize against it")

@@ -112,7 +112,7 @@ class Localizer:
                 raise LocalizeError("head_step, gate, top_k and refine are variants of method 'distillpose', not of NN-Net's filtering")
             out = localize_nnnet(imgs, db, model, self.arrays, embed=embed)
         elif method == "distillpose":
-            n_cand = min(pnp.candidates, len(db)) if refine and pnp.retrieval == "descriptor" else 1
+            n_cand = min(pnp.for_points(db.geometry.point_kind).candidates, len(db)) if refine and pnp.retrieval == "descriptor" else 1
             fn = _localize_fn(model.model, model.layer, model.frame, embed is None, head_step,
                               None if gate is None else float(gate), min(int(top_k), len(db)), n_cand)
             x = imgs if embed is None else np.asarray(embed(imgs), np.float32)
@@ -161,8 +161,9 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
     ``distance``, the neighbour's pose and the confidence stay those of the nearest entry.
     ``refine='pnp'`` (a change of method, needs a database with geometry): ORB matches of the full-resolution
     query against the database frames its bag of words retrieves, then RANSAC PnP on their 3-D points, again
-    against the frames nearest that pose (``inference.geometric``); where it finds at least 30 inliers the pose is
-    PnP's, elsewhere the head's; ``Pose.inliers`` says which and how well. ``refine_settings``: a
+    against the frames nearest that pose (``inference.geometric``); where it finds at least the minimum inliers
+    (30 with database depth, 20 with triangulated points: ``geometric.BY_POINTS``) the pose is PnP's, elsewhere
+    the head's; ``Pose.inliers`` says which and how well. ``refine_settings``: a
     ``geometric.PnPSettings`` (retrieval, candidates, second pass, minimum inliers).
     ``refine_intrinsics``: the query's camera (an ``Intrinsics``, or one per query of a stack; default the
     database's scene colour camera), scaled to the image's size; an image of another aspect is refused.

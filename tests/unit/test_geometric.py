@@ -124,6 +124,28 @@ def test_refine_retrieves_by_bag_of_words_and_keeps_the_head_below_min_inliers(m
         geometric.refine([image], head_t, head_q, index, db_t, db_q, settings=PnPSettings(retrieval="descriptor"))
 
 
+def test_candidates_and_min_inliers_follow_the_database_points(monkeypatch):
+    """Left None, the settings are BY_POINTS' for the index's points: 25 exact correspondences are too few for a
+    database with depth (30) and enough for triangulated points (20); explicit values are kept."""
+    assert PnPSettings().for_points("database depth") == PnPSettings(candidates=3, min_inliers=30)
+    for kind in ("triangulated points", "depth and triangulated points"):
+        assert PnPSettings().for_points(kind) == PnPSettings(candidates=5, min_inliers=20)
+    assert PnPSettings(candidates=2, min_inliers=7).for_points("triangulated points") == PnPSettings(candidates=2, min_inliers=7)
+    rng = np.random.default_rng(21)
+    t, q, world, uv, desc = correspondences(rng, 25)
+    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (uv, desc))
+    head_t, head_q = np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0, 0]], np.float32)
+    one = dict(candidates=np.array([[0]]), settings=PnPSettings(retrieval="descriptor", second_pass=False))
+    image = np.zeros((480, 640, 3), np.uint8)
+    with_depth = index_of(world, desc)
+    t1, _, n1 = geometric.refine([image], head_t, head_q, with_depth, np.zeros((1, 3)), head_q, **one)
+    assert n1[0] == 25 and np.array_equal(t1, head_t)  # under 30: the head's pose
+    triangulated = dataclasses.replace(with_depth, sources=np.array([geometric.TRIANGULATED], np.uint8),
+                                       angles=np.full(25, 20, np.uint8))
+    t2, _, n2 = geometric.refine([image], head_t, head_q, triangulated, np.zeros((1, 3)), head_q, **one)
+    assert n2[0] == 25 and np.linalg.norm(t2[0] - t) < 1e-3  # at least 20: PnP's pose
+
+
 def test_nearest_by_pose_matches_a_slow_reference():
     rng = np.random.default_rng(12)
     db_t = rng.normal(size=(40, 3))
