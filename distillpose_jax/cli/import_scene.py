@@ -21,7 +21,8 @@ def main(argv=None) -> None:
                     "fewer for a capture of under 30 frames so that it has queries)")
     ap.add_argument("--max-difference", type=float, default=0.02, help="TUM: timestamp tolerance in seconds")
     ap.add_argument("--intrinsics", help="TUM: fx,fy,cx,cy (default: the benchmark's 525,525,319.5,239.5)")
-    ap.add_argument("--images", help="COLMAP: the image folder (default: MODEL/../../images)")
+    ap.add_argument("--images", help="COLMAP: the image folder (default: MODEL/../images where it exists, as beside an "
+                    "undistorted dense/sparse, else MODEL/../../images)")
     ap.add_argument("--scale", type=float,
                     help="COLMAP and nerfstudio: metres per unit of the capture's translations (default: unknown, "
                          "and errors are reported in the capture's own units)")

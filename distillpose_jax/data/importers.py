@@ -499,11 +499,19 @@ COLMAP_DISTORTED = {
 MAX_DISTORTION = 1.0  # |k| beyond this is not a lens (k1 = 1e6 gave a focal of 6.8e7 after undistortion)
 
 
+def default_colmap_images(model: Path) -> Path:
+    """Where COLMAP put a model's images: ``MODEL/../images`` beside an undistorted model (``dense/sparse``,
+    ``dense/images``), else ``MODEL/../../images`` (``project/sparse/0``, ``project/images``)."""
+    beside = model.parent / "images"
+    return beside if beside.is_dir() else model.parent.parent / "images"
+
+
 def import_colmap(src: str | Path, out: str | Path, test_every: int | None = None, images: str | Path | None = None,
                   scale: float | None = None) -> dict:
     """A COLMAP sparse model folder -> ``out`` in the 7-Scenes layout with sparse depth; returns the report.
 
-    ``images``: the image folder the model's image names are relative to (default: ``src/../../images``,
+    ``images``: the image folder the model's image names are relative to (default: ``src/../images`` where that
+    folder exists, as COLMAP's undistorter writes ``dense/sparse`` beside ``dense/images``, else ``src/../../images``,
     COLMAP's ``project/sparse/0`` + ``project/images``). Frames are written in image-name order.
     """
     import pycolmap  # the maintained reader of both model formats; only this importer needs it
@@ -523,7 +531,7 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int | None = Non
         rec = pycolmap.Reconstruction(str(src))
     except Exception as e:  # pycolmap raises plain RuntimeError / ValueError on malformed files
         raise DatasetError(f"{src}: pycolmap could not read the model ({type(e).__name__}: {str(e).splitlines()[0]})") from None
-    img_dir = Path(images) if images else src.parent.parent / "images"
+    img_dir = Path(images) if images else default_colmap_images(src)
     if not img_dir.is_dir():
         raise DatasetError(f"{img_dir}: image folder not found (pass --images DIR)")
     cams = {cid: cam for cid, cam in rec.cameras.items()}
@@ -579,7 +587,7 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int | None = Non
             "convention": "COLMAP world-to-camera inverted to camera-to-world"
                           + (f", times scale {scale:g} m per unit; " if known_scale else
                              " (scale unknown without --scale: errors in the model's units); ") +
-                          "cx, cy - 0.5 (COLMAP pixel centres at +0.5); sparse depth from the observed 3D points "
+                          f"images from {img_dir}; cx, cy - 0.5 (COLMAP pixel centres at +0.5); sparse depth from the observed 3D points "
                           f"(median {int(np.median(n_obs))} per frame)"
                           + "".join(f"; {d} removed by OpenCV" for d in distorted[:3])
                           + (f"; and {len(distorted) - 3} more distorted cameras" if len(distorted) > 3 else "")

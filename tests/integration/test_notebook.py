@@ -2,6 +2,7 @@
 same run_pretrain / run_finetune calls, is what the other integration tests exercise)."""
 
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -22,3 +23,7 @@ def test_localize_notebook_executes(finetuned, tmp_path, monkeypatch):
     out = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
     assert "database frames" in out and "median" in out and "retrieved neighbour alone" in out
     assert "thumbnail floor:" in out
+    # the accurate path's row beats the retrieved neighbour and the thumbnail on the same queries (medians in m)
+    median = {k: float(re.search(rf"{k}:\s+median ([0-9.]+) m", out).group(1))
+              for k in ("PnP on database depth", "retrieved neighbour", "thumbnail floor")}
+    assert median["PnP on database depth"] < min(median["retrieved neighbour"], median["thumbnail floor"]), median

@@ -279,6 +279,15 @@ def test_colmap_bad_inputs(tiny_synthetic, tmp_path):
                             "model's are PROJECT/dense/images)")
     with pytest.raises(DatasetError, match=r"^--test-every 10 with 3 frames would make no query: give at most --test-every 3$"):
         import_colmap(model, tmp_path / "o7", test_every=10)
+    # as COLMAP's undistorter writes it: dense/sparse beside dense/images is read with those images by default,
+    # while the project's own images (here of another size) stay where they are
+    dense = tmp_path / "proj" / "dense"
+    shutil.copytree(model, dense / "sparse")
+    shutil.copytree(tmp_path / "proj" / "images", dense / "images")
+    shutil.rmtree(tmp_path / "proj" / "images")
+    shutil.copytree(big, tmp_path / "proj" / "images")
+    report = import_colmap(dense / "sparse", tmp_path / "o8")
+    assert report["frames"] == 3 and f"images from {dense / 'images'};" in report["convention"]
 
 
 @pytest.mark.parametrize("model, params", [("SIMPLE_RADIAL", [0.05]), ("RADIAL", [0.05, -0.01]),
