@@ -24,6 +24,7 @@ import hashlib
 import json
 import logging
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -172,8 +173,9 @@ class WorkdirLock:
 
 def checkpoint_manager(workdir: Path, keep: int = 3, read_only: bool = False) -> ocp.CheckpointManager:
     """Synchronous saves (a checkpoint is complete when save returns); ``read_only`` only opens existing ones."""
+    # cleanup_tmp_directories: a run killed mid-save leaves STEP.orbax-checkpoint-tmp; the next writer removes it
     options = ocp.CheckpointManagerOptions(max_to_keep=None if read_only else keep, create=not read_only,
-                                           enable_async_checkpointing=False)
+                                           enable_async_checkpointing=False, cleanup_tmp_directories=not read_only)
     return ocp.CheckpointManager(Path(workdir).resolve() / "checkpoints", options=options, item_names=("state", "meta"))
 
 
@@ -319,18 +321,20 @@ def read_run(workdir: str | Path) -> tuple[dict, Config]:
 
 
 def save_checkpoint(mgr: ocp.CheckpointManager, step: int, state, meta: dict) -> None:
-    """One synchronous save of a train state (or plain variables tree) and its JSON meta with the checksum."""
+    """One synchronous save of a train state (or plain variables tree) and its JSON meta with the checksum. A save
+    that fails (a full disk, ``ulimit -f``) removes its partial ``STEP.orbax-checkpoint-tmp`` folder: the previous
+    checkpoints are then all the workdir holds, as before the save."""
     meta = {**meta, "checksum": tree_checksum(state)}
     if not isinstance(state, dict) and hasattr(state, "opt_state"):  # a TrainState: the optimizer state too
         meta["opt_checksum"] = tree_checksum(state, ("opt_state",))
     try:
         mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)), force=True)
         mgr.wait_until_finished()
-    except OSError:
-        raise
-    except Exception as e:  # noqa: BLE001 - tensorstore reports a full disk as its own error type
-        code = disk_errno(str(e))
-        if code is None:
+    except BaseException as e:
+        for partial in Path(mgr.directory).glob(f"{step}.orbax-checkpoint-tmp*"):
+            shutil.rmtree(partial, ignore_errors=True)
+        code = None if isinstance(e, OSError) or not isinstance(e, Exception) else disk_errno(str(e))
+        if code is None:  # an OSError as it is; tensorstore reports a full disk as its own error type
             raise
         where = str(Path(mgr.directory) / str(step))
         raise OSError(code, os.strerror(code), where) from e

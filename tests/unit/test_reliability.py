@@ -316,3 +316,41 @@ def test_bin_evaluate_plots_naming_a_file_is_refused_up_front(tmp_path):
     with pytest.raises(ConfigError) as e:
         evaluate_cli.main(["--finetune", "w", "--plots", str(tmp_path / "plots")])
     assert str(e.value) == f"{tmp_path / 'plots'}: --plots names a folder to write into, and this is a file"
+
+
+def test_a_checkpoint_save_over_the_file_size_limit_leaves_only_the_previous_checkpoints(tmp_path):
+    """A real EFBIG (RLIMIT_FSIZE in a child process) while saving step 2 after step 1: OSError EFBIG naming the
+    step, and no ``2.orbax-checkpoint-tmp`` left beside step 1; a partial folder left by a killed run is removed
+    by the next writer's manager."""
+    import errno
+    import subprocess
+    import sys
+
+    child = """
+import os, resource, sys
+from pathlib import Path
+import numpy as np
+import jax.numpy as jnp
+from distillpose_jax import checkpoint
+wd = Path(sys.argv[1])
+mgr = checkpoint.checkpoint_manager(wd)
+checkpoint.save_checkpoint(mgr, 1, {"params": {"w": jnp.ones(2)}, "batch_stats": {}}, {"step": 1})
+resource.setrlimit(resource.RLIMIT_FSIZE, (256 * 1024, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+big = jnp.asarray(np.random.default_rng(0).random(1 << 20, dtype=np.float32))  # 4 MB that do not compress
+try:
+    checkpoint.save_checkpoint(mgr, 2, {"params": {"w": big}, "batch_stats": {}}, {"step": 2})
+except OSError as e:
+    print("OSError", e.errno, e.filename)
+print(sorted(os.listdir(wd / "checkpoints")))
+"""
+    r = subprocess.run([sys.executable, "-c", child, str(tmp_path)], capture_output=True, text=True, timeout=300)
+    lines = r.stdout.strip().splitlines()
+    assert r.returncode == 0 and lines[-2:] == [f"OSError {errno.EFBIG} {tmp_path.resolve() / 'checkpoints' / '2'}",
+                                                "['1']"], (r.stdout, r.stderr[-2000:])
+    from distillpose_jax import checkpoint
+
+    (tmp_path / "checkpoints" / "3.orbax-checkpoint-tmp").mkdir()  # as a SIGKILL mid-save leaves it
+    checkpoint.checkpoint_manager(tmp_path, read_only=True).close()  # a reader leaves it
+    assert (tmp_path / "checkpoints" / "3.orbax-checkpoint-tmp").is_dir()
+    checkpoint.checkpoint_manager(tmp_path).close()  # the next writer removes it
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["1"]
