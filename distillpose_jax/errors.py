@@ -34,3 +34,21 @@ def check_range(group: str, obj, ints: dict = (), floats: dict = ()) -> None:
             if not ok or (lo is not None and v < lo) or (hi is not None and v > hi):
                 span = f"in [{lo:g}, {hi:g}]" if lo is not None and hi is not None else f">= {lo:g}" if lo is not None else f"<= {hi:g}"
                 raise ConfigError(f"{group}.{name} must be {kind} {span}, got {v!r}")
+
+
+_said: set[str] = set()
+
+
+def forget_notes() -> None:
+    """Print every note again (a test, or a long-lived process starting a new job)."""
+    _said.clear()
+
+
+def note(line: str) -> None:
+    """Print ``line`` to stderr once per process: a study mines the same scene for each of its fine-tunings, and
+    the same note (an assumed depth, thresholds adapted to the scene) eleven times is noise."""
+    import sys
+
+    if line not in _said:
+        _said.add(line)
+        print(line, file=sys.stderr)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from distillpose_jax import atomic
+from distillpose_jax.errors import note
 from distillpose_jax.checkpoint import checkpoint_id, default_workdir, run_name, variant
 from distillpose_jax.config import AuxConfig, Config, ConfigError
 from distillpose_jax.data.mining import MIN_TRAIN_FRAMES, camnet_report, make_nnnet_pairs, mine_camnet_quadruplets
@@ -69,7 +70,7 @@ def fit_to_data(root, scenes, cfg: Config, report: bool = False) -> Config:
         sizes["finetune"] = (len(quads), "CamNet quadruplets")
         if report:
             for line in camnet_report(rep):
-                print(line, file=sys.stderr)
+                note(line)
     for stage, (n, what) in sizes.items():
         batch = getattr(cfg, stage).batch_size
         if n >= batch:

@@ -35,6 +35,14 @@ SEVEN_SCENES_SAMPLE = SHARED_DATA / "7scenes-sample"
 NNNET_SAMPLE = SHARED_DATA / "nnnet_pairs_sample.txt"
 
 
+@pytest.fixture(autouse=True)
+def _notes_said_afresh():
+    """``errors.note`` prints a line once per process; each test sees its own notes."""
+    from distillpose_jax.errors import forget_notes
+
+    forget_notes()
+
+
 @pytest.fixture(scope="session")
 def sample_root():
     if not (SEVEN_SCENES_SAMPLE / "redkitchen" / "TrainSplit.txt").is_file():

@@ -29,7 +29,7 @@ from distillpose_jax import geometry
 from distillpose_jax.data.images import pad_rows
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets, pair_labels
 from distillpose_jax.data.viewing import subject_distance
-from distillpose_jax.errors import ConfigError, check_range
+from distillpose_jax.errors import ConfigError, check_range, note
 from distillpose_jax.data.sevenscenes import DatasetError, Scene, load_depth
 
 
@@ -195,8 +195,8 @@ def say_assumed_depth(scene: Scene, assumed_depth_m: float) -> None:
     depth, source = assumed_depth(scene, assumed_depth_m)
     units = "m" if scene.units == "m" else "units"
     if len(missing) == len(scene.train):
-        print(f"note: {scene.name}: no depth, pose-based overlaps with an assumed depth of {depth:.3g} {units} "
-              f"({source}; --set nnnet.assumed_depth_m / camnet.assumed_depth_m overrides)", file=sys.stderr)
+        note(f"note: {scene.name}: no depth, pose-based overlaps with an assumed depth of {depth:.3g} {units} "
+             f"({source}; --set nnnet.assumed_depth_m / camnet.assumed_depth_m overrides)")
     else:  # the pairs of these frames rest on an assumption
         names = ", ".join(f.name for f in missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
         print(f"warning: {scene.name}: {len(missing)} of {len(scene.train)} training frames have no depth.png ({names}); "
@@ -348,8 +348,8 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
             at = int(np.sum(np.any((lo >= cfg.min_overlap) & (hi <= cfg.max_overlap) & ~dup, axis=1)))
             changes = [f"{k} {a:g} -> {b:g}" for k, a, b in (("min_overlap", cfg.min_overlap, min_overlap),
                                                              ("max_overlap", cfg.max_overlap, max_overlap)) if a != b]
-            print(f"note: {name}: NN-Net thresholds adapted to the scene: {', '.join(changes)} (at the configured ones "
-                  f"{at} of {len(anchors)} frames had a partner; nnnet.adapt=false keeps them)", file=sys.stderr)
+            note(f"note: {name}: NN-Net thresholds adapted to the scene: {', '.join(changes)} (at the configured ones "
+                 f"{at} of {len(anchors)} frames had a partner; nnnet.adapt=false keeps them)")
         valid = (lo >= min_overlap) & (hi <= max_overlap) & ~dup
         if not valid.any():  # said if no scene has any (validation pairs may lack one scene's)
             why.append(f"{scene.root}: no valid NN-Net pairs among {len(anchors)} frames x {cand.shape[1]} candidates: "

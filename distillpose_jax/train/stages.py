@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from distillpose_jax import atomic, parallel
+from distillpose_jax.errors import note
 from distillpose_jax import geometry
 from distillpose_jax.checkpoint import (
     WorkdirError,
@@ -128,7 +129,7 @@ def _quadruplets(cfg: Config, workdir: Path, scenes, info: dict, progress: bool)
     quads, report = mining.mine_camnet_quadruplets(scenes, cfg.camnet, progress)
     if progress:
         for line in mining.camnet_report(report):
-            print(line, file=sys.stderr)
+            note(line)
     if len(quads) == 0:
         raise ConfigError("no CamNet quadruplet could be mined with the camnet.* thresholds; relax them with --set")
     if parallel.is_primary():

@@ -474,13 +474,13 @@ def test_quadruplet_mining_is_done_once_for_the_same_inputs(tiny_synthetic, tmp_
     os.utime(depth, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))  # as a rewrite would leave it
     mining.mine_camnet_quadruplets(scenes, cfg, progress=False)
     assert len(calls) > n
-    # the no-depth note is said on every call, also when the result is reused
+    # the no-depth note is said once per scene and process (errors.note), also when the result is reused
     nodepth = {k: dataclasses.replace(sc, train=[dataclasses.replace(f, depth_path=None) for f in sc.train])
                for k, sc in scenes.items()}
     capsys.readouterr()
     mining.mine_camnet_quadruplets(nodepth, cfg, progress=False)
     mining.mine_camnet_quadruplets(nodepth, cfg, progress=False)
-    assert capsys.readouterr().err.count("no depth, pose-based overlaps") == 2 * len(nodepth)
+    assert capsys.readouterr().err.count("no depth, pose-based overlaps") == len(nodepth)
 
 
 def test_thresholds_relax_just_enough_and_never_tighten():

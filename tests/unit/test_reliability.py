@@ -354,3 +354,12 @@ print(sorted(os.listdir(wd / "checkpoints")))
     assert (tmp_path / "checkpoints" / "3.orbax-checkpoint-tmp").is_dir()
     checkpoint.checkpoint_manager(tmp_path).close()  # the next writer removes it
     assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["1"]
+
+
+def test_a_note_is_printed_once_per_process(capsys):
+    from distillpose_jax.errors import note
+
+    for _ in range(3):
+        note("note: room: thresholds adapted")
+    note("note: hall: thresholds adapted")
+    assert capsys.readouterr().err == "note: room: thresholds adapted\nnote: hall: thresholds adapted\n"
