@@ -18,7 +18,7 @@ import numpy as np
 
 from distillpose_jax import atomic
 from distillpose_jax.cli.common import check_output_file, command
-from distillpose_jax.data.sevenscenes import DatasetError, load_color, read_intrinsics_file
+from distillpose_jax.data.sevenscenes import DatasetError, image_intrinsics, load_color, read_intrinsics_file
 from distillpose_jax.inference.confidence import calibration_note
 from distillpose_jax.inference import (
     Database,
@@ -102,7 +102,7 @@ def main(argv=None) -> None:
             img = load_color(path)
             kw = {} if args.method == "nnnet" else {"head_step": args.head_step, "gate": args.gate, "top_k": args.top_k}
             if len(dbs) == 1:
-                cam = (given or own_intrinsics(path)) if args.refine else None
+                cam = (given or image_intrinsics(path)) if args.refine else None
                 p = localize(img, dbs[0], method=args.method, refine=args.refine, refine_intrinsics=cam, **kw)
             else:  # the members set up once (localize keeps only the last database's set-up)
                 members = members or [Localizer(db.model, db) for db in dbs]
@@ -130,16 +130,6 @@ def main(argv=None) -> None:
     if failed:
         raise LocalizeError(f"{failed} of {len(args.images)} images could not be localized (see above); "
                             "the others' poses were written")
-
-
-def own_intrinsics(image_path: str):
-    """The image's own camera: ``STEM.intrinsics.json`` beside ``STEM.color.png`` (a capture's per-frame camera),
-    else None (the database's)."""
-    name = str(image_path)
-    stem = next((name[: -len(ext)] for ext in (".color.png", ".color.jpg") if name.endswith(ext)),
-                str(Path(name).with_suffix("")))
-    own = Path(stem + ".intrinsics.json")
-    return read_intrinsics_file(own) if own.is_file() else None
 
 
 def pose_file_name(image_path: str) -> str:

@@ -34,7 +34,7 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
-from distillpose_jax import atomic, geometry
+from distillpose_jax import atomic
 from distillpose_jax.errors import UserError
 
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
@@ -138,7 +138,11 @@ class Scene:
 
 
 def poses_to_quats(poses: np.ndarray) -> np.ndarray:
-    """Canonical quaternions of a stack of poses, in one batched call."""
+    """Canonical quaternions of a stack of poses, in one batched call. ``geometry`` (JAX) is imported here, not at
+    the top: the reader and the geometric path (``inference.geometric``) then run where JAX is not installed, as
+    the ONNX Runtime deployment script does."""
+    from distillpose_jax import geometry
+
     return np.asarray(geometry.rotmat_to_quat(np.asarray(poses)[..., :3, :3]), np.float64)
 
 
@@ -269,6 +273,16 @@ def read_intrinsics_file(path: str | os.PathLike) -> Intrinsics:
     except ValueError as e:
         raise DatasetError(f"{path}: not JSON ({e})") from None
     return intrinsics_from_dict(d, str(path))
+
+
+def image_intrinsics(image_path: str | os.PathLike) -> Intrinsics | None:
+    """An image's own camera: ``STEM.intrinsics.json`` beside ``STEM.color.png`` / ``.color.jpg`` (a capture's
+    per-frame camera) or beside ``STEM.EXT``, else None (the database's camera)."""
+    name = str(image_path)
+    stem = next((name[: -len(ext)] for ext in (".color.png", ".color.jpg") if name.endswith(ext)),
+                str(Path(name).with_suffix("")))
+    own = Path(stem + ".intrinsics.json")
+    return read_intrinsics_file(own) if own.is_file() else None
 
 
 def intrinsics_from_dict(d, path: str) -> Intrinsics:

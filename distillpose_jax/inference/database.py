@@ -16,11 +16,9 @@ from tqdm import tqdm
 from distillpose_jax import atomic, parallel
 from distillpose_jax import geometry
 from distillpose_jax.data.images import network_images, pad_rows
-from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Intrinsics, Scene
+from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Scene
 from distillpose_jax.inference.confidence import DEFAULT_WINDOW, calibrated_entries, calibration_distances, sequence_groups
-from distillpose_jax.inference import geometric
 from distillpose_jax.inference.geometric import GeometryIndex, build_geometry
-from distillpose_jax.inference.vocabulary import Vocabulary
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
 from distillpose_jax.inference.onnx import onnx_file_encoder
 
@@ -92,14 +90,8 @@ class Database:
                 "names": list(self.names), "calibration_window": self.calibration_window}
         extra = {}
         if self.geometry is not None:
-            g = self.geometry
-            meta["geometry"] = {"format": g.format, "intrinsics": dataclasses.astuple(g.intrinsics),
-                                "branching": g.vocabulary.branching, "levels": len(g.vocabulary.centers)}
-            extra = {"geometry_offsets": g.offsets.astype(np.int64), "geometry_descriptors": g.descriptors,
-                     "geometry_points": g.points.astype(np.float32), "geometry_valid": g.valid,
-                     "geometry_words": g.words.astype(np.int32), "geometry_sources": g.sources.astype(np.uint8),
-                     "geometry_angles": g.angles.astype(np.uint8)}
-            extra |= {f"geometry_vocabulary_{i}": c for i, c in enumerate(g.vocabulary.centers)}
+            meta["geometry"], arrays = self.geometry.to_arrays()
+            extra = {f"geometry_{k}": v for k, v in arrays.items()}
         atomic.savez(path, descriptors=self.descriptors.astype(np.float32), t=self.t.astype(np.float64),
                      q=self.q.astype(np.float64), calibration=self.confidence_calibration().astype(np.float64),
                      meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **extra)
@@ -167,7 +159,7 @@ class Database:
             raise LocalizeError(f"{path}: scene and fingerprint must be strings, got {meta['scene']!r}, {meta['fingerprint']!r}")
         geo_index = None
         if geo is not None or "geometry" in meta:
-            geo_index = _load_geometry(geo, meta.get("geometry"), n, str(path))
+            geo_index = GeometryIndex.from_arrays(geo, meta.get("geometry"), n, str(path))
         db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1), model,
                  calibration=cal, calibration_window=window, geometry=geo_index)
         if model is not None:
@@ -182,31 +174,6 @@ class Database:
         if self.fingerprint != model.fingerprint:
             raise LocalizeError(f"{where}: built by model {self.fingerprint}, but the model in use is "
                                 f"{model.fingerprint} ({model.name}); rebuild it with bin/build-db")
-
-
-def _load_geometry(arrays: dict | None, meta, n: int, where: str) -> GeometryIndex:
-    """The geometry block of a database file, checked (``GeometryIndex.check``); one line naming ``where``."""
-    if arrays is None or not isinstance(meta, dict) or not isinstance(meta.get("intrinsics"), list) or len(meta["intrinsics"]) != 6:
-        raise LocalizeError(f"{where}: geometry arrays and meta 'geometry' (format, intrinsics) must come together")
-    if meta.get("format") != geometric.FORMAT:
-        raise LocalizeError(f"{where}: geometry format {meta.get('format', meta.get('features'))!r}, this version reads "
-                            f"{geometric.FORMAT!r} (rebuild it with bin/build-db --geometry)")
-    fx, fy, cx, cy, w, h = meta["intrinsics"]
-    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0 for v in (fx, fy, cx, cy, w, h)):
-        raise LocalizeError(f"{where}: geometry intrinsics must be 6 positive numbers, got {meta['intrinsics']!r}")
-    k, levels = meta.get("branching"), meta.get("levels")
-    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in (k, levels)):
-        raise LocalizeError(f"{where}: geometry branching and levels must be positive integers, got {k!r}, {levels!r}")
-    needed = ["offsets", "descriptors", "points", "valid", "words", "sources", "angles"] + [f"vocabulary_{i}" for i in range(levels)]
-    missing = [f"geometry_{m}" for m in needed if m not in arrays]
-    if missing:
-        raise LocalizeError(f"{where}: geometry lacks {', '.join(missing)}")
-    index = GeometryIndex(arrays["offsets"], arrays["descriptors"], arrays["points"], arrays["valid"],
-                          Intrinsics(float(fx), float(fy), float(cx), float(cy), int(w), int(h)), arrays["words"],
-                          Vocabulary([arrays[f"vocabulary_{i}"] for i in range(levels)], k), arrays["sources"],
-                          arrays["angles"])
-    index.check(n, where)
-    return index
 
 
 def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequence[str] | None = None,

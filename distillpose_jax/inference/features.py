@@ -11,7 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from distillpose_jax.inference.model import LocalizeError
+from distillpose_jax.errors import LocalizeError
 
 FEATURES = "orb-2000"
 N_FEATURES = 2000

@@ -37,7 +37,7 @@ from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Intrinsic
 from distillpose_jax.data.viewing import subject_distance
 from distillpose_jax.inference import features, triangulation
 from distillpose_jax.inference.features import keypoints, ratio_matches
-from distillpose_jax.inference.model import LocalizeError
+from distillpose_jax.errors import LocalizeError
 from distillpose_jax.inference.vocabulary import BowIndex, Vocabulary
 
 # What a database's geometry block holds; recorded in it and checked on load (older blocks: rebuild).
@@ -163,6 +163,42 @@ class GeometryIndex:
         elif few:
             line += f"; {few} frames have fewer than {MIN_POINTS} points, too few for PnP on their own"
         return line
+
+    def to_arrays(self) -> tuple[dict, dict[str, np.ndarray]]:
+        """(meta, arrays) as a database file stores them (``Database.save`` prefixes the arrays' names with
+        ``geometry_``); ``from_arrays`` reads them back."""
+        meta = {"format": self.format, "intrinsics": list(dataclasses.astuple(self.intrinsics)),
+                "branching": self.vocabulary.branching, "levels": len(self.vocabulary.centers)}
+        arrays = {"offsets": self.offsets.astype(np.int64), "descriptors": self.descriptors,
+                  "points": self.points.astype(np.float32), "valid": self.valid, "words": self.words.astype(np.int32),
+                  "sources": self.sources.astype(np.uint8), "angles": self.angles.astype(np.uint8)}
+        return meta, arrays | {f"vocabulary_{i}": c for i, c in enumerate(self.vocabulary.centers)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict | None, meta, n: int, where: str) -> "GeometryIndex":
+        """The geometry block of a database file of ``n`` frames (arrays without their ``geometry_`` prefix, and
+        meta ``geometry``), checked (``check``); one line naming ``where``. Used by ``Database.load`` and by the
+        ONNX Runtime script, which has no JAX."""
+        if arrays is None or not isinstance(meta, dict) or not isinstance(meta.get("intrinsics"), list) or len(meta["intrinsics"]) != 6:
+            raise LocalizeError(f"{where}: geometry arrays and meta 'geometry' (format, intrinsics) must come together")
+        if meta.get("format") != FORMAT:
+            raise LocalizeError(f"{where}: geometry format {meta.get('format', meta.get('features'))!r}, this version reads "
+                                f"{FORMAT!r} (rebuild it with bin/build-db --geometry)")
+        fx, fy, cx, cy, w, h = meta["intrinsics"]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0 for v in (fx, fy, cx, cy, w, h)):
+            raise LocalizeError(f"{where}: geometry intrinsics must be 6 positive numbers, got {meta['intrinsics']!r}")
+        k, levels = meta.get("branching"), meta.get("levels")
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in (k, levels)):
+            raise LocalizeError(f"{where}: geometry branching and levels must be positive integers, got {k!r}, {levels!r}")
+        needed = ["offsets", "descriptors", "points", "valid", "words", "sources", "angles"] + [f"vocabulary_{i}" for i in range(levels)]
+        missing = [f"geometry_{m}" for m in needed if m not in arrays]
+        if missing:
+            raise LocalizeError(f"{where}: geometry lacks {', '.join(missing)}")
+        index = cls(arrays["offsets"], arrays["descriptors"], arrays["points"], arrays["valid"],
+                    Intrinsics(float(fx), float(fy), float(cx), float(cy), int(w), int(h)), arrays["words"],
+                    Vocabulary([arrays[f"vocabulary_{i}"] for i in range(levels)], k), arrays["sources"], arrays["angles"])
+        index.check(n, where)
+        return index
 
     def check(self, n: int, where: str) -> None:
         """Shapes, dtypes and ranges, with one line naming ``where`` (a file) and the problem."""

@@ -2,6 +2,13 @@
 
     python onnx_localize.py EXPORT_DIR DB.npz image.png      # needs opencv-python-headless for reading images
     python onnx_localize.py --int8 EXPORT_DIR DB.npz image.png   # the int8 encoder (bin/export --int8)
+    python onnx_localize.py --refine pnp EXPORT_DIR DB.npz image.png  # PnP on a bin/build-db --geometry database
+
+``--refine pnp`` is the library's own refinement (``inference.geometric.refine``: the same bag of words, ORB
+matching, PnP and settings as ``bin/localize --refine pnp``), so it needs the package beside ONNX Runtime and
+OpenCV, without JAX: ``pip install --no-deps distillpose_jax`` (or the source folder on ``PYTHONPATH``). Each
+image is solved with its own ``STEM.intrinsics.json`` where it has one, else ``--intrinsics FILE``, else the
+database's camera; the printed line ends with the PnP inliers (0: the head's pose was kept).
 
 Same pipeline as ``distillpose_jax.localize``: resize (INTER_AREA) to the model size, encode, L2 nearest
 neighbour over the database descriptors, the head on [f_db, f_q], compose with the neighbour's pose
@@ -53,6 +60,33 @@ class OnnxLocalizer:
                                  "export again with bin/export")
         self.names = db_meta["names"]
         self.sq = np.sum(self.desc * self.desc, 1)
+        self.db_path, self.db_meta, self.geometry = str(db_path), db_meta, None
+
+    def load_geometry(self):
+        """The database's geometry block, read and checked by the library (``GeometryIndex.from_arrays``)."""
+        try:
+            from distillpose_jax.inference.geometric import GeometryIndex
+        except ModuleNotFoundError as e:
+            raise ValueError(f"--refine pnp needs the distillpose_jax package (pip install --no-deps distillpose_jax; "
+                             f"it runs on OpenCV and numpy, not JAX): {e}") from None
+        if "geometry" not in self.db_meta:
+            raise ValueError(f"{self.db_path}: --refine pnp needs a database built with bin/build-db --geometry")
+        with np.load(self.db_path) as z:
+            arrays = {k[len("geometry_"):]: z[k] for k in z.files if k.startswith("geometry_")}
+        self.geometry = GeometryIndex.from_arrays(arrays, self.db_meta["geometry"], len(self.names), self.db_path)
+        if self.geometry.point_kind == "none":
+            raise ValueError(f"{self.db_path}: {self.geometry.report()}")
+        return self.geometry
+
+    def refine(self, rgb: np.ndarray, t: np.ndarray, q: np.ndarray, intrinsics=None):
+        """(t, q, inliers): PnP against the database's 3-D points from the full-resolution ``rgb``
+        (``inference.geometric.refine``); (t, q) stay where PnP has too few inliers."""
+        from distillpose_jax.inference import geometric
+
+        geo = self.geometry or self.load_geometry()
+        t2, q2, n = geometric.refine([rgb], np.asarray(t)[None], np.asarray(q)[None], geo, self.t, self.q,
+                                     intrinsics=intrinsics)
+        return t2[0].astype(np.float64), q2[0].astype(np.float64), int(n[0])
 
     def __call__(self, rgb: np.ndarray):
         import cv2
@@ -68,27 +102,54 @@ class OnnxLocalizer:
 
 
 def main(argv: list[str]) -> int:
+    import argparse
+
     import cv2
 
-    int8 = "--int8" in argv
-    args = [a for a in argv if a != "--int8"]
-    if len(args) < 3:
-        print("usage: python onnx_localize.py [--int8] EXPORT_DIR DB.npz IMAGE ...", file=sys.stderr)
-        return 2
+    ap = argparse.ArgumentParser(prog="onnx_localize.py", description="Localize with numpy and ONNX Runtime.")
+    ap.add_argument("--int8", action="store_true", help="the int8 encoder (bin/export --int8)")
+    ap.add_argument("--refine", choices=["pnp"], help="PnP on the database's 3-D points (bin/build-db --geometry)")
+    ap.add_argument("--intrinsics", metavar="JSON", help="with --refine pnp: the queries' camera where an image has "
+                    "no STEM.intrinsics.json of its own (default: the database's)")
+    ap.add_argument("export_dir")
+    ap.add_argument("db")
+    ap.add_argument("images", nargs="+")
+    args = ap.parse_args(argv)
     try:
-        loc = OnnxLocalizer(args[0], args[1], "encoder.int8.onnx" if int8 else "encoder.onnx")
+        loc = OnnxLocalizer(args.export_dir, args.db, "encoder.int8.onnx" if args.int8 else "encoder.onnx")
+        given = None
+        if args.refine:
+            loc.load_geometry()
+            if args.intrinsics:
+                from distillpose_jax.data.sevenscenes import read_intrinsics_file
+
+                given = read_intrinsics_file(args.intrinsics)
+        elif args.intrinsics:
+            raise ValueError("--intrinsics is the queries' camera for --refine pnp; without --refine it is not used")
     except (OSError, ValueError, KeyError, RuntimeError) as e:  # ONNX Runtime's load errors are RuntimeErrors
-        print(f"error: {args[0]}, {args[1]}: {e}", file=sys.stderr)
+        print(f"error: {args.export_dir}, {args.db}: {e}", file=sys.stderr)
         return 2
     status = 0
-    for path in args[2:]:
+    for path in args.images:
         bgr = cv2.imread(path)
         if bgr is None or bgr.ndim != 3:
             print(f"error: {path}: not a readable colour image", file=sys.stderr)
             status = 2
             continue
-        t, q, name = loc(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-        print(f"{path}: t = {np.round(t, 4).tolist()} q = {np.round(q, 4).tolist()} (neighbour {name})")
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        t, q, name = loc(rgb)
+        extra = ""
+        if args.refine:
+            try:
+                from distillpose_jax.data.sevenscenes import image_intrinsics
+
+                t, q, inliers = loc.refine(rgb, t, q, image_intrinsics(path) or given)
+            except ValueError as e:  # the library's LocalizeError / DatasetError: this image, not the others
+                print(f"error: {path}: {e}", file=sys.stderr)
+                status = 2
+                continue
+            extra = f", PnP inliers {inliers}"
+        print(f"{path}: t = {np.round(t, 4).tolist()} q = {np.round(q, 4).tolist()} (neighbour {name}{extra})")
     return status
 
 

@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from distillpose_jax.data.sevenscenes import Intrinsics
 from distillpose_jax.inference.features import ratio_matches
-from distillpose_jax.inference.model import LocalizeError
+from distillpose_jax.errors import LocalizeError
 
 PARTNERS = 10
 MAX_ANGLE_DEG = 35.0

@@ -58,6 +58,30 @@ def test_export_round_trip_random_and_real_images(finetuned, tmp_path, sample_ro
     assert r.stderr.startswith(f"error: {tmp_path / 'onnx'}, {tmp_path / 'other.npz'}: {tmp_path / 'other.npz'} was built "
                                "by model 0000000000000000, the export is ")
 
+    # --refine pnp without JAX (the library's geometric path on OpenCV and numpy): the same pose and inliers as
+    # localize(..., refine="pnp"); a database without geometry is refused in one line
+    scene = load_scene(sample_root, "redkitchen")
+    db_geo = build_database(model, scene.train, progress=False, batch_size=4, geometry=scene)
+    db_geo.save(tmp_path / "geo.npz")
+    query = load_color(scene.test[4].color_path)  # a test frame PnP solves (the first has 9 inliers, the fifth 425)
+    cv2.imwrite(str(tmp_path / "q.png"), cv2.cvtColor(query, cv2.COLOR_RGB2BGR))
+    ref = localize(query, db_geo, refine="pnp")
+    assert ref.inliers >= 30
+    no_jax = ("import runpy, sys\n"
+              "for m in ('jax', 'jaxlib', 'flax', 'optax', 'orbax'): sys.modules[m] = None\n"
+              "sys.argv = sys.argv[1:]\nrunpy.run_path(sys.argv[0], run_name='__main__')")
+    r = subprocess.run([sys.executable, "-c", no_jax, script[1], "--refine", "pnp", str(tmp_path / "onnx"),
+                        str(tmp_path / "geo.npz"), str(tmp_path / "q.png")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().endswith(f", PnP inliers {int(ref.inliers)})"), r.stdout
+    t_line = r.stdout.split("t = ")[1].split(" q = ")[0]
+    np.testing.assert_allclose(np.array(eval(t_line)), ref.t, atol=2e-4)  # printed to 4 decimals
+    r = subprocess.run([sys.executable, "-c", no_jax, script[1], "--refine", "pnp", str(tmp_path / "onnx"),
+                        str(tmp_path / "db.npz"), str(tmp_path / "q.png")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and r.stdout == "" and r.stderr == (
+        f"error: {tmp_path / 'onnx'}, {tmp_path / 'db.npz'}: {tmp_path / 'db.npz'}: --refine pnp needs a database built "
+        "with bin/build-db --geometry\n"), r.stderr
+
 
 def _scene_and_queries(workdir):
     _, cfg = read_run(workdir)
