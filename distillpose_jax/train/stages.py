@@ -61,9 +61,10 @@ def _source_path(path: Path) -> Path:
     return path.with_name(path.name + ".source.json")
 
 
-def _derived_is_current(path: Path, source: dict, progress: bool) -> bool:
+def _derived_is_current(path: Path, source: dict, say: bool) -> bool:
     """Whether ``path`` exists and was made from ``source``; a list made from other data or settings (a first
-    run that died before its first checkpoint, then a corrected command) is remade, with a note."""
+    run that died before its first checkpoint, then a corrected command) is remade, with a note where ``say``
+    (one process of several: the others remake it silently)."""
     if not path.is_file():
         return False
     try:
@@ -72,8 +73,9 @@ def _derived_is_current(path: Path, source: dict, progress: bool) -> bool:
         recorded = None
     if recorded == source:
         return True
-    why = "records no source" if recorded is None else "was made from other data or settings"
-    print(f"note: {path} {why}; making it again", file=sys.stderr)
+    if say:
+        why = "records no source" if recorded is None else "was made from other data or settings"
+        print(f"note: {path} {why}; making it again", file=sys.stderr)
     return False
 
 
@@ -93,7 +95,7 @@ def _val_pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool, r
     Fine-tuning reuses the pretraining's pairs only when they were made from the same data and settings."""
     source = _source(cfg, info, "val")
     for d in ([reuse_from] if reuse_from else []) + [workdir]:
-        if _derived_is_current(d / "val_pairs.txt", source, progress and d == workdir):
+        if _derived_is_current(d / "val_pairs.txt", source, progress and parallel.is_primary() and d == workdir):
             return pairs.read_nnnet_pairs(d / "val_pairs.txt")
     val_cfg = dataclasses.replace(cfg.nnnet, pairs_per_frame=1, seed=cfg.nnnet.seed + 1)
     val = mining.make_nnnet_pairs(scenes, val_cfg, progress, query_split="test")
