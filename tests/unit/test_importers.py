@@ -495,7 +495,7 @@ def test_import_scene_is_all_or_nothing(tiny_synthetic, tmp_path, monkeypatch):
 
     from distillpose_jax import config
     from distillpose_jax.cli import import_scene
-    from distillpose_jax.data import importers
+    from distillpose_jax.data.importers import scene as scene_writer
 
     scene, frames = _frames(tiny_synthetic)
     _write_tum(scene, frames[:6], tmp_path / "tum")
@@ -503,7 +503,11 @@ def test_import_scene_is_all_or_nothing(tiny_synthetic, tmp_path, monkeypatch):
     with pytest.raises(config.ConfigError) as e:
         import_scene.main(["--from", "tum", str(tmp_path / "tum"), "--out", str(out), "--intrinsics", "nan,525,320,240"])
     assert str(e.value) == "--intrinsics: fx and fy must be positive and every value finite, got 'nan,525,320,240'"
-    real_write, calls = importers._write_frame, []
+    with pytest.raises(config.ConfigError) as e:  # each format's own options: another format's is refused
+        import_scene.main(["--from", "tum", str(tmp_path / "tum"), "--out", str(out), "--images", "elsewhere"])
+    assert str(e.value) == "--images is an option of --from colmap; --from tum does not use it"
+    assert not out.exists()
+    real_write, calls = scene_writer.write_frame, []
 
     def full_disk(*a, **kw):
         calls.append(1)
@@ -511,7 +515,7 @@ def test_import_scene_is_all_or_nothing(tiny_synthetic, tmp_path, monkeypatch):
             raise OSError(errno.ENOSPC, "No space left on device", str(a[0]))
         return real_write(*a, **kw)
 
-    monkeypatch.setattr(importers, "_write_frame", full_disk)
+    monkeypatch.setattr(scene_writer, "write_frame", full_disk)
     with pytest.raises(OSError):
         import_scene.main(["--from", "tum", str(tmp_path / "tum"), "--out", str(out), "--test-every", "3"])
     assert not out.exists() and list((tmp_path / "root").iterdir()) == []

@@ -1,0 +1,133 @@
+"""What every importer writes: one scene in the 7-Scenes layout from frames a capture format has read.
+
+``write_scene`` splits the frames into ``seq-01`` (training) and ``seq-02`` (every ``test_every``-th frame in
+capture order, the queries), writes each with ``write_frame`` and the scene's ``intrinsics.json`` (the most
+common camera; a frame with another gets its own ``frame-XXXXXX.intrinsics.json``). ``Undistorter`` turns a
+distorted camera into a pinhole one with OpenCV's maps (nerfstudio's and COLMAP's importers use it);
+``decodable`` keeps the frames whose colour image decodes and lists the others as skipped.
+"""
+
+from __future__ import annotations
+
+import collections
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from distillpose_jax import atomic
+from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics, write_frame_intrinsics, write_intrinsics
+
+
+class Undistorter:
+    """Maps a distorted camera (OpenCV's radial-tangential ``k1 k2 p1 p2 [k3]``, or its fisheye model ``k1..k4``)
+    to a pinhole one with the same size, by OpenCV's own undistortion maps: ``K`` is the new pinhole matrix,
+    chosen so that every output pixel sees the scene (no black border). Colour is resampled bilinearly, depth
+    with the nearest source pixel (interpolating depth across an edge would invent surfaces)."""
+
+    def __init__(self, model: str, K: np.ndarray, coeffs: dict, size: tuple[int, int]):
+        w, h = size
+        if model == "OPENCV_FISHEYE":
+            d = np.array([coeffs.get(k, 0.0) for k in ("k1", "k2", "k3", "k4")], np.float64)
+            self.K = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(K, d, (w, h), np.eye(3), balance=0.0)
+            self.maps = cv2.fisheye.initUndistortRectifyMap(K, d, np.eye(3), self.K, (w, h), cv2.CV_32FC1)
+        else:
+            d = np.array([coeffs.get(k, 0.0) for k in ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")], np.float64)
+            self.K = cv2.getOptimalNewCameraMatrix(K, d, (w, h), 0.0)[0]
+            self.maps = cv2.initUndistortRectifyMap(K, d, None, self.K, (w, h), cv2.CV_32FC1)
+
+    def __call__(self, img: np.ndarray, nearest: bool = False) -> np.ndarray:
+        return cv2.remap(img, *self.maps, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, depth_mm: np.ndarray | None,
+                undistort: Undistorter | None = None, own: Intrinsics | None = None,
+                depth_undistorted: bool = False) -> None:
+    """One frame. Colour keeps its encoding where it can: a PNG or JPEG source is copied byte for byte; an
+    undistorted JPEG is written as JPEG (quality 95), anything else as PNG. ``own``: this frame's camera where
+    it is not the scene's (``frame-XXXXXX.intrinsics.json``)."""
+    stem = seq_dir / f"frame-{index:06d}"
+    suffix = color_src.suffix.lower()
+    ext = ".color.jpg" if suffix in (".jpg", ".jpeg") else ".color.png"
+    if undistort is None and suffix in (".png", ".jpg", ".jpeg"):  # decodable: the importers kept only those
+        with atomic.atomic_path(str(stem) + ext) as tmp:
+            shutil.copyfile(color_src, tmp)
+    else:
+        img = cv2.imread(str(color_src), cv2.IMREAD_COLOR)
+        if img is None:
+            raise DatasetError(f"{color_src}: unreadable colour image")
+        atomic.imwrite(str(stem) + ext, undistort(img) if undistort is not None else img,
+                       [cv2.IMWRITE_JPEG_QUALITY, 95] if ext == ".color.jpg" else None)
+    if depth_mm is not None:
+        d = depth_mm.copy() if undistort is None or depth_undistorted else undistort(depth_mm, nearest=True)
+        d[d == 0] = 65535
+        atomic.imwrite(str(stem) + ".depth.png", d)
+    atomic.savetxt(str(stem) + ".pose.txt", pose, fmt="%.12e")
+    if own is not None:
+        write_frame_intrinsics(stem, own)
+
+
+def decodable(frames: list, skipped: list, where: Path, sizes: dict | None = None) -> list:
+    """``frames`` whose colour image decodes (checked at 1/8 size, which is cheap); each other one is a frame
+    the capture lost, like an absent one: appended to ``skipped`` with the reason, not fatal. None left is.
+    ``sizes``: camera key -> (width, height) the model says each image has; an image of another size is refused
+    in one line naming both (a model's images taken from the wrong folder are silently wrong otherwise)."""
+    kept = []
+    for fr in frames:
+        img = cv2.imread(str(fr[0]), cv2.IMREAD_UNCHANGED if sizes else cv2.IMREAD_REDUCED_COLOR_8)
+        if img is None:
+            skipped.append(f"{fr[0]}: unreadable colour image")
+            continue
+        if sizes and (img.shape[1], img.shape[0]) != tuple(sizes[fr[-1]]):
+            w, h = sizes[fr[-1]]
+            raise DatasetError(f"{fr[0]}: image is {img.shape[1]}x{img.shape[0]}, but its camera {fr[-1]} in {where} is "
+                               f"{w}x{h}: the model's images are elsewhere (--images DIR; an undistorted model's are "
+                               "PROJECT/dense/images)")
+        kept.append(fr)
+    if frames and not kept:
+        raise DatasetError(f"{where}: no colour image could be decoded; skipped: {skipped[-3:]}")
+    return kept
+
+
+def auto_test_every(n_frames: int) -> int:
+    """Every how many frames a query where the user gave no --test-every: 10, or fewer for a small capture so
+    that it still has queries (7 frames: every 2nd; 16: every 5th)."""
+    return min(10, max(2, n_frames // 3))
+
+
+def write_scene(out: Path, frames: list, cameras: dict, test_every: int | None, sparse_depth: bool = False,
+                units: str = "m", depth_undistorted: bool = False) -> dict:
+    """``frames``: (colour path, pose, depth in mm or None, camera key), their colour images ``decodable``;
+    ``cameras``: key -> (pinhole Intrinsics after undistortion, Undistorter or None). The most common camera is
+    the scene's (``intrinsics.json``); a frame with another one gets its own ``frame-XXXXXX.intrinsics.json``."""
+    if not frames:
+        raise DatasetError(f"{out}: no frame to write")
+    chosen = test_every is None
+    test_every = auto_test_every(len(frames)) if chosen else test_every
+    if test_every < 2:
+        raise DatasetError(f"--test-every must be >= 2 (every N-th frame becomes a query), got {test_every}")
+    if len(frames) < test_every:
+        raise DatasetError(f"--test-every {test_every} with {len(frames)} frames would make no query: give at most "
+                           f"--test-every {max(len(frames), 2)}" + ("" if len(frames) >= 2 else
+                                                                    " (and a capture needs at least 2 frames)"))
+    counts = collections.Counter(key for *_, key in frames)
+    scene_intr = cameras[counts.most_common(1)[0][0]][0]
+    seqs = {"seq-01": [], "seq-02": []}
+    for k, fr in enumerate(frames):
+        seqs["seq-02" if k % test_every == test_every - 1 else "seq-01"].append(fr)
+    own_cameras = 0
+    for name, items in seqs.items():
+        d = out / name
+        d.mkdir(parents=True, exist_ok=True)
+        for i, (color, pose, depth, key) in enumerate(items):
+            intr, undistort = cameras[key]
+            own = intr if intr != scene_intr else None
+            own_cameras += own is not None
+            write_frame(d, i, color, pose, depth, undistort, own, depth_undistorted)
+    atomic.write_text(out / "TrainSplit.txt", "sequence1\n")
+    atomic.write_text(out / "TestSplit.txt", "sequence2\n")
+    write_intrinsics(out, scene_intr, sparse_depth, units)
+    return {"units": units, "test_every": test_every, "test_every_chosen": chosen, "train": len(seqs["seq-01"]), "test": len(seqs["seq-02"]), "cameras": len(counts),
+            "frames_with_own_camera": own_cameras}
