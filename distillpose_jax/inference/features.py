@@ -1,7 +1,7 @@
 """Local features of the geometric path: OpenCV ORB keypoints and Hamming matching with Lowe's ratio test.
 
 One feature set for the database and the queries (``FEATURES``, recorded in a database and checked on load):
-ORB, 2,000 keypoints of the grey image at its full resolution. ORB, not SIFT: the query's keypoints are the
+ORB, 2,000 keypoints of the grey image at its full resolution (upsampled to ``MIN_WIDTH`` where narrower). ORB, not SIFT: the query's keypoints are the
 floor of a query's time (about 6.6 ms at 640x480 on 2 cores against about 110 ms for SIFT), and on fold a of the
 development recording SIFT gave no better PnP (docs/results.md, "Geometry after retrieval").
 """
@@ -13,8 +13,12 @@ import numpy as np
 
 from distillpose_jax.errors import LocalizeError
 
-FEATURES = "orb-2000"
+FEATURES = "orb-2000-w640"
 N_FEATURES = 2000
+# ORB's 31 px patch and 8-level pyramid are sized for images about this wide: a narrower image is detected
+# upsampled to this width (bicubic) and its keypoints scaled back. On 160x120 synthetic renders PnP went from no
+# query solved (17 keypoints a frame) to 0.062 m, 1.30 deg (x4; x2: 0.162 m); images this wide or wider as before.
+MIN_WIDTH = 640
 RATIO = 0.8  # Lowe's ratio test
 # ORB describes a 31 px patch and skips keypoints nearer the border than that: smaller images have none.
 MIN_SIDE = 2 * 31 + 1
@@ -28,8 +32,15 @@ def keypoints(image_rgb: np.ndarray, n_features: int = N_FEATURES) -> tuple[np.n
         raise LocalizeError(f"PnP needs uint8 RGB images (H, W, 3), got {img.dtype} {img.shape}")
     if min(img.shape[:2]) < MIN_SIDE:
         return np.zeros((0, 2), np.float32), None
-    kps, desc = cv2.ORB_create(n_features).detectAndCompute(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), None)
-    return np.array([k.pt for k in kps], np.float32).reshape(-1, 2), desc
+    grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    h, w = grey.shape
+    if w < MIN_WIDTH:
+        grey = cv2.resize(grey, (MIN_WIDTH, round(h * MIN_WIDTH / w)), interpolation=cv2.INTER_CUBIC)
+    kps, desc = cv2.ORB_create(n_features).detectAndCompute(grey, None)
+    uv = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+    if w < MIN_WIDTH:  # pixel centres: x_small = (x_big + 0.5) * w / W - 0.5
+        uv = (uv + 0.5) * np.array([w / grey.shape[1], h / grey.shape[0]], np.float32) - 0.5
+    return uv, desc
 
 
 def ratio_matches(desc_q: np.ndarray | None, desc_db: np.ndarray | None, ratio: float = RATIO) -> np.ndarray:

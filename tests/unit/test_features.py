@@ -40,3 +40,25 @@ def test_an_image_smaller_than_orbs_patch_has_no_keypoints():
     uv, desc = features.keypoints(np.zeros((1, 1, 3), np.uint8))
     assert uv.shape == (0, 2) and desc is None
     assert features.ratio_matches(None, np.zeros((5, 32), np.uint8)).shape == (0, 2)
+
+
+def test_a_narrow_image_is_detected_upsampled_to_min_width(sample_root):
+    """A 160x120 copy of a real frame: detected at 640 wide, its keypoints in its own pixels (the 640x480 frame's
+    keypoints of the same ORB call, scaled by 1/4 with pixel centres kept), many more than ORB finds at 160x120."""
+    import cv2
+
+    from distillpose_jax.data import load_color, load_scene
+
+    full = load_color(load_scene(sample_root, "redkitchen").train[0].color_path)
+    small = cv2.resize(full, (160, 120), interpolation=cv2.INTER_AREA)
+    uv, desc = features.keypoints(small)
+    big = cv2.resize(cv2.cvtColor(small, cv2.COLOR_RGB2GRAY), (640, 480), interpolation=cv2.INTER_CUBIC)
+    kps, ref_desc = cv2.ORB_create(features.N_FEATURES).detectAndCompute(big, None)
+    ref = (np.array([k.pt for k in kps], np.float32) + 0.5) / 4 - 0.5
+    np.testing.assert_allclose(uv, ref, atol=1e-5)
+    np.testing.assert_array_equal(desc, ref_desc)
+    assert uv.min() >= -0.5 and uv[:, 0].max() < 160 and uv[:, 1].max() < 120
+    raw = cv2.ORB_create(features.N_FEATURES).detect(cv2.cvtColor(small, cv2.COLOR_RGB2GRAY), None)
+    assert len(uv) > 5 * max(len(raw), 1)
+    wide_uv, _ = features.keypoints(full)  # 640 wide: not resampled
+    assert len(wide_uv) == len(cv2.ORB_create(features.N_FEATURES).detect(cv2.cvtColor(full, cv2.COLOR_RGB2GRAY), None))

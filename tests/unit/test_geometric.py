@@ -268,7 +268,7 @@ def test_database_geometry_round_trip(tmp_path):
     (lambda g: {"vocabulary": Vocabulary([g.vocabulary.centers[0][:10]] + g.vocabulary.centers[1:])},
      "vocabulary level 0 must be uint8 (64, 32)"),
     (lambda g: {"angles": np.full(50, 200, np.uint8)}, "geometry angles must be 50 uint8 degrees in [0, 180], got uint8 (50,)"),
-    (lambda g: {"format": "orb-2000"}, "geometry format 'orb-2000', this version reads 'orb-2000/bow-v2' (rebuild it"),
+    (lambda g: {"format": "orb-2000/bow-v2"}, "geometry format 'orb-2000/bow-v2', this version reads 'orb-2000-w640/bow-v2' (rebuild it"),
 ])
 def test_database_geometry_bad_input_names_the_file(tmp_path, change, message):
     geo = geo_of_three(np.random.default_rng(4))
