@@ -173,10 +173,19 @@ class WorkdirLock:
 
 def checkpoint_manager(workdir: Path, keep: int = 3, read_only: bool = False) -> ocp.CheckpointManager:
     """Synchronous saves (a checkpoint is complete when save returns); ``read_only`` only opens existing ones."""
-    # cleanup_tmp_directories: a run killed mid-save leaves STEP.orbax-checkpoint-tmp; the next writer removes it
+    directory = Path(workdir).resolve() / "checkpoints"
+    if not read_only and parallel.is_primary():  # a run killed mid-save left STEP.orbax-checkpoint-tmp: removed
+        remove_partial_checkpoints(directory)  # here, before the manager lists the steps (Orbax's own is async)
     options = ocp.CheckpointManagerOptions(max_to_keep=None if read_only else keep, create=not read_only,
-                                           enable_async_checkpointing=False, cleanup_tmp_directories=not read_only)
-    return ocp.CheckpointManager(Path(workdir).resolve() / "checkpoints", options=options, item_names=("state", "meta"))
+                                           enable_async_checkpointing=False)
+    return ocp.CheckpointManager(directory, options=options, item_names=("state", "meta"))
+
+
+def remove_partial_checkpoints(directory: Path, step: int | None = None) -> None:
+    """Remove the ``STEP.orbax-checkpoint-tmp*`` folders Orbax leaves when a save dies (every step's, or ``step``'s)."""
+    pattern = f"{'*' if step is None else step}.orbax-checkpoint-tmp*"
+    for partial in Path(directory).glob(pattern) if Path(directory).is_dir() else ():
+        shutil.rmtree(partial, ignore_errors=True)
 
 
 def latest_step(workdir: Path) -> int | None:
@@ -331,8 +340,7 @@ def save_checkpoint(mgr: ocp.CheckpointManager, step: int, state, meta: dict) ->
         mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)), force=True)
         mgr.wait_until_finished()
     except BaseException as e:
-        for partial in Path(mgr.directory).glob(f"{step}.orbax-checkpoint-tmp*"):
-            shutil.rmtree(partial, ignore_errors=True)
+        remove_partial_checkpoints(Path(mgr.directory), step)
         code = None if isinstance(e, OSError) or not isinstance(e, Exception) else disk_errno(str(e))
         if code is None:  # an OSError as it is; tensorstore reports a full disk as its own error type
             raise
