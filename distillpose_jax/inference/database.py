@@ -18,7 +18,7 @@ from distillpose_jax import geometry
 from distillpose_jax.data.images import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Scene
 from distillpose_jax.inference.confidence import DEFAULT_WINDOW, calibrated_entries, calibration_distances, sequence_groups
-from distillpose_jax.inference.geometric import GeometryIndex, build_geometry
+from distillpose_jax.inference.geometry_index import GeometryIndex, build_geometry
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
 from distillpose_jax.inference.onnx import onnx_file_encoder
 

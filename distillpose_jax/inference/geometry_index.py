@@ -1,0 +1,237 @@
+"""The database side of the geometric path (``inference.geometric``): per frame its ORB keypoints, their words in
+a vocabulary of the database's own, and a world point where a keypoint has one.
+
+``build_geometry`` keeps every frame's ORB keypoints (``inference.features``), their words
+(``inference.vocabulary``) and, where a keypoint has one, its world point: lifted with the frame's depth,
+``X = R d K_c^-1 x + t`` (the depth read where the colour pixel's ray meets the depth image: 7-Scenes' colour and
+depth cameras differ, ``Scene.color_camera``), or triangulated from the frames' poses where a frame has no depth
+(``inference.triangulation``). ``GeometryIndex`` holds them, checks them, and is stored in a database file
+(``to_arrays`` / ``from_arrays``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from typing import Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Intrinsics, checked_color, load_depth
+from distillpose_jax.data.viewing import subject_distance
+from distillpose_jax.errors import LocalizeError
+from distillpose_jax.inference import features, triangulation
+from distillpose_jax.inference.features import keypoints
+from distillpose_jax.inference.vocabulary import BowIndex, Vocabulary
+
+# What a database's geometry block holds; recorded in it and checked on load (older blocks: rebuild).
+FORMAT = f"{features.FEATURES}/bow-v2"
+# Per frame, where its points came from (``GeometryIndex.sources``).
+NONE, DEPTH, TRIANGULATED = 0, 1, 2
+MIN_POINTS = 30  # a frame with fewer points is counted as too few for PnP in the build report
+SENSOR_ANGLE = 180  # the ``angles`` entry of a point lifted with depth: no triangulation angle limits it
+
+
+@dataclasses.dataclass
+class GeometryIndex:
+    """Per database frame i: the ORB descriptors ``descriptors[offsets[i]:offsets[i+1]]`` (uint8, 32 bytes) of
+    all its keypoints, their vocabulary ``words``, whether each has a world point (``valid``) and, where it has,
+    the point (``points``, float32, the poses' units; zeros elsewhere); ``sources[i]`` says where frame i's points
+    came from (NONE, DEPTH, TRIANGULATED); ``angles`` (uint8) the widest angle in degrees between two rays of each
+    triangulated point (``SENSOR_ANGLE`` for one lifted with depth, 0 without a point). All keypoints are matched, so that Lowe's ratio test sees the whole
+    image; only those with points enter PnP. ``intrinsics``: the camera the queries are assumed to have (the
+    scene's colour camera), at its own resolution."""
+
+    offsets: np.ndarray
+    descriptors: np.ndarray
+    points: np.ndarray
+    valid: np.ndarray
+    intrinsics: Intrinsics
+    words: np.ndarray
+    vocabulary: Vocabulary
+    sources: np.ndarray
+    angles: np.ndarray
+    format: str = FORMAT
+    _bow: BowIndex | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    def frame(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Frame i's descriptors, points, valid and angles."""
+        a, b = int(self.offsets[i]), int(self.offsets[i + 1])
+        return self.descriptors[a:b], self.points[a:b], self.valid[a:b], self.angles[a:b]
+
+    @property
+    def bow(self) -> BowIndex:
+        if self._bow is None:
+            self._bow = BowIndex.build(self.words, self.offsets, self.vocabulary.n_words)
+        return self._bow
+
+    def points_per_frame(self) -> np.ndarray:
+        return np.add.reduceat(np.append(self.valid, False).astype(np.int64), self.offsets[:-1])[: len(self)] * (
+            np.diff(self.offsets) > 0)
+
+    @property
+    def point_kind(self) -> str:
+        """What the 3-D points are: 'database depth', 'triangulated points', 'depth and triangulated points', or
+        'none' (the name of the PnP row)."""
+        kinds = {int(s) for s in np.unique(self.sources)} - {NONE}
+        if not self.valid.any() or not kinds:
+            return "none"
+        return {frozenset({DEPTH}): "database depth", frozenset({TRIANGULATED}): "triangulated points"}.get(
+            frozenset(kinds), "depth and triangulated points")
+
+    def report(self) -> str:
+        """One line: frames, keypoints, points per frame and where from; says plainly when there are too few."""
+        per = self.points_per_frame()
+        n_src = {name: int(np.sum(self.sources == code)) for name, code in (("depth", DEPTH), ("triangulated", TRIANGULATED))}
+        line = (f"geometry: {len(self)} frames, {len(self.descriptors)} ORB keypoints, {int(self.valid.sum())} with 3-D "
+                f"points (median {int(np.median(per)) if len(per) else 0} a frame; {n_src['depth']} frames from depth, "
+                f"{n_src['triangulated']} triangulated)")
+        few = int(np.sum(per < MIN_POINTS))
+        if self.point_kind == "none":
+            line += "; no 3-D points at all: PnP cannot localize against this database"
+        elif few:
+            line += f"; {few} frames have fewer than {MIN_POINTS} points, too few for PnP on their own"
+        return line
+
+    def to_arrays(self) -> tuple[dict, dict[str, np.ndarray]]:
+        """(meta, arrays) as a database file stores them (``Database.save`` prefixes the arrays' names with
+        ``geometry_``); ``from_arrays`` reads them back."""
+        meta = {"format": self.format, "intrinsics": list(dataclasses.astuple(self.intrinsics)),
+                "branching": self.vocabulary.branching, "levels": len(self.vocabulary.centers)}
+        arrays = {"offsets": self.offsets.astype(np.int64), "descriptors": self.descriptors,
+                  "points": self.points.astype(np.float32), "valid": self.valid, "words": self.words.astype(np.int32),
+                  "sources": self.sources.astype(np.uint8), "angles": self.angles.astype(np.uint8)}
+        return meta, arrays | {f"vocabulary_{i}": c for i, c in enumerate(self.vocabulary.centers)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict | None, meta, n: int, where: str) -> "GeometryIndex":
+        """The geometry block of a database file of ``n`` frames (arrays without their ``geometry_`` prefix, and
+        meta ``geometry``), checked (``check``); one line naming ``where``. Used by ``Database.load`` and by the
+        ONNX Runtime script, which has no JAX."""
+        if arrays is None or not isinstance(meta, dict) or not isinstance(meta.get("intrinsics"), list) or len(meta["intrinsics"]) != 6:
+            raise LocalizeError(f"{where}: geometry arrays and meta 'geometry' (format, intrinsics) must come together")
+        if meta.get("format") != FORMAT:
+            raise LocalizeError(f"{where}: geometry format {meta.get('format', meta.get('features'))!r}, this version reads "
+                                f"{FORMAT!r} (rebuild it with bin/build-db --geometry)")
+        fx, fy, cx, cy, w, h = meta["intrinsics"]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0 for v in (fx, fy, cx, cy, w, h)):
+            raise LocalizeError(f"{where}: geometry intrinsics must be 6 positive numbers, got {meta['intrinsics']!r}")
+        k, levels = meta.get("branching"), meta.get("levels")
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in (k, levels)):
+            raise LocalizeError(f"{where}: geometry branching and levels must be positive integers, got {k!r}, {levels!r}")
+        needed = ["offsets", "descriptors", "points", "valid", "words", "sources", "angles"] + [f"vocabulary_{i}" for i in range(levels)]
+        missing = [f"geometry_{m}" for m in needed if m not in arrays]
+        if missing:
+            raise LocalizeError(f"{where}: geometry lacks {', '.join(missing)}")
+        index = cls(arrays["offsets"], arrays["descriptors"], arrays["points"], arrays["valid"],
+                    Intrinsics(float(fx), float(fy), float(cx), float(cy), int(w), int(h)), arrays["words"],
+                    Vocabulary([arrays[f"vocabulary_{i}"] for i in range(levels)], k), arrays["sources"], arrays["angles"])
+        index.check(n, where)
+        return index
+
+    def check(self, n: int, where: str) -> None:
+        """Shapes, dtypes and ranges, with one line naming ``where`` (a file) and the problem."""
+        o, d, p, v = self.offsets, self.descriptors, self.points, self.valid
+        if self.format != FORMAT:
+            raise LocalizeError(f"{where}: geometry format {self.format!r}, this version reads {FORMAT!r} "
+                                "(rebuild it with bin/build-db --geometry)")
+        if o.dtype.kind not in "iu" or o.shape != (n + 1,) or o[0] != 0 or np.any(np.diff(o) < 0) or o[-1] != len(d):
+            raise LocalizeError(f"{where}: geometry offsets must be {n + 1} non-decreasing integers from 0 to the "
+                                f"number of keypoints, got {o.dtype} {o.shape}")
+        if d.dtype != np.uint8 or d.ndim != 2 or d.shape[1] != 32:
+            raise LocalizeError(f"{where}: geometry descriptors must be uint8 (M, 32) ORB, got {d.dtype} {d.shape}")
+        if p.dtype.kind != "f" or p.shape != (len(d), 3) or not np.all(np.isfinite(p)):
+            raise LocalizeError(f"{where}: geometry points must be {len(d)} finite float (x, y, z), got {p.dtype} {p.shape}")
+        if p.size and np.max(np.abs(p)) > MAX_TRANSLATION_M:
+            raise LocalizeError(f"{where}: geometry points reach {np.max(np.abs(p)):.3g}, beyond {MAX_TRANSLATION_M:g} "
+                                "(rebuild it with bin/build-db --geometry)")
+        if v.dtype != np.bool_ or v.shape != (len(d),):
+            raise LocalizeError(f"{where}: geometry valid must be {len(d)} booleans, got {v.dtype} {v.shape}")
+        if np.any(v & np.all(p == 0, 1)):
+            raise LocalizeError(f"{where}: geometry valid marks {int(np.sum(v & np.all(p == 0, 1)))} keypoints whose "
+                                "points are unset (0, 0, 0)")
+        self.vocabulary.check(where)
+        w = self.words
+        if w.dtype.kind not in "iu" or w.shape != (len(d),) or (w.size and (w.min() < 0 or w.max() >= self.vocabulary.n_words)):
+            raise LocalizeError(f"{where}: geometry words must be {len(d)} integers in [0, {self.vocabulary.n_words}), "
+                                f"got {w.dtype} {w.shape}")
+        s = self.sources
+        if s.dtype.kind not in "iu" or s.shape != (n,) or not np.all(np.isin(s, (NONE, DEPTH, TRIANGULATED))):
+            raise LocalizeError(f"{where}: geometry sources must be {n} codes 0 / 1 / 2, got {s.dtype} {s.shape}")
+        a = self.angles
+        if a.dtype != np.uint8 or a.shape != (len(d),) or (a.size and a.max() > SENSOR_ANGLE):
+            raise LocalizeError(f"{where}: geometry angles must be {len(d)} uint8 degrees in [0, {SENSOR_ANGLE}], "
+                                f"got {a.dtype} {a.shape}")
+
+
+def lift(uv: np.ndarray, depth: np.ndarray, color: Intrinsics, depth_camera: Intrinsics, pose: np.ndarray
+         ) -> tuple[np.ndarray, np.ndarray]:
+    """World points of the keypoints ``uv`` (pixels of the colour image, camera ``color`` at its size) with valid
+    depth: the ray ``x = K_c^-1 (u, v, 1)`` meets the depth image (camera ``depth_camera`` at the depth map's size;
+    one optical centre assumed, as 7-Scenes is used) at ``K_d x``; ``X = R d x + t``. Returns (mask, points)."""
+    h, w = depth.shape
+    kd = depth_camera.scaled(w, h)
+    x = (uv[:, 0] - color.cx) / color.fx
+    y = (uv[:, 1] - color.cy) / color.fy
+    px = np.clip(np.round(np.stack([kd.fx * x + kd.cx, kd.fy * y + kd.cy], 1)).astype(int), 0, [w - 1, h - 1])
+    d = depth[px[:, 1], px[:, 0]]
+    ok = d > 0
+    x_cam = np.stack([x[ok] * d[ok], y[ok] * d[ok], d[ok]], 1)
+    return ok, (x_cam @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
+
+
+def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_camera: Intrinsics | None = None,
+                   use_depth: bool = True, progress: bool = True) -> GeometryIndex:
+    """The database side: ORB keypoints of every frame's colour image at full resolution; points lifted with its
+    depth where it has depth (and ``use_depth``: a sparse model's depth is too sparse for keypoints to land on),
+    triangulated from the poses of all frames for those without; a vocabulary of the database's descriptors.
+    ``color_camera``: the scene's colour camera (a frame's own camera overrides it, as colour and depth camera);
+    ``depth_camera``: the scene's depth camera (default the colour camera: registered depth)."""
+    depth_camera = depth_camera or color_camera
+    uvs, descs, cams, pts, valid, sources, angles = [], [], [], [], [], [], []
+    sizes = {f.scene: (color_camera.height, color_camera.width) for f in frames}
+    for f in tqdm(frames, desc="database geometry: ORB keypoints", unit="frame", disable=not progress, file=sys.stderr):
+        img = checked_color(f, sizes)  # a colour image of another size than its camera: refused, naming the file
+        uv, desc = keypoints(img)
+        desc = desc if desc is not None else np.zeros((0, 32), np.uint8)
+        h, w = img.shape[:2]
+        cam = (f.intrinsics or color_camera).scaled(w, h)
+        ok, full = np.zeros(len(uv), bool), np.zeros((len(uv), 3), np.float32)
+        if use_depth and f.depth_path is not None and len(uv):
+            depth, dcam = load_depth(f.depth_path), f.intrinsics or depth_camera
+            if depth.shape != (dcam.height, dcam.width):
+                raise LocalizeError(f"{f.depth_path}: depth is {depth.shape[1]}x{depth.shape[0]}, its camera says "
+                                    f"{dcam.width}x{dcam.height}")
+            ok, world = lift(uv, depth, cam, dcam, f.pose)
+            full[ok] = world
+        uvs.append(uv), descs.append(desc), cams.append(cam), pts.append(full), valid.append(ok)
+        angles.append(np.where(ok, SENSOR_ANGLE, 0).astype(np.uint8))
+        sources.append(DEPTH if ok.any() else NONE)
+    missing = [i for i, f in enumerate(frames) if not (use_depth and f.depth_path is not None)]
+    if missing and len(frames) >= 2:
+        poses = np.stack([f.pose for f in frames])
+        triangulated = triangulation.triangulate(uvs, descs, poses, cams, _scene_scale(poses, pts, valid), progress)
+        for i in missing:
+            valid[i], pts[i], angles[i] = triangulated[i]
+            sources[i] = TRIANGULATED if valid[i].any() else NONE
+    offsets = np.concatenate([[0], np.cumsum([len(u) for u in uvs])]).astype(np.int64)
+    all_desc = np.concatenate(descs)
+    vocab = Vocabulary.train(all_desc) if len(all_desc) else Vocabulary.empty()  # no keypoints: an index of nothing
+    return GeometryIndex(offsets, all_desc, np.concatenate(pts), np.concatenate(valid), color_camera,
+                         vocab.words(all_desc), vocab, np.asarray(sources, np.uint8), np.concatenate(angles))
+
+
+def _scene_scale(poses: np.ndarray, pts: list[np.ndarray], valid: list[np.ndarray]) -> float:
+    """The camera-to-subject distance: the median depth of the points lifted so far, else where the optical
+    axes meet (``data.viewing``), else the cameras' spread (every camera looks the same way)."""
+    depths = [np.linalg.norm(p[v] - pose[:3, 3], axis=1) for p, v, pose in zip(pts, valid, poses) if v.any()]
+    if depths:
+        return float(np.median(np.concatenate(depths)))
+    scale = subject_distance(poses)
+    if scale is None:
+        scale = float(np.median(np.linalg.norm(poses[:, :3, 3] - np.median(poses[:, :3, 3], 0), axis=1)))
+    return scale if np.isfinite(scale) and scale > 0 else 1.0
