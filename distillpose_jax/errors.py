@@ -5,6 +5,8 @@ is a bug and keeps its traceback. Each layer raises its own subclass (``DatasetE
 ``WorkdirError``, ``LocalizeError``, ``WeightImportError``, ``DistributedSetupError``), so library callers can
 catch one kind or all of them. ``LocalizeError`` lives here because every inference module raises it (and
 ``inference.onnx`` must not import ``inference.model``); ``distillpose_jax.inference`` exports it.
+``DatasetError`` lives here because the reader and its cameras (``data.sevenscenes``, ``data.cameras``) both
+raise it; ``distillpose_jax.data`` exports it.
 """
 
 
@@ -14,6 +16,10 @@ class UserError(ValueError):
 
 class LocalizeError(UserError):
     """Bad query, database or model combination; the message says which and why."""
+
+
+class DatasetError(UserError):
+    """A dataset file is missing or malformed; the message names the file."""
 
 
 class ConfigError(UserError):
