@@ -27,6 +27,10 @@ class ConfigError(UserError):
     ``data.mining``, ``data.synthetic``) raises it without importing ``config``."""
 
 
+class WorkdirError(ConfigError):
+    """A workdir that cannot serve this command: another stage or config, other data, locked, or damaged."""
+
+
 def check_range(group: str, obj, ints: dict = (), floats: dict = ()) -> None:
     """One line for the first field of ``obj`` out of its range: ``ints`` / ``floats`` map a field name to
     (low, high), either None for unbounded; floats must also be finite. ``group`` names the config group."""

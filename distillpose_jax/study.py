@@ -17,7 +17,8 @@ from typing import Callable, Sequence
 
 from distillpose_jax import atomic
 from distillpose_jax.errors import note
-from distillpose_jax.checkpoint import checkpoint_id, default_workdir, run_name, variant
+from distillpose_jax.checkpoint import checkpoint_id
+from distillpose_jax.workdir import default_workdir, run_name, variant
 from distillpose_jax.config import AuxConfig, Config, ConfigError
 from distillpose_jax.data.mining import MIN_TRAIN_FRAMES, camnet_report, make_nnnet_pairs, mine_camnet_quadruplets
 from distillpose_jax.data.pipeline import ImageStore

@@ -15,7 +15,7 @@ from typing import Iterator
 
 from distillpose_jax import atomic
 
-from distillpose_jax.checkpoint import read_run
+from distillpose_jax.workdir import read_run
 from distillpose_jax.config import (
     Config,
     ConfigError,

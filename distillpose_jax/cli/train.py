@@ -12,11 +12,8 @@ from pathlib import Path
 
 from distillpose_jax import parallel
 from distillpose_jax.auxiliary import AUX_NAMES
-from distillpose_jax.checkpoint import (
-    default_workdir,
-    find_latest_pretrain,
-    save_variables,
-)
+from distillpose_jax.checkpoint import save_variables
+from distillpose_jax.workdir import default_workdir, find_latest_pretrain
 from distillpose_jax.cli.common import add_config_flags, command, config_from_flags
 from distillpose_jax.config import ConfigError
 from distillpose_jax.train import distill, run_finetune, run_pretrain

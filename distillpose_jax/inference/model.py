@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from distillpose_jax import checkpoint
+from distillpose_jax.workdir import read_run
 from distillpose_jax.data.images import resize_for_network
 from distillpose_jax.errors import LocalizeError  # noqa: F401 (inference.LocalizeError)
 from distillpose_jax.inference.onnx import cached_encoder_file, ort_session
@@ -114,7 +115,7 @@ def load_model(workdir: str | Path, layer: int | None = None) -> LoadedModel:
         raise LocalizeError(f"{workdir}: not a training workdir (no run.json)")
     if layer is not None and layer not in (1, 2, 3, 4):
         raise LocalizeError(f"{workdir}: layer must be 1, 2, 3 or 4, got {layer}")
-    info, cfg = checkpoint.read_run(workdir)
+    info, cfg = read_run(workdir)
     raw, _ = checkpoint.restore_raw(workdir)
     variables = {"params": raw["params"]["model"], "batch_stats": raw["batch_stats"]}
     if info["stage"] == "pretrain":

@@ -19,18 +19,8 @@ import jax.numpy as jnp
 from distillpose_jax import atomic, parallel
 from distillpose_jax.errors import note
 from distillpose_jax import geometry
-from distillpose_jax.checkpoint import (
-    WorkdirError,
-    WorkdirLock,
-    check_workdir,
-    distilled_model,
-    find_latest_pretrain,
-    latest_step,
-    layerwise_model,
-    read_run,
-    restore_raw,
-    run_name,
-)
+from distillpose_jax.checkpoint import distilled_model, latest_step, layerwise_model, restore_raw
+from distillpose_jax.workdir import WorkdirError, WorkdirLock, check_workdir, find_latest_pretrain, read_run, run_name
 from distillpose_jax.config import Config, ConfigError, to_dict
 from distillpose_jax.convert import load_imagenet_encoder, replace_encoder
 from distillpose_jax.data import mining

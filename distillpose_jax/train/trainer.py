@@ -20,13 +20,8 @@ from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
 from distillpose_jax import atomic, parallel
-from distillpose_jax.checkpoint import (
-    WorkdirError,
-    checkpoint_manager,
-    flat_dict,
-    restore_intact,
-    save_checkpoint,
-)
+from distillpose_jax.checkpoint import checkpoint_manager, restore_intact, save_checkpoint
+from distillpose_jax.workdir import WorkdirError, flat_dict
 from distillpose_jax.config import Config
 from distillpose_jax.data.pipeline import EpochSampler, PairSource, padded_batches
 from distillpose_jax.interrupt import stop_requested

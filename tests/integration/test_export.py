@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from distillpose_jax import build_database, load_model, localize
-from distillpose_jax.checkpoint import read_run
+from distillpose_jax.workdir import read_run
 from distillpose_jax.data import load_color, load_scene
 from distillpose_jax.data.resolve import load_scenes
 from distillpose_jax.inference import LocalizeError

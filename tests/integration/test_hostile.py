@@ -96,7 +96,7 @@ def test_bad_databases_and_queries(finetuned, pretrained, tmp_path):
 
 
 def test_localize_keeps_good_images_and_refuses_colliding_pose_files(finetuned, tmp_path, tiny_cfg):
-    from distillpose_jax.checkpoint import read_run
+    from distillpose_jax.workdir import read_run
     from distillpose_jax.data.resolve import load_scenes
 
     _, cfg = read_run(finetuned)
@@ -216,7 +216,7 @@ def test_resume_on_changed_data_is_refused(tiny_cfg, tmp_path, tiny_synthetic):
     m = np.loadtxt(pose)
     m[0, 3] += 0.5
     np.savetxt(pose, m)
-    from distillpose_jax.checkpoint import WorkdirError
+    from distillpose_jax.workdir import WorkdirError
 
     with pytest.raises(WorkdirError, match=r"was trained on .* \(data fingerprint [0-9a-f]+\); .* has fingerprint"):
         run_pretrain(cfg, tmp_path / "wd", progress=False)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from distillpose_jax import checkpoint
+from distillpose_jax import workdir as workdirs
 from distillpose_jax.auxiliary import AUX_NAMES
 from distillpose_jax.config import ConfigError, apply_overrides
 from distillpose_jax.train import TrainingDivergedError, distill, run_finetune, run_pretrain
@@ -124,9 +125,9 @@ def test_workdir_refuses_another_stage_or_config(tiny_cfg, pretrained, tmp_path)
     wd = tmp_path / "pretrain"  # a copy: the session's pretraining is read by other tests at the same time
     shutil.copytree(pretrained, wd)
     # A workdir of another stage, or trained with another config, is refused.
-    with pytest.raises(checkpoint.WorkdirError, match="stage='pretrain'"):
+    with pytest.raises(workdirs.WorkdirError, match="stage='pretrain'"):
         run_finetune(apply_overrides(tiny_cfg, ["aux.name=PA"]), wd, pretrained, progress=False)
-    with pytest.raises(checkpoint.WorkdirError, match=r"different config \(pretrain.lr: 0.001 -> 0.5\)"):
+    with pytest.raises(workdirs.WorkdirError, match=r"different config \(pretrain.lr: 0.001 -> 0.5\)"):
         run_pretrain(apply_overrides(tiny_cfg, ["pretrain.lr=0.5"]), wd, progress=False)
     # Settings pretraining never reads do not make its workdir incompatible.
     lines = (wd / "metrics.jsonl").read_text()

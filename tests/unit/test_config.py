@@ -5,6 +5,7 @@ import dataclasses
 import pytest
 
 from distillpose_jax import auxiliary, checkpoint
+from distillpose_jax import workdir as workdirs
 from distillpose_jax.config import (
     Config,
     ConfigError,
@@ -78,22 +79,22 @@ def test_registry_drives_heads_and_partners():
     cfg = apply_overrides(load_config("tiny"), ["aux.name=EA"])
     assert checkpoint.distilled_model(cfg).aux is None  # EA acts on descriptors: no head
     assert checkpoint.distilled_model(apply_overrides(cfg, ["aux.name=PF"])).aux == "PF"
-    assert checkpoint.run_name(apply_overrides(cfg, ["aux.homoscedastic=true"])) == "L1 (PL+EA+H)"
-    assert checkpoint.run_name(dataclasses.replace(cfg, aux=Config().aux)) == "L1 (PL, fine-tuned)"
+    assert workdirs.run_name(apply_overrides(cfg, ["aux.homoscedastic=true"])) == "L1 (PL+EA+H)"
+    assert workdirs.run_name(dataclasses.replace(cfg, aux=Config().aux)) == "L1 (PL, fine-tuned)"
 
 
 def test_stage_identity_holds_only_what_the_stage_reads():
     cfg = load_config("tiny")
     other = apply_overrides(cfg, ["camnet.medium_min_rotation_deg=20", "finetune.lr=0.5", "aux.name=PA"])
-    assert checkpoint.identity("pretrain", to_dict(cfg)) == checkpoint.identity("pretrain", to_dict(other))
-    assert checkpoint.identity("finetune", to_dict(cfg)) != checkpoint.identity("finetune", to_dict(other))
+    assert workdirs.identity("pretrain", to_dict(cfg)) == workdirs.identity("pretrain", to_dict(other))
+    assert workdirs.identity("finetune", to_dict(cfg)) != workdirs.identity("finetune", to_dict(other))
     moved = apply_overrides(cfg, ["data.root=/elsewhere"])
-    assert checkpoint.identity("pretrain", to_dict(cfg)) != checkpoint.identity("pretrain", to_dict(moved))
+    assert workdirs.identity("pretrain", to_dict(cfg)) != workdirs.identity("pretrain", to_dict(moved))
     seeds = apply_overrides(cfg, ["data.holdout_fraction=0.1"])
-    assert checkpoint.identity("pretrain", to_dict(seeds)) != checkpoint.identity("pretrain", to_dict(cfg))
+    assert workdirs.identity("pretrain", to_dict(seeds)) != workdirs.identity("pretrain", to_dict(cfg))
     # the study's seed count is not a workdir's identity: each seed's workdir is a plain run
     many = apply_overrides(seeds, ["run.pretrain_seeds=3"])
-    assert checkpoint.identity("pretrain", to_dict(many)) == checkpoint.identity("pretrain", to_dict(seeds))
+    assert workdirs.identity("pretrain", to_dict(many)) == workdirs.identity("pretrain", to_dict(seeds))
 
 
 def test_a_workdir_from_before_a_new_field_still_resumes(tmp_path):
@@ -106,10 +107,10 @@ def test_a_workdir_from_before_a_new_field_still_resumes(tmp_path):
     del old["config"]["data"]["holdout_fraction"], old["config"]["pretrain"]["precision"]
     (tmp_path / "checkpoints" / "5").mkdir(parents=True)
     (tmp_path / "run.json").write_text(json.dumps(old))
-    checkpoint.check_workdir(tmp_path, info)  # no error
+    workdirs.check_workdir(tmp_path, info)  # no error
     changed = {"stage": "pretrain", "config": to_dict(apply_overrides(cfg, ["pretrain.precision=bfloat16"]))}
-    with pytest.raises(checkpoint.WorkdirError, match=r"pretrain.precision: 'float32' -> 'bfloat16'"):
-        checkpoint.check_workdir(tmp_path, changed)
+    with pytest.raises(workdirs.WorkdirError, match=r"pretrain.precision: 'float32' -> 'bfloat16'"):
+        workdirs.check_workdir(tmp_path, changed)
 
 
 def test_seed_selection_needs_held_out_training_frames():

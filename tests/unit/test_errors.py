@@ -2,7 +2,7 @@
 
 import pytest
 
-from distillpose_jax.checkpoint import WorkdirError
+from distillpose_jax.workdir import WorkdirError
 from distillpose_jax.cli.common import run
 from distillpose_jax.config import ConfigError
 from distillpose_jax.convert import WeightImportError

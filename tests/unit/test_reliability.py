@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from distillpose_jax.checkpoint import WorkdirError, WorkdirLock
+from distillpose_jax.workdir import WorkdirError, WorkdirLock
 from distillpose_jax.config import ConfigError, apply_overrides, load_config
 from distillpose_jax.data import DatasetError, load_dataset
 from distillpose_jax.data.sevenscenes import data_fingerprint
@@ -149,23 +149,24 @@ def test_resuming_with_another_from_is_refused(tmp_path):
     import jax.numpy as jnp
 
     from distillpose_jax import checkpoint
+    from distillpose_jax import workdir as workdirs
     from distillpose_jax.config import load_config, to_dict
 
     cfg = to_dict(load_config("tiny"))
     wd = tmp_path / "ft"
-    checkpoint.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-a")})
+    workdirs.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-a")})
     mgr = checkpoint.checkpoint_manager(wd)
     checkpoint.save_checkpoint(mgr, 1, {"params": {"w": jnp.ones(2)}, "batch_stats": {}}, {"step": 1})
     mgr.close()
-    checkpoint.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-a")})  # same: resumes
-    with pytest.raises(checkpoint.WorkdirError, match=r"ft was fine-tuned from .*pre-a; this command names .*pre-b \(--from\); "
+    workdirs.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-a")})  # same: resumes
+    with pytest.raises(workdirs.WorkdirError, match=r"ft was fine-tuned from .*pre-a; this command names .*pre-b \(--from\); "
                                              "resume with the same --from or use another --workdir"):
-        checkpoint.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-b")})
+        workdirs.check_workdir(wd, {"stage": "finetune", "config": cfg, "source": str(tmp_path / "pre-b")})
     assert json.loads((wd / "run.json").read_text())["source"].endswith("pre-a")  # the record is not rewritten
 
 
 def test_a_damaged_run_json_does_not_hide_the_latest_pretraining(tmp_path, capsys):
-    from distillpose_jax.checkpoint import WorkdirError, find_latest_pretrain
+    from distillpose_jax.workdir import WorkdirError, find_latest_pretrain
 
     (tmp_path / "good" / "checkpoints").mkdir(parents=True)
     (tmp_path / "good" / "run.json").write_text(json.dumps({"stage": "pretrain"}))

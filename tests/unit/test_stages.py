@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from distillpose_jax.checkpoint import WorkdirError
+from distillpose_jax.workdir import WorkdirError
 from distillpose_jax.train import select_pretrain, validation_score
 
 
