@@ -20,7 +20,8 @@ from distillpose_jax.errors import note
 from distillpose_jax.checkpoint import checkpoint_id
 from distillpose_jax.workdir import default_workdir, run_name, variant
 from distillpose_jax.config import AuxConfig, Config, ConfigError
-from distillpose_jax.data.mining import MIN_TRAIN_FRAMES, camnet_report, make_nnnet_pairs, mine_camnet_quadruplets
+from distillpose_jax.data.camnet import camnet_report, mine_camnet_quadruplets
+from distillpose_jax.data.mining import MIN_TRAIN_FRAMES, make_nnnet_pairs
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.data.resolve import holdout_view, load_scenes
 from distillpose_jax.data.sevenscenes import data_fingerprint

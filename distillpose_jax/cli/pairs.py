@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from distillpose_jax.cli.common import add_config_flags, command, config_from_flags
-from distillpose_jax.data import mining, stats
+from distillpose_jax.data import camnet, mining, stats
 from distillpose_jax.data import pairs
 from distillpose_jax.data.resolve import load_scenes
 
@@ -44,11 +44,11 @@ def main(argv=None) -> None:
             pairs.check_quadruplets_against(quads, scenes, args.read)
             src = args.read
         else:
-            quads, report = mining.mine_camnet_quadruplets(scenes, cfg.camnet)
+            quads, report = camnet.mine_camnet_quadruplets(scenes, cfg.camnet)
             pairs.write_quadruplets(out, quads)
             src = out
             print(f"wrote {len(quads)} CamNet quadruplets to {out} in {time.perf_counter() - start:.1f} s")
-            for line in mining.camnet_report(report):
+            for line in camnet.camnet_report(report):
                 print("  " + line, file=sys.stderr)
         columns = stats.quadruplet_columns(quads, scenes)
         title = f"Quadruplets distribution ({src})"

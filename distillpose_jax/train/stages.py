@@ -23,7 +23,7 @@ from distillpose_jax.checkpoint import distilled_model, latest_step, layerwise_m
 from distillpose_jax.workdir import WorkdirError, WorkdirLock, check_workdir, find_latest_pretrain, read_run, run_name
 from distillpose_jax.config import Config, ConfigError, to_dict
 from distillpose_jax.convert import load_imagenet_encoder, replace_encoder
-from distillpose_jax.data import mining
+from distillpose_jax.data import camnet, mining
 from distillpose_jax.data import pairs
 from distillpose_jax.data.pipeline import (
     EpochSampler,
@@ -118,9 +118,9 @@ def _quadruplets(cfg: Config, workdir: Path, scenes, info: dict, progress: bool)
         return quads
     if _derived_is_current(path, source, parallel.is_primary()):
         return pairs.read_quadruplets(path)
-    quads, report = mining.mine_camnet_quadruplets(scenes, cfg.camnet, progress)
+    quads, report = camnet.mine_camnet_quadruplets(scenes, cfg.camnet, progress)
     if progress:
-        for line in mining.camnet_report(report):
+        for line in camnet.camnet_report(report):
             note(line)
     if len(quads) == 0:
         raise ConfigError("no CamNet quadruplet could be mined with the camnet.* thresholds; relax them with --set")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from distillpose_jax import geometry
-from distillpose_jax.data import DatasetError, load_dataset, load_scene, mining
+from distillpose_jax.data import DatasetError, camnet, load_dataset, load_scene, mining
 from distillpose_jax.data import pairs
 from distillpose_jax.data.pipeline import (
     EpochSampler,
@@ -141,7 +141,7 @@ def test_holdout_view_keeps_test_frames_out_of_training_and_validation(tiny_synt
 
 def test_quadruplet_thresholds_and_round_trip(tiny_synthetic, tmp_path):
     scenes = load_dataset(tiny_synthetic)
-    quads, skipped = mining.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)
+    quads, skipped = camnet.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)
     assert len(quads) > 10
     c = TINY_CAMNET
     lo = {k: np.minimum(quads.theta1[k], quads.theta2[k]) for k in pairs.KINDS}
@@ -174,7 +174,7 @@ def test_a_depth_free_scene_mines_pairs_and_quadruplets_from_poses(tiny_syntheti
     for p in (tmp_path / "synth00").glob("seq-*/*.depth.png"):
         p.unlink()
     scenes = load_dataset(tmp_path)
-    quads, _ = mining.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)
+    quads, _ = camnet.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)
     assert len(quads) > 0
     err = capsys.readouterr().err  # the depth assumed is derived from the poses, and said so with its source
     depth = mining.assumed_depth(scenes["synth00"], 0.0)[0]
@@ -184,7 +184,7 @@ def test_a_depth_free_scene_mines_pairs_and_quadruplets_from_poses(tiny_syntheti
     lst = mining.make_nnnet_pairs(scenes, mining.NNNetPairConfig(candidates=20, min_overlap=0.1, stride=4), progress=False)
     assert len(lst) > 0
     # the assumed depth is the plane the overlaps are computed on: another plane, other overlaps
-    far, _ = mining.mine_camnet_quadruplets(scenes, dataclasses.replace(TINY_CAMNET, assumed_depth_m=6.0), progress=False)
+    far, _ = camnet.mine_camnet_quadruplets(scenes, dataclasses.replace(TINY_CAMNET, assumed_depth_m=6.0), progress=False)
     assert not np.allclose(far.theta1["easy"][:5], quads.theta1["easy"][:5]) or far.anchor != quads.anchor
     with pytest.raises(DatasetError, match="has no depth.png and no depth to assume was given"):
         mining.scene_depths(scenes["synth00"], 4, None, progress=False)
@@ -231,7 +231,7 @@ def test_swap_augmentation_inverts_labels(tiny_store, frame):
 
 def test_quad_source_labels(tiny_store):
     scenes, store = tiny_store
-    quads, _ = mining.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)
+    quads, _ = camnet.mine_camnet_quadruplets(scenes, TINY_CAMNET, progress=False)
     src = QuadSource.from_quadruplets(store, quads, scenes, swap=False)
     b = src.batch(np.arange(4), 0)
     assert b["images"].shape == (4, 4, 32, 32, 3)
@@ -279,7 +279,8 @@ def test_sampler_refuses_fewer_examples_than_one_batch():
 
 
 def test_camnet_thresholds_adapt_to_a_scene_without_medium_partners():
-    from distillpose_jax.data.mining import CamNetConfig, adapted_thresholds
+    from distillpose_jax.data.camnet import adapted_thresholds
+    from distillpose_jax.data.mining import CamNetConfig
 
     rng = np.random.default_rng(0)
     lo = rng.uniform(0.3, 0.9, (200, 50))
@@ -316,7 +317,7 @@ def test_pair_list_labels_are_checked_against_the_poses(tiny_synthetic):
 
 def test_quadruplet_list_naming_a_missing_frame(tiny_synthetic, tmp_path):
     scenes = load_dataset(tiny_synthetic)
-    quads, _ = mining.mine_camnet_quadruplets({"synth00": scenes["synth00"]}, mining.CamNetConfig(
+    quads, _ = camnet.mine_camnet_quadruplets({"synth00": scenes["synth00"]}, mining.CamNetConfig(
         candidates=20, easy_min_overlap=0.1, medium_min_overlap=0.05, medium_min_rotation_deg=1.0, hard_min_overlap=0.0,
         hard_max_overlap=0.9, stride=4), progress=False)
     assert len(quads)
@@ -455,31 +456,31 @@ def test_quadruplet_mining_is_done_once_for_the_same_inputs(tiny_synthetic, tmp_
     calls = []
     real = mining.candidate_stats
     monkeypatch.setattr(mining, "candidate_stats", lambda *a, **k: calls.append(1) or real(*a, **k))
-    first, _ = mining.mine_camnet_quadruplets(scenes, cfg, progress=False)
+    first, _ = camnet.mine_camnet_quadruplets(scenes, cfg, progress=False)
     n = len(calls)
-    again, _ = mining.mine_camnet_quadruplets(scenes, cfg, progress=False)
+    again, _ = camnet.mine_camnet_quadruplets(scenes, cfg, progress=False)
     assert len(calls) == n and again.anchor == first.anchor and again is not first
     again.anchor.clear()  # a caller's change does not reach the next caller
-    assert mining.mine_camnet_quadruplets(scenes, cfg, progress=False)[0].anchor == first.anchor
-    mining.mine_camnet_quadruplets(scenes, dataclasses.replace(cfg, seed=cfg.seed + 1), progress=False)
+    assert camnet.mine_camnet_quadruplets(scenes, cfg, progress=False)[0].anchor == first.anchor
+    camnet.mine_camnet_quadruplets(scenes, dataclasses.replace(cfg, seed=cfg.seed + 1), progress=False)
     assert len(calls) > n  # another setting: mined again
     # a depth file rewritten on disk: mined again
     data_copy = tmp_path / "data"
     shutil.copytree(tiny_synthetic, data_copy)
     scenes = load_dataset(data_copy)
-    mining.mine_camnet_quadruplets(scenes, cfg, progress=False)
+    camnet.mine_camnet_quadruplets(scenes, cfg, progress=False)
     n = len(calls)
     depth = next(iter(scenes.values())).train[0].depth_path
     stat = os.stat(depth)
     os.utime(depth, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))  # as a rewrite would leave it
-    mining.mine_camnet_quadruplets(scenes, cfg, progress=False)
+    camnet.mine_camnet_quadruplets(scenes, cfg, progress=False)
     assert len(calls) > n
     # the no-depth note is said once per scene and process (errors.note), also when the result is reused
     nodepth = {k: dataclasses.replace(sc, train=[dataclasses.replace(f, depth_path=None) for f in sc.train])
                for k, sc in scenes.items()}
     capsys.readouterr()
-    mining.mine_camnet_quadruplets(nodepth, cfg, progress=False)
-    mining.mine_camnet_quadruplets(nodepth, cfg, progress=False)
+    camnet.mine_camnet_quadruplets(nodepth, cfg, progress=False)
+    camnet.mine_camnet_quadruplets(nodepth, cfg, progress=False)
     assert capsys.readouterr().err.count("no depth, pose-based overlaps") == len(nodepth)
 
 
