@@ -25,12 +25,16 @@ from distillpose_jax import atomic, parallel
 
 class _OrbaxNoise(logging.Filter):
     """Orbax's absl warnings that say nothing to a user of this project: its own deprecated ``read`` option (used
-    by Orbax itself when restoring) and the metadata file a weights-only restore does not need."""
+    by Orbax itself when restoring), the metadata file a weights-only restore does not need, and the tracebacks
+    its writer threads log for a full disk or a file-size limit, which ``save_checkpoint`` reports in one line."""
 
     QUIET = ("`read` option is deprecated", "Metadata file does not exist")
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return not any(q in record.getMessage() for q in self.QUIET)
+        message = record.getMessage()
+        if "_SignalingThread.run() raised an exception" in message and disk_errno(message) is not None:
+            return False
+        return not any(q in message for q in self.QUIET)
 
 
 logging.getLogger("absl").addFilter(_OrbaxNoise())

@@ -364,3 +364,18 @@ def test_a_note_is_printed_once_per_process(capsys):
         note("note: room: thresholds adapted")
     note("note: hall: thresholds adapted")
     assert capsys.readouterr().err == "note: room: thresholds adapted\nnote: hall: thresholds adapted\n"
+
+
+def test_orbax_writer_thread_tracebacks_of_a_full_disk_are_not_logged(caplog):
+    """Orbax's writer threads log a disk error with its traceback before save_checkpoint raises it as one line:
+    those records are dropped; any other thread error is still logged."""
+    import logging
+
+    from distillpose_jax import checkpoint  # noqa: F401 (installs the absl filter)
+
+    absl = logging.getLogger("absl")
+    with caplog.at_level(logging.ERROR):
+        absl.error("[thread=array_type_handler] _SignalingThread.run() raised an exception: OUT_OF_RANGE: Failed to "
+                   "write 135061504 bytes to file 22: File too large [os_error_code='27']")
+        absl.error("[thread=array_type_handler] _SignalingThread.run() raised an exception: INTERNAL: bad shard")
+    assert [r.getMessage().rsplit(": ", 1)[-1] for r in caplog.records] == ["bad shard"]
