@@ -46,6 +46,19 @@ def check_range(group: str, obj, ints: dict = (), floats: dict = ()) -> None:
                 raise ConfigError(f"{group}.{name} must be {kind} {span}, got {v!r}")
 
 
+def read_text_file(path) -> str:
+    """A text file's contents as UTF-8; a file with other bytes is one ``DatasetError`` naming it and the line
+    of the first byte that is not UTF-8 (a list or JSON file saved in another encoding, or a binary file)."""
+    from pathlib import Path
+
+    raw = Path(path).read_bytes()
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise DatasetError(f"{path}:{line}: not UTF-8 text (byte 0x{raw[e.start]:02x}); save it as UTF-8") from None
+
+
 _said: set[str] = set()
 
 

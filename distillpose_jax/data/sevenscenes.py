@@ -47,7 +47,7 @@ from distillpose_jax.data.cameras import (  # noqa: F401 (the layout's cameras, 
     write_frame_intrinsics,
     write_intrinsics,
 )
-from distillpose_jax.errors import DatasetError  # noqa: F401 (data.DatasetError)
+from distillpose_jax.errors import DatasetError, read_text_file  # noqa: F401 (data.DatasetError)
 
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 DEPTH_INVALID = (0, 65535)
@@ -138,7 +138,7 @@ def read_split(path: str | os.PathLike) -> list[str]:
     if not path.is_file():
         raise DatasetError(f"{path}: split file not found")
     seqs = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text_file(path).splitlines(), 1):
         if not line.strip():
             continue
         try:

@@ -525,3 +525,27 @@ def test_import_scene_is_all_or_nothing(tiny_synthetic, tmp_path, monkeypatch):
     (tmp_path / "afile").write_text("x")
     with pytest.raises(config.ConfigError, match="afile: exists and is not a folder; --out names the scene folder to write"):
         import_scene.main(["--from", "tum", str(tmp_path / "tum"), "--out", str(tmp_path / "afile")])
+
+
+def test_text_files_that_are_not_utf8_are_one_line(tiny_synthetic, tmp_path):
+    """rgb.txt, transforms.json and a split file with bytes that are not UTF-8: one DatasetError naming the file
+    and the line, never a UnicodeDecodeError traceback."""
+    import json as json_
+
+    from distillpose_jax.data.sevenscenes import read_split
+
+    scene, frames = _frames(tiny_synthetic)
+    _write_tum(scene, frames[:6], tmp_path / "tum")
+    with open(tmp_path / "tum" / "rgb.txt", "ab") as f:
+        f.write(b"1.0 rgb/caf\xe9.png\n")
+    lines = (tmp_path / "tum" / "rgb.txt").read_bytes().count(b"\n")
+    with pytest.raises(DatasetError) as e:
+        import_tum(tmp_path / "tum", tmp_path / "o1")
+    assert str(e.value) == f"{tmp_path / 'tum' / 'rgb.txt'}:{lines}: not UTF-8 text (byte 0xe9); save it as UTF-8"
+    (tmp_path / "ns").mkdir()
+    (tmp_path / "ns" / "transforms.json").write_bytes(json_.dumps({"frames": []}).encode()[:-1] + b', "x": "\xff"}')
+    with pytest.raises(DatasetError, match=r"transforms.json:1: not UTF-8 text \(byte 0xff\); save it as UTF-8$"):
+        import_nerfstudio(tmp_path / "ns", tmp_path / "o2")
+    (tmp_path / "TrainSplit.txt").write_bytes(b"sequence1\n\x80sequence2\n")
+    with pytest.raises(DatasetError, match=r"TrainSplit.txt:2: not UTF-8 text \(byte 0x80\); save it as UTF-8$"):
+        read_split(tmp_path / "TrainSplit.txt")

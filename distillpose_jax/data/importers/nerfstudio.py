@@ -16,6 +16,7 @@ import numpy as np
 
 from distillpose_jax.data.importers.scene import Undistorter, decodable, write_scene
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, DatasetError, Intrinsics
+from distillpose_jax.errors import read_text_file
 
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 ARGUMENTS = [("--scale", {"type": float, "help": "metres per unit of the capture's translations (default: unknown, "
@@ -49,7 +50,7 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int | None =
     if not tf.is_file():
         raise DatasetError(f"{tf}: not found (a nerfstudio dataset has transforms.json)")
     try:
-        meta = json.loads(tf.read_text())
+        meta = json.loads(read_text_file(tf))
     except json.JSONDecodeError as e:
         raise DatasetError(f"{tf}: not JSON ({e})") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list):

@@ -19,7 +19,7 @@ import numpy as np
 from distillpose_jax import geometry
 from distillpose_jax.data.importers.scene import decodable, write_scene
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, DatasetError, Intrinsics
-from distillpose_jax.errors import ConfigError
+from distillpose_jax.errors import ConfigError, read_text_file
 
 TUM_DEPTH_PER_METRE = 5000.0
 TUM_DEFAULT_INTRINSICS = (525.0, 525.0, 319.5, 239.5)  # the TUM benchmark's ROS default; fr1/2/3 differ slightly
@@ -66,7 +66,7 @@ def _read_tum_list(path: Path, columns: int) -> list[tuple[float, list[str]]]:
     if not path.is_file():
         raise DatasetError(f"{path}: not found (a TUM RGB-D sequence has rgb.txt, depth.txt and groundtruth.txt)")
     out = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text_file(path).splitlines(), 1):
         cols = line.split()
         if not cols or cols[0].startswith("#"):
             continue
