@@ -18,7 +18,7 @@ from distillpose_jax import geometry
 from distillpose_jax.data.images import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Scene
 from distillpose_jax.inference.confidence import DEFAULT_WINDOW, calibrated_entries, calibration_distances, sequence_groups
-from distillpose_jax.inference.geometry_index import GeometryIndex, build_geometry
+from distillpose_jax.inference.geometry_index import GeometryIndex, build_geometry, file_arrays
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
 from distillpose_jax.inference.onnx import onnx_file_encoder
 
@@ -90,8 +90,7 @@ class Database:
                 "names": list(self.names), "calibration_window": self.calibration_window}
         extra = {}
         if self.geometry is not None:
-            meta["geometry"], arrays = self.geometry.to_arrays()
-            extra = {f"geometry_{k}": v for k, v in arrays.items()}
+            meta["geometry"], extra = self.geometry.to_arrays()
         atomic.savez(path, descriptors=self.descriptors.astype(np.float32), t=self.t.astype(np.float64),
                      q=self.q.astype(np.float64), calibration=self.confidence_calibration().astype(np.float64),
                      meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **extra)
@@ -110,8 +109,7 @@ class Database:
                 meta = json.loads(z["meta"].tobytes().decode())
                 desc, t, q = z["descriptors"], z["t"], z["q"]
                 cal = z["calibration"] if "calibration" in z.files else None
-                geo = ({k[len("geometry_"):]: z[k] for k in z.files if k.startswith("geometry_")}
-                       if "geometry_offsets" in z.files else None)
+                geo = file_arrays(z)
         except Exception as e:  # noqa: BLE001 - zip, pickle and JSON errors all mean: not a database
             first = (str(e).splitlines() or [type(e).__name__])[0][:120]
             raise LocalizeError(f"{path}: not a distillpose database ({type(e).__name__}: {first})") from None

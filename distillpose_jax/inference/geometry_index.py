@@ -31,6 +31,7 @@ FORMAT = f"{features.FEATURES}/bow-v2"
 NONE, DEPTH, TRIANGULATED = 0, 1, 2
 MIN_POINTS = 30  # a frame with fewer points is counted as too few for PnP in the build report
 SENSOR_ANGLE = 180  # the ``angles`` entry of a point lifted with depth: no triangulation angle limits it
+FILE_PREFIX = "geometry_"  # the block's arrays in a database file: geometry_offsets, geometry_points, ...
 
 
 @dataclasses.dataclass
@@ -98,20 +99,21 @@ class GeometryIndex:
         return line
 
     def to_arrays(self) -> tuple[dict, dict[str, np.ndarray]]:
-        """(meta, arrays) as a database file stores them (``Database.save`` prefixes the arrays' names with
-        ``geometry_``); ``from_arrays`` reads them back."""
+        """(meta, arrays) as a database file stores them: the arrays by their names in the file (``FILE_PREFIX``);
+        ``from_arrays`` reads them back."""
         meta = {"format": self.format, "intrinsics": list(dataclasses.astuple(self.intrinsics)),
                 "branching": self.vocabulary.branching, "levels": len(self.vocabulary.centers)}
         arrays = {"offsets": self.offsets.astype(np.int64), "descriptors": self.descriptors,
                   "points": self.points.astype(np.float32), "valid": self.valid, "words": self.words.astype(np.int32),
                   "sources": self.sources.astype(np.uint8), "angles": self.angles.astype(np.uint8)}
-        return meta, arrays | {f"vocabulary_{i}": c for i, c in enumerate(self.vocabulary.centers)}
+        arrays |= {f"vocabulary_{i}": c for i, c in enumerate(self.vocabulary.centers)}
+        return meta, {FILE_PREFIX + k: v for k, v in arrays.items()}
 
     @classmethod
     def from_arrays(cls, arrays: dict | None, meta, n: int, where: str) -> "GeometryIndex":
-        """The geometry block of a database file of ``n`` frames (arrays without their ``geometry_`` prefix, and
-        meta ``geometry``), checked (``check``); one line naming ``where``. Used by ``Database.load`` and by the
-        ONNX Runtime script, which has no JAX."""
+        """The geometry block of a database file of ``n`` frames (``file_arrays`` of the file, and its meta
+        ``geometry``), checked (``check``); one line naming ``where``. Used by ``Database.load`` and by the ONNX
+        Runtime script, which has no JAX."""
         if arrays is None or not isinstance(meta, dict) or not isinstance(meta.get("intrinsics"), list) or len(meta["intrinsics"]) != 6:
             raise LocalizeError(f"{where}: geometry arrays and meta 'geometry' (format, intrinsics) must come together")
         if meta.get("format") != FORMAT:
@@ -124,12 +126,13 @@ class GeometryIndex:
         if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in (k, levels)):
             raise LocalizeError(f"{where}: geometry branching and levels must be positive integers, got {k!r}, {levels!r}")
         needed = ["offsets", "descriptors", "points", "valid", "words", "sources", "angles"] + [f"vocabulary_{i}" for i in range(levels)]
-        missing = [f"geometry_{m}" for m in needed if m not in arrays]
+        missing = [FILE_PREFIX + m for m in needed if FILE_PREFIX + m not in arrays]
         if missing:
             raise LocalizeError(f"{where}: geometry lacks {', '.join(missing)}")
-        index = cls(arrays["offsets"], arrays["descriptors"], arrays["points"], arrays["valid"],
-                    Intrinsics(float(fx), float(fy), float(cx), float(cy), int(w), int(h)), arrays["words"],
-                    Vocabulary([arrays[f"vocabulary_{i}"] for i in range(levels)], k), arrays["sources"], arrays["angles"])
+        a = {m: arrays[FILE_PREFIX + m] for m in needed}
+        index = cls(a["offsets"], a["descriptors"], a["points"], a["valid"],
+                    Intrinsics(float(fx), float(fy), float(cx), float(cy), int(w), int(h)), a["words"],
+                    Vocabulary([a[f"vocabulary_{i}"] for i in range(levels)], k), a["sources"], a["angles"])
         index.check(n, where)
         return index
 
@@ -166,6 +169,14 @@ class GeometryIndex:
         if a.dtype != np.uint8 or a.shape != (len(d),) or (a.size and a.max() > SENSOR_ANGLE):
             raise LocalizeError(f"{where}: geometry angles must be {len(d)} uint8 degrees in [0, {SENSOR_ANGLE}], "
                                 f"got {a.dtype} {a.shape}")
+
+
+def file_arrays(npz) -> dict | None:
+    """The geometry block's arrays of an open database file (``np.load``) by their names in it, or None where it
+    has no block (no ``geometry_offsets``)."""
+    if FILE_PREFIX + "offsets" not in npz.files:
+        return None
+    return {k: npz[k] for k in npz.files if k.startswith(FILE_PREFIX)}
 
 
 def lift(uv: np.ndarray, depth: np.ndarray, color: Intrinsics, depth_camera: Intrinsics, pose: np.ndarray

@@ -65,14 +65,14 @@ class OnnxLocalizer:
     def load_geometry(self):
         """The database's geometry block, read and checked by the library (``GeometryIndex.from_arrays``)."""
         try:
-            from distillpose_jax.inference.geometric import GeometryIndex
+            from distillpose_jax.inference.geometry_index import GeometryIndex, file_arrays
         except ModuleNotFoundError as e:
             raise ValueError(f"--refine pnp needs the distillpose_jax package (pip install --no-deps distillpose_jax; "
                              f"it runs on OpenCV and numpy, not JAX): {e}") from None
         if "geometry" not in self.db_meta:
             raise ValueError(f"{self.db_path}: --refine pnp needs a database built with bin/build-db --geometry")
         with np.load(self.db_path) as z:
-            arrays = {k[len("geometry_"):]: z[k] for k in z.files if k.startswith("geometry_")}
+            arrays = file_arrays(z)
         self.geometry = GeometryIndex.from_arrays(arrays, self.db_meta["geometry"], len(self.names), self.db_path)
         if self.geometry.point_kind == "none":
             raise ValueError(f"{self.db_path}: {self.geometry.report()}")
@@ -120,9 +120,9 @@ def main(argv: list[str]) -> int:
         given = None
         if args.refine:
             loc.load_geometry()
-            if args.intrinsics:
-                from distillpose_jax.data.sevenscenes import read_intrinsics_file
+            from distillpose_jax.data.sevenscenes import image_intrinsics, read_intrinsics_file
 
+            if args.intrinsics:
                 given = read_intrinsics_file(args.intrinsics)
         elif args.intrinsics:
             raise ValueError("--intrinsics is the queries' camera for --refine pnp; without --refine it is not used")
@@ -141,8 +141,6 @@ def main(argv: list[str]) -> int:
         extra = ""
         if args.refine:
             try:
-                from distillpose_jax.data.sevenscenes import image_intrinsics
-
                 t, q, inliers = loc.refine(rgb, t, q, image_intrinsics(path) or given)
             except ValueError as e:  # the library's LocalizeError / DatasetError: this image, not the others
                 print(f"error: {path}: {e}", file=sys.stderr)
