@@ -18,13 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from distillpose_jax.data.importers.scene import Undistorter, decodable, write_scene
+from distillpose_jax.data.importers.scene import SCALE_ARGUMENT, Undistorter, decodable, write_scene
 from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics
 
 ARGUMENTS = [("--images", {"help": "the image folder (default: MODEL/../images where it exists, as beside an "
                                    "undistorted dense/sparse, else MODEL/../../images)"}),
-             ("--scale", {"type": float, "help": "metres per unit of the capture's translations (default: unknown, "
-                                                  "and errors are reported in the capture's own units)"})]
+             SCALE_ARGUMENT]
 
 
 def options(args) -> dict:

@@ -14,13 +14,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from distillpose_jax.data.importers.scene import Undistorter, decodable, write_scene
+from distillpose_jax.data.importers.scene import SCALE_ARGUMENT, Undistorter, decodable, write_scene
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, DatasetError, Intrinsics
 from distillpose_jax.errors import read_text_file
 
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
-ARGUMENTS = [("--scale", {"type": float, "help": "metres per unit of the capture's translations (default: unknown, "
-                                                  "and errors are reported in the capture's own units)"})]
+ARGUMENTS = [SCALE_ARGUMENT]
 
 
 def options(args) -> dict:

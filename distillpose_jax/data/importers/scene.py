@@ -19,6 +19,10 @@ import numpy as np
 from distillpose_jax import atomic
 from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics, write_frame_intrinsics, write_intrinsics
 
+# The option of every format whose capture's scale is unknown (nerfstudio, COLMAP): (flag, argparse keywords).
+SCALE_ARGUMENT = ("--scale", {"type": float, "help": "metres per unit of the capture's translations (default: unknown, "
+                                                     "and errors are reported in the capture's own units)"})
+
 
 class Undistorter:
     """Maps a distorted camera (OpenCV's radial-tangential ``k1 k2 p1 p2 [k3]``, or its fisheye model ``k1..k4``)
