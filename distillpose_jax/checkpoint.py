@@ -56,7 +56,7 @@ def checkpoint_manager(workdir: Path, keep: int = 3, read_only: bool = False) ->
 def remove_partial_checkpoints(directory: Path, step: int | None = None) -> None:
     """Remove the ``STEP.orbax-checkpoint-tmp*`` folders Orbax leaves when a save dies (every step's, or ``step``'s)."""
     pattern = f"{'*' if step is None else step}.orbax-checkpoint-tmp*"
-    for partial in Path(directory).glob(pattern) if Path(directory).is_dir() else ():
+    for partial in Path(directory).glob(pattern):  # none where the folder does not exist yet
         shutil.rmtree(partial, ignore_errors=True)
 
 

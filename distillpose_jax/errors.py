@@ -9,6 +9,9 @@ catch one kind or all of them. ``LocalizeError`` lives here because every infere
 raise it; ``distillpose_jax.data`` exports it.
 """
 
+import sys
+from pathlib import Path
+
 
 class UserError(ValueError):
     """A problem with what the user gave; its message names the file, flag or variable and the problem."""
@@ -49,8 +52,6 @@ def check_range(group: str, obj, ints: dict = (), floats: dict = ()) -> None:
 def read_text_file(path) -> str:
     """A text file's contents as UTF-8; a file with other bytes is one ``DatasetError`` naming it and the line
     of the first byte that is not UTF-8 (a list or JSON file saved in another encoding, or a binary file)."""
-    from pathlib import Path
-
     raw = Path(path).read_bytes()
     try:
         return raw.decode("utf-8")
@@ -70,8 +71,6 @@ def forget_notes() -> None:
 def note(line: str) -> None:
     """Print ``line`` to stderr once per process: a study mines the same scene for each of its fine-tunings, and
     the same note (an assumed depth, thresholds adapted to the scene) eleven times is noise."""
-    import sys
-
     if line not in _said:
         _said.add(line)
         print(line, file=sys.stderr)

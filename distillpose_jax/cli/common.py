@@ -5,16 +5,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import shutil
 import errno
 import os
+import shutil
 import signal
 import sys
 from pathlib import Path
 from typing import Iterator
 
 from distillpose_jax import atomic
-
 from distillpose_jax.workdir import read_run
 from distillpose_jax.config import (
     Config,
