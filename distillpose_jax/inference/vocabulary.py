@@ -93,19 +93,21 @@ class Vocabulary:
 
     def words(self, descriptors: np.ndarray) -> np.ndarray:
         """The word (leaf) of each descriptor (M,) int32, descending the tree level by level: at each level the
-        Hamming-nearest of the node's children (exact popcounts of 64-bit columns; ties to the first child)."""
+        Hamming-nearest of the node's children (exact popcounts of 64-bit columns; ties to the first child). Each
+        level's centres are held as (4, nodes, k) columns, so a descriptor's children are one row gather: about 4x
+        faster at 2,000 descriptors than gathering (M, k) indices (docs/benchmarks.md, 2026-12-18)."""
         d = np.ascontiguousarray(np.asarray(descriptors, np.uint8).reshape(-1, 32))
         cols = np.ascontiguousarray(d.view(np.uint64).T)  # (4, M)
         k = self.branching
-        if self._unpacked is None:  # per level: the centres' 64-bit columns (4, nodes * k)
-            self._unpacked = [np.ascontiguousarray(np.ascontiguousarray(c).view(np.uint64).T) for c in self.centers]
-        node = np.zeros(len(d), np.int64)
-        children = np.arange(k)
+        if self._unpacked is None:  # per level: the centres' 64-bit columns, (4, nodes of the level above, k)
+            self._unpacked = [np.ascontiguousarray(np.ascontiguousarray(c).view(np.uint64).T).reshape(4, -1, k)
+                              for c in self.centers]
+        node = np.zeros(len(d), np.intp)
         for level in self._unpacked:
-            idx = node[:, None] * k + children[None]  # (M, k) the node's children
-            dist = np.bitwise_count(cols[0][:, None] ^ level[0][idx]).astype(np.int32)
-            for w in range(1, 4):
-                dist += np.bitwise_count(cols[w][:, None] ^ level[w][idx])
+            kids = node if len(level[0]) > 1 else slice(0, 1)  # the root's children: one row for all
+            dist = np.bitwise_count(cols[0][:, None] ^ level[0][kids]).astype(np.uint16)
+            for w in range(1, 4):  # one column at a time: gathering all four first was 2x slower (cache)
+                dist += np.bitwise_count(cols[w][:, None] ^ level[w][kids])
             node = node * k + np.argmin(dist, axis=1)
         return node.astype(np.int32)
 
