@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from distillpose_jax import atomic, parallel
+from distillpose_jax import atomic, parallel, row_names
 
 
 class _OrbaxNoise(logging.Filter):
@@ -221,7 +221,7 @@ def save_variables(workdir: str | Path, variables: dict, cfg: Config, source: st
     """Store distilled variables as a loadable workdir (``bin/train --stage distill``)."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    info = {"stage": "distilled", "config": to_dict(cfg), "source": source, "name": "L1 (distilled)"}
+    info = {"stage": "distilled", "config": to_dict(cfg), "source": source, "name": row_names.DISTILLED}
     atomic.write_json(workdir / "run.json", info, indent=1)
     mgr = checkpoint_manager(workdir)
     state = {"params": {"model": variables["params"]}, "batch_stats": variables["batch_stats"]}

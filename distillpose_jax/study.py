@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-from distillpose_jax import atomic
+from distillpose_jax import atomic, row_names
 from distillpose_jax.errors import note
 from distillpose_jax.checkpoint import checkpoint_id
 from distillpose_jax.workdir import default_workdir, run_name, variant
@@ -129,7 +129,7 @@ def evaluation_rows(scenes, store: ImageStore, *, pretrain=None, layers: Sequenc
     if pretrain is not None:
         if nnnet:
             rows.append(("nnnet", lambda: evaluate_model(load_model(pretrain, 4), scenes, "nnnet", batch_size,
-                                                          name="NN-Net (ours)", store=store)))
+                                                          name=row_names.NNNET, store=store)))
         rows += [(f"L{layer}", lambda layer=layer: evaluate_model(load_model(pretrain, layer), scenes,
                                                                  batch_size=batch_size, store=store)) for layer in layers]
     rows += [(" ".join([str(wd)] + [f"{k}={v}" for k, v in kw.items()]),

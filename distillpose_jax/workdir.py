@@ -22,7 +22,7 @@ import os
 import sys
 from pathlib import Path
 
-from distillpose_jax import atomic, parallel
+from distillpose_jax import atomic, parallel, row_names
 from distillpose_jax.checkpoint import latest_step
 from distillpose_jax.config import STAGE_KEYS, Config, from_dict, to_dict
 from distillpose_jax.errors import WorkdirError  # noqa: F401 (workdir.WorkdirError)
@@ -47,7 +47,7 @@ def default_workdir(stage: str, cfg: Config | None = None, root: str = "runs") -
 def run_name(cfg: Config) -> str:
     """The paper's row name, e.g. 'L1 (PL+PA+H)'; plain PL fine-tuning is 'L1 (PL, fine-tuned)' (the paper's
     'L1 (PL)' row is the pretrained model's first head)."""
-    return "L1 (PL, fine-tuned)" if not cfg.aux.name else f"L1 ({variant(cfg)})"
+    return row_names.finetuned(variant(cfg) if cfg.aux.name else None)
 
 
 def flat_dict(d: dict, prefix: str = "") -> dict:

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from distillpose_jax import row_names
 from distillpose_jax.data.images import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import Scene, load_color
 from distillpose_jax.eval.metrics import RowResult, scene_metrics
@@ -41,21 +42,14 @@ def pnp_points(scenes: dict[str, Scene]) -> str:
     """What the PnP row's 3-D points will be, from the scenes' files: 'database depth' where every database frame
     has dense depth, 'triangulated points' where none has, else 'depth and triangulated points'."""
     has = [f.depth_path is not None and not sc.sparse_depth for sc in scenes.values() for f in sc.train]
-    return "database depth" if all(has) else "triangulated points" if not any(has) else "depth and triangulated points"
+    return row_names.points(depth=any(has), triangulated=not all(has))
 
 
 def variant_name(name: str, head_step: float = 1.0, gate: float | None = None, top_k: int = 1,
-                 refine: str | None = None, points: str = "database depth", pnp: PnPSettings | None = None) -> str:
-    """'L1 (PL+PA+H)' -> 'L1 (PL+PA+H), half step' / ', gated' / ', step 0.3' / ', top-10 fusion' / ', PnP on
-    database depth' / ', PnP on triangulated points' (``points``; ``pnp``'s settings other than the default
-    follow in brackets): the extra rows' names."""
-    parts = [name]
-    if top_k != 1:
-        parts.append(f"top-{top_k} fusion")
-    if head_step != 1.0:
-        parts.append("half step" if head_step == 0.5 else f"step {head_step:g}")
-    if gate is not None:
-        parts.append("gated")
+                 refine: str | None = None, points: str = row_names.DEPTH_POINTS, pnp: PnPSettings | None = None) -> str:
+    """The extra rows' names (``row_names.variant``): 'L1 (PL+PA+H), half step', ', PnP on database depth' with
+    ``pnp``'s settings other than the default in brackets."""
+    notes = []
     if refine == "pnp":
         pnp, default = pnp or PnPSettings(), PnPSettings()
         notes = [f"{pnp.retrieval} retrieval" if pnp.retrieval != default.retrieval else "",
@@ -64,9 +58,7 @@ def variant_name(name: str, head_step: float = 1.0, gate: float | None = None, t
                  f"{pnp.min_inliers} inliers" if pnp.min_inliers != default.min_inliers else "",
                  f"{pnp.query_features} query keypoints" if pnp.query_features != default.query_features else "",
                  f"{pnp.min_angle_deg} deg first" if pnp.min_angle_deg != default.min_angle_deg else ""]
-        notes = [n for n in notes if n]
-        parts.append(f"PnP on {points}" + (f" ({', '.join(notes)})" if notes else ""))
-    return ", ".join(parts)
+    return row_names.variant(name, head_step, gate, top_k, points if refine == "pnp" else None, tuple(n for n in notes if n))
 
 
 def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose", batch_size: int = 32,
@@ -107,8 +99,7 @@ def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose",
 
 def ensemble_name(models) -> str:
     """'L1 (PL+PA+H), ensemble of 3' (members of different kinds: 'ensemble of 3: L1 (PL), L1 (PL+PA+H)')."""
-    names = list(dict.fromkeys(m.name for m in models))
-    return f"{names[0]}, ensemble of {len(models)}" if len(names) == 1 else f"ensemble of {len(models)}: {', '.join(names)}"
+    return row_names.ensemble([m.name for m in models])
 
 
 def evaluate_ensemble(models, scenes: dict[str, Scene], batch_size: int = 32, progress: bool = True,
@@ -179,7 +170,7 @@ def evaluate_thumbnail(scenes: dict[str, Scene], size: int = 64, store=None) -> 
         q_true = np.stack([f.q for f in scene.test])
         per_scene[sname], raw[sname] = scene_metrics(t_true, q_true, t_db, q_db, t_db, q_db)
         raw[sname]["sequence"] = np.array([f.sequence for f in scene.test])
-    return RowResult("Thumbnail (floor)", "thumbnail", "", per_scene, raw)
+    return RowResult(row_names.THUMBNAIL, "thumbnail", "", per_scene, raw)
 
 
 def run_evaluation(rows_spec: list[tuple[str, Callable[[], RowResult]]], scenes: dict[str, Scene], root: str,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from distillpose_jax import row_names
 from distillpose_jax.eval.metrics import THRESHOLDS, RowResult
 from distillpose_jax.eval.paper import paper_value
 
@@ -31,7 +32,7 @@ def markdown_tables(rows: list[RowResult], with_paper: bool, units: str = "m") -
         for r in rows:
             cells = [r.name] + [_cell(r.scenes[s][part], units) for s in scenes] + [_cell(r.average()[part], units)]
             if with_paper:
-                pv = paper_value(part, r.name.replace("NN-Net (ours)", "NN-Net"), "average")
+                pv = paper_value(part, row_names.paper_row(r.name), "average")
                 cells.append(f"{pv[0]:.2f}m, {pv[1]:.2f}°" if pv else "-")
             out.append("| " + " | ".join(cells) + " |")
         out.append("")

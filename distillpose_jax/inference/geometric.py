@@ -28,6 +28,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from distillpose_jax import row_names
 from distillpose_jax.data.sevenscenes import Intrinsics
 from distillpose_jax.errors import LocalizeError
 from distillpose_jax.inference import features
@@ -52,7 +53,7 @@ ASPECT_TOLERANCE = 0.01  # a query's width / height against its camera's
 # fold a without depth at --gap 30 (within 10 cm / 10 deg): (3, 30) 61 %, (4, 20) 68 %, (5, 20) 69 %, (6, 20)
 # 71 %, (5, 30) 65 %; without the gap 84 % for (3, 30) and (5, 20); the fewest candidates within 2 points of the
 # best, as each costs about 4 ms a query (docs/results.md, "Without depth").
-BY_POINTS = {"database depth": (3, 30), "triangulated": (5, 20)}
+BY_POINTS = {row_names.DEPTH_POINTS: (3, 30), "triangulated": (5, 20)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,7 +94,7 @@ class PnPSettings:
     def for_points(self, point_kind: str) -> "PnPSettings":
         """These settings with ``candidates`` and ``min_inliers`` left None set for a database whose points are
         ``point_kind`` (``GeometryIndex.point_kind``): sensor depth, or any triangulated points."""
-        candidates, min_inliers = BY_POINTS["database depth" if point_kind == "database depth" else "triangulated"]
+        candidates, min_inliers = BY_POINTS[row_names.DEPTH_POINTS if point_kind == row_names.DEPTH_POINTS else "triangulated"]
         return dataclasses.replace(self, candidates=candidates if self.candidates is None else self.candidates,
                                    min_inliers=min_inliers if self.min_inliers is None else self.min_inliers)
 

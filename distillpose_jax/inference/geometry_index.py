@@ -18,6 +18,7 @@ from typing import Sequence
 import numpy as np
 from tqdm import tqdm
 
+from distillpose_jax import row_names
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Intrinsics, checked_color, load_depth
 from distillpose_jax.data.viewing import subject_distance
 from distillpose_jax.errors import LocalizeError
@@ -81,8 +82,7 @@ class GeometryIndex:
         kinds = {int(s) for s in np.unique(self.sources)} - {NONE}
         if not self.valid.any() or not kinds:
             return "none"
-        return {frozenset({DEPTH}): "database depth", frozenset({TRIANGULATED}): "triangulated points"}.get(
-            frozenset(kinds), "depth and triangulated points")
+        return row_names.points(depth=DEPTH in kinds, triangulated=TRIANGULATED in kinds)
 
     def report(self) -> str:
         """One line: frames, keypoints, points per frame and where from; says plainly when there are too few."""

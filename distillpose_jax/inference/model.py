@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from distillpose_jax import checkpoint
+from distillpose_jax import checkpoint, row_names
 from distillpose_jax.workdir import read_run
 from distillpose_jax.data.images import resize_for_network
 from distillpose_jax.errors import LocalizeError  # noqa: F401 (inference.LocalizeError)
@@ -121,7 +121,7 @@ def load_model(workdir: str | Path, layer: int | None = None) -> LoadedModel:
     if info["stage"] == "pretrain":
         model = checkpoint.layerwise_model(cfg)
         kind, layer = "layerwise", layer or 1
-        name = f"L{layer} (PL)"
+        name = row_names.pretrained(layer)
     else:
         model = checkpoint.distilled_model(cfg)
         kind = "distilled"
