@@ -101,13 +101,15 @@ def main(argv=None) -> None:
     default = geometric.PnPSettings()
     ap.add_argument("--candidates", type=int, default=default.candidates, help="default by the points (BY_POINTS)")
     ap.add_argument("--one-pass", action="store_true")
+    ap.add_argument("--second-candidates", type=int, default=default.second_candidates,
+                    help="the second pass's frames nearest the first pose (default by the points, BY_POINTS)")
     ap.add_argument("--min-inliers", type=int, default=default.min_inliers, help="default by the points (BY_POINTS)")
     ap.add_argument("--query-features", type=int, default=default.query_features)
     ap.add_argument("--min-angle", type=int, default=default.min_angle_deg, help="0: every point at once")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args(argv)
     settings = geometric.PnPSettings("bow", args.candidates, not args.one_pass, args.min_inliers, args.query_features,
-                                     args.min_angle).check()
+                                     args.min_angle, args.second_candidates).check()
     results = []
     for name in [args.scene] if args.scene else list_scenes(args.data):
         r = evaluate_scene(load_scene(args.data, name), args.retrieval, settings)

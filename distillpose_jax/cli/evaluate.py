@@ -47,13 +47,15 @@ def main(argv=None) -> None:
     default = PnPSettings()
     ap.add_argument("--pnp-retrieval", choices=["bow", "descriptor"], default=default.retrieval,
                     help=f"the PnP row's retrieval: the database's bag of words, or the model's nearest (default {default.retrieval})")
-    by_points = ", ".join(f"{k} with {kind}" for kind, (k, _) in BY_POINTS.items())
+    def by_points(name: str) -> str:
+        return "default by the database's points: " + ", ".join(f"{v[name]} with {kind}" for kind, v in BY_POINTS.items())
     ap.add_argument("--pnp-candidates", type=int, default=default.candidates, metavar="K",
-                    help=f"database frames matched at once (default by the database's points: {by_points})")
+                    help=f"database frames matched at once ({by_points('candidates')})")
     ap.add_argument("--pnp-one-pass", action="store_true", help="no second pass against the frames nearest the first pose")
+    ap.add_argument("--pnp-second-candidates", type=int, default=default.second_candidates, metavar="K",
+                    help=f"the frames nearest the first pose the second pass matches ({by_points('second_candidates')})")
     ap.add_argument("--pnp-min-inliers", type=int, default=default.min_inliers, metavar="N",
-                    help="under N inliers the head's pose is kept (default by the database's points: "
-                         + ", ".join(f"{n} with {kind}" for kind, (_, n) in BY_POINTS.items()) + ")")
+                    help=f"under N inliers the head's pose is kept ({by_points('min_inliers')})")
     ap.add_argument("--pnp-query-features", type=int, default=default.query_features, metavar="N",
                     help=f"the query's ORB keypoints (default {default.query_features}; 1000 is faster and less accurate)")
     ap.add_argument("--pnp-min-angle", type=int, default=default.min_angle_deg, metavar="DEG",
@@ -85,7 +87,7 @@ def main(argv=None) -> None:
     if args.top_k is not None and args.top_k < 1:
         raise LocalizeError(f"--top-k must be >= 1, got {args.top_k}")
     pnp = PnPSettings(args.pnp_retrieval, args.pnp_candidates, not args.pnp_one_pass, args.pnp_min_inliers,
-                      args.pnp_query_features, args.pnp_min_angle).check()
+                      args.pnp_query_features, args.pnp_min_angle, args.pnp_second_candidates).check()
     extras = [kw for kw, v in (({"head_step": args.head_step}, args.head_step), ({"gate": args.gate}, args.gate),
                                ({"top_k": args.top_k}, args.top_k),
                                ({"refine": args.refine} | ({"refine_settings": pnp} if pnp != default else {}), args.refine))

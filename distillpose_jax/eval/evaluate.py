@@ -55,6 +55,7 @@ def variant_name(name: str, head_step: float = 1.0, gate: float | None = None, t
         notes = [f"{pnp.retrieval} retrieval" if pnp.retrieval != default.retrieval else "",
                  f"{pnp.candidates} candidates" if pnp.candidates != default.candidates else "",
                  "one pass" if pnp.second_pass != default.second_pass else "",
+                 f"{pnp.second_candidates} nearest again" if pnp.second_candidates != default.second_candidates else "",
                  f"{pnp.min_inliers} inliers" if pnp.min_inliers != default.min_inliers else "",
                  f"{pnp.query_features} query keypoints" if pnp.query_features != default.query_features else "",
                  f"{pnp.min_angle_deg} deg first" if pnp.min_angle_deg != default.min_angle_deg else ""]

@@ -8,7 +8,7 @@ triangulated points"). The paper regresses the relative pose with its head; here
 2. a query's ``candidates`` best frames by the bag of words are matched with it (Lowe's ratio test) and every
    match with a point enters one RANSAC PnP (``cv2.solvePnPRansac``, AP3P minimal sets, Levenberg-Marquardt on the
    inliers);
-3. with that pose, the ``candidates`` database frames nearest to it by pose (the ground-truth neighbour score
+3. with that pose, the ``second_candidates`` database frames nearest to it by pose (the ground-truth neighbour score
    t / 0.1 m + r / 10 deg) are matched and solved again (the pose graph widens retrieval to the frames that see
    what the query sees), and the second pose is kept where it has the inliers;
 4. under ``min_inliers`` inliers the pose stays the head's: the variant falls back to the paper's answer where
@@ -48,12 +48,16 @@ from distillpose_jax.inference.geometry_index import (  # noqa: F401 (the databa
 REPROJECTION_PX = 8.0  # RANSAC threshold at 640 px wide, scaled with the query's width
 ITERATIONS = 1000
 ASPECT_TOLERANCE = 0.01  # a query's width / height against its camera's
-# (candidates, min_inliers) by the database's points. Triangulated frames hold about half the points, and less
+# The settings left None, by the database's points. Triangulated frames hold about half the points, and less
 # certain ones (a median 806 a frame on fold a against 1,496 with depth): more frames at once and a lower bar. Chosen on
-# fold a without depth at --gap 30 (within 10 cm / 10 deg): (3, 30) 61 %, (4, 20) 68 %, (5, 20) 69 %, (6, 20)
-# 71 %, (5, 30) 65 %; without the gap 84 % for (3, 30) and (5, 20); the fewest candidates within 2 points of the
-# best, as each costs about 4 ms a query (docs/results.md, "Without depth").
-BY_POINTS = {row_names.DEPTH_POINTS: (3, 30), "triangulated": (5, 20)}
+# fold a without depth at --gap 30 (within 10 cm / 10 deg): (candidates, min_inliers) (3, 30) 61 %, (4, 20) 68 %,
+# (5, 20) 69 %, (6, 20) 71 %, (5, 30) 65 %; without the gap 84 % for (3, 30) and (5, 20); the fewest candidates
+# within 2 points of the best, as each costs about 4 ms a query. The second pass's frames as many as the first's:
+# 10 won on fold a without depth (72 / 89 % at the gap / plain against 69 / 84 for 5; 8: 67 / 90, 15: 62 / 90) and
+# did not hold on b, c, d (74 / 94 / 83 % at the gap against 81 / 87 / 84; b without the gap 81 against 86 %), so
+# it stays an option (docs/results.md, "Without depth").
+BY_POINTS = {row_names.DEPTH_POINTS: {"candidates": 3, "min_inliers": 30, "second_candidates": 3},
+             "triangulated": {"candidates": 5, "min_inliers": 20, "second_candidates": 5}}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,9 +65,10 @@ class PnPSettings:
     """The geometric path's settings, in one place (each chosen on fold a, docs/results.md).
 
     ``retrieval``: ``"bow"`` (the database's bag of words) or ``"descriptor"`` (the model's nearest neighbours, the
-    row before the bag of words); ``candidates``: frames matched at once; ``second_pass``: match again the frames
-    nearest the first pose; ``min_inliers``: under this the head's pose is kept; ``candidates`` and
-    ``min_inliers`` left None follow the database's points (``BY_POINTS``, ``for_points``); ``query_features``:
+    row before the bag of words); ``candidates``: frames matched at once; ``second_pass``: match again the
+    ``second_candidates`` frames nearest the first pose; ``min_inliers``: under this the head's pose is kept;
+    ``candidates``, ``min_inliers`` and ``second_candidates`` left None follow the database's points
+    (``BY_POINTS``, ``for_points``); ``query_features``:
     the query's ORB keypoints (the database keeps 2,000 a frame): on fold a 1,000 took 18 / 16 ms a query against
     24 / 23 ms for 2,000, at 89 / 97 % within 10 cm / 10 deg against 95 / 97 % (with and without the gap);
     ``min_angle_deg``: each solve first uses only the points whose rays meet at least this wide (triangulated
@@ -76,11 +81,12 @@ class PnPSettings:
     min_inliers: int | None = None
     query_features: int = features.N_FEATURES
     min_angle_deg: int = 12
+    second_candidates: int | None = None
 
     def check(self) -> "PnPSettings":
         if self.retrieval not in ("bow", "descriptor"):
             raise LocalizeError(f"PnP retrieval must be 'bow' or 'descriptor', got {self.retrieval!r}")
-        for name in ("candidates", "min_inliers", "query_features"):
+        for name in ("candidates", "min_inliers", "query_features", "second_candidates"):
             v = getattr(self, name)
             if v is None and name != "query_features":
                 continue
@@ -92,11 +98,10 @@ class PnPSettings:
         return self
 
     def for_points(self, point_kind: str) -> "PnPSettings":
-        """These settings with ``candidates`` and ``min_inliers`` left None set for a database whose points are
-        ``point_kind`` (``GeometryIndex.point_kind``): sensor depth, or any triangulated points."""
-        candidates, min_inliers = BY_POINTS[row_names.DEPTH_POINTS if point_kind == row_names.DEPTH_POINTS else "triangulated"]
-        return dataclasses.replace(self, candidates=candidates if self.candidates is None else self.candidates,
-                                   min_inliers=min_inliers if self.min_inliers is None else self.min_inliers)
+        """These settings with those left None set for a database whose points are ``point_kind``
+        (``GeometryIndex.point_kind``): sensor depth, or any triangulated points."""
+        chosen = BY_POINTS[row_names.DEPTH_POINTS if point_kind == row_names.DEPTH_POINTS else "triangulated"]
+        return dataclasses.replace(self, **{k: v for k, v in chosen.items() if getattr(self, k) is None})
 
 
 def quaternion_of_rotation_vector(rvec: np.ndarray) -> np.ndarray:
@@ -226,7 +231,7 @@ def refine(images, t: np.ndarray, q: np.ndarray, index: GeometryIndex, db_t: np.
                                          settings.min_angle_deg, settings.min_inliers)
         best = solve(first)
         if settings.second_pass and best[0] >= settings.min_inliers:
-            near = nearest_by_pose(best[1], best[2], db_t, db_q, k)
+            near = nearest_by_pose(best[1], best[2], db_t, db_q, min(settings.second_candidates, len(index)))
             if set(near.tolist()) != set(first.tolist()):
                 again = solve(near)
                 if again[0] >= settings.min_inliers:

@@ -124,13 +124,39 @@ def test_refine_retrieves_by_bag_of_words_and_keeps_the_head_below_min_inliers(m
         geometric.refine([image], head_t, head_q, index, db_t, db_q, settings=PnPSettings(retrieval="descriptor"))
 
 
+def test_the_second_pass_matches_the_second_candidates_frames_nearest_the_first_pose(monkeypatch):
+    """The first pose's nearest frames, as many as ``second_candidates`` (the database's by its points where
+    None, at most the database's frames), are solved again."""
+    rng = np.random.default_rng(5)
+    t, q, world, uv, desc = correspondences(rng)
+    others = [correspondences(rng)[2:] for _ in range(5)]
+    index = index_of(np.concatenate([o[0] for o in others] + [world]), np.concatenate([o[2] for o in others] + [desc]),
+                     offsets=np.arange(0, 1201, 200))
+    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (uv, desc))
+    asked = []
+    nearest = geometric.nearest_by_pose
+    monkeypatch.setattr(geometric, "nearest_by_pose", lambda *a: asked.append(a[-1]) or nearest(*a))
+    db_t, db_q = rng.normal(size=(6, 3)), np.tile([1.0, 0, 0, 0], (6, 1))
+    head = np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0, 0]], np.float32)
+    image = np.zeros((480, 640, 3), np.uint8)
+    for settings, k in ((PnPSettings(candidates=1), 3), (PnPSettings(candidates=1, second_candidates=4), 4),
+                        (PnPSettings(candidates=1, second_candidates=9), 6)):
+        asked.clear()
+        t1, _, n1 = geometric.refine([image], *head, index, db_t, db_q, settings=settings)
+        assert asked == [k] and n1[0] >= 30
+        np.testing.assert_allclose(t1[0], t, atol=1e-3)
+
+
 def test_candidates_and_min_inliers_follow_the_database_points(monkeypatch):
     """Left None, the settings are BY_POINTS' for the index's points: 25 exact correspondences are too few for a
     database with depth (30) and enough for triangulated points (20); explicit values are kept."""
-    assert PnPSettings().for_points("database depth") == PnPSettings(candidates=3, min_inliers=30)
+    assert PnPSettings().for_points("database depth") == PnPSettings(candidates=3, min_inliers=30, second_candidates=3)
     for kind in ("triangulated points", "depth and triangulated points"):
-        assert PnPSettings().for_points(kind) == PnPSettings(candidates=5, min_inliers=20)
-    assert PnPSettings(candidates=2, min_inliers=7).for_points("triangulated points") == PnPSettings(candidates=2, min_inliers=7)
+        assert PnPSettings().for_points(kind) == PnPSettings(candidates=5, min_inliers=20, second_candidates=5)
+    mine = PnPSettings(candidates=2, min_inliers=7, second_candidates=4)
+    assert mine.for_points("triangulated points") == mine
+    with pytest.raises(LocalizeError, match=r"PnP second_candidates must be an integer >= 1, got 0"):
+        PnPSettings(second_candidates=0).check()
     rng = np.random.default_rng(21)
     t, q, world, uv, desc = correspondences(rng, 25)
     monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (uv, desc))
