@@ -23,6 +23,7 @@ from distillpose_jax.auxiliary import AUX_NAMES
 from distillpose_jax.data.mining import CamNetConfig, NNNetPairConfig
 from distillpose_jax.data.synthetic import SyntheticConfig
 from distillpose_jax.errors import ConfigError, check_range
+from distillpose_jax.localize_options import CONFIG_NAMES, LocalizeOptions
 
 OPTIMIZERS = ("adam", "sgd")
 PACKAGE_CONFIGS = Path(__file__).resolve().parent / "configs"
@@ -272,13 +273,8 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"run.ensemble needs run.pretrain_seeds >= 2 (its members), got {r.pretrain_seeds}")
     if cfg.data.image_size < 32:
         raise ConfigError(f"data.image_size must be >= 32 (the encoder downsamples by 4 before stage 1), got {cfg.data.image_size}")
-    loc = cfg.localize
-    if not (math.isfinite(loc.head_step) and 0.0 <= loc.head_step <= 1.0):
-        raise ConfigError(f"localize.head_step must be in [0, 1], got {loc.head_step}")
-    if not (math.isfinite(loc.gate) and 0.0 <= loc.gate <= 1.0):
-        raise ConfigError(f"localize.gate must be in [0, 1], got {loc.gate}")
-    if loc.top_k < 1:
-        raise ConfigError(f"localize.top_k must be >= 1, got {loc.top_k}")
+    loc = cfg.localize  # the extra rows' values, each checked as localize checks it
+    LocalizeOptions(head_step=loc.head_step, gate=loc.gate, top_k=loc.top_k).check(CONFIG_NAMES, ConfigError)
     if loc.refine not in ("", "pnp"):
         raise ConfigError(f"localize.refine must be '' or 'pnp', got {loc.refine!r}")
     return cfg

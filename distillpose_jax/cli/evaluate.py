@@ -10,7 +10,7 @@ from distillpose_jax.cli.common import check_output_file, command, scenes_for
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.config import ConfigError
-from distillpose_jax.inference import LocalizeError
+from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
 from distillpose_jax.inference.geometric import BY_POINTS, PnPSettings
 from distillpose_jax.study import evaluation_rows, evaluation_sources
 
@@ -81,11 +81,8 @@ def main(argv=None) -> None:
         raise ConfigError("nothing to evaluate: give --finetune WORKDIR ..., --pretrain WORKDIR and/or --ensemble WORKDIR ...")
     root, scenes, cfg = scenes_for(first, args.data, args.scenes)
 
-    for name, value in (("--head-step", args.head_step), ("--gate", args.gate)):
-        if value is not None and not 0.0 <= value <= 1.0:
-            raise LocalizeError(f"{name} must be in [0, 1], got {value}")
-    if args.top_k is not None and args.top_k < 1:
-        raise LocalizeError(f"--top-k must be >= 1, got {args.top_k}")
+    LocalizeOptions(head_step=1.0 if args.head_step is None else args.head_step, gate=args.gate,  # each extra row's
+                    top_k=1 if args.top_k is None else args.top_k).check(FLAG_NAMES)
     pnp = PnPSettings(args.pnp_retrieval, args.pnp_candidates, not args.pnp_one_pass, args.pnp_min_inliers,
                       args.pnp_query_features, args.pnp_min_angle, args.pnp_second_candidates).check()
     extras = [kw for kw, v in (({"head_step": args.head_step}, args.head_step), ({"gate": args.gate}, args.gate),

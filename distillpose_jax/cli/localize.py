@@ -20,6 +20,7 @@ from distillpose_jax import atomic
 from distillpose_jax.cli.common import check_output_file, command
 from distillpose_jax.data.sevenscenes import DatasetError, image_intrinsics, load_color, read_intrinsics_file
 from distillpose_jax.inference.confidence import calibration_note
+from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
 from distillpose_jax.inference import (
     Database,
     Localizer,
@@ -58,15 +59,7 @@ def main(argv=None) -> None:
     ap.add_argument("images", nargs="+")
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
-    if not 0.0 <= args.head_step <= 1.0:
-        raise LocalizeError(f"--head-step must be in [0, 1], got {args.head_step}")
-    if args.gate is not None and not 0.0 <= args.gate <= 1.0:
-        raise LocalizeError(f"--gate must be in [0, 1], got {args.gate}")
-    if args.top_k < 1:
-        raise LocalizeError(f"--top-k must be >= 1, got {args.top_k}")
-    if args.method == "nnnet" and (args.head_step != 1.0 or args.gate is not None or args.top_k != 1 or args.refine):
-        raise LocalizeError("--head-step, --gate, --top-k and --refine are variants of --method distillpose, not of "
-                            "NN-Net's filtering")
+    LocalizeOptions(args.method, args.head_step, args.gate, args.top_k, args.refine).check(FLAG_NAMES)
     if len(args.workdir) != len(args.db):
         raise LocalizeError(f"{len(args.workdir)} --workdir but {len(args.db)} --db: give one database per workdir, in the same order")
     if args.intrinsics and not args.refine:

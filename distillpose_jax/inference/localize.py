@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from distillpose_jax import geometry
+from distillpose_jax.localize_options import LocalizeOptions
 from distillpose_jax.inference import confidence, geometric
 from distillpose_jax.inference.database import Database, Pose, device_arrays
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
@@ -91,8 +92,8 @@ class Localizer:
                  gate: float | None = None, top_k: int = 1, refine: str | None = None, refine_images=None,
                  refine_intrinsics=None, refine_settings: geometric.PnPSettings | None = None) -> Pose:
         model, db = self.model, self.db
-        if refine not in (None, "pnp"):
-            raise LocalizeError(f"refine must be None or 'pnp', got {refine!r}")
+        opts = LocalizeOptions(method, head_step, gate, top_k, refine).check()
+        head_step, gate, top_k = opts.head_step, opts.gate, opts.top_k
         if refine and db.geometry is None:
             raise LocalizeError("refine='pnp' needs a database with geometry (bin/build-db --geometry, or "
                                 "build_database(..., geometry=scene))")
@@ -100,21 +101,12 @@ class Localizer:
         single = np.asarray(query).ndim == 3
         imgs = preprocess(query, model.image_size)
         embed = self.encoder(backend)
-        head_step = float(head_step)
-        if not 0.0 <= head_step <= 1.0:
-            raise LocalizeError(f"head_step must be in [0, 1], got {head_step}")
-        if gate is not None and not 0.0 <= float(gate) <= 1.0:
-            raise LocalizeError(f"gate must be in [0, 1] (a confidence), got {gate}")
-        if isinstance(top_k, bool) or not isinstance(top_k, (int, np.integer)) or top_k < 1:
-            raise LocalizeError(f"top_k must be an integer >= 1, got {top_k!r}")
         if method == "nnnet":
-            if head_step != 1.0 or gate is not None or top_k != 1 or refine:
-                raise LocalizeError("head_step, gate, top_k and refine are variants of method 'distillpose', not of NN-Net's filtering")
             out = localize_nnnet(imgs, db, model, self.arrays, embed=embed)
-        elif method == "distillpose":
+        else:  # distillpose
             n_cand = min(pnp.for_points(db.geometry.point_kind).candidates, len(db)) if refine and pnp.retrieval == "descriptor" else 1
-            fn = _localize_fn(model.model, model.layer, model.frame, embed is None, head_step,
-                              None if gate is None else float(gate), min(int(top_k), len(db)), n_cand)
+            fn = _localize_fn(model.model, model.layer, model.frame, embed is None, head_step, gate, min(top_k, len(db)),
+                              n_cand)
             x = imgs if embed is None else np.asarray(embed(imgs), np.float32)
             t, q, idx, dist, conf, cand = (np.asarray(a) for a in fn(model.variables, x, *self.arrays))
             inliers = None
@@ -125,8 +117,6 @@ class Localizer:
                     raise LocalizeError(f"refine_images has {len(full)} images for {len(t)} queries")
                 t, q, inliers = geometric.refine(full, t, q, db.geometry, db.t, db.q, cand, refine_intrinsics, pnp)
             out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx], conf, inliers)
-        else:
-            raise LocalizeError(f"method must be 'distillpose' or 'nnnet', got {method!r}")
         bad = ~(np.all(np.isfinite(out.t), -1) & np.all(np.isfinite(out.q), -1))
         if np.any(bad):
             raise LocalizeError(f"{int(np.sum(bad))} of {len(out.t)} poses are not finite (query {int(np.argmax(bad))}): "

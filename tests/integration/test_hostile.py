@@ -112,8 +112,8 @@ def test_localize_keeps_good_images_and_refuses_colliding_pose_files(finetuned, 
     assert [("error" in o) for o in out] == [False, True, False] and out[0]["image"] == good[0]
     assert 0.0 <= out[0]["confidence"] <= 1.0 and "confidence" in r.stdout
     for flag, value, message in (("--head-step", "2", "--head-step must be in [0, 1], got 2.0"),
-                                 ("--gate", "-1", "--gate must be in [0, 1], got -1.0"),
-                                 ("--top-k", "0", "--top-k must be >= 1, got 0")):
+                                 ("--gate", "-1", "--gate must be in [0, 1] (a confidence), got -1.0"),
+                                 ("--top-k", "0", "--top-k must be an integer >= 1, got 0")):
         r = cli(["localize", "--workdir", str(finetuned), "--db", "db.npz", flag, value, good[0]], tmp_path)
         one_error_line(r, message)
     r = cli(["localize", "--workdir", str(finetuned), "--db", "db.npz", "--head-step", "0", "--json", "zero.json", good[0]], tmp_path)

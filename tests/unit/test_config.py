@@ -43,9 +43,9 @@ def test_overrides_and_validation():
     assert apply_overrides(cfg, ["aux.name=PA", "aux.homoscedastic=yes"]).aux.homoscedastic is True
     with pytest.raises(ConfigError, match=r"localize.head_step must be in \[0, 1\], got 1.5"):
         apply_overrides(cfg, ["localize.head_step=1.5"])
-    with pytest.raises(ConfigError, match=r"localize.gate must be in \[0, 1\], got nan"):
+    with pytest.raises(ConfigError, match=r"localize.gate must be in \[0, 1\] \(a confidence\), got nan"):
         apply_overrides(cfg, ["localize.gate=nan"])
-    with pytest.raises(ConfigError, match=r"localize.top_k must be >= 1, got 0"):
+    with pytest.raises(ConfigError, match=r"localize.top_k must be an integer >= 1, got 0"):
         apply_overrides(cfg, ["localize.top_k=0"])
     real = load_config("real")  # a short run of the real recipe: refused in one line, not an optax traceback
     with pytest.raises(ConfigError) as e:

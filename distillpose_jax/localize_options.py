@@ -1,0 +1,63 @@
+"""How a query is localized beyond the paper's default: the method and the extra variants, checked in one place.
+
+``localize``, ``Localizer``, ``bin/localize``, ``bin/evaluate`` and the config's ``localize`` group all take these
+(the config holds the values of its extra rows). Each checks them with ``LocalizeOptions.check``, naming the
+values as its user wrote them (``head_step``, ``--head-step``, ``localize.head_step``). The PnP path's own
+settings are ``inference.geometric.PnPSettings``. No package imports but the errors, so the config can check too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+
+from distillpose_jax.errors import LocalizeError
+
+FIELDS = ("method", "head_step", "gate", "top_k", "refine")
+API_NAMES = {k: k for k in FIELDS}
+FLAG_NAMES = {k: "--" + k.replace("_", "-") for k in FIELDS}
+CONFIG_NAMES = {k: f"localize.{k}" for k in FIELDS}
+METHODS = ("distillpose", "nnnet")
+REFINES = (None, "pnp")
+
+
+@dataclasses.dataclass(frozen=True)
+class LocalizeOptions:
+    """``method``: 'distillpose' (the paper's: one neighbour, its head) or 'nnnet' (NN-Net's 5 neighbours and
+    pose filtering); the extra variants of 'distillpose', not the paper's method: ``head_step`` in [0, 1] applies
+    that fraction of the head's relative pose, ``gate`` in [0, 1] keeps the neighbour's pose where the confidence
+    is below it, ``top_k`` >= 1 averages the poses the head gives from the k nearest frames, ``refine='pnp'``
+    localizes by PnP on the database's 3-D points."""
+
+    method: str = "distillpose"
+    head_step: float = 1.0
+    gate: float | None = None
+    top_k: int = 1
+    refine: str | None = None
+
+    def check(self, names: dict[str, str] = API_NAMES, error: type[Exception] = LocalizeError) -> "LocalizeOptions":
+        """These options, or ``error`` naming the first bad value by ``names``; ``head_step`` and ``gate`` as floats."""
+        if self.method not in METHODS:
+            raise error(f"{names['method']} must be 'distillpose' or 'nnnet', got {self.method!r}")
+        if self.refine not in REFINES:
+            raise error(f"{names['refine']} must be None or 'pnp', got {self.refine!r}")
+        for name in ("head_step", "gate"):
+            v = getattr(self, name)
+            if name == "gate" and v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (math.isfinite(v) and 0.0 <= v <= 1.0):
+                raise error(f"{names[name]} must be in [0, 1]{' (a confidence)' if name == 'gate' else ''}, got {v}")
+        v = self.top_k
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+            raise error(f"{names['top_k']} must be an integer >= 1, got {v!r}")
+        if self.method == "nnnet" and self.variants():
+            raise error(f"{names['head_step']}, {names['gate']}, {names['top_k']} and {names['refine']} are variants of "
+                        f"{names['method']} 'distillpose', not of NN-Net's filtering")
+        return dataclasses.replace(self, head_step=float(self.head_step), top_k=int(self.top_k),
+                                   gate=None if self.gate is None else float(self.gate))
+
+    def variants(self) -> list[str]:
+        """The extra variants these options ask for (none: the paper's method)."""
+        return [name for name, on in (("head_step", self.head_step != 1.0), ("gate", self.gate is not None),
+                                      ("top_k", self.top_k != 1), ("refine", bool(self.refine))) if on]
