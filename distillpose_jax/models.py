@@ -254,6 +254,13 @@ class DistilledModel(nn.Module):
         return out
 
 
+def init_variables(model: nn.Module, key: jax.Array, image_size: int) -> dict:
+    """Fresh variables of a ``LayerwiseModel`` or ``DistilledModel``: both take a (database, query) pair of
+    uint8 images, here one pair of zeros at the model's input size."""
+    x = jnp.zeros((1, image_size, image_size, 3), jnp.uint8)
+    return model.init(key, x, x)
+
+
 def distill_variables(layerwise_variables: dict, distilled_init: dict) -> dict:
     """Distilled variables from layerwise ones: keep the stem, stage 1 (L1) and P1, drop the rest.
 

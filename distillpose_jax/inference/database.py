@@ -19,8 +19,7 @@ from distillpose_jax.data.images import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Scene
 from distillpose_jax.inference.confidence import DEFAULT_WINDOW, calibrated_entries, calibration_distances, sequence_groups
 from distillpose_jax.inference.geometry_index import GeometryIndex, build_geometry, file_arrays
-from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
-from distillpose_jax.inference.onnx import onnx_file_encoder
+from distillpose_jax.inference.model import LoadedModel, LocalizeError, encoder_for, preprocess
 
 DB_FORMAT = "distillpose-db-v1"
 # Range checks on load: a stage-1 descriptor is a mean of BatchNorm'd ReLU activations (units to hundreds), and a
@@ -206,11 +205,7 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
     n_dev = mesh.devices.size
     batch_size = max(n_dev, batch_size // n_dev * n_dev)
     sharding = parallel.batch_sharded(mesh)
-    embed = lambda x: np.asarray(model.embed_many(jax.device_put(x, sharding)))  # noqa: E731
-    if encoder == "onnx":
-        embed = model.embed_onnx
-    elif encoder != "jax":
-        embed = onnx_file_encoder(encoder, model.fingerprint)
+    embed = encoder_for(model, encoder, "encoder") or (lambda x: np.asarray(model.embed_many(jax.device_put(x, sharding))))
     out = []
     for start in tqdm(range(0, len(items), batch_size), desc=f"building database{' ' + scene if scene else ''}",
                       unit="batch", disable=not progress, file=sys.stderr):

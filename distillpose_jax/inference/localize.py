@@ -15,7 +15,6 @@ seeds make large and largely independent errors, so the mean is more reliable th
 from __future__ import annotations
 
 import functools
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -25,9 +24,8 @@ from distillpose_jax import geometry
 from distillpose_jax.localize_options import LocalizeOptions
 from distillpose_jax.inference import confidence, geometric
 from distillpose_jax.inference.database import Database, Pose, device_arrays
-from distillpose_jax.inference.model import LoadedModel, LocalizeError, preprocess
+from distillpose_jax.inference.model import LoadedModel, LocalizeError, encoder_for, preprocess
 from distillpose_jax.inference.nnnet import localize_nnnet
-from distillpose_jax.inference.onnx import onnx_file_encoder
 from distillpose_jax.inference.search import nearest_neighbours
 
 
@@ -77,15 +75,12 @@ class Localizer:
         self._file_encoders: dict[str, object] = {}
 
     def encoder(self, backend: str):
-        """images -> query descriptors for ``backend`` (None for 'jax': the jitted function encodes)."""
-        if backend == "jax":
-            return None
-        if backend == "onnx":
-            return self.model.embed_onnx
-        if not isinstance(backend, (str, Path)) or not str(backend).endswith(".onnx"):
-            raise LocalizeError(f"backend must be 'jax', 'onnx' or the path of an exported encoder (.onnx), got {backend!r}")
-        if str(backend) not in self._file_encoders:  # one ONNX Runtime session per file, checked against the model
-            self._file_encoders[str(backend)] = onnx_file_encoder(backend, self.model.fingerprint)
+        """images -> query descriptors for ``backend`` (``model.encoder_for``; None for 'jax': the jitted
+        function encodes); one ONNX Runtime session per exported file for the life of this Localizer."""
+        if backend in ("jax", "onnx"):
+            return encoder_for(self.model, backend)
+        if str(backend) not in self._file_encoders:
+            self._file_encoders[str(backend)] = encoder_for(self.model, backend)
         return self._file_encoders[str(backend)]
 
     def __call__(self, query, method: str = "distillpose", backend: str = "jax", head_step: float = 1.0,

@@ -22,8 +22,8 @@ from distillpose_jax import checkpoint, row_names
 from distillpose_jax.workdir import read_run
 from distillpose_jax.data.images import resize_for_network
 from distillpose_jax.errors import LocalizeError  # noqa: F401 (inference.LocalizeError)
-from distillpose_jax.inference.onnx import cached_encoder_file, ort_session
-from distillpose_jax.models import DistilledModel, LayerwiseModel
+from distillpose_jax.inference.onnx import cached_encoder_file, onnx_file_encoder, ort_session
+from distillpose_jax.models import DistilledModel, LayerwiseModel, init_variables
 
 
 @dataclasses.dataclass
@@ -136,9 +136,21 @@ def load_model(workdir: str | Path, layer: int | None = None) -> LoadedModel:
 def random_model(kind: str, image_size: int, seed: int = 0) -> LoadedModel:
     """A ``LoadedModel`` with random weights ('distilled' at layer 1, 'layerwise' at layer 4): benchmarks, tests."""
     model = DistilledModel() if kind == "distilled" else LayerwiseModel()
-    x = jnp.zeros((1, image_size, image_size, 3), jnp.uint8)
-    v = model.init(jax.random.key(seed), x, x)
+    v = init_variables(model, jax.random.key(seed), image_size)
     return LoadedModel(model, v, image_size, "world", 1 if kind == "distilled" else 4, kind, kind)
+
+
+def encoder_for(model: LoadedModel, choice, name: str = "backend"):
+    """images -> descriptors by ``choice``: None for 'jax' (the caller's jitted function encodes), the model's
+    ONNX Runtime encoder for 'onnx', or the encoder ``bin/export`` wrote at a path (``encoder.int8.onnx``),
+    refused if exported from another model. ``name``: the argument, as the caller's user wrote it."""
+    if choice == "jax":
+        return None
+    if choice == "onnx":
+        return model.embed_onnx
+    if not isinstance(choice, (str, Path)) or not str(choice).endswith(".onnx"):
+        raise LocalizeError(f"{name} must be 'jax', 'onnx' or the path of an exported encoder (.onnx), got {choice!r}")
+    return onnx_file_encoder(choice, model.fingerprint)
 
 
 def preprocess(images, size: int) -> np.ndarray:

@@ -33,7 +33,7 @@ from distillpose_jax.data.pipeline import (
 )
 from distillpose_jax.data.resolve import holdout_view, load_scenes
 from distillpose_jax.data.sevenscenes import data_fingerprint
-from distillpose_jax.models import distill_variables
+from distillpose_jax.models import distill_variables, init_variables
 from distillpose_jax.train import steps
 from distillpose_jax.train.trainer import Trainer
 
@@ -164,14 +164,12 @@ def _pretrain(cfg: Config, workdir: Path, progress: bool, stop_after: int | None
     val = PairSource.from_pairs(store, val_pairs, scenes, cfg.data.frame, False, cfg.run.seed)
     model = layerwise_model(cfg, cfg.pretrain.precision)
     tx = steps.make_optimizer(cfg.pretrain)
-    s = cfg.data.image_size
     encoder_init = None
     if cfg.model.init:
         encoder_init = load_imagenet_encoder(cfg.model.init.partition("=")[2], num_stages=4)
 
     def init_state(key):
-        x = jnp.zeros((1, s, s, 3), jnp.uint8)
-        v = model.init(key, x, x)
+        v = init_variables(model, key, cfg.data.image_size)
         if encoder_init is not None:
             v = replace_encoder(v, encoder_init)
         return steps.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, tx=tx,
@@ -195,10 +193,7 @@ def distill(from_dir: str | Path, cfg: Config, seed: int = 0) -> dict:
         _, pre_cfg = read_run(from_dir)
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, head_hidden=pre_cfg.model.head_hidden))
     pre = {"params": raw["params"]["model"], "batch_stats": raw["batch_stats"]}
-    model = distilled_model(cfg)
-    x = jnp.zeros((1, cfg.data.image_size, cfg.data.image_size, 3), jnp.uint8)
-    init = model.init(jax.random.key(seed), x, x)
-    return distill_variables(pre, init)
+    return distill_variables(pre, init_variables(distilled_model(cfg), jax.random.key(seed), cfg.data.image_size))
 
 
 def run_finetune(cfg: Config, workdir: str | Path, from_dir: str | Path | None = None, progress: bool = True,
@@ -226,11 +221,8 @@ def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress:
         start_vars = distill(from_dir, cfg, cfg.run.seed)
 
     def init_state(key):
-        if start_vars is None:  # resuming: only the shapes matter, the checkpoint supplies the values
-            x = jnp.zeros((1, cfg.data.image_size, cfg.data.image_size, 3), jnp.uint8)
-            v = model.init(key, x, x)
-        else:
-            v = start_vars
+        # resuming: only the shapes matter, the checkpoint supplies the values
+        v = init_variables(model, key, cfg.data.image_size) if start_vars is None else start_vars
         params = {"model": v["params"]}
         if has_lv:
             params["log_vars"] = {"pose": jnp.asarray(cfg.loss.init_log_var_pose, jnp.float32),

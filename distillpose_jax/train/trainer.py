@@ -153,12 +153,8 @@ class Trainer:
         self._say(f"step {step}/{total}  val median: {summary}  elapsed {elapsed:.0f} s  ETA {eta:.0f} s")
         return val
 
-    def run(self, stop_after: int | None = None) -> dict:
-        """Train to ``opt_cfg.steps`` (or until ``opt_cfg.time_budget_s``), resuming from the latest checkpoint.
-
-        ``stop_after`` ends this call after that many steps with a checkpoint, as an interruption would.
-        """
-        mgr = checkpoint_manager(self.workdir, self.cfg.run.keep_checkpoints)
+    def _restore(self, mgr):
+        """The latest intact checkpoint's state and step (later, damaged ones deleted), or a fresh state."""
         latest, state, _ = restore_intact(mgr, self.workdir, self.abstract_state,
                                           warn=lambda m: print(m, file=sys.stderr, flush=True))
         if latest is not None:
@@ -169,20 +165,53 @@ class Trainer:
             raise WorkdirError(f"{self.workdir}: every checkpoint is damaged; move the workdir away to start afresh")
         else:
             state = parallel.replicate(self._init(self.init_key), self.state_sharding)
-        step = int(parallel.host_get(state.step))
-        total = self.opt_cfg.steps
+        return state, int(parallel.host_get(state.step))
+
+    def _announce(self, step: int, total: int) -> None:
         spe = self.sampler.steps_per_epoch
         self._say(f"device: {parallel.describe_devices(list(self.mesh.devices.flat))}; precision {self.opt_cfg.precision}")
         self._say(f"{total} steps planned (batch {self.opt_cfg.batch_size}, {len(self.source)} {self.items}, "
                   f"{spe} steps per pass = {total / spe:.1f} passes)" + (f"; {total - step} to go" if step else "")
                   + (f"; time budget {self.opt_cfg.time_budget_s:.0f} s" if self.opt_cfg.time_budget_s else ""))
+
+    def _window(self, acc, step: int, epoch: int, since: tuple[float, int], mgr, tb, bar) -> tuple[float, int]:
+        """Log the metrics summed since the last log (``since``: its time and step), failing fast where one is
+        not finite; returns the new ``since``."""
+        host = parallel.host_get(acc)
+        count = float(host.pop("count"))
+        means = {k: float(v) / count for k, v in host.items()}
+        if not all(math.isfinite(v) for v in means.values()):
+            raise TrainingDivergedError(f"non-finite loss or gradient by step {step}: {means}; "
+                                        f"the last good checkpoint (step {mgr.latest_step()}) is intact")
+        now = time.perf_counter()
+        rate = (step - since[1]) * self.opt_cfg.batch_size / max(now - since[0], 1e-9)
+        self._log({"step": step, "epoch": epoch + 1, f"{self.items}_per_s": rate, **means}, tb)
+        bar.set_postfix(loss=f"{means['loss']:.4f}", **{f"{self.items}/s": f"{rate:.1f}"})
+        return now, step
+
+    def _stop_reason(self, ran: int, stop_after: int | None, start_t: float) -> str | None:
+        if stop_after is not None and ran >= stop_after:
+            return "stop_after"
+        if self.opt_cfg.time_budget_s and time.perf_counter() - start_t > self.opt_cfg.time_budget_s:
+            return "time_budget"
+        return None
+
+    def run(self, stop_after: int | None = None) -> dict:
+        """Train to ``opt_cfg.steps`` (or until ``opt_cfg.time_budget_s``), resuming from the latest checkpoint.
+
+        ``stop_after`` ends this call after that many steps with a checkpoint, as an interruption would.
+        """
+        mgr = checkpoint_manager(self.workdir, self.cfg.run.keep_checkpoints)
+        state, step = self._restore(mgr)
+        total = self.opt_cfg.steps
+        self._announce(step, total)
         # A finished run started again trains nothing and logs nothing: no second validation line in
         # metrics.jsonl and no empty TensorBoard events file for the same step.
         finished = step >= total
         tb = SummaryWriter(str(self.workdir / "tb")) if self.primary and not finished else None
-        acc, last_log_t, last_log_step = None, time.perf_counter(), step
+        acc, since = None, (time.perf_counter(), step)
         start_t, start_step = time.perf_counter(), step
-        ran, val, stopped, warm_t = 0, None, None, time.perf_counter()
+        ran, val, stopped, timer = 0, None, None, _StepTimer(self._say)
         eval_every = self.cfg.run.eval_every or max(total // 8, 1)
         interactive = sys.stderr.isatty()  # into a file: a bar line every 30 s, not every step
         bar = tqdm(total=total, initial=step, desc=self.info["stage"], unit="step", disable=not self.progress,
@@ -198,37 +227,16 @@ class Trainer:
                 bar.update(1)
                 if stop_requested():  # a SIGTERM whose KeyboardInterrupt was swallowed (distillpose_jax.interrupt)
                     raise KeyboardInterrupt
-                if ran in (2, 12):  # the first step compiles: time steps 3-12 for the first ETA worth printing
-                    jax.block_until_ready(state)
-                    if ran == 2:
-                        warm_t = time.perf_counter()
-                    else:
-                        per = (time.perf_counter() - warm_t) / 10
-                        self._say(f"{per:.3f} s/step (steps 3-12): ETA {per * (total - step):.0f} s for the "
-                                  f"remaining {total - step} steps, plus validation")
+                timer.after(ran, state, total - step)
                 at_log = step % self.cfg.run.log_every == 0 or step == total
                 at_ckpt = step % self.cfg.run.checkpoint_every == 0 or step == total
                 if at_log or at_ckpt:
-                    host = parallel.host_get(acc)
-                    count = float(host.pop("count"))
-                    means = {k: float(v) / count for k, v in host.items()}
-                    if not all(math.isfinite(v) for v in means.values()):
-                        raise TrainingDivergedError(
-                            f"non-finite loss or gradient by step {step}: {means}; "
-                            f"the last good checkpoint (step {mgr.latest_step()}) is intact")
-                    now = time.perf_counter()
-                    rate = (step - last_log_step) * self.opt_cfg.batch_size / max(now - last_log_t, 1e-9)
-                    last_log_t, last_log_step, acc = now, step, None
-                    self._log({"step": step, "epoch": epoch + 1, f"{self.items}_per_s": rate, **means}, tb)
-                    bar.set_postfix(loss=f"{means['loss']:.4f}", **{f"{self.items}/s": f"{rate:.1f}"})
+                    since, acc = self._window(acc, step, epoch, since, mgr, tb, bar), None
                     if at_ckpt:
                         self._save(mgr, state, step, {})
                 if step % eval_every == 0 and step < total:
                     val = self._report_val(state, step, total, start_t, start_step, tb)
-                if stop_after is not None and ran >= stop_after:
-                    stopped = "stop_after"
-                elif self.opt_cfg.time_budget_s and time.perf_counter() - start_t > self.opt_cfg.time_budget_s:
-                    stopped = "time_budget"
+                stopped = self._stop_reason(ran, stop_after, start_t)
                 if stopped:
                     self._save_new(mgr, state, step, {"interrupted": True})
                     break
@@ -247,3 +255,21 @@ class Trainer:
             if tb:
                 tb.close()
         return {"state": state, "step": step, "val": val, "interrupted": False, "stopped": stopped}
+
+
+class _StepTimer:
+    """The first ETA worth printing: the first step compiles, so steps 3-12 are timed."""
+
+    def __init__(self, say):
+        self.say, self.warm_t = say, time.perf_counter()
+
+    def after(self, ran: int, state, remaining: int) -> None:
+        if ran not in (2, 12):
+            return
+        jax.block_until_ready(state)
+        if ran == 2:
+            self.warm_t = time.perf_counter()
+        else:
+            per = (time.perf_counter() - self.warm_t) / 10
+            self.say(f"{per:.3f} s/step (steps 3-12): ETA {per * remaining:.0f} s for the remaining {remaining} "
+                     "steps, plus validation")

@@ -185,7 +185,7 @@ def test_sigterm_checkpoints_and_a_second_run_is_locked_out(tiny_cfg, pretrained
         _, err = p.communicate(timeout=300)
     finally:
         p.kill()
-    assert p.returncode == 130 and "interrupted" in err
+    assert p.returncode == 130 and "interrupted" in err, err[-3000:]
     steps = [int(d.name) for d in (tmp_path / "wd" / "checkpoints").iterdir() if d.name.isdigit()]
     assert steps and max(steps) > 0  # the interrupted step was checkpointed although checkpoint_every is huge
 
