@@ -47,7 +47,8 @@ class LocalizeOptions:
             if name == "gate" and v is None:
                 continue
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (math.isfinite(v) and 0.0 <= v <= 1.0):
-                raise error(f"{names[name]} must be in [0, 1]{' (a confidence)' if name == 'gate' else ''}, got {v}")
+                shown = v if isinstance(v, numbers.Real) else repr(v)  # '0.5', a string, is not a number
+                raise error(f"{names[name]} must be in [0, 1]{' (a confidence)' if name == 'gate' else ''}, got {shown}")
         v = self.top_k
         if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
             raise error(f"{names['top_k']} must be an integer >= 1, got {v!r}")

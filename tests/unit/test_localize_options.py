@@ -23,7 +23,7 @@ def test_good_options_come_back_as_plain_numbers():
     ("refine", "icp", "{refine} must be None or 'pnp', got 'icp'"),
     ("head_step", 1.5, "{head_step} must be in [0, 1], got 1.5"),
     ("head_step", math.nan, "{head_step} must be in [0, 1], got nan"),
-    ("head_step", "0.5", "{head_step} must be in [0, 1], got 0.5"),
+    ("head_step", "0.5", "{head_step} must be in [0, 1], got '0.5'"),
     ("gate", -0.1, "{gate} must be in [0, 1] (a confidence), got -0.1"),
     ("gate", True, "{gate} must be in [0, 1] (a confidence), got True"),
     ("top_k", 0, "{top_k} must be an integer >= 1, got 0"),
