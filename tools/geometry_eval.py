@@ -93,6 +93,14 @@ def fmt(s: dict, units: str) -> str:
             f"{100 * s['within_10cm_10deg']:.0f} / {100 * s['within_25cm_10deg']:.0f} %")
 
 
+def scale_note(r: dict, units: str) -> str:
+    """The camera-to-subject distance and PnP's median error as a share of it, or why there is none."""
+    if r["subject_distance"] is None:
+        return "camera-to-subject distance unknown (no two optical axes meet)"
+    return (f"camera-to-subject {r['subject_distance']:.3f} {units}, PnP's median error "
+            f"{100 * r['pnp_t_median_over_subject_distance']:.1f} % of it")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="a dataset root in the 7-Scenes layout")
@@ -119,8 +127,7 @@ def main(argv=None) -> None:
               f"{fmt(r['truth_nearest'], u)}; usable frame in bow top 1/3/10 "
               f"{'/'.join(f'{100 * v:.0f}' for v in r['usable_frame_recall']['bow'].values())} %, thumbnail "
               f"{'/'.join(f'{100 * v:.0f}' for v in r['usable_frame_recall']['thumbnail'].values())} %; "
-              f"{r['query_ms']:.1f} ms a query, build {r['build_ms_per_frame']:.0f} ms a frame; camera-to-subject "
-              f"{r['subject_distance']:.3f} {u}, PnP's median error {100 * (r['pnp_t_median_over_subject_distance'] or 0):.1f} % of it")
+              f"{r['query_ms']:.1f} ms a query, build {r['build_ms_per_frame']:.0f} ms a frame; {scale_note(r, u)}")
         results.append(r)
     if args.json:
         atomic.write_json(args.json, results, indent=1)

@@ -1,0 +1,37 @@
+"""The research tools whose figures docs/results.md reports (``tools/geometry_eval.py``, ``tools/in_sample_gap.py``):
+each runs on real or tiny data and writes what its docstring says."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tools import geometry_eval, in_sample_gap
+
+
+def test_geometry_eval_on_the_real_sample(sample_root, tmp_path, capsys):
+    out = tmp_path / "g.json"
+    geometry_eval.main(["--data", str(sample_root), "--json", str(out)])
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    # 14 database frames all looking one way: no camera-to-subject distance, said so rather than a crash
+    assert "redkitchen (database depth, bow retrieval): PnP " in line and "distance unknown" in line
+    (r,) = json.loads(out.read_text())
+    assert (r["database_frames"], r["queries"], r["points"]) == (14, 6, "database depth")
+    assert r["settings"]["candidates"] == 3 and r["settings"]["retrieval"] == "bow"
+    assert r["pnp"]["t_median"] < r["thumbnail"]["t_median"]  # geometry beats its own fallback on real frames
+    assert 0 < r["pnp_used"] <= 1 and set(r["usable_frame_recall"]) == {"bow", "thumbnail"}
+    geometry_eval.main(["--data", str(sample_root), "--retrieval", "truth", "--one-pass", "--json", str(out)])
+    (t,) = json.loads(out.read_text())
+    assert t["retrieval"] == "truth" and t["settings"]["retrieval"] == "descriptor" and not t["settings"]["second_pass"]
+
+
+@pytest.mark.slow
+def test_in_sample_gap_on_a_tiny_run(finetuned, tmp_path, capsys):
+    out = tmp_path / "gap.json"
+    in_sample_gap.main(["--workdir", str(finetuned), "--window", "2", "--json", str(out)])
+    doc = json.loads(out.read_text())
+    assert doc and all(set(r) == {"training frames", "unseen queries"} for r in doc.values())
+    for r in doc.values():
+        for v in r.values():
+            assert np.all(np.isfinite(v["neighbour"] + v["head"])) and v["t_ratio"] == v["head"][0] / v["neighbour"][0]
+    assert "training frames: neighbour" in capsys.readouterr().out
