@@ -38,6 +38,10 @@ class DataConfig:
     frame: str = "world"  # relative translation frame: "world" (paper) or "camera"
     nnnet_pairs: str = ""  # an existing NN-Net list to train on; "" = generate from the data
     quadruplets: str = ""  # an existing CamNet list; "" = generate
+    # Further datasets (7-Scenes layout) whose scenes join training only: their training frames add NN-Net pairs
+    # and CamNet quadruplets beside the target scenes' (a head that must answer in several scenes cannot learn one
+    # scene's poses), never validation, evaluation or a database. Their scenes are named "extraK-NAME".
+    extra_roots: tuple[str, ...] = ()
     # The last fraction of every training sequence is held out of training (pairs, quadruplets) and is the
     # validation queries, so validation (and seed selection) never sees test frames; 0 = validate on test frames.
     holdout_fraction: float = 0.0
@@ -222,6 +226,9 @@ def validate(cfg: Config) -> Config:
     check_range("augment", cfg.augment, floats={"blur_prob": (0, 1), "color_jitter": (0, 1)})
     if cfg.data.frame not in ("world", "camera"):
         raise ConfigError(f"data.frame must be 'world' or 'camera', got {cfg.data.frame!r}")
+    for extra in cfg.data.extra_roots:
+        if not extra or (cfg.data.root and extra.rstrip("/") == cfg.data.root.rstrip("/")):
+            raise ConfigError(f"data.extra_roots names dataset folders other than data.root, got {extra!r}")
     for name in ("pretrain", "finetune"):
         o = getattr(cfg, name)
         if o.optimizer not in OPTIMIZERS:

@@ -97,6 +97,10 @@ def check_workdir(workdir: Path, info: dict) -> None:
             raise WorkdirError(f"{workdir} was trained on {was.get('root')} (data fingerprint {was['fingerprint']}); "
                                f"{now.get('root')} has fingerprint {now['fingerprint']} (other frames or poses); "
                                "resume on the same data or use another --workdir")
+        if was.get("fingerprint") and was.get("extra") != now.get("extra"):
+            raise WorkdirError(f"{workdir} was trained beside the extra scenes {was.get('extra')}; this command has "
+                               f"{now.get('extra')} (data.extra_roots or their frames changed); resume on the same data "
+                               "or use another --workdir")
     if not parallel.is_primary():  # the other processes check the same files, and process 0 writes them
         return
     workdir.mkdir(parents=True, exist_ok=True)

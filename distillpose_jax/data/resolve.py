@@ -8,6 +8,7 @@ from pathlib import Path
 
 from distillpose_jax.data.defaults import ensure_synthetic
 from distillpose_jax.data.sevenscenes import Scene, load_dataset
+from distillpose_jax.errors import DatasetError
 
 
 def resolve_data_root(data_cfg, verbose: bool = True) -> Path:
@@ -20,6 +21,24 @@ def resolve_data_root(data_cfg, verbose: bool = True) -> Path:
 def load_scenes(data_cfg, verbose: bool = True) -> tuple[Path, dict[str, Scene]]:
     root = resolve_data_root(data_cfg, verbose)
     return root, load_dataset(root, data_cfg.scenes or None)
+
+
+EXTRA_PREFIX = "extra"
+
+
+def load_extra_scenes(data_cfg, target: dict[str, Scene]) -> dict[str, Scene]:
+    """The scenes of ``data.extra_roots`` as training sees them: named ``extraK-NAME`` (K the root's place in the
+    list), their training frames only (``test`` empty: nothing of theirs validates or is evaluated)."""
+    out: dict[str, Scene] = {}
+    for k, root in enumerate(data_cfg.extra_roots):
+        if not Path(root).is_dir():
+            raise DatasetError(f"{root}: data.extra_roots names a dataset folder, and this is not one")
+        for name, sc in load_dataset(Path(root)).items():
+            key = f"{EXTRA_PREFIX}{k}-{name}"
+            if key in target:
+                raise DatasetError(f"{root}: its scene {name!r} would be named {key!r}, as a scene of data.root is")
+            out[key] = dataclasses.replace(sc, name=key, train=[dataclasses.replace(f, scene=key) for f in sc.train], test=[])
+    return out
 
 
 def holdout_view(scenes: dict[str, Scene], fraction: float) -> dict[str, Scene]:

@@ -31,7 +31,7 @@ from distillpose_jax.data.pipeline import (
     PairSource,
     QuadSource,
 )
-from distillpose_jax.data.resolve import holdout_view, load_scenes
+from distillpose_jax.data.resolve import holdout_view, load_extra_scenes, load_scenes
 from distillpose_jax.data.sevenscenes import data_fingerprint
 from distillpose_jax.models import distill_variables, init_variables
 from distillpose_jax.train import steps
@@ -43,8 +43,11 @@ def _source(cfg: Config, info: dict, kind: str) -> dict:
     """What a derived list in a workdir is made from: the data (fingerprint), the split view, and the config
     group its miner reads. Recorded beside the list (``NAME.source.json``) and compared by every reader."""
     group = {"nnnet": to_dict(cfg.nnnet), "val": to_dict(cfg.nnnet), "camnet": to_dict(cfg.camnet)}[kind]
-    return {"kind": kind, "data": info["data"]["fingerprint"], "scenes": list(cfg.data.scenes),
-            "holdout_fraction": cfg.data.holdout_fraction, kind if kind != "val" else "nnnet": group}
+    source = {"kind": kind, "data": info["data"]["fingerprint"], "scenes": list(cfg.data.scenes),
+              "holdout_fraction": cfg.data.holdout_fraction, kind if kind != "val" else "nnnet": group}
+    if "extra" in info["data"]:
+        source["extra"] = info["data"]["extra"]
+    return source
 
 
 def _source_path(path: Path) -> Path:
@@ -88,7 +91,8 @@ def _val_pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool, r
         if _derived_is_current(d / "val_pairs.txt", source, progress and parallel.is_primary() and d == workdir):
             return pairs.read_nnnet_pairs(d / "val_pairs.txt")
     val_cfg = dataclasses.replace(cfg.nnnet, pairs_per_frame=1, seed=cfg.nnnet.seed + 1)
-    val = mining.make_nnnet_pairs(scenes, val_cfg, progress, query_split="test")
+    with_queries = {k: sc for k, sc in scenes.items() if sc.test}  # not data.extra_roots' scenes: they have none
+    val = mining.make_nnnet_pairs(with_queries, val_cfg, progress, query_split="test")
     _write_derived(workdir / "val_pairs.txt", source, lambda: pairs.write_nnnet_pairs(workdir / "val_pairs.txt", val))
     return val
 
@@ -141,10 +145,16 @@ def _training_data(cfg: Config, workdir: Path, info: dict, progress: bool):
     and the scenes as training sees them (``holdout_view``: without the held-out frames, which validate)."""
     root, all_scenes = load_scenes(cfg.data, verbose=progress)
     info["data"] = {"root": str(root), "fingerprint": data_fingerprint(all_scenes)}
+    extra = load_extra_scenes(cfg.data, all_scenes)
+    if extra:  # recorded apart: the target's fingerprint is what evaluation and databases compare
+        info["data"]["extra"] = {"roots": list(cfg.data.extra_roots), "fingerprint": data_fingerprint(extra)}
+        if progress:
+            note(f"training also on {len(extra)} scenes of data.extra_roots ({sum(len(s.train) for s in extra.values())} "
+                 f"frames beside {sum(len(s.train) for s in all_scenes.values())})")
     check_workdir(workdir, info)
     parallel.barrier("workdir checked")  # run.json is written (by process 0) before any process trains
-    store = ImageStore(all_scenes, cfg.data.image_size, progress=progress)
-    return store, holdout_view(all_scenes, cfg.data.holdout_fraction)
+    store = ImageStore({**all_scenes, **extra}, cfg.data.image_size, progress=progress)
+    return store, {**holdout_view(all_scenes, cfg.data.holdout_fraction), **extra}
 
 
 def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_after: int | None = None) -> dict:

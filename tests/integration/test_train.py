@@ -163,3 +163,33 @@ def test_a_depth_free_scene_fine_tunes(pretrained, tiny_cfg, tiny_synthetic, tmp
     assert quads
     err = capsys.readouterr().err  # the depth assumed is derived from the poses and said so
     assert "no depth, pose-based overlaps with an assumed depth of " in err and "(where the cameras' optical axes meet" in err
+
+
+def test_extra_scenes_join_training_only_and_a_changed_set_is_not_resumed(tiny_cfg, tiny_synthetic, tmp_path):
+    from distillpose_jax.data import pairs
+    from distillpose_jax.errors import DatasetError
+
+    extra_root = tmp_path / "extra"
+    shutil.copytree(tiny_synthetic, extra_root)
+    cfg = apply_overrides(tiny_cfg, [f"data.extra_roots={extra_root}", "pretrain.steps=2", "run.checkpoint_every=2"])
+    wd = tmp_path / "pre"
+    run_pretrain(cfg, wd, progress=False)
+    extra = json.loads((wd / "run.json").read_text())["data"]["extra"]
+    assert extra["roots"] == [str(extra_root)] and len(extra["fingerprint"]) == 16
+    train = pairs.read_nnnet_pairs(wd / "nnnet_pairs.txt")
+    val = pairs.read_nnnet_pairs(wd / "val_pairs.txt")
+    assert {s for s in train.scenes if s.startswith("extra0-")} == {"extra0-synth00", "extra0-synth01"}
+    assert {s for s in train.scenes if not s.startswith("extra")}  # the target's own pairs stay
+    assert val.scenes and not [s for s in val.scenes if s.startswith("extra")]  # never validated on
+    with pytest.raises(workdirs.WorkdirError, match=r"different config \(data.extra_roots: \["):
+        run_pretrain(apply_overrides(cfg, ["data.extra_roots=", "pretrain.steps=4"]), wd, progress=False)
+    pose = sorted(extra_root.rglob("frame-*.pose.txt"))[0]
+    m = np.loadtxt(pose)
+    m[0, 3] += 0.5
+    np.savetxt(pose, m)  # the same roots, other poses: not the data it was trained beside
+    with pytest.raises(workdirs.WorkdirError, match="was trained beside the extra scenes"):
+        run_pretrain(apply_overrides(cfg, ["pretrain.steps=4"]), wd, progress=False)
+    with pytest.raises(DatasetError, match=r"^/nonexistent: data.extra_roots names a dataset folder, and this is not one$"):
+        run_pretrain(apply_overrides(cfg, ["data.extra_roots=/nonexistent"]), tmp_path / "other", progress=False)
+    with pytest.raises(ConfigError, match="data.extra_roots names dataset folders other than data.root"):
+        apply_overrides(cfg, [f"data.root={tiny_synthetic}", f"data.extra_roots={tiny_synthetic}"])
