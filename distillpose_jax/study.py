@@ -20,15 +20,15 @@ from distillpose_jax.errors import note
 from distillpose_jax.checkpoint import checkpoint_id
 from distillpose_jax.workdir import default_workdir, run_name, variant
 from distillpose_jax.config import AuxConfig, Config, ConfigError
-from distillpose_jax.data.camnet import camnet_report, mine_camnet_quadruplets
-from distillpose_jax.data.mining import MIN_TRAIN_FRAMES, make_nnnet_pairs
+from distillpose_jax.data.camnet import camnet_report
+from distillpose_jax.data.mining import MIN_TRAIN_FRAMES
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.data.resolve import holdout_view, load_scenes
 from distillpose_jax.data.sevenscenes import data_fingerprint
 from distillpose_jax.eval.evaluate import evaluate_ensemble, evaluate_model, evaluate_thumbnail, run_evaluation
 from distillpose_jax.eval.metrics import RowResult
 from distillpose_jax.inference import load_model
-from distillpose_jax.train import run_finetune, run_pretrain, select_pretrain
+from distillpose_jax.train import TrainingLists, mine_training_lists, run_finetune, run_pretrain, select_pretrain
 
 # The paper's fine-tuned rows: plain PL, then every auxiliary loss with and without H (ATL, FTL without).
 VARIANTS = [AuxConfig()] + [AuxConfig(a, h) for a in ("EA", "EF", "PA", "PF") for h in (False, True)] + \
@@ -52,23 +52,26 @@ def select_variants(spec: str | None) -> list[AuxConfig]:
 MIN_BATCH = 4  # the smallest batch a capture's few pairs or quadruplets are trained in
 
 
-def fit_to_data(root, scenes, cfg: Config, report: bool = False) -> Config:
-    """The study's config fitted to its data, before any training: mine the NN-Net pairs and CamNet quadruplets
-    once as the stages will (seconds; each stage mines them again into its workdir; every threshold the miners
-    adapt is printed there) and, where a capture has fewer than a batch, shrink that batch to what there is, with
-    a note; below ``MIN_BATCH`` refuse, naming what the capture lacks. ``report``: also print how many pairs and
-    quadruplets the (adapted) thresholds yield, scene by scene (``bin/reproduce --dry-run``)."""
+def fit_to_data(root, scenes, cfg: Config, report: bool = False) -> tuple[Config, TrainingLists]:
+    """The study's config fitted to its data, before any training, and the training lists: mine the NN-Net pairs
+    and CamNet quadruplets once (seconds; the stages are given them and write their copies into their workdirs;
+    every threshold the miners adapt is printed there) and, where a capture has fewer than a batch, shrink that
+    batch to what there is, with a note; below ``MIN_BATCH`` refuse, naming what the capture lacks. ``report``:
+    also print how many pairs and quadruplets the (adapted) thresholds yield, scene by scene (``bin/reproduce
+    --dry-run``)."""
     train_scenes = holdout_view(scenes, cfg.data.holdout_fraction)
+    lists = mine_training_lists(cfg, root, scenes)
     sizes = {}
-    if not cfg.data.nnnet_pairs:
-        pairs = make_nnnet_pairs(train_scenes, cfg.nnnet, progress=False)
+    if lists.nnnet is not None:
+        pairs = lists.nnnet[1]
         sizes["pretrain"] = (len(pairs), "NN-Net pairs")
         if report:
-            for name in train_scenes:
+            for name in dict.fromkeys([*train_scenes, *pairs.scenes]):
                 n = sum(s == name for s in pairs.scenes)
-                print(f"{name}: {n} NN-Net pairs from {len(train_scenes[name].train)} training frames", file=sys.stderr)
-    if not cfg.data.quadruplets:
-        quads, rep = mine_camnet_quadruplets(train_scenes, cfg.camnet, progress=False)
+                frames = len(train_scenes[name].train) if name in train_scenes else "extra"
+                print(f"{name}: {n} NN-Net pairs from {frames} training frames", file=sys.stderr)
+    if lists.camnet is not None:
+        quads, rep = lists.camnet[1:]
         sizes["finetune"] = (len(quads), "CamNet quadruplets")
         if report:
             for line in camnet_report(rep):
@@ -86,10 +89,10 @@ def fit_to_data(root, scenes, cfg: Config, report: bool = False) -> Config:
         print(f"note: {stage}.batch_size {batch} -> {n}: the capture has only {n} {what} "
               f"(--set {stage}.batch_size=N overrides)", file=sys.stderr)
         cfg = dataclasses.replace(cfg, **{stage: dataclasses.replace(getattr(cfg, stage), batch_size=n)})
-    return cfg
+    return cfg, lists
 
 
-def pretrain_stage(cfg: Config, out: Path, timed) -> tuple[Path, list[Path]]:
+def pretrain_stage(cfg: Config, out: Path, timed, lists: TrainingLists = TrainingLists()) -> tuple[Path, list[Path]]:
     """(the workdir the paper's rows fine-tune from, every pretraining workdir).
 
     ``out/pretrain``; with ``run.pretrain_seeds = n > 1``, ``out/pretrain-seed{s}`` for n seeds, and the paper's
@@ -98,13 +101,13 @@ def pretrain_stage(cfg: Config, out: Path, timed) -> tuple[Path, list[Path]]:
     """
     n = cfg.run.pretrain_seeds
     if n == 1:
-        timed("pretrain", lambda: run_pretrain(cfg, out / "pretrain"))
+        timed("pretrain", lambda: run_pretrain(cfg, out / "pretrain", lists=lists))
         return out / "pretrain", [out / "pretrain"]
     dirs = []
     for seed in range(cfg.run.seed, cfg.run.seed + n):
         scfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, seed=seed, pretrain_seeds=1, ensemble=False))
         dirs.append(out / f"pretrain-seed{seed}")
-        timed(f"pretrain seed {seed}", lambda scfg=scfg, wd=dirs[-1]: run_pretrain(scfg, wd))
+        timed(f"pretrain seed {seed}", lambda scfg=scfg, wd=dirs[-1]: run_pretrain(scfg, wd, lists=lists))
     if cfg.data.holdout_fraction == 0:  # an ensemble (validated): no selection on test frames
         print(f"ensemble of {n} pretraining seeds; the paper's rows fine-tune from {dirs[0].name}", file=sys.stderr)
         return dirs[0], dirs
@@ -187,7 +190,7 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
         return result
 
     root, scenes = timed("data", lambda: load_scenes(cfg.data))
-    cfg = timed("pairs and quadruplets for one batch each", lambda: fit_to_data(root, scenes, cfg, report=dry_run))
+    cfg, lists = timed("pairs and quadruplets for one batch each", lambda: fit_to_data(root, scenes, cfg, report=dry_run))
     n_seeds = cfg.run.pretrain_seeds
     seeds = f" x {n_seeds} seeds" if n_seeds > 1 else ""
     per_variant = n_seeds if cfg.run.ensemble else 1
@@ -198,18 +201,19 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
           "running", file=sys.stderr)
     if dry_run:
         return {"config": config_name, "data": str(root), "timings_s": timings, "dry_run": True, "markdown": ""}
-    pre, pre_dirs = pretrain_stage(cfg, out, timed)
+    pre, pre_dirs = pretrain_stage(cfg, out, timed, lists)
     ft_dirs, ensembles = [], {}
     for v in variants:
         vcfg = dataclasses.replace(cfg, aux=v)
         wd = default_workdir("finetune", vcfg, root=str(out))
-        timed(f"finetune {run_name(vcfg)}", lambda wd=wd, vcfg=vcfg: run_finetune(vcfg, wd, pre))
+        timed(f"finetune {run_name(vcfg)}", lambda wd=wd, vcfg=vcfg: run_finetune(vcfg, wd, pre, lists=lists))
         ft_dirs.append(wd)
         if cfg.run.ensemble:  # the paper's row is the first member, the other seeds' runs follow in seed order
             members = [wd]
             for d in (d for d in pre_dirs if d != pre):
                 members.append(Path(f"{wd}-{d.name}"))
-                timed(f"finetune {run_name(vcfg)} ({d.name})", lambda d=d, m=members[-1], vcfg=vcfg: run_finetune(vcfg, m, d))
+                timed(f"finetune {run_name(vcfg)} ({d.name})",
+                      lambda d=d, m=members[-1], vcfg=vcfg: run_finetune(vcfg, m, d, lists=lists))
             ensembles[run_name(vcfg)] = [str(m) for m in members]
     store = ImageStore(scenes, cfg.data.image_size, progress=False)  # the training's image cache, shared by every row
     # Extra rows, not the paper's method, for the design card's variant: half a head step, the confidence gate

@@ -4,9 +4,6 @@ frustum overlaps and rotations, the thresholds adapted to the scene where too fe
 
 from __future__ import annotations
 
-import copy
-import hashlib
-import os
 
 import numpy as np
 
@@ -77,29 +74,10 @@ def camnet_report(report: dict) -> list[str]:
     return lines
 
 
-def mining_inputs_key(scenes: dict[str, Scene], cfg) -> str:
-    """A hash of everything mining reads: ``cfg``, and per scene its camera and every training frame's name,
-    pose, camera and depth file (path, size and modification time, as the image cache keys its PNGs)."""
-    h = hashlib.sha1(repr(cfg).encode())
-    for name, scene in scenes.items():
-        h.update(f"{name}|{scene.intrinsics}|{scene.sparse_depth}".encode())
-        for f in scene.train:
-            stat = os.stat(f.depth_path) if f.depth_path and os.path.exists(f.depth_path) else None
-            h.update(f"{f.name}|{f.intrinsics}|{f.depth_path}|{stat and (stat.st_size, stat.st_mtime_ns)}".encode())
-            h.update(np.ascontiguousarray(f.pose, np.float64).tobytes())
-    return h.hexdigest()
-
-
-# The last quadruplet mining, by its inputs: bin/reproduce mines once to check that fine-tuning will have a batch,
-# and each of its fine-tuning stages would otherwise mine the same list again (seconds to a minute each).
-_last_quadruplets: list = []
-
-
 def mine_camnet_quadruplets(scenes: dict[str, Scene], cfg: CamNetConfig = CamNetConfig(), progress: bool = True):
     """CamNet quadruplets; returns (Quadruplets, report): report maps scene -> {'anchors': skipped anchors, 'total',
-    kind: anchors lacking it, the effective rotation thresholds and whether they were adapted}. The same inputs
-    as the last call (``mining_inputs_key``) give a copy of its result again, with the same notes on assumed
-    depth.
+    kind: anchors lacking it, the effective rotation thresholds and whether they were adapted}. Mined afresh at
+    every call: a study mines once and hands the list to its stages (``train.stages.TrainingLists``).
 
     Per anchor, ``cfg.candidates`` random training frames of the same scene are
     checked; one partner of each kind is drawn at random among the valid ones:
@@ -108,14 +86,7 @@ def mine_camnet_quadruplets(scenes: dict[str, Scene], cfg: CamNetConfig = CamNet
     hard: both overlaps in (hard_min_overlap, hard_max_overlap).
     Anchors lacking any kind are skipped and counted, never filled in.
     """
-    key = mining_inputs_key(scenes, cfg)
-    if _last_quadruplets and _last_quadruplets[0] == key:
-        for scene in scenes.values():
-            mining.say_assumed_depth(scene, cfg.assumed_depth_m)
-        return copy.deepcopy(_last_quadruplets[1])
-    result = _mine_quadruplets(scenes, cfg, progress)
-    _last_quadruplets[:] = [key, copy.deepcopy(result)]
-    return result
+    return _mine_quadruplets(scenes, cfg, progress)
 
 
 def _mine_quadruplets(scenes: dict[str, Scene], cfg: CamNetConfig, progress: bool):

@@ -39,6 +39,22 @@ from distillpose_jax.train.trainer import Trainer
 
 # ------------------------------------------------------------------ data preparation
 
+@dataclasses.dataclass(frozen=True)
+class TrainingLists:
+    """Training lists mined once for several stages of one study (``mine_training_lists``), each with its source
+    record: a stage uses a list only where the record equals its own (the same data and settings), else it
+    mines its own; either way it writes its copy into its workdir. Passed in memory, not read back from the
+    files: the files round the labels and overlaps to 6 decimals."""
+
+    nnnet: tuple[dict, pairs.PairList] | None = None
+    camnet: tuple[dict, pairs.Quadruplets, dict] | None = None  # (source, quadruplets, the miner's report)
+
+    def get(self, kind: str, source: dict):
+        """The list of ``kind`` ("nnnet" or "camnet") as (list, ...) where it was mined from ``source``, else None."""
+        item = getattr(self, kind)
+        return item[1:] if item is not None and item[0] == source else None
+
+
 def _source(cfg: Config, info: dict, kind: str) -> dict:
     """What a derived list in a workdir is made from: the data (fingerprint), the split view, and the config
     group its miner reads. Recorded beside the list (``NAME.source.json``) and compared by every reader."""
@@ -97,9 +113,11 @@ def _val_pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool, r
     return val
 
 
-def workdir_pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool) -> tuple[pairs.PairList, pairs.PairList]:
+def workdir_pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool,
+                  lists: TrainingLists = TrainingLists()) -> tuple[pairs.PairList, pairs.PairList]:
     """A pretraining workdir's NN-Net training pairs (the config's list; else the workdir's own when its recorded
-    source is current; else mined and written with their source) and its validation pairs."""
+    source is current; else those of ``lists`` mined from the same source, or mined here; written with their
+    source) and its validation pairs."""
     train_file = workdir / "nnnet_pairs.txt"
     source = _source(cfg, info, "nnnet")
     if cfg.data.nnnet_pairs:
@@ -108,12 +126,13 @@ def workdir_pairs(cfg: Config, workdir: Path, scenes, info: dict, progress: bool
     elif _derived_is_current(train_file, source, parallel.is_primary()):
         train = pairs.read_nnnet_pairs(train_file)
     else:
-        train = mining.make_nnnet_pairs(scenes, cfg.nnnet, progress)
+        given = lists.get("nnnet", source)
+        train = given[0] if given else mining.make_nnnet_pairs(scenes, cfg.nnnet, progress)
         _write_derived(train_file, source, lambda: pairs.write_nnnet_pairs(train_file, train))
     return train, _val_pairs(cfg, workdir, scenes, info, progress)
 
 
-def _quadruplets(cfg: Config, workdir: Path, scenes, info: dict, progress: bool) -> pairs.Quadruplets:
+def _quadruplets(cfg: Config, workdir: Path, scenes, info: dict, progress: bool, lists: TrainingLists) -> pairs.Quadruplets:
     path = workdir / "camnet_quadruplets.txt"
     source = _source(cfg, info, "camnet")
     if cfg.data.quadruplets:
@@ -122,7 +141,7 @@ def _quadruplets(cfg: Config, workdir: Path, scenes, info: dict, progress: bool)
         return quads
     if _derived_is_current(path, source, parallel.is_primary()):
         return pairs.read_quadruplets(path)
-    quads, report = camnet.mine_camnet_quadruplets(scenes, cfg.camnet, progress)
+    quads, report = lists.get("camnet", source) or camnet.mine_camnet_quadruplets(scenes, cfg.camnet, progress)
     if progress:
         for line in camnet.camnet_report(report):
             note(line)
@@ -140,35 +159,56 @@ def _info(stage: str, cfg: Config, **extra) -> dict:
     return {"stage": stage, "config": to_dict(cfg), **extra}
 
 
-def _training_data(cfg: Config, workdir: Path, info: dict, progress: bool):
-    """Load the data, record it in ``info`` and check the workdir against it; the image cache of every frame
-    and the scenes as training sees them (``holdout_view``: without the held-out frames, which validate)."""
-    root, all_scenes = load_scenes(cfg.data, verbose=progress)
-    info["data"] = {"root": str(root), "fingerprint": data_fingerprint(all_scenes)}
+def _training_scenes(cfg: Config, progress: bool, loaded: tuple | None = None) -> tuple[dict, dict, dict]:
+    """(the data record of ``run.json``, every scene read (the target's and data.extra_roots'), the scenes as
+    training sees them: ``holdout_view`` of the target's (without the held-out frames, which validate) and the
+    extra scenes' training frames). ``loaded``: the target's (root, scenes) read already."""
+    root, all_scenes = loaded or load_scenes(cfg.data, verbose=progress)
+    record = {"root": str(root), "fingerprint": data_fingerprint(all_scenes)}
     extra = load_extra_scenes(cfg.data, all_scenes)
     if extra:  # recorded apart: the target's fingerprint is what evaluation and databases compare
-        info["data"]["extra"] = {"roots": list(cfg.data.extra_roots), "fingerprint": data_fingerprint(extra)}
+        record["extra"] = {"roots": list(cfg.data.extra_roots), "fingerprint": data_fingerprint(extra)}
         if progress:
             note(f"training also on {len(extra)} scenes of data.extra_roots ({sum(len(s.train) for s in extra.values())} "
                  f"frames beside {sum(len(s.train) for s in all_scenes.values())})")
+    return record, {**all_scenes, **extra}, {**holdout_view(all_scenes, cfg.data.holdout_fraction), **extra}
+
+
+def _training_data(cfg: Config, workdir: Path, info: dict, progress: bool):
+    """Load the data, record it in ``info`` and check the workdir against it; the image cache of every frame
+    and the scenes as training sees them (``_training_scenes``)."""
+    info["data"], every, scenes = _training_scenes(cfg, progress)
     check_workdir(workdir, info)
     parallel.barrier("workdir checked")  # run.json is written (by process 0) before any process trains
-    store = ImageStore({**all_scenes, **extra}, cfg.data.image_size, progress=progress)
-    return store, {**holdout_view(all_scenes, cfg.data.holdout_fraction), **extra}
+    return ImageStore(every, cfg.data.image_size, progress=progress), scenes
 
 
-def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_after: int | None = None) -> dict:
-    """Layerwise pretraining (stages 1-4, heads P1..P4, L_PL summed over the heads) on NN-Net pairs.
+def mine_training_lists(cfg: Config, root, scenes: dict, progress: bool = False) -> TrainingLists:
+    """The NN-Net pairs and CamNet quadruplets the stages would mine from ``cfg``'s data, ``scenes`` read from
+    ``root`` (``data.root``'s; data.extra_roots' are read here). A list the config names in ``data.nnnet_pairs``
+    / ``data.quadruplets`` is not mined: None."""
+    record, _, scenes = _training_scenes(cfg, progress, (root, scenes))
+    info = {"data": record}
+    nnnet = None if cfg.data.nnnet_pairs else (_source(cfg, info, "nnnet"), mining.make_nnnet_pairs(scenes, cfg.nnnet, progress))
+    quads = None if cfg.data.quadruplets else (_source(cfg, info, "camnet"),
+                                               *camnet.mine_camnet_quadruplets(scenes, cfg.camnet, progress))
+    return TrainingLists(nnnet, quads)
+
+
+def run_pretrain(cfg: Config, workdir: str | Path, progress: bool = True, stop_after: int | None = None,
+                 lists: TrainingLists = TrainingLists()) -> dict:
+    """Layerwise pretraining (stages 1-4, heads P1..P4, L_PL summed over the heads) on NN-Net pairs (``lists``:
+    pairs mined already, used where mined from this run's data and settings).
 
     The workdir is locked before anything in it is checked or written (a second run on it fails at once)."""
     with WorkdirLock(workdir):
-        return _pretrain(cfg, Path(workdir), progress and parallel.is_primary(), stop_after)
+        return _pretrain(cfg, Path(workdir), progress and parallel.is_primary(), stop_after, lists)
 
 
-def _pretrain(cfg: Config, workdir: Path, progress: bool, stop_after: int | None) -> dict:
+def _pretrain(cfg: Config, workdir: Path, progress: bool, stop_after: int | None, lists: TrainingLists) -> dict:
     info = _info("pretrain", cfg)
     store, scenes = _training_data(cfg, workdir, info, progress)
-    train_pairs, val_pairs = workdir_pairs(cfg, workdir, scenes, info, progress)
+    train_pairs, val_pairs = workdir_pairs(cfg, workdir, scenes, info, progress, lists)
     aug = cfg.augment
     source = PairSource.from_pairs(store, train_pairs, scenes, cfg.data.frame, aug.swap, cfg.run.seed)
     val = PairSource.from_pairs(store, val_pairs, scenes, cfg.data.frame, False, cfg.run.seed)
@@ -207,18 +247,19 @@ def distill(from_dir: str | Path, cfg: Config, seed: int = 0) -> dict:
 
 
 def run_finetune(cfg: Config, workdir: str | Path, from_dir: str | Path | None = None, progress: bool = True,
-                 stop_after: int | None = None) -> dict:
-    """Distil ``from_dir`` (stage 1 + P1) and fine-tune it on CamNet quadruplets with ``cfg.aux``; the workdir
-    is locked first, as for pretraining."""
+                 stop_after: int | None = None, lists: TrainingLists = TrainingLists()) -> dict:
+    """Distil ``from_dir`` (stage 1 + P1) and fine-tune it on CamNet quadruplets with ``cfg.aux`` (``lists``:
+    quadruplets mined already, as for pretraining); the workdir is locked first, as for pretraining."""
     with WorkdirLock(workdir):
-        return _finetune(cfg, Path(workdir), from_dir, progress and parallel.is_primary(), stop_after)
+        return _finetune(cfg, Path(workdir), from_dir, progress and parallel.is_primary(), stop_after, lists)
 
 
-def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress: bool, stop_after: int | None) -> dict:
+def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress: bool, stop_after: int | None,
+              lists: TrainingLists) -> dict:
     from_dir = Path(from_dir) if from_dir else find_latest_pretrain(workdir.parent)
     info = _info("finetune", cfg, source=str(from_dir), name=run_name(cfg))
     store, scenes = _training_data(cfg, workdir, info, progress)
-    quads = _quadruplets(cfg, workdir, scenes, info, progress)
+    quads = _quadruplets(cfg, workdir, scenes, info, progress, lists)
     val_pairs = _val_pairs(cfg, workdir, scenes, info, progress, reuse_from=Path(from_dir))
     aug = cfg.augment
     source = QuadSource.from_quadruplets(store, quads, scenes, cfg.data.frame, aug.swap, cfg.run.seed)

@@ -444,44 +444,31 @@ def test_reference_grid_depth_keeps_every_sparse_point_and_resamples_dense():
     assert mining.reference_grid_depth(dense, 4, 3) is dense
 
 
-def test_quadruplet_mining_is_done_once_for_the_same_inputs(tiny_synthetic, tmp_path, monkeypatch, capsys):
-    """bin/reproduce's check and every fine-tuning stage mine the same list: the second call reuses the first's
-    result (a copy), says the same depth notes, and any change to what mining reads mines again."""
-    import os
-    import shutil
+def test_mined_lists_are_handed_to_the_stages_only_for_their_own_source(tiny_synthetic, tmp_path, monkeypatch):
+    """bin/reproduce mines the quadruplets once and hands them to every fine-tuning: a stage whose data and
+    settings are those they were mined from takes them (no second mining) and writes its copy with its source;
+    another setting mines its own."""
+    from distillpose_jax.config import apply_overrides, load_config
+    from distillpose_jax.data.sevenscenes import data_fingerprint
+    from distillpose_jax.train import stages
 
-    scenes = load_dataset(tiny_synthetic)
-    cfg = mining.CamNetConfig(candidates=12, easy_min_overlap=0.3, medium_min_overlap=0.15, medium_min_rotation_deg=15.0,
-                       hard_min_overlap=0.01, hard_max_overlap=0.3, stride=4)
+    cfg = load_config("tiny")
     calls = []
-    real = mining.candidate_stats
-    monkeypatch.setattr(mining, "candidate_stats", lambda *a, **k: calls.append(1) or real(*a, **k))
-    first, _ = camnet.mine_camnet_quadruplets(scenes, cfg, progress=False)
-    n = len(calls)
-    again, _ = camnet.mine_camnet_quadruplets(scenes, cfg, progress=False)
-    assert len(calls) == n and again.anchor == first.anchor and again is not first
-    again.anchor.clear()  # a caller's change does not reach the next caller
-    assert camnet.mine_camnet_quadruplets(scenes, cfg, progress=False)[0].anchor == first.anchor
-    camnet.mine_camnet_quadruplets(scenes, dataclasses.replace(cfg, seed=cfg.seed + 1), progress=False)
-    assert len(calls) > n  # another setting: mined again
-    # a depth file rewritten on disk: mined again
-    data_copy = tmp_path / "data"
-    shutil.copytree(tiny_synthetic, data_copy)
-    scenes = load_dataset(data_copy)
-    camnet.mine_camnet_quadruplets(scenes, cfg, progress=False)
-    n = len(calls)
-    depth = next(iter(scenes.values())).train[0].depth_path
-    stat = os.stat(depth)
-    os.utime(depth, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))  # as a rewrite would leave it
-    camnet.mine_camnet_quadruplets(scenes, cfg, progress=False)
-    assert len(calls) > n
-    # the no-depth note is said once per scene and process (errors.note), also when the result is reused
-    nodepth = {k: dataclasses.replace(sc, train=[dataclasses.replace(f, depth_path=None) for f in sc.train])
-               for k, sc in scenes.items()}
-    capsys.readouterr()
-    camnet.mine_camnet_quadruplets(nodepth, cfg, progress=False)
-    camnet.mine_camnet_quadruplets(nodepth, cfg, progress=False)
-    assert capsys.readouterr().err.count("no depth, pose-based overlaps") == len(nodepth)
+    real = camnet._mine_quadruplets
+    monkeypatch.setattr(camnet, "_mine_quadruplets", lambda *a, **k: calls.append(1) or real(*a, **k))
+    scenes = load_dataset(tiny_synthetic)
+    lists = stages.mine_training_lists(cfg, tiny_synthetic, scenes)
+    assert len(calls) == 1 and lists.nnnet is not None and len(lists.camnet[1]) > 0
+    info = {"data": {"root": str(tiny_synthetic), "fingerprint": data_fingerprint(scenes)}}
+    wd = tmp_path / "ft"
+    wd.mkdir()
+    quads = stages._quadruplets(cfg, wd, scenes, info, False, lists)
+    assert len(calls) == 1 and quads is lists.camnet[1]
+    assert pairs.read_quadruplets(wd / "camnet_quadruplets.txt").anchor == quads.anchor
+    assert (wd / "camnet_quadruplets.txt.source.json").is_file() and (wd / "camnet_thresholds.json").is_file()
+    other = apply_overrides(cfg, ["camnet.seed=5"])
+    stages._quadruplets(other, tmp_path, scenes, info, False, lists)  # another setting: not the list handed over
+    assert len(calls) == 2
 
 
 def test_thresholds_relax_just_enough_and_never_tighten():

@@ -281,9 +281,9 @@ def test_a_study_fits_its_batches_to_a_small_capture_or_refuses_it_before_pretra
 
     scenes = load_dataset(tiny_synthetic)
     cfg = load_config("tiny")
-    assert fit_to_data(tiny_synthetic, scenes, cfg) == cfg  # enough: nothing changes
+    assert fit_to_data(tiny_synthetic, scenes, cfg)[0] == cfg  # enough: nothing changes
     big = apply_overrides(cfg, ["finetune.batch_size=1000"])  # more than the capture's quadruplets: shrunk, said so
-    fitted = fit_to_data(tiny_synthetic, scenes, big)
+    fitted = fit_to_data(tiny_synthetic, scenes, big)[0]
     assert 4 <= fitted.finetune.batch_size < 1000
     assert (f"note: finetune.batch_size 1000 -> {fitted.finetune.batch_size}: the capture has only "
             f"{fitted.finetune.batch_size} CamNet quadruplets (--set finetune.batch_size=N overrides)") in capsys.readouterr().err
