@@ -127,7 +127,7 @@ class LocalizeConfig:
     ``refine``: ``"pnp"`` adds the '<row>, PnP on database depth' row where the scenes have depth, '<row>, PnP on
     triangulated points' where they have none (ORB matches against the frames a bag of words retrieves, then PnP;
     ``inference.geometric``; chosen on fold a,
-    docs/results.md, "Geometry after retrieval"); ``""``: no such row.
+    docs/results.md, "The accurate path"); ``""``: no such row.
     """
 
     head_step: float = 0.5

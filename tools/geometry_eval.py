@@ -1,4 +1,4 @@
-"""The geometric path alone on a scene, beside its baselines: what docs/results.md's "Retrieval for geometry" rows come from.
+"""The geometric path alone on a scene, beside its baselines: what docs/results.md's "The accurate path" rows come from.
 
     python tools/geometry_eval.py --data /tmp/folds/b-gap --json b-gap.json                  # the shipped settings
     python tools/geometry_eval.py --data /tmp/folds/b-gap --retrieval truth                   # the ceiling

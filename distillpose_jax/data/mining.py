@@ -40,7 +40,7 @@ class NNNetPairConfig:
     min_rotation_deg: float = 5.0  # ... and with less rotation than this is a near-duplicate
     # Extra partners per frame drawn only among the valid ones within ``near_max_translation_m``: retrieval
     # returns neighbours closer than the typical overlapping pair, and a head that rarely trains on them
-    # adds a near-constant offset to a close neighbour (docs/results.md, "Close pairs").
+    # adds a near-constant offset to a close neighbour (docs/history.md, "Where the head loses, close pairs").
     near_pairs_per_frame: int = 0
     near_max_translation_m: float = 0.35
     stride: int = 8

@@ -55,7 +55,7 @@ ASPECT_TOLERANCE = 0.01  # a query's width / height against its camera's
 # within 2 points of the best, as each costs about 4 ms a query. The second pass's frames as many as the first's:
 # 10 won on fold a without depth (72 / 89 % at the gap / plain against 69 / 84 for 5; 8: 67 / 90, 15: 62 / 90) and
 # did not hold on b, c, d (74 / 94 / 83 % at the gap against 81 / 87 / 84; b without the gap 81 against 86 %), so
-# it stays an option (docs/results.md, "Without depth").
+# it stays an option (docs/results.md, "How each setting was chosen").
 BY_POINTS = {row_names.DEPTH_POINTS: {"candidates": 3, "min_inliers": 30, "second_candidates": 3},
              "triangulated": {"candidates": 5, "min_inliers": 20, "second_candidates": 5}}
 

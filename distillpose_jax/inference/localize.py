@@ -9,7 +9,7 @@ neighbour's absolute pose (paper: t = t_db + t_rel, q = q_db q_rel).
 method): K independently trained models, each with its own database, localize the query and their final
 poses are averaged (``geometry.mean_pose``). On a small real scene the runs of one recipe with different
 seeds make large and largely independent errors, so the mean is more reliable than any one of them
-(docs/results.md, "Ensembles").
+(docs/results.md, "The 3-seed ensemble").
 """
 
 from __future__ import annotations

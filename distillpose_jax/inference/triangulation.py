@@ -11,7 +11,7 @@ angle between two rays (``angles``), which PnP uses to prefer the well-condition
 (``geometric.PnPSettings.min_angle_deg``). Scale-free: distances are fractions of the camera-to-subject distance
 (the median depth where some frames have depth, else where the optical axes meet).
 
-Settings chosen on fold a of the development recording without depth (docs/results.md, "Without depth"): the
+Settings chosen on fold a of the development recording without depth (docs/results.md, "How each setting was chosen"): the
 epipolar and reprojection limits at 4 px rather than 2 (7-Scenes' poses leave true matches a median 0.9 px off
 their epipolar lines, many beyond 2 px), three views rather than two; a fixed-pose bundle adjustment of the
 points, 20 partners and a 4 deg minimum angle changed the PnP figures by at most 2 points and were left out.

@@ -2,7 +2,7 @@
 
 The paper's retrieval (the stage-1 descriptor's nearest neighbour) finds frames that look alike as a whole; where
 the database lacks the query's own viewpoint it ranks the frames that see the same surfaces from elsewhere far down
-(docs/results.md, "Retrieval for geometry"). ORB-SLAM relocalizes with a bag of binary words (DBoW2, Galvez-Lopez
+(docs/results.md, "The accurate path"). ORB-SLAM relocalizes with a bag of binary words (DBoW2, Galvez-Lopez
 and Tardos 2012), and so does this: a vocabulary tree of ``BRANCHING`` ^ ``LEVELS`` words learnt by k-majority on
 the database's descriptors (a capture has no generic vocabulary to download), each frame a tf-idf histogram of
 its words, and the score DBoW2's L1 score ``s(a, b) = 1 - |a - b|_1 / 2`` of L1-normalised histograms, which for
