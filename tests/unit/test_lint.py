@@ -14,3 +14,17 @@ def test_ruff_finds_nothing():
     r = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", str(ROOT)], capture_output=True, text=True,
                        cwd=ROOT, timeout=300)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-1000:]
+
+
+def test_every_docs_section_reference_names_a_section_that_exists():
+    """``docs/results.md, "Section"`` in a docstring, comment or doc must lead a reader to a heading of that file."""
+    import re
+
+    headings = {p.name: [line for line in p.read_text().splitlines() if line.startswith("#")]
+                for p in (ROOT / "docs").glob("*.md")}
+    files = [*(ROOT / "distillpose_jax").rglob("*.py"), *(ROOT / "tools").glob("*.py"), *(ROOT / "docs").glob("*.md"),
+             ROOT / "README.md"]
+    missing = [f"{p.relative_to(ROOT)}: {doc} \"{name}\""
+               for p in files for doc, name in re.findall(r'(\w+\.md)[,:]? "([^"]+)"', p.read_text())
+               if doc in headings and not any(name in h for h in headings[doc])]
+    assert not missing, "\n".join(missing)
