@@ -1,5 +1,5 @@
 """Orbax checkpoints of a workdir (synchronous saves with the weights' checksum, intact restores, partial saves
-removed) and the models a workdir's config describes. The workdir itself (layout, ``run.json``, names, the lock)
+removed); the models a config describes are ``models.layerwise_model`` / ``distilled_model``. The workdir itself (layout, ``run.json``, names, the lock)
 is ``distillpose_jax.workdir``. Both training (writing) and inference (reading) go through this module, so
 inference never imports the training code.
 """
@@ -7,7 +7,6 @@ inference never imports the training code.
 from __future__ import annotations
 
 import errno
-import functools
 import hashlib
 import logging
 import os
@@ -16,7 +15,6 @@ import sys
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -38,10 +36,8 @@ class _OrbaxNoise(logging.Filter):
 
 
 logging.getLogger("absl").addFilter(_OrbaxNoise())
-from distillpose_jax.auxiliary import get as get_aux
 from distillpose_jax.config import Config, to_dict
 from distillpose_jax.errors import WorkdirError
-from distillpose_jax.models import DistilledModel, LayerwiseModel
 
 def checkpoint_manager(workdir: Path, keep: int = 3, read_only: bool = False) -> ocp.CheckpointManager:
     """Synchronous saves (a checkpoint is complete when save returns); ``read_only`` only opens existing ones."""
@@ -227,23 +223,3 @@ def save_variables(workdir: str | Path, variables: dict, cfg: Config, source: st
     state = {"params": {"model": variables["params"]}, "batch_stats": variables["batch_stats"]}
     save_checkpoint(mgr, 0, state, {"stage": "distilled", "step": 0})
     mgr.close()
-
-
-def layerwise_model(cfg: Config, precision: str = "float32") -> LayerwiseModel:
-    """The pretraining model; ``precision`` (an ``OptimConfig.precision``) is its encoder's compute dtype."""
-    return _module(LayerwiseModel, head_hidden=(cfg.model.head_hidden,) * 4, dtype=jnp.dtype(precision))
-
-
-def distilled_model(cfg: Config, precision: str = "float32") -> DistilledModel:
-    """Stage 1 + P1, plus the auxiliary head when ``cfg.aux.name`` is a loss with one (PA, PF)."""
-    head = cfg.aux.name if cfg.aux.name and get_aux(cfg.aux.name).head_outputs else None
-    return _module(DistilledModel, head_hidden=cfg.model.head_hidden, aux=head, aux_hidden=cfg.model.aux_hidden,
-                   dtype=jnp.dtype(precision))
-
-
-@functools.lru_cache(maxsize=64)
-def _module(cls, **settings):
-    """One (immutable) module per class and settings: a ``TrainState`` holds ``model.apply``, and bound methods
-    compare by their module's identity, so equal settings must give the same module for two runs of one
-    configuration to share their jitted steps (``train.trainer``)."""
-    return cls(**settings)

@@ -25,7 +25,8 @@ never see bfloat16 rounding. Inference always builds float32 models.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+import functools
+from typing import TYPE_CHECKING, Any, Sequence
 
 import flax.linen as nn
 import jax
@@ -33,6 +34,9 @@ import jax.numpy as jnp
 
 from distillpose_jax.auxiliary import get as get_aux
 from distillpose_jax.geometry import quat_normalize
+
+if TYPE_CHECKING:
+    from distillpose_jax.config import Config
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -285,3 +289,25 @@ def distill_variables(layerwise_variables: dict, distilled_init: dict) -> dict:
 
 def count_params(tree) -> int:
     return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))
+
+
+# ------------------------------------------------------------------ the models of a config
+
+def layerwise_model(cfg: "Config", precision: str = "float32") -> LayerwiseModel:
+    """The pretraining model; ``precision`` (an ``OptimConfig.precision``) is its encoder's compute dtype."""
+    return _module(LayerwiseModel, head_hidden=(cfg.model.head_hidden,) * 4, dtype=jnp.dtype(precision))
+
+
+def distilled_model(cfg: "Config", precision: str = "float32") -> DistilledModel:
+    """Stage 1 + P1, plus the auxiliary head when ``cfg.aux.name`` is a loss with one (PA, PF)."""
+    head = cfg.aux.name if cfg.aux.name and get_aux(cfg.aux.name).head_outputs else None
+    return _module(DistilledModel, head_hidden=cfg.model.head_hidden, aux=head, aux_hidden=cfg.model.aux_hidden,
+                   dtype=jnp.dtype(precision))
+
+
+@functools.lru_cache(maxsize=64)
+def _module(cls, **settings):
+    """One (immutable) module per class and settings: a ``TrainState`` holds ``model.apply``, and bound methods
+    compare by their module's identity, so equal settings must give the same module for two runs of one
+    configuration to share their jitted steps (``train.trainer``)."""
+    return cls(**settings)

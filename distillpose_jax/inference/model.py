@@ -23,7 +23,7 @@ from distillpose_jax.workdir import read_run
 from distillpose_jax.data.images import resize_for_network
 from distillpose_jax.errors import LocalizeError  # noqa: F401 (inference.LocalizeError)
 from distillpose_jax.inference.onnx import cached_encoder_file, onnx_file_encoder, ort_session
-from distillpose_jax.models import DistilledModel, LayerwiseModel, init_variables
+from distillpose_jax.models import DistilledModel, LayerwiseModel, distilled_model, init_variables, layerwise_model
 
 
 @dataclasses.dataclass
@@ -119,11 +119,11 @@ def load_model(workdir: str | Path, layer: int | None = None) -> LoadedModel:
     raw, _ = checkpoint.restore_raw(workdir)
     variables = {"params": raw["params"]["model"], "batch_stats": raw["batch_stats"]}
     if info["stage"] == "pretrain":
-        model = checkpoint.layerwise_model(cfg)
+        model = layerwise_model(cfg)
         kind, layer = "layerwise", layer or 1
         name = row_names.pretrained(layer)
     else:
-        model = checkpoint.distilled_model(cfg)
+        model = distilled_model(cfg)
         kind = "distilled"
         if layer not in (None, 1):
             raise LocalizeError(f"{workdir}: a distilled model has only layer 1")

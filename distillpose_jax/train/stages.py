@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from distillpose_jax import atomic, parallel
 from distillpose_jax.errors import note
 from distillpose_jax import geometry
-from distillpose_jax.checkpoint import distilled_model, latest_step, layerwise_model, restore_raw
+from distillpose_jax.checkpoint import latest_step, restore_raw
 from distillpose_jax.workdir import WorkdirError, WorkdirLock, check_workdir, find_latest_pretrain, read_run, run_name
 from distillpose_jax.config import Config, ConfigError, to_dict
 from distillpose_jax.convert import load_imagenet_encoder, replace_encoder
@@ -33,7 +33,7 @@ from distillpose_jax.data.pipeline import (
 )
 from distillpose_jax.data.resolve import holdout_view, load_extra_scenes, load_scenes
 from distillpose_jax.data.sevenscenes import data_fingerprint
-from distillpose_jax.models import distill_variables, init_variables
+from distillpose_jax.models import distill_variables, distilled_model, init_variables, layerwise_model
 from distillpose_jax.train import steps
 from distillpose_jax.train.trainer import Trainer
 

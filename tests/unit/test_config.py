@@ -4,7 +4,7 @@ import dataclasses
 
 import pytest
 
-from distillpose_jax import auxiliary, checkpoint
+from distillpose_jax import auxiliary, models
 from distillpose_jax import workdir as workdirs
 from distillpose_jax.config import (
     Config,
@@ -77,8 +77,8 @@ def test_registry_drives_heads_and_partners():
     assert {n: a.head_outputs for n, a in auxiliary.AUX_LOSSES.items() if a.head_outputs} == {"PA": 1, "PF": 2}
     assert auxiliary.get("FTL").partners == (0, 2) and auxiliary.get("PF").partners == (0, 1, 2)
     cfg = apply_overrides(load_config("tiny"), ["aux.name=EA"])
-    assert checkpoint.distilled_model(cfg).aux is None  # EA acts on descriptors: no head
-    assert checkpoint.distilled_model(apply_overrides(cfg, ["aux.name=PF"])).aux == "PF"
+    assert models.distilled_model(cfg).aux is None  # EA acts on descriptors: no head
+    assert models.distilled_model(apply_overrides(cfg, ["aux.name=PF"])).aux == "PF"
     assert workdirs.run_name(apply_overrides(cfg, ["aux.homoscedastic=true"])) == "L1 (PL+EA+H)"
     assert workdirs.run_name(dataclasses.replace(cfg, aux=Config().aux)) == "L1 (PL, fine-tuned)"
 

@@ -190,7 +190,7 @@ def test_equal_settings_share_one_jitted_step_and_others_do_not():
     step: equal settings bind equal steps, the same optimizer and the same module (a TrainState holds
     ``model.apply``, whose equality is its module's identity)."""
     from distillpose_jax import parallel
-    from distillpose_jax.checkpoint import distilled_model, layerwise_model
+    from distillpose_jax.models import distilled_model, layerwise_model
     from distillpose_jax.config import apply_overrides, load_config
     from distillpose_jax.train import trainer
 
