@@ -1,7 +1,7 @@
 """The study as a library step: data -> pretraining -> fine-tuning of every variant -> every row evaluated.
 
 ``run_study(cfg, out, variants)`` is what ``bin/reproduce`` runs (hloc-style: the command only parses flags);
-``evaluation_rows`` builds the rows that both ``bin/reproduce`` and ``bin/evaluate`` evaluate. Each training
+``eval.rows.evaluation_rows`` builds the rows that both ``bin/reproduce`` and ``bin/evaluate`` evaluate. Each training
 stage lives in its own workdir under ``out`` and resumes from its checkpoints, so a finished stage costs only a
 check and an interrupted study continues where it stopped.
 """
@@ -9,25 +9,21 @@ check and an interrupted study continues where it stopped.
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
-from distillpose_jax import atomic, row_names
+from distillpose_jax import atomic
 from distillpose_jax.errors import note
-from distillpose_jax.checkpoint import checkpoint_id
 from distillpose_jax.workdir import default_workdir, run_name, variant
 from distillpose_jax.config import AuxConfig, Config, ConfigError
 from distillpose_jax.data.camnet import camnet_report
 from distillpose_jax.data.mining import MIN_TRAIN_FRAMES
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.data.resolve import holdout_view, load_scenes
-from distillpose_jax.data.sevenscenes import data_fingerprint
-from distillpose_jax.eval.evaluate import evaluate_ensemble, evaluate_model, evaluate_thumbnail, run_evaluation
-from distillpose_jax.eval.metrics import RowResult
-from distillpose_jax.inference import load_model
+from distillpose_jax.eval.evaluate import run_evaluation
+from distillpose_jax.eval.rows import evaluation_rows, evaluation_sources, finished_evaluation
 from distillpose_jax.train import TrainingLists, mine_training_lists, run_finetune, run_pretrain, select_pretrain
 
 # The paper's fine-tuned rows: plain PL, then every auxiliary loss with and without H (ATL, FTL without).
@@ -120,54 +116,6 @@ def pretrain_stage(cfg: Config, out: Path, timed, lists: TrainingLists = Trainin
     return best, dirs
 
 
-def evaluation_rows(scenes, store: ImageStore, *, pretrain=None, layers: Sequence[int] = (4, 3, 2, 1),
-                    nnnet: bool = True, finetune: Sequence[tuple[str | Path, dict]] = (),
-                    ensembles: Sequence[Sequence[str | Path]] = (), thumbnail: bool = True,
-                    batch_size: int = 32) -> list[tuple[str, Callable[[], RowResult]]]:
-    """The rows to evaluate, in table order, as (label, thunk): with ``pretrain`` the NN-Net baseline (when
-    ``nnnet``) and 'L4..L1 (PL)' for ``layers``; one row per ``(workdir, localize keywords)`` of ``finetune``
-    ({} is the workdir's own row, ``head_step`` / ``gate`` / ``top_k`` its extra rows); one per ensemble; the
-    thumbnail floor last. Models load when their row runs, so one row's weights are in memory at a time."""
-    rows = []
-    if pretrain is not None:
-        if nnnet:
-            rows.append(("nnnet", lambda: evaluate_model(load_model(pretrain, 4), scenes, "nnnet", batch_size,
-                                                          name=row_names.NNNET, store=store)))
-        rows += [(f"L{layer}", lambda layer=layer: evaluate_model(load_model(pretrain, layer), scenes,
-                                                                 batch_size=batch_size, store=store)) for layer in layers]
-    rows += [(" ".join([str(wd)] + [f"{k}={v}" for k, v in kw.items()]),
-              lambda wd=wd, kw=kw: evaluate_model(load_model(wd), scenes, batch_size=batch_size, store=store, **kw))
-             for wd, kw in finetune]
-    rows += [(",".join(map(str, group)), lambda group=group: evaluate_ensemble([load_model(wd) for wd in group], scenes,
-                                                                             batch_size=batch_size, store=store))
-             for group in ensembles]
-    if thumbnail:
-        rows.append(("thumb", lambda: evaluate_thumbnail(scenes, store.size, store)))
-    return rows
-
-
-def evaluation_sources(scenes, rows: Sequence[tuple[str, Callable]], workdirs: Sequence[str | Path]) -> dict:
-    """What an evaluation's results come from, recorded in its ``results.json``: the data's fingerprint, the
-    rows' labels (workdirs and extra-row settings) and each workdir's newest checkpoint (step and weights
-    checksum, ``checkpoint.checkpoint_id``)."""
-    return {"data": data_fingerprint(scenes), "rows": [label for label, _ in rows],
-            "models": {str(wd): checkpoint_id(wd) for wd in dict.fromkeys(map(str, workdirs))}}
-
-
-def finished_evaluation(out: Path, sources: dict) -> str | None:
-    """The Markdown tables of ``out``'s finished evaluation when its ``results.json`` records exactly ``sources``
-    (and ``tables.md``, written last, exists), else None: a study run again evaluates only when a model, the
-    data or the rows changed."""
-    try:
-        doc = json.loads((out / "results.json").read_text())
-        tables = (out / "tables.md").read_text()
-    except (OSError, ValueError):
-        return None
-    if doc.get("sources") != sources or None in sources["models"].values():
-        return None
-    return tables.partition("\n\n")[2]
-
-
 def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARIANTS, config_name: str = "",
               dry_run: bool = False) -> dict:
     """Run (or resume) the whole study into ``out``: workdirs, ``tables.md``, ``results.json``, plots,
@@ -194,8 +142,19 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
     n_seeds = cfg.run.pretrain_seeds
     seeds = f" x {n_seeds} seeds" if n_seeds > 1 else ""
     per_variant = n_seeds if cfg.run.ensemble else 1
-    pnp = bool(cfg.localize.refine)
-    n_rows = 5 + len(variants) * (2 if cfg.run.ensemble else 1) + 1 + (3 + pnp) * (EXTRA_ROWS_FOR in variants)
+    loc = cfg.localize
+
+    def study_rows(store, pre, ft_dirs, ensembles):
+        # Extra rows, not the paper's method, for the design card's variant: half a head step, the confidence
+        # gate, the top-k fusion and PnP on the database's 3-D points (depth, or triangulated where there is none).
+        extras = [(wd, kw) for wd, v in zip(ft_dirs, variants) if v == EXTRA_ROWS_FOR
+                  for kw in ({"head_step": loc.head_step}, {"gate": loc.gate}, {"top_k": loc.top_k})
+                  + (({"refine": loc.refine},) if loc.refine else ())]
+        return evaluation_rows(scenes, store, pretrain=pre, nnnet=cfg.data.frame == "world",  # NN-Net: world directions
+                               finetune=[(wd, {}) for wd in ft_dirs] + extras, ensembles=ensembles)
+
+    planned = [default_workdir("finetune", dataclasses.replace(cfg, aux=v), root=str(out)) for v in variants]
+    n_rows = len(study_rows(None, out / "pretrain", planned, [[wd] * n_seeds for wd in planned] if cfg.run.ensemble else []))
     print(f"plan: pretraining {cfg.pretrain.steps} steps{seeds}, then {len(variants) * per_variant} fine-tuning run(s) "
           f"of {cfg.finetune.steps} steps each, then {n_rows} evaluated rows; every stage prints its ETA once it is "
           "running", file=sys.stderr)
@@ -216,14 +175,7 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
                       lambda d=d, m=members[-1], vcfg=vcfg: run_finetune(vcfg, m, d, lists=lists))
             ensembles[run_name(vcfg)] = [str(m) for m in members]
     store = ImageStore(scenes, cfg.data.image_size, progress=False)  # the training's image cache, shared by every row
-    # Extra rows, not the paper's method, for the design card's variant: half a head step, the confidence gate
-    # the top-k fusion and PnP on the database's 3-D points (depth, or triangulated where there is none).
-    loc = cfg.localize
-    extras = [(wd, kw) for wd, v in zip(ft_dirs, variants) if v == EXTRA_ROWS_FOR
-              for kw in ({"head_step": loc.head_step}, {"gate": loc.gate}, {"top_k": loc.top_k})
-              + (({"refine": loc.refine},) if pnp else ())]
-    rows = evaluation_rows(scenes, store, pretrain=pre, nnnet=cfg.data.frame == "world",  # NN-Net triangulates world directions
-                           finetune=[(wd, {}) for wd in ft_dirs] + extras, ensembles=list(ensembles.values()))
+    rows = study_rows(store, pre, ft_dirs, list(ensembles.values()))
     sources = evaluation_sources(scenes, rows, [pre, *ft_dirs, *(m for group in ensembles.values() for m in group)])
     md = finished_evaluation(out, sources)
     if md is not None:

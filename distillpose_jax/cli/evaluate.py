@@ -1,4 +1,4 @@
-"""``bin/evaluate``: the paper's two tables for trained workdirs (rows from ``study.evaluation_rows``)."""
+"""``bin/evaluate``: the paper's two tables for trained workdirs (rows from ``eval.rows.evaluation_rows``)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.config import ConfigError
 from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
 from distillpose_jax.inference.geometric import BY_POINTS, PnPSettings
-from distillpose_jax.study import evaluation_rows, evaluation_sources
+from distillpose_jax.eval.rows import evaluation_rows, evaluation_sources
 
 
 def main(argv=None) -> None:

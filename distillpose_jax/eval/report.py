@@ -53,7 +53,7 @@ def write_tensorboard(rows: list[RowResult], tb_dir: str | Path, plot_dir: str |
 def write_report(rows: list[RowResult], scenes: dict[str, Scene], root: str, json_path: str | None = None,
                  plot_dir: str | None = None, tb_dir: str | None = None, sources: dict | None = None) -> str:
     """The Markdown tables (returned; the paper's averages beside ours on 7-Scenes), and with the paths given,
-    the JSON (with ``sources``, what the rows came from: ``study.evaluation_sources``), the plots and
+    the JSON (with ``sources``, what the rows came from: ``eval.rows.evaluation_sources``), the plots and
     TensorBoard events."""
     md = markdown_tables(rows, with_paper=is_seven_scenes(scenes), units=scene_units(scenes))
     small = [f"{name} ({len(sc.train)})" for name, sc in scenes.items() if calibration_note(len(sc.train))]

@@ -2,7 +2,7 @@
 
 import json
 
-from distillpose_jax.study import finished_evaluation
+from distillpose_jax.eval.rows import finished_evaluation
 
 SOURCES = {"data": "abc", "rows": ["nnnet", "L1", "out/finetune-PL+PA+H", "out/finetune-PL+PA+H top_k=10"],
            "models": {"out/pretrain": {"step": 24, "checksum": "11"}, "out/finetune-PL+PA+H": {"step": 8, "checksum": "22"}}}
@@ -43,3 +43,18 @@ def test_an_incomplete_or_unrecorded_evaluation_evaluates_again(tmp_path):
     (tmp_path / "torn" / "results.json").write_text("{")
     (tmp_path / "torn" / "tables.md").write_text("x\n\ny")
     assert finished_evaluation(tmp_path / "torn", SOURCES) is None
+
+
+def test_the_plan_counts_the_rows_evaluation_will_run(tiny_cfg, tmp_path, capsys):
+    """The plan's row count is the rows' own (``eval.rows.evaluation_rows``): NN-Net only with world-frame labels,
+    the extra rows of L1 (PL+PA+H), the thumbnail."""
+    import re
+
+    from distillpose_jax.config import apply_overrides
+    from distillpose_jax.study import VARIANTS, run_study
+
+    counts = {}
+    for frame in ("world", "camera"):
+        run_study(apply_overrides(tiny_cfg, [f"data.frame={frame}"]), tmp_path / frame, dry_run=True)
+        counts[frame] = int(re.search(r"then (\d+) evaluated rows", capsys.readouterr().err).group(1))
+    assert counts == {"world": 1 + 4 + len(VARIANTS) + 4 + 1, "camera": 4 + len(VARIANTS) + 4 + 1}
