@@ -35,6 +35,7 @@ EPIPOLAR_PX = 4.0  # at 640 px wide, scaled with the image
 MAX_ERROR_PX = 4.0
 MIN_TRACK = 3
 MIN_MATCHES = 8
+REFINE_POSES = True  # refine_and_align after triangulating
 
 
 def partners(poses: np.ndarray, scale: float, n: int = PARTNERS) -> list[np.ndarray]:
@@ -123,6 +124,8 @@ def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], pose
         tri.triangulate_image(options, i + 1)
     tri.complete_all_tracks(options)
     tri.merge_all_tracks(options)
+    if REFINE_POSES:
+        refine_and_align(pycolmap, rec, poses, progress)
     centres = poses[:, :3, 3]
     widest: dict[int, int] = {}
     out = []
@@ -141,6 +144,45 @@ def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], pose
                     angles[k] = widest[p2.point3D_id]
         out.append((valid, pts, angles))
     return out
+
+
+def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) -> None:
+    """A bundle adjustment of the frames' poses and the points together (the cameras' intrinsics fixed), then the
+    similarity that puts the refined camera centres back onto the given ones (``similarity``) applied to the
+    points: they keep the given poses' frame and units, and the given poses' per-frame noise (7-Scenes' are a
+    median 2 cm off the refined ones) no longer bends the tracks. The poses a database stores stay the given
+    ones. On fold a of the development recording without depth: 69 -> 93 % of the queries within 10 cm / 10 deg
+    at ``--gap 30`` (docs/results.md, "Triangulated databases")."""
+    n = len(poses)
+    if rec.num_points3D() == 0 or n < 3:
+        return
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
+    options.print_summary = False
+    if progress:
+        print(f"triangulation: bundle adjustment of {n} poses and {rec.num_points3D()} points", file=sys.stderr)
+    pycolmap.bundle_adjustment(rec, options)  # (COLMAP logs two lines of its own: glog's level is not settable here)
+    refined = np.zeros((n, 4, 4))
+    for i in range(n):
+        refined[i] = np.linalg.inv(np.vstack([rec.image(i + 1).cam_from_world().matrix(), [0, 0, 0, 1]]))
+    scale, rot, shift = similarity(refined, poses)
+    for point in rec.points3D.values():
+        point.xyz = scale * rot @ point.xyz + shift
+
+
+def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R, t) taking camera-to-world poses ``src`` (N, 4, 4) onto ``dst``: R the chordal mean of the N
+    rotations R_dst R_src^T (from every frame's orientation, so that a planar or short trajectory still fixes
+    it), then s and t by least squares on the camera centres, sum ||s R c_src + t - c_dst||^2."""
+    rot_sum = np.einsum("nij,nkj->ik", dst[:, :3, :3], src[:, :3, :3])
+    u, _, vt = np.linalg.svd(rot_sum)
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
+    rot = u @ d @ vt
+    c_src, c_dst = src[:, :3, 3], dst[:, :3, 3]
+    a, b = (c_src - c_src.mean(0)) @ rot.T, c_dst - c_dst.mean(0)
+    var = float(np.sum(a * a))
+    scale = float(np.sum(a * b) / var) if var > 0 else 1.0
+    return scale, rot, c_dst.mean(0) - scale * rot @ c_src.mean(0)
 
 
 def widest_angle(centres: np.ndarray, point: np.ndarray) -> int:

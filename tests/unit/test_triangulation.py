@@ -78,3 +78,45 @@ def test_widest_angle_is_the_widest_pair_of_rays():
     centres = np.array([[1.0, 0, 0], [0, 1.0, 0], [np.cos(0.1), np.sin(0.1), 0]])  # 90 deg apart, and one between
     assert triangulation.widest_angle(centres, point) == 90
     assert triangulation.widest_angle(centres[[0, 2]], point) == round(np.degrees(0.1))
+
+
+def test_similarity_recovers_scale_rotation_and_shift():
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(20, 3))
+    a = 0.4
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    poses = np.stack([np.eye(4)] * 20)
+    poses[:, :3, :3] = [look_at(np.zeros(3), d)[:3, :3] for d in rng.normal(size=(20, 3))]
+    poses[:, :3, 3] = src
+    moved = poses.copy()
+    moved[:, :3, :3] = rot @ poses[:, :3, :3]
+    moved[:, :3, 3] = 1.7 * src @ rot.T + [1.0, -2.0, 0.5]
+    s, r, t = triangulation.similarity(poses, moved)
+    assert s == pytest.approx(1.7) and np.allclose(r, rot) and np.allclose(t, [1.0, -2.0, 0.5])
+
+
+def test_refining_noisy_poses_brings_the_points_nearer(monkeypatch):
+    """Keypoints seen from the true poses, triangulated from poses given with 1 cm / 0.3 deg of noise each (as a
+    tracker's): the bundle adjustment and alignment (``refine_and_align``) put the points nearer the truth than
+    the given poses do, and in the given poses' frame."""
+    rng = np.random.default_rng(2)
+    points = rng.uniform(-0.5, 0.5, (400, 3))
+    true = ring(48, arc=1.2)
+    desc = rng.integers(0, 256, (400, 32), dtype=np.uint8)
+    uv = [project(points, p).astype(np.float32) for p in true]
+    noisy = true.copy()
+    for p in noisy:
+        w = rng.normal(size=3)
+        w *= np.radians(0.3) / np.linalg.norm(w)
+        k = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+        p[:3, :3] = (np.eye(3) + k + k @ k / 2) @ p[:3, :3]
+        p[:3, 3] += rng.normal(scale=0.01 / np.sqrt(3), size=3)
+    med = {}
+    for refine in (False, True):
+        monkeypatch.setattr(triangulation, "REFINE_POSES", refine)
+        out = triangulation.triangulate(uv, [desc] * len(true), noisy, [CAM] * len(true), scale=2.0, progress=False)
+        err = np.concatenate([np.linalg.norm(pts[v] - points[v], axis=1) for v, pts, _ in out])
+        med[refine] = (float(np.median(err)), len(err))
+    print(med)
+    assert med[True][0] < 0.5 * med[False][0], med
+    assert med[True][1] >= med[False][1] > 0.5 * 400 * len(true)
