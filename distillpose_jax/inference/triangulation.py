@@ -8,13 +8,16 @@ they must be), and pycolmap's ``IncrementalTriangulator`` builds, merges and com
 held fixed. A keypoint gets a point where its track has at least ``MIN_TRACK`` views, a mean reprojection error of
 at most ``MAX_ERROR_PX`` and COLMAP's 1.5 deg triangulation angle; each point also carries its track's widest
 angle between two rays (``angles``), which PnP uses to prefer the well-conditioned points
-(``geometric.PnPSettings.min_angle_deg``). Scale-free: distances are fractions of the camera-to-subject distance
+(``geometric.PnPSettings.min_angle_deg``). Then a bundle adjustment refines the poses and points together and the
+points are moved back into the given poses' frame (``refine_and_align``): the given poses' own noise, not the
+keypoints, is what limited the points. Scale-free: distances are fractions of the camera-to-subject distance
 (the median depth where some frames have depth, else where the optical axes meet).
 
 Settings chosen on fold a of the development recording without depth (docs/results.md, "How each setting was chosen"): the
 epipolar and reprojection limits at 4 px rather than 2 (7-Scenes' poses leave true matches a median 0.9 px off
-their epipolar lines, many beyond 2 px), three views rather than two; a fixed-pose bundle adjustment of the
-points, 20 partners and a 4 deg minimum angle changed the PnP figures by at most 2 points and were left out.
+their epipolar lines, many beyond 2 px), three views rather than two; a bundle adjustment of the points alone
+(poses fixed), 20 partners and a 4 deg minimum angle changed the PnP figures by at most 2 points and were left
+out; one of the poses too gained 24 points at the gap (``refine_and_align``).
 """
 
 from __future__ import annotations
