@@ -257,7 +257,7 @@ def test_colmap_bad_inputs(tiny_synthetic, tmp_path):
         shutil.copytree(model, tmp_path / "nopts")
         (tmp_path / "nopts" / "points3D.txt").unlink()
         import_colmap(tmp_path / "nopts", tmp_path / "o1", images=tmp_path / "proj" / "images")
-    with pytest.raises(DatasetError, match=r"--scale must be a positive number of metres per model unit, got -1"):
+    with pytest.raises(DatasetError, match=r"--scale must be a positive number of metres per unit of the capture, got -1"):
         import_colmap(model, tmp_path / "o2", scale=-1)
     (tmp_path / "proj" / "images" / "0002.png").unlink()  # an absent image is skipped and listed, not fatal
     report = import_colmap(model, tmp_path / "o3")
@@ -549,3 +549,12 @@ def test_text_files_that_are_not_utf8_are_one_line(tiny_synthetic, tmp_path):
     (tmp_path / "TrainSplit.txt").write_bytes(b"sequence1\n\x80sequence2\n")
     with pytest.raises(DatasetError, match=r"TrainSplit.txt:2: not UTF-8 text \(byte 0x80\); save it as UTF-8$"):
         read_split(tmp_path / "TrainSplit.txt")
+
+
+@pytest.mark.parametrize("scale", [0.0, -2.0, float("nan"), float("inf")])
+def test_a_scale_that_is_not_a_positive_number_is_refused_by_every_importer(scale):
+    from distillpose_jax.data.importers.scene import checked_scale
+
+    with pytest.raises(DatasetError, match=r"^--scale must be a positive number of metres per unit of the capture, got "):
+        checked_scale(scale)
+    assert checked_scale(None) == (1.0, False) and checked_scale(0.5) == (0.5, True)

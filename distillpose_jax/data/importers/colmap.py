@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from distillpose_jax.data.importers.scene import SCALE_ARGUMENT, Undistorter, decodable, write_scene
+from distillpose_jax.data.importers.scene import SCALE_ARGUMENT, Undistorter, checked_scale, decodable, write_scene
 from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics
 
 ARGUMENTS = [("--images", {"help": "the image folder (default: MODEL/../images where it exists, as beside an "
@@ -95,10 +95,7 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int | None = Non
     if len(found) < 3:
         missing = sorted({"cameras", "images", "points3D"} - set(found))
         raise DatasetError(f"{src}: {', '.join(m + '.bin/.txt' for m in missing)} not found (a COLMAP sparse model)")
-    known_scale = scale is not None  # an SfM model's scale is arbitrary unless the user gives it
-    scale = 1.0 if scale is None else scale
-    if not (np.isfinite(scale) and scale > 0):
-        raise DatasetError(f"--scale must be a positive number of metres per model unit, got {scale}")
+    scale, known_scale = checked_scale(scale)  # an SfM model's scale is arbitrary unless the user gives it
     try:
         rec = pycolmap.Reconstruction(str(src))
     except Exception as e:  # pycolmap raises plain RuntimeError / ValueError on malformed files

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from distillpose_jax.data.importers.scene import SCALE_ARGUMENT, Undistorter, decodable, write_scene
+from distillpose_jax.data.importers.scene import SCALE_ARGUMENT, Undistorter, checked_scale, decodable, write_scene
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, DatasetError, Intrinsics
 from distillpose_jax.errors import read_text_file
 
@@ -39,10 +39,7 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int | None =
     is already in metres through ``depth_unit_scale_factor`` and is not rescaled. Without ``scale`` and without
     depth the scene's unit is unknown ("units" in its intrinsics.json: errors are reported in its own units).
     """
-    known_scale = scale is not None
-    scale = 1.0 if scale is None else scale
-    if not (np.isfinite(scale) and scale > 0):
-        raise DatasetError(f"--scale must be a positive number of metres per unit, got {scale}")
+    scale, known_scale = checked_scale(scale)
     src, out = Path(src), Path(out)
     tf = src / "transforms.json" if src.is_dir() else src
     root = tf.parent

@@ -24,6 +24,16 @@ SCALE_ARGUMENT = ("--scale", {"type": float, "help": "metres per unit of the cap
                                                      "and errors are reported in the capture's own units)"})
 
 
+def checked_scale(scale: float | None) -> tuple[float, bool]:
+    """(metres per unit of a capture's translations, whether the user gave it): 1.0 and False without ``--scale``
+    (the capture's own units); a value that is not a positive finite number is refused."""
+    if scale is None:
+        return 1.0, False
+    if not (np.isfinite(scale) and scale > 0):
+        raise DatasetError(f"--scale must be a positive number of metres per unit of the capture, got {scale}")
+    return float(scale), True
+
+
 class Undistorter:
     """Maps a distorted camera (OpenCV's radial-tangential ``k1 k2 p1 p2 [k3]``, or its fisheye model ``k1..k4``)
     to a pinhole one with the same size, by OpenCV's own undistortion maps: ``K`` is the new pinhole matrix,
