@@ -174,18 +174,19 @@ def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) ->
 
 
 def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """(s, R, t) taking camera-to-world poses ``src`` (N, 4, 4) onto ``dst``: R the chordal mean of the N
-    rotations R_dst R_src^T (from every frame's orientation, so that a planar or short trajectory still fixes
-    it), then s and t by least squares on the camera centres, sum ||s R c_src + t - c_dst||^2."""
-    rot_sum = np.einsum("nij,nkj->ik", dst[:, :3, :3], src[:, :3, :3])
-    u, _, vt = np.linalg.svd(rot_sum)
+    """(s, R, t) taking camera-to-world poses ``src`` (N, 4, 4) onto ``dst`` by their camera centres: the least
+    squares sum ||s R c_src + t - c_dst||^2 (Umeyama, 1991). The centres, not the orientations: where the given
+    poses are another sensor's (7-Scenes': the depth camera's, turned about 1 deg from the colour camera whose
+    images are matched), their orientations carry that offset and their centres nearly none."""
+    c_src, c_dst = src[:, :3, 3], dst[:, :3, 3]
+    mu_s, mu_d = c_src.mean(0), c_dst.mean(0)
+    a, b = c_src - mu_s, c_dst - mu_d
+    u, sing, vt = np.linalg.svd(b.T @ a / len(a))
     d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
     rot = u @ d @ vt
-    c_src, c_dst = src[:, :3, 3], dst[:, :3, 3]
-    a, b = (c_src - c_src.mean(0)) @ rot.T, c_dst - c_dst.mean(0)
-    var = float(np.sum(a * a))
-    scale = float(np.sum(a * b) / var) if var > 0 else 1.0
-    return scale, rot, c_dst.mean(0) - scale * rot @ c_src.mean(0)
+    var = float(np.mean(np.sum(a * a, 1)))
+    scale = float(np.trace(np.diag(sing) @ d) / var) if var > 0 else 1.0
+    return scale, rot, mu_d - scale * rot @ mu_s
 
 
 def widest_angle(centres: np.ndarray, point: np.ndarray) -> int:

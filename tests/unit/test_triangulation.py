@@ -101,7 +101,8 @@ def test_refining_noisy_poses_brings_the_points_nearer(monkeypatch):
     the given poses do, and in the given poses' frame."""
     rng = np.random.default_rng(2)
     points = rng.uniform(-0.5, 0.5, (400, 3))
-    true = ring(48, arc=1.2)
+    true = np.concatenate([ring(24, arc=1.2), ring(24, radius=2.5, arc=1.2)])  # two arcs: centres spread in depth
+    true[24:, 1, 3] += 0.6
     desc = rng.integers(0, 256, (400, 32), dtype=np.uint8)
     uv = [project(points, p).astype(np.float32) for p in true]
     noisy = true.copy()
