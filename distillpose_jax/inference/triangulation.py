@@ -39,6 +39,7 @@ MAX_ERROR_PX = 4.0
 MIN_TRACK = 3
 MIN_MATCHES = 8
 REFINE_POSES = True  # refine_and_align after triangulating
+MIN_ALIGNED = 10  # frames a part of the database needs to be aligned after the adjustment
 
 
 def partners(poses: np.ndarray, scale: float, n: int = PARTNERS) -> list[np.ndarray]:
@@ -164,29 +165,66 @@ def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) ->
     options.print_summary = False
     if progress:
         print(f"triangulation: bundle adjustment of {n} poses and {rec.num_points3D()} points", file=sys.stderr)
+    before = {pid: p.xyz.copy() for pid, p in rec.points3D.items()}
     pycolmap.bundle_adjustment(rec, options)  # (COLMAP logs two lines of its own: glog's level is not settable here)
     refined = np.zeros((n, 4, 4))
     for i in range(n):
         refined[i] = np.linalg.inv(np.vstack([rec.image(i + 1).cam_from_world().matrix(), [0, 0, 0, 1]]))
-    scale, rot, shift = similarity(refined, poses)
-    for point in rec.points3D.values():
-        point.xyz = scale * rot @ point.xyz + shift
+    # Parts of the database that share no point (a capture in pieces) float apart in the adjustment: each is
+    # aligned on its own cameras; a part of fewer than MIN_ALIGNED frames keeps the points of the given poses.
+    part = _components(n, [[e.image_id - 1 for e in p.track.elements] for p in rec.points3D.values()])
+    moves = {}
+    for c in np.unique(part):
+        frames = np.flatnonzero(part == c)
+        if len(frames) >= MIN_ALIGNED:
+            moves[c] = similarity(refined[frames], poses[frames])
+    for pid, point in rec.points3D.items():
+        c = part[point.track.elements[0].image_id - 1]
+        if c in moves:
+            scale, rot, shift = moves[c]
+            point.xyz = scale * rot @ point.xyz + shift
+        else:
+            point.xyz = before[pid]
+    if progress and len(np.unique(part)) > 1:
+        sizes = sorted(np.bincount(part)[np.unique(part)].tolist(), reverse=True)
+        print(f"triangulation: the frames fall in {len(sizes)} parts that share no point ({', '.join(map(str, sizes[:8]))}"
+              f"{', ...' if len(sizes) > 8 else ''} frames); each aligned on its own", file=sys.stderr)
+
+
+def _components(n: int, tracks: list[list[int]]) -> np.ndarray:
+    """(n,) the connected part of every frame, frames joined where a track holds both (union-find)."""
+    parent = np.arange(n)
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for t in tracks:
+        r0 = root(t[0])
+        for j in t[1:]:
+            rj = root(j)
+            if rj != r0:
+                parent[rj] = r0
+    return np.array([root(i) for i in range(n)])
 
 
 def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """(s, R, t) taking camera-to-world poses ``src`` (N, 4, 4) onto ``dst`` by their camera centres: the least
-    squares sum ||s R c_src + t - c_dst||^2 (Umeyama, 1991). The centres, not the orientations: where the given
-    poses are another sensor's (7-Scenes': the depth camera's, turned about 1 deg from the colour camera whose
-    images are matched), their orientations carry that offset and their centres nearly none."""
-    c_src, c_dst = src[:, :3, 3], dst[:, :3, 3]
-    mu_s, mu_d = c_src.mean(0), c_dst.mean(0)
-    a, b = c_src - mu_s, c_dst - mu_d
-    u, sing, vt = np.linalg.svd(b.T @ a / len(a))
+    """(s, R, t) taking camera-to-world poses ``src`` (N, 4, 4) onto ``dst``: R the chordal mean of the N
+    rotations R_dst R_src^T (from every frame's orientation, so that a straight or planar walk still fixes it),
+    then s and t by least squares on the camera centres, sum ||s R c_src + t - c_dst||^2. The centres alone
+    (Umeyama) leave R to the walk's shape: on fold b of the development recording the cameras so aligned were
+    turned a median 2.6 deg from the given ones (docs/results.md, "Triangulated databases")."""
+    rot_sum = np.einsum("nij,nkj->ik", dst[:, :3, :3], src[:, :3, :3])
+    u, _, vt = np.linalg.svd(rot_sum)
     d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
     rot = u @ d @ vt
-    var = float(np.mean(np.sum(a * a, 1)))
-    scale = float(np.trace(np.diag(sing) @ d) / var) if var > 0 else 1.0
-    return scale, rot, mu_d - scale * rot @ mu_s
+    c_src, c_dst = src[:, :3, 3], dst[:, :3, 3]
+    a, b = (c_src - c_src.mean(0)) @ rot.T, c_dst - c_dst.mean(0)
+    var = float(np.sum(a * a))
+    scale = float(np.sum(a * b) / var) if var > 0 else 1.0
+    return scale, rot, c_dst.mean(0) - scale * rot @ c_src.mean(0)
 
 
 def widest_angle(centres: np.ndarray, point: np.ndarray) -> int:

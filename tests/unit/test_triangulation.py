@@ -121,3 +121,28 @@ def test_refining_noisy_poses_brings_the_points_nearer(monkeypatch):
     print(med)
     assert med[True][0] < 0.5 * med[False][0], med
     assert med[True][1] >= med[False][1] > 0.5 * 400 * len(true)
+
+
+def test_parts_that_share_no_point_are_aligned_each_on_its_own(monkeypatch):
+    """Two groups of frames that see different points (a capture in two pieces) float apart in the bundle
+    adjustment; each is aligned on its own cameras, so both come out nearer the truth."""
+    assert triangulation._components(5, [[0, 1], [3, 4], [1, 2]]).tolist() == [0, 0, 0, 3, 3]
+    rng = np.random.default_rng(3)
+    true = np.concatenate([ring(24, arc=1.2), ring(24, radius=2.5, arc=1.2)])
+    true[24:, 1, 3] += 0.6
+    far = true.copy()
+    far[:, 0, 3] += 10.0  # the second piece, 10 m away, seeing its own points
+    poses = np.concatenate([true, far])
+    points = [rng.uniform(-0.5, 0.5, (300, 3)), rng.uniform(-0.5, 0.5, (300, 3)) + [10.0, 0, 0]]
+    descs = [rng.integers(0, 256, (300, 32), dtype=np.uint8) for _ in range(2)]
+    uv = [project(points[i // 48], p).astype(np.float32) for i, p in enumerate(poses)]
+    noisy = poses.copy()
+    noisy[:, :3, 3] += rng.normal(scale=0.01, size=(len(poses), 3))
+    med = {}
+    for refine in (False, True):
+        monkeypatch.setattr(triangulation, "REFINE_POSES", refine)
+        out = triangulation.triangulate(uv, [descs[i // 48] for i in range(96)], noisy, [CAM] * 96, scale=2.0,
+                                        progress=False)
+        med[refine] = [float(np.median(np.concatenate([np.linalg.norm(pts[v] - points[k][v], axis=1)
+                                                       for v, pts, _ in out[48 * k:48 * (k + 1)]]))) for k in (0, 1)]
+    assert all(r < 0.6 * f for r, f in zip(med[True], med[False])), med
