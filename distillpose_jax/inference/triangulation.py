@@ -17,7 +17,7 @@ Settings chosen on fold a of the development recording without depth (docs/resul
 epipolar and reprojection limits at 4 px rather than 2 (7-Scenes' poses leave true matches a median 0.9 px off
 their epipolar lines, many beyond 2 px), three views rather than two; a bundle adjustment of the points alone
 (poses fixed), 20 partners and a 4 deg minimum angle changed the PnP figures by at most 2 points and were left
-out; one of the poses too gained 24 points at the gap (``refine_and_align``).
+out; one of the poses too gained 25 points at the gap on fold a (``refine_and_align``).
 """
 
 from __future__ import annotations
@@ -155,8 +155,9 @@ def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) ->
     similarity that puts the refined camera centres back onto the given ones (``similarity``) applied to the
     points: they keep the given poses' frame and units, and the given poses' per-frame noise (7-Scenes' are a
     median 2 cm off the refined ones) no longer bends the tracks. The poses a database stores stay the given
-    ones. On fold a of the development recording without depth: 69 -> 93 % of the queries within 10 cm / 10 deg
-    at ``--gap 30`` (docs/results.md, "Triangulated databases")."""
+    ones. Without depth at ``--gap 30`` on the development recording's folds a (tuning) / b / c / d: 69 / 81 / 87 /
+    84 % of the queries within 10 cm / 10 deg before, 94 / 71 / 90 / 96 % with it (docs/results.md, "Triangulated
+    databases")."""
     n = len(poses)
     if rec.num_points3D() == 0 or n < 3:
         return
