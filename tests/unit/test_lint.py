@@ -26,5 +26,5 @@ def test_every_docs_section_reference_names_a_section_that_exists():
              ROOT / "README.md"]
     missing = [f"{p.relative_to(ROOT)}: {doc} \"{name}\""
                for p in files for doc, name in re.findall(r'(\w+\.md)[,:]? "([^"]+)"', p.read_text())
-               if doc in headings and not any(name in h for h in headings[doc])]
+               if doc in headings and not any(" ".join(name.split()) in h for h in headings[doc])]  # wrapped in a docstring
     assert not missing, "\n".join(missing)
