@@ -4,7 +4,6 @@ frustum overlaps and rotations, the thresholds adapted to the scene where too fe
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from distillpose_jax.data import mining

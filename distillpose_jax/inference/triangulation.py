@@ -152,44 +152,42 @@ def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], pose
 
 def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) -> None:
     """A bundle adjustment of the frames' poses and the points together (the cameras' intrinsics fixed), then the
-    similarity that puts the refined camera centres back onto the given ones (``similarity``) applied to the
-    points: they keep the given poses' frame and units, and the given poses' per-frame noise (7-Scenes' are a
-    median 2 cm off the refined ones) no longer bends the tracks. The poses a database stores stay the given
-    ones. Without depth at ``--gap 30`` on the development recording's folds a (tuning) / b / c / d: 69 / 81 / 87 /
-    84 % of the queries within 10 cm / 10 deg before, 94 / 71 / 90 / 96 % with it (docs/results.md, "Triangulated
-    databases")."""
+    similarity that puts the refined cameras back onto the given ones (``similarity``: their orientations and
+    centres) applied to the points: they keep the given poses' frame and units, and the given poses' per-frame
+    noise (7-Scenes' are a median 2 cm off the refined ones) no longer bends the tracks. The poses a database
+    stores stay the given ones. Without depth at ``--gap 30`` on the development recording's folds a (tuning) / b /
+    c / d: 69 / 81 / 87 / 84 % of the queries within 10 cm / 10 deg before, 94 / 71 / 90 / 96 % with it
+    (docs/results.md, "Triangulated databases")."""
     n = len(poses)
     if rec.num_points3D() == 0 or n < 3:
         return
+    # Parts of the database that share no point (a capture in pieces) float apart in the adjustment: each is
+    # aligned on its own cameras; a part of fewer than MIN_ALIGNED frames keeps the points of the given poses.
+    # (The adjustment moves points, never tracks: the parts are known before it.)
+    part = _components(n, [[e.image_id - 1 for e in p.track.elements] for p in rec.points3D.values()])
+    parts, sizes = np.unique(part, return_counts=True)
+    small = set(parts[sizes < MIN_ALIGNED].tolist())
+    kept = {pid: p.xyz.copy() for pid, p in rec.points3D.items() if part[p.track.elements[0].image_id - 1] in small}
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
     options.print_summary = False
     if progress:
         print(f"triangulation: bundle adjustment of {n} poses and {rec.num_points3D()} points", file=sys.stderr)
-    before = {pid: p.xyz.copy() for pid, p in rec.points3D.items()}
     pycolmap.bundle_adjustment(rec, options)  # (COLMAP logs two lines of its own: glog's level is not settable here)
     refined = np.zeros((n, 4, 4))
     for i in range(n):
         refined[i] = np.linalg.inv(np.vstack([rec.image(i + 1).cam_from_world().matrix(), [0, 0, 0, 1]]))
-    # Parts of the database that share no point (a capture in pieces) float apart in the adjustment: each is
-    # aligned on its own cameras; a part of fewer than MIN_ALIGNED frames keeps the points of the given poses.
-    part = _components(n, [[e.image_id - 1 for e in p.track.elements] for p in rec.points3D.values()])
-    moves = {}
-    for c in np.unique(part):
-        frames = np.flatnonzero(part == c)
-        if len(frames) >= MIN_ALIGNED:
-            moves[c] = similarity(refined[frames], poses[frames])
+    moves = {c: similarity(refined[part == c], poses[part == c]) for c in parts.tolist() if c not in small}
     for pid, point in rec.points3D.items():
-        c = part[point.track.elements[0].image_id - 1]
-        if c in moves:
-            scale, rot, shift = moves[c]
-            point.xyz = scale * rot @ point.xyz + shift
+        if pid in kept:
+            point.xyz = kept[pid]
         else:
-            point.xyz = before[pid]
-    if progress and len(np.unique(part)) > 1:
-        sizes = sorted(np.bincount(part)[np.unique(part)].tolist(), reverse=True)
-        print(f"triangulation: the frames fall in {len(sizes)} parts that share no point ({', '.join(map(str, sizes[:8]))}"
-              f"{', ...' if len(sizes) > 8 else ''} frames); each aligned on its own", file=sys.stderr)
+            scale, rot, shift = moves[part[point.track.elements[0].image_id - 1]]
+            point.xyz = scale * rot @ point.xyz + shift
+    if progress and len(parts) > 1:
+        order = sorted(sizes.tolist(), reverse=True)
+        print(f"triangulation: the frames fall in {len(order)} parts that share no point ({', '.join(map(str, order[:8]))}"
+              f"{', ...' if len(order) > 8 else ''} frames); each aligned on its own", file=sys.stderr)
 
 
 def _components(n: int, tracks: list[list[int]]) -> np.ndarray:
