@@ -232,7 +232,7 @@ def checkpoint_restore(repeats: int = 5) -> dict:
     return {"weights_only_s": w, "whole_state_s": f, "whole_over_weights": f / w}
 
 
-def pnp_latency(workdir: str, data: str | None = None, queries: int = 20) -> dict:
+def pnp_latency(workdir: str, data: str | None = None, queries: int = 60) -> dict:
     """``localize(..., refine='pnp')`` against the encoder alone and the paper's ``localize`` on a scene of
     full-resolution colour frames (``data``; default the workdir's own), side by side in one process: per-query
     latency of each, their ratios, what the refinement spends on the query's ORB keypoints alone

@@ -192,15 +192,23 @@ def query_camera(image_shape, camera: Intrinsics, i: int) -> Intrinsics:
     return camera.scaled(w, h)
 
 
+def query_keypoints(images, settings: PnPSettings = PnPSettings()) -> list:
+    """Each query image's ORB keypoints (uv, descriptors) as ``refine`` computes them (None for a None image): for
+    a caller that computes them beside other work (``Localizer`` while the device computes the head's pose)."""
+    return [None if img is None else keypoints(img, settings.query_features) for img in images]
+
+
 def refine(images, t: np.ndarray, q: np.ndarray, index: GeometryIndex, db_t: np.ndarray, db_q: np.ndarray,
-           candidates: np.ndarray | None = None, intrinsics=None, settings: PnPSettings = PnPSettings()):
+           candidates: np.ndarray | None = None, intrinsics=None, settings: PnPSettings = PnPSettings(),
+           query_features: list | None = None):
     """For each query image (a stack (B, H, W, 3) or a list of B images of any size; None: a row not to refine,
     e.g. a batch's padding): PnP against its retrieved frames (the bag of words', or ``candidates`` (B, k) where
     ``settings.retrieval`` is 'descriptor'), then against the frames nearest that pose; where the pose has at
     least ``settings.min_inliers`` inliers, (t, q) is replaced (settings left None follow the database's points,
     ``PnPSettings.for_points``). ``intrinsics``: the queries' camera (one
     ``Intrinsics``, or one per query; None = the database's), scaled to each image's size. ``db_t``, ``db_q``:
-    the database frames' poses. Returns (t, q, inliers (B,))."""
+    the database frames' poses. ``query_features``: ``query_keypoints(images, settings)`` where the caller has them
+    already. Returns (t, q, inliers (B,))."""
     settings = settings.check().for_points(index.point_kind)
     if index.point_kind == "none":
         raise LocalizeError("the database's geometry has no 3-D points (no depth, and too few frames seeing the same "
@@ -210,13 +218,16 @@ def refine(images, t: np.ndarray, q: np.ndarray, index: GeometryIndex, db_t: np.
     per_query = intrinsics if isinstance(intrinsics, (list, tuple)) else [intrinsics] * len(t)
     if len(per_query) != len(t):
         raise LocalizeError(f"{len(per_query)} query intrinsics for {len(t)} queries")
+    if query_features is not None and len(query_features) != len(t):
+        raise LocalizeError(f"{len(query_features)} query keypoint sets for {len(t)} queries")
     k = min(settings.candidates, len(index))
     for i, img in enumerate(images):
         if img is None:
             continue
         cam = query_camera(np.shape(img), per_query[i] or index.intrinsics, i)
         px = REPROJECTION_PX * cam.width / 640.0
-        uv, desc = keypoints(img, settings.query_features)
+        given = None if query_features is None else query_features[i]
+        uv, desc = keypoints(img, settings.query_features) if given is None else given
         if desc is None or len(uv) < 6:
             continue
         words = index.vocabulary.words(desc)

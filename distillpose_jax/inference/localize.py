@@ -103,14 +103,17 @@ class Localizer:
             fn = _localize_fn(model.model, model.layer, model.frame, embed is None, head_step, gate, min(top_k, len(db)),
                               n_cand)
             x = imgs if embed is None else np.asarray(embed(imgs), np.float32)
-            t, q, idx, dist, conf, cand = (np.asarray(a) for a in fn(model.variables, x, *self.arrays))
+            outs = fn(model.variables, x, *self.arrays)  # dispatched: JAX returns before the device has finished
             inliers = None
-            if refine:
+            if refine:  # the query's ORB meanwhile, on the other core (1.5 ms of a query's ~24 on 2 cores)
                 full = query if refine_images is None else refine_images
                 full = [full] if np.ndim(full[0]) == 2 else list(full)  # one (H, W, 3) image, or B of them
-                if len(full) != len(t):
-                    raise LocalizeError(f"refine_images has {len(full)} images for {len(t)} queries")
-                t, q, inliers = geometric.refine(full, t, q, db.geometry, db.t, db.q, cand, refine_intrinsics, pnp)
+                if len(full) != len(imgs):
+                    raise LocalizeError(f"refine_images has {len(full)} images for {len(imgs)} queries")
+                kps = geometric.query_keypoints(full, pnp)
+            t, q, idx, dist, conf, cand = (np.asarray(a) for a in outs)
+            if refine:
+                t, q, inliers = geometric.refine(full, t, q, db.geometry, db.t, db.q, cand, refine_intrinsics, pnp, kps)
             out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx], conf, inliers)
         bad = ~(np.all(np.isfinite(out.t), -1) & np.all(np.isfinite(out.q), -1))
         if np.any(bad):

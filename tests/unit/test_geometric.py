@@ -124,6 +124,30 @@ def test_refine_retrieves_by_bag_of_words_and_keeps_the_head_below_min_inliers(m
         geometric.refine([image], head_t, head_q, index, db_t, db_q, settings=PnPSettings(retrieval="descriptor"))
 
 
+def test_keypoints_computed_apart_give_the_same_poses_and_their_count_is_checked(monkeypatch):
+    """``query_keypoints`` then ``refine(..., query_features=...)`` (what ``Localizer`` does while the device
+    computes the head's pose) is ``refine`` alone, to the bit; a None entry is computed there; a wrong count is refused."""
+    rng = np.random.default_rng(3)
+    t, q, world, uv, desc = correspondences(rng)
+    index = index_of(world, desc)
+    calls = []
+    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (calls.append(n), (uv, desc))[1])
+    head = np.zeros((2, 3), np.float32), np.tile(np.float32([1, 0, 0, 0]), (2, 1))
+    images = [np.zeros((480, 640, 3), np.uint8)] * 2
+    alone = geometric.refine(images, *head, index, np.zeros((1, 3)), head[1][:1])
+    given = geometric.query_keypoints(images)
+    assert len(calls) == 4
+    apart = geometric.refine(images, *head, index, np.zeros((1, 3)), head[1][:1], query_features=given)
+    mixed = geometric.refine(images, *head, index, np.zeros((1, 3)), head[1][:1], query_features=[given[0], None])
+    assert len(calls) == 5  # only the None entry computed again
+    for a, b, c in zip(alone, apart, mixed):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
+    assert alone[2][0] > 0
+    with pytest.raises(LocalizeError, match=r"^1 query keypoint sets for 2 queries$"):
+        geometric.refine(images, *head, index, np.zeros((1, 3)), head[1][:1], query_features=given[:1])
+
+
 def test_the_second_pass_matches_the_second_candidates_frames_nearest_the_first_pose(monkeypatch):
     """The first pose's nearest frames, as many as ``second_candidates`` (the database's by its points where
     None, at most the database's frames), are solved again."""
