@@ -9,6 +9,7 @@ _LAZY = {
     "localize": "distillpose_jax.inference",
     "localize_batch": "distillpose_jax.inference",
     "Localizer": "distillpose_jax.inference",
+    "LocalizeOptions": "distillpose_jax.localize_options",
     "Database": "distillpose_jax.inference",
     "load_model": "distillpose_jax.inference",
     "build_database": "distillpose_jax.inference",

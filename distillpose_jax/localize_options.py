@@ -3,7 +3,11 @@
 ``localize``, ``Localizer``, ``bin/localize``, ``bin/evaluate`` and the config's ``localize`` group all take these
 (the config holds the values of its extra rows). Each checks them with ``LocalizeOptions.check``, naming the
 values as its user wrote them (``head_step``, ``--head-step``, ``localize.head_step``). The PnP path's own
-settings are ``inference.geometric.PnPSettings``. No package imports but the errors, so the config can check too.
+settings (``inference.geometric.PnPSettings``) ride along as ``pnp``. One object from where a user gives the
+values to where they are used: the commands, the evaluation's rows and the study build a ``LocalizeOptions``
+and hand it on (``Localizer(model, db)(query, options)``, ``eval.evaluate.evaluate_model``); only the notebook
+API (``localize``, ``localize_batch``, ``localize_ensemble``) takes the values as keywords and builds it. No
+package imports but the errors, so the config can check too.
 """
 
 from __future__ import annotations
@@ -14,9 +18,9 @@ import numbers
 
 from distillpose_jax.errors import LocalizeError
 
-FIELDS = ("method", "head_step", "gate", "top_k", "refine")
-API_NAMES = {k: k for k in FIELDS}
-FLAG_NAMES = {k: "--" + k.replace("_", "-") for k in FIELDS}
+FIELDS = ("method", "head_step", "gate", "top_k", "refine", "pnp")
+API_NAMES = {k: k for k in FIELDS} | {"pnp": "refine_settings"}
+FLAG_NAMES = {k: "--" + k.replace("_", "-") for k in FIELDS} | {"pnp": "--pnp-*"}
 CONFIG_NAMES = {k: f"localize.{k}" for k in FIELDS}
 METHODS = ("distillpose", "nnnet")
 REFINES = (None, "pnp")
@@ -28,13 +32,15 @@ class LocalizeOptions:
     pose filtering); the extra variants of 'distillpose', not the paper's method: ``head_step`` in [0, 1] applies
     that fraction of the head's relative pose, ``gate`` in [0, 1] keeps the neighbour's pose where the confidence
     is below it, ``top_k`` >= 1 averages the poses the head gives from the k nearest frames, ``refine='pnp'``
-    localizes by PnP on the database's 3-D points."""
+    localizes by PnP on the database's 3-D points, with the PnP settings ``pnp`` (``inference.geometric.PnPSettings``;
+    None: their defaults)."""
 
     method: str = "distillpose"
     head_step: float = 1.0
     gate: float | None = None
     top_k: int = 1
     refine: str | None = None
+    pnp: object | None = None
 
     def check(self, names: dict[str, str] = API_NAMES, error: type[Exception] = LocalizeError) -> "LocalizeOptions":
         """These options, or ``error`` naming the first bad value by ``names``; ``head_step`` and ``gate`` as floats."""
@@ -56,9 +62,15 @@ class LocalizeOptions:
             raise error(f"{names['head_step']}, {names['gate']}, {names['top_k']} and {names['refine']} are variants of "
                         f"{names['method']} 'distillpose', not of NN-Net's filtering")
         return dataclasses.replace(self, head_step=float(self.head_step), top_k=int(self.top_k),
-                                   gate=None if self.gate is None else float(self.gate))
+                                   gate=None if self.gate is None else float(self.gate),
+                                   pnp=None if self.pnp is None else self.pnp.check())
 
     def variants(self) -> list[str]:
         """The extra variants these options ask for (none: the paper's method)."""
         return [name for name, on in (("head_step", self.head_step != 1.0), ("gate", self.gate is not None),
                                       ("top_k", self.top_k != 1), ("refine", bool(self.refine))) if on]
+
+    def settings_text(self) -> list[str]:
+        """'head_step=0.5', 'refine=pnp', ...: the values other than the paper's, as an evaluation's row labels
+        (and its results' sources) record them."""
+        return [f"{k}={getattr(self, k)}" for k in self.variants()] + ([] if self.pnp is None else [f"refine_settings={self.pnp!r}"])

@@ -24,6 +24,7 @@ from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.data.resolve import holdout_view, load_scenes
 from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.eval.rows import evaluation_rows, evaluation_sources, finished_evaluation
+from distillpose_jax.localize_options import LocalizeOptions
 from distillpose_jax.train import TrainingLists, mine_training_lists, run_finetune, run_pretrain, select_pretrain
 
 # The paper's fine-tuned rows: plain PL, then every auxiliary loss with and without H (ATL, FTL without).
@@ -147,11 +148,11 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
     def study_rows(store, pre, ft_dirs, ensembles):
         # Extra rows, not the paper's method, for the design card's variant: half a head step, the confidence
         # gate, the top-k fusion and PnP on the database's 3-D points (depth, or triangulated where there is none).
-        extras = [(wd, kw) for wd, v in zip(ft_dirs, variants) if v == EXTRA_ROWS_FOR
-                  for kw in ({"head_step": loc.head_step}, {"gate": loc.gate}, {"top_k": loc.top_k})
-                  + (({"refine": loc.refine},) if loc.refine else ())]
+        extras = [(wd, opts) for wd, v in zip(ft_dirs, variants) if v == EXTRA_ROWS_FOR
+                  for opts in (LocalizeOptions(head_step=loc.head_step), LocalizeOptions(gate=loc.gate),
+                               LocalizeOptions(top_k=loc.top_k)) + ((LocalizeOptions(refine=loc.refine),) if loc.refine else ())]
         return evaluation_rows(scenes, store, pretrain=pre, nnnet=cfg.data.frame == "world",  # NN-Net: world directions
-                               finetune=[(wd, {}) for wd in ft_dirs] + extras, ensembles=ensembles)
+                               finetune=[(wd, LocalizeOptions()) for wd in ft_dirs] + extras, ensembles=ensembles)
 
     planned = [default_workdir("finetune", dataclasses.replace(cfg, aux=v), root=str(out)) for v in variants]
     n_rows = len(study_rows(None, out / "pretrain", planned, [[wd] * n_seeds for wd in planned] if cfg.run.ensemble else []))

@@ -242,6 +242,7 @@ def pnp_latency(workdir: str, data: str | None = None, queries: int = 60) -> dic
     from distillpose_jax.cli.common import scenes_for
     from distillpose_jax.data.sevenscenes import load_color
     from distillpose_jax.inference import Localizer, build_database, geometric, load_model, preprocess
+    from distillpose_jax.localize_options import LocalizeOptions
 
     model = load_model(workdir)
     _, scenes, _ = scenes_for(workdir, data)
@@ -261,7 +262,7 @@ def pnp_latency(workdir: str, data: str | None = None, queries: int = 60) -> dic
         it = itertools.count()
 
         def one(refine):  # a different query each repeat: PnP's time depends on the image
-            return loc(imgs[next(it) % len(imgs)], refine=refine).t
+            return loc(imgs[next(it) % len(imgs)], LocalizeOptions(refine=refine)).t
 
         encoder = median_time(lambda: np.asarray(model.embed(small[next(it) % len(small)])), repeats=len(imgs))
         plain = median_time(lambda: one(None), repeats=len(imgs))

@@ -85,13 +85,13 @@ def main(argv=None) -> None:
                     top_k=1 if args.top_k is None else args.top_k).check(FLAG_NAMES)
     pnp = PnPSettings(args.pnp_retrieval, args.pnp_candidates, not args.pnp_one_pass, args.pnp_min_inliers,
                       args.pnp_query_features, args.pnp_min_angle, args.pnp_second_candidates).check()
-    extras = [kw for kw, v in (({"head_step": args.head_step}, args.head_step), ({"gate": args.gate}, args.gate),
-                               ({"top_k": args.top_k}, args.top_k),
-                               ({"refine": args.refine} | ({"refine_settings": pnp} if pnp != default else {}), args.refine))
+    extras = [opts for opts, v in ((LocalizeOptions(head_step=args.head_step), args.head_step),
+                                   (LocalizeOptions(gate=args.gate), args.gate), (LocalizeOptions(top_k=args.top_k), args.top_k),
+                                   (LocalizeOptions(refine=args.refine, pnp=pnp if pnp != default else None), args.refine))
               if v is not None]
     store = ImageStore(scenes, cfg.data.image_size)  # decoded once, shared by every row
     rows = evaluation_rows(scenes, store, pretrain=args.pretrain, layers=layers,
-                           nnnet=not args.no_nnnet, finetune=[(wd, kw) for wd in args.finetune for kw in [{}] + extras],
+                           nnnet=not args.no_nnnet, finetune=[(wd, opts) for wd in args.finetune for opts in [LocalizeOptions()] + extras],
                            ensembles=args.ensemble, thumbnail=not args.no_thumbnail, batch_size=args.batch_size)
     sources = evaluation_sources(scenes, rows, named) if args.json else None
     md, _ = run_evaluation(rows, scenes, str(root), args.json, args.plots, args.tensorboard, sources)

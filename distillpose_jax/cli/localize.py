@@ -26,7 +26,6 @@ from distillpose_jax.inference import (
     Localizer,
     LocalizeError,
     load_model,
-    localize,
     localize_ensemble,
 )
 
@@ -59,7 +58,7 @@ def main(argv=None) -> None:
     ap.add_argument("images", nargs="+")
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
-    LocalizeOptions(args.method, args.head_step, args.gate, args.top_k, args.refine).check(FLAG_NAMES)
+    options = LocalizeOptions(args.method, args.head_step, args.gate, args.top_k, args.refine).check(FLAG_NAMES)
     if len(args.workdir) != len(args.db):
         raise LocalizeError(f"{len(args.workdir)} --workdir but {len(args.db)} --db: give one database per workdir, in the same order")
     if args.intrinsics and not args.refine:
@@ -89,17 +88,16 @@ def main(argv=None) -> None:
             raise LocalizeError(f"{args.db[0]}: --refine pnp needs a database built with bin/build-db --geometry")
         if dbs[0].geometry.point_kind == "none":
             raise LocalizeError(f"{args.db[0]}: {dbs[0].geometry.report()}")
-    results, failed, members = [], 0, None
+    results, failed = [], 0
+    members = [Localizer(db.model, db) for db in dbs]  # set up once for every image
     for path in args.images:
         try:
             img = load_color(path)
-            kw = {} if args.method == "nnnet" else {"head_step": args.head_step, "gate": args.gate, "top_k": args.top_k}
             if len(dbs) == 1:
                 cam = (given or image_intrinsics(path)) if args.refine else None
-                p = localize(img, dbs[0], method=args.method, refine=args.refine, refine_intrinsics=cam, **kw)
-            else:  # the members set up once (localize keeps only the last database's set-up)
-                members = members or [Localizer(db.model, db) for db in dbs]
-                p = localize_ensemble(img, members, **kw)
+                p = members[0](img, options, refine_intrinsics=cam)
+            else:
+                p = localize_ensemble(img, members, head_step=options.head_step, gate=options.gate, top_k=options.top_k)
         except (DatasetError, LocalizeError) as e:  # one bad image never discards the others' poses
             failed += 1
             print(f"error: {e}", file=sys.stderr)

@@ -24,11 +24,11 @@ from distillpose_jax.inference import (
     LocalizeError,
     Localizer,
     build_database,
-    localize_batch,
     localize_ensemble,
 )
 from distillpose_jax.inference.geometric import PnPSettings
 from distillpose_jax.inference.search import nearest_neighbours
+from distillpose_jax.localize_options import LocalizeOptions
 
 THUMB_SIZE = (32, 24)
 
@@ -45,13 +45,12 @@ def pnp_points(scenes: dict[str, Scene]) -> str:
     return row_names.points(depth=any(has), triangulated=not all(has))
 
 
-def variant_name(name: str, head_step: float = 1.0, gate: float | None = None, top_k: int = 1,
-                 refine: str | None = None, points: str = row_names.DEPTH_POINTS, pnp: PnPSettings | None = None) -> str:
+def variant_name(name: str, options: LocalizeOptions = LocalizeOptions(), points: str = row_names.DEPTH_POINTS) -> str:
     """The extra rows' names (``row_names.variant``): 'L1 (PL+PA+H), half step', ', PnP on database depth' with
-    ``pnp``'s settings other than the default in brackets."""
+    the PnP settings (``options.pnp``) other than the default in brackets."""
     notes = []
-    if refine == "pnp":
-        pnp, default = pnp or PnPSettings(), PnPSettings()
+    if options.refine == "pnp":
+        pnp, default = options.pnp or PnPSettings(), PnPSettings()
         notes = [f"{pnp.retrieval} retrieval" if pnp.retrieval != default.retrieval else "",
                  f"{pnp.candidates} candidates" if pnp.candidates != default.candidates else "",
                  "one pass" if pnp.second_pass != default.second_pass else "",
@@ -59,38 +58,37 @@ def variant_name(name: str, head_step: float = 1.0, gate: float | None = None, t
                  f"{pnp.min_inliers} inliers" if pnp.min_inliers != default.min_inliers else "",
                  f"{pnp.query_features} query keypoints" if pnp.query_features != default.query_features else "",
                  f"{pnp.min_angle_deg} deg first" if pnp.min_angle_deg != default.min_angle_deg else ""]
-    return row_names.variant(name, head_step, gate, top_k, points if refine == "pnp" else None, tuple(n for n in notes if n))
+    return row_names.variant(name, options.head_step, options.gate, options.top_k,
+                             points if options.refine == "pnp" else None, tuple(n for n in notes if n))
 
 
-def evaluate_model(model, scenes: dict[str, Scene], method: str = "distillpose", batch_size: int = 32,
-                   progress: bool = True, name: str | None = None, store=None, head_step: float = 1.0,
-                   gate: float | None = None, top_k: int = 1, refine: str | None = None,
-                   refine_settings: PnPSettings | None = None) -> RowResult:
+def evaluate_model(model, scenes: dict[str, Scene], options: LocalizeOptions = LocalizeOptions(), batch_size: int = 32,
+                   progress: bool = True, name: str | None = None, store=None) -> RowResult:
     """One row: for each scene build the database from its training frames and localize its test frames.
 
     ``store``: an ``ImageStore`` of these scenes; rows then read its memmap instead of decoding every PNG
-    again (the same resize, so the same pixels). ``head_step``, ``gate`` and ``top_k``: the extra variants of
-    ``localize`` (the row is then named by ``variant_name``). ``refine='pnp'``: the database also keeps its frames'
-    geometry (depth, or points triangulated where there is none), and PnP sees the queries' full-resolution colour
-    images (``inference.geometric``; ``refine_settings`` its settings).
+    again (the same resize, so the same pixels). ``options``: how the row localizes (``LocalizeOptions``: the
+    method, the extra variants of ``localize``; the row is then named by ``variant_name``). ``refine='pnp'``: the
+    database also keeps its frames' geometry (depth, or points triangulated where there is none), and PnP sees the
+    queries' full-resolution colour images (``inference.geometric``; ``options.pnp`` its settings).
     """
-    name = name or variant_name(model.name, head_step, gate, top_k, refine, pnp_points(scenes), refine_settings)
-    kw = {} if method == "nnnet" else {"head_step": head_step, "gate": gate, "top_k": top_k}
+    options = options.check()
+    method, refine = options.method, options.refine
+    name = name or variant_name(model.name, options, pnp_points(scenes))
 
     def localizer(scene):
         db = build_database(model, scene.train, batch_size=batch_size, progress=False, store=store,
                             geometry=scene if refine else None)
         if refine and db.geometry.point_kind == "none":
             raise RowRefused(f"scene {scene.name}: {db.geometry.report()}")
-        if not refine:
-            return lambda chunk, frames: localize_batch(chunk, db, method=method, **kw)
         loc = Localizer(model, db)
+        if not refine:
+            return lambda chunk, frames: loc(chunk, options)
 
         def run(chunk, frames):  # each query's own camera where the capture has one per image
             pad = [None] * (len(chunk) - len(frames))  # the batch's padding rows: not refined (discarded)
             full = [load_color(f.color_path) for f in frames] + pad
-            return loc(chunk, refine=refine, refine_images=full, refine_intrinsics=[f.intrinsics for f in frames] + pad,
-                       refine_settings=refine_settings, **kw)
+            return loc(chunk, options, refine_images=full, refine_intrinsics=[f.intrinsics for f in frames] + pad)
 
         return run
 

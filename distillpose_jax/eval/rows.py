@@ -13,29 +13,30 @@ from distillpose_jax.data.sevenscenes import data_fingerprint
 from distillpose_jax.eval.evaluate import evaluate_ensemble, evaluate_model, evaluate_thumbnail
 from distillpose_jax.eval.metrics import RowResult
 from distillpose_jax.inference import load_model
+from distillpose_jax.localize_options import LocalizeOptions
 
 if TYPE_CHECKING:
     from distillpose_jax.data.pipeline import ImageStore
 
 
 def evaluation_rows(scenes, store: "ImageStore | None", *, pretrain=None, layers: Sequence[int] = (4, 3, 2, 1),
-                    nnnet: bool = True, finetune: Sequence[tuple[str | Path, dict]] = (),
+                    nnnet: bool = True, finetune: Sequence[tuple[str | Path, LocalizeOptions]] = (),
                     ensembles: Sequence[Sequence[str | Path]] = (), thumbnail: bool = True,
                     batch_size: int = 32) -> list[tuple[str, Callable[[], RowResult]]]:
     """The rows to evaluate, in table order, as (label, thunk): with ``pretrain`` the NN-Net baseline (when
-    ``nnnet``) and 'L4..L1 (PL)' for ``layers``; one row per ``(workdir, localize keywords)`` of ``finetune``
-    ({} is the workdir's own row, ``head_step`` / ``gate`` / ``top_k`` its extra rows); one per ensemble; the
+    ``nnnet``) and 'L4..L1 (PL)' for ``layers``; one row per ``(workdir, LocalizeOptions)`` of ``finetune``
+    (the default options are the workdir's own row, others its extra rows); one per ensemble; the
     thumbnail floor last. Models load when their row runs, so one row's weights are in memory at a time."""
     rows = []
     if pretrain is not None:
         if nnnet:
-            rows.append(("nnnet", lambda: evaluate_model(load_model(pretrain, 4), scenes, "nnnet", batch_size,
-                                                          name=row_names.NNNET, store=store)))
+            rows.append(("nnnet", lambda: evaluate_model(load_model(pretrain, 4), scenes, LocalizeOptions("nnnet"),
+                                                          batch_size, name=row_names.NNNET, store=store)))
         rows += [(f"L{layer}", lambda layer=layer: evaluate_model(load_model(pretrain, layer), scenes,
                                                                  batch_size=batch_size, store=store)) for layer in layers]
-    rows += [(" ".join([str(wd)] + [f"{k}={v}" for k, v in kw.items()]),
-              lambda wd=wd, kw=kw: evaluate_model(load_model(wd), scenes, batch_size=batch_size, store=store, **kw))
-             for wd, kw in finetune]
+    rows += [(" ".join([str(wd)] + opts.settings_text()),
+              lambda wd=wd, opts=opts: evaluate_model(load_model(wd), scenes, opts, batch_size, store=store))
+             for wd, opts in finetune]
     rows += [(",".join(map(str, group)), lambda group=group: evaluate_ensemble([load_model(wd) for wd in group], scenes,
                                                                              batch_size=batch_size, store=store))
              for group in ensembles]

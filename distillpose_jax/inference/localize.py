@@ -59,9 +59,9 @@ class Localizer:
     """A model and its database, set up once: the model checked against the database, the database's device
     arrays (``database.device_arrays``) and, per variant, one jitted function (encode, search, head, compose).
 
-    ``Localizer(model, db)(query)`` is ``localize(query, db, model=model)`` without the per-call set-up: use it
-    for a stream of queries. ``method``, ``backend``, ``head_step``, ``gate``, ``top_k`` and ``refine`` are
-    ``localize``'s; ``refine_images``: the images PnP sees, where the query given is already at the network's size
+    ``Localizer(model, db)(query, options)`` is ``localize(query, db, model=model, ...)`` without the per-call
+    set-up: use it for a stream of queries. ``options``: a ``LocalizeOptions`` (the method, the extra variants and
+    the PnP settings: ``localize``'s keywords in one object); ``backend`` is ``localize``'s; ``refine_images``: the images PnP sees, where the query given is already at the network's size
     (the evaluation's image cache); default the query itself; ``refine_intrinsics``: their camera (one, or one per
     query; default the database's scene camera).
     """
@@ -83,16 +83,15 @@ class Localizer:
             self._file_encoders[str(backend)] = encoder_for(self.model, backend)
         return self._file_encoders[str(backend)]
 
-    def __call__(self, query, method: str = "distillpose", backend: str = "jax", head_step: float = 1.0,
-                 gate: float | None = None, top_k: int = 1, refine: str | None = None, refine_images=None,
-                 refine_intrinsics=None, refine_settings: geometric.PnPSettings | None = None) -> Pose:
+    def __call__(self, query, options: LocalizeOptions = LocalizeOptions(), backend: str = "jax", refine_images=None,
+                 refine_intrinsics=None) -> Pose:
         model, db = self.model, self.db
-        opts = LocalizeOptions(method, head_step, gate, top_k, refine).check()
-        head_step, gate, top_k = opts.head_step, opts.gate, opts.top_k
+        opts = options.check()
+        method, head_step, gate, top_k, refine = opts.method, opts.head_step, opts.gate, opts.top_k, opts.refine
         if refine and db.geometry is None:
             raise LocalizeError("refine='pnp' needs a database with geometry (bin/build-db --geometry, or "
                                 "build_database(..., geometry=scene))")
-        pnp = (refine_settings or geometric.PnPSettings()).check()
+        pnp = opts.pnp or geometric.PnPSettings()
         single = np.asarray(query).ndim == 3
         imgs = preprocess(query, model.image_size)
         embed = self.encoder(backend)
@@ -162,8 +161,8 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
                             "localize(..., model=model)")
     if not (_last and _last[0].model is model and _last[0].db is db):
         _last[:] = [Localizer(model, db)]
-    return _last[0](query, method, backend, head_step, gate, top_k, refine, refine_intrinsics=refine_intrinsics,
-                    refine_settings=refine_settings)
+    return _last[0](query, LocalizeOptions(method, head_step, gate, top_k, refine, refine_settings), backend,
+                    refine_intrinsics=refine_intrinsics)
 
 
 def localize_batch(queries, db: Database, method: str = "distillpose", model: LoadedModel | None = None,
@@ -188,9 +187,10 @@ def localize_ensemble(query, dbs, backend: str = "jax", **kw) -> Pose:
     dbs = list(dbs)
     if not dbs:
         raise LocalizeError("an ensemble needs at least one database")
-    if kw.get("refine"):
+    options = LocalizeOptions(**kw).check()
+    if options.refine:
         raise LocalizeError("refine='pnp' localizes with one model and its database, not an ensemble")
-    outs = [m(query, backend=backend, **kw) if isinstance(m, Localizer) else localize(query, m, backend=backend, **kw)
+    outs = [m(query, options, backend) if isinstance(m, Localizer) else localize(query, m, backend=backend, **kw)
             for m in dbs]  # each refuses a database without its model
 
     def mean(t_field, q_field):  # members on axis -2, as mean_pose takes them

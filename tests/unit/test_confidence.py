@@ -239,11 +239,22 @@ def test_confidence_ranking_and_rejection_curve():
     assert curve["t_median_m"] == pytest.approx([0.2, 0.1, 0.1])
 
 
-def test_variant_names():
+def test_variant_names_and_labels_come_from_one_options_object():
+    from distillpose_jax.inference.geometric import PnPSettings
+    from distillpose_jax.localize_options import LocalizeOptions as O
+
     assert variant_name("L1 (PL+PA+H)") == "L1 (PL+PA+H)"
-    assert variant_name("L1 (PL+PA+H)", 0.5) == "L1 (PL+PA+H), half step"
-    assert variant_name("L1 (PL+PA+H)", 0.3, 0.1) == "L1 (PL+PA+H), step 0.3, gated"
-    assert variant_name("L1 (PL+PA+H)", top_k=10) == "L1 (PL+PA+H), top-10 fusion"
+    assert variant_name("L1 (PL+PA+H)", O(head_step=0.5)) == "L1 (PL+PA+H), half step"
+    assert variant_name("L1 (PL+PA+H)", O(head_step=0.3, gate=0.1)) == "L1 (PL+PA+H), step 0.3, gated"
+    assert variant_name("L1 (PL+PA+H)", O(top_k=10)) == "L1 (PL+PA+H), top-10 fusion"
+    pnp = O(refine="pnp", pnp=PnPSettings(candidates=4, second_pass=False))
+    assert variant_name("L1 (PL+PA+H)", pnp, "triangulated points") == \
+        "L1 (PL+PA+H), PnP on triangulated points (4 candidates, one pass)"
+    # the labels an evaluation records (its results' sources): the values other than the paper's
+    assert O().settings_text() == [] and O(head_step=0.5).settings_text() == ["head_step=0.5"]
+    assert pnp.settings_text() == ["refine=pnp", f"refine_settings={pnp.pnp!r}"]
+    with pytest.raises(LocalizeError, match="PnP candidates must be an integer >= 1, got 0"):
+        O(refine="pnp", pnp=PnPSettings(candidates=0)).check()
 
 
 @pytest.mark.parametrize("member,value,message", [

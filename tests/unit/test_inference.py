@@ -16,6 +16,7 @@ from distillpose_jax.inference import LocalizeError, Localizer
 from distillpose_jax.inference.model import random_model
 from distillpose_jax.inference.nnnet import filter_poses, filter_poses_batch, filter_rotation, filter_translation
 from distillpose_jax.inference.search import nearest_neighbours, nearest_neighbours_chunked
+from distillpose_jax.localize_options import LocalizeOptions
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +78,7 @@ def test_database_round_trip_and_mismatches(model, db, tmp_path):
 def test_localizer_equals_localize_and_leaves_the_database_as_it_was(model, db, images):
     loc = Localizer(model, db)
     queries = images[32:37]
-    a, b = loc(queries, top_k=3), localize(queries, db, top_k=3)
+    a, b = loc(queries, LocalizeOptions(top_k=3)), localize(queries, db, top_k=3)
     for field in ("t", "q", "index", "distance", "confidence"):
         np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
     other = random_model("distilled", 32, seed=1)
