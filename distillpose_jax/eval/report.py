@@ -7,9 +7,9 @@ import re
 from pathlib import Path
 
 import cv2
-from tensorboardX import SummaryWriter
 
 from distillpose_jax import atomic
+from distillpose_jax.events import summary_writer
 from distillpose_jax.data.sevenscenes import SCENES, Scene
 from distillpose_jax.eval.metrics import RowResult
 from distillpose_jax.eval.plots import plot_cdfs, plot_head_scatter, plot_rejection, plot_trajectories
@@ -35,7 +35,7 @@ def row_tag(name: str) -> str:
 def write_tensorboard(rows: list[RowResult], tb_dir: str | Path, plot_dir: str | Path | None = None, step: int = 0) -> None:
     """Every row's averaged medians, threshold fractions and head gain as scalars (tags ``row_tag(name)/...``),
     and the plots as images (``plots/<file stem>``)."""
-    with SummaryWriter(str(tb_dir)) as w:
+    with summary_writer(str(tb_dir)) as w:
         for r in rows:
             a, tag = r.average(), row_tag(r.name)
             for part in ("retrieval", "regression"):

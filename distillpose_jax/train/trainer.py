@@ -16,10 +16,10 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
 from distillpose_jax import atomic, parallel
+from distillpose_jax.events import summary_writer
 from distillpose_jax.checkpoint import checkpoint_manager, restore_intact, save_checkpoint
 from distillpose_jax.workdir import WorkdirError, flat_dict
 from distillpose_jax.config import Config
@@ -94,7 +94,7 @@ class Trainer:
             errs.append(parallel.host_get(self.eval_fn(state, parallel.shard_batch({k: v[sl] for k, v in b.items()}, self.mesh))))
         return _median_report(errs)
 
-    def _log(self, record: dict, tb: SummaryWriter | None) -> None:
+    def _log(self, record: dict, tb) -> None:
         self._check_workdir()
         if not self.primary:  # one metrics.jsonl, written by process 0
             return
@@ -208,7 +208,7 @@ class Trainer:
         # A finished run started again trains nothing and logs nothing: no second validation line in
         # metrics.jsonl and no empty TensorBoard events file for the same step.
         finished = step >= total
-        tb = SummaryWriter(str(self.workdir / "tb")) if self.primary and not finished else None
+        tb = summary_writer(str(self.workdir / "tb")) if self.primary and not finished else None
         acc, since = None, (time.perf_counter(), step)
         start_t, start_step = time.perf_counter(), step
         ran, val, stopped, timer = 0, None, None, _StepTimer(self._say)
