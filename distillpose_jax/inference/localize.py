@@ -61,9 +61,10 @@ class Localizer:
 
     ``Localizer(model, db)(query, options)`` is ``localize(query, db, model=model, ...)`` without the per-call
     set-up: use it for a stream of queries. ``options``: a ``LocalizeOptions`` (the method, the extra variants and
-    the PnP settings: ``localize``'s keywords in one object); ``backend`` is ``localize``'s; ``refine_images``: the images PnP sees, where the query given is already at the network's size
-    (the evaluation's image cache); default the query itself; ``refine_intrinsics``: their camera (one, or one per
-    query; default the database's scene camera).
+    the PnP settings: ``localize``'s keywords in one object); ``backend`` is ``localize``'s; ``refine_images``: the
+    images PnP sees, where the query given is already at the network's size (the evaluation's image cache);
+    default the query itself; ``refine_intrinsics``: their camera (one, or one per query; default the database's
+    scene camera).
     """
 
     def __init__(self, model: LoadedModel, db: Database):
@@ -104,7 +105,7 @@ class Localizer:
             x = imgs if embed is None else np.asarray(embed(imgs), np.float32)
             outs = fn(model.variables, x, *self.arrays)  # dispatched: JAX returns before the device has finished
             inliers = None
-            if refine:  # the query's ORB meanwhile, on the other core (1.5 ms of a query's ~24 on 2 cores)
+            if refine:  # the query's ORB meanwhile (fold b at the gap, 2 cores: 24.3 -> 22.0 ms a query)
                 full = query if refine_images is None else refine_images
                 full = [full] if np.ndim(full[0]) == 2 else list(full)  # one (H, W, 3) image, or B of them
                 if len(full) != len(imgs):
