@@ -1,7 +1,7 @@
 """Orbax checkpoints of a workdir (synchronous saves with the weights' checksum, intact restores, partial saves
 removed); the models a config describes are ``models.layerwise_model`` / ``distilled_model``. The workdir itself
-(layout, ``run.json``, names, the lock) is ``distillpose_jax.workdir``. Both training (writing) and inference (reading) go through this module, so
-inference never imports the training code.
+(layout, ``run.json``, names, the lock) is ``distillpose_jax.workdir``. Both training (writing) and inference
+(reading) go through this module, so inference never imports the training code.
 """
 
 from __future__ import annotations
