@@ -8,6 +8,9 @@ development recording SIFT gave no better PnP (docs/history.md, "Geometry after 
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Sequence
+
 import cv2
 import numpy as np
 
@@ -53,39 +56,72 @@ def ratio_matches(desc_q: np.ndarray | None, desc_db: np.ndarray | None, ratio: 
     return np.array(out, np.int64).reshape(-1, 2)
 
 
-def node_matches(desc_q: np.ndarray, node_q: np.ndarray, desc_db: np.ndarray, node_db: np.ndarray,
-                 ratio: float = RATIO) -> np.ndarray:
-    """``ratio_matches`` with each query descriptor compared only with the database descriptors of its own node
-    of the vocabulary (``node_q``, ``node_db``: integer node ids; DBoW2's direct index, as ORB-SLAM matches), in
-    one vectorised pass of exact Hamming distances. A query descriptor whose node holds fewer than two database
-    descriptors is not matched: Lowe's test has nothing to compare it with."""
-    if desc_q is None or desc_db is None or len(desc_q) == 0 or len(desc_db) < 2:
-        return np.zeros((0, 2), np.int64)
-    n_nodes = int(max(node_q.max(), node_db.max())) + 1
-    order = np.argsort(node_db, kind="stable")
-    count = np.bincount(node_db, minlength=n_nodes)
-    start = np.concatenate([[0], np.cumsum(count)[:-1]])
-    per_q = count[node_q]
-    keep_q = np.flatnonzero(per_q >= 2)
-    if not len(keep_q):
-        return np.zeros((0, 2), np.int64)
-    per_q = per_q[keep_q]
-    seg = np.concatenate([[0], np.cumsum(per_q)[:-1]])
+@dataclasses.dataclass
+class NodeTable:
+    """A database's descriptors grouped by (frame, vocabulary node), once per database, for ``node_matches``:
+    ``order`` lists every keypoint by (frame, node), stably (within a node in the frame's own order), ``count`` /
+    ``start`` give each (frame, node) group's size and first position in it (index ``frame * n_nodes + node``),
+    and ``cols`` the descriptors in that order as four contiguous 64-bit columns. Built once, it spares every
+    query's match the per-frame sort and repacking (docs/benchmarks.md, "Matching by node")."""
+
+    n_nodes: int
+    offsets: np.ndarray
+    order: np.ndarray
+    count: np.ndarray
+    start: np.ndarray
+    cols: np.ndarray
+
+    @classmethod
+    def build(cls, descriptors: np.ndarray, nodes: np.ndarray, offsets: np.ndarray, n_nodes: int) -> "NodeTable":
+        """From every keypoint's descriptor (M, 32) uint8, its node (M,) in [0, n_nodes) and the frames' keypoint
+        ``offsets`` (N + 1,)."""
+        offsets = np.asarray(offsets, np.int64)
+        frame_of = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+        key = frame_of * n_nodes + np.asarray(nodes, np.int64)
+        order = np.argsort(key, kind="stable")
+        count = np.bincount(key, minlength=(len(offsets) - 1) * n_nodes)
+        start = np.concatenate([[0], np.cumsum(count)[:-1]])
+        d = np.ascontiguousarray(np.asarray(descriptors, np.uint8).reshape(-1, 32))
+        return cls(n_nodes, offsets, order, count, start, np.ascontiguousarray(d.view(np.uint64).T[:, order]))
+
+
+def node_matches(desc_q: np.ndarray | None, node_q: np.ndarray, table: NodeTable, frames: Sequence[int],
+                 ratio: float = RATIO) -> list[np.ndarray]:
+    """Per database frame of ``frames``, its (M, 2) (query, frame keypoint) matches: ``ratio_matches`` with each
+    query descriptor compared only with the frame's descriptors of its own node of the vocabulary (``node_q``; the
+    table's nodes: DBoW2's direct index, as ORB-SLAM matches), all frames in one vectorised pass of exact Hamming
+    distances. A query descriptor whose node holds fewer than two of a frame's descriptors is not matched with that
+    frame: Lowe's test has nothing to compare it with. One pass over a solve's frames, not one per frame: about a
+    third less time for 6 frames, the same matches (docs/benchmarks.md, "Matching by node")."""
+    frames = np.asarray(frames, np.int64).reshape(-1)
+    empty = [np.zeros((0, 2), np.int64) for _ in frames]
+    if desc_q is None or len(desc_q) == 0 or not len(frames):
+        return empty
+    nq = len(desc_q)
+    if len(node_q) != nq or (nq and not 0 <= int(np.min(node_q)) <= int(np.max(node_q)) < table.n_nodes):
+        raise ValueError(f"node_matches: {nq} query descriptors need as many nodes in [0, {table.n_nodes})")
+    keys = (frames[:, None] * table.n_nodes + np.asarray(node_q, np.int64)[None, :]).ravel()  # (frame, query)
+    per_q = table.count[keys]
+    keep = np.flatnonzero(per_q >= 2)
+    if not len(keep):
+        return empty
+    per_q = per_q[keep]
+    seg = np.concatenate([[0], np.cumsum(per_q)[:-1]])  # each (frame, query)'s first pair
     total = int(per_q.sum())
-    qi = np.repeat(keep_q, per_q)
-    within = np.arange(total) - np.repeat(seg, per_q)
-    dj = order[np.repeat(start[node_q[keep_q]], per_q) + within]
+    qi = np.repeat(keep % nq, per_q)
+    pos = np.repeat(table.start[keys[keep]] - seg, per_q) + np.arange(total)  # the pairs' places in the table
     # 64-bit words as contiguous columns: four 1-D gathers are several times faster than one of rows
     a = np.ascontiguousarray(np.ascontiguousarray(desc_q).view(np.uint64).T)
-    b = np.ascontiguousarray(np.ascontiguousarray(desc_db).view(np.uint64).T)
-    dist = np.bitwise_count(a[0][qi] ^ b[0][dj]).astype(np.int32)
+    dist = np.bitwise_count(a[0][qi] ^ table.cols[0][pos]).astype(np.int32)
     for w in range(1, 4):
-        dist += np.bitwise_count(a[w][qi] ^ b[w][dj])
+        dist += np.bitwise_count(a[w][qi] ^ table.cols[w][pos])
     best = np.minimum.reduceat(dist, seg)
     first = np.flatnonzero(dist == np.repeat(best, per_q))
-    first = first[np.concatenate([[True], qi[first][1:] != qi[first][:-1]])]  # the first minimum of each query
+    group = np.searchsorted(seg, first, side="right")
+    first = first[np.concatenate([[True], group[1:] != group[:-1]])]  # the first minimum of each (frame, query)
     masked = dist.copy()
     masked[first] = np.iinfo(np.int32).max
-    second = np.minimum.reduceat(masked, seg)
-    ok = best < ratio * second
-    return np.stack([keep_q[ok], dj[first][ok]], 1).astype(np.int64)
+    ok = best < ratio * np.minimum.reduceat(masked, seg)
+    frame_i = keep[ok] // nq
+    pairs = np.stack([keep[ok] % nq, table.order[pos[first][ok]] - table.offsets[frames[frame_i]]], 1)
+    return [pairs[frame_i == k] for k in range(len(frames))]

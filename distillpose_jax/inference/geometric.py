@@ -146,24 +146,18 @@ def solve_pnp(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[i
     rays meet at least that wide are solved first, and all of them only where those give under ``min_inliers``:
     on fold a without depth 58 / 66 % within 10 cm / 10 deg (with and without the gap) for 12 deg alone, 45 / 78 %
     for all points, and for the two in turn the figures in docs/results.md."""
-    world, pixels, angles = [], [], []
-    for j in frames:
-        if cache is not None and int(j) in cache:
-            w, px, ang = cache[int(j)]
-        else:
-            d, p, v, ang = index.frame(int(j))
-            if words_q is None:
-                m = ratio_matches(desc_q, d)
-            else:  # within the vocabulary's first-level nodes (64), as ORB-SLAM matches within DBoW2's nodes
-                a, per_node = int(index.offsets[int(j)]), index.vocabulary.n_words // index.vocabulary.branching
-                m = features.node_matches(desc_q, words_q // per_node, d, index.words[a:a + len(d)] // per_node)
-            m = m[v[m[:, 1]]] if len(m) else m
-            w, px, ang = p[m[:, 1]], uv_q[m[:, 0]], ang[m[:, 1]]
-            if cache is not None:
-                cache[int(j)] = (w, px, ang)
-        world.append(w)
-        pixels.append(px)
-        angles.append(ang)
+    frames = [int(j) for j in frames]
+    todo = [j for j in dict.fromkeys(frames) if cache is None or j not in cache]
+    if words_q is None:
+        found = [ratio_matches(desc_q, index.frame(j)[0]) for j in todo]
+    else:  # within the vocabulary's first-level nodes (64), as ORB-SLAM matches within DBoW2's nodes
+        found = features.node_matches(desc_q, words_q // index.node_size, index.nodes, todo)
+    done = {} if cache is None else cache
+    for j, m in zip(todo, found):
+        _, p, v, ang = index.frame(j)
+        m = m[v[m[:, 1]]] if len(m) else m
+        done[j] = (p[m[:, 1]], uv_q[m[:, 0]], ang[m[:, 1]])
+    world, pixels, angles = (list(x) for x in zip(*(done[j] for j in frames))) if frames else ([], [], [])
     if not world:
         return 0, None, None
     world, pixels, angles = np.concatenate(world), np.concatenate(pixels), np.concatenate(angles)

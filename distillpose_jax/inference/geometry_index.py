@@ -56,6 +56,7 @@ class GeometryIndex:
     angles: np.ndarray
     format: str = FORMAT
     _bow: BowIndex | None = dataclasses.field(default=None, repr=False, compare=False)
+    _nodes: features.NodeTable | None = dataclasses.field(default=None, repr=False, compare=False)
 
     def __len__(self) -> int:
         return len(self.offsets) - 1
@@ -70,6 +71,19 @@ class GeometryIndex:
         if self._bow is None:
             self._bow = BowIndex.build(self.words, self.offsets, self.vocabulary.n_words)
         return self._bow
+
+    @property
+    def nodes(self) -> features.NodeTable:
+        """The descriptors grouped by frame and first-level vocabulary node (``features.node_matches``)."""
+        if self._nodes is None:
+            self._nodes = features.NodeTable.build(self.descriptors, self.words // self.node_size, self.offsets,
+                                                   self.vocabulary.branching)
+        return self._nodes
+
+    @property
+    def node_size(self) -> int:
+        """Words under one first-level node: a word's node is ``word // node_size``."""
+        return self.vocabulary.n_words // self.vocabulary.branching
 
     def points_per_frame(self) -> np.ndarray:
         return np.add.reduceat(np.append(self.valid, False).astype(np.int64), self.offsets[:-1])[: len(self)] * (

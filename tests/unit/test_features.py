@@ -2,6 +2,7 @@
 images too small for ORB's patch."""
 
 import numpy as np
+import pytest
 
 from distillpose_jax.inference import features
 
@@ -19,21 +20,39 @@ def reference_node_matches(dq, nq, dd, nd, ratio):
     return np.array(out, np.int64).reshape(-1, 2)
 
 
-def test_node_matches_equal_a_slow_reference():
+def test_node_matches_equal_a_slow_reference_frame_by_frame():
     rng = np.random.default_rng(0)
-    dd = rng.integers(0, 256, (400, 32), dtype=np.uint8)
-    dq = dd[rng.permutation(400)[:250]].copy()
-    dq[rng.random(dq.shape) < 0.05] ^= 0xFF  # noisy copies of some database descriptors
+    sizes = [400, 1, 0, 250, 3]  # a frame with one descriptor and one with none: never matched
+    dd = rng.integers(0, 256, (sum(sizes), 32), dtype=np.uint8)
+    src = np.concatenate([rng.permutation(400)[:250], 401 + rng.permutation(250)[:100]])
+    dq = dd[src].copy()
+    dq[rng.random(dq.shape) < 0.05] ^= 0xFF  # noisy copies of database descriptors of frames 0 and 3
     dq = np.concatenate([dq, rng.integers(0, 256, (50, 32), dtype=np.uint8)])
-    nd, nq = rng.integers(0, 6, 400), rng.integers(0, 6, 300)
-    got = features.node_matches(dq, nq, dd, nd, 0.8)
-    want = reference_node_matches(dq, nq, dd, nd, 0.8)
-    assert len(want) > 20
-    np.testing.assert_array_equal(got[np.lexsort(got.T[::-1])], want[np.lexsort(want.T[::-1])])
+    nd = rng.integers(0, 6, len(dd))
+    nq = np.concatenate([np.where(rng.random(len(src)) < 0.8, nd[src], rng.integers(0, 6, len(src))),
+                         rng.integers(0, 6, 50)])  # most copies in their original's node
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    table = features.NodeTable.build(dd, nd, offsets, 6)
+    frames = [3, 0, 1, 2, 4, 0]  # any order, repeats included
+    got = features.node_matches(dq, nq, table, frames, 0.8)
+    assert len(got) == len(frames)
+    for j, m in zip(frames, got):
+        a, b = offsets[j], offsets[j + 1]
+        want = reference_node_matches(dq, nq, dd[a:b], nd[a:b], 0.8)
+        np.testing.assert_array_equal(m, want)  # the same pairs in the same (query) order
+    assert len(got[0]) > 20 and len(got[1]) > 20 and len(got[2]) == len(got[3]) == 0
     # one node for all: the same as brute-force ratio matching
-    one = features.node_matches(dq, np.zeros(300, int), dd, np.zeros(400, int), 0.8)
-    brute = features.ratio_matches(dq, dd, 0.8)
-    assert set(map(tuple, one)) == set(map(tuple, brute))
+    one = features.node_matches(dq, np.zeros(len(dq), int), features.NodeTable.build(dd[:400], np.zeros(400, int),
+                                                                                      [0, 400], 1), [0], 0.8)[0]
+    assert set(map(tuple, one)) == set(map(tuple, features.ratio_matches(dq, dd[:400], 0.8)))
+
+
+def test_node_matches_refuses_nodes_outside_the_table():
+    dd = np.zeros((4, 32), np.uint8)
+    table = features.NodeTable.build(dd, np.zeros(4, int), [0, 4], 2)
+    with pytest.raises(ValueError, match=r"node_matches: 3 query descriptors need as many nodes in \[0, 2\)"):
+        features.node_matches(np.zeros((3, 32), np.uint8), np.array([0, 1, 2]), table, [0])
+    assert [len(m) for m in features.node_matches(None, np.zeros(0, int), table, [0, 0])] == [0, 0]
 
 
 def test_an_image_smaller_than_orbs_patch_has_no_keypoints():
