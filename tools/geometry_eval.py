@@ -3,6 +3,7 @@
     python tools/geometry_eval.py --data /tmp/folds/b-gap --json b-gap.json                  # the shipped settings
     python tools/geometry_eval.py --data /tmp/folds/b-gap --retrieval truth                   # the ceiling
     python tools/geometry_eval.py --data /tmp/folds/b-gap --retrieval thumbnail --one-pass    # the old candidates
+    python tools/geometry_eval.py --data /tmp/folds/a-gap --ransac-draws 1,2,3,4              # and 4 more draws
 
 Database: the scene's training frames, built as ``bin/build-db --geometry`` builds them (depth where a frame has
 it, triangulated points where not; ``inference.geometric.build_geometry``); queries: its test frames at full
@@ -14,7 +15,9 @@ ceiling for any retrieval, not a result). Prints the medians and the shares with
 25 cm / 10 deg of PnP, the thumbnail and the ground-truth-nearest frame, how often PnP was used, its time per query
 and the build's per frame, the recall at 1 / 3 / 10 of a usable frame (one within 0.5 m and 30 deg of the
 query) by the bag of words and by the thumbnail, and the median error as a share of the camera-to-subject distance
-(``data.viewing``: the scale a capture of unknown units can be judged by).
+(``data.viewing``: the scale a capture of unknown units can be judged by). ``--ransac-draws``: the same queries
+solved again with RANSAC's draw changed (``PnPSettings.ransac_seed``): a fold's share within 10 cm / 10 deg moves
+by several points between draws (docs/results.md, "RANSAC's draw"), so a setting is judged by the mean of draws.
 """
 
 from __future__ import annotations
@@ -48,7 +51,9 @@ def summary(e_t, e_r) -> dict:
             "within_25cm_10deg": float(np.mean((e_t < 0.25) & (e_r < 10)))}
 
 
-def evaluate_scene(scene, retrieval: str, settings: geometric.PnPSettings) -> dict:
+def evaluate_scene(scene, retrieval: str, settings: geometric.PnPSettings, draws=(None,)) -> dict:
+    """The figures of one scene; ``draws``: the RANSAC draws (``PnPSettings.ransac_seed``) to run on the one
+    database, the first giving the headline figures and each its own entry in ``draws``."""
     db, queries = scene.train, scene.test
     db_t, db_q = np.stack([f.t for f in db]), np.stack([f.q for f in db])
     t_true, q_true = np.stack([f.t for f in queries]), np.stack([f.q for f in queries])
@@ -66,10 +71,14 @@ def evaluate_scene(scene, retrieval: str, settings: geometric.PnPSettings) -> di
         settings = dataclasses.replace(settings, retrieval="descriptor")
     settings = settings.for_points(geo.point_kind)  # what refine uses, recorded with the figures
     fallback_t, fallback_q = db_t[by_thumb[:, 0]], db_q[by_thumb[:, 0]]
-    start = time.perf_counter()
-    t, q, inliers = geometric.refine(images, fallback_t, fallback_q, geo, db_t, db_q, cand, [f.intrinsics for f in queries],
-                                     settings)
-    query_ms = (time.perf_counter() - start) / len(queries) * 1e3
+    runs = []
+    for seed in draws:
+        start = time.perf_counter()
+        t, q, inliers = geometric.refine(images, fallback_t, fallback_q, geo, db_t, db_q, cand,
+                                         [f.intrinsics for f in queries], dataclasses.replace(settings, ransac_seed=seed))
+        runs.append({"ransac_seed": seed, "pnp": summary(*errors(t, q, t_true, q_true)),
+                     "pnp_used": float(np.mean(inliers >= settings.min_inliers)),
+                     "query_ms": (time.perf_counter() - start) / len(queries) * 1e3, "t": t})
     usable = lambda order: np.array([[np.linalg.norm(db_t[j] - tt) < 0.5 and e < 30 for j, e in  # noqa: E731
                                       zip(o, errors(db_t[o], db_q[o], tt[None], qq[None])[1])]
                                      for o, tt, qq in zip(order, t_true, q_true)])
@@ -78,14 +87,16 @@ def evaluate_scene(scene, retrieval: str, settings: geometric.PnPSettings) -> di
     recall = {name: {k: float(usable(order[:, :k]).any(1).mean()) for k in (1, 3, 10)}
               for name, order in (("bow", by_bow), ("thumbnail", by_thumb[:, :10]))}
     scale = subject_distance(np.stack([f.pose for f in db]))
-    e_t = errors(t, q, t_true, q_true)[0]
+    e_t = np.linalg.norm(np.asarray(runs[0]["t"], np.float64) - t_true, axis=1)
     return {"scene": scene.name, "units": scene.units, "subject_distance": scale,
             "pnp_t_median_over_subject_distance": float(np.median(e_t) / scale) if scale else None, "database_frames": len(db), "queries": len(queries),
             "points": geo.point_kind, "retrieval": retrieval, "settings": dataclasses.asdict(settings),
-            "pnp": summary(*errors(t, q, t_true, q_true)), "pnp_used": float(np.mean(inliers >= settings.min_inliers)),
+            "pnp": runs[0]["pnp"], "pnp_used": runs[0]["pnp_used"],
+            "draws": [{k: v for k, v in r.items() if k != "t"} for r in runs],
             "thumbnail": summary(*errors(fallback_t, fallback_q, t_true, q_true)),
             "truth_nearest": summary(*errors(db_t[truth[:, 0]], db_q[truth[:, 0]], t_true, q_true)),
-            "usable_frame_recall": recall, "query_ms": query_ms, "build_ms_per_frame": build_s / len(db) * 1e3}
+            "usable_frame_recall": recall, "query_ms": float(np.mean([r["query_ms"] for r in runs])),
+            "build_ms_per_frame": build_s / len(db) * 1e3}
 
 
 def fmt(s: dict, units: str) -> str:
@@ -114,13 +125,22 @@ def main(argv=None) -> None:
     ap.add_argument("--min-inliers", type=int, default=default.min_inliers, help="default by the points (BY_POINTS)")
     ap.add_argument("--query-features", type=int, default=default.query_features)
     ap.add_argument("--min-angle", type=int, default=default.min_angle_deg, help="0: every point at once")
+    ap.add_argument("--ransac-draws", default="", metavar="S,S,...",
+                    help="also run these RANSAC draws (PnPSettings.ransac_seed) on the same database after the "
+                         "matches' own order, and print each one's share within 10 cm / 10 deg")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args(argv)
     settings = geometric.PnPSettings("bow", args.candidates, not args.one_pass, args.min_inliers, args.query_features,
                                      args.min_angle, args.second_candidates).check()
+    try:
+        draws = (None, *(int(x) for x in args.ransac_draws.split(",") if x.strip()))
+    except ValueError:
+        ap.error(f"--ransac-draws: comma-separated integers, got {args.ransac_draws!r}")
+    for seed in draws:
+        dataclasses.replace(settings, ransac_seed=seed).check()
     results = []
     for name in [args.scene] if args.scene else list_scenes(args.data):
-        r = evaluate_scene(load_scene(args.data, name), args.retrieval, settings)
+        r = evaluate_scene(load_scene(args.data, name), args.retrieval, settings, draws)
         u = "m" if r["units"] == "m" else "units"
         print(f"{args.data} {name} ({r['points']}, {args.retrieval} retrieval): PnP {fmt(r['pnp'], u)} "
               f"(used {100 * r['pnp_used']:.0f} %); thumbnail {fmt(r['thumbnail'], u)}; truth-nearest frame "
@@ -128,6 +148,11 @@ def main(argv=None) -> None:
               f"{'/'.join(f'{100 * v:.0f}' for v in r['usable_frame_recall']['bow'].values())} %, thumbnail "
               f"{'/'.join(f'{100 * v:.0f}' for v in r['usable_frame_recall']['thumbnail'].values())} %; "
               f"{r['query_ms']:.1f} ms a query, build {r['build_ms_per_frame']:.0f} ms a frame; {scale_note(r, u)}")
+        if len(draws) > 1:
+            share = [100 * d["pnp"]["within_10cm_10deg"] for d in r["draws"]]
+            print(f"{args.data} {name}: within 10 cm / 10 deg by RANSAC draw (the matches' order, then "
+                  f"{', '.join(map(str, draws[1:]))}): {' / '.join(f'{v:.0f}' for v in share)} %; mean "
+                  f"{np.mean(share):.1f} %, {min(share):.0f}-{max(share):.0f} %")
         results.append(r)
     if args.json:
         atomic.write_json(args.json, results, indent=1)

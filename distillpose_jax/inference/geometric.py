@@ -73,7 +73,10 @@ class PnPSettings:
     24 / 23 ms for 2,000, at 89 / 97 % within 10 cm / 10 deg against 95 / 97 % (with and without the gap);
     ``min_angle_deg``: each solve first uses only the points whose rays meet at least this wide (triangulated
     points from narrow rays are the least certain in depth), all of them where those give under ``min_inliers``
-    (0: all at once)."""
+    (0: all at once); ``ransac_seed``: None solves the matches in their own order (OpenCV's RANSAC draws from a
+    fixed seed, so the order is its draw); an integer shuffles them by that seed first, for measuring how much a
+    figure owes to the draw: on fold a at the gap with depth six draws gave 87-95 % within 10 cm / 10 deg
+    (docs/results.md, "RANSAC's draw")."""
 
     retrieval: str = "bow"
     candidates: int | None = None
@@ -82,10 +85,14 @@ class PnPSettings:
     query_features: int = features.N_FEATURES
     min_angle_deg: int = 12
     second_candidates: int | None = None
+    ransac_seed: int | None = None
 
     def check(self) -> "PnPSettings":
         if self.retrieval not in ("bow", "descriptor"):
             raise LocalizeError(f"PnP retrieval must be 'bow' or 'descriptor', got {self.retrieval!r}")
+        v = self.ransac_seed
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0):
+            raise LocalizeError(f"PnP ransac_seed must be None or an integer >= 0, got {v!r}")
         for name in ("candidates", "min_inliers", "query_features", "second_candidates"):
             v = getattr(self, name)
             if v is None and name != "query_features":
@@ -112,15 +119,18 @@ def quaternion_of_rotation_vector(rvec: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-def pose_from_points(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, reprojection_px: float = REPROJECTION_PX
-                     ) -> tuple[int, np.ndarray | None, np.ndarray | None]:
+def pose_from_points(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, reprojection_px: float = REPROJECTION_PX,
+                     ransac_seed: int | None = None) -> tuple[int, np.ndarray | None, np.ndarray | None]:
     """(inliers, t, q): the camera-to-world pose of a camera seeing the world points (M, 3) at ``pixels`` (M, 2)
     by RANSAC PnP (AP3P minimal sets, then Levenberg-Marquardt on the inliers), or (0, None, None). AP3P, not
     EPnP: on fold a the same share within 10 cm / 10 deg (95 / 97 % against 94 / 100 % with and without the gap)
-    in 75 % of the time."""
+    in 75 % of the time. ``ransac_seed``: ``PnPSettings.ransac_seed``."""
     if len(world) < 6:
         return 0, None, None
     obj, img = np.asarray(world, np.float64), np.asarray(pixels, np.float64)
+    if ransac_seed is not None:
+        order = np.random.default_rng((ransac_seed, len(obj))).permutation(len(obj))
+        obj, img = obj[order], img[order]
     found, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=ITERATIONS,
                                                 reprojectionError=reprojection_px, flags=cv2.SOLVEPNP_AP3P)
     if not found or inl is None or len(inl) < 6:
@@ -136,7 +146,7 @@ def pose_from_points(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, repro
 
 def solve_pnp(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[int], K: np.ndarray,
               reprojection_px: float = REPROJECTION_PX, words_q=None, cache=None, min_angle_deg: int = 0,
-              min_inliers: int = 1) -> tuple[int, np.ndarray | None, np.ndarray | None]:
+              min_inliers: int = 1, ransac_seed: int | None = None) -> tuple[int, np.ndarray | None, np.ndarray | None]:
     """(inliers, t, q) of the query's camera-to-world pose from its matches to the given database frames'
     keypoints with points, all in one PnP; (0, None, None) where PnP finds no pose. With the query's vocabulary
     ``words_q`` a query descriptor meets only the frame's descriptors of its own first-level node
@@ -163,10 +173,10 @@ def solve_pnp(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[i
     world, pixels, angles = np.concatenate(world), np.concatenate(pixels), np.concatenate(angles)
     wide = angles >= min_angle_deg
     if not wide.all():
-        found = pose_from_points(world[wide], pixels[wide], K, reprojection_px)
+        found = pose_from_points(world[wide], pixels[wide], K, reprojection_px, ransac_seed)
         if found[0] >= min_inliers:
             return found
-    return pose_from_points(world, pixels, K, reprojection_px)
+    return pose_from_points(world, pixels, K, reprojection_px, ransac_seed)
 
 
 def nearest_by_pose(t: np.ndarray, q: np.ndarray, db_t: np.ndarray, db_q: np.ndarray, k: int) -> np.ndarray:
@@ -233,7 +243,7 @@ def refine(images, t: np.ndarray, q: np.ndarray, index: GeometryIndex, db_t: np.
             first = np.asarray(candidates[i]).reshape(-1)[:k]
         cache = {}
         solve = lambda frames: solve_pnp(uv, desc, index, frames, cam.K, px, words, cache,  # noqa: E731
-                                         settings.min_angle_deg, settings.min_inliers)
+                                         settings.min_angle_deg, settings.min_inliers, settings.ransac_seed)
         best = solve(first)
         if settings.second_pass and best[0] >= settings.min_inliers:
             near = nearest_by_pose(best[1], best[2], db_t, db_q, min(settings.second_candidates, len(index)))

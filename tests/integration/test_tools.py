@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 
+from distillpose_jax.errors import LocalizeError
 from tools import geometry_eval, in_sample_gap
 
 
@@ -20,6 +21,15 @@ def test_geometry_eval_on_the_real_sample(sample_root, tmp_path, capsys):
     assert r["settings"]["candidates"] == 3 and r["settings"]["retrieval"] == "bow"
     assert r["pnp"]["t_median"] < r["thumbnail"]["t_median"]  # geometry beats its own fallback on real frames
     assert 0 < r["pnp_used"] <= 1 and set(r["usable_frame_recall"]) == {"bow", "thumbnail"}
+    assert [d["ransac_seed"] for d in r["draws"]] == [None] and r["draws"][0]["pnp"] == r["pnp"]
+    geometry_eval.main(["--data", str(sample_root), "--ransac-draws", "3,5", "--json", str(out)])
+    (d,) = json.loads(out.read_text())
+    assert [x["ransac_seed"] for x in d["draws"]] == [None, 3, 5] and d["pnp"] == r["pnp"]  # the first: as before
+    assert "by RANSAC draw (the matches' order, then 3, 5): " in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        geometry_eval.main(["--data", str(sample_root), "--ransac-draws", "3,x"])
+    with pytest.raises(LocalizeError, match="ransac_seed must be None or an integer >= 0, got -2"):
+        geometry_eval.main(["--data", str(sample_root), "--ransac-draws", "-2"])
     geometry_eval.main(["--data", str(sample_root), "--retrieval", "truth", "--one-pass", "--json", str(out)])
     (t,) = json.loads(out.read_text())
     assert t["retrieval"] == "truth" and t["settings"]["retrieval"] == "descriptor" and not t["settings"]["second_pass"]

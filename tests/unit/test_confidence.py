@@ -250,6 +250,8 @@ def test_variant_names_and_labels_come_from_one_options_object():
     pnp = O(refine="pnp", pnp=PnPSettings(candidates=4, second_pass=False))
     assert variant_name("L1 (PL+PA+H)", pnp, "triangulated points") == \
         "L1 (PL+PA+H), PnP on triangulated points (4 candidates, one pass)"
+    assert variant_name("L1 (PL+PA+H)", O(refine="pnp", pnp=PnPSettings(ransac_seed=3))) == \
+        "L1 (PL+PA+H), PnP on database depth (RANSAC draw 3)"
     # the labels an evaluation records (its results' sources): the values other than the paper's
     assert O().settings_text() == [] and O(head_step=0.5).settings_text() == ["head_step=0.5"]
     assert pnp.settings_text() == ["refine=pnp", f"refine_settings={pnp.pnp!r}"]

@@ -57,6 +57,21 @@ def test_pose_from_points_recovers_the_pose_of_exact_correspondences():
     assert geometric.pose_from_points(world[:5], uv[:5], CAM.K) == (0, None, None)
 
 
+def test_a_ransac_seed_is_the_same_solve_on_the_matches_shuffled_by_it():
+    rng = np.random.default_rng(1)
+    t, q, world, uv, _ = correspondences(rng)
+    uv = uv.copy()
+    uv[::3] = rng.uniform(0, 480, (len(uv[::3]), 2))  # a third of the matches wrong: RANSAC's draw matters
+    order = np.random.default_rng((7, len(world))).permutation(len(world))
+    n, t7, q7 = geometric.pose_from_points(world, uv, CAM.K, ransac_seed=7)
+    n_ref, t_ref, q_ref = geometric.pose_from_points(world[order], uv[order], CAM.K)
+    assert n == n_ref and np.array_equal(t7, t_ref) and np.array_equal(q7, q_ref)
+    n0, t0, _ = geometric.pose_from_points(world, uv, CAM.K)  # None: the matches' own order, as before
+    assert np.array_equal(geometric.pose_from_points(world, uv, CAM.K, ransac_seed=None)[1], t0)
+    for found in ((n, t7), (n0, t0)):  # any draw finds the pose the inliers give
+        assert found[0] >= len(world) - len(world[::3]) - 2 and np.linalg.norm(found[1] - t) < 1e-2
+
+
 def test_quaternion_of_rotation_vector_matches_the_rotation_matrix_path():
     import cv2
 
@@ -210,6 +225,8 @@ def test_nearest_by_pose_matches_a_slow_reference():
     (PnPSettings(candidates=0), "PnP candidates must be an integer >= 1, got 0"),
     (PnPSettings(min_inliers=2.5), "PnP min_inliers must be an integer >= 1, got 2.5"),
     (PnPSettings(min_angle_deg=200), "PnP min_angle_deg must be an integer in [0, 180], got 200"),
+    (PnPSettings(ransac_seed=-1), "PnP ransac_seed must be None or an integer >= 0, got -1"),
+    (PnPSettings(ransac_seed=True), "PnP ransac_seed must be None or an integer >= 0, got True"),
 ])
 def test_pnp_settings_are_checked(settings, message):
     with pytest.raises(LocalizeError) as e:
