@@ -58,7 +58,9 @@ def variant_name(name: str, options: LocalizeOptions = LocalizeOptions(), points
                  f"{pnp.min_inliers} inliers" if pnp.min_inliers != default.min_inliers else "",
                  f"{pnp.query_features} query keypoints" if pnp.query_features != default.query_features else "",
                  f"{pnp.min_angle_deg} deg first" if pnp.min_angle_deg != default.min_angle_deg else "",
-                 f"RANSAC draw {pnp.ransac_seed}" if pnp.ransac_seed is not None else ""]
+                 f"RANSAC draw {pnp.ransac_seed}" if pnp.ransac_seed is not None else "",
+                 (f"{pnp.correction_frames} frames' correction" if pnp.correction_frames else "no correction")
+                 if pnp.correction_frames != default.correction_frames else ""]
     return row_names.variant(name, options.head_step, options.gate, options.top_k,
                              points if options.refine == "pnp" else None, tuple(n for n in notes if n))
 

@@ -75,8 +75,14 @@ class PnPSettings:
     points from narrow rays are the least certain in depth), all of them where those give under ``min_inliers``
     (0: all at once); ``ransac_seed``: None solves the matches in their own order (OpenCV's RANSAC draws from a
     fixed seed, so the order is its draw); an integer shuffles them by that seed first, for measuring how much a
-    figure owes to the draw: on fold a at the gap with depth six draws gave 87-95 % within 10 cm / 10 deg
-    (docs/results.md, "RANSAC's draw")."""
+    figure owes to the draw: on fold a at the gap with depth five draws gave 85-95 % within 10 cm / 10 deg
+    (docs/results.md, "RANSAC's draw"); ``correction_frames``: a pose solved on adjusted, triangulated points is
+    in their map's frame, which one similarity leaves a few centimetres and degrees off the given poses along the
+    walk: the pose is moved by the mean correction of this many database frames nearest it
+    (``to_given_frame``; 0: not moved). Without depth at the gap on the development recording, five RANSAC draws
+    each, 20 against none: fold a (tuning) 91.8 against 92.4 % within 10 cm / 10 deg with its medians 0.048 m,
+    1.73 deg against 0.052 m, 2.02 deg; b / c / d 81.4 / 90.4 / 96.8 against 70.2 / 90.0 / 95.8 %
+    (docs/results.md, "The map's frame")."""
 
     retrieval: str = "bow"
     candidates: int | None = None
@@ -86,6 +92,7 @@ class PnPSettings:
     min_angle_deg: int = 12
     second_candidates: int | None = None
     ransac_seed: int | None = None
+    correction_frames: int = 20
 
     def check(self) -> "PnPSettings":
         if self.retrieval not in ("bow", "descriptor"):
@@ -93,6 +100,9 @@ class PnPSettings:
         v = self.ransac_seed
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0):
             raise LocalizeError(f"PnP ransac_seed must be None or an integer >= 0, got {v!r}")
+        v = self.correction_frames
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise LocalizeError(f"PnP correction_frames must be an integer >= 0, got {v!r}")
         for name in ("candidates", "min_inliers", "query_features", "second_candidates"):
             v = getattr(self, name)
             if v is None and name != "query_features":
@@ -117,6 +127,29 @@ def quaternion_of_rotation_vector(rvec: np.ndarray) -> np.ndarray:
     axis = rvec / theta if theta > 0 else np.zeros(3)
     q = np.concatenate([[np.cos(theta / 2)], np.sin(theta / 2) * axis])
     return q if q[0] >= 0 else -q
+
+
+def rotation_of_quaternion(q: np.ndarray) -> np.ndarray:
+    """The 3x3 rotation of a unit quaternion (w, x, y, z) (numpy, one pose)."""
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def to_given_frame(t: np.ndarray, q: np.ndarray, corrections: np.ndarray, near: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The camera-to-world pose (t, q), solved in the frame of the database's points, in the given poses' frame:
+    each of the database frames ``near`` has ``C = T_given T_map^-1`` (``GeometryIndex.corrections``), and the
+    pose becomes ``C T``, averaged: the centres' mean and the chordal mean of the rotations ``C_R``. Why: the one
+    similarity that puts an adjusted map back onto the given poses leaves it bent against them along the walk
+    (4-5 cm over about 120 frames on fold b), and the queries are judged by poses of the given kind."""
+    c = corrections[np.asarray(near)]
+    centres = np.einsum("kij,j->ki", c[:, :3, :3], np.asarray(t, np.float64)) + c[:, :3, 3]
+    u, _, vt = np.linalg.svd(np.sum(c[:, :3, :3], 0))
+    mean = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0]) @ vt
+    rvec = cv2.Rodrigues(mean @ rotation_of_quaternion(q))[0][:, 0]
+    return centres.mean(0), quaternion_of_rotation_vector(rvec)
 
 
 def pose_from_points(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, reprojection_px: float = REPROJECTION_PX,
@@ -225,6 +258,7 @@ def refine(images, t: np.ndarray, q: np.ndarray, index: GeometryIndex, db_t: np.
     if query_features is not None and len(query_features) != len(t):
         raise LocalizeError(f"{len(query_features)} query keypoint sets for {len(t)} queries")
     k = min(settings.candidates, len(index))
+    moved = settings.correction_frames > 0 and not np.allclose(index.corrections, np.eye(4))
     for i, img in enumerate(images):
         if img is None:
             continue
@@ -254,4 +288,7 @@ def refine(images, t: np.ndarray, q: np.ndarray, index: GeometryIndex, db_t: np.
         inliers[i] = best[0]
         if best[0] >= settings.min_inliers:
             t[i], q[i] = best[1], best[2]
+            if moved:
+                near = nearest_by_pose(best[1], best[2], db_t, db_q, min(settings.correction_frames, len(index)))
+                t[i], q[i] = to_given_frame(best[1], best[2], index.corrections, near)
     return t.astype(np.float32), q.astype(np.float32), inliers

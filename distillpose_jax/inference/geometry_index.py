@@ -27,7 +27,7 @@ from distillpose_jax.inference.features import keypoints
 from distillpose_jax.inference.vocabulary import BowIndex, Vocabulary
 
 # What a database's geometry block holds; recorded in it and checked on load (older blocks: rebuild).
-FORMAT = f"{features.FEATURES}/bow-v2"
+FORMAT = f"{features.FEATURES}/bow-v3"  # v3: the frames' map corrections
 # Per frame, where its points came from (``GeometryIndex.sources``).
 NONE, DEPTH, TRIANGULATED = 0, 1, 2
 MIN_POINTS = 30  # a frame with fewer points is counted as too few for PnP in the build report
@@ -43,7 +43,9 @@ class GeometryIndex:
     came from (NONE, DEPTH, TRIANGULATED); ``angles`` (uint8) the widest angle in degrees between two rays of each
     triangulated point (``SENSOR_ANGLE`` for one lifted with depth, 0 without a point). All keypoints are matched, so that Lowe's ratio test sees the whole
     image; only those with points enter PnP. ``intrinsics``: the camera the queries are assumed to have (the
-    scene's colour camera), at its own resolution."""
+    scene's colour camera), at its own resolution. ``corrections`` (N, 4, 4): per frame ``T_given T_map^-1``, what
+    takes a pose in the frame of its points (``triangulation.triangulate``'s map poses) to the given poses' frame;
+    the identity where its points are lifted with depth or were not adjusted (None: all identity)."""
 
     offsets: np.ndarray
     descriptors: np.ndarray
@@ -54,9 +56,14 @@ class GeometryIndex:
     vocabulary: Vocabulary
     sources: np.ndarray
     angles: np.ndarray
+    corrections: np.ndarray | None = None
     format: str = FORMAT
     _bow: BowIndex | None = dataclasses.field(default=None, repr=False, compare=False)
     _nodes: features.NodeTable | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    def __post_init__(self):
+        if self.corrections is None:
+            self.corrections = np.tile(np.eye(4), (len(self.offsets) - 1, 1, 1))
 
     def __len__(self) -> int:
         return len(self.offsets) - 1
@@ -119,7 +126,8 @@ class GeometryIndex:
                 "branching": self.vocabulary.branching, "levels": len(self.vocabulary.centers)}
         arrays = {"offsets": self.offsets.astype(np.int64), "descriptors": self.descriptors,
                   "points": self.points.astype(np.float32), "valid": self.valid, "words": self.words.astype(np.int32),
-                  "sources": self.sources.astype(np.uint8), "angles": self.angles.astype(np.uint8)}
+                  "sources": self.sources.astype(np.uint8), "angles": self.angles.astype(np.uint8),
+                  "corrections": self.corrections.astype(np.float64)}
         arrays |= {f"vocabulary_{i}": c for i, c in enumerate(self.vocabulary.centers)}
         return meta, {FILE_PREFIX + k: v for k, v in arrays.items()}
 
@@ -139,14 +147,16 @@ class GeometryIndex:
         k, levels = meta.get("branching"), meta.get("levels")
         if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in (k, levels)):
             raise LocalizeError(f"{where}: geometry branching and levels must be positive integers, got {k!r}, {levels!r}")
-        needed = ["offsets", "descriptors", "points", "valid", "words", "sources", "angles"] + [f"vocabulary_{i}" for i in range(levels)]
+        needed = ["offsets", "descriptors", "points", "valid", "words", "sources", "angles", "corrections"] + [
+            f"vocabulary_{i}" for i in range(levels)]
         missing = [FILE_PREFIX + m for m in needed if FILE_PREFIX + m not in arrays]
         if missing:
             raise LocalizeError(f"{where}: geometry lacks {', '.join(missing)}")
         a = {m: arrays[FILE_PREFIX + m] for m in needed}
         index = cls(a["offsets"], a["descriptors"], a["points"], a["valid"],
                     Intrinsics(float(fx), float(fy), float(cx), float(cy), int(w), int(h)), a["words"],
-                    Vocabulary([a[f"vocabulary_{i}"] for i in range(levels)], k), a["sources"], a["angles"])
+                    Vocabulary([a[f"vocabulary_{i}"] for i in range(levels)], k), a["sources"], a["angles"],
+                    a["corrections"])
         index.check(n, where)
         return index
 
@@ -183,6 +193,12 @@ class GeometryIndex:
         if a.dtype != np.uint8 or a.shape != (len(d),) or (a.size and a.max() > SENSOR_ANGLE):
             raise LocalizeError(f"{where}: geometry angles must be {len(d)} uint8 degrees in [0, {SENSOR_ANGLE}], "
                                 f"got {a.dtype} {a.shape}")
+        c = self.corrections
+        if (c.dtype.kind != "f" or c.shape != (n, 4, 4) or not np.all(np.isfinite(c))
+                or not np.allclose(c[:, 3], [0, 0, 0, 1])
+                or not np.allclose(np.einsum("nji,njk->nik", c[:, :3, :3], c[:, :3, :3]), np.eye(3), atol=1e-4)):
+            raise LocalizeError(f"{where}: geometry corrections must be {n} finite rigid 4x4 transforms, got "
+                                f"{c.dtype} {c.shape}")
 
 
 def file_arrays(npz) -> dict | None:
@@ -237,17 +253,20 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
         angles.append(np.where(ok, SENSOR_ANGLE, 0).astype(np.uint8))
         sources.append(DEPTH if ok.any() else NONE)
     missing = [i for i, f in enumerate(frames) if not (use_depth and f.depth_path is not None)]
+    corrections = np.tile(np.eye(4), (len(frames), 1, 1))
     if missing and len(frames) >= 2:
-        poses = np.stack([f.pose for f in frames])
-        triangulated = triangulation.triangulate(uvs, descs, poses, cams, _scene_scale(poses, pts, valid), progress)
+        poses = np.stack([f.pose for f in frames]).astype(np.float64)
+        triangulated, map_poses = triangulation.triangulate(uvs, descs, poses, cams, _scene_scale(poses, pts, valid),
+                                                            progress)
         for i in missing:
             valid[i], pts[i], angles[i] = triangulated[i]
             sources[i] = TRIANGULATED if valid[i].any() else NONE
+            corrections[i] = poses[i] @ np.linalg.inv(map_poses[i])
     offsets = np.concatenate([[0], np.cumsum([len(u) for u in uvs])]).astype(np.int64)
     all_desc = np.concatenate(descs)
     vocab = Vocabulary.train(all_desc) if len(all_desc) else Vocabulary.empty()  # no keypoints: an index of nothing
     return GeometryIndex(offsets, all_desc, np.concatenate(pts), np.concatenate(valid), color_camera,
-                         vocab.words(all_desc), vocab, np.asarray(sources, np.uint8), np.concatenate(angles))
+                         vocab.words(all_desc), vocab, np.asarray(sources, np.uint8), np.concatenate(angles), corrections)
 
 
 def _scene_scale(poses: np.ndarray, pts: list[np.ndarray], valid: list[np.ndarray]) -> float:

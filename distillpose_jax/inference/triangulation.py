@@ -10,7 +10,8 @@ at most ``MAX_ERROR_PX`` and COLMAP's 1.5 deg triangulation angle; each point al
 angle between two rays (``angles``), which PnP uses to prefer the well-conditioned points
 (``geometric.PnPSettings.min_angle_deg``). Then a bundle adjustment refines the poses and points together and the
 points are moved back into the given poses' frame (``refine_and_align``): the given poses' own noise, not the
-keypoints, is what limited the points. Scale-free: distances are fractions of the camera-to-subject distance
+keypoints, is what limited the points. Where each camera then sits in the points' frame (the map poses) is returned
+beside them: a query solved on the points is moved from that frame to the given poses' (``geometric.to_given_frame``). Scale-free: distances are fractions of the camera-to-subject distance
 (the median depth where some frames have depth, else where the optical axes meet).
 
 Settings chosen on fold a of the development recording without depth (docs/results.md, "How each setting was chosen"): the
@@ -85,10 +86,12 @@ def _pycolmap():
 
 def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], poses: np.ndarray,
                 cameras: list[Intrinsics], scale: float, progress: bool = True
-                ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Per frame (keypoints ``uv[i]`` (M_i, 2) in pixels of its camera ``cameras[i]`` at the image's size,
-    ``descriptors[i]``, camera-to-world ``poses[i]``): (valid (M_i,) bool, points (M_i, 3) float32 world,
-    angles (M_i,) uint8: the widest angle in whole degrees between two of the point's rays, 0 where no point)."""
+                ) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], np.ndarray]:
+    """(per frame, map poses). Per frame (keypoints ``uv[i]`` (M_i, 2) in pixels of its camera ``cameras[i]`` at
+    the image's size, ``descriptors[i]``, camera-to-world ``poses[i]``): (valid (M_i,) bool, points (M_i, 3)
+    float32 world, angles (M_i,) uint8: the widest angle in whole degrees between two of the point's rays, 0 where
+    no point). Map poses (N, 4, 4): where each camera sits in the points' frame (``refine_and_align``; the given
+    poses where nothing was adjusted)."""
     pycolmap = _pycolmap()
     n = len(uv)
     rec = pycolmap.Reconstruction()
@@ -128,8 +131,7 @@ def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], pose
         tri.triangulate_image(options, i + 1)
     tri.complete_all_tracks(options)
     tri.merge_all_tracks(options)
-    if REFINE_POSES:
-        refine_and_align(pycolmap, rec, poses, progress)
+    map_poses = refine_and_align(pycolmap, rec, poses, progress) if REFINE_POSES else np.array(poses, np.float64)
     centres = poses[:, :3, 3]
     widest: dict[int, int] = {}
     out = []
@@ -147,20 +149,24 @@ def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], pose
                         widest[p2.point3D_id] = widest_angle(centres[[e.image_id - 1 for e in p3.track.elements]], p3.xyz)
                     angles[k] = widest[p2.point3D_id]
         out.append((valid, pts, angles))
-    return out
+    return out, map_poses
 
 
-def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) -> None:
+def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) -> np.ndarray:
     """A bundle adjustment of the frames' poses and the points together (the cameras' intrinsics fixed), then the
     similarity that puts the refined cameras back onto the given ones (``similarity``: their orientations and
     centres) applied to the points: they keep the given poses' frame and units, and the given poses' per-frame
     noise (7-Scenes' are a median 2 cm off the refined ones) no longer bends the tracks. The poses a database
     stores stay the given ones. Without depth at ``--gap 30`` on the development recording's folds a (tuning) / b /
     c / d: 69 / 81 / 87 / 84 % of the queries within 10 cm / 10 deg before, 94 / 71 / 90 / 96 % with it
-    (docs/results.md, "Triangulated databases")."""
+    (docs/results.md, "Triangulated databases"). Returns the map poses (N, 4, 4): the refined cameras moved by the
+    same similarity, where the points agree with them (the given pose for a frame whose part was not aligned);
+    the one similarity leaves a slow bend of the walk between them and the given poses, which ``geometric``
+    removes from a query's pose (``PnPSettings.correction_frames``)."""
     n = len(poses)
+    map_poses = np.array(poses, np.float64)
     if rec.num_points3D() == 0 or n < 3:
-        return
+        return map_poses
     # Parts of the database that share no point (a capture in pieces) float apart in the adjustment: each is
     # aligned on its own cameras; a part of fewer than MIN_ALIGNED frames keeps the points of the given poses.
     # (The adjustment moves points, never tracks: the parts are known before it.)
@@ -178,6 +184,11 @@ def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) ->
     for i in range(n):
         refined[i] = np.linalg.inv(np.vstack([rec.image(i + 1).cam_from_world().matrix(), [0, 0, 0, 1]]))
     moves = {c: similarity(refined[part == c], poses[part == c]) for c in parts.tolist() if c not in small}
+    for i in range(n):
+        if part[i] in moves:
+            scale, rot, shift = moves[part[i]]
+            map_poses[i, :3, :3] = rot @ refined[i, :3, :3]
+            map_poses[i, :3, 3] = scale * rot @ refined[i, :3, 3] + shift
     for pid, point in rec.points3D.items():
         if pid in kept:
             point.xyz = kept[pid]
@@ -188,6 +199,7 @@ def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) ->
         order = sorted(sizes.tolist(), reverse=True)
         print(f"triangulation: the frames fall in {len(order)} parts that share no point ({', '.join(map(str, order[:8]))}"
               f"{', ...' if len(order) > 8 else ''} frames); each aligned on its own", file=sys.stderr)
+    return map_poses
 
 
 def _components(n: int, tracks: list[list[int]]) -> np.ndarray:

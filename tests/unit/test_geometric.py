@@ -139,6 +139,36 @@ def test_refine_retrieves_by_bag_of_words_and_keeps_the_head_below_min_inliers(m
         geometric.refine([image], head_t, head_q, index, db_t, db_q, settings=PnPSettings(retrieval="descriptor"))
 
 
+def test_a_pose_on_a_moved_map_is_taken_back_to_the_given_frame(monkeypatch):
+    """Points stored in a map frame D away from the given poses' (as an adjusted triangulation leaves them), each
+    frame's correction ``T_given T_map^-1 = D^-1``: PnP's pose is D T, and ``correction_frames`` takes it back to T;
+    with 0 it stays D T; identity corrections change nothing. ``to_given_frame`` against the matrix product."""
+    rng = np.random.default_rng(8)
+    t, q, world, uv, desc = correspondences(rng)
+    d = np.eye(4)
+    d[:3, :3] = np.asarray(geometry.quat_to_rotmat(geometry.quat_normalize(np.array([1.0, 0.02, -0.03, 0.01]))))
+    d[:3, 3] = [0.05, -0.03, 0.02]
+    moved_world = (world.astype(np.float64) @ d[:3, :3].T + d[:3, 3]).astype(np.float32)
+    index = dataclasses.replace(index_of(moved_world, desc), corrections=np.linalg.inv(d)[None])
+    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (uv, desc))
+    head = np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0, 0]], np.float32)
+    db = (np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
+    image = [np.zeros((480, 640, 3), np.uint8)]
+    t1, q1, n1 = geometric.refine(image, *head, index, *db)
+    assert n1[0] > 150 and np.linalg.norm(t1[0] - t) < 1e-3 and float(geometry.rotation_error_deg(q1[0], q)) < 0.05
+    t0, q0, _ = geometric.refine(image, *head, index, *db, settings=PnPSettings(correction_frames=0))
+    np.testing.assert_allclose(t0[0], d[:3, :3] @ t + d[:3, 3], atol=1e-3)  # the pose in the map's frame
+    plain = geometric.refine(image, *head, dataclasses.replace(index, corrections=np.eye(4)[None]), *db)
+    np.testing.assert_array_equal(plain[0], t0)
+    r = geometric.rotation_of_quaternion(q)
+    np.testing.assert_allclose(r, np.asarray(geometry.quat_to_rotmat(q)), atol=1e-6)
+    c = np.stack([np.linalg.inv(d), np.linalg.inv(d)])
+    tt, qq = geometric.to_given_frame(t, q, c, np.array([0, 1]))
+    want = np.linalg.inv(d) @ np.block([[r, t[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
+    np.testing.assert_allclose(tt, want[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(geometric.rotation_of_quaternion(qq), want[:3, :3], atol=1e-6)
+
+
 def test_keypoints_computed_apart_give_the_same_poses_and_their_count_is_checked(monkeypatch):
     """``query_keypoints`` then ``refine(..., query_features=...)`` (what ``Localizer`` does while the device
     computes the head's pose) is ``refine`` alone, to the bit; a None entry is computed there; a wrong count is refused."""
@@ -227,6 +257,7 @@ def test_nearest_by_pose_matches_a_slow_reference():
     (PnPSettings(min_angle_deg=200), "PnP min_angle_deg must be an integer in [0, 180], got 200"),
     (PnPSettings(ransac_seed=-1), "PnP ransac_seed must be None or an integer >= 0, got -1"),
     (PnPSettings(ransac_seed=True), "PnP ransac_seed must be None or an integer >= 0, got True"),
+    (PnPSettings(correction_frames=-1), "PnP correction_frames must be an integer >= 0, got -1"),
 ])
 def test_pnp_settings_are_checked(settings, message):
     with pytest.raises(LocalizeError) as e:
@@ -335,7 +366,11 @@ def test_database_geometry_round_trip(tmp_path):
     (lambda g: {"vocabulary": Vocabulary([g.vocabulary.centers[0][:10]] + g.vocabulary.centers[1:])},
      "vocabulary level 0 must be uint8 (64, 32)"),
     (lambda g: {"angles": np.full(50, 200, np.uint8)}, "geometry angles must be 50 uint8 degrees in [0, 180], got uint8 (50,)"),
-    (lambda g: {"format": "orb-2000/bow-v2"}, "geometry format 'orb-2000/bow-v2', this version reads 'orb-2000-w640/bow-v2' (rebuild it"),
+    (lambda g: {"format": "orb-2000-w640/bow-v2"},
+     "geometry format 'orb-2000-w640/bow-v2', this version reads 'orb-2000-w640/bow-v3' (rebuild it"),
+    (lambda g: {"corrections": np.tile(np.eye(4) * 2, (3, 1, 1))}, "geometry corrections must be 3 finite rigid 4x4 "
+     "transforms, got float64 (3, 4, 4)"),
+    (lambda g: {"corrections": np.zeros((2, 4, 4))}, "geometry corrections must be 3 finite rigid 4x4 transforms"),
 ])
 def test_database_geometry_bad_input_names_the_file(tmp_path, change, message):
     geo = geo_of_three(np.random.default_rng(4))

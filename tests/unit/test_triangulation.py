@@ -49,7 +49,7 @@ def test_exact_views_triangulate_to_the_points_and_short_tracks_get_none():
     uv = [project(points, p).astype(np.float32) for p in poses]
     descs = [desc.copy() for _ in poses]
     descs[0][:10] = rng.integers(0, 256, (10, 32), dtype=np.uint8)  # seen by frame 0 under other descriptors
-    out = triangulation.triangulate(uv, descs, poses, [CAM] * len(poses), scale=2.0, progress=False)
+    out, _ = triangulation.triangulate(uv, descs, poses, [CAM] * len(poses), scale=2.0, progress=False)
     centres = poses[:, :3, 3]
     for i, (valid, pts, angles) in enumerate(out):
         assert valid[10:].mean() > 0.95
@@ -68,7 +68,7 @@ def test_a_match_off_its_epipolar_line_gets_no_point():
     uv = [project(points, p).astype(np.float32) for p in poses]
     for k in range(1, 6):  # keypoint 0 is somewhere else entirely in every other frame
         uv[k][0] = [20.0 + 90 * k, 400.0]
-    out = triangulation.triangulate(uv, [desc] * 6, poses, [CAM] * 6, scale=2.0, progress=False)
+    out, _ = triangulation.triangulate(uv, [desc] * 6, poses, [CAM] * 6, scale=2.0, progress=False)
     assert not out[0][0][0]
     assert out[0][0][1:].mean() > 0.95
 
@@ -115,7 +115,13 @@ def test_refining_noisy_poses_brings_the_points_nearer(monkeypatch):
     med = {}
     for refine in (False, True):
         monkeypatch.setattr(triangulation, "REFINE_POSES", refine)
-        out = triangulation.triangulate(uv, [desc] * len(true), noisy, [CAM] * len(true), scale=2.0, progress=False)
+        out, map_poses = triangulation.triangulate(uv, [desc] * len(true), noisy, [CAM] * len(true), scale=2.0,
+                                                   progress=False)
+        if not refine:
+            np.testing.assert_array_equal(map_poses, noisy)  # nothing adjusted: the points agree with the given poses
+        else:  # the cameras the points agree with: nearer the true ones than the given (noisy) ones are
+            off = lambda p: np.median(np.linalg.norm(p[:, :3, 3] - true[:, :3, 3], axis=1))  # noqa: E731
+            assert off(map_poses) < 0.6 * off(noisy), (off(map_poses), off(noisy))
         err = np.concatenate([np.linalg.norm(pts[v] - points[v], axis=1) for v, pts, _ in out])
         med[refine] = (float(np.median(err)), len(err))
     print(med)
@@ -141,8 +147,8 @@ def test_parts_that_share_no_point_are_aligned_each_on_its_own(monkeypatch):
     med = {}
     for refine in (False, True):
         monkeypatch.setattr(triangulation, "REFINE_POSES", refine)
-        out = triangulation.triangulate(uv, [descs[i // 48] for i in range(96)], noisy, [CAM] * 96, scale=2.0,
-                                        progress=False)
+        out, _ = triangulation.triangulate(uv, [descs[i // 48] for i in range(96)], noisy, [CAM] * 96, scale=2.0,
+                                           progress=False)
         med[refine] = [float(np.median(np.concatenate([np.linalg.norm(pts[v] - points[k][v], axis=1)
                                                        for v, pts, _ in out[48 * k:48 * (k + 1)]]))) for k in (0, 1)]
     assert all(r < 0.6 * f for r, f in zip(med[True], med[False])), med
