@@ -58,8 +58,9 @@ class GeometryIndex:
     angles: np.ndarray
     corrections: np.ndarray | None = None
     format: str = FORMAT
-    _bow: BowIndex | None = dataclasses.field(default=None, repr=False, compare=False)
-    _nodes: features.NodeTable | None = dataclasses.field(default=None, repr=False, compare=False)
+    # built on first use (init=False: ``dataclasses.replace`` with other arrays builds them again, never copies them)
+    _bow: BowIndex | None = dataclasses.field(default=None, init=False, repr=False, compare=False)
+    _nodes: features.NodeTable | None = dataclasses.field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.corrections is None:
