@@ -61,6 +61,11 @@ def main(argv=None) -> None:
     ap.add_argument("--pnp-min-angle", type=int, default=default.min_angle_deg, metavar="DEG",
                     help=f"each solve starts with the triangulated points whose rays meet at DEG or wider, all only "
                          f"where those give too few inliers (default {default.min_angle_deg}; 0: all at once)")
+    ap.add_argument("--pnp-correction-frames", type=int, default=default.correction_frames, metavar="K",
+                    help=f"a pose solved on adjusted, triangulated points is moved to the given poses' frame by its K "
+                         f"nearest database frames (default {default.correction_frames}; 0: not moved)")
+    ap.add_argument("--pnp-ransac-seed", type=int, default=None, metavar="S",
+                    help="shuffle the matches by S before RANSAC: another draw of the same solve (default: their order)")
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
@@ -84,7 +89,8 @@ def main(argv=None) -> None:
     LocalizeOptions(head_step=1.0 if args.head_step is None else args.head_step, gate=args.gate,  # each extra row's
                     top_k=1 if args.top_k is None else args.top_k).check(FLAG_NAMES)
     pnp = PnPSettings(args.pnp_retrieval, args.pnp_candidates, not args.pnp_one_pass, args.pnp_min_inliers,
-                      args.pnp_query_features, args.pnp_min_angle, args.pnp_second_candidates).check()
+                      args.pnp_query_features, args.pnp_min_angle, args.pnp_second_candidates, args.pnp_ransac_seed,
+                      args.pnp_correction_frames).check()
     extras = [opts for opts, v in ((LocalizeOptions(head_step=args.head_step), args.head_step),
                                    (LocalizeOptions(gate=args.gate), args.gate), (LocalizeOptions(top_k=args.top_k), args.top_k),
                                    (LocalizeOptions(refine=args.refine, pnp=pnp if pnp != default else None), args.refine))
