@@ -125,13 +125,16 @@ def main(argv=None) -> None:
     ap.add_argument("--min-inliers", type=int, default=default.min_inliers, help="default by the points (BY_POINTS)")
     ap.add_argument("--query-features", type=int, default=default.query_features)
     ap.add_argument("--min-angle", type=int, default=default.min_angle_deg, help="0: every point at once")
+    ap.add_argument("--correction-frames", type=int, default=default.correction_frames,
+                    help="the frames whose corrections move a pose to the given poses' frame (0: not moved)")
     ap.add_argument("--ransac-draws", default="", metavar="S,S,...",
                     help="also run these RANSAC draws (PnPSettings.ransac_seed) on the same database after the "
                          "matches' own order, and print each one's share within 10 cm / 10 deg")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args(argv)
     settings = geometric.PnPSettings("bow", args.candidates, not args.one_pass, args.min_inliers, args.query_features,
-                                     args.min_angle, args.second_candidates).check()
+                                     args.min_angle, args.second_candidates,
+                                     correction_frames=args.correction_frames).check()
     try:
         draws = (None, *(int(x) for x in args.ransac_draws.split(",") if x.strip()))
     except ValueError:
