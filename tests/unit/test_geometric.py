@@ -412,6 +412,26 @@ def test_pnp_on_real_7scenes_frames_beats_the_neighbour(sample_root):
     assert np.median(errs) < 0.5 * np.median(base), (errs, base)
 
 
+def test_a_mixed_database_corrects_only_its_triangulated_frames(sample_root, tmp_path):
+    """Real frames, every other one without its depth: the frames with depth keep the identity (their points are
+    in the given poses' frame), the triangulated ones carry the adjustment's rigid corrections, and the database
+    file keeps them."""
+    sc = load_scene(sample_root, "redkitchen")
+    frames = sorted(sc.train + sc.test, key=lambda f: (f.sequence, f.index))
+    frames = [f if i % 2 else dataclasses.replace(f, depth_path=None) for i, f in enumerate(frames)]
+    geo = geometric.build_geometry(frames, sc.color_camera, sc.intrinsics, progress=False)
+    assert geo.point_kind == "depth and triangulated points"
+    depth, tri = geo.sources == DEPTH, geo.sources == geometric.TRIANGULATED
+    assert depth.any() and tri.any()
+    np.testing.assert_array_equal(geo.corrections[depth], np.tile(np.eye(4), (int(depth.sum()), 1, 1)))
+    moved = ~np.all(np.isclose(geo.corrections[tri], np.eye(4), atol=1e-9), axis=(1, 2))
+    assert moved.any()  # the adjustment moved the cameras the triangulated points agree with
+    geo.check(len(frames), "mixed")  # rigid transforms, as the file's reader demands
+    path = tmp_path / "db.npz"
+    small_db(geo).save(path)
+    np.testing.assert_array_equal(Database.load(path).geometry.corrections, geo.corrections)
+
+
 def test_build_db_geometry_refuses_frames_that_do_not_fit_their_cameras(sample_root, tmp_path):
     """A colour frame of another size than its camera, a depth map of another size than its camera: refused in one
     line naming the file (evaluate and make-pairs refuse exactly these), not lifted with a wrong camera."""
