@@ -78,7 +78,7 @@ def evaluate_scene(scene, retrieval: str, settings: geometric.PnPSettings, draws
                                          [f.intrinsics for f in queries], dataclasses.replace(settings, ransac_seed=seed))
         runs.append({"ransac_seed": seed, "pnp": summary(*errors(t, q, t_true, q_true)),
                      "pnp_used": float(np.mean(inliers >= settings.min_inliers)),
-                     "query_ms": (time.perf_counter() - start) / len(queries) * 1e3, "t": t})
+                     "query_ms": (time.perf_counter() - start) / len(queries) * 1e3, "t": t, "q": q})
     usable = lambda order: np.array([[np.linalg.norm(db_t[j] - tt) < 0.5 and e < 30 for j, e in  # noqa: E731
                                       zip(o, errors(db_t[o], db_q[o], tt[None], qq[None])[1])]
                                      for o, tt, qq in zip(order, t_true, q_true)])
@@ -87,12 +87,12 @@ def evaluate_scene(scene, retrieval: str, settings: geometric.PnPSettings, draws
     recall = {name: {k: float(usable(order[:, :k]).any(1).mean()) for k in (1, 3, 10)}
               for name, order in (("bow", by_bow), ("thumbnail", by_thumb[:, :10]))}
     scale = subject_distance(np.stack([f.pose for f in db]))
-    e_t = np.linalg.norm(np.asarray(runs[0]["t"], np.float64) - t_true, axis=1)
+    e_t = errors(runs[0]["t"], runs[0]["q"], t_true, q_true)[0]
     return {"scene": scene.name, "units": scene.units, "subject_distance": scale,
             "pnp_t_median_over_subject_distance": float(np.median(e_t) / scale) if scale else None, "database_frames": len(db), "queries": len(queries),
             "points": geo.point_kind, "retrieval": retrieval, "settings": dataclasses.asdict(settings),
             "pnp": runs[0]["pnp"], "pnp_used": runs[0]["pnp_used"],
-            "draws": [{k: v for k, v in r.items() if k != "t"} for r in runs],
+            "draws": [{k: v for k, v in r.items() if k not in ("t", "q")} for r in runs],
             "thumbnail": summary(*errors(fallback_t, fallback_q, t_true, q_true)),
             "truth_nearest": summary(*errors(db_t[truth[:, 0]], db_q[truth[:, 0]], t_true, q_true)),
             "usable_frame_recall": recall, "query_ms": float(np.mean([r["query_ms"] for r in runs])),

@@ -31,7 +31,7 @@ import numpy as np
 from distillpose_jax import row_names
 from distillpose_jax.data.sevenscenes import Intrinsics
 from distillpose_jax.errors import LocalizeError
-from distillpose_jax.inference import features
+from distillpose_jax.inference import features, triangulation
 from distillpose_jax.inference.features import keypoints, ratio_matches
 from distillpose_jax.inference.geometry_index import (  # noqa: F401 (the database side, named here too)
     DEPTH,
@@ -130,7 +130,8 @@ def quaternion_of_rotation_vector(rvec: np.ndarray) -> np.ndarray:
 
 
 def rotation_of_quaternion(q: np.ndarray) -> np.ndarray:
-    """The 3x3 rotation of a unit quaternion (w, x, y, z) (numpy, one pose)."""
+    """The 3x3 rotation of a unit quaternion (w, x, y, z): ``geometry.quat_to_rotmat`` in numpy, one pose, as this
+    path runs where JAX is not installed (the ONNX Runtime deployment script)."""
     w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
@@ -146,8 +147,7 @@ def to_given_frame(t: np.ndarray, q: np.ndarray, corrections: np.ndarray, near: 
     (4-5 cm over about 120 frames on fold b), and the queries are judged by poses of the given kind."""
     c = corrections[np.asarray(near)]
     centres = np.einsum("kij,j->ki", c[:, :3, :3], np.asarray(t, np.float64)) + c[:, :3, 3]
-    u, _, vt = np.linalg.svd(np.sum(c[:, :3, :3], 0))
-    mean = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0]) @ vt
+    mean = triangulation.nearest_rotation(np.sum(c[:, :3, :3], 0))
     rvec = cv2.Rodrigues(mean @ rotation_of_quaternion(q))[0][:, 0]
     return centres.mean(0), quaternion_of_rotation_vector(rvec)
 
@@ -200,10 +200,9 @@ def solve_pnp(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[i
         _, p, v, ang = index.frame(j)
         m = m[v[m[:, 1]]] if len(m) else m
         done[j] = (p[m[:, 1]], uv_q[m[:, 0]], ang[m[:, 1]])
-    world, pixels, angles = (list(x) for x in zip(*(done[j] for j in frames))) if frames else ([], [], [])
-    if not world:
+    if not frames:
         return 0, None, None
-    world, pixels, angles = np.concatenate(world), np.concatenate(pixels), np.concatenate(angles)
+    world, pixels, angles = (np.concatenate(x) for x in zip(*(done[j] for j in frames)))
     wide = angles >= min_angle_deg
     if not wide.all():
         found = pose_from_points(world[wide], pixels[wide], K, reprojection_px, ransac_seed)

@@ -262,10 +262,9 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
         for i in missing:
             valid[i], pts[i], angles[i] = triangulated[i]
             sources[i] = TRIANGULATED if valid[i].any() else NONE
-            c = poses[i] @ np.linalg.inv(map_poses[i])
-            u, _, vt = np.linalg.svd(c[:3, :3])  # rigid by definition: 7-Scenes' given rotations are orthonormal
-            c[:3, :3] = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0]) @ vt  # only to ~3e-4
-            corrections[i] = c
+            corrections[i] = poses[i] @ np.linalg.inv(map_poses[i])
+            # rigid by definition: 7-Scenes' given rotations are orthonormal only to ~3e-4
+            corrections[i, :3, :3] = triangulation.nearest_rotation(corrections[i, :3, :3])
     offsets = np.concatenate([[0], np.cumsum([len(u) for u in uvs])]).astype(np.int64)
     all_desc = np.concatenate(descs)
     vocab = Vocabulary.train(all_desc) if len(all_desc) else Vocabulary.empty()  # no keypoints: an index of nothing

@@ -221,16 +221,21 @@ def _components(n: int, tracks: list[list[int]]) -> np.ndarray:
     return np.array([root(i) for i in range(n)])
 
 
+def nearest_rotation(m: np.ndarray) -> np.ndarray:
+    """The rotation nearest the 3x3 matrix ``m`` in the Frobenius norm (its SVD with the singular values set to
+    one, the last to the sign of the determinant): the chordal mean of rotations where ``m`` is their sum, the
+    rigid part of a rotation known only to a few digits."""
+    u, _, vt = np.linalg.svd(m)
+    return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0]) @ vt
+
+
 def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """(s, R, t) taking camera-to-world poses ``src`` (N, 4, 4) onto ``dst``: R the chordal mean of the N
     rotations R_dst R_src^T (from every frame's orientation, so that a straight or planar walk still fixes it),
     then s and t by least squares on the camera centres, sum ||s R c_src + t - c_dst||^2. The centres alone
     (Umeyama) leave R to the walk's shape: on fold b of the development recording the cameras so aligned were
     turned a median 2.6 deg from the given ones (docs/results.md, "Triangulated databases")."""
-    rot_sum = np.einsum("nij,nkj->ik", dst[:, :3, :3], src[:, :3, :3])
-    u, _, vt = np.linalg.svd(rot_sum)
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
-    rot = u @ d @ vt
+    rot = nearest_rotation(np.einsum("nij,nkj->ik", dst[:, :3, :3], src[:, :3, :3]))
     c_src, c_dst = src[:, :3, 3], dst[:, :3, 3]
     a, b = (c_src - c_src.mean(0)) @ rot.T, c_dst - c_dst.mean(0)
     var = float(np.sum(a * a))
