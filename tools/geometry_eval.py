@@ -4,6 +4,7 @@
     python tools/geometry_eval.py --data /tmp/folds/b-gap --retrieval truth                   # the ceiling
     python tools/geometry_eval.py --data /tmp/folds/b-gap --retrieval thumbnail --one-pass    # the old candidates
     python tools/geometry_eval.py --data /tmp/folds/a-gap --ransac-draws 1,2,3,4              # and 4 more draws
+    python tools/geometry_eval.py --data /tmp/folds/a-gap --guided-rounds none                # no matches by projection
 
 Database: the scene's training frames, built as ``bin/build-db --geometry`` builds them (depth where a frame has
 it, triangulated points where not; ``inference.geometric.build_geometry``); queries: its test frames at full
@@ -127,6 +128,9 @@ def main(argv=None) -> None:
     ap.add_argument("--min-angle", type=int, default=default.min_angle_deg, help="0: every point at once")
     ap.add_argument("--correction-frames", type=int, default=default.correction_frames,
                     help="the frames whose corrections move a pose to the given poses' frame (0: not moved)")
+    ap.add_argument("--guided-rounds", default=geometric.format_guided_rounds(default.guided_rounds), metavar="R:B,...",
+                    help="matches by projection after the last solve, per round radius px : Hamming bits "
+                         "(PnPSettings.guided_rounds; none: not done)")
     ap.add_argument("--ransac-draws", default="", metavar="S,S,...",
                     help="also run these RANSAC draws (PnPSettings.ransac_seed) on the same database after the "
                          "matches' own order, and print each one's share within 10 cm / 10 deg")
@@ -134,7 +138,8 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     settings = geometric.PnPSettings("bow", args.candidates, not args.one_pass, args.min_inliers, args.query_features,
                                      args.min_angle, args.second_candidates,
-                                     correction_frames=args.correction_frames).check()
+                                     correction_frames=args.correction_frames,
+                                     guided_rounds=geometric.parse_guided_rounds(args.guided_rounds)).check()
     try:
         draws = (None, *(int(x) for x in args.ransac_draws.split(",") if x.strip()))
     except ValueError:

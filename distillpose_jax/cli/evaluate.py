@@ -11,7 +11,7 @@ from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.config import ConfigError
 from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
-from distillpose_jax.inference.geometric import BY_POINTS, PnPSettings
+from distillpose_jax.inference.geometric import BY_POINTS, PnPSettings, format_guided_rounds, parse_guided_rounds
 from distillpose_jax.eval.rows import evaluation_rows, evaluation_sources
 
 
@@ -64,6 +64,10 @@ def main(argv=None) -> None:
     ap.add_argument("--pnp-correction-frames", type=int, default=default.correction_frames, metavar="K",
                     help=f"a pose solved on adjusted, triangulated points is moved to the given poses' frame by its K "
                          f"nearest database frames (default {default.correction_frames}; 0: not moved)")
+    ap.add_argument("--pnp-guided-rounds", default=format_guided_rounds(default.guided_rounds), metavar="R:B,...",
+                    help="after the last solve, each round matches the points by projection within R px (at 640 px "
+                         "wide) and B Hamming bits and refines the pose on them (default "
+                         f"{format_guided_rounds(default.guided_rounds)}; none: not done)")
     ap.add_argument("--pnp-ransac-seed", type=int, default=None, metavar="S",
                     help="shuffle the matches by S before RANSAC: another draw of the same solve (default: their order)")
     ap.add_argument("--batch-size", type=int, default=32)
@@ -90,7 +94,7 @@ def main(argv=None) -> None:
                     top_k=1 if args.top_k is None else args.top_k).check(FLAG_NAMES)
     pnp = PnPSettings(args.pnp_retrieval, args.pnp_candidates, not args.pnp_one_pass, args.pnp_min_inliers,
                       args.pnp_query_features, args.pnp_min_angle, args.pnp_second_candidates, args.pnp_ransac_seed,
-                      args.pnp_correction_frames).check()
+                      args.pnp_correction_frames, parse_guided_rounds(args.pnp_guided_rounds)).check()
     extras = [opts for opts, v in ((LocalizeOptions(head_step=args.head_step), args.head_step),
                                    (LocalizeOptions(gate=args.gate), args.gate), (LocalizeOptions(top_k=args.top_k), args.top_k),
                                    (LocalizeOptions(refine=args.refine, pnp=pnp if pnp != default else None), args.refine))

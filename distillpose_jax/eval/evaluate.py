@@ -26,7 +26,7 @@ from distillpose_jax.inference import (
     build_database,
     localize_ensemble,
 )
-from distillpose_jax.inference.geometric import PnPSettings
+from distillpose_jax.inference.geometric import PnPSettings, format_guided_rounds
 from distillpose_jax.inference.search import nearest_neighbours
 from distillpose_jax.localize_options import LocalizeOptions
 
@@ -60,7 +60,8 @@ def variant_name(name: str, options: LocalizeOptions = LocalizeOptions(), points
                  f"{pnp.min_angle_deg} deg first" if pnp.min_angle_deg != default.min_angle_deg else "",
                  f"RANSAC draw {pnp.ransac_seed}" if pnp.ransac_seed is not None else "",
                  (f"{pnp.correction_frames} frames' correction" if pnp.correction_frames else "no correction")
-                 if pnp.correction_frames != default.correction_frames else ""]
+                 if pnp.correction_frames != default.correction_frames else "",
+                 f"guided {format_guided_rounds(pnp.guided_rounds)}" if pnp.guided_rounds != default.guided_rounds else ""]
     return row_names.variant(name, options.head_step, options.gate, options.top_k,
                              points if options.refine == "pnp" else None, tuple(n for n in notes if n))
 

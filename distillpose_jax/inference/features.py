@@ -125,3 +125,64 @@ def node_matches(desc_q: np.ndarray | None, node_q: np.ndarray, table: NodeTable
     frame_i = keep[ok] // nq
     pairs = np.stack([keep[ok] % nq, table.order[pos[first][ok]] - table.offsets[frames[frame_i]]], 1)
     return [pairs[frame_i == k] for k in range(len(frames))]
+
+
+def projection_matches(uv_q: np.ndarray, desc_q: np.ndarray | None, uv_p: np.ndarray, desc_p: np.ndarray,
+                       radius: float, max_hamming: int) -> np.ndarray:
+    """(M, 2) (query keypoint, projected point) matches, one to one: each point projected into the query at
+    ``uv_p`` (P, 2) takes the query keypoint within ``radius`` pixels whose descriptor is nearest its own
+    ``desc_p`` (P, 32) uint8, if at most ``max_hamming`` bits away, and each query keypoint keeps only its nearest
+    such point (ties to the lower index, both times). ORB-SLAM's search by projection (``SearchByProjection``):
+    once a pose is known the matches are looked for where the points must be, not by the ratio test over the whole
+    image, which refuses a keypoint whose second-best match is near. The query's keypoints in a grid of cells
+    ``radius`` wide, each point compared with those of the 3 x 3 cells around its own, all points in one
+    vectorised pass (1-D columns throughout: a gather of (K, 2) rows and its row sums cost several times more)."""
+    uv_q, uv_p = np.asarray(uv_q, np.float64).reshape(-1, 2), np.asarray(uv_p, np.float64).reshape(-1, 2)
+    none = np.zeros((0, 2), np.int64)
+    if desc_q is None or not len(uv_q) or not len(uv_p):
+        return none
+    if not radius > 0:
+        raise ValueError(f"projection_matches: radius must be > 0, got {radius}")
+    lo = np.minimum(uv_q.min(0), uv_p.min(0))
+    cq = np.floor((uv_q - lo) / radius).astype(np.int64) + 1  # an empty cell on every side: a point's 3 x 3
+    cp = np.floor((uv_p - lo) / radius).astype(np.int64) + 1  # cells are all in the grid
+    gh = int(max(cq[:, 1].max(), cp[:, 1].max())) + 2
+    gw = int(max(cq[:, 0].max(), cp[:, 0].max())) + 2
+    key = cq[:, 0] * gh + cq[:, 1]
+    order = np.argsort(key, kind="stable")
+    count = np.bincount(key, minlength=gw * gh)
+    start = np.cumsum(count) - count
+    cells = ((cp[:, 0] * gh + cp[:, 1])[:, None] + (np.arange(-1, 2)[:, None] * gh + np.arange(-1, 2)).ravel()).ravel()
+    per = count[cells]
+    total = int(per.sum())
+    if not total:
+        return none
+    seg = np.cumsum(per) - per
+    pi = np.repeat(np.arange(len(uv_p)), per.reshape(-1, 9).sum(1))
+    at = np.repeat(start[cells] - seg, per) + np.arange(total)  # places among the keypoints sorted by cell
+    xy_q = np.ascontiguousarray(uv_q[order].T, np.float32)
+    xy_p = np.ascontiguousarray(uv_p.T, np.float32)
+    dx, dy = xy_q[0][at] - xy_p[0][pi], xy_q[1][at] - xy_p[1][pi]
+    near = np.flatnonzero(dx * dx + dy * dy <= np.float32(radius * radius))
+    pi, at = pi[near], at[near]
+    a = np.ascontiguousarray(np.ascontiguousarray(desc_q).view(np.uint64)[order].T)
+    b = np.ascontiguousarray(np.ascontiguousarray(desc_p).view(np.uint64).T)
+    dist = np.bitwise_count(a[0][at] ^ b[0][pi]).astype(np.int64)
+    for w in range(1, 4):
+        dist += np.bitwise_count(a[w][at] ^ b[w][pi])
+    qi = order[at]
+    good = np.flatnonzero(dist <= max_hamming)
+    pi, qi, dist = pi[good], qi[good], dist[good]
+    if not len(pi):
+        return none
+    n = max(len(uv_q), len(uv_p))
+    o = _first_of_each(pi, dist * n + qi)  # each point its nearest keypoint
+    pi, qi, dist = pi[o], qi[o], dist[o]
+    o = _first_of_each(qi, dist * n + pi)  # then each keypoint its nearest point
+    return np.stack([qi[o], pi[o]], 1)
+
+
+def _first_of_each(group: np.ndarray, rank: np.ndarray) -> np.ndarray:
+    """Indices of the smallest ``rank`` (unique within a group) of each value of ``group``; ``rank`` < 2**40."""
+    o = np.argsort(group * (1 << 40) + rank)
+    return o[np.concatenate([[True], group[o][1:] != group[o][:-1]])]

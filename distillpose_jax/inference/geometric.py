@@ -11,7 +11,9 @@ triangulated points"). The paper regresses the relative pose with its head; here
 3. with that pose, the ``second_candidates`` database frames nearest to it by pose (the ground-truth neighbour score
    t / 0.1 m + r / 10 deg) are matched and solved again (the pose graph widens retrieval to the frames that see
    what the query sees), and the second pose is kept where it has the inliers;
-4. under ``min_inliers`` inliers the pose stays the head's: the variant falls back to the paper's answer where
+4. the last solve's frames' points are projected with its pose and matched where they land (``guided_pose``,
+   ORB-SLAM's search by projection), and the pose refined on those matches;
+5. under ``min_inliers`` inliers the pose stays the head's: the variant falls back to the paper's answer where
    geometry has nothing to say. ``Pose.inliers`` is the trust signal.
 
 Why: on frames the recipe was not tuned on the head's relative pose does not improve its neighbour, while the
@@ -48,6 +50,27 @@ from distillpose_jax.inference.geometry_index import (  # noqa: F401 (the databa
 REPROJECTION_PX = 8.0  # RANSAC threshold at 640 px wide, scaled with the query's width
 ITERATIONS = 1000
 ASPECT_TOLERANCE = 0.01  # a query's width / height against its camera's
+# Matches by projection after the last solve (``guided_pose``): (radius px at 640 px wide, most Hamming bits) per
+# round; ORB-SLAM's relocalization values, chosen on fold a among three (docs/results.md, "Matches by projection").
+GUIDED_ROUNDS = ((10, 100), (3, 64))
+
+
+def parse_guided_rounds(text: str) -> tuple:
+    """``PnPSettings.guided_rounds`` from a flag's 'RADIUS:BITS,RADIUS:BITS' ('10:100,3:64'), or 'none'."""
+    if text.strip().lower() == "none":
+        return ()
+    try:
+        rounds = tuple((float(r), int(b)) for r, b in (part.split(":") for part in text.split(",")))
+    except ValueError:
+        raise LocalizeError(f"PnP guided rounds must be 'RADIUS:BITS,...' (e.g. '10:100,3:64') or 'none', got {text!r}") from None
+    return tuple((int(r) if r.is_integer() else r, b) for r, b in rounds)
+
+
+def format_guided_rounds(rounds) -> str:
+    """'10:100,3:64' (or 'none'): ``parse_guided_rounds``'s inverse, for row names and help."""
+    return ",".join(f"{r:g}:{b}" for r, b in rounds) or "none"
+
+
 # The settings left None, by the database's points. Triangulated frames hold about half the points, and less
 # certain ones (a median 806 a frame on fold a against 1,496 with depth): more frames at once and a lower bar. Chosen on
 # fold a without depth at --gap 30 (within 10 cm / 10 deg): (candidates, min_inliers) (3, 30) 61 %, (4, 20) 68 %,
@@ -82,7 +105,8 @@ class PnPSettings:
     (``to_given_frame``; 0: not moved). Without depth at the gap on the development recording, five RANSAC draws
     each, 20 against none: fold a (tuning) 91.8 against 92.4 % within 10 cm / 10 deg with its medians 0.048 m,
     1.73 deg against 0.052 m, 2.02 deg; b / c / d 81.4 / 90.4 / 96.8 against 70.2 / 90.0 / 95.8 %
-    (docs/results.md, "The map's frame")."""
+    (docs/results.md, "The map's frame"); ``guided_rounds``: the rounds of matches by projection after the last
+    solve, (radius px at 640 px wide, most Hamming bits) each (``guided_pose``; () : none)."""
 
     retrieval: str = "bow"
     candidates: int | None = None
@@ -93,6 +117,7 @@ class PnPSettings:
     second_candidates: int | None = None
     ransac_seed: int | None = None
     correction_frames: int = 20
+    guided_rounds: tuple = GUIDED_ROUNDS
 
     def check(self) -> "PnPSettings":
         if self.retrieval not in ("bow", "descriptor"):
@@ -103,6 +128,12 @@ class PnPSettings:
         v = self.correction_frames
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
             raise LocalizeError(f"PnP correction_frames must be an integer >= 0, got {v!r}")
+        rounds = self.guided_rounds
+        if not isinstance(rounds, (tuple, list)) or not all(
+                isinstance(r, (tuple, list)) and len(r) == 2 and all(isinstance(v, (int, float, np.integer)) and
+                                                                     not isinstance(v, bool) for v in r)
+                and r[0] > 0 and 0 <= r[1] <= 256 for r in rounds):
+            raise LocalizeError(f"PnP guided_rounds must be (radius px > 0, Hamming bits in [0, 256]) pairs, got {rounds!r}")
         for name in ("candidates", "min_inliers", "query_features", "second_candidates"):
             v = getattr(self, name)
             if v is None and name != "query_features":
@@ -175,6 +206,64 @@ def pose_from_points(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, repro
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
         return 0, None, None
     return len(inl), t, q
+
+
+def pose_from_guess(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, t: np.ndarray, q: np.ndarray,
+                    reprojection_px: float = REPROJECTION_PX) -> tuple[int, np.ndarray | None, np.ndarray | None]:
+    """(inliers, t, q): the camera-to-world pose (t, q) refined on the matches (world (M, 3), pixels (M, 2)) it
+    already explains: twice the matches within ``reprojection_px`` under the pose, then Levenberg-Marquardt on
+    them; the inliers counted under the final pose. No RANSAC: the pose is the hypothesis (0, None, None where
+    fewer than 6 matches are within the threshold)."""
+    obj, img = np.asarray(world, np.float64).reshape(-1, 3), np.asarray(pixels, np.float64).reshape(-1, 2)
+    r_wc = rotation_of_quaternion(q).T
+    rvec, tvec = cv2.Rodrigues(r_wc)[0], (-r_wc @ np.asarray(t, np.float64)).reshape(3, 1)
+    for _ in range(2):
+        inl = np.linalg.norm(cv2.projectPoints(obj, rvec, tvec, K, None)[0][:, 0] - img, axis=1) < reprojection_px
+        if inl.sum() < 6:
+            return 0, None, None
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+    n = int(np.sum(np.linalg.norm(cv2.projectPoints(obj, rvec, tvec, K, None)[0][:, 0] - img, axis=1) < reprojection_px))
+    r_wc = cv2.Rodrigues(rvec)[0]
+    t, q = -r_wc.T @ tvec[:, 0], quaternion_of_rotation_vector(-rvec[:, 0])
+    if n < 6 or not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
+        return 0, None, None
+    return n, t, q
+
+
+def guided_pose(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[int], camera: Intrinsics,
+                found: tuple, reprojection_px: float = REPROJECTION_PX, rounds=GUIDED_ROUNDS,
+                min_inliers: int = 1) -> tuple:
+    """``found`` (inliers, t, q), a pose solved on the database ``frames``, refined by matches by projection:
+    each round projects the frames' points with the pose, matches each to the query keypoint within the round's
+    radius whose descriptor is nearest (``features.projection_matches``, at most the round's Hamming bits) and
+    refines the pose on those (``pose_from_guess``). Returns the last round's pose where it has at least
+    ``min_inliers`` and at least ``found``'s inliers, else ``found``. Why: the solve's matches passed Lowe's ratio
+    test against whole frames, which refuses a keypoint whose second-best match is near (repeated texture, a
+    viewpoint the database lacks); where the pose says a point must be, its keypoint is found without that test,
+    and the pose rests on more of the image: on fold a at the gap, ten RANSAC draws, 89.7 -> 95.2 % within
+    10 cm / 10 deg with depth and 91.9 -> 93.1 % without (ORB-SLAM's relocalization, ``SearchByProjection``;
+    docs/results.md, "Matches by projection")."""
+    if found[0] < min_inliers or not rounds or not len(frames):
+        return found
+    idx = np.concatenate([np.arange(index.offsets[j], index.offsets[j + 1]) for j in dict.fromkeys(int(f) for f in frames)])
+    idx = idx[index.valid[idx]]
+    world, desc = index.points[idx].astype(np.float64), index.descriptors[idx]
+    scale = camera.width / 640.0
+    best = found
+    for radius, max_hamming in rounds:
+        r_wc = rotation_of_quaternion(best[2]).T
+        cam = world @ r_wc.T - r_wc @ best[1]
+        z = cam[:, 2]
+        front = z > 1e-9
+        uv = cam[front, :2] / z[front, None] * [camera.fx, camera.fy] + [camera.cx, camera.cy]
+        inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < camera.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < camera.height - 0.5)
+        seen, uv = np.flatnonzero(front)[inside], uv[inside]
+        m = features.projection_matches(uv_q, desc_q, uv, desc[seen], radius * scale, max_hamming)
+        again = pose_from_guess(world[seen[m[:, 1]]], uv_q[m[:, 0]], camera.K, best[1], best[2], reprojection_px)
+        if again[0] < min_inliers:
+            break
+        best = again
+    return best if best[0] >= found[0] else found
 
 
 def solve_pnp(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[int], K: np.ndarray,
@@ -277,13 +366,14 @@ def refine(images, t: np.ndarray, q: np.ndarray, index: GeometryIndex, db_t: np.
         cache = {}
         solve = lambda frames: solve_pnp(uv, desc, index, frames, cam.K, px, words, cache,  # noqa: E731
                                          settings.min_angle_deg, settings.min_inliers, settings.ransac_seed)
-        best = solve(first)
+        best, last = solve(first), first
         if settings.second_pass and best[0] >= settings.min_inliers:
             near = nearest_by_pose(best[1], best[2], db_t, db_q, min(settings.second_candidates, len(index)))
             if set(near.tolist()) != set(first.tolist()):
                 again = solve(near)
                 if again[0] >= settings.min_inliers:
-                    best = again
+                    best, last = again, near
+        best = guided_pose(uv, desc, index, last, cam, best, px, settings.guided_rounds, settings.min_inliers)
         inliers[i] = best[0]
         if best[0] >= settings.min_inliers:
             t[i], q[i] = best[1], best[2]

@@ -100,3 +100,4 @@ def test_pnp_section_times_the_paths_on_real_frames(finetuned, sample_root):
     assert min(r["encoder_ms"], r["localize_ms"], r["localize_pnp_ms"], r["query_orb_ms"], r["geometry_build_ms_per_frame"]) > 0
     assert r["pnp_over_localize"] == pytest.approx(r["localize_pnp_ms"] / r["localize_ms"])
     assert r["pnp_over_encoder"] == pytest.approx(r["localize_pnp_ms"] / r["encoder_ms"])
+    assert r["pnp_over_unguided"] == pytest.approx(r["localize_pnp_ms"] / r["localize_pnp_unguided_ms"])

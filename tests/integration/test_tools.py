@@ -30,6 +30,11 @@ def test_geometry_eval_on_the_real_sample(sample_root, tmp_path, capsys):
         geometry_eval.main(["--data", str(sample_root), "--ransac-draws", "3,x"])
     with pytest.raises(LocalizeError, match="ransac_seed must be None or an integer >= 0, got -2"):
         geometry_eval.main(["--data", str(sample_root), "--ransac-draws", "-2"])
+    geometry_eval.main(["--data", str(sample_root), "--guided-rounds", "none", "--json", str(out)])
+    (g,) = json.loads(out.read_text())
+    assert g["settings"]["guided_rounds"] == [] and r["settings"]["guided_rounds"] == [[10, 100], [3, 64]]
+    with pytest.raises(LocalizeError, match="PnP guided rounds must be 'RADIUS:BITS,...'"):
+        geometry_eval.main(["--data", str(sample_root), "--guided-rounds", "10"])
     geometry_eval.main(["--data", str(sample_root), "--retrieval", "truth", "--one-pass", "--json", str(out)])
     (t,) = json.loads(out.read_text())
     assert t["retrieval"] == "truth" and t["settings"]["retrieval"] == "descriptor" and not t["settings"]["second_pass"]

@@ -254,6 +254,8 @@ def test_variant_names_and_labels_come_from_one_options_object():
         "L1 (PL+PA+H), PnP on database depth (RANSAC draw 3)"
     assert variant_name("L1 (PL+PA+H)", O(refine="pnp", pnp=PnPSettings(correction_frames=0)), "triangulated points") == \
         "L1 (PL+PA+H), PnP on triangulated points (no correction)"
+    assert variant_name("L1 (PL+PA+H)", O(refine="pnp", pnp=PnPSettings(guided_rounds=()))) == \
+        "L1 (PL+PA+H), PnP on database depth (guided none)"
     # the labels an evaluation records (its results' sources): the values other than the paper's
     assert O().settings_text() == [] and O(head_step=0.5).settings_text() == ["head_step=0.5"]
     assert pnp.settings_text() == ["refine=pnp", f"refine_settings={pnp.pnp!r}"]

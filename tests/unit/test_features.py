@@ -1,5 +1,5 @@
-"""ORB keypoints and matching (``inference.features``): node-restricted matching against a slow reference, and
-images too small for ORB's patch."""
+"""ORB keypoints and matching (``inference.features``): node-restricted matching and matching by projection against
+slow references, and images too small for ORB's patch."""
 
 import numpy as np
 import pytest
@@ -53,6 +53,52 @@ def test_node_matches_refuses_nodes_outside_the_table():
     with pytest.raises(ValueError, match=r"node_matches: 3 query descriptors need as many nodes in \[0, 2\)"):
         features.node_matches(np.zeros((3, 32), np.uint8), np.array([0, 1, 2]), table, [0])
     assert [len(m) for m in features.node_matches(None, np.zeros(0, int), table, [0, 0])] == [0, 0]
+
+
+def reference_projection_matches(uv_q, dq, uv_p, dp, radius, max_hamming):
+    """Every (point, keypoint) pair within the radius and the Hamming bound; each point its nearest keypoint (ties:
+    the lower keypoint), then each keypoint its nearest point (ties: the lower point)."""
+    d2 = ((uv_p[:, None, :].astype(np.float64) - uv_q[None].astype(np.float64)) ** 2).sum(-1)
+    best = {}
+    for p, q in zip(*np.nonzero(d2 <= radius * radius)):
+        h = int(np.unpackbits(dq[q] ^ dp[p]).sum())
+        if h <= max_hamming and (p not in best or (h, q) < best[p]):
+            best[p] = (h, q)
+    by_q = {}
+    for p, (h, q) in best.items():
+        if q not in by_q or (h, p) < by_q[q]:
+            by_q[q] = (h, p)
+    return {(int(q), int(p)) for q, (h, p) in by_q.items()}
+
+
+@pytest.mark.parametrize("radius, max_hamming", [(10.0, 100), (3.0, 64), (25.0, 256)])
+def test_projection_matches_equal_a_slow_reference(radius, max_hamming):
+    """Keypoints clustered as ORB's are, points projected near noisy copies of some of them (and others far from
+    any), duplicated descriptors for ties: the same one-to-one pairs as the brute-force reference."""
+    rng = np.random.default_rng(int(radius))
+    centres = rng.uniform([0, 0], [640, 480], (30, 2))
+    uv_q = (centres[rng.integers(0, 30, 1500)] + rng.normal(0, 15, (1500, 2))).astype(np.float32)
+    dq = rng.integers(0, 256, (1500, 32), dtype=np.uint8)
+    dq[1::7] = dq[::7][: len(dq[1::7])]  # repeated texture: equal descriptors, equal distances
+    src = rng.integers(0, 1500, 900)
+    uv_p = uv_q[src] + rng.normal(0, 2.0, (900, 2))
+    dp = dq[src].copy()
+    dp[rng.random(dp.shape) < 0.1] ^= 0x0F
+    uv_p = np.concatenate([uv_p, rng.uniform(-50, 700, (100, 2))])
+    dp = np.concatenate([dp, rng.integers(0, 256, (100, 32), dtype=np.uint8)])
+    got = features.projection_matches(uv_q, dq, uv_p, dp, radius, max_hamming)
+    assert got.shape[1] == 2 and len(got) > 100
+    assert len(set(got[:, 0])) == len(got) == len(set(got[:, 1]))  # one to one
+    assert set(map(tuple, got.tolist())) == reference_projection_matches(uv_q, dq, uv_p, dp, radius, max_hamming)
+
+
+def test_projection_matches_of_nothing_and_a_bad_radius():
+    uv, d = np.zeros((3, 2)), np.zeros((3, 32), np.uint8)
+    assert features.projection_matches(uv, None, uv, d, 5.0, 64).shape == (0, 2)
+    assert features.projection_matches(uv, d, np.zeros((0, 2)), d[:0], 5.0, 64).shape == (0, 2)
+    assert features.projection_matches(uv, d, uv + 100.0, d, 5.0, 64).shape == (0, 2)  # none within the radius
+    with pytest.raises(ValueError, match="projection_matches: radius must be > 0, got 0.0"):
+        features.projection_matches(uv, d, uv, d, 0.0, 64)
 
 
 def test_an_image_smaller_than_orbs_patch_has_no_keypoints():

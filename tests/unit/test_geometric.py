@@ -241,6 +241,44 @@ def test_candidates_and_min_inliers_follow_the_database_points(monkeypatch):
     assert n2[0] == 25 and np.linalg.norm(t2[0] - t) < 1e-3  # at least 20: PnP's pose
 
 
+def test_pose_from_guess_refines_a_nearby_pose_on_the_matches_it_explains():
+    """From a pose 2 cm and 0.3 deg off, exact correspondences with a quarter of them wrong: the true pose, the
+    wrong matches not counted; a guess that explains fewer than 6 matches gives nothing."""
+    rng = np.random.default_rng(21)
+    t, q, world, uv, _ = correspondences(rng, 200)
+    bad = uv.copy()
+    bad[::4] += rng.uniform(40, 80, (50, 2)).astype(np.float32)
+    dq = np.asarray(geometry.quat_normalize(q + np.array([0.0, 0.002, -0.001, 0.001])))
+    n, t_hat, q_hat = geometric.pose_from_guess(world, bad, CAM.K, t + np.array([0.02, 0.0, -0.01]), dq)
+    assert n == 150
+    np.testing.assert_allclose(t_hat, t, atol=1e-4)
+    assert float(geometry.rotation_error_deg(q_hat, q)) < 0.01
+    assert geometric.pose_from_guess(world, uv + 50.0, CAM.K, t, q) == (0, None, None)
+
+
+def test_guided_pose_finds_the_matches_the_ratio_test_refuses():
+    """Repeated texture: 150 of the database frame's 200 keypoints with points have a twin elsewhere in the frame
+    (a keypoint of the same descriptor, without a point), so Lowe's test refuses them and the solve rests on the
+    other 50; matches by projection look only where the points project and find all in the image, and the pose is kept
+    only where they have at least the solve's inliers (rounds () or a solve under the minimum: the solve as it
+    was)."""
+    rng = np.random.default_rng(22)
+    t, q, world, uv, desc = correspondences(rng, 200)
+    rep = np.arange(len(uv)) >= 50
+    index = index_of(np.concatenate([world, np.zeros_like(world[rep])]), np.concatenate([desc, desc[rep]]),
+                     valid=np.arange(200 + int(rep.sum())) < 200)
+    found = geometric.solve_pnp(uv, desc, index, [0], CAM.K)
+    assert found[0] == 50
+    noisy = (found[0], found[1] + np.array([0.01, 0.0, 0.0]), found[2])
+    n, t_hat, q_hat = geometric.guided_pose(uv, desc, index, [0], CAM, noisy)
+    seen = (uv[:, 0] >= -0.5) & (uv[:, 0] < 639.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < 479.5)
+    assert n == seen.sum() > 100  # every point that projects into the image
+    np.testing.assert_allclose(t_hat, t, atol=1e-4)
+    assert float(geometry.rotation_error_deg(q_hat, q)) < 0.01
+    assert geometric.guided_pose(uv, desc, index, [0], CAM, noisy, rounds=()) is noisy
+    assert geometric.guided_pose(uv, desc, index, [0], CAM, noisy, min_inliers=51) is noisy
+
+
 def test_nearest_by_pose_matches_a_slow_reference():
     rng = np.random.default_rng(12)
     db_t = rng.normal(size=(40, 3))
@@ -248,6 +286,15 @@ def test_nearest_by_pose_matches_a_slow_reference():
     t, q = random_pose(rng)
     score = [float(np.linalg.norm(db_t[i] - t)) / 0.1 + float(geometry.rotation_error_deg(db_q[i], q)) / 10 for i in range(40)]
     np.testing.assert_array_equal(geometric.nearest_by_pose(t, q, db_t, db_q, 5), np.argsort(score)[:5])
+
+
+def test_guided_rounds_are_read_from_a_flag_and_written_back():
+    assert geometric.parse_guided_rounds("10:100,3:64") == geometric.GUIDED_ROUNDS == ((10, 100), (3, 64))
+    assert geometric.parse_guided_rounds(" None ") == () and geometric.format_guided_rounds(()) == "none"
+    assert geometric.format_guided_rounds(geometric.parse_guided_rounds("2.5:60")) == "2.5:60"
+    with pytest.raises(LocalizeError) as e:
+        geometric.parse_guided_rounds("10")
+    assert str(e.value) == "PnP guided rounds must be 'RADIUS:BITS,...' (e.g. '10:100,3:64') or 'none', got '10'"
 
 
 @pytest.mark.parametrize("settings, message", [
@@ -258,6 +305,10 @@ def test_nearest_by_pose_matches_a_slow_reference():
     (PnPSettings(ransac_seed=-1), "PnP ransac_seed must be None or an integer >= 0, got -1"),
     (PnPSettings(ransac_seed=True), "PnP ransac_seed must be None or an integer >= 0, got True"),
     (PnPSettings(correction_frames=-1), "PnP correction_frames must be an integer >= 0, got -1"),
+    (PnPSettings(guided_rounds=((10, 300),)),
+     "PnP guided_rounds must be (radius px > 0, Hamming bits in [0, 256]) pairs, got ((10, 300),)"),
+    (PnPSettings(guided_rounds=(10, 100)),
+     "PnP guided_rounds must be (radius px > 0, Hamming bits in [0, 256]) pairs, got (10, 100)"),
 ])
 def test_pnp_settings_are_checked(settings, message):
     with pytest.raises(LocalizeError) as e:
