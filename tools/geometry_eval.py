@@ -131,6 +131,8 @@ def main(argv=None) -> None:
     ap.add_argument("--guided-rounds", default=geometric.format_guided_rounds(default.guided_rounds), metavar="R:B,...",
                     help="matches by projection after the last solve, per round radius px : Hamming bits "
                          "(PnPSettings.guided_rounds; none: not done)")
+    ap.add_argument("--guided-frames", type=int, default=default.guided_frames,
+                    help="the database frames nearest the solved pose whose points the rounds project")
     ap.add_argument("--ransac-draws", default="", metavar="S,S,...",
                     help="also run these RANSAC draws (PnPSettings.ransac_seed) on the same database after the "
                          "matches' own order, and print each one's share within 10 cm / 10 deg")
@@ -139,7 +141,8 @@ def main(argv=None) -> None:
     settings = geometric.PnPSettings("bow", args.candidates, not args.one_pass, args.min_inliers, args.query_features,
                                      args.min_angle, args.second_candidates,
                                      correction_frames=args.correction_frames,
-                                     guided_rounds=geometric.parse_guided_rounds(args.guided_rounds)).check()
+                                     guided_rounds=geometric.parse_guided_rounds(args.guided_rounds),
+                                     guided_frames=args.guided_frames).check()
     try:
         draws = (None, *(int(x) for x in args.ransac_draws.split(",") if x.strip()))
     except ValueError:

@@ -68,6 +68,9 @@ def main(argv=None) -> None:
                     help="after the last solve, each round matches the points by projection within R px (at 640 px "
                          "wide) and B Hamming bits and refines the pose on them (default "
                          f"{format_guided_rounds(default.guided_rounds)}; none: not done)")
+    ap.add_argument("--pnp-guided-frames", type=int, default=default.guided_frames, metavar="K",
+                    help=f"the matches by projection use the K database frames nearest the solved pose (default "
+                         f"{default.guided_frames})")
     ap.add_argument("--pnp-ransac-seed", type=int, default=None, metavar="S",
                     help="shuffle the matches by S before RANSAC: another draw of the same solve (default: their order)")
     ap.add_argument("--batch-size", type=int, default=32)
@@ -94,7 +97,8 @@ def main(argv=None) -> None:
                     top_k=1 if args.top_k is None else args.top_k).check(FLAG_NAMES)
     pnp = PnPSettings(args.pnp_retrieval, args.pnp_candidates, not args.pnp_one_pass, args.pnp_min_inliers,
                       args.pnp_query_features, args.pnp_min_angle, args.pnp_second_candidates, args.pnp_ransac_seed,
-                      args.pnp_correction_frames, parse_guided_rounds(args.pnp_guided_rounds)).check()
+                      args.pnp_correction_frames, parse_guided_rounds(args.pnp_guided_rounds),
+                      args.pnp_guided_frames).check()
     extras = [opts for opts, v in ((LocalizeOptions(head_step=args.head_step), args.head_step),
                                    (LocalizeOptions(gate=args.gate), args.gate), (LocalizeOptions(top_k=args.top_k), args.top_k),
                                    (LocalizeOptions(refine=args.refine, pnp=pnp if pnp != default else None), args.refine))

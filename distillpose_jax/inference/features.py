@@ -143,11 +143,18 @@ def projection_matches(uv_q: np.ndarray, desc_q: np.ndarray | None, uv_p: np.nda
         return none
     if not radius > 0:
         raise ValueError(f"projection_matches: radius must be > 0, got {radius}")
-    lo = np.minimum(uv_q.min(0), uv_p.min(0))
-    cq = np.floor((uv_q - lo) / radius).astype(np.int64) + 1  # an empty cell on every side: a point's 3 x 3
-    cp = np.floor((uv_p - lo) / radius).astype(np.int64) + 1  # cells are all in the grid
-    gh = int(max(cq[:, 1].max(), cp[:, 1].max())) + 2
-    gw = int(max(cq[:, 0].max(), cp[:, 0].max())) + 2
+    for name, d, n in (("query", desc_q, len(uv_q)), ("point", desc_p, len(uv_p))):
+        if np.asarray(d).dtype != np.uint8 or np.shape(d) != (n, 32):
+            raise ValueError(f"projection_matches: {n} {name} descriptors must be ({n}, 32) uint8, got "
+                             f"{np.asarray(d).dtype} {np.shape(d)}")
+    # the grid spans the keypoints (two empty cells on every side); a point beyond is put in the border cells,
+    # where the distance test refuses it, so the points' spread does not size the grid
+    lo = uv_q.min(0)
+    cq = np.floor((uv_q - lo) / radius).astype(np.int64)
+    top = cq.max(0)
+    cp = np.clip(np.floor((uv_p - lo) / radius), -1, top + 1).astype(np.int64) + 2
+    cq += 2
+    gw, gh = int(top[0]) + 5, int(top[1]) + 5
     key = cq[:, 0] * gh + cq[:, 1]
     order = np.argsort(key, kind="stable")
     count = np.bincount(key, minlength=gw * gh)
@@ -160,7 +167,7 @@ def projection_matches(uv_q: np.ndarray, desc_q: np.ndarray | None, uv_p: np.nda
     seg = np.cumsum(per) - per
     pi = np.repeat(np.arange(len(uv_p)), per.reshape(-1, 9).sum(1))
     at = np.repeat(start[cells] - seg, per) + np.arange(total)  # places among the keypoints sorted by cell
-    xy_q = np.ascontiguousarray(uv_q[order].T, np.float32)
+    xy_q = np.ascontiguousarray(uv_q[order].T, np.float32)  # float32: half the memory traffic of the widest pass
     xy_p = np.ascontiguousarray(uv_p.T, np.float32)
     dx, dy = xy_q[0][at] - xy_p[0][pi], xy_q[1][at] - xy_p[1][pi]
     near = np.flatnonzero(dx * dx + dy * dy <= np.float32(radius * radius))

@@ -11,8 +11,8 @@ triangulated points"). The paper regresses the relative pose with its head; here
 3. with that pose, the ``second_candidates`` database frames nearest to it by pose (the ground-truth neighbour score
    t / 0.1 m + r / 10 deg) are matched and solved again (the pose graph widens retrieval to the frames that see
    what the query sees), and the second pose is kept where it has the inliers;
-4. the last solve's frames' points are projected with its pose and matched where they land (``guided_pose``,
-   ORB-SLAM's search by projection), and the pose refined on those matches;
+4. the points of the ``guided_frames`` database frames nearest the last pose are projected with it and matched
+   where they land (``guided_pose``, ORB-SLAM's search by projection), and the pose refined on those matches;
 5. under ``min_inliers`` inliers the pose stays the head's: the variant falls back to the paper's answer where
    geometry has nothing to say. ``Pose.inliers`` is the trust signal.
 
@@ -51,8 +51,10 @@ REPROJECTION_PX = 8.0  # RANSAC threshold at 640 px wide, scaled with the query'
 ITERATIONS = 1000
 ASPECT_TOLERANCE = 0.01  # a query's width / height against its camera's
 # Matches by projection after the last solve (``guided_pose``): (radius px at 640 px wide, most Hamming bits) per
-# round; ORB-SLAM's relocalization values, chosen on fold a among three (docs/results.md, "Matches by projection").
+# round, ORB-SLAM's relocalization values, on the points of the database frames nearest the solved pose; chosen on
+# fold a among three rounds and 1 / 2 / the solve's frames (docs/results.md, "Matches by projection").
 GUIDED_ROUNDS = ((10, 100), (3, 64))
+GUIDED_FRAMES = 2
 
 
 def parse_guided_rounds(text: str) -> tuple:
@@ -106,7 +108,8 @@ class PnPSettings:
     each, 20 against none: fold a (tuning) 91.8 against 92.4 % within 10 cm / 10 deg with its medians 0.048 m,
     1.73 deg against 0.052 m, 2.02 deg; b / c / d 81.4 / 90.4 / 96.8 against 70.2 / 90.0 / 95.8 %
     (docs/results.md, "The map's frame"); ``guided_rounds``: the rounds of matches by projection after the last
-    solve, (radius px at 640 px wide, most Hamming bits) each (``guided_pose``; () : none)."""
+    solve, (radius px at 640 px wide, most Hamming bits) each (``guided_pose``; () : none), on the points of the
+    ``guided_frames`` database frames nearest the solved pose."""
 
     retrieval: str = "bow"
     candidates: int | None = None
@@ -118,6 +121,7 @@ class PnPSettings:
     ransac_seed: int | None = None
     correction_frames: int = 20
     guided_rounds: tuple = GUIDED_ROUNDS
+    guided_frames: int = GUIDED_FRAMES
 
     def check(self) -> "PnPSettings":
         if self.retrieval not in ("bow", "descriptor"):
@@ -134,7 +138,7 @@ class PnPSettings:
                                                                      not isinstance(v, bool) for v in r)
                 and r[0] > 0 and 0 <= r[1] <= 256 for r in rounds):
             raise LocalizeError(f"PnP guided_rounds must be (radius px > 0, Hamming bits in [0, 256]) pairs, got {rounds!r}")
-        for name in ("candidates", "min_inliers", "query_features", "second_candidates"):
+        for name in ("candidates", "min_inliers", "query_features", "second_candidates", "guided_frames"):
             v = getattr(self, name)
             if v is None and name != "query_features":
                 continue
@@ -233,16 +237,16 @@ def pose_from_guess(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, t: np.
 def guided_pose(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[int], camera: Intrinsics,
                 found: tuple, reprojection_px: float = REPROJECTION_PX, rounds=GUIDED_ROUNDS,
                 min_inliers: int = 1) -> tuple:
-    """``found`` (inliers, t, q), a pose solved on the database ``frames``, refined by matches by projection:
+    """``found`` (inliers, t, q), a pose of the query, refined by matches by projection to the database ``frames``:
     each round projects the frames' points with the pose, matches each to the query keypoint within the round's
     radius whose descriptor is nearest (``features.projection_matches``, at most the round's Hamming bits) and
     refines the pose on those (``pose_from_guess``). Returns the last round's pose where it has at least
     ``min_inliers`` and at least ``found``'s inliers, else ``found``. Why: the solve's matches passed Lowe's ratio
     test against whole frames, which refuses a keypoint whose second-best match is near (repeated texture, a
     viewpoint the database lacks); where the pose says a point must be, its keypoint is found without that test,
-    and the pose rests on more of the image: on fold a at the gap, ten RANSAC draws, 89.7 -> 95.2 % within
-    10 cm / 10 deg with depth and 91.9 -> 93.1 % without (ORB-SLAM's relocalization, ``SearchByProjection``;
-    docs/results.md, "Matches by projection")."""
+    and the pose rests on more of the image: on fold a at the gap, ten RANSAC draws, the 2 frames nearest the
+    pose, 89.7 -> 94.9 % within 10 cm / 10 deg with depth and 91.9 -> 92.8 % without (ORB-SLAM's relocalization,
+    ``SearchByProjection``; docs/results.md, "Matches by projection")."""
     if found[0] < min_inliers or not rounds or not len(frames):
         return found
     idx = np.concatenate([np.arange(index.offsets[j], index.offsets[j + 1]) for j in dict.fromkeys(int(f) for f in frames)])
@@ -366,14 +370,16 @@ def refine(images, t: np.ndarray, q: np.ndarray, index: GeometryIndex, db_t: np.
         cache = {}
         solve = lambda frames: solve_pnp(uv, desc, index, frames, cam.K, px, words, cache,  # noqa: E731
                                          settings.min_angle_deg, settings.min_inliers, settings.ransac_seed)
-        best, last = solve(first), first
+        best = solve(first)
         if settings.second_pass and best[0] >= settings.min_inliers:
             near = nearest_by_pose(best[1], best[2], db_t, db_q, min(settings.second_candidates, len(index)))
             if set(near.tolist()) != set(first.tolist()):
                 again = solve(near)
                 if again[0] >= settings.min_inliers:
-                    best, last = again, near
-        best = guided_pose(uv, desc, index, last, cam, best, px, settings.guided_rounds, settings.min_inliers)
+                    best = again
+        if best[0] >= settings.min_inliers and settings.guided_rounds:
+            near = nearest_by_pose(best[1], best[2], db_t, db_q, min(settings.guided_frames, len(index)))
+            best = guided_pose(uv, desc, index, near, cam, best, px, settings.guided_rounds, settings.min_inliers)
         inliers[i] = best[0]
         if best[0] >= settings.min_inliers:
             t[i], q[i] = best[1], best[2]

@@ -99,6 +99,10 @@ def test_projection_matches_of_nothing_and_a_bad_radius():
     assert features.projection_matches(uv, d, uv + 100.0, d, 5.0, 64).shape == (0, 2)  # none within the radius
     with pytest.raises(ValueError, match="projection_matches: radius must be > 0, got 0.0"):
         features.projection_matches(uv, d, uv, d, 0.0, 64)
+    with pytest.raises(ValueError, match=r"projection_matches: 3 point descriptors must be \(3, 32\) uint8, got int64 \(3, 32\)"):
+        features.projection_matches(uv, d, uv, d.astype(np.int64), 5.0, 64)
+    far = np.array([[1e9, 1e9], [0.5, 0.0]])  # a point far outside: no grid of its extent, the near one matched
+    np.testing.assert_array_equal(features.projection_matches(uv, d, far, d[:2], 1.0, 64), [[0, 1]])
 
 
 def test_an_image_smaller_than_orbs_patch_has_no_keypoints():

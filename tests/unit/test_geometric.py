@@ -195,7 +195,8 @@ def test_keypoints_computed_apart_give_the_same_poses_and_their_count_is_checked
 
 def test_the_second_pass_matches_the_second_candidates_frames_nearest_the_first_pose(monkeypatch):
     """The first pose's nearest frames, as many as ``second_candidates`` (the database's by its points where
-    None, at most the database's frames), are solved again."""
+    None, at most the database's frames), are solved again; the matches by projection then take the
+    ``guided_frames`` nearest the pose (none asked for without rounds)."""
     rng = np.random.default_rng(5)
     t, q, world, uv, desc = correspondences(rng)
     others = [correspondences(rng)[2:] for _ in range(5)]
@@ -208,11 +209,13 @@ def test_the_second_pass_matches_the_second_candidates_frames_nearest_the_first_
     db_t, db_q = rng.normal(size=(6, 3)), np.tile([1.0, 0, 0, 0], (6, 1))
     head = np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0, 0]], np.float32)
     image = np.zeros((480, 640, 3), np.uint8)
-    for settings, k in ((PnPSettings(candidates=1), 3), (PnPSettings(candidates=1, second_candidates=4), 4),
-                        (PnPSettings(candidates=1, second_candidates=9), 6)):
+    for settings, k in ((PnPSettings(candidates=1), [3, 2]), (PnPSettings(candidates=1, second_candidates=4), [4, 2]),
+                        (PnPSettings(candidates=1, second_candidates=9), [6, 2]),
+                        (PnPSettings(candidates=1, guided_frames=5), [3, 5]),
+                        (PnPSettings(candidates=1, guided_rounds=()), [3])):
         asked.clear()
         t1, _, n1 = geometric.refine([image], *head, index, db_t, db_q, settings=settings)
-        assert asked == [k] and n1[0] >= 30
+        assert asked == k and n1[0] >= 30
         np.testing.assert_allclose(t1[0], t, atol=1e-3)
 
 
@@ -307,6 +310,7 @@ def test_guided_rounds_are_read_from_a_flag_and_written_back():
     (PnPSettings(correction_frames=-1), "PnP correction_frames must be an integer >= 0, got -1"),
     (PnPSettings(guided_rounds=((10, 300),)),
      "PnP guided_rounds must be (radius px > 0, Hamming bits in [0, 256]) pairs, got ((10, 300),)"),
+    (PnPSettings(guided_frames=0), "PnP guided_frames must be an integer >= 1, got 0"),
     (PnPSettings(guided_rounds=(10, 100)),
      "PnP guided_rounds must be (radius px > 0, Hamming bits in [0, 256]) pairs, got (10, 100)"),
 ])
