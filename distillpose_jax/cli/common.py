@@ -25,7 +25,7 @@ from distillpose_jax.config import (
 from distillpose_jax.data.resolve import load_scenes
 from distillpose_jax.data.sevenscenes import data_fingerprint
 from distillpose_jax.errors import UserError
-from distillpose_jax.interrupt import request_stop, stop_requested
+from distillpose_jax.interrupt import deferring, request_stop, stop_requested
 
 # Optional dependencies (pyproject extras): a command that needs one says how to install it, in one line.
 OPTIONAL_MODULES = {"pycolmap": "pip install -e '.[colmap]'", "onnxruntime": "pip install -e '.[export]'",
@@ -80,7 +80,8 @@ def os_error_line(e: OSError) -> str:
 
 def _sigterm(signum, frame):
     request_stop()  # kept even if this raise lands where Python ignores exceptions; training checks it per step
-    raise KeyboardInterrupt
+    if not deferring():  # inside a training step it is raised after the step (``interrupt.deferred``)
+        raise KeyboardInterrupt
 
 
 def command(main):

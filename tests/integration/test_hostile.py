@@ -205,6 +205,43 @@ def test_a_swallowed_sigterm_still_stops_training_with_a_checkpoint(tiny_cfg, pr
     assert steps == [1]  # stopped after the first step, which was checkpointed
 
 
+def test_a_sigterm_inside_a_step_is_raised_after_it_with_the_new_state(tiny_cfg, pretrained, tmp_path, monkeypatch):
+    """Fault injection: the SIGTERM handler runs just after the jitted step returned, before the loop holds its
+    result. The step has donated the old state's buffers, so a raise there left the loop nothing to checkpoint
+    ("Array has been deleted", exit 1; seen once under load). Inside the step it only records; the loop raises
+    after the step, and the checkpoint holds the state after step 1."""
+    from distillpose_jax import interrupt
+    from distillpose_jax.cli import common
+    from distillpose_jax.train import trainer
+
+    real = trainer._jitted
+
+    def jitted(fn, *args, step=False, **kwargs):
+        f = real(fn, *args, step=step, **kwargs)
+        if not step:
+            return f
+
+        def landed(state, batch):
+            out = f(state, batch)
+            common._sigterm(signal.SIGTERM, None)  # the signal arrives here
+            return out
+        return landed
+
+    monkeypatch.setattr(trainer, "_jitted", jitted)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_finetune(apply_overrides(tiny_cfg, [*FINETUNE, "finetune.steps=100000"]), tmp_path / "wd", pretrained,
+                         progress=False)
+    finally:
+        interrupt.clear()
+    assert not interrupt.deferring()
+    steps = [int(d.name) for d in (tmp_path / "wd" / "checkpoints").iterdir() if d.name.isdigit()]
+    assert steps == [1]
+    with pytest.raises(KeyboardInterrupt):  # outside a step the handler raises at once, as before
+        common._sigterm(signal.SIGTERM, None)
+    interrupt.clear()
+
+
 def test_resume_on_changed_data_is_refused(tiny_cfg, tmp_path, tiny_synthetic):
     data = tmp_path / "data"
     shutil.copytree(tiny_synthetic, data)
