@@ -204,12 +204,18 @@ def pose_from_points(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, repro
     if not found or inl is None or len(inl) < 6:
         return 0, None, None
     rvec, tvec = cv2.solvePnPRefineLM(obj[inl[:, 0]], img[inl[:, 0]], K, None, rvec, tvec)
-    r_wc = cv2.Rodrigues(rvec)[0]  # world -> camera; the pose is its inverse
+    return _camera_to_world(len(inl), rvec, tvec)
+
+
+def _camera_to_world(inliers: int, rvec: np.ndarray, tvec: np.ndarray) -> tuple[int, np.ndarray | None, np.ndarray | None]:
+    """(inliers, t, q) of OpenCV's world-to-camera (rvec, tvec), the camera-to-world pose being its inverse;
+    (0, None, None) where it is not finite."""
+    r_wc = cv2.Rodrigues(rvec)[0]
     t = -r_wc.T @ tvec[:, 0]
     q = quaternion_of_rotation_vector(-rvec[:, 0])  # camera -> world: the inverse rotation
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
         return 0, None, None
-    return len(inl), t, q
+    return inliers, t, q
 
 
 def pose_from_guess(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, t: np.ndarray, q: np.ndarray,
@@ -221,17 +227,17 @@ def pose_from_guess(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, t: np.
     obj, img = np.asarray(world, np.float64).reshape(-1, 3), np.asarray(pixels, np.float64).reshape(-1, 2)
     r_wc = rotation_of_quaternion(q).T
     rvec, tvec = cv2.Rodrigues(r_wc)[0], (-r_wc @ np.asarray(t, np.float64)).reshape(3, 1)
+
+    def explained(rvec, tvec):
+        return np.linalg.norm(cv2.projectPoints(obj, rvec, tvec, K, None)[0][:, 0] - img, axis=1) < reprojection_px
+
     for _ in range(2):
-        inl = np.linalg.norm(cv2.projectPoints(obj, rvec, tvec, K, None)[0][:, 0] - img, axis=1) < reprojection_px
+        inl = explained(rvec, tvec)
         if inl.sum() < 6:
             return 0, None, None
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
-    n = int(np.sum(np.linalg.norm(cv2.projectPoints(obj, rvec, tvec, K, None)[0][:, 0] - img, axis=1) < reprojection_px))
-    r_wc = cv2.Rodrigues(rvec)[0]
-    t, q = -r_wc.T @ tvec[:, 0], quaternion_of_rotation_vector(-rvec[:, 0])
-    if n < 6 or not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
-        return 0, None, None
-    return n, t, q
+    n = int(explained(rvec, tvec).sum())
+    return (0, None, None) if n < 6 else _camera_to_world(n, rvec, tvec)
 
 
 def guided_pose(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[int], camera: Intrinsics,

@@ -195,14 +195,21 @@ def test_a_swallowed_sigterm_still_stops_training_with_a_checkpoint(tiny_cfg, pr
     from distillpose_jax import interrupt
 
     interrupt.request_stop()  # as the SIGTERM handler does, without its raise reaching the loop
+    assert interrupted_finetune_steps(tiny_cfg, pretrained, tmp_path) == [1]  # stopped after step 1, checkpointed
+
+
+def interrupted_finetune_steps(tiny_cfg, pretrained, tmp_path) -> list[int]:
+    """A long fine-tuning run that must end by ``KeyboardInterrupt``; the steps it checkpointed. The stop request
+    is cleared whatever happens, so that no later test inherits it."""
+    from distillpose_jax import interrupt
+
     try:
         with pytest.raises(KeyboardInterrupt):
             run_finetune(apply_overrides(tiny_cfg, [*FINETUNE, "finetune.steps=100000"]), tmp_path / "wd", pretrained,
                          progress=False)
     finally:
         interrupt.clear()
-    steps = [int(d.name) for d in (tmp_path / "wd" / "checkpoints").iterdir() if d.name.isdigit()]
-    assert steps == [1]  # stopped after the first step, which was checkpointed
+    return [int(d.name) for d in (tmp_path / "wd" / "checkpoints").iterdir() if d.name.isdigit()]
 
 
 def test_a_sigterm_inside_a_step_is_raised_after_it_with_the_new_state(tiny_cfg, pretrained, tmp_path, monkeypatch):
@@ -228,15 +235,8 @@ def test_a_sigterm_inside_a_step_is_raised_after_it_with_the_new_state(tiny_cfg,
         return landed
 
     monkeypatch.setattr(trainer, "_jitted", jitted)
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            run_finetune(apply_overrides(tiny_cfg, [*FINETUNE, "finetune.steps=100000"]), tmp_path / "wd", pretrained,
-                         progress=False)
-    finally:
-        interrupt.clear()
+    assert interrupted_finetune_steps(tiny_cfg, pretrained, tmp_path) == [1]
     assert not interrupt.deferring()
-    steps = [int(d.name) for d in (tmp_path / "wd" / "checkpoints").iterdir() if d.name.isdigit()]
-    assert steps == [1]
     with pytest.raises(KeyboardInterrupt):  # outside a step the handler raises at once, as before
         common._sigterm(signal.SIGTERM, None)
     interrupt.clear()
