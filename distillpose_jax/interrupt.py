@@ -1,7 +1,7 @@
-"""A stop request (SIGTERM) that cannot be lost.
+"""A stop request (SIGTERM or Ctrl-C) that cannot be lost.
 
-The command line's SIGTERM handler raises ``KeyboardInterrupt`` where the signal lands; when it lands inside a
-callback whose exceptions Python ignores (JAX's garbage-collection hook, a ``__del__``), that raise is swallowed
+The command line's handler of both (``cli.common.STOP_SIGNALS``) raises ``KeyboardInterrupt`` where the signal
+lands; when it lands inside a callback whose exceptions Python ignores (JAX's garbage-collection hook, a ``__del__``), that raise is swallowed
 and the run would go on. The handler therefore also records the request here, and the training loop checks it
 after every step, so a preempted run always checkpoints and exits. Inside ``deferred()`` the handler only records
 the request: a training step donates the old state's buffers to the new one, and a ``KeyboardInterrupt`` between
@@ -31,7 +31,7 @@ def clear() -> None:
 
 @contextlib.contextmanager
 def deferred():
-    """A block a SIGTERM must not interrupt: the handler records the request (``deferring``), and the caller checks
+    """A block a SIGTERM or Ctrl-C must not interrupt: the handler records the request (``deferring``), and the caller checks
     ``stop_requested`` after the block."""
     global _deferring
     _deferring += 1

@@ -35,8 +35,10 @@ OPTIONAL_MODULES = {"pycolmap": "pip install -e '.[colmap]'", "onnxruntime": "pi
 
 def run(main, argv=None) -> None:
     """Call ``main(argv)``; a user error prints ``error: <message>`` and exits 2, Ctrl-C exits 130."""
-    # SIGTERM (a scheduler's preemption) ends a run like Ctrl-C: training writes its checkpoint first.
-    previous = signal.signal(signal.SIGTERM, _sigterm)
+    # SIGTERM (a scheduler's preemption) ends a run like Ctrl-C: training writes its checkpoint first. Both go
+    # through one handler, which a training step defers (``interrupt.deferred``): Python's own Ctrl-C handler
+    # would raise between the step's return and the loop's hold of its donated state.
+    previous = {s: signal.signal(s, _stop) for s in STOP_SIGNALS}
     try:
         if stop_requested():  # a SIGTERM during start-up (recorded by ``distillpose_jax.cli``): no work begins
             raise KeyboardInterrupt
@@ -61,7 +63,8 @@ def run(main, argv=None) -> None:
         print("interrupted", file=sys.stderr)
         sys.exit(130)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EACCES, errno.EROFS, errno.EIO)
@@ -78,7 +81,11 @@ def os_error_line(e: OSError) -> str:
     return f"{where}: {e.strerror or os.strerror(e.errno)}" + (f" ({hint}; the previous file is unchanged)" if hint else "")
 
 
-def _sigterm(signum, frame):
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+
+def _stop(signum, frame):
+    """SIGTERM's and Ctrl-C's handler (``STOP_SIGNALS``)."""
     request_stop()  # kept even if this raise lands where Python ignores exceptions; training checks it per step
     if not deferring():  # inside a training step it is raised after the step (``interrupt.deferred``)
         raise KeyboardInterrupt

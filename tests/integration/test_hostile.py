@@ -212,11 +212,14 @@ def interrupted_finetune_steps(tiny_cfg, pretrained, tmp_path) -> list[int]:
     return [int(d.name) for d in (tmp_path / "wd" / "checkpoints").iterdir() if d.name.isdigit()]
 
 
-def test_a_sigterm_inside_a_step_is_raised_after_it_with_the_new_state(tiny_cfg, pretrained, tmp_path, monkeypatch):
-    """Fault injection: the SIGTERM handler runs just after the jitted step returned, before the loop holds its
-    result. The step has donated the old state's buffers, so a raise there left the loop nothing to checkpoint
-    ("Array has been deleted", exit 1; seen once under load). Inside the step it only records; the loop raises
-    after the step, and the checkpoint holds the state after step 1."""
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_stop_signal_inside_a_step_is_raised_after_it_with_the_new_state(tiny_cfg, pretrained, tmp_path, monkeypatch,
+                                                                          signum):
+    """Fault injection: the handler of SIGTERM and Ctrl-C runs just after the jitted step returned, before the loop
+    holds its result. The step has donated the old state's buffers, so a raise there left the loop nothing to
+    checkpoint ("Array has been deleted", exit 1; seen once under load). Inside the step it only records; the loop
+    raises after the step, and the checkpoint holds the state after step 1. The command line installs it for
+    both signals, and puts back the previous handlers after the command."""
     from distillpose_jax import interrupt
     from distillpose_jax.cli import common
     from distillpose_jax.train import trainer
@@ -230,15 +233,18 @@ def test_a_sigterm_inside_a_step_is_raised_after_it_with_the_new_state(tiny_cfg,
 
         def landed(state, batch):
             out = f(state, batch)
-            common._sigterm(signal.SIGTERM, None)  # the signal arrives here
+            signal.getsignal(signum)(signum, None)  # the signal arrives here, to the handler the command line installed
             return out
         return landed
 
     monkeypatch.setattr(trainer, "_jitted", jitted)
-    assert interrupted_finetune_steps(tiny_cfg, pretrained, tmp_path) == [1]
+    before = signal.getsignal(signum)
+    steps = []
+    common.run(lambda argv: steps.extend(interrupted_finetune_steps(tiny_cfg, pretrained, tmp_path)))
+    assert steps == [1] and signal.getsignal(signum) is before
     assert not interrupt.deferring()
     with pytest.raises(KeyboardInterrupt):  # outside a step the handler raises at once, as before
-        common._sigterm(signal.SIGTERM, None)
+        common._stop(signum, None)
     interrupt.clear()
 
 
