@@ -133,6 +133,8 @@ def main(argv=None) -> None:
                          "(PnPSettings.guided_rounds; none: not done)")
     ap.add_argument("--guided-frames", type=int, default=default.guided_frames,
                     help="the database frames nearest the solved pose whose points the rounds project")
+    ap.add_argument("--ransac", choices=geometric.RANSAC_METHODS, default=default.ransac,
+                    help="PnP's RANSAC (PnPSettings.ransac)")
     ap.add_argument("--ransac-draws", default="", metavar="S,S,...",
                     help="also run these RANSAC draws (PnPSettings.ransac_seed) on the same database after the "
                          "matches' own order, and print each one's share within 10 cm / 10 deg")
@@ -142,7 +144,7 @@ def main(argv=None) -> None:
                                      args.min_angle, args.second_candidates,
                                      correction_frames=args.correction_frames,
                                      guided_rounds=geometric.parse_guided_rounds(args.guided_rounds),
-                                     guided_frames=args.guided_frames).check()
+                                     guided_frames=args.guided_frames, ransac=args.ransac).check()
     try:
         draws = (None, *(int(x) for x in args.ransac_draws.split(",") if x.strip()))
     except ValueError:

@@ -11,7 +11,8 @@ from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.config import ConfigError
 from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
-from distillpose_jax.inference.geometric import BY_POINTS, PnPSettings, format_guided_rounds, parse_guided_rounds
+from distillpose_jax.inference.geometric import (BY_POINTS, RANSAC_METHODS, PnPSettings, format_guided_rounds,
+                                                parse_guided_rounds)
 from distillpose_jax.eval.rows import evaluation_rows, evaluation_sources
 
 
@@ -71,6 +72,8 @@ def main(argv=None) -> None:
     ap.add_argument("--pnp-guided-frames", type=int, default=default.guided_frames, metavar="K",
                     help=f"the matches by projection use the K database frames nearest the solved pose (default "
                          f"{default.guided_frames})")
+    ap.add_argument("--pnp-ransac", choices=RANSAC_METHODS, default=default.ransac,
+                    help=f"PnP's RANSAC: OpenCV's USAC or its classic loop (default {default.ransac})")
     ap.add_argument("--pnp-ransac-seed", type=int, default=None, metavar="S",
                     help="shuffle the matches by S before RANSAC: another draw of the same solve (default: their order)")
     ap.add_argument("--batch-size", type=int, default=32)
@@ -98,7 +101,7 @@ def main(argv=None) -> None:
     pnp = PnPSettings(args.pnp_retrieval, args.pnp_candidates, not args.pnp_one_pass, args.pnp_min_inliers,
                       args.pnp_query_features, args.pnp_min_angle, args.pnp_second_candidates, args.pnp_ransac_seed,
                       args.pnp_correction_frames, parse_guided_rounds(args.pnp_guided_rounds),
-                      args.pnp_guided_frames).check()
+                      args.pnp_guided_frames, args.pnp_ransac).check()
     extras = [opts for opts, v in ((LocalizeOptions(head_step=args.head_step), args.head_step),
                                    (LocalizeOptions(gate=args.gate), args.gate), (LocalizeOptions(top_k=args.top_k), args.top_k),
                                    (LocalizeOptions(refine=args.refine, pnp=pnp if pnp != default else None), args.refine))

@@ -62,7 +62,8 @@ def variant_name(name: str, options: LocalizeOptions = LocalizeOptions(), points
                  (f"{pnp.correction_frames} frames' correction" if pnp.correction_frames else "no correction")
                  if pnp.correction_frames != default.correction_frames else "",
                  f"guided {format_guided_rounds(pnp.guided_rounds)}" if pnp.guided_rounds != default.guided_rounds else "",
-                 f"guided on {pnp.guided_frames} frames" if pnp.guided_frames != default.guided_frames else ""]
+                 f"guided on {pnp.guided_frames} frames" if pnp.guided_frames != default.guided_frames else "",
+                 f"{pnp.ransac} RANSAC" if pnp.ransac != default.ransac else ""]
     return row_names.variant(name, options.head_step, options.gate, options.top_k,
                              points if options.refine == "pnp" else None, tuple(n for n in notes if n))
 

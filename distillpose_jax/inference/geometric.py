@@ -6,8 +6,8 @@ triangulated points"). The paper regresses the relative pose with its head; here
 1. the database keeps, per frame, its ORB keypoints, their words and, where a keypoint has one, its world point,
    lifted with depth or triangulated from the poses (``inference.geometry_index``);
 2. a query's ``candidates`` best frames by the bag of words are matched with it (Lowe's ratio test) and every
-   match with a point enters one RANSAC PnP (``cv2.solvePnPRansac``, AP3P minimal sets, Levenberg-Marquardt on the
-   inliers);
+   match with a point enters one RANSAC PnP (``cv2.solvePnPRansac`` with OpenCV's USAC, P3P minimal sets,
+   Levenberg-Marquardt on the inliers);
 3. with that pose, the ``second_candidates`` database frames nearest to it by pose (the ground-truth neighbour score
    t / 0.1 m + r / 10 deg) are matched and solved again (the pose graph widens retrieval to the frames that see
    what the query sees), and the second pose is kept where it has the inliers;
@@ -49,6 +49,12 @@ from distillpose_jax.inference.geometry_index import (  # noqa: F401 (the databa
 
 REPROJECTION_PX = 8.0  # RANSAC threshold at 640 px wide, scaled with the query's width
 ITERATIONS = 1000
+CONFIDENCE = 0.99  # RANSAC stops once it has this probability of an all-inlier sample (OpenCV's default)
+# The RANSAC of ``pose_from_points``: "usac" (OpenCV's USAC framework: uniform samples, MSAC score, no local
+# optimisation) or "classic" (``cv2.solvePnPRansac``'s own loop, the default before 2026-12-24). On fold a at the gap,
+# ten draws, USAC 95.3 / 91.5 % within 10 cm / 10 deg with / without depth against 94.9 / 92.8 %, in 3.5 against
+# 5.3 / 8.9 ms of RANSAC a query; USAC's local optimisation took 14 ms (docs/results.md, "USAC").
+RANSAC_METHODS = ("usac", "classic")
 ASPECT_TOLERANCE = 0.01  # a query's width / height against its camera's
 # Matches by projection after the last solve (``guided_pose``): (radius px at 640 px wide, most Hamming bits) per
 # round, ORB-SLAM's relocalization values, on the points of the database frames nearest the solved pose; chosen on
@@ -101,7 +107,7 @@ class PnPSettings:
     (0: all at once); ``ransac_seed``: None solves the matches in their own order (OpenCV's RANSAC draws from a
     fixed seed, so the order is its draw); an integer shuffles them by that seed first, for measuring how much a
     figure owes to the draw: on fold a at the gap with depth five draws gave 85-95 % within 10 cm / 10 deg
-    (docs/results.md, "RANSAC's draw"); ``correction_frames``: a pose solved on adjusted, triangulated points is
+    (docs/results.md, "RANSAC's draw"); ``ransac``: which RANSAC solves (``RANSAC_METHODS``); ``correction_frames``: a pose solved on adjusted, triangulated points is
     in their map's frame, which one similarity leaves a few centimetres and degrees off the given poses along the
     walk: the pose is moved by the mean correction of this many database frames nearest it
     (``to_given_frame``; 0: not moved). Without depth at the gap on the development recording, five RANSAC draws
@@ -122,10 +128,13 @@ class PnPSettings:
     correction_frames: int = 20
     guided_rounds: tuple = GUIDED_ROUNDS
     guided_frames: int = GUIDED_FRAMES
+    ransac: str = RANSAC_METHODS[0]
 
     def check(self) -> "PnPSettings":
         if self.retrieval not in ("bow", "descriptor"):
             raise LocalizeError(f"PnP retrieval must be 'bow' or 'descriptor', got {self.retrieval!r}")
+        if self.ransac not in RANSAC_METHODS:
+            raise LocalizeError(f"PnP ransac must be one of {', '.join(RANSAC_METHODS)}, got {self.ransac!r}")
         v = self.ransac_seed
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0):
             raise LocalizeError(f"PnP ransac_seed must be None or an integer >= 0, got {v!r}")
@@ -188,19 +197,29 @@ def to_given_frame(t: np.ndarray, q: np.ndarray, corrections: np.ndarray, near: 
 
 
 def pose_from_points(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, reprojection_px: float = REPROJECTION_PX,
-                     ransac_seed: int | None = None) -> tuple[int, np.ndarray | None, np.ndarray | None]:
+                     ransac_seed: int | None = None, ransac: str = RANSAC_METHODS[0]
+                     ) -> tuple[int, np.ndarray | None, np.ndarray | None]:
     """(inliers, t, q): the camera-to-world pose of a camera seeing the world points (M, 3) at ``pixels`` (M, 2)
-    by RANSAC PnP (AP3P minimal sets, then Levenberg-Marquardt on the inliers), or (0, None, None). AP3P, not
-    EPnP: on fold a the same share within 10 cm / 10 deg (95 / 97 % against 94 / 100 % with and without the gap)
-    in 75 % of the time. ``ransac_seed``: ``PnPSettings.ransac_seed``."""
+    by RANSAC PnP (P3P minimal sets, then Levenberg-Marquardt on the inliers), or (0, None, None). ``ransac``
+    ("usac" or "classic", ``RANSAC_METHODS``): OpenCV's USAC (uniform samples scored by MSAC, no local
+    optimisation) or its classic loop with AP3P; AP3P, not EPnP, there: on fold a the same share within 10 cm / 10
+    deg (95 / 97 % against 94 / 100 % with and without the gap) in 75 % of the time. Both at most ``ITERATIONS``
+    samples, stopping at ``CONFIDENCE``. ``ransac_seed``: ``PnPSettings.ransac_seed``."""
     if len(world) < 6:
         return 0, None, None
     obj, img = np.asarray(world, np.float64), np.asarray(pixels, np.float64)
     if ransac_seed is not None:
         order = np.random.default_rng((ransac_seed, len(obj))).permutation(len(obj))
         obj, img = obj[order], img[order]
-    found, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=ITERATIONS,
-                                                reprojectionError=reprojection_px, flags=cv2.SOLVEPNP_AP3P)
+    if ransac == "usac":
+        params = cv2.UsacParams()
+        params.threshold, params.maxIterations, params.confidence = reprojection_px, ITERATIONS, CONFIDENCE
+        params.loMethod = cv2.LOCAL_OPTIM_NULL
+        found, _, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, np.array(K, np.float64), None, params=params)
+    else:
+        found, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=ITERATIONS,
+                                                    reprojectionError=reprojection_px, confidence=CONFIDENCE,
+                                                    flags=cv2.SOLVEPNP_AP3P)
     if not found or inl is None or len(inl) < 6:
         return 0, None, None
     rvec, tvec = cv2.solvePnPRefineLM(obj[inl[:, 0]], img[inl[:, 0]], K, None, rvec, tvec)
@@ -278,7 +297,8 @@ def guided_pose(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence
 
 def solve_pnp(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[int], K: np.ndarray,
               reprojection_px: float = REPROJECTION_PX, words_q=None, cache=None, min_angle_deg: int = 0,
-              min_inliers: int = 1, ransac_seed: int | None = None) -> tuple[int, np.ndarray | None, np.ndarray | None]:
+              min_inliers: int = 1, ransac_seed: int | None = None, ransac: str = RANSAC_METHODS[0]
+              ) -> tuple[int, np.ndarray | None, np.ndarray | None]:
     """(inliers, t, q) of the query's camera-to-world pose from its matches to the given database frames'
     keypoints with points, all in one PnP; (0, None, None) where PnP finds no pose. With the query's vocabulary
     ``words_q`` a query descriptor meets only the frame's descriptors of its own first-level node
@@ -304,10 +324,10 @@ def solve_pnp(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[i
     world, pixels, angles = (np.concatenate(x) for x in zip(*(done[j] for j in frames)))
     wide = angles >= min_angle_deg
     if not wide.all():
-        found = pose_from_points(world[wide], pixels[wide], K, reprojection_px, ransac_seed)
+        found = pose_from_points(world[wide], pixels[wide], K, reprojection_px, ransac_seed, ransac)
         if found[0] >= min_inliers:
             return found
-    return pose_from_points(world, pixels, K, reprojection_px, ransac_seed)
+    return pose_from_points(world, pixels, K, reprojection_px, ransac_seed, ransac)
 
 
 def nearest_by_pose(t: np.ndarray, q: np.ndarray, db_t: np.ndarray, db_q: np.ndarray, k: int) -> np.ndarray:
@@ -375,7 +395,8 @@ def refine(images, t: np.ndarray, q: np.ndarray, index: GeometryIndex, db_t: np.
             first = np.asarray(candidates[i]).reshape(-1)[:k]
         cache = {}
         solve = lambda frames: solve_pnp(uv, desc, index, frames, cam.K, px, words, cache,  # noqa: E731
-                                         settings.min_angle_deg, settings.min_inliers, settings.ransac_seed)
+                                         settings.min_angle_deg, settings.min_inliers, settings.ransac_seed,
+                                         settings.ransac)
         best = solve(first)
         if settings.second_pass and best[0] >= settings.min_inliers:
             near = nearest_by_pose(best[1], best[2], db_t, db_q, min(settings.second_candidates, len(index)))

@@ -258,6 +258,8 @@ def test_variant_names_and_labels_come_from_one_options_object():
         "L1 (PL+PA+H), PnP on database depth (guided none)"
     assert variant_name("L1 (PL+PA+H)", O(refine="pnp", pnp=PnPSettings(guided_frames=3))) == \
         "L1 (PL+PA+H), PnP on database depth (guided on 3 frames)"
+    assert variant_name("L1 (PL+PA+H)", O(refine="pnp", pnp=PnPSettings(ransac="classic"))) == \
+        "L1 (PL+PA+H), PnP on database depth (classic RANSAC)"
     # the labels an evaluation records (its results' sources): the values other than the paper's
     assert O().settings_text() == [] and O(head_step=0.5).settings_text() == ["head_step=0.5"]
     assert pnp.settings_text() == ["refine=pnp", f"refine_settings={pnp.pnp!r}"]

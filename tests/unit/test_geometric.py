@@ -47,14 +47,29 @@ def index_of(world, desc, offsets=None, valid=None, angles=None):
                          np.where(valid, geometric.SENSOR_ANGLE, 0).astype(np.uint8) if angles is None else angles)
 
 
-def test_pose_from_points_recovers_the_pose_of_exact_correspondences():
+@pytest.mark.parametrize("ransac", geometric.RANSAC_METHODS)
+def test_pose_from_points_recovers_the_pose_of_exact_correspondences(ransac):
     rng = np.random.default_rng(0)
     t, q, world, uv, desc = correspondences(rng)
-    n, t_hat, q_hat = geometric.pose_from_points(world, uv, CAM.K)
+    n, t_hat, q_hat = geometric.pose_from_points(world, uv, CAM.K, ransac=ransac)
     assert n == len(world)
     np.testing.assert_allclose(t_hat, t, atol=1e-3)
     assert float(geometry.rotation_error_deg(q_hat, q)) < 0.05
-    assert geometric.pose_from_points(world[:5], uv[:5], CAM.K) == (0, None, None)
+    assert geometric.pose_from_points(world[:5], uv[:5], CAM.K, ransac=ransac) == (0, None, None)
+
+
+@pytest.mark.parametrize("ransac", geometric.RANSAC_METHODS)
+def test_pose_from_points_finds_the_pose_among_wrong_matches_and_none_in_noise(ransac):
+    rng = np.random.default_rng(5)
+    t, q, world, uv, _ = correspondences(rng)
+    uv = uv.copy()
+    wrong = rng.random(len(uv)) < 0.6  # 60 % of the matches wrong
+    uv[wrong] = rng.uniform(0, 480, (int(wrong.sum()), 2))
+    n, t_hat, q_hat = geometric.pose_from_points(world, uv, CAM.K, ransac=ransac)
+    assert (~wrong).sum() - 2 <= n <= (~wrong).sum() + 2
+    assert np.linalg.norm(t_hat - t) < 1e-2 and float(geometry.rotation_error_deg(q_hat, q)) < 0.5
+    noise = rng.uniform(0, 480, uv.shape)  # no pose explains these
+    assert geometric.pose_from_points(world, noise, CAM.K, ransac=ransac)[0] < 20
 
 
 def test_a_ransac_seed_is_the_same_solve_on_the_matches_shuffled_by_it():
@@ -311,6 +326,7 @@ def test_guided_rounds_are_read_from_a_flag_and_written_back():
     (PnPSettings(guided_rounds=((10, 300),)),
      "PnP guided_rounds must be (radius px > 0, Hamming bits in [0, 256]) pairs, got ((10, 300),)"),
     (PnPSettings(guided_frames=0), "PnP guided_frames must be an integer >= 1, got 0"),
+    (PnPSettings(ransac="magsac"), "PnP ransac must be one of usac, classic, got 'magsac'"),
     (PnPSettings(guided_rounds=(10, 100)),
      "PnP guided_rounds must be (radius px > 0, Hamming bits in [0, 256]) pairs, got (10, 100)"),
 ])
