@@ -28,3 +28,13 @@ def test_every_docs_section_reference_names_a_section_that_exists():
                for p in files for doc, name in re.findall(r'(\w+\.md)[,:]? "([^"]+)"', p.read_text())
                if doc in headings and not any(" ".join(name.split()) in h for h in headings[doc])]  # wrapped in a docstring
     assert not missing, "\n".join(missing)
+
+
+def test_every_notebook_cell_has_its_own_id():
+    """nbformat 4.5 requires a cell id; nbformat fills a missing one in with a warning today and will refuse it."""
+    import json
+
+    for path in sorted(ROOT.glob("examples/*.ipynb")):
+        nb = json.loads(path.read_text())
+        ids = [c.get("id") for c in nb["cells"]]
+        assert (nb["nbformat"], nb["nbformat_minor"]) >= (4, 5) and None not in ids and len(set(ids)) == len(ids), path
