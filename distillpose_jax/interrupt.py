@@ -1,12 +1,12 @@
 """A stop request (SIGTERM or Ctrl-C) that cannot be lost.
 
 The command line's handler of both (``cli.common.STOP_SIGNALS``) raises ``KeyboardInterrupt`` where the signal
-lands; when it lands inside a callback whose exceptions Python ignores (JAX's garbage-collection hook, a ``__del__``), that raise is swallowed
-and the run would go on. The handler therefore also records the request here, and the training loop checks it
-after every step, so a preempted run always checkpoints and exits. Inside ``deferred()`` the handler only records
-the request: a training step donates the old state's buffers to the new one, and a ``KeyboardInterrupt`` between
-the two would leave the loop holding deleted arrays, nothing to checkpoint (seen under load as "Array has been
-deleted" and exit 1 instead of 130 with a checkpoint).
+lands; when it lands inside a callback whose exceptions Python ignores (JAX's garbage-collection hook, a
+``__del__``), that raise is swallowed and the run would go on. The handler therefore also records the request here,
+and the training loop checks it after every step, so a preempted run always checkpoints and exits. Inside
+``deferred()`` the handler only records the request: a training step donates the old state's buffers to the new one,
+and a ``KeyboardInterrupt`` between the two would leave the loop holding deleted arrays, nothing to checkpoint (seen
+under load as "Array has been deleted" and exit 1 instead of 130 with a checkpoint).
 """
 
 import contextlib
@@ -31,8 +31,8 @@ def clear() -> None:
 
 @contextlib.contextmanager
 def deferred():
-    """A block a SIGTERM or Ctrl-C must not interrupt: the handler records the request (``deferring``), and the caller checks
-    ``stop_requested`` after the block."""
+    """A block a SIGTERM or Ctrl-C must not interrupt: the handler records the request (``deferring``), and the
+    caller checks ``stop_requested`` after the block."""
     global _deferring
     _deferring += 1
     try:

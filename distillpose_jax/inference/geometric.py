@@ -107,15 +107,15 @@ class PnPSettings:
     (0: all at once); ``ransac_seed``: None solves the matches in their own order (OpenCV's RANSAC draws from a
     fixed seed, so the order is its draw); an integer shuffles them by that seed first, for measuring how much a
     figure owes to the draw: on fold a at the gap with depth five draws gave 85-95 % within 10 cm / 10 deg
-    (docs/results.md, "RANSAC's draw"); ``ransac``: which RANSAC solves (``RANSAC_METHODS``); ``correction_frames``: a pose solved on adjusted, triangulated points is
-    in their map's frame, which one similarity leaves a few centimetres and degrees off the given poses along the
-    walk: the pose is moved by the mean correction of this many database frames nearest it
-    (``to_given_frame``; 0: not moved). Without depth at the gap on the development recording, five RANSAC draws
-    each, 20 against none: fold a (tuning) 91.8 against 92.4 % within 10 cm / 10 deg with its medians 0.048 m,
-    1.73 deg against 0.052 m, 2.02 deg; b / c / d 81.4 / 90.4 / 96.8 against 70.2 / 90.0 / 95.8 %
-    (docs/results.md, "The map's frame"); ``guided_rounds``: the rounds of matches by projection after the last
-    solve, (radius px at 640 px wide, most Hamming bits) each (``guided_pose``; () : none), on the points of the
-    ``guided_frames`` database frames nearest the solved pose."""
+    (docs/results.md, "RANSAC's draw"); ``ransac``: which RANSAC solves (``RANSAC_METHODS``); ``correction_frames``:
+    a pose solved on adjusted, triangulated points is in their map's frame, which one similarity leaves a few
+    centimetres and degrees off the given poses along the walk: the pose is moved by the mean correction of this
+    many database frames nearest it (``to_given_frame``; 0: not moved). Without depth at the gap on the development
+    recording, five RANSAC draws each, 20 against none: fold a (tuning) 91.8 against 92.4 % within 10 cm / 10 deg
+    with its medians 0.048 m, 1.73 deg against 0.052 m, 2.02 deg; b / c / d 81.4 / 90.4 / 96.8 against 70.2 / 90.0 /
+    95.8 % (docs/results.md, "The map's frame"); ``guided_rounds``: the rounds of matches by projection after the
+    last solve, (radius px at 640 px wide, most Hamming bits) each (``guided_pose``; () : none), on the points of
+    the ``guided_frames`` database frames nearest the solved pose."""
 
     retrieval: str = "bow"
     candidates: int | None = None

@@ -220,13 +220,13 @@ class Trainer:
             while step < total:
                 epoch, in_epoch = self.sampler.position(step)
                 batch = self._batch(self.sampler.indices(epoch, in_epoch), epoch)
-                with deferred():  # the step donates the old state: a stop signal is raised after it, state and step whole
+                with deferred():  # the step donates the old state: a stop signal is raised after it, both whole
                     state, metrics = self.step_fn(state, batch)
                     acc = self.acc_fn(acc, metrics)
                     step += 1
                     ran += 1
                 bar.update(1)
-                if stop_requested():  # a stop signal during the step, or one whose raise was swallowed (distillpose_jax.interrupt)
+                if stop_requested():  # a stop signal during the step, or a swallowed one (distillpose_jax.interrupt)
                     raise KeyboardInterrupt
                 timer.after(ran, state, total - step)
                 at_log = step % self.cfg.run.log_every == 0 or step == total
