@@ -215,6 +215,7 @@ def pose_from_points(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, repro
         params = cv2.UsacParams()
         params.threshold, params.maxIterations, params.confidence = reprojection_px, ITERATIONS, CONFIDENCE
         params.loMethod = cv2.LOCAL_OPTIM_NULL
+        # USAC's camera matrix is an input-output argument: a copy keeps the caller's K as it was
         found, _, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, np.array(K, np.float64), None, params=params)
     else:
         found, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=ITERATIONS,
@@ -237,6 +238,13 @@ def _camera_to_world(inliers: int, rvec: np.ndarray, tvec: np.ndarray) -> tuple[
     return inliers, t, q
 
 
+def _world_to_camera(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) (3, 3), (3,) of the world-to-camera map x_cam = R x_world + t of the camera-to-world pose (t, q):
+    ``_camera_to_world``'s inverse, for projecting with a pose."""
+    r_wc = rotation_of_quaternion(q).T
+    return r_wc, -r_wc @ np.asarray(t, np.float64)
+
+
 def pose_from_guess(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, t: np.ndarray, q: np.ndarray,
                     reprojection_px: float = REPROJECTION_PX) -> tuple[int, np.ndarray | None, np.ndarray | None]:
     """(inliers, t, q): the camera-to-world pose (t, q) refined on the matches (world (M, 3), pixels (M, 2)) it
@@ -244,8 +252,8 @@ def pose_from_guess(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, t: np.
     them; the inliers counted under the final pose. No RANSAC: the pose is the hypothesis (0, None, None where
     fewer than 6 matches are within the threshold)."""
     obj, img = np.asarray(world, np.float64).reshape(-1, 3), np.asarray(pixels, np.float64).reshape(-1, 2)
-    r_wc = rotation_of_quaternion(q).T
-    rvec, tvec = cv2.Rodrigues(r_wc)[0], (-r_wc @ np.asarray(t, np.float64)).reshape(3, 1)
+    r_wc, t_wc = _world_to_camera(t, q)
+    rvec, tvec = cv2.Rodrigues(r_wc)[0], t_wc.reshape(3, 1)
 
     def explained(rvec, tvec):
         return np.linalg.norm(cv2.projectPoints(obj, rvec, tvec, K, None)[0][:, 0] - img, axis=1) < reprojection_px
@@ -280,8 +288,8 @@ def guided_pose(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence
     scale = camera.width / 640.0
     best = found
     for radius, max_hamming in rounds:
-        r_wc = rotation_of_quaternion(best[2]).T
-        cam = world @ r_wc.T - r_wc @ best[1]
+        r_wc, t_wc = _world_to_camera(best[1], best[2])
+        cam = world @ r_wc.T + t_wc
         z = cam[:, 2]
         front = z > 1e-9
         uv = cam[front, :2] / z[front, None] * [camera.fx, camera.fy] + [camera.cx, camera.cy]
