@@ -27,6 +27,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from distillpose_jax.errors import ConfigError
+
 
 def _tmp_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
@@ -120,6 +122,34 @@ def restore_dir(out: Path) -> None:
         shutil.rmtree(d, ignore_errors=True)
 
 
+OUTPUT_MARK = ".distillpose-output"  # in every folder written whole by a command: which command wrote it
+
+
+def check_output_folder(out: Path, command: str, inputs=(), owned=None) -> Path:
+    """``out`` (a symbolic link resolved) where a command may replace it whole: missing, empty, or its own previous
+    output (``OUTPUT_MARK`` naming ``command``, or, for folders written before the mark, every entry a name
+    ``owned`` accepts); not one of ``inputs``, inside one or holding one. Else a ``ConfigError`` naming it."""
+    given = Path(out)
+    out = given.resolve() if given.is_symlink() else given
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{given}: exists and is not a folder; give a folder to write")
+    here = out.resolve()
+    for src in inputs:
+        if src is None:
+            continue
+        src = Path(src).resolve()
+        if here == src or src in here.parents or here in src.parents:
+            raise ConfigError(f"{given}: the output folder would {'be' if here == src else 'hold' if here in src.parents else 'lie inside'} "
+                              f"the input {src}; give a folder of its own")
+    if out.is_dir() and any(out.iterdir()):
+        mark = out / OUTPUT_MARK
+        ours = mark.is_file() and mark.read_text().strip() == command
+        if not ours and not (owned is not None and all(owned(p.name) for p in out.iterdir())):
+            raise ConfigError(f"{given}: exists and holds files {('bin/' + command) if command else 'this command'} did "
+                              "not write; give a new or empty folder (nothing was changed)")
+    return out
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -175,14 +205,18 @@ def savefig(fig, path, **kw) -> Path:
 
 
 def imwrite(path, image, params=None) -> Path:
-    """An image through OpenCV (format by suffix, ``params`` as ``cv2.imwrite``'s); OpenCV's silent ``False``
-    becomes an error naming the file."""
+    """An image encoded by OpenCV in memory (format by suffix, ``params`` as ``cv2.imwrite``'s) and written as
+    bytes: ``cv2.imwrite`` reports success when its last flush fails (a file-size limit cut PNGs short), a
+    Python write raises; an encoding OpenCV refuses is an error naming the file."""
     import cv2
 
     path = Path(path)
+    ok, buf = cv2.imencode(path.suffix, image, list(params or []))
+    if not ok:
+        raise OSError(errno.EIO, "OpenCV could not encode the image", str(path))
     with atomic_path(path, path.suffix) as tmp:
-        if not cv2.imwrite(str(tmp), image, list(params or [])):
-            raise OSError(errno.EIO, "OpenCV could not write the image", str(path))
+        with open(tmp, "wb") as f:
+            f.write(buf.tobytes())
     return path
 
 

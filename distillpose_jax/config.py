@@ -224,6 +224,7 @@ def validate(cfg: Config) -> Config:
     cfg.camnet.check()
     cfg.data.synthetic.check()
     check_range("augment", cfg.augment, floats={"blur_prob": (0, 1), "color_jitter": (0, 1)})
+    check_range("model", cfg.model, ints={"head_hidden": (1, 65536), "aux_hidden": (1, 65536)})
     if cfg.data.frame not in ("world", "camera"):
         raise ConfigError(f"data.frame must be 'world' or 'camera', got {cfg.data.frame!r}")
     for extra in cfg.data.extra_roots:

@@ -40,7 +40,20 @@ def maybe_initialize_distributed() -> bool:
     """
     env = os.environ
     address = env.get("JAX_COORDINATOR_ADDRESS", "")
-    multi = env.get("JAX_NUM_PROCESSES", "1") not in ("", "1") or env.get("JAX_PROCESS_ID", "0") not in ("", "0")
+    count, pid_text = env.get("JAX_NUM_PROCESSES", ""), env.get("JAX_PROCESS_ID", "")
+    if pid_text and not count:
+        raise DistributedSetupError(f"JAX_PROCESS_ID={pid_text!r} is set without JAX_NUM_PROCESSES: give both (the "
+                                    "process count and this process's id, 0 <= id < count) or neither")
+    if count:  # an id outside the count is refused even for one process: it names the wrong run
+        try:
+            n = int(count)
+            pid = int(pid_text) if pid_text else 0 if n == 1 else int("no id")
+        except ValueError:
+            raise DistributedSetupError(f"JAX_NUM_PROCESSES={count!r} and JAX_PROCESS_ID={pid_text!r} must both be "
+                                        "integers (0 <= id < count)") from None
+        if n < 1 or not 0 <= pid < n:
+            raise DistributedSetupError(f"JAX_PROCESS_ID={pid} is outside 0..{n - 1} (JAX_NUM_PROCESSES={n})")
+    multi = count not in ("", "1")
     if multi and not address:
         raise DistributedSetupError(f"JAX_NUM_PROCESSES={env.get('JAX_NUM_PROCESSES')!r} and JAX_PROCESS_ID="
                                     f"{env.get('JAX_PROCESS_ID')!r} name a multi-process run, but JAX_COORDINATOR_ADDRESS "

@@ -19,7 +19,7 @@ from distillpose_jax.errors import note
 from distillpose_jax.workdir import default_workdir, run_name, variant
 from distillpose_jax.config import AuxConfig, Config, ConfigError
 from distillpose_jax.data.camnet import camnet_report
-from distillpose_jax.data.mining import MIN_TRAIN_FRAMES
+from distillpose_jax.data.pairs import MIN_TRAIN_FRAMES
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.data.resolve import holdout_view, load_scenes
 from distillpose_jax.eval.evaluate import run_evaluation

@@ -15,8 +15,8 @@ import time
 import jax
 
 from distillpose_jax import atomic
-from distillpose_jax.cli.common import command
-from distillpose_jax.config import load_config
+from distillpose_jax.cli.common import check_output_file, command
+from distillpose_jax.config import ConfigError, load_config
 from tools.bench_common import cpu_info, device_name, gemm_peaks, param_counts
 from tools.bench_inference import (
     checkpoint_restore,
@@ -50,17 +50,18 @@ def main(argv=None) -> None:
     ap.add_argument("--xla-flags", action="store_true",
                     help="also time the L1 encoder under alternative XLA:CPU flag sets (a fresh process each, ~2 min)")
     args = ap.parse_args(argv)
+    check_output_file(args.json, "--json")  # before any figure: a bad path after a long run loses them all
     skip = set(args.skip.split(","))
     only = set(filter(None, args.section.split(",")))
     unknown = (only | skip) - set(SECTIONS) - {""}
     if unknown:
-        raise SystemExit(f"error: unknown section(s) {', '.join(sorted(unknown))}; the sections are {', '.join(SECTIONS)}")
+        raise ConfigError(f"unknown section(s) {', '.join(sorted(unknown))}; the sections are {', '.join(SECTIONS)}")
     if not only:
         only = (set(SECTIONS) - ({"gpu"} if jax.default_backend() == "cpu" else set())
                 - ({"int8", "pnp"} if not args.workdir else set()) - {"multihost"})  # multihost: on request (~3 min)
     for name in ("int8", "pnp"):
         if name in only and not args.workdir:
-            raise SystemExit(f"error: section {name} needs --workdir (a fine-tuned workdir and its scene)")
+            raise ConfigError(f"section {name} needs --workdir (a fine-tuned workdir and its scene)")
     cfg = load_config()
     cpu = cpu_info()
     res = {"device": device_name(), "cpu": cpu, "jax": jax.__version__}

@@ -9,6 +9,7 @@ from pathlib import Path
 from distillpose_jax.cli.common import check_output_file, command, scenes_for
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.eval.evaluate import run_evaluation
+from distillpose_jax.eval.report import check_plot_folder
 from distillpose_jax.config import ConfigError
 from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
 from distillpose_jax.inference.geometric import (BY_POINTS, RANSAC_METHODS, PnPSettings, format_guided_rounds,
@@ -82,6 +83,8 @@ def main(argv=None) -> None:
     for flag, folder in (("--plots", args.plots), ("--tensorboard", args.tensorboard)):
         if folder and Path(folder).exists() and not Path(folder).is_dir():
             raise ConfigError(f"{folder}: {flag} names a folder to write into, and this is a file")
+    if args.plots:
+        check_plot_folder(args.plots)  # a folder of the user's is refused before any evaluation
     try:
         layers = [int(x) for x in args.layer.split(",") if x.strip()]
     except ValueError:

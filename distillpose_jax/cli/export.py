@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from distillpose_jax.cli.common import command, scenes_for, whole_folder
+from distillpose_jax.cli.common import check_output_folder, command, scenes_for, whole_folder
 from distillpose_jax.config import ConfigError
 from distillpose_jax.data.pipeline import network_images, resize_for_network
 from distillpose_jax.data.sevenscenes import load_color
@@ -28,9 +28,7 @@ def main(argv=None) -> None:
     ap.add_argument("--data", help="--int8: dataset to calibrate on (default: the one the model was trained on)")
     ap.add_argument("--scenes", help="--int8: comma-separated subset of scenes")
     args = ap.parse_args(argv)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"{out}: exists and is not a folder; --out names the folder to write the ONNX files into")
+    out = check_output_folder(Path(args.out), "export", [args.workdir])  # before any work
     model = load_model(args.workdir)
     real = [resize_for_network(load_color(p), model.image_size) for p in args.check_images]
     calib = None
@@ -43,7 +41,7 @@ def main(argv=None) -> None:
         calib = network_images([frames[i] for i in evenly_spaced(len(frames), args.calibration)], model.image_size)
     # The whole export (encoder, head, model.json, the int8 encoder) is built in a folder beside --out and
     # swapped in whole: an interrupted or failed export leaves the previous one as it was, and nothing else.
-    with whole_folder(out) as partial:
+    with whole_folder(out, "export", [args.workdir]) as partial:
         meta = export(model, partial, np.stack(real) if real else None)
         info = quantize_encoder(partial, calib) if calib is not None else None
         stale = (out / "encoder.int8.onnx").is_file() and not (partial / "encoder.int8.onnx").is_file()

@@ -1,11 +1,14 @@
 """``bin/localize``: absolute camera poses of RGB images against a database.
 
-``--workdir W1 --db DB1 --workdir W2 --db DB2 ...`` (pairs in order) localizes with the ensemble variant
-(``inference.localize_ensemble``): the members' poses averaged; each JSON entry then lists every member's
-neighbour. Every entry carries ``confidence`` in [0, 1] (``inference.confidence``; for an ensemble the members'
-mean). ``--refine pnp`` (one model, a database built with ``bin/build-db --geometry``) adds ``inliers``: the PnP
-inliers of the pose, 0 where the head's pose was kept (``inference.geometric``); each query is solved with its
-own camera (``--intrinsics``, or its ``STEM.intrinsics.json``), and an image of another aspect is refused.
+Without ``--workdir`` (a database from ``bin/build-db`` without a model, or any database with geometry) every image
+is localized by PnP on the database's 3-D points alone; where PnP finds fewer than the minimum inliers the image is
+reported as not localized (``"localized": false``, ``inliers`` 0, the retrieved frame named), never given a pose
+silently. With ``--workdir`` the paper's localizer answers; ``--workdir W1 --db DB1 --workdir W2 --db DB2 ...``
+(pairs in order) localizes with the ensemble variant (``inference.localize_ensemble``). Every entry of a model
+carries ``confidence`` in [0, 1] (``inference.confidence``). ``--refine pnp`` (one model, a database built with
+``bin/build-db --geometry``) adds ``inliers``: the PnP inliers of the pose, 0 where the head's pose was kept.
+Each query is solved with its own camera (``--intrinsics``, its ``STEM.intrinsics.json``, or the capture's camera,
+undistorting the photo as taken: ``--query-camera``), and an image of another aspect is refused.
 """
 
 from __future__ import annotations
@@ -17,9 +20,19 @@ from pathlib import Path
 import numpy as np
 
 from distillpose_jax import atomic
-from distillpose_jax.cli.common import check_output_file, command
-from distillpose_jax.data.sevenscenes import DatasetError, image_intrinsics, load_color, read_intrinsics_file
+from distillpose_jax.cli.common import check_output_file, check_output_folder, command, whole_folder
+from distillpose_jax.data.sevenscenes import (
+    SEVEN_SCENES_COLOR_INTRINSICS,
+    CaptureCamera,
+    DatasetError,
+    image_intrinsics,
+    is_layout_frame,
+    load_color,
+    read_camera_file,
+)
 from distillpose_jax.inference.confidence import calibration_note
+from distillpose_jax.inference.geometric import PnPSettings
+from distillpose_jax.inference.pose_files import PoseRow, write_colmap, write_tum
 from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
 from distillpose_jax.inference import (
     Database,
@@ -29,12 +42,15 @@ from distillpose_jax.inference import (
     localize_ensemble,
 )
 
+QUERY_CAMERAS = ("auto", "capture", "undistorted")
+
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="localize", description="Absolute camera poses of RGB images.")
-    ap.add_argument("--workdir", required=True, action="append",
-                    help="trained workdir; repeat with --db for an ensemble (the n-th --db belongs to the n-th --workdir)")
-    ap.add_argument("--db", required=True, action="append", help="database built with bin/build-db by the same model")
+    ap.add_argument("--workdir", action="append", default=[],
+                    help="trained workdir (the paper's localizer); repeat with --db for an ensemble (the n-th --db "
+                         "belongs to the n-th --workdir); without it: PnP alone on a database with geometry")
+    ap.add_argument("--db", required=True, action="append", help="database built with bin/build-db (by the same model)")
     ap.add_argument("--layer", type=int)
     ap.add_argument("--method", default="distillpose", choices=("distillpose", "nnnet"))
     ap.add_argument("--head-step", type=float, default=1.0, metavar="S",
@@ -48,22 +64,46 @@ def main(argv=None) -> None:
     ap.add_argument("--refine", choices=["pnp"],
                     help="PnP on the database's 3-D points (a database built with bin/build-db --geometry): ORB matches "
                          "against the frames its bag of words retrieves, then against those nearest that pose; the "
-                         "head's pose where under the minimum inliers; 'inliers' in the JSON")
+                         "head's pose where under the minimum inliers; 'inliers' in the JSON (always on without --workdir)")
     ap.add_argument("--intrinsics", metavar="JSON",
-                    help="with --refine pnp: the queries' camera (fx, fy, cx, cy, width, height), scaled to each image; "
-                         "default: an image's own STEM.intrinsics.json beside it where there is one, else the "
-                         "database's colour camera")
+                    help="the queries' camera for PnP (fx, fy, cx, cy, width, height, scaled to each image; with "
+                         "\"model\": \"OPENCV\" and \"coeffs\": {\"k1\": ...} a distorted photo, undistorted first); "
+                         "default: an image's own STEM.intrinsics.json beside it, else --query-camera")
+    ap.add_argument("--query-camera", choices=QUERY_CAMERAS, default="auto",
+                    help="where the database records the capture's distorted camera: 'capture' undistorts each photo "
+                         "as that camera took it, 'undistorted' takes the photos as undistorted already (the import's "
+                         "own frames), 'auto' (default) the first for any file not named as an imported frame "
+                         "(frame-XXXXXX.color.*)")
     ap.add_argument("--json", help="write all poses to this JSON file")
-    ap.add_argument("--pose-dir", help="write one 7-Scenes-style NAME.pose.txt (4x4 camera-to-world) per image here")
+    ap.add_argument("--tum", metavar="FILE", help="write the localized poses as a TUM trajectory (timestamp tx ty tz qx "
+                                                  "qy qz qw; TUM RGB-D's evaluation tools, evo)")
+    ap.add_argument("--colmap", metavar="DIR", help="write the localized poses as a COLMAP text model (cameras.txt, "
+                                                    "images.txt, points3D.txt; COLMAP's GUI, pycolmap)")
+    ap.add_argument("--pose-dir", help="write one 7-Scenes-style NAME.pose.txt (4x4 camera-to-world) per localized "
+                                       "image here")
     ap.add_argument("images", nargs="+")
     args = ap.parse_args(argv)
-    check_output_file(args.json, "--json")
-    options = LocalizeOptions(args.method, args.head_step, args.gate, args.top_k, args.refine).check(FLAG_NAMES)
-    if len(args.workdir) != len(args.db):
+    for flag, path in (("--json", args.json), ("--tum", args.tum)):
+        check_output_file(path, flag)
+    if args.colmap:
+        check_output_folder(Path(args.colmap), "localize --colmap", args.images)
+    geometric_only = not args.workdir
+    if geometric_only:
+        used = [flag for flag, on in (("--layer", args.layer is not None), ("--method", args.method != "distillpose"),
+                                      ("--head-step", args.head_step != 1.0), ("--gate", args.gate is not None),
+                                      ("--top-k", args.top_k != 1)) if on]
+        if used:
+            raise LocalizeError(f"{', '.join(used)}: options of the paper's localizer; give --workdir (without it the "
+                                "images are localized by PnP alone)")
+        if len(args.db) != 1:
+            raise LocalizeError(f"{len(args.db)} --db without --workdir: PnP alone localizes against one database")
+    options = LocalizeOptions(args.method, args.head_step, args.gate, args.top_k,
+                              "pnp" if geometric_only else args.refine).check(FLAG_NAMES)
+    if not geometric_only and len(args.workdir) != len(args.db):
         raise LocalizeError(f"{len(args.workdir)} --workdir but {len(args.db)} --db: give one database per workdir, in the same order")
-    if args.intrinsics and not args.refine:
+    if args.intrinsics and not options.refine:
         raise LocalizeError("--intrinsics is the queries' camera for --refine pnp; without --refine it is not used")
-    given = read_intrinsics_file(args.intrinsics) if args.intrinsics else None
+    given = read_camera_file(args.intrinsics) if args.intrinsics else None
     if len(args.workdir) > 1 and args.refine:
         raise LocalizeError("--refine localizes with one model and its database, not an ensemble")
     if len(args.workdir) > 1 and args.method != "distillpose":
@@ -78,49 +118,131 @@ def main(argv=None) -> None:
                 raise LocalizeError(f"{pose_names[name]} and {path} would both write {name} in --pose-dir; "
                                     "localize them in separate runs (or with separate --pose-dir)")
             pose_names[name] = path
-    layer = args.layer or (4 if args.method == "nnnet" else None)
-    dbs = [Database.load(d, load_model(w, layer)) for w, d in zip(args.workdir, args.db)]
-    note = calibration_note(len(dbs[0]))
-    if note:
-        print(note, file=sys.stderr)
-    if args.refine:  # the database's own problem, said once, before any image
+    if geometric_only:
+        dbs = [Database.load(args.db[0])]
+        if dbs[0].geometry is None:
+            raise LocalizeError(f"{args.db[0]}: has no geometry, so it needs its model: give --workdir, or build the "
+                                "database with bin/build-db --geometry (no model needed)")
+        if dbs[0].learned:
+            print(f"note: {args.db[0]}: localized by PnP on its geometry alone (no --workdir: its model is not used)",
+                  file=sys.stderr)
+    else:
+        layer = args.layer or (4 if args.method == "nnnet" else None)
+        dbs = [Database.load(d, load_model(w, layer)) for w, d in zip(args.workdir, args.db)]
+        note = calibration_note(len(dbs[0]))
+        if note:
+            print(note, file=sys.stderr)
+    if options.refine:  # the database's own problem, said once, before any image
         if dbs[0].geometry is None:
             raise LocalizeError(f"{args.db[0]}: --refine pnp needs a database built with bin/build-db --geometry")
         if dbs[0].geometry.point_kind == "none":
             raise LocalizeError(f"{args.db[0]}: {dbs[0].geometry.report()}")
-    results, failed = [], 0
-    members = [Localizer(db.model, db) for db in dbs]  # set up once for every image
+    minimum = None
+    if options.refine:
+        minimum = (options.pnp or PnPSettings()).for_points(dbs[0].geometry.point_kind).min_inliers
+    results, rows, unlocalized, failed = [], [], [], 0
+    members = [Localizer(None if geometric_only else db.model, db) for db in dbs]  # set up once for every image
     for path in args.images:
         try:
             img = load_color(path)
+            camera, said = None, None
+            if options.refine:
+                camera, said = query_camera(path, img, given, args.intrinsics, dbs[0], args.query_camera)
             if len(dbs) == 1:
-                cam = (given or image_intrinsics(path)) if args.refine else None
-                p = members[0](img, options, refine_intrinsics=cam)
+                p = members[0](img, options, refine_intrinsics=camera)
             else:
                 p = localize_ensemble(img, members, head_step=options.head_step, gate=options.gate, top_k=options.top_k)
         except (DatasetError, LocalizeError) as e:  # one bad image never discards the others' poses
             failed += 1
-            print(f"error: {e}", file=sys.stderr)
+            print(f"error: {path}: {e}", file=sys.stderr)
             results.append({"image": path, "error": str(e)})
             continue
-        pose = p.matrix()
-        results.append({"image": path, "t": p.t.tolist(), "q": p.q.tolist(), "pose": pose.tolist(),
-                        "neighbour": p.name, "neighbour_index": np.asarray(p.index).tolist(),
-                        "distance": np.asarray(p.distance, float).tolist(), "confidence": float(p.confidence)}
-                       | ({} if p.inliers is None else {"inliers": int(p.inliers)}))
-        where = (f"neighbour {p.name}, distance {float(p.distance):.3f}" if len(dbs) == 1 else
-                 f"ensemble of {len(dbs)}, neighbours {', '.join(p.name)}") + f", confidence {float(p.confidence):.2f}"
-        where += "" if p.inliers is None else f", PnP inliers {int(p.inliers)}"
-        print(f"{path}: t = {np.array2string(p.t, precision=4)}  q = {np.array2string(p.q, precision=4)}  ({where})")
+        entry, line = describe(path, p, dbs, said, minimum)
+        results.append(entry)
+        print(line)
+        if not entry["localized"]:
+            unlocalized.append(path)
+            continue
+        rows.append(PoseRow(path, p.t, p.q, image_camera(camera, img, dbs[0])))
         if args.pose_dir:
             out = Path(args.pose_dir)
             out.mkdir(parents=True, exist_ok=True)
-            atomic.savetxt(out / pose_file_name(path), pose, fmt="%.18e")
+            atomic.savetxt(out / pose_file_name(path), p.matrix(), fmt="%.18e")
     if args.json:
         atomic.write_json(args.json, results, indent=1)
+    if args.tum:
+        write_tum(args.tum, rows, [f"not localized: {u}" for u in unlocalized])
+    if args.colmap:
+        with whole_folder(Path(args.colmap), "localize --colmap", args.images) as partial:
+            write_colmap(partial, rows)
+    if options.refine and geometric_only:
+        print(f"localized {len(rows)} of {len(args.images)} images by PnP" +
+              (f"; not localized: {len(unlocalized)} (too few inliers: no pose is claimed for them)" if unlocalized else ""))
     if failed:
         raise LocalizeError(f"{failed} of {len(args.images)} images could not be localized (see above); "
                             "the others' poses were written")
+
+
+def query_camera(path: str, img: np.ndarray, given, given_path: str | None, db: Database, mode: str):
+    """(camera PnP solves the image with, a few words saying which): ``--intrinsics``, the image's own
+    ``STEM.intrinsics.json``, the capture's distorted camera (``--query-camera``) or the database's pinhole one."""
+    if given is not None:
+        return given, f"--intrinsics {given_path}" + (", undistorted" if isinstance(given, CaptureCamera) else "")
+    own = image_intrinsics(path)
+    if own is not None:
+        return own, "its own intrinsics.json"
+    capture = db.geometry.capture if db.geometry is not None else None
+    if capture is not None and (mode == "capture" or (mode == "auto" and not is_layout_frame(path))):
+        h, w = img.shape[:2]
+        if abs((w / h) / (capture.raw.width / capture.raw.height) - 1) > 0.01:
+            raise LocalizeError(f"image {w}x{h} does not have the capture camera's aspect ({capture.raw.width}x"
+                                f"{capture.raw.height}): give its own camera with --intrinsics")
+        return capture, f"the capture's {capture.model} camera, undistorted"
+    cam = db.geometry.intrinsics if db.geometry is not None else None
+    return None, (f"the database's pinhole camera (fx={cam.fx:.1f})" if cam else None)
+
+
+def image_camera(camera, img: np.ndarray, db: Database):
+    """The camera of the image on disk, at its size (what the COLMAP model names)."""
+    h, w = img.shape[:2]
+    cam = camera or (db.geometry.intrinsics if db.geometry is not None else None)
+    return (cam or SEVEN_SCENES_COLOR_INTRINSICS).scaled(w, h)
+
+
+def describe(path: str, p, dbs: list, camera: str | None, minimum: int | None) -> tuple[dict, str]:
+    """(JSON entry, printed line) of one localized image; ``minimum``: the inliers PnP needs."""
+    db = dbs[0]
+    pose = p.matrix()
+    localized = p.source != "retrieved"
+    entry = {"image": path, "localized": bool(localized), "t": p.t.tolist(), "q": p.q.tolist(), "pose": pose.tolist(),
+             "neighbour": p.name, "neighbour_index": np.asarray(p.index).tolist()}
+    if len(dbs) == 1:
+        entry["neighbour_source"] = db.source_name(int(p.index))
+    if p.distance is not None:
+        entry["distance"] = np.asarray(p.distance, float).tolist()
+    if p.confidence is not None:
+        entry["confidence"] = float(p.confidence)
+    if p.inliers is not None:
+        entry |= {"source": str(p.source), "inliers": int(p.inliers), "pnp_inliers_found": int(p.found)}
+    if camera:
+        entry["camera"] = camera
+    vec = f"t = {np.array2string(p.t, precision=4)}  q = {np.array2string(p.q, precision=4)}"
+    cam = f"; camera: {camera}" if camera else ""
+    if p.source == "retrieved":
+        line = (f"{path}: NOT LOCALIZED: PnP found {int(p.found)} inliers, fewer than the {minimum} it needs (retrieved "
+                f"{db.source_name(int(p.index))}{cam}); no pose is claimed: the JSON holds the retrieved frame's pose, "
+                "marked \"localized\": false")
+        return entry, line
+    if p.confidence is None:  # PnP alone
+        where = f"PnP inliers {int(p.inliers)}, retrieved {db.source_name(int(p.index))}{cam}"
+    else:
+        where = (f"neighbour {db.source_name(int(p.index))}, distance {float(p.distance):.3f}" if len(dbs) == 1 else
+                 f"ensemble of {len(dbs)}, neighbours {', '.join(p.name)}") + f", confidence {float(p.confidence):.2f}"
+        if p.inliers is not None:
+            where += f", PnP inliers {int(p.inliers)}" + ("" if p.source == "pnp" else
+                                                          f" (found {int(p.found)}, fewer than {minimum}: the head's "
+                                                          "pose)") + cam
+    return entry, f"{path}: {vec}  ({where})"
 
 
 def pose_file_name(image_path: str) -> str:

@@ -7,8 +7,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from distillpose_jax.cli.common import command, whole_folder
-from distillpose_jax.errors import ConfigError
+from distillpose_jax.cli.common import check_output_folder, command, whole_folder
 from distillpose_jax.data.sevenscenes import load_dataset
 from distillpose_jax.data.synthetic import SyntheticConfig, generate_dataset
 
@@ -33,10 +32,8 @@ def main(argv=None) -> None:
     p.add_argument("--workers", type=int, default=None, help="render processes (default: one per core)")
     args = p.parse_args(argv)
     cfg = SyntheticConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(SyntheticConfig)})
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"{out}: --out names a folder to write the scenes into, and this is a file")
-    with whole_folder(out) as partial:
+    out = check_output_folder(Path(args.out), "make-synthetic")  # before any rendering
+    with whole_folder(out, "make-synthetic") as partial:
         generate_dataset(partial, cfg, workers=args.workers)
     print(summarize(out))
 

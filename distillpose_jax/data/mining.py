@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from distillpose_jax import geometry
 from distillpose_jax.data.images import pad_rows
-from distillpose_jax.data.pairs import PairList, pair_labels
+from distillpose_jax.data.pairs import MIN_TRAIN_FRAMES, PairList, pair_labels
 from distillpose_jax.data.viewing import subject_distance
 from distillpose_jax.errors import ConfigError, check_range, note
 from distillpose_jax.data.sevenscenes import DatasetError, Scene, load_depth
@@ -94,7 +94,6 @@ class CamNetConfig:
                               f"({self.hard_max_overlap})")
 
 
-MIN_TRAIN_FRAMES = 20  # a capture with fewer training frames cannot give the pairs and quadruplets of one batch
 FALLBACK_DEPTH_M = 2.0  # where nothing else says: every camera looks the same way and no frame has depth
 
 

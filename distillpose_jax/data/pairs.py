@@ -31,6 +31,8 @@ UNIT_TOLERANCE = 1e-3
 KINDS = ("easy", "medium", "hard")
 CAMNET_HEADER = "# camnet-quadruplets v1: scene anchor " + " ".join(f"{k} {k}_theta1 {k}_theta2 {k}_rotation_deg" for k in KINDS)
 
+MIN_TRAIN_FRAMES = 20  # a capture with fewer training frames cannot give the pairs and quadruplets of one batch
+
 
 @dataclasses.dataclass
 class PairList:

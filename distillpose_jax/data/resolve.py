@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 from distillpose_jax.data.defaults import ensure_synthetic
-from distillpose_jax.data.sevenscenes import Scene, load_dataset
+from distillpose_jax.data.sevenscenes import Scene, list_scenes, load_dataset
 from distillpose_jax.errors import DatasetError
 
 
@@ -21,6 +21,16 @@ def resolve_data_root(data_cfg, verbose: bool = True) -> Path:
 def load_scenes(data_cfg, verbose: bool = True) -> tuple[Path, dict[str, Scene]]:
     root = resolve_data_root(data_cfg, verbose)
     return root, load_dataset(root, data_cfg.scenes or None)
+
+
+def load_scenes_from(root: str | Path, scene: str) -> tuple[Path, dict[str, Scene]]:
+    """(root, {scene: Scene}) of one scene of a dataset folder a user names (``--data``), without a config; a
+    scene not there is refused naming the ones that are."""
+    root = Path(root)
+    names = list_scenes(root)
+    if scene not in names:
+        raise DatasetError(f"{root}: has no scene {scene!r} (its scenes: {', '.join(names)})")
+    return root, load_dataset(root, [scene])
 
 
 EXTRA_PREFIX = "extra"

@@ -10,9 +10,12 @@ Layout (per scene folder)::
     scene/intrinsics.json             optional: {"fx","fy","cx","cy","width","height"[, "depth": "sparse"][, "color": {...}]}
     scene/seq-XX/frame-XXXXXX.intrinsics.json   optional, per frame: the same fields (one camera per image,
                                       as COLMAP and nerfstudio captures have); overrides the scene's for that frame
+    scene/sources.json                optional: which file of the capture became which frame (bin/import-scene)
 
 ``"color"`` (the same six fields) is the colour camera where it is not the depth camera's (a depth map not
 registered to its colour image, as in 7-Scenes); without it the two are one camera, as an importer writes them.
+``"capture"`` is the camera the photos were taken with where the import undistorted them (its lens model and
+coefficients, ``cameras.CaptureCamera``): a query photo of that camera is undistorted alike.
 ``"depth": "sparse"`` marks depth maps that hold values only at a few pixels (the observed 3D points of a
 COLMAP model, written by ``bin/import-scene --from colmap``); mining then pools each sampling cell instead
 of reading one pixel of it.
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import os
 import re
 from pathlib import Path
@@ -33,10 +37,14 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
+from distillpose_jax import atomic
 from distillpose_jax.data.cameras import (  # noqa: F401 (the layout's cameras, named here too)
     SEVEN_SCENES_COLOR_INTRINSICS,
     SEVEN_SCENES_INTRINSICS,
+    CaptureCamera,
     Intrinsics,
+    read_camera_file,
+    read_capture_camera,
     image_intrinsics,
     intrinsics_from_dict,
     read_color_intrinsics,
@@ -96,6 +104,10 @@ class Scene:
     units: str = "m"
     # No intrinsics.json: the 7-Scenes layout with its own cameras (the paper's figures apply to its scenes).
     seven_scenes_layout: bool = True
+    # The camera the capture's photos were taken with, where the import undistorted them (intrinsics.json "capture").
+    capture_camera: CaptureCamera | None = None
+    # Frame name -> the capture's file it was imported from (sources.json); {} where the scene has no record.
+    sources: dict = dataclasses.field(default_factory=dict)
 
     def frames(self, split: str) -> list[Frame]:
         if split not in SPLIT_FILES:
@@ -193,6 +205,12 @@ def _imread(path: str | os.PathLike, flags: int) -> np.ndarray:
     return img
 
 
+def is_layout_frame(path: str | os.PathLike) -> bool:
+    """Whether a file is named as a frame of the 7-Scenes layout (``frame-000012.color.png``): an imported frame,
+    undistorted already, not a photo as a camera took it."""
+    return bool(_FRAME_RE.match(Path(path).name))
+
+
 def load_color(path: str | os.PathLike) -> np.ndarray:
     """RGB uint8 (H, W, 3)."""
     img = _imread(path, cv2.IMREAD_COLOR)
@@ -274,7 +292,33 @@ def load_scene(root: str | os.PathLike, scene: str, intrinsics: Intrinsics | Non
         splits[split] = [f for seq in read_split(scene_dir / fname) for f in load_sequence(scene_dir, scene, seq)]
     return Scene(name=scene, root=str(scene_dir), intrinsics=intr, train=splits["train"], test=splits["test"],
                  sparse_depth=read_depth_kind(scene_dir), color_intrinsics=color, units=read_units(scene_dir),
-                 seven_scenes_layout=not (scene_dir / "intrinsics.json").is_file())
+                 seven_scenes_layout=not (scene_dir / "intrinsics.json").is_file(),
+                 capture_camera=None if intrinsics else read_capture_camera(scene_dir / "intrinsics.json"),
+                 sources=read_sources(scene_dir))
+
+
+SOURCES_FORMAT = "distillpose-sources-v1"
+
+
+def write_sources(scene_dir: str | os.PathLike, frames: dict[str, str], root: str | os.PathLike | None) -> None:
+    """``sources.json``: frame name -> the capture's file it came from, and the capture's folder."""
+    atomic.write_json(Path(scene_dir) / "sources.json", {"format": SOURCES_FORMAT, "root": None if root is None else
+                      str(Path(root).resolve()), "frames": frames}, indent=1)
+
+
+def read_sources(scene_dir: str | os.PathLike) -> dict[str, str]:
+    """``sources.json``'s frames (frame name -> source file), checked; {} where the scene has none."""
+    path = Path(scene_dir) / "sources.json"
+    if not path.is_file():
+        return {}
+    try:
+        d = json.loads(path.read_text())
+    except ValueError as e:
+        raise DatasetError(f"{path}: not JSON ({e})") from None
+    if not isinstance(d, dict) or d.get("format") != SOURCES_FORMAT or not isinstance(d.get("frames"), dict) or not all(
+            isinstance(k, str) and isinstance(v, str) for k, v in d["frames"].items()):
+        raise DatasetError(f"{path}: expected {{\"format\": \"{SOURCES_FORMAT}\", \"frames\": {{frame name: source file}}}}")
+    return d["frames"]
 
 
 def list_scenes(root: str | os.PathLike) -> list[str]:

@@ -4,6 +4,7 @@ TensorBoard events."""
 from __future__ import annotations
 
 import re
+import shutil
 from pathlib import Path
 
 import cv2
@@ -50,6 +51,15 @@ def write_tensorboard(rows: list[RowResult], tb_dir: str | Path, plot_dir: str |
             w.add_image(f"plots/{png.stem}", img[..., ::-1].copy(), step, dataformats="HWC")
 
 
+PLOT_FILES = re.compile(r"^(error_cdf|head_scatter|error_vs_rejection|trajectory_.+)\.png$")
+
+
+def check_plot_folder(plot_dir: str) -> Path:
+    """The plots' folder where a report may replace it (``atomic.check_output_folder``: a previous report's, or
+    a folder of only its PNGs), else one line naming it; the command checks it before evaluating."""
+    return atomic.check_output_folder(Path(plot_dir), "evaluate --plots", owned=lambda name: bool(PLOT_FILES.match(name)))
+
+
 def write_report(rows: list[RowResult], scenes: dict[str, Scene], root: str, json_path: str | None = None,
                  plot_dir: str | None = None, tb_dir: str | None = None, sources: dict | None = None) -> str:
     """The Markdown tables (returned; the paper's averages beside ours on 7-Scenes), and with the paths given,
@@ -60,19 +70,33 @@ def write_report(rows: list[RowResult], scenes: dict[str, Scene], root: str, jso
     if small:
         md += (f"\nThe confidence of {', '.join(small)} is calibrated on fewer than {MIN_CALIBRATION} database frames: "
                "its ranking still holds, its values say little.\n")
-    if json_path:
-        doc = {"dataset": str(root), "scenes": list(rows[0].scenes) if rows else [], "rows": [r.to_json() for r in rows]}
-        if sources is not None:
-            doc["sources"] = sources
-        atomic.write_json(json_path, doc, indent=1)
-    if plot_dir:
-        d = Path(plot_dir)
-        d.mkdir(parents=True, exist_ok=True)
-        plot_cdfs(rows, d / "error_cdf.png")
-        plot_head_scatter(rows, d / "head_scatter.png")
-        plot_rejection(rows, d / "error_vs_rejection.png")
-        learned = [r for r in rows if r.kind == "distilled"] or [r for r in rows if r.kind != "thumbnail"] or rows
-        plot_trajectories(learned[0], scenes, d)
+    # The JSON and the plots are one report, all or nothing: the plots are drawn in a folder beside --plots, and
+    # the JSON's commit and the folder's rename happen together with SIGINT and SIGTERM deferred.
+    plots = check_plot_folder(plot_dir) if plot_dir else None
+    partial = None
+    try:
+        if plots is not None:
+            atomic.restore_dir(plots)
+            partial = atomic.partial_dir(plots)
+            shutil.rmtree(partial, ignore_errors=True)
+            partial.mkdir(parents=True)
+            (partial / atomic.OUTPUT_MARK).write_text("evaluate --plots\n")
+            plot_cdfs(rows, partial / "error_cdf.png")
+            plot_head_scatter(rows, partial / "head_scatter.png")
+            plot_rejection(rows, partial / "error_vs_rejection.png")
+            learned = [r for r in rows if r.kind == "distilled"] or [r for r in rows if r.kind != "thumbnail"] or rows
+            plot_trajectories(learned[0], scenes, partial)
+        with atomic.signals_deferred():
+            if json_path:
+                doc = {"dataset": str(root), "scenes": list(rows[0].scenes) if rows else [], "rows": [r.to_json() for r in rows]}
+                if sources is not None:
+                    doc["sources"] = sources
+                atomic.write_json(json_path, doc, indent=1)
+            if partial is not None:
+                atomic.replace_dir(partial, plots)
+    finally:
+        if partial is not None:
+            shutil.rmtree(partial, ignore_errors=True)
     if tb_dir:
         write_tensorboard(rows, tb_dir, plot_dir)
     return md

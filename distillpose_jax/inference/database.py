@@ -16,12 +16,15 @@ from tqdm import tqdm
 from distillpose_jax import atomic, parallel
 from distillpose_jax import geometry
 from distillpose_jax.data.images import network_images, pad_rows
-from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Scene
+from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, SEVEN_SCENES_INTRINSICS, Frame, Scene, data_fingerprint
 from distillpose_jax.inference.confidence import DEFAULT_WINDOW, calibrated_entries, calibration_distances, sequence_groups
-from distillpose_jax.inference.geometry_index import GeometryIndex, build_geometry, file_arrays
+from distillpose_jax.inference.geometry_index import GeometryIndex, build_geometry, file_arrays, frames_fingerprint
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, encoder_for, preprocess
 
 DB_FORMAT = "distillpose-db-v1"
+# The model fingerprint of a database built without a model: no descriptors, only its geometry (a localizer from
+# a capture with no training: ``build_database(None, frames, geometry=scene)``, ``bin/build-db`` without --workdir).
+NO_MODEL = "none"
 # Range checks on load: a stage-1 descriptor is a mean of BatchNorm'd ReLU activations (units to hundreds), and a
 # scene spans metres; values far beyond overflow float32 in the head or the JSON (1e38, 1e300).
 MAX_DESCRIPTOR = 1e6
@@ -41,9 +44,14 @@ class Pose:
     # In [0, 1], higher is more trustworthy: the fraction of the database's own pseudo-query distances at or
     # above the neighbour's descriptor distance (``inference.confidence``); None where not computed.
     confidence: Any = None
-    # PnP inliers of the returned pose (``refine='pnp'``, ``inference.geometric``); 0 where the head's pose was kept;
-    # None where not refined.
+    # PnP inliers of the returned pose (``refine='pnp'``, ``inference.geometric``); 0 where the pose is not PnP's (the
+    # head's, or on a database without a model the retrieved frame's); None where not refined.
     inliers: Any = None
+    # Where the pose comes from: "pnp", "head" (the paper's head; ``refine='pnp'`` kept it) or "retrieved" (a
+    # database without a model: PnP found too few inliers, and the pose is the retrieved frame's: not localized);
+    # None where not refined. ``found``: the inliers of PnP's best pose, under the minimum where it was not kept.
+    source: Any = None
+    found: Any = None
 
     def matrix(self) -> np.ndarray:
         return np.asarray(geometry.tq_to_pose(self.t, self.q))
@@ -72,9 +80,22 @@ class Database:
     calibration_window: int = DEFAULT_WINDOW
     # ORB keypoints, their words and world points (``inference.geometric``) for ``refine='pnp'``; None = none.
     geometry: GeometryIndex | None = dataclasses.field(default=None, repr=False, compare=False)
+    # Per entry, the capture's file it was imported from (``Scene.sources``, as the user knows the photo); None.
+    sources: list[str] | None = None
+    # The data it was built from: ``data.sevenscenes.data_fingerprint`` of its frames ("" for image arrays).
+    data: str = ""
 
     def __len__(self) -> int:
         return len(self.names)
+
+    @property
+    def learned(self) -> bool:
+        """Whether it holds a model's descriptors (else it is geometric only, ``NO_MODEL``)."""
+        return self.fingerprint != NO_MODEL
+
+    def source_name(self, i: int) -> str:
+        """Entry i as the user knows it: its capture's file where the import recorded one, else its frame name."""
+        return self.sources[i] if self.sources and self.sources[i] else self.names[i]
 
     def confidence_calibration(self) -> np.ndarray:
         """The sorted calibration distances, computed once (``inference.confidence``)."""
@@ -86,13 +107,16 @@ class Database:
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         meta = {"format": DB_FORMAT, "scene": self.scene, "fingerprint": self.fingerprint, "layer": self.layer,
-                "names": list(self.names), "calibration_window": self.calibration_window}
+                "names": list(self.names), "calibration_window": self.calibration_window, "data": self.data}
+        if self.sources is not None:
+            meta["sources"] = list(self.sources)
         extra = {}
         if self.geometry is not None:
             meta["geometry"], extra = self.geometry.to_arrays()
+        if self.learned:  # a geometric database has no descriptors to calibrate a confidence on
+            extra["calibration"] = self.confidence_calibration().astype(np.float64)
         atomic.savez(path, descriptors=self.descriptors.astype(np.float32), t=self.t.astype(np.float64),
-                     q=self.q.astype(np.float64), calibration=self.confidence_calibration().astype(np.float64),
-                     meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **extra)
+                     q=self.q.astype(np.float64), meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **extra)
         return path
 
     @classmethod
@@ -157,14 +181,26 @@ class Database:
         geo_index = None
         if geo is not None or "geometry" in meta:
             geo_index = GeometryIndex.from_arrays(geo, meta.get("geometry"), n, str(path))
+        if meta["fingerprint"] == NO_MODEL and (geo_index is None or desc.shape[1] != 0):
+            raise LocalizeError(f"{path}: a database without a model holds geometry and no descriptors, this one has "
+                                f"{desc.shape[1]}-d descriptors{'' if geo_index is not None else ' and no geometry'}")
+        sources, data = meta.get("sources"), meta.get("data", "")
+        if sources is not None and (not isinstance(sources, list) or len(sources) != n
+                                    or not all(isinstance(x, str) for x in sources)):
+            raise LocalizeError(f"{path}: database meta 'sources' must be {n} strings (one source file a frame)")
+        if not isinstance(data, str):
+            raise LocalizeError(f"{path}: database meta 'data' must be a fingerprint string, got {data!r}")
         db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1), model,
-                 calibration=cal, calibration_window=window, geometry=geo_index)
+                 calibration=cal, calibration_window=window, geometry=geo_index, sources=sources, data=data)
         if model is not None:
             db.check_model(model, where=str(path))
         return db
 
     def check_model(self, model: LoadedModel, where: str = "database") -> None:
         """Refuse a model this database was not built by (descriptor size, then the weights' fingerprint)."""
+        if not self.learned:
+            raise LocalizeError(f"{where}: built without a model (geometry only): localize it without a model "
+                                "(bin/localize without --workdir), or build one with bin/build-db --workdir")
         if self.descriptors.shape[1] != model.descriptor_dim:
             raise LocalizeError(f"{where}: descriptors are {self.descriptors.shape[1]}-d, the model's layer "
                                 f"{model.layer} gives {model.descriptor_dim}-d")
@@ -173,9 +209,9 @@ class Database:
                                 f"{model.fingerprint} ({model.name}); rebuild it with bin/build-db")
 
 
-def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequence[str] | None = None,
+def build_database(model: LoadedModel | None, frames_or_images, poses=None, names: Sequence[str] | None = None,
                    scene: str = "", batch_size: int = 64, progress: bool = True, store=None,
-                   encoder: str = "jax", geometry: Scene | None = None) -> Database:
+                   encoder: str = "jax", geometry: Scene | None = None, reuse: "Database | None" = None) -> Database:
     """Encode reference frames (``Frame`` objects, or uint8 images with ``poses`` = (t, q)) in batches.
 
     Batches are sharded across all devices. ``store``: an ``ImageStore`` holding the frames at the model's
@@ -186,21 +222,62 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
     ``geometry``: the frames' ``Scene`` (its cameras, whether its depth is sparse); the database then also keeps every
     frame's ORB keypoints, their words and 3-D points, lifted with depth or triangulated where a frame has none
     (``inference.geometric.build_geometry``), for ``localize(..., refine='pnp')``. Frames only.
+    ``model`` None: a geometric database (no descriptors, ``NO_MODEL``): ``localize`` solves its queries by PnP
+    alone, no training needed; ``geometry`` is then required. ``reuse``: a database whose geometry block was built
+    from the same frames (``geometry_index.frames_fingerprint``) lends it instead of computing it again.
     """
     items = list(frames_or_images) if not isinstance(frames_or_images, np.ndarray) else frames_or_images
     if len(items) == 0:
         raise LocalizeError("cannot build a database from no frames")
     is_frames = isinstance(items[0], Frame)
+    sources, data = None, ""
     if is_frames:
         t = np.stack([f.t for f in items])
         q = np.stack([f.q for f in items])
         names = [f.name for f in items]
         scene = scene or items[0].scene
+        data = frames_data_fingerprint(items)
+        if geometry is not None and geometry.sources:
+            sources = [geometry.sources.get(n, "") for n in names]
     else:
         if poses is None:
             raise LocalizeError("images need poses=(t (N, 3), q (N, 4))")
         t, q = (np.asarray(a, np.float64) for a in poses)
         names = list(names) if names is not None else [str(i) for i in range(len(items))]
+    if geometry is not None and not is_frames:
+        raise LocalizeError("geometry needs frames (colour and depth files), not image arrays")
+    if model is None and geometry is None:
+        raise LocalizeError("a database without a model is geometric: give the frames' scene, geometry=scene")
+    desc = np.zeros((len(items), 0), np.float32) if model is None else encode_frames(model, items, is_frames, scene,
+                                                                                       batch_size, progress, store, encoder)
+    geo = None
+    if geometry is not None:
+        geo = reused_geometry(reuse, items, geometry) or build_geometry(
+            items, geometry.color_camera, geometry.intrinsics, use_depth=not geometry.sparse_depth, progress=progress,
+            capture=geometry.capture_camera)
+    return Database(desc, t, q, list(names), scene, NO_MODEL if model is None else model.fingerprint,
+                    1 if model is None else model.layer, model, geometry=geo, sources=sources, data=data)
+
+
+def frames_data_fingerprint(frames: Sequence[Frame]) -> str:
+    """``data_fingerprint`` of a database's frames (as one scene of them)."""
+    sc = Scene(frames[0].scene, "", SEVEN_SCENES_INTRINSICS, list(frames), [])
+    return data_fingerprint({sc.name: sc})
+
+
+def reused_geometry(reuse: "Database | None", frames: Sequence[Frame], scene: Scene) -> GeometryIndex | None:
+    """``reuse``'s geometry block where it was built from exactly these frames and cameras, else None."""
+    if reuse is None or reuse.geometry is None or not reuse.geometry.source:
+        return None
+    want = frames_fingerprint(frames, scene.color_camera, scene.intrinsics, not scene.sparse_depth)
+    if reuse.geometry.source != want or [f.name for f in frames] != list(reuse.names):
+        return None
+    return reuse.geometry
+
+
+def encode_frames(model: LoadedModel, items, is_frames: bool, scene: str, batch_size: int, progress: bool, store,
+                  encoder: str) -> np.ndarray:
+    """The model's descriptors (N, D) of the frames or images, in batches sharded across all devices."""
     mesh = parallel.make_mesh()
     n_dev = mesh.devices.size
     batch_size = max(n_dev, batch_size // n_dev * n_dev)
@@ -215,15 +292,7 @@ def build_database(model: LoadedModel, frames_or_images, poses=None, names: Sequ
         n = len(imgs)
         imgs = pad_rows(imgs, batch_size)
         out.append(np.asarray(embed(imgs))[:n])
-    geo = None
-    if geometry is not None:
-        if not is_frames:
-            raise LocalizeError("geometry needs frames (colour and depth files), not image arrays")
-        geo = build_geometry(items, geometry.color_camera, geometry.intrinsics, use_depth=not geometry.sparse_depth,
-                             progress=progress)
-    return Database(np.concatenate(out).astype(np.float32), t, q, list(names), scene, model.fingerprint, model.layer,
-                    model, geometry=geo)
-
+    return np.concatenate(out).astype(np.float32)
 
 
 class DeviceArrays(NamedTuple):

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from distillpose_jax import row_names
-from distillpose_jax.data.sevenscenes import Intrinsics
+from distillpose_jax.data.sevenscenes import CaptureCamera, Intrinsics
 from distillpose_jax.errors import LocalizeError
 from distillpose_jax.inference import features, triangulation
 from distillpose_jax.inference.features import keypoints, ratio_matches
@@ -61,6 +61,7 @@ ASPECT_TOLERANCE = 0.01  # a query's width / height against its camera's
 # fold a among three rounds and 1 / 2 / the solve's frames (docs/results.md, "Matches by projection").
 GUIDED_ROUNDS = ((10, 100), (3, 64))
 GUIDED_FRAMES = 2
+MAX_COUNT = 100_000  # any count setting (features, frames, inliers): beyond it OpenCV's C ints overflow
 
 
 def parse_guided_rounds(text: str) -> tuple:
@@ -139,8 +140,8 @@ class PnPSettings:
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0):
             raise LocalizeError(f"PnP ransac_seed must be None or an integer >= 0, got {v!r}")
         v = self.correction_frames
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-            raise LocalizeError(f"PnP correction_frames must be an integer >= 0, got {v!r}")
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= MAX_COUNT:
+            raise LocalizeError(f"PnP correction_frames must be an integer in [0, {MAX_COUNT}], got {v!r}")
         rounds = self.guided_rounds
         if not isinstance(rounds, (tuple, list)) or not all(
                 isinstance(r, (tuple, list)) and len(r) == 2 and all(isinstance(v, (int, float, np.integer)) and
@@ -153,6 +154,8 @@ class PnPSettings:
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise LocalizeError(f"PnP {name} must be an integer >= 1, got {v!r}")
+            if v > MAX_COUNT:
+                raise LocalizeError(f"PnP {name} must be at most {MAX_COUNT}, got {v!r}")
         v = self.min_angle_deg
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= SENSOR_ANGLE:
             raise LocalizeError(f"PnP min_angle_deg must be an integer in [0, {SENSOR_ANGLE}], got {v!r}")
@@ -345,14 +348,27 @@ def nearest_by_pose(t: np.ndarray, q: np.ndarray, db_t: np.ndarray, db_q: np.nda
     return np.argsort(score, kind="stable")[:k]
 
 
-def query_camera(image_shape, camera: Intrinsics, i: int) -> Intrinsics:
-    """``camera`` scaled to the query's size; a query whose aspect is not the camera's (a crop, a rotated photo)
-    is refused: scaling would solve it with a stretched camera."""
+def query_camera(image_shape, camera, where: str = ""):
+    """``camera`` (an ``Intrinsics``, or a distorted ``CaptureCamera``) scaled to the query's size; a query whose
+    aspect is not the camera's (a crop, a rotated photo) is refused: scaling would solve it with a stretched
+    camera. ``where``: what the error line names first (``query 3`` of a stack)."""
     h, w = image_shape[:2]
-    if abs((w / h) / (camera.width / camera.height) - 1.0) > ASPECT_TOLERANCE:
-        raise LocalizeError(f"query {i}: image {w}x{h} does not have its camera's aspect ({camera.width}x{camera.height}): "
-                            "give the query its own intrinsics (a crop or a rotated photo is another camera)")
+    size = camera.raw.image_size if isinstance(camera, CaptureCamera) else camera.image_size
+    if abs((w / h) / (size[0] / size[1]) - 1.0) > ASPECT_TOLERANCE:
+        raise LocalizeError(f"{where + ': ' if where else ''}image {w}x{h} does not have its camera's aspect "
+                            f"({size[0]}x{size[1]}): give the query its own intrinsics (a crop or a rotated photo is "
+                            "another camera)")
     return camera.scaled(w, h)
+
+
+def query_view(img: np.ndarray, camera, where: str = "") -> tuple[np.ndarray, Intrinsics]:
+    """(image, pinhole camera) PnP solves: ``camera`` at the image's size (``query_camera``); a ``CaptureCamera``
+    (a photo as the capture's camera took it, distorted) is undistorted first, as the import undistorted the
+    database's frames."""
+    cam = query_camera(np.shape(img), camera, where)
+    if isinstance(cam, CaptureCamera):
+        return cam(np.asarray(img)), cam.pinhole
+    return img, cam
 
 
 def query_keypoints(images, settings: PnPSettings = PnPSettings()) -> list:
@@ -366,59 +382,102 @@ def refine(images, t: np.ndarray, q: np.ndarray, index: GeometryIndex, db_t: np.
            query_features: list | None = None):
     """For each query image (a stack (B, H, W, 3) or a list of B images of any size; None: a row not to refine,
     e.g. a batch's padding): PnP against its retrieved frames (the bag of words', or ``candidates`` (B, k) where
-    ``settings.retrieval`` is 'descriptor'), then against the frames nearest that pose; where the pose has at
-    least ``settings.min_inliers`` inliers, (t, q) is replaced (settings left None follow the database's points,
-    ``PnPSettings.for_points``). ``intrinsics``: the queries' camera (one
-    ``Intrinsics``, or one per query; None = the database's), scaled to each image's size. ``db_t``, ``db_q``:
-    the database frames' poses. ``query_features``: ``query_keypoints(images, settings)`` where the caller has them
-    already. Returns (t, q, inliers (B,))."""
+    ``settings.retrieval`` is 'descriptor'), then against the frames nearest that pose (``solve_query``); where
+    the pose has at least ``settings.min_inliers`` inliers, (t, q) is replaced (settings left None follow the
+    database's points, ``PnPSettings.for_points``). ``intrinsics``: the queries' camera (one ``Intrinsics``, or one
+    per query; None = the database's), scaled to each image's size. ``db_t``, ``db_q``: the database frames'
+    poses. ``query_features``: ``query_keypoints(images, settings)`` where the caller has them already. Returns
+    (t, q, inliers (B,)): ``inliers`` 0 where (t, q) were kept, so that a count is only ever the returned pose's."""
+    t, q = np.array(t, np.float64), np.array(q, np.float64)
+    inliers = np.zeros(len(t), np.int64)
+    for i, solved in enumerate(solve_queries(images, len(t), index, db_t, db_q, candidates, intrinsics, settings,
+                                             query_features)):
+        if solved is not None and solved.localized:
+            t[i], q[i], inliers[i] = solved.t, solved.q, solved.inliers
+    return t.astype(np.float32), q.astype(np.float32), inliers
+
+
+@dataclasses.dataclass(frozen=True)
+class Solved:
+    """One query's answer from the geometric path: ``found`` the inliers of the best pose PnP found (0: none),
+    ``localized`` whether that reaches the minimum (then (t, q) is that pose, ``inliers`` its count), else (t, q)
+    is the first retrieved frame's pose and ``inliers`` 0; ``retrieved`` the database frame the retrieval ranked
+    first; ``minimum`` the inliers the settings asked for."""
+
+    t: np.ndarray
+    q: np.ndarray
+    inliers: int
+    found: int
+    localized: bool
+    retrieved: int
+    minimum: int
+
+
+def solve_queries(images, n: int, index: GeometryIndex, db_t: np.ndarray, db_q: np.ndarray,
+                  candidates: np.ndarray | None = None, intrinsics=None, settings: PnPSettings = PnPSettings(),
+                  query_features: list | None = None) -> list:
+    """``solve_query`` of each of the ``n`` query images (``refine``'s arguments); None for a None image."""
     settings = settings.check().for_points(index.point_kind)
     if index.point_kind == "none":
         raise LocalizeError("the database's geometry has no 3-D points (no depth, and too few frames seeing the same "
                             "surfaces to triangulate): PnP cannot localize against it")
-    t, q = np.array(t, np.float64), np.array(q, np.float64)
-    inliers = np.zeros(len(t), np.int64)
-    per_query = intrinsics if isinstance(intrinsics, (list, tuple)) else [intrinsics] * len(t)
-    if len(per_query) != len(t):
-        raise LocalizeError(f"{len(per_query)} query intrinsics for {len(t)} queries")
-    if query_features is not None and len(query_features) != len(t):
-        raise LocalizeError(f"{len(query_features)} query keypoint sets for {len(t)} queries")
-    k = min(settings.candidates, len(index))
-    moved = settings.correction_frames > 0 and not np.allclose(index.corrections, np.eye(4))
+    per_query = intrinsics if isinstance(intrinsics, (list, tuple)) else [intrinsics] * n
+    if len(per_query) != n:
+        raise LocalizeError(f"{len(per_query)} query intrinsics for {n} queries")
+    if query_features is not None and len(query_features) != n:
+        raise LocalizeError(f"{len(query_features)} query keypoint sets for {n} queries")
+    if settings.retrieval == "descriptor" and candidates is None:
+        raise LocalizeError("PnP retrieval 'descriptor' needs the model's candidates")
+    out = []
     for i, img in enumerate(images):
         if img is None:
+            out.append(None)
             continue
-        cam = query_camera(np.shape(img), per_query[i] or index.intrinsics, i)
-        px = REPROJECTION_PX * cam.width / 640.0
+        camera = per_query[i] or index.intrinsics
+        img, cam = query_view(img, camera, f"query {i}" if n > 1 else "")
         given = None if query_features is None else query_features[i]
-        uv, desc = keypoints(img, settings.query_features) if given is None else given
-        if desc is None or len(uv) < 6:
-            continue
-        words = index.vocabulary.words(desc)
-        if settings.retrieval == "bow":
-            first = np.argsort(-index.bow.scores(words), kind="stable")[:k]
-        else:
-            if candidates is None:
-                raise LocalizeError("PnP retrieval 'descriptor' needs the model's candidates")
-            first = np.asarray(candidates[i]).reshape(-1)[:k]
-        cache = {}
-        solve = lambda frames: solve_pnp(uv, desc, index, frames, cam.K, px, words, cache,  # noqa: E731
-                                         settings.min_angle_deg, settings.min_inliers, settings.ransac_seed,
-                                         settings.ransac)
-        best = solve(first)
-        if settings.second_pass and best[0] >= settings.min_inliers:
-            near = nearest_by_pose(best[1], best[2], db_t, db_q, min(settings.second_candidates, len(index)))
-            if set(near.tolist()) != set(first.tolist()):
-                again = solve(near)
-                if again[0] >= settings.min_inliers:
-                    best = again
-        if best[0] >= settings.min_inliers and settings.guided_rounds:
-            near = nearest_by_pose(best[1], best[2], db_t, db_q, min(settings.guided_frames, len(index)))
-            best = guided_pose(uv, desc, index, near, cam, best, px, settings.guided_rounds, settings.min_inliers)
-        inliers[i] = best[0]
-        if best[0] >= settings.min_inliers:
-            t[i], q[i] = best[1], best[2]
-            if moved:
-                near = nearest_by_pose(best[1], best[2], db_t, db_q, min(settings.correction_frames, len(index)))
-                t[i], q[i] = to_given_frame(best[1], best[2], index.corrections, near)
-    return t.astype(np.float32), q.astype(np.float32), inliers
+        if given is not None and isinstance(camera, CaptureCamera):
+            given = None  # computed on the image as taken: the undistorted one's are another set
+        out.append(solve_query(img, index, db_t, db_q, cam, settings, given,
+                               None if candidates is None else np.asarray(candidates[i]).reshape(-1)))
+    return out
+
+
+def solve_query(img, index: GeometryIndex, db_t: np.ndarray, db_q: np.ndarray, cam: Intrinsics,
+                settings: PnPSettings, features_q=None, candidates: np.ndarray | None = None) -> Solved:
+    """One query image's pose by the geometric path (steps 2-5 of the module's docstring) with its camera ``cam``
+    (at the image's size) and ``settings`` already set for the database's points (``PnPSettings.for_points``)."""
+    k = min(settings.candidates, len(index))
+    px = REPROJECTION_PX * cam.width / 640.0
+    uv, desc = keypoints(img, settings.query_features) if features_q is None else features_q
+    if desc is None or len(uv) < 6:
+        desc = np.zeros((0, 32), np.uint8) if desc is None else desc
+    words = index.vocabulary.words(desc)
+    if settings.retrieval == "bow":
+        first = np.argsort(-index.bow.scores(words), kind="stable")[:k]
+    else:
+        first = np.asarray(candidates).reshape(-1)[:k]
+    retrieved = int(first[0])
+    if len(uv) < 6:
+        return Solved(db_t[retrieved], db_q[retrieved], 0, 0, False, retrieved, settings.min_inliers)
+    cache = {}
+    solve = lambda frames: solve_pnp(uv, desc, index, frames, cam.K, px, words, cache,  # noqa: E731
+                                     settings.min_angle_deg, settings.min_inliers, settings.ransac_seed, settings.ransac)
+    best = solve(first)
+    if settings.second_pass and best[0] >= settings.min_inliers:
+        near = nearest_by_pose(best[1], best[2], db_t, db_q, min(settings.second_candidates, len(index)))
+        if set(near.tolist()) != set(first.tolist()):
+            again = solve(near)
+            if again[0] >= settings.min_inliers:
+                best = again
+    if best[0] >= settings.min_inliers and settings.guided_rounds:
+        near = nearest_by_pose(best[1], best[2], db_t, db_q, min(settings.guided_frames, len(index)))
+        best = guided_pose(uv, desc, index, near, cam, best, px, settings.guided_rounds, settings.min_inliers)
+    if best[0] < settings.min_inliers:
+        return Solved(db_t[retrieved], db_q[retrieved], 0, int(best[0]), False, retrieved, settings.min_inliers)
+    t, q = best[1], best[2]
+    if settings.correction_frames > 0 and not np.allclose(index.corrections, np.eye(4)):
+        near = nearest_by_pose(t, q, db_t, db_q, min(settings.correction_frames, len(index)))
+        t, q = to_given_frame(t, q, index.corrections, near)
+    return Solved(np.asarray(t, np.float64), np.asarray(q, np.float64), int(best[0]), int(best[0]), True, retrieved,
+                  settings.min_inliers)

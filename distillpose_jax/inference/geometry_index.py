@@ -12,14 +12,26 @@ depth cameras differ, ``Scene.color_camera``), or triangulated from the frames' 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import os
 import sys
 from typing import Sequence
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
 from distillpose_jax import row_names
-from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Intrinsics, checked_color, load_depth
+from distillpose_jax.data.sevenscenes import (
+    MAX_TRANSLATION_M,
+    CaptureCamera,
+    DatasetError,
+    Frame,
+    Intrinsics,
+    checked_color,
+    intrinsics_from_dict,
+    load_depth,
+)
 from distillpose_jax.data.viewing import subject_distance
 from distillpose_jax.errors import LocalizeError
 from distillpose_jax.inference import features, triangulation
@@ -58,6 +70,11 @@ class GeometryIndex:
     angles: np.ndarray
     corrections: np.ndarray | None = None
     format: str = FORMAT
+    # The camera the capture's photos were taken with before the import undistorted them (``Scene.capture_camera``):
+    # a query photo of that camera, as taken, is undistorted alike (``geometric.query_view``); None: pinhole frames.
+    capture: CaptureCamera | None = None
+    # What the block was built from (``frames_fingerprint``): a build of the same frames reuses it.
+    source: str = ""
     # built on first use (init=False: ``dataclasses.replace`` with other arrays builds them again, never copies them)
     _bow: BowIndex | None = dataclasses.field(default=None, init=False, repr=False, compare=False)
     _nodes: features.NodeTable | None = dataclasses.field(default=None, init=False, repr=False, compare=False)
@@ -124,7 +141,8 @@ class GeometryIndex:
         """(meta, arrays) as a database file stores them: the arrays by their names in the file (``FILE_PREFIX``);
         ``from_arrays`` reads them back."""
         meta = {"format": self.format, "intrinsics": list(dataclasses.astuple(self.intrinsics)),
-                "branching": self.vocabulary.branching, "levels": len(self.vocabulary.centers)}
+                "branching": self.vocabulary.branching, "levels": len(self.vocabulary.centers), "frames": self.source,
+                "capture": None if self.capture is None else self.capture.to_dict()}
         arrays = {"offsets": self.offsets.astype(np.int64), "descriptors": self.descriptors,
                   "points": self.points.astype(np.float32), "valid": self.valid, "words": self.words.astype(np.int32),
                   "sources": self.sources.astype(np.uint8), "angles": self.angles.astype(np.uint8),
@@ -143,8 +161,10 @@ class GeometryIndex:
             raise LocalizeError(f"{where}: geometry format {meta.get('format', meta.get('features'))!r}, this version reads "
                                 f"{FORMAT!r} (rebuild it with bin/build-db --geometry)")
         fx, fy, cx, cy, w, h = meta["intrinsics"]
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0 for v in (fx, fy, cx, cy, w, h)):
-            raise LocalizeError(f"{where}: geometry intrinsics must be 6 positive numbers, got {meta['intrinsics']!r}")
+        try:
+            intrinsics_from_dict(dict(zip(("fx", "fy", "cx", "cy", "width", "height"), meta["intrinsics"])), "")
+        except DatasetError as e:
+            raise LocalizeError(f"{where}: geometry intrinsics{str(e)}") from None
         k, levels = meta.get("branching"), meta.get("levels")
         if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in (k, levels)):
             raise LocalizeError(f"{where}: geometry branching and levels must be positive integers, got {k!r}, {levels!r}")
@@ -154,10 +174,18 @@ class GeometryIndex:
         if missing:
             raise LocalizeError(f"{where}: geometry lacks {', '.join(missing)}")
         a = {m: arrays[FILE_PREFIX + m] for m in needed}
+        source, capture = meta.get("frames", ""), meta.get("capture")
+        if not isinstance(source, str):
+            raise LocalizeError(f"{where}: geometry 'frames' must be a fingerprint string, got {source!r}")
+        if capture is not None:
+            try:
+                capture = CaptureCamera.from_dict(capture, "geometry 'capture'")
+            except DatasetError as e:
+                raise LocalizeError(f"{where}: {e}") from None
         index = cls(a["offsets"], a["descriptors"], a["points"], a["valid"],
                     Intrinsics(float(fx), float(fy), float(cx), float(cy), int(w), int(h)), a["words"],
                     Vocabulary([a[f"vocabulary_{i}"] for i in range(levels)], k), a["sources"], a["angles"],
-                    a["corrections"])
+                    a["corrections"], capture=capture, source=source)
         index.check(n, where)
         return index
 
@@ -226,13 +254,27 @@ def lift(uv: np.ndarray, depth: np.ndarray, color: Intrinsics, depth_camera: Int
     return ok, (x_cam @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
 
 
+def frames_fingerprint(frames: Sequence[Frame], color_camera: Intrinsics, depth_camera: Intrinsics | None,
+                       use_depth: bool) -> str:
+    """What a geometry block is built from: the format, the frames' names, poses, own cameras, the sizes of their
+    colour and depth files, the scene's cameras and whether depth is used. Equal fingerprints, equal blocks: a
+    build reuses the block of an existing database (``bin/build-db``) rather than computing it again."""
+    h = hashlib.sha1(f"{FORMAT}|{color_camera}|{depth_camera}|{use_depth}|{len(frames)}".encode())
+    for f in frames:
+        sizes = [os.path.getsize(p) if p and os.path.isfile(p) else -1 for p in (f.color_path, f.depth_path)]
+        h.update(f"{f.scene}{f.name}|{f.intrinsics}|{sizes}".encode())
+        h.update(np.ascontiguousarray(np.round(np.asarray(f.pose, np.float64), 9)).tobytes())
+    return h.hexdigest()[:16]
+
+
 def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_camera: Intrinsics | None = None,
-                   use_depth: bool = True, progress: bool = True) -> GeometryIndex:
+                   use_depth: bool = True, progress: bool = True, capture: CaptureCamera | None = None) -> GeometryIndex:
     """The database side: ORB keypoints of every frame's colour image at full resolution; points lifted with its
     depth where it has depth (and ``use_depth``: a sparse model's depth is too sparse for keypoints to land on),
     triangulated from the poses of all frames for those without; a vocabulary of the database's descriptors.
     ``color_camera``: the scene's colour camera (a frame's own camera overrides it, as colour and depth camera);
     ``depth_camera``: the scene's depth camera (default the colour camera: registered depth)."""
+    source = frames_fingerprint(frames, color_camera, depth_camera, use_depth)
     depth_camera = depth_camera or color_camera
     uvs, descs, cams, pts, valid, sources, angles = [], [], [], [], [], [], []
     sizes = {f.scene: (color_camera.height, color_camera.width) for f in frames}
@@ -257,8 +299,8 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
     corrections = np.tile(np.eye(4), (len(frames), 1, 1))
     if missing and len(frames) >= 2:
         poses = np.stack([f.pose for f in frames]).astype(np.float64)
-        triangulated, map_poses = triangulation.triangulate(uvs, descs, poses, cams, _scene_scale(poses, pts, valid),
-                                                            progress)
+        scale = _scene_scale(poses, pts, valid, [frames[i] for i in missing] if not use_depth else (), uvs, descs, cams)
+        triangulated, map_poses = triangulation.triangulate(uvs, descs, poses, cams, scale, progress)
         for i in missing:
             valid[i], pts[i], angles[i] = triangulated[i]
             sources[i] = TRIANGULATED if valid[i].any() else NONE
@@ -269,16 +311,71 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
     all_desc = np.concatenate(descs)
     vocab = Vocabulary.train(all_desc) if len(all_desc) else Vocabulary.empty()  # no keypoints: an index of nothing
     return GeometryIndex(offsets, all_desc, np.concatenate(pts), np.concatenate(valid), color_camera,
-                         vocab.words(all_desc), vocab, np.asarray(sources, np.uint8), np.concatenate(angles), corrections)
+                         vocab.words(all_desc), vocab, np.asarray(sources, np.uint8), np.concatenate(angles), corrections,
+                         capture=capture, source=source)
 
 
-def _scene_scale(poses: np.ndarray, pts: list[np.ndarray], valid: list[np.ndarray]) -> float:
-    """The camera-to-subject distance: the median depth of the points lifted so far, else where the optical
-    axes meet (``data.viewing``), else the cameras' spread (every camera looks the same way)."""
+def _scene_scale(poses: np.ndarray, pts: list[np.ndarray], valid: list[np.ndarray], frames: Sequence[Frame] = (),
+                 uvs: Sequence[np.ndarray] = (), descs: Sequence[np.ndarray] = (), cams: Sequence[Intrinsics] = ()) -> float:
+    """The camera-to-subject distance: the median depth of the points lifted so far, else of the frames' sparse
+    depth maps (a COLMAP model's observed points), else where the optical axes meet (``data.viewing``) unless the
+    frames' own two-view triangulation (``two_view_depth``) says otherwise by more than 2x (cameras that walk
+    forward, or look the same way: their axes meet far from what they see), else the cameras' spread."""
     depths = [np.linalg.norm(p[v] - pose[:3, 3], axis=1) for p, v, pose in zip(pts, valid, poses) if v.any()]
     if depths:
         return float(np.median(np.concatenate(depths)))
+    with_depth = [f for f in frames if f.depth_path is not None]
+    if with_depth:
+        values = [d[d > 0] for d in (load_depth(f.depth_path) for f in with_depth[:: max(1, len(with_depth) // 30)])]
+        values = np.concatenate(values) if values else np.zeros(0)
+        if len(values):
+            return float(np.median(values))
     scale = subject_distance(poses)
+    seen = two_view_depth(uvs, descs, poses, cams) if len(uvs) == len(poses) >= 2 else None
+    if seen is not None and (scale is None or not 0.5 <= scale / seen <= 2.0):
+        scale = seen
     if scale is None:
         scale = float(np.median(np.linalg.norm(poses[:, :3, 3] - np.median(poses[:, :3, 3], 0), axis=1)))
     return scale if np.isfinite(scale) and scale > 0 else 1.0
+
+
+TWO_VIEW_FRAMES = 20  # frames two_view_depth samples
+
+
+def two_view_depth(uvs: Sequence[np.ndarray], descs: Sequence[np.ndarray], poses: np.ndarray,
+                   cams: Sequence[Intrinsics], max_px: float = 4.0) -> float | None:
+    """The median depth of the ORB matches of up to ``TWO_VIEW_FRAMES`` frames with their next frame in capture
+    order that is at least 2 deg or 1 % of the walk away, triangulated with the given poses (``cv2.triangulatePoints``),
+    kept where in front of both cameras and within ``max_px`` (at 640 px wide) of both keypoints; None where no pair
+    gives 20 such points."""
+    n = len(poses)
+    c = poses[:, :3, 3]
+    walk = float(np.sum(np.linalg.norm(np.diff(c, axis=0), axis=1))) or 1.0
+    depths = []
+    for a in np.unique(np.linspace(0, n - 2, min(TWO_VIEW_FRAMES, n - 1)).round().astype(int)):
+        rel_angle = np.degrees(np.arccos(np.clip(np.einsum("ij,nij->n", poses[a, :3, :3], poses[a + 1:, :3, :3]) / 2 - 0.5, -1, 1)))
+        far = np.flatnonzero((np.linalg.norm(c[a + 1:] - c[a], axis=1) > 0.01 * walk) | (rel_angle > 2.0))
+        if not len(far) or descs[a] is None or not len(descs[a]):
+            continue
+        b = a + 1 + int(far[0])
+        if descs[b] is None or not len(descs[b]):
+            continue
+        m = features.ratio_matches(descs[a], descs[b])
+        if len(m) < 20:
+            continue
+        proj = [cams[i].K @ np.linalg.inv(poses[i])[:3] for i in (a, b)]
+        xa, xb = uvs[a][m[:, 0]].astype(np.float64), uvs[b][m[:, 1]].astype(np.float64)
+        hom = cv2.triangulatePoints(proj[0], proj[1], xa.T, xb.T)
+        world = (hom[:3] / np.where(np.abs(hom[3]) > 1e-12, hom[3], np.nan)).T
+        ok = np.all(np.isfinite(world), axis=1)
+        for i, x in ((a, xa), (b, xb)):
+            cam_pts = (np.linalg.inv(poses[i]) @ np.c_[np.nan_to_num(world), np.ones(len(world))].T)[:3].T
+            pix = cam_pts @ cams[i].K.T
+            with np.errstate(divide="ignore", invalid="ignore"):
+                err = np.linalg.norm(pix[:, :2] / pix[:, 2:3] - x, axis=1)
+            ok &= (cam_pts[:, 2] > 0) & (err < max_px * cams[i].width / 640.0)
+            if i == a:
+                depth = cam_pts[:, 2]
+        if ok.sum() >= 20:
+            depths.append(float(np.median(depth[ok])))
+    return float(np.median(depths)) if depths else None

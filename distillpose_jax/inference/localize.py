@@ -67,13 +67,19 @@ class Localizer:
     scene camera).
     """
 
-    def __init__(self, model: LoadedModel, db: Database):
+    def __init__(self, model: LoadedModel | None, db: Database):
         if len(db) == 0:
             raise LocalizeError("the database is empty")
-        db.check_model(model)
         self.model, self.db = model, db
-        self.arrays = device_arrays(db)
         self._file_encoders: dict[str, object] = {}
+        if model is None:  # the geometric path alone: PnP on the database's points, no descriptors
+            if db.geometry is None:
+                raise LocalizeError("a database without geometry needs its model (bin/build-db --geometry builds one "
+                                    "that localizes without a model)")
+            self.arrays = None
+            return
+        db.check_model(model)
+        self.arrays = device_arrays(db)
 
     def encoder(self, backend: str):
         """images -> query descriptors for ``backend`` (``model.encoder_for``; None for 'jax': the jitted
@@ -88,6 +94,8 @@ class Localizer:
                  refine_intrinsics=None) -> Pose:
         model, db = self.model, self.db
         opts = options.check()
+        if model is None:
+            return self.by_points(query, opts, refine_intrinsics)
         method, head_step, gate, top_k, refine = opts.method, opts.head_step, opts.gate, opts.top_k, opts.refine
         if refine and db.geometry is None:
             raise LocalizeError("refine='pnp' needs a database with geometry (bin/build-db --geometry, or "
@@ -112,17 +120,56 @@ class Localizer:
                     raise LocalizeError(f"refine_images has {len(full)} images for {len(imgs)} queries")
                 kps = geometric.query_keypoints(full, pnp)
             t, q, idx, dist, conf, cand = (np.asarray(a) for a in outs)
+            source = found = None
             if refine:
-                t, q, inliers = geometric.refine(full, t, q, db.geometry, db.t, db.q, cand, refine_intrinsics, pnp, kps)
-            out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx], conf, inliers)
-        bad = ~(np.all(np.isfinite(out.t), -1) & np.all(np.isfinite(out.q), -1))
-        if np.any(bad):
-            raise LocalizeError(f"{int(np.sum(bad))} of {len(out.t)} poses are not finite (query {int(np.argmax(bad))}): "
-                                "the model or the database is damaged")
-        if single:
-            out = Pose(out.t[0], out.q[0], out.index[0], out.name[0], out.distance[0], out.neighbour_t[0],
-                       out.neighbour_q[0], out.confidence[0], None if out.inliers is None else out.inliers[0])
-        return out
+                solved = geometric.solve_queries(full, len(t), db.geometry, db.t, db.q, cand, refine_intrinsics, pnp, kps)
+                t, q = np.array(t, np.float32), np.array(q, np.float32)
+                inliers, found = np.zeros(len(t), np.int64), np.zeros(len(t), np.int64)
+                source = np.array(["head"] * len(t), object)
+                for i, s in enumerate(solved):
+                    if s is not None:
+                        found[i] = s.found
+                        if s.localized:
+                            t[i], q[i], inliers[i], source[i] = s.t, s.q, s.inliers, "pnp"
+            out = Pose(t, q, idx, [db.names[i] for i in idx], dist, db.t[idx], db.q[idx], conf, inliers, source, found)
+        return _checked(out, single)
+
+    def by_points(self, query, opts: LocalizeOptions, intrinsics=None) -> Pose:
+        """The geometric path alone (no model): PnP on the database's points (``geometric.solve_query``); where it
+        finds under the minimum inliers the pose is the retrieved frame's, ``source`` 'retrieved' and ``inliers`` 0
+        (not localized). ``distance`` and ``confidence`` are None: the inliers are the trust signal."""
+        if opts.method != "distillpose" or opts.variants() not in ([], ["refine"]):
+            raise LocalizeError(f"a database without a model localizes by PnP alone; {', '.join(opts.variants()) or opts.method} "
+                                "need the paper's model (build the database with one)")
+        db = self.db
+        single = np.asarray(query).ndim == 3 if not isinstance(query, (list, tuple)) else False
+        images = [query] if single else list(query)
+        for i, img in enumerate(images):
+            img = np.asarray(img)
+            if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
+                where = "" if single else f"query {i}: "
+                raise LocalizeError(f"{where}a query is a uint8 (H, W, 3) RGB image, got {img.dtype} {img.shape}")
+        solved = geometric.solve_queries(images, len(images), db.geometry, db.t, db.q, None, intrinsics,
+                                         opts.pnp or geometric.PnPSettings())
+        idx = np.array([s.retrieved for s in solved])
+        out = Pose(np.stack([s.t for s in solved]).astype(np.float32), np.stack([s.q for s in solved]).astype(np.float32),
+                   idx, [db.names[i] for i in idx], None, db.t[idx], db.q[idx], None,
+                   np.array([s.inliers for s in solved]), np.array(["pnp" if s.localized else "retrieved" for s in solved],
+                                                                   object), np.array([s.found for s in solved]))
+        return _checked(out, single)
+
+
+def _checked(out: Pose, single: bool) -> Pose:
+    """``out`` refused where a pose is not finite; one query's row where ``single``."""
+    bad = ~(np.all(np.isfinite(out.t), -1) & np.all(np.isfinite(out.q), -1))
+    if np.any(bad):
+        raise LocalizeError(f"{int(np.sum(bad))} of {len(out.t)} poses are not finite (query {int(np.argmax(bad))}): "
+                            "the model or the database is damaged")
+    if single:
+        row = lambda a: None if a is None else a[0]  # noqa: E731
+        out = Pose(out.t[0], out.q[0], out.index[0], out.name[0], row(out.distance), out.neighbour_t[0],
+                   out.neighbour_q[0], row(out.confidence), row(out.inliers), row(out.source), row(out.found))
+    return out
 
 
 _last: list[Localizer] = []  # the last (model, database) pair's Localizer: a loop of localize calls sets up once
@@ -147,6 +194,9 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
     ``top_k`` > 1 applies the head to each of the query's k nearest database entries and returns the mean of
     the k composed poses (``geometry.mean_pose``; NN-Net also fuses several neighbours). ``index``, ``name``,
     ``distance``, the neighbour's pose and the confidence stay those of the nearest entry.
+    A database without a model (``build_database(None, frames, geometry=scene)``, ``bin/build-db`` without
+    --workdir) is localized by PnP alone (``Localizer.by_points``): no training needed; where PnP finds too few
+    inliers the pose is the retrieved frame's, ``Pose.source`` 'retrieved' and ``Pose.inliers`` 0.
     ``refine='pnp'`` (a change of method, needs a database with geometry): ORB matches of the full-resolution
     query against the database frames its bag of words retrieves, then RANSAC PnP on their 3-D points, again
     against the frames nearest that pose (``inference.geometric``); where it finds at least the minimum inliers
@@ -157,7 +207,7 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
     database's scene colour camera), scaled to the image's size; an image of another aspect is refused.
     """
     model = model or db.model
-    if model is None:
+    if model is None and db.learned:
         raise LocalizeError("the database has no model: Database.load(path, model), build_database(model, ...) or "
                             "localize(..., model=model)")
     if not (_last and _last[0].model is model and _last[0].db is db):

@@ -45,12 +45,19 @@ class OnnxLocalizer:
         import onnxruntime as ort
 
         d = Path(export_dir)
+        for name in ("model.json", encoder, "head.onnx"):
+            if not (d / name).is_file():
+                hint = " (bin/export --int8 writes it)" if name.endswith(".int8.onnx") else " (bin/export writes it)"
+                raise ValueError(f"{d / name}: not found{hint}")
         self.meta = json.loads((d / "model.json").read_text())
         self.enc = ort.InferenceSession(str(d / encoder), providers=["CPUExecutionProvider"])
         self.head = ort.InferenceSession(str(d / "head.onnx"), providers=["CPUExecutionProvider"])
         with np.load(db_path) as z:
             db_meta = json.loads(z["meta"].tobytes().decode())
             self.desc, self.t, self.q = z["descriptors"], z["t"], z["q"]
+        if db_meta["fingerprint"] == "none":
+            raise ValueError(f"{db_path} was built without a model (geometry only): localize it with bin/localize --db, "
+                             "or build one with bin/build-db --workdir for this export")
         if db_meta["fingerprint"] != self.meta["fingerprint"]:
             raise ValueError(f"{db_path} was built by model {db_meta['fingerprint']}, the export is {self.meta['fingerprint']}")
         for name, sess in ((encoder, self.enc), ("head.onnx", self.head)):  # each file records its model (bin/export)

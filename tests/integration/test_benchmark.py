@@ -33,8 +33,14 @@ def test_gpu_section_skips_on_cpu_and_runs_small_when_forced():
         assert res[f"pretrain_pairs_per_s (batch 4, 32x32, {precision})"] > 0
         assert res[f"finetune_quadruplets_per_s (batch 2, 32x32, {precision})"] > 0
         assert f"peak_memory_gb after {precision} training" in res
-    with pytest.raises(SystemExit, match="unknown section"):
+    from distillpose_jax.config import ConfigError
+    from tools.benchmark import cli
+
+    with pytest.raises(ConfigError, match="unknown section"):
         main(["--section", "nope"])
+    with pytest.raises(SystemExit) as e:  # a user error exits 2, as every command's
+        cli(["--section", "nope"])
+    assert e.value.code == 2
 
 
 def test_gemm_peak_is_the_best_of_the_float32_backends():

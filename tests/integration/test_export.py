@@ -175,7 +175,7 @@ def test_bin_export_is_all_or_nothing(finetuned, tmp_path, monkeypatch):
     out = tmp_path / "onnx"
     export_cli.main(["--workdir", str(finetuned), "--out", str(out)])
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    assert set(before) == {"encoder.onnx", "head.onnx", "model.json"}
+    assert set(before) == {"encoder.onnx", "head.onnx", "model.json", ".distillpose-output"}
     real_export = export_cli.export
 
     def dies_after_the_encoder(model, folder, check_images=None):
@@ -189,6 +189,20 @@ def test_bin_export_is_all_or_nothing(finetuned, tmp_path, monkeypatch):
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert [p.name for p in tmp_path.iterdir()] == ["onnx"]
     # the head given where an encoder is wanted: one line, not an ONNX Runtime traceback
+    # never over the workdir, inside it, or over a folder of the user's: refused before any work, nothing touched
+    from distillpose_jax.config import ConfigError
+
+    workdir_files = sorted(p.name for p in Path(finetuned).iterdir())
+    for bad, message in ((finetuned, "the output folder would be the input"),
+                         (Path(finetuned) / "onnx", "the output folder would lie inside the input")):
+        with pytest.raises(ConfigError, match=message):
+            export_cli.main(["--workdir", str(finetuned), "--out", str(bad)])
+    assert sorted(p.name for p in Path(finetuned).iterdir()) == workdir_files
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "thesis.tex").write_text("x")
+    with pytest.raises(ConfigError, match=r"mine: exists and holds files bin/export did not write"):
+        export_cli.main(["--workdir", str(finetuned), "--out", str(tmp_path / "mine")])
+    assert (tmp_path / "mine" / "thesis.tex").read_text() == "x"
     from distillpose_jax.inference.onnx import onnx_file_encoder
 
     with pytest.raises(LocalizeError, match=r"head.onnx: not an encoder \(one image input \(B, S, S, 3\)\); its inputs are f_db"):

@@ -327,7 +327,8 @@ def test_make_synthetic_under_a_file_size_limit_keeps_the_previous_scenes(tmp_pa
                         *args], capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
     errors = [line for line in r.stderr.splitlines() if line.startswith("error: ")]
-    assert len(errors) == 1 and re.fullmatch(r"error: synth\.partial-[^/]+/synth0\d/seq-0\d/frame-\d{6}\.(color|depth)"
-                                             r"\.png: OpenCV could not write the image", errors[0]), r.stderr[-2000:]
+    assert len(errors) == 1 and re.fullmatch(r"error: synth/synth0\d/seq-0\d/frame-\d{6}\.(color|depth)\.png: File too "
+                                             r"large \(the file-size limit \(ulimit -f\) was reached; the previous file is "
+                                             r"unchanged\)", errors[0]), r.stderr[-2000:]
     assert sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "synth").rglob("*")) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["synth"]

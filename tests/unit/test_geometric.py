@@ -127,7 +127,8 @@ def test_solve_pnp_solves_on_the_wide_angle_points_first_and_on_all_where_they_a
 
 def test_refine_retrieves_by_bag_of_words_and_keeps_the_head_below_min_inliers(monkeypatch):
     """Three frames of unrelated points and the query's own frame: the bag of words finds it, PnP recovers the
-    pose; above the inliers found the head's pose is kept, the inliers still reported."""
+    pose; above the inliers found the head's pose is kept and its inliers are 0 (a count is only ever the returned
+    pose's); ``solve_queries`` still says what PnP found."""
     rng = np.random.default_rng(2)
     t, q, world, uv, desc = correspondences(rng)
     others = [correspondences(rng)[2:] for _ in range(3)]  # (world, uv, desc) of other frames
@@ -145,7 +146,9 @@ def test_refine_retrieves_by_bag_of_words_and_keeps_the_head_below_min_inliers(m
                                   settings=PnPSettings(min_inliers=int(n1[0]) + 1))
     np.testing.assert_array_equal(t2, head_t)
     np.testing.assert_array_equal(q2, head_q)
-    assert n2[0] == n1[0]
+    assert n2[0] == 0
+    solved = geometric.solve_queries([image], 1, index, db_t, db_q, settings=PnPSettings(min_inliers=int(n1[0]) + 1))[0]
+    assert (solved.found, solved.localized, solved.inliers, solved.retrieved) == (n1[0], False, 0, 3)
     # the model's candidates instead: a wrong frame gives nothing, and without candidates it is refused
     _, _, n3 = geometric.refine([image], head_t, head_q, index, db_t, db_q, candidates=np.array([[0]]),
                                 settings=PnPSettings(retrieval="descriptor", candidates=1))
@@ -252,7 +255,7 @@ def test_candidates_and_min_inliers_follow_the_database_points(monkeypatch):
     image = np.zeros((480, 640, 3), np.uint8)
     with_depth = index_of(world, desc)
     t1, _, n1 = geometric.refine([image], head_t, head_q, with_depth, np.zeros((1, 3)), head_q, **one)
-    assert n1[0] == 25 and np.array_equal(t1, head_t)  # under 30: the head's pose
+    assert n1[0] == 0 and np.array_equal(t1, head_t)  # 25, under 30: the head's pose, and no inliers claimed
     triangulated = dataclasses.replace(with_depth, sources=np.array([geometric.TRIANGULATED], np.uint8),
                                        angles=np.full(25, 20, np.uint8))
     t2, _, n2 = geometric.refine([image], head_t, head_q, triangulated, np.zeros((1, 3)), head_q, **one)
@@ -322,7 +325,8 @@ def test_guided_rounds_are_read_from_a_flag_and_written_back():
     (PnPSettings(min_angle_deg=200), "PnP min_angle_deg must be an integer in [0, 180], got 200"),
     (PnPSettings(ransac_seed=-1), "PnP ransac_seed must be None or an integer >= 0, got -1"),
     (PnPSettings(ransac_seed=True), "PnP ransac_seed must be None or an integer >= 0, got True"),
-    (PnPSettings(correction_frames=-1), "PnP correction_frames must be an integer >= 0, got -1"),
+    (PnPSettings(correction_frames=-1), "PnP correction_frames must be an integer in [0, 100000], got -1"),
+    (PnPSettings(query_features=99999999999), "PnP query_features must be at most 100000, got 99999999999"),
     (PnPSettings(guided_rounds=((10, 300),)),
      "PnP guided_rounds must be (radius px > 0, Hamming bits in [0, 256]) pairs, got ((10, 300),)"),
     (PnPSettings(guided_frames=0), "PnP guided_frames must be an integer >= 1, got 0"),
@@ -345,7 +349,7 @@ def test_a_query_of_another_aspect_is_refused_and_a_database_without_points_too(
     db = (np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
     with pytest.raises(LocalizeError) as e:
         geometric.refine([np.zeros((480, 480, 3), np.uint8)], head_t, head_q, index, *db)
-    assert str(e.value) == ("query 0: image 480x480 does not have its camera's aspect (640x480): give the query its "
+    assert str(e.value) == ("image 480x480 does not have its camera's aspect (640x480): give the query its "
                             "own intrinsics (a crop or a rotated photo is another camera)")
     empty = index_of(world, desc, valid=np.zeros(len(world), bool))
     assert empty.point_kind == "none" and "PnP cannot localize against this database" in empty.report()

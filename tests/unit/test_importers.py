@@ -521,7 +521,7 @@ def test_import_scene_is_all_or_nothing(tiny_synthetic, tmp_path, monkeypatch):
     assert not out.exists() and list((tmp_path / "root").iterdir()) == []
     monkeypatch.undo()
     import_scene.main(["--from", "tum", str(tmp_path / "tum"), "--out", str(out), "--test-every", "3"])
-    assert load_scene(tmp_path / "root", "mine").intrinsics.fx == 525.0 and len(list((tmp_path / "root").iterdir())) == 1
+    assert load_scene(tmp_path / "root", "mine").intrinsics.fx == 525.0 * 80 / 640 and len(list((tmp_path / "root").iterdir())) == 1
     (tmp_path / "afile").write_text("x")
     with pytest.raises(config.ConfigError, match="afile: exists and is not a folder; --out names the scene folder to write"):
         import_scene.main(["--from", "tum", str(tmp_path / "tum"), "--out", str(tmp_path / "afile")])
@@ -558,3 +558,34 @@ def test_a_scale_that_is_not_a_positive_number_is_refused_by_every_importer(scal
     with pytest.raises(DatasetError, match=r"^--scale must be a positive number of metres per unit of the capture, got "):
         checked_scale(scale)
     assert checked_scale(None) == (1.0, False) and checked_scale(0.5) == (0.5, True)
+
+
+def test_an_import_records_its_sources_and_its_lens_and_says_what_comes_next(tiny_synthetic, tmp_path, capsys):
+    """``sources.json`` names each frame's file in the capture; a distorted camera is recorded as ``"capture"`` (the
+    lens before undistortion) and read back as the scene's ``capture_camera``; the import's ``next:`` line is the
+    geometric database for any capture, and training only where the capture has the frames for it."""
+    from distillpose_jax.cli import import_scene
+
+    scene, frames = _frames(tiny_synthetic)
+    _write_nerfstudio(scene, frames[:6], tmp_path / "ns")
+    tf = tmp_path / "ns" / "transforms.json"
+    doc = json.loads(tf.read_text())
+    doc.update(camera_model="OPENCV", k1=-0.05)
+    tf.write_text(json.dumps(doc))
+    out = tmp_path / "root" / "lens"
+    import_scene.main(["--from", "nerfstudio", str(tmp_path / "ns"), "--out", str(out), "--test-every", "3"])
+    said = capsys.readouterr().out.splitlines()
+    back = load_scene(tmp_path / "root", "lens")
+    assert back.sources == {"/seq-01/frame-000000.color.png": "images/0000.png", "/seq-01/frame-000001.color.png": "images/0001.png",
+                            "/seq-02/frame-000000.color.png": "images/0002.png", "/seq-01/frame-000002.color.png": "images/0003.png",
+                            "/seq-01/frame-000003.color.png": "images/0004.png", "/seq-02/frame-000001.color.png": "images/0005.png"}
+    assert back.capture_camera.model == "OPENCV" and dict(back.capture_camera.coeffs) == {"k1": -0.05}
+    assert back.capture_camera.pinhole == back.intrinsics
+    assert said[-2] == (f"next: bin/build-db --data {out.parent} --scene lens --out lens.db.npz && bin/localize --db "
+                        "lens.db.npz PHOTO.jpg (no training: PnP on the capture's points)")
+    assert said[-1] == ("note: 4 training frames are too few to train the paper's network (it needs at least 20); the "
+                        "geometric database above needs none")
+    doc.update(k1=1e6)
+    tf.write_text(json.dumps(doc))
+    with pytest.raises(DatasetError, match=r"transforms.json: frame 0: OPENCV camera: distortion k1=1e\+06 is not a lens"):
+        import_nerfstudio(tmp_path / "ns", tmp_path / "root" / "bad")

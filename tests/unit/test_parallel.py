@@ -36,6 +36,9 @@ def test_no_coordinator_environment_means_no_initialisation(monkeypatch):
     ("2", "5", "JAX_PROCESS_ID=5 is outside 0..1 (JAX_NUM_PROCESSES=2)"),
     ("2", "", "JAX_NUM_PROCESSES='2' and JAX_PROCESS_ID='' must both be integers (0 <= id < count)"),
     ("two", "0", "JAX_NUM_PROCESSES='two' and JAX_PROCESS_ID='0' must both be integers (0 <= id < count)"),
+    ("1", "3", "JAX_PROCESS_ID=3 is outside 0..0 (JAX_NUM_PROCESSES=1)"),  # once trained as a lone process
+    ("", "3", "JAX_PROCESS_ID='3' is set without JAX_NUM_PROCESSES: give both (the process count and this process's "
+              "id, 0 <= id < count) or neither"),
 ])
 def test_bad_coordinator_environment_is_one_line(monkeypatch, count, pid, message):
     monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "127.0.0.1:1234")

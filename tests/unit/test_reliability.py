@@ -3,6 +3,8 @@
 import dataclasses
 import json
 import shutil
+import tempfile
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -379,3 +381,131 @@ def test_orbax_writer_thread_tracebacks_of_a_full_disk_are_not_logged(caplog):
                    "write 135061504 bytes to file 22: File too large [os_error_code='27']")
         absl.error("[thread=array_type_handler] _SignalingThread.run() raised an exception: INTERNAL: bad shard")
     assert [r.getMessage().rsplit(": ", 1)[-1] for r in caplog.records] == ["bad shard"]
+
+
+def test_the_early_sigterm_handler_is_installed_when_the_commands_import():
+    """``import distillpose_jax.cli`` (the first line of every command) records a SIGTERM from then on, although
+    importing ``multiprocessing`` makes ``__mp_main__`` a name of ``__main__`` (the check once read it as a spawned
+    worker and never installed the handler); a spawned worker is still left with the default."""
+    import subprocess
+    import sys
+
+    child = """
+import multiprocessing, signal
+import distillpose_jax.cli as c
+
+def handler(_):
+    return signal.getsignal(signal.SIGTERM) is signal.SIG_DFL, c.in_worker()
+
+if __name__ == "__main__":
+    print(signal.getsignal(signal.SIGTERM).__name__, c.in_worker())
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        print(pool.map(handler, [0]))
+"""
+    script = Path(tempfile.mkdtemp()) / "early.py"
+    script.write_text(child)
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert r.stdout.split("\n")[:2] == ["_early_sigterm False", "[(True, True)]"], (r.stdout, r.stderr[-2000:])
+
+
+def test_a_folder_output_never_replaces_what_its_command_did_not_write(tmp_path):
+    """``whole_folder`` refuses an output folder holding the user's files, the input itself, a folder inside it
+    or holding it; replaces its own previous output; follows a symbolic link (the target replaced, the link kept);
+    an error inside names the output, not the folder it was built in."""
+    import errno
+
+    from distillpose_jax.cli.common import whole_folder
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    with pytest.raises(ConfigError, match=r"mine: exists and holds files bin/export did not write; give a new or empty "
+                                          r"folder \(nothing was changed\)$"):
+        with whole_folder(mine, "export"):
+            pass
+    assert (mine / "notes.txt").read_text() == "keep"
+    for out, word in ((mine, "be"), (mine / "sub", "lie inside"), (tmp_path, "hold")):
+        with pytest.raises(ConfigError, match=rf"the output folder would {word} the input {mine.resolve()}; give a folder "
+                                              r"of its own$"):
+            with whole_folder(out, "export", [mine]):
+                pass
+    out = tmp_path / "out"
+    for k in range(2):  # the second run replaces the first's output
+        with whole_folder(out, "export") as partial:
+            (partial / "f.txt").write_text(str(k))
+    assert (out / "f.txt").read_text() == "1"
+    link = tmp_path / "link"
+    link.symlink_to(out)
+    with whole_folder(link, "export") as partial:
+        (partial / "f.txt").write_text("via link")
+    assert link.is_symlink() and (out / "f.txt").read_text() == "via link"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link", "mine", "out"]
+    with pytest.raises(OSError) as e:
+        with whole_folder(out, "export") as partial:
+            raise OSError(errno.EFBIG, "File too large", str(partial / "sub" / "x.png"))
+    assert e.value.filename == str(out / "sub" / "x.png") and (out / "f.txt").read_text() == "via link"
+
+
+def test_an_image_cut_short_by_a_file_size_limit_is_an_error_not_a_success(tmp_path):
+    """``atomic.imwrite`` under RLIMIT_FSIZE (a child process): OSError EFBIG naming the image, no file left;
+    cv2.imwrite itself returned True with a truncated PNG there."""
+    import errno
+    import subprocess
+    import sys
+
+    child = """
+import resource, sys
+import numpy as np
+from distillpose_jax import atomic
+resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+noise = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)  # about 900 KB as PNG
+try:
+    atomic.imwrite(sys.argv[1], noise)
+except OSError as e:
+    print("OSError", e.errno, e.filename)
+"""
+    r = subprocess.run([sys.executable, "-c", child, str(tmp_path / "a.png")], capture_output=True, text=True, timeout=120)
+    assert r.stdout.strip() == f"OSError {errno.EFBIG} {tmp_path / 'a.png'}", (r.stdout, r.stderr[-2000:])
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_evaluation_report_is_all_or_nothing(tmp_path, monkeypatch):
+    """The JSON and the plots of ``bin/evaluate --json F --plots DIR``: a failure while plotting leaves the previous
+    JSON and plots as they were (the JSON is committed with the plots' folder, not before it); a folder of the user's
+    is refused; a folder of only the report's own PNGs (one written before the mark) is replaced."""
+    import errno
+
+    from distillpose_jax.eval import report
+
+    plots, js = tmp_path / "plots", tmp_path / "eval.json"
+    plots.mkdir()
+    (plots / "error_cdf.png").write_bytes(b"old")
+    js.write_text("old")
+
+    def full(*a, **k):
+        raise OSError(errno.EFBIG, "File too large", str(a[-1]))
+
+    monkeypatch.setattr(report, "plot_cdfs", full)
+    monkeypatch.setattr(report, "markdown_tables", lambda *a, **k: "")
+    with pytest.raises(OSError):
+        report.write_report([], {}, "root", str(js), str(plots))
+    assert js.read_text() == "old" and sorted(p.name for p in plots.iterdir()) == ["error_cdf.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.json", "plots"]
+    for name in ("head_scatter", "rejection"):
+        monkeypatch.setattr(report, f"plot_{name}", lambda rows, path: path.write_bytes(b"new"))
+    monkeypatch.setattr(report, "plot_cdfs", lambda rows, path: path.write_bytes(b"new"))
+    monkeypatch.setattr(report, "plot_trajectories", lambda row, scenes, d: None)
+    report.write_report([type("Row", (), {"kind": "distilled"})()], {}, "root", None, str(plots))  # a folder of its PNGs: replaced
+    assert (plots / "error_cdf.png").read_bytes() == b"new" and (plots / ".distillpose-output").is_file()
+    (tmp_path / "own").mkdir()
+    (tmp_path / "own" / "thesis.tex").write_text("mine")
+    with pytest.raises(ConfigError, match=r"own: exists and holds files bin/evaluate --plots did not write"):
+        report.write_report([], {}, "root", None, str(tmp_path / "own"))
+
+
+@pytest.mark.parametrize("setting, message", [("model.head_hidden=0", "model.head_hidden must be an integer in [1, 65536], got 0"),
+                                              ("model.aux_hidden=-3", "model.aux_hidden must be an integer in [1, 65536], got -3")])
+def test_a_head_of_no_width_is_refused(setting, message):
+    with pytest.raises(ConfigError) as e:
+        apply_overrides(load_config(), [setting])
+    assert str(e.value) == message

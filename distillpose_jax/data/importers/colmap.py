@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from distillpose_jax.data.cameras import MAX_DISTORTION
 from distillpose_jax.data.importers.scene import SCALE_ARGUMENT, Undistorter, checked_scale, decodable, write_scene
 from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics
 
@@ -50,7 +51,11 @@ def _colmap_camera(cid, cam, src: Path):
         raise DatasetError(f"{src}: camera {cid} ({name}) has distortion {', '.join(f'{k}={v:g}' for k, v in bad.items())}, "
                            f"beyond |{MAX_DISTORTION:g}|: not a lens this importer can undistort")
     K = np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]], np.float64)
-    und = Undistorter(model, K, coeffs, (w, h))
+    try:
+        und = Undistorter(model, K, coeffs, (w, h))
+        und.K  # noqa: B018 - the undistortion checked here, where the model is named
+    except DatasetError as e:
+        raise DatasetError(f"{src}: camera {cid} ({name}): {e}") from None
     return Intrinsics(float(und.K[0, 0]), float(und.K[1, 1]), float(und.K[0, 2]), float(und.K[1, 2]), w, h), und
 
 
@@ -68,7 +73,6 @@ COLMAP_DISTORTED = {
     "RADIAL_FISHEYE": lambda p: (p[0], p[0], p[1], p[2], "OPENCV_FISHEYE", {"k1": p[3], "k2": p[4]}),
     "OPENCV_FISHEYE": lambda p: (p[0], p[1], p[2], p[3], "OPENCV_FISHEYE", dict(zip(("k1", "k2", "k3", "k4"), p[4:8]))),
 }
-MAX_DISTORTION = 1.0  # |k| beyond this is not a lens (k1 = 1e6 gave a focal of 6.8e7 after undistortion)
 
 
 def default_colmap_images(model: Path) -> Path:
@@ -151,7 +155,7 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int | None = Non
         raise DatasetError(f"{src}: no registered image; skipped: {skipped[:3]}")
     frames = decodable(frames, skipped, src, {cid: (cam.width, cam.height) for cid, cam in cams.items()})
     counts = write_scene(out, frames, cameras, test_every, sparse_depth=True, units="m" if known_scale else "units",
-                          depth_undistorted=True)
+                         depth_undistorted=True, source_root=img_dir)
     return {"format": "colmap", "frames": len(frames), **counts, "skipped": skipped,
             "convention": "COLMAP world-to-camera inverted to camera-to-world"
                           + (f", times scale {scale:g} m per unit; " if known_scale else

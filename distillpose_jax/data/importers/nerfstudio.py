@@ -90,8 +90,11 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int | None =
         key = (this, model, tuple(sorted((c, v) for c, v in coeffs.items() if v != 0)))
         if key not in cameras:  # one undistortion map per distinct camera, not per frame
             if key[2]:
-                und = Undistorter(model, this.K, dict(key[2]), (this.width, this.height))
-                K = und.K
+                try:
+                    und = Undistorter(model, this.K, dict(key[2]), (this.width, this.height))
+                    K = und.K
+                except DatasetError as e:
+                    raise DatasetError(f"{tf}: frame {k}: {e}") from None
                 pinhole = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), this.width, this.height)
             else:
                 und, pinhole = None, this
@@ -115,7 +118,7 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int | None =
         raise DatasetError(f"{tf}: no frame could be imported; skipped: {skipped[:3]}")
     frames = decodable(frames, skipped, tf)
     metric = known_scale or any(d is not None for _, _, d, _ in frames)
-    counts = write_scene(out, frames, cameras, test_every, units="m" if metric else "units")
+    counts = write_scene(out, frames, cameras, test_every, units="m" if metric else "units", source_root=root)
     distorted = [(model, co, pinhole) for (_, model, co), (pinhole, und) in cameras.items() if und is not None]
     note = "".join(f"; {model} distortion ({', '.join(f'{c}={v:g}' for c, v in co)}) removed by OpenCV: pinhole "
                    f"fx={p.fx:.2f} fy={p.fy:.2f} cx={p.cx:.2f} cy={p.cy:.2f}" for model, co, p in distorted[:3])

@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 
 from distillpose_jax import atomic
-from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics, write_frame_intrinsics, write_intrinsics
+from distillpose_jax.data.cameras import CaptureCamera
+from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics, write_frame_intrinsics, write_intrinsics, write_sources
 
 # The option of every format whose capture's scale is unknown (nerfstudio, COLMAP): (flag, argparse keywords).
 SCALE_ARGUMENT = ("--scale", {"type": float, "help": "metres per unit of the capture's translations (default: unknown, "
@@ -34,26 +35,16 @@ def checked_scale(scale: float | None) -> tuple[float, bool]:
     return float(scale), True
 
 
-class Undistorter:
+class Undistorter(CaptureCamera):
     """Maps a distorted camera (OpenCV's radial-tangential ``k1 k2 p1 p2 [k3]``, or its fisheye model ``k1..k4``)
-    to a pinhole one with the same size, by OpenCV's own undistortion maps: ``K`` is the new pinhole matrix,
-    chosen so that every output pixel sees the scene (no black border). Colour is resampled bilinearly, depth
-    with the nearest source pixel (interpolating depth across an edge would invent surfaces)."""
+    to a pinhole one with the same size (``data.cameras.CaptureCamera``, which the scene's ``intrinsics.json``
+    records as its ``"capture"`` entry, so that a query photo of the same camera is undistorted alike)."""
 
     def __init__(self, model: str, K: np.ndarray, coeffs: dict, size: tuple[int, int]):
+        K = np.asarray(K, np.float64)
         w, h = size
-        if model == "OPENCV_FISHEYE":
-            d = np.array([coeffs.get(k, 0.0) for k in ("k1", "k2", "k3", "k4")], np.float64)
-            self.K = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(K, d, (w, h), np.eye(3), balance=0.0)
-            self.maps = cv2.fisheye.initUndistortRectifyMap(K, d, np.eye(3), self.K, (w, h), cv2.CV_32FC1)
-        else:
-            d = np.array([coeffs.get(k, 0.0) for k in ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")], np.float64)
-            self.K = cv2.getOptimalNewCameraMatrix(K, d, (w, h), 0.0)[0]
-            self.maps = cv2.initUndistortRectifyMap(K, d, None, self.K, (w, h), cv2.CV_32FC1)
-
-    def __call__(self, img: np.ndarray, nearest: bool = False) -> np.ndarray:
-        return cv2.remap(img, *self.maps, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        super().__init__(model, Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(w), int(h)),
+                         tuple(sorted((str(k), float(v)) for k, v in coeffs.items())))
 
 
 def write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, depth_mm: np.ndarray | None,
@@ -80,7 +71,22 @@ def write_frame(seq_dir: Path, index: int, color_src: Path, pose: np.ndarray, de
         atomic.imwrite(str(stem) + ".depth.png", d)
     atomic.savetxt(str(stem) + ".pose.txt", pose, fmt="%.12e")
     if own is not None:
-        write_frame_intrinsics(stem, own)
+        write_frame_intrinsics(stem, own, capture=undistort)
+
+
+def frame_name(sequence: str, index: int, color_src: Path) -> str:
+    """The name ``write_frame`` gives a frame (``Frame.name``): ``/seq-01/frame-000000.color.jpg``."""
+    return f"/{sequence}/frame-{index:06d}.color.{'jpg' if Path(color_src).suffix.lower() in ('.jpg', '.jpeg') else 'png'}"
+
+
+def source_name(path: Path, root: Path | None) -> str:
+    """A source file as the capture names it: relative to its folder ``root`` where it lies inside it."""
+    if root is not None:
+        try:
+            return str(Path(path).resolve().relative_to(Path(root).resolve()))
+        except ValueError:
+            pass
+    return str(path)
 
 
 def decodable(frames: list, skipped: list, where: Path, sizes: dict | None = None) -> list:
@@ -112,10 +118,12 @@ def auto_test_every(n_frames: int) -> int:
 
 
 def write_scene(out: Path, frames: list, cameras: dict, test_every: int | None, sparse_depth: bool = False,
-                units: str = "m", depth_undistorted: bool = False) -> dict:
+                units: str = "m", depth_undistorted: bool = False, source_root: Path | None = None) -> dict:
     """``frames``: (colour path, pose, depth in mm or None, camera key), their colour images ``decodable``;
     ``cameras``: key -> (pinhole Intrinsics after undistortion, Undistorter or None). The most common camera is
-    the scene's (``intrinsics.json``); a frame with another one gets its own ``frame-XXXXXX.intrinsics.json``."""
+    the scene's (``intrinsics.json``, with the camera before undistortion as ``"capture"``); a frame with another
+    one gets its own ``frame-XXXXXX.intrinsics.json``. ``sources.json`` records which source file (relative to
+    ``source_root``, the capture's folder) became which frame (``data.sevenscenes.read_sources``)."""
     if not frames:
         raise DatasetError(f"{out}: no frame to write")
     chosen = test_every is None
@@ -131,17 +139,20 @@ def write_scene(out: Path, frames: list, cameras: dict, test_every: int | None, 
     seqs = {"seq-01": [], "seq-02": []}
     for k, fr in enumerate(frames):
         seqs["seq-02" if k % test_every == test_every - 1 else "seq-01"].append(fr)
-    own_cameras = 0
+    scene_key = counts.most_common(1)[0][0]
+    own_cameras, sources = 0, {}
     for name, items in seqs.items():
         d = out / name
         d.mkdir(parents=True, exist_ok=True)
         for i, (color, pose, depth, key) in enumerate(items):
             intr, undistort = cameras[key]
-            own = intr if intr != scene_intr else None
+            own = intr if (intr, undistort) != cameras[scene_key] else None
             own_cameras += own is not None
             write_frame(d, i, color, pose, depth, undistort, own, depth_undistorted)
+            sources[frame_name(name, i, color)] = source_name(Path(color), source_root)
     atomic.write_text(out / "TrainSplit.txt", "sequence1\n")
     atomic.write_text(out / "TestSplit.txt", "sequence2\n")
-    write_intrinsics(out, scene_intr, sparse_depth, units)
+    write_intrinsics(out, scene_intr, sparse_depth, units, capture=cameras[scene_key][1])
+    write_sources(out, sources, source_root)
     return {"units": units, "test_every": test_every, "test_every_chosen": chosen, "train": len(seqs["seq-01"]), "test": len(seqs["seq-02"]), "cameras": len(counts),
             "frames_with_own_camera": own_cameras}

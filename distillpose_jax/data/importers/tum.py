@@ -169,7 +169,14 @@ def import_tum(src: str | Path, out: str | Path, test_every: int | None = None, 
     frames = decodable(frames, skipped, src)
     h, w = cv2.imread(str(frames[0][0]), cv2.IMREAD_UNCHANGED).shape[:2]
     fx, fy, cx, cy = intrinsics
-    counts = write_scene(out, frames, {None: (Intrinsics(fx, fy, cx, cy, w, h), None)}, test_every)
+    if tuple(intrinsics) == TUM_DEFAULT_INTRINSICS:  # the benchmark's camera is at 640x480: scaled to the images
+        camera = Intrinsics(fx, fy, cx, cy, 640, 480).scaled(w, h)
+    else:
+        camera = Intrinsics(fx, fy, cx, cy, w, h)
+        if not (0 <= cx <= w and 0 <= cy <= h):
+            raise DatasetError(f"--intrinsics: the principal point ({cx:g}, {cy:g}) lies outside the {w}x{h} images of "
+                               f"{src}")
+    counts = write_scene(out, frames, {None: (camera, None)}, test_every, source_root=src)
     convention = ("TUM ground truth is camera-to-world in OpenCV axes already; quaternion reordered "
                   "(qx qy qz qw -> w x y z), " + ("depth rescaled from 5000/m to millimetres" if has_depth else
                                                   "no depth.txt: a depth-free scene (pairs and quadruplets from poses "
