@@ -27,6 +27,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from distillpose_jax import interrupt
 from distillpose_jax.errors import ConfigError
 
 
@@ -35,7 +36,9 @@ def _tmp_name(path: Path) -> Path:
 
 
 def commit(tmp: Path, path: Path) -> None:
-    """fsync ``tmp`` and rename it over ``path`` (the one step that makes a write visible)."""
+    """fsync ``tmp`` and rename it over ``path`` (the one step that makes a write visible); after a stop request
+    (``interrupt.check_write``) a KeyboardInterrupt instead, ``path`` untouched."""
+    interrupt.check_write()
     fd = os.open(tmp, os.O_RDONLY)
     try:
         os.fsync(fd)

@@ -13,6 +13,7 @@ import contextlib
 
 _requested = False
 _deferring = 0
+_final = 0
 
 
 def request_stop() -> None:
@@ -43,3 +44,23 @@ def deferred():
 
 def deferring() -> bool:
     return _deferring > 0
+
+
+@contextlib.contextmanager
+def final_writes():
+    """The writes a stopped run still makes (an interrupted training's last checkpoint): ``check_write`` lets
+    them through."""
+    global _final
+    _final += 1
+    try:
+        yield
+    finally:
+        _final -= 1
+
+
+def check_write() -> None:
+    """Before a write is made visible (``atomic.commit``): where a stop was requested and swallowed (a
+    KeyboardInterrupt raised inside a garbage-collection callback or a ``__del__`` is only printed), the command goes
+    on without knowing; it must not then replace outputs, so the write is refused as the interrupt it is."""
+    if _requested and not _final:
+        raise KeyboardInterrupt

@@ -43,6 +43,15 @@ def _notes_said_afresh():
     forget_notes()
 
 
+@pytest.fixture(autouse=True)
+def _no_stop_request_outlives_its_test():
+    """A test that requests a stop (a simulated SIGTERM) leaves none for the next: a stop request refuses writes."""
+    from distillpose_jax import interrupt
+
+    yield
+    interrupt.clear()
+
+
 @pytest.fixture(scope="session")
 def sample_root():
     if not (SEVEN_SCENES_SAMPLE / "redkitchen" / "TrainSplit.txt").is_file():

@@ -40,6 +40,8 @@ def run(main, argv=None) -> None:
     # through one handler, which a training step defers (``interrupt.deferred``): Python's own Ctrl-C handler
     # would raise between the step's return and the loop's hold of its donated state.
     previous = {s: signal.signal(s, _stop) for s in STOP_SIGNALS}
+    hook = sys.unraisablehook
+    sys.unraisablehook = _unraisable
     try:
         if stop_requested():  # a SIGTERM during start-up (recorded by ``distillpose_jax.cli``): no work begins
             raise KeyboardInterrupt
@@ -64,14 +66,28 @@ def run(main, argv=None) -> None:
         print("interrupted", file=sys.stderr)
         sys.exit(130)
     finally:
+        sys.unraisablehook = hook
         for s, handler in previous.items():
             signal.signal(s, handler)
 
 
-WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EACCES, errno.EROFS, errno.EIO)
+def _unraisable(args) -> None:
+    """A stop signal's KeyboardInterrupt raised where Python can only print it (a garbage-collection callback, a
+    ``__del__``) is recorded already (``_stop``) and ends the command at its next write or check: not printed as
+    'Exception ignored ...'. Anything else is printed as Python does."""
+    if args.exc_type is KeyboardInterrupt and stop_requested():
+        return
+    sys.__unraisablehook__(args)
+
+
+WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EACCES, errno.EROFS, errno.EIO, errno.ENOTDIR,
+                errno.EISDIR, errno.EEXIST, errno.ENAMETOOLONG, errno.ELOOP)
 _HINTS = {errno.ENOSPC: "the disk is full; free space and run the command again",
           errno.EDQUOT: "the disk quota is used up; free space and run the command again",
-          errno.EFBIG: "the file-size limit (ulimit -f) was reached"}
+          errno.EFBIG: "the file-size limit (ulimit -f) was reached",
+          errno.ENOTDIR: "a folder on its path is a file",
+          errno.EISDIR: "a folder stands where a file is to be written",
+          errno.EEXIST: "a file stands where a folder is to be made"}
 
 
 def os_error_line(e: OSError) -> str:
@@ -128,14 +144,33 @@ def whole_folder(out: Path, command: str = "", inputs=()) -> Iterator[Path]:
 
 
 def check_output_file(path: str | None, flag: str) -> None:
-    """Refuse, before any work, an output file that names a folder or sits in a missing folder's place."""
+    """Refuse, before any work, an output file that names a folder or lies under a file."""
     if not path:
         return
     p = Path(path)
     if p.is_dir():
         raise ConfigError(f"{p}: {flag} names a folder; give a file name")
-    if p.parent.exists() and not p.parent.is_dir():
-        raise ConfigError(f"{p.parent}: {flag}'s folder is a file")
+    _check_parents(p, flag)
+
+
+def check_output_dir(path: str | None, flag: str) -> None:
+    """Refuse, before any work, an output folder that is a file or lies under a file."""
+    if not path:
+        return
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"{p}: {flag} names a folder to write into, and this is a file")
+    _check_parents(p, flag)
+
+
+def _check_parents(p: Path, flag: str) -> None:
+    """The nearest existing folder above ``p`` must be a folder (``a/b/c`` under a file ``a`` cannot be made)."""
+    for parent in p.parents:
+        if parent.exists() or parent.is_symlink():
+            if not parent.is_dir():
+                raise ConfigError(f"{parent}: {flag}'s folder is a file" if parent == p.parent else
+                                  f"{parent}: is a file, so {flag} {p} cannot be made under it")
+            return
 
 
 def add_config_flags(ap: argparse.ArgumentParser, data: bool = True) -> None:

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
-from distillpose_jax.cli.common import check_output_file, command, scenes_for
+from distillpose_jax.cli.common import check_output_dir, check_output_file, command, scenes_for
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.eval.report import check_plot_folder
@@ -81,8 +80,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
     for flag, folder in (("--plots", args.plots), ("--tensorboard", args.tensorboard)):
-        if folder and Path(folder).exists() and not Path(folder).is_dir():
-            raise ConfigError(f"{folder}: {flag} names a folder to write into, and this is a file")
+        check_output_dir(folder, flag)
     if args.plots:
         check_plot_folder(args.plots)  # a folder of the user's is refused before any evaluation
     try:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from distillpose_jax.cli.common import command, whole_folder
+from distillpose_jax.cli.common import check_output_dir, command, whole_folder
 from distillpose_jax.config import ConfigError
 from distillpose_jax.data.pairs import MIN_TRAIN_FRAMES
 from distillpose_jax.data.importers import FORMATS, IMPORTERS
@@ -32,9 +32,8 @@ def main(argv=None) -> None:
         dest = flag.lstrip("-").replace("-", "_")
         if args.fmt not in owners[flag] and getattr(args, dest) != kw.get("default"):
             raise ConfigError(f"{flag} is an option of --from {' / '.join(owners[flag])}; --from {args.fmt} does not use it")
+    check_output_dir(args.out, "--out")
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"{out}: exists and is not a folder; --out names the scene folder to write")
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"{out}: exists and is not empty; import into a new folder")
     kw = {"test_every": args.test_every, **FORMATS[args.fmt].options(args)}

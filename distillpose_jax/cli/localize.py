@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from distillpose_jax import atomic
-from distillpose_jax.cli.common import check_output_file, check_output_folder, command, whole_folder
+from distillpose_jax.cli.common import check_output_dir, check_output_file, check_output_folder, command, whole_folder
 from distillpose_jax.data.sevenscenes import (
     SEVEN_SCENES_COLOR_INTRINSICS,
     CaptureCamera,
@@ -110,8 +110,7 @@ def main(argv=None) -> None:
         raise LocalizeError(f"an ensemble (several --workdir) localizes with --method distillpose, not {args.method}")
     pose_names = {}
     if args.pose_dir:
-        if Path(args.pose_dir).exists() and not Path(args.pose_dir).is_dir():
-            raise LocalizeError(f"{args.pose_dir}: --pose-dir must be a folder")
+        check_output_dir(args.pose_dir, "--pose-dir")
         for path in args.images:
             name = pose_file_name(path)
             if name in pose_names and pose_names[name] != path:

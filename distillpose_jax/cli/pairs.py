@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from distillpose_jax.cli.common import add_config_flags, command, config_from_flags
+from distillpose_jax.cli.common import add_config_flags, check_output_file, command, config_from_flags
 from distillpose_jax.data import camnet, mining, stats
 from distillpose_jax.data import pairs
 from distillpose_jax.data.resolve import load_scenes
@@ -21,6 +21,7 @@ def main(argv=None) -> None:
     add_config_flags(ap)  # thresholds live in the nnnet / camnet groups, e.g. --set camnet.candidates=200
     ap.add_argument("--plot", action="store_true", help="write the distribution histograms as PNG beside the list")
     args = ap.parse_args(argv)
+    check_output_file(args.out, "--out")
     cfg = config_from_flags(args)
     root, scenes = load_scenes(cfg.data)
     out = Path(args.out or f"{'nnnet_pairs' if args.kind == 'nnnet' else 'camnet_quadruplets'}.txt")

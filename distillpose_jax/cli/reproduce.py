@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from distillpose_jax.cli.common import add_config_flags, command, config_from_flags
+from distillpose_jax.cli.common import add_config_flags, check_output_dir, command, config_from_flags
 from distillpose_jax.study import run_study, select_variants
 
 
@@ -28,6 +28,7 @@ def main(argv=None) -> None:
     ap.add_argument("--dry-run", action="store_true", help="print the data, how many NN-Net pairs and CamNet "
                     "quadruplets each scene's thresholds yield (adapted ones said so), the batch sizes and the plan; train nothing")
     args = ap.parse_args(argv)
+    check_output_dir(args.out, "--out")
     args.config = args.config or (("real" if args.data else "default") if args.quick else "paper")
     print(f"config: {args.config}", file=sys.stderr)
     cfg = config_from_flags(args)

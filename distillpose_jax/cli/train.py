@@ -14,7 +14,7 @@ from distillpose_jax import parallel
 from distillpose_jax.auxiliary import AUX_NAMES
 from distillpose_jax.checkpoint import save_variables
 from distillpose_jax.workdir import default_workdir, find_latest_pretrain
-from distillpose_jax.cli.common import add_config_flags, command, config_from_flags
+from distillpose_jax.cli.common import add_config_flags, check_output_dir, command, config_from_flags
 from distillpose_jax.config import ConfigError
 from distillpose_jax.train import distill, run_finetune, run_pretrain
 
@@ -34,6 +34,7 @@ def parse(argv=None):
 
 def main(argv=None) -> None:
     args = parse(argv)
+    check_output_dir(args.workdir, "--workdir")
     parallel.maybe_initialize_distributed()
     if args.stage != "finetune" and (args.aux or args.homoscedastic):
         raise ConfigError("--aux and --homoscedastic belong to --stage finetune")

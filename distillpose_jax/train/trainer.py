@@ -24,7 +24,7 @@ from distillpose_jax.checkpoint import checkpoint_manager, restore_intact, save_
 from distillpose_jax.workdir import WorkdirError, flat_dict
 from distillpose_jax.config import Config
 from distillpose_jax.data.pipeline import EpochSampler, PairSource, padded_batches
-from distillpose_jax.interrupt import deferred, stop_requested
+from distillpose_jax.interrupt import deferred, final_writes, stop_requested
 from distillpose_jax.train import steps
 
 
@@ -239,7 +239,8 @@ class Trainer:
                     val = self._report_val(state, step, total, start_t, start_step, tb)
                 stopped = self._stop_reason(ran, stop_after, start_t)
                 if stopped:
-                    self._save_new(mgr, state, step, {"interrupted": True})
+                    with final_writes():
+                        self._save_new(mgr, state, step, {"interrupted": True})
                     break
             if stopped == "stop_after":
                 return {"state": state, "step": step, "interrupted": True}
@@ -248,7 +249,8 @@ class Trainer:
             self._save_new(mgr, state, step, {})
             val = self.validate(state) if finished else self._report_val(state, step, total, start_t, start_step, tb)
         except KeyboardInterrupt:
-            self._save_new(mgr, state, step, {"interrupted": True})
+            with final_writes():  # the checkpoint a stopped run writes (``interrupt.check_write`` lets it through)
+                self._save_new(mgr, state, step, {"interrupted": True})
             raise
         finally:
             bar.close()

@@ -190,11 +190,27 @@ def test_sigterm_checkpoints_and_a_second_run_is_locked_out(tiny_cfg, pretrained
     assert steps and max(steps) > 0  # the interrupted step was checkpointed although checkpoint_every is huge
 
 
-def test_a_swallowed_sigterm_still_stops_training_with_a_checkpoint(tiny_cfg, pretrained, tmp_path):
-    """The stop request outlives a KeyboardInterrupt lost in an ignored callback: the loop raises it itself."""
+def test_a_swallowed_sigterm_still_stops_training_with_a_checkpoint(tiny_cfg, pretrained, tmp_path, monkeypatch):
+    """The stop request outlives a KeyboardInterrupt lost in an ignored callback: the loop raises it itself, and the
+    stopped run's checkpoint is written although writes are refused after a stop (``interrupt.final_writes``)."""
     from distillpose_jax import interrupt
+    from distillpose_jax.train import trainer
 
-    interrupt.request_stop()  # as the SIGTERM handler does, without its raise reaching the loop
+    real = trainer._jitted
+
+    def jitted(fn, *args, step=False, **kwargs):
+        f = real(fn, *args, step=step, **kwargs)
+        if not step:
+            return f
+
+        def swallowed(*a, **k):
+            out = f(*a, **k)
+            interrupt.request_stop()  # as the SIGTERM handler does, without its raise reaching the loop
+            return out
+
+        return swallowed
+
+    monkeypatch.setattr(trainer, "_jitted", jitted)
     assert interrupted_finetune_steps(tiny_cfg, pretrained, tmp_path) == [1]  # stopped after step 1, checkpointed
 
 

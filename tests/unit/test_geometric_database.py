@@ -205,3 +205,22 @@ def test_a_photo_as_the_capture_camera_took_it_is_undistorted(real, geo_db, tmp_
     assert [d["camera"] for d in doc] == ["the database's pinhole camera (fx=525.0)", "the capture's OPENCV camera, undistorted"]
     localize_cli.main(["--db", str(path), "--json", str(tmp_path / "u.json"), "--query-camera", "undistorted", str(photo)])
     assert json.loads((tmp_path / "u.json").read_text())[0]["camera"] == "the database's pinhole camera (fx=525.0)"
+
+
+@pytest.mark.parametrize("intrinsics, message", [
+    ([525, 525, 320, 240, 0.5, 480], "width must be a whole number of pixels, got 0.5"),
+    ([525, 525, 5000, -3000, 640, 480], "the principal point (5000, -3000) lies outside the 640x480 image"),
+    ([525, 525, 320, 240, 1e300, 480], "width must be a finite number of pixels within 1e+06, got 1e+300"),
+])
+def test_a_database_camera_that_cannot_be_right_is_refused_on_load(geo_db, tmp_path, intrinsics, message):
+    """Once a ZeroDivisionError or OverflowError in bin/localize and onnx_localize.py: one line naming the file."""
+    path = geo_db.save(tmp_path / "db.npz")
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(arrays["meta"].tobytes().decode())
+    meta["geometry"]["intrinsics"] = intrinsics
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(LocalizeError) as e:
+        Database.load(tmp_path / "bad.npz")
+    assert str(e.value).startswith(f"{tmp_path / 'bad.npz'}: geometry intrinsics: {message}")

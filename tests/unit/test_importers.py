@@ -110,9 +110,18 @@ def test_tum_bad_inputs(tiny_synthetic, tmp_path):
             import_tum(tmp_path / "tum", tmp_path / "o4")
     gt_path.write_text(good + rows[1] + "\n")  # the same line twice is harmless
     import_tum(tmp_path / "tum", tmp_path / "o5")
-    next((tmp_path / "tum" / "rgb").iterdir()).unlink()
-    with pytest.raises(DatasetError, match=r"\.png: named in rgb.txt but not found"):
-        import_tum(tmp_path / "tum", tmp_path / "o3")
+    gone = sorted((tmp_path / "tum" / "rgb").iterdir())[0]
+    gone.unlink()  # an absent frame is normal: skipped and listed, as docs/usage.md says
+    report = import_tum(tmp_path / "tum", tmp_path / "o3")
+    assert report["frames"] == 5 and report["skipped"] == [f"rgb/{gone.name}: named in rgb.txt but not found"]
+    depth = sorted((tmp_path / "tum" / "depth").iterdir())[1]
+    depth.unlink()
+    report = import_tum(tmp_path / "tum", tmp_path / "o6")
+    assert report["frames"] == 4 and f"its depth depth/{depth.name} is named in depth.txt but not found" in report["skipped"][-1]
+    big = sorted((tmp_path / "tum" / "depth").iterdir())[2]  # a depth map of another size than its colour image
+    cv2.imwrite(str(big), np.zeros((30, 40), np.uint16))
+    with pytest.raises(DatasetError, match=r"\.png: its depth map is 40x30, its camera 80x60: depth must be registered"):
+        import_tum(tmp_path / "tum", tmp_path / "o7")
 
 
 def _write_nerfstudio(scene, frames, d):
@@ -336,6 +345,16 @@ def test_colmap_cameras_and_poses_that_cannot_be_right_are_refused(tiny_syntheti
         with pytest.raises(DatasetError) as e:
             import_colmap(model, tmp_path / f"o-{kind}")
         assert str(e.value).startswith(f"{model}: {message}")
+    _write_colmap(scene, frames[:3], tmp_path / "proj2")
+    text = tmp_path / "proj2" / "sparse" / "0" / "images.txt"
+    lines = text.read_text().splitlines()
+    first = next(k for k, ln in enumerate(lines) if ln.strip() and not ln.startswith("#"))
+    parts = lines[first].split()
+    lines[first] = " ".join(parts[:1] + ["0", "0", "0", "0"] + parts[5:])
+    text.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetError, match=rf"images\.txt: image {re.escape(parts[9])} has quaternion 0 0 0 0, which is no "
+                                           r"rotation$"):
+        import_colmap(text.parent, tmp_path / "o-q")
 
 
 def test_tum_folder_without_rgb_txt_is_listed_by_its_file_names(tiny_synthetic, tmp_path):
@@ -523,7 +542,7 @@ def test_import_scene_is_all_or_nothing(tiny_synthetic, tmp_path, monkeypatch):
     import_scene.main(["--from", "tum", str(tmp_path / "tum"), "--out", str(out), "--test-every", "3"])
     assert load_scene(tmp_path / "root", "mine").intrinsics.fx == 525.0 * 80 / 640 and len(list((tmp_path / "root").iterdir())) == 1
     (tmp_path / "afile").write_text("x")
-    with pytest.raises(config.ConfigError, match="afile: exists and is not a folder; --out names the scene folder to write"):
+    with pytest.raises(config.ConfigError, match="afile: --out names a folder to write into, and this is a file"):
         import_scene.main(["--from", "tum", str(tmp_path / "tum"), "--out", str(tmp_path / "afile")])
 
 
@@ -589,3 +608,33 @@ def test_an_import_records_its_sources_and_its_lens_and_says_what_comes_next(tin
     tf.write_text(json.dumps(doc))
     with pytest.raises(DatasetError, match=r"transforms.json: frame 0: OPENCV camera: distortion k1=1e\+06 is not a lens"):
         import_nerfstudio(tmp_path / "ns", tmp_path / "root" / "bad")
+
+
+def test_importers_refuse_what_cannot_be_right(tiny_synthetic, tmp_path):
+    """One image listed twice with two poses; a depth unit that wraps uint16 millimetres, or none at all; a camera
+    of another size than its images: each one line naming the file, before anything is written."""
+    scene, frames = _frames(tiny_synthetic)
+    _write_nerfstudio(scene, frames[:5], tmp_path / "ns")
+    tf = tmp_path / "ns" / "transforms.json"
+    good = json.loads(tf.read_text())
+    twice = json.loads(json.dumps(good))
+    twice["frames"].append(dict(twice["frames"][1], transform_matrix=twice["frames"][2]["transform_matrix"]))
+    tf.write_text(json.dumps(twice))
+    with pytest.raises(DatasetError, match=r"0001\.png: listed twice in .*transforms\.json with two poses \(.* apart\): an "
+                                           r"image has one pose; remove one of the entries$"):
+        import_nerfstudio(tmp_path / "ns", tmp_path / "root" / "a")
+    same = json.loads(json.dumps(good))
+    same["frames"].append(dict(same["frames"][1]))
+    tf.write_text(json.dumps(same))
+    report = import_nerfstudio(tmp_path / "ns", tmp_path / "root" / "b", test_every=2)
+    assert report["frames"] == 5 and report["skipped"][-1].endswith("0001.png: listed twice with the same pose (kept once)")
+    for factor in (-1e-3, 0, 1.0):
+        tf.write_text(json.dumps(dict(good, depth_unit_scale_factor=factor)))
+        with pytest.raises(DatasetError, match=rf"transforms\.json: depth_unit_scale_factor must be metres per depth unit in "
+                                               rf"\[1e-06, 0\.1\] \(nerfstudio's default 0\.001: millimetres\), got {factor:g}$"):
+            import_nerfstudio(tmp_path / "ns", tmp_path / "root" / "c")
+    tf.write_text(json.dumps(dict(good, w=good["w"] * 2, h=good["h"] * 2)))
+    with pytest.raises(DatasetError, match=r"0000\.png: image is 80x60, but its camera in .*transforms\.json is 160x120: a "
+                                           r"camera is calibrated at one size"):
+        import_nerfstudio(tmp_path / "ns", tmp_path / "root" / "d")
+    assert sorted(p.name for p in (tmp_path / "root").iterdir()) == ["b"]

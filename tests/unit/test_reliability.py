@@ -509,3 +509,72 @@ def test_a_head_of_no_width_is_refused(setting, message):
     with pytest.raises(ConfigError) as e:
         apply_overrides(load_config(), [setting])
     assert str(e.value) == message
+
+
+def test_a_stop_swallowed_in_a_garbage_collection_callback_still_ends_the_command_before_it_writes(tmp_path, capsys):
+    """A SIGTERM whose KeyboardInterrupt lands in a ``__del__`` (Python only prints it there) once let the command
+    write everything and exit 130 after: the request is recorded, the next write is refused as the interrupt, the
+    previous file stays whole, nothing is printed as 'Exception ignored', and the command exits 130; a stopped
+    training's last checkpoint is still let through (``interrupt.final_writes``)."""
+    import gc
+    import os
+    import signal
+
+    from distillpose_jax import atomic, interrupt
+    from distillpose_jax.cli.common import run
+
+    out = tmp_path / "out.txt"
+    out.write_text("previous")
+
+    class SignalledInCollection:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGTERM)  # the handler's raise happens here, where Python swallows it
+
+    def main(argv):
+        SignalledInCollection()
+        gc.collect()
+        atomic.write_text(out, "new")  # the command goes on, unaware
+
+    with pytest.raises(SystemExit) as e:
+        run(main, [])
+    assert e.value.code == 130 and out.read_text() == "previous" and list(tmp_path.iterdir()) == [out]
+    err = capsys.readouterr().err
+    assert "Exception ignored" not in err and err.strip().endswith("interrupted")
+    assert interrupt.stop_requested()
+    with interrupt.final_writes():
+        atomic.write_text(out, "checkpoint")
+    assert out.read_text() == "checkpoint"
+
+
+@pytest.mark.parametrize("command, argv, flag", [
+    ("import_scene", ["--from", "tum", "SRC", "--out", "afile/x"], "--out"),
+    ("localize", ["--db", "db.npz", "--pose-dir", "afile/x", "q.png"], "--pose-dir"),
+    ("pairs", ["--kind", "nnnet", "--out", "afile/x"], "--out"),
+    ("reproduce", ["--dry-run", "--out", "afile/x"], "--out"),
+    ("train", ["--stage", "pretrain", "--workdir", "afile/x"], "--workdir"),
+    ("evaluate", ["--finetune", "wd", "--plots", "afile/x"], "--plots"),
+])
+def test_an_output_under_a_file_is_refused_before_any_work(tmp_path, monkeypatch, command, argv, flag):
+    import importlib
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(ConfigError) as e:
+        importlib.import_module(f"distillpose_jax.cli.{command}").main(argv)
+    assert str(e.value) == f"afile: {flag}'s folder is a file"
+
+
+def test_a_path_error_deep_in_a_command_is_one_line(capsys):
+    """Where a folder on an output's path is a file (or a folder stands where a file goes) past the up-front checks:
+    one line and exit 2, not a traceback."""
+    import errno
+
+    from distillpose_jax.cli.common import run
+
+    def main(argv):
+        raise NotADirectoryError(errno.ENOTDIR, "Not a directory", "afile/x")
+
+    with pytest.raises(SystemExit) as e:
+        run(main, [])
+    assert e.value.code == 2
+    assert capsys.readouterr().err == "error: afile/x: Not a directory (a folder on its path is a file; the previous file is unchanged)\n"

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from distillpose_jax.data.cameras import MAX_DISTORTION
+from distillpose_jax.errors import read_text_file
 from distillpose_jax.data.importers.scene import SCALE_ARGUMENT, Undistorter, checked_scale, decodable, write_scene
 from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics
 
@@ -75,6 +76,22 @@ COLMAP_DISTORTED = {
 }
 
 
+def check_text_quaternions(path: Path) -> None:
+    """A text model's image lines (``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME``, each followed by its points'
+    line): a quaternion of zero or non-finite length is no rotation, refused naming the image (COLMAP's reader
+    normalises quaternions, and ``0 0 0 0`` came out as the identity)."""
+    lines = [ln for ln in read_text_file(path).splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    for line in lines[::2]:
+        parts = line.split()
+        try:
+            q = np.array([float(v) for v in parts[1:5]])
+        except ValueError:
+            continue  # pycolmap's own reader says what is wrong with such a line
+        if len(q) == 4 and not (np.all(np.isfinite(q)) and np.linalg.norm(q) > 1e-6):
+            name = parts[9] if len(parts) > 9 else f"id {parts[0]}"
+            raise DatasetError(f"{path}: image {name} has quaternion {' '.join(parts[1:5])}, which is no rotation")
+
+
 def default_colmap_images(model: Path) -> Path:
     """Where COLMAP put a model's images: ``MODEL/../images`` beside an undistorted model (``dense/sparse``,
     ``dense/images``), else ``MODEL/../../images`` (``project/sparse/0``, ``project/images``)."""
@@ -100,6 +117,8 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int | None = Non
         missing = sorted({"cameras", "images", "points3D"} - set(found))
         raise DatasetError(f"{src}: {', '.join(m + '.bin/.txt' for m in missing)} not found (a COLMAP sparse model)")
     scale, known_scale = checked_scale(scale)  # an SfM model's scale is arbitrary unless the user gives it
+    if (src / "images.txt").is_file():
+        check_text_quaternions(src / "images.txt")
     try:
         rec = pycolmap.Reconstruction(str(src))
     except Exception as e:  # pycolmap raises plain RuntimeError / ValueError on malformed files

@@ -30,6 +30,10 @@ DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 CAMERA_MODELS = ("OPENCV", "OPENCV_FISHEYE")
 
 
+# metres per unit of a depth PNG: from micrometres to decimetres; outside, the depth is not in the layout's range
+MIN_DEPTH_UNIT, MAX_DEPTH_UNIT = 1e-6, 0.1
+
+
 def import_nerfstudio(src: str | Path, out: str | Path, test_every: int | None = None, scale: float | None = None) -> dict:
     """A nerfstudio dataset (``transforms.json`` + images) -> ``out`` in the 7-Scenes layout; returns the report.
 
@@ -53,6 +57,9 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int | None =
         raise DatasetError(f"{tf}: expected a JSON object with a 'frames' list")
     entries = meta["frames"]
     depth_scale = _json_number(meta.get("depth_unit_scale_factor", 1e-3), f"{tf}: depth_unit_scale_factor")
+    if not MIN_DEPTH_UNIT <= depth_scale <= MAX_DEPTH_UNIT:
+        raise DatasetError(f"{tf}: depth_unit_scale_factor must be metres per depth unit in [{MIN_DEPTH_UNIT:g}, "
+                           f"{MAX_DEPTH_UNIT:g}] (nerfstudio's default 0.001: millimetres), got {depth_scale:g}")
     frames, skipped, cameras = [], [], {}
     for k, fr in enumerate(entries):
         if not isinstance(fr, dict):
@@ -108,7 +115,11 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int | None =
             if raw.shape != (this.height, this.width):
                 raise DatasetError(f"{dpath}: depth is {raw.shape[1]}x{raw.shape[0]}, frame {k}'s camera is "
                                    f"{this.width}x{this.height}")
-            depth = np.round(raw.astype(np.float64) * depth_scale * 1000.0).astype(np.uint16)
+            mm = np.where(raw > 0, raw.astype(np.float64) * depth_scale * 1000.0, 0.0)
+            if mm.max() >= 65535:  # the layout's uint16 millimetres end at 65.5 m: wrapping would write other depths
+                raise DatasetError(f"{dpath}: depth reaches {mm.max() / 1000:.4g} m (depth_unit_scale_factor "
+                                   f"{depth_scale:g}), beyond the 65.5 m that uint16 millimetres hold")
+            depth = np.round(mm).astype(np.uint16)
         pose = c2w @ OPENGL_TO_OPENCV
         pose[:3, 3] *= scale
         if np.abs(pose[:3, 3]).max() > MAX_TRANSLATION_M:
@@ -116,7 +127,7 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int | None =
         frames.append((color, pose, depth, key))
     if not frames:
         raise DatasetError(f"{tf}: no frame could be imported; skipped: {skipped[:3]}")
-    frames = decodable(frames, skipped, tf)
+    frames = decodable(frames, skipped, tf, {key: key[0].image_size for key in cameras})
     metric = known_scale or any(d is not None for _, _, d, _ in frames)
     counts = write_scene(out, frames, cameras, test_every, units="m" if metric else "units", source_root=root)
     distorted = [(model, co, pinhole) for (_, model, co), (pinhole, und) in cameras.items() if und is not None]

@@ -94,17 +94,34 @@ def decodable(frames: list, skipped: list, where: Path, sizes: dict | None = Non
     the capture lost, like an absent one: appended to ``skipped`` with the reason, not fatal. None left is.
     ``sizes``: camera key -> (width, height) the model says each image has; an image of another size is refused
     in one line naming both (a model's images taken from the wrong folder are silently wrong otherwise)."""
-    kept = []
+    kept, seen = [], {}
     for fr in frames:
+        key = Path(fr[0]).resolve()
+        if key in seen:  # one image, listed twice: one pose is right at most
+            first = seen[key]
+            if not np.allclose(first[1], fr[1], atol=1e-9):
+                moved = np.linalg.norm(first[1][:3, 3] - fr[1][:3, 3])
+                raise DatasetError(f"{fr[0]}: listed twice in {where} with two poses ({moved:.4g} apart): an image "
+                                   "has one pose; remove one of the entries")
+            skipped.append(f"{fr[0]}: listed twice with the same pose (kept once)")
+            continue
+        seen[key] = fr
         img = cv2.imread(str(fr[0]), cv2.IMREAD_UNCHANGED if sizes else cv2.IMREAD_REDUCED_COLOR_8)
         if img is None:
             skipped.append(f"{fr[0]}: unreadable colour image")
             continue
+        if fr[2] is not None and sizes and fr[2].shape[:2] != tuple(sizes[fr[-1]])[::-1]:
+            w, h = sizes[fr[-1]]
+            raise DatasetError(f"{fr[0]}: its depth map is {fr[2].shape[1]}x{fr[2].shape[0]}, its camera {w}x{h}: "
+                               "depth must be registered to the colour image at its size")
         if sizes and (img.shape[1], img.shape[0]) != tuple(sizes[fr[-1]]):
             w, h = sizes[fr[-1]]
-            raise DatasetError(f"{fr[0]}: image is {img.shape[1]}x{img.shape[0]}, but its camera {fr[-1]} in {where} is "
-                               f"{w}x{h}: the model's images are elsewhere (--images DIR; an undistorted model's are "
-                               "PROJECT/dense/images)")
+            if isinstance(fr[-1], int):  # a COLMAP camera id: the usual cause is the images' folder
+                raise DatasetError(f"{fr[0]}: image is {img.shape[1]}x{img.shape[0]}, but its camera {fr[-1]} in {where} is "
+                                   f"{w}x{h}: the model's images are elsewhere (--images DIR; an undistorted model's are "
+                                   "PROJECT/dense/images)")
+            raise DatasetError(f"{fr[0]}: image is {img.shape[1]}x{img.shape[0]}, but its camera in {where} is {w}x{h}: "
+                               "a camera is calibrated at one size (resampling it would move every pixel's ray)")
         kept.append(fr)
     if frames and not kept:
         raise DatasetError(f"{where}: no colour image could be decoded; skipped: {skipped[-3:]}")

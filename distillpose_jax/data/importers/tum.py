@@ -116,6 +116,15 @@ def associate(first: list[float], second: list[float], max_difference: float) ->
     return sorted(pairs)
 
 
+def _first_size(frames: list, skipped: list, src: Path) -> tuple[int, int]:
+    """(height, width) of the first decodable colour image: every frame of a sequence must have it."""
+    for fr in frames:
+        img = cv2.imread(str(fr[0]), cv2.IMREAD_UNCHANGED)
+        if img is not None:
+            return img.shape[:2]
+    raise DatasetError(f"{src}: no colour image could be decoded; skipped: {skipped[-3:]}")
+
+
 def import_tum(src: str | Path, out: str | Path, test_every: int | None = None, max_difference: float = 0.02,
                intrinsics: tuple[float, float, float, float] = TUM_DEFAULT_INTRINSICS) -> dict:
     """A TUM RGB-D sequence folder -> ``out`` in the 7-Scenes layout; returns the report."""
@@ -150,15 +159,16 @@ def import_tum(src: str | Path, out: str | Path, test_every: int | None = None, 
             pose[:3, :3] = np.asarray(geometry.quat_to_rotmat(q / np.linalg.norm(q)))
         pose[:3, 3] = (tx, ty, tz)
         color = src / name
+        if not color.is_file():  # absent frames are normal: skipped and listed
+            skipped.append(f"{name}: named in rgb.txt but not found")
+            continue
         if j is None:
-            if not color.is_file():
-                raise DatasetError(f"{color}: named in rgb.txt but not found")
             frames.append((color, pose, None, None))
             continue
         dpath = src / depth[j][1][0]
-        for f, what in ((color, "rgb.txt"), (dpath, "depth.txt")):
-            if not f.is_file():
-                raise DatasetError(f"{f}: named in {what} but not found")
+        if not dpath.is_file():
+            skipped.append(f"{name}: its depth {depth[j][1][0]} is named in depth.txt but not found")
+            continue
         raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
         if raw is None or raw.dtype != np.uint16:
             raise DatasetError(f"{dpath}: depth must be a 16-bit PNG (TUM: 5000 per metre)")
@@ -166,8 +176,8 @@ def import_tum(src: str | Path, out: str | Path, test_every: int | None = None, 
         frames.append((color, pose, mm, None))
     if not frames:
         raise DatasetError(f"{src}: no frame has colour, depth and a ground-truth pose; skipped: {skipped[:3]}")
-    frames = decodable(frames, skipped, src)
-    h, w = cv2.imread(str(frames[0][0]), cv2.IMREAD_UNCHANGED).shape[:2]
+    h, w = _first_size(frames, skipped, src)
+    frames = decodable(frames, skipped, src, {None: (w, h)})
     fx, fy, cx, cy = intrinsics
     if tuple(intrinsics) == TUM_DEFAULT_INTRINSICS:  # the benchmark's camera is at 640x480: scaled to the images
         camera = Intrinsics(fx, fy, cx, cy, 640, 480).scaled(w, h)
