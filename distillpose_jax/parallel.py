@@ -78,7 +78,12 @@ def maybe_initialize_distributed() -> bool:
         host, port = coordinator_host_port(address)
         if pid != 0:  # process 0 serves the coordinator; the others wait for it, with progress, then say so
             wait_for_coordinator(host, port, timeout)
-        jax.distributed.initialize(address, num_processes=n, process_id=pid, initialization_timeout=int(timeout))
+        watchdog = abort_watchdog(timeout, n)  # JAX aborts the interpreter where the others never join
+        watchdog.start()
+        try:
+            jax.distributed.initialize(address, num_processes=n, process_id=pid, initialization_timeout=int(timeout))
+        finally:
+            watchdog.cancel()
     else:
         jax.distributed.initialize(initialization_timeout=int(timeout))
     return True
@@ -115,7 +120,10 @@ def wait_for_coordinator(host: str, port: int, timeout: float) -> None:
     start, said = time.monotonic(), 0.0
     while True:
         try:
-            with socket.create_connection((host, port), timeout=2.0):
+            with socket.create_connection((host, port), timeout=2.0) as conn:
+                if not speaks_http2(conn):
+                    raise DistributedSetupError(f"{host}:{port} (JAX_COORDINATOR_ADDRESS) answers, but not as JAX's "
+                                                "coordinator (a gRPC server): is the port another service's?")
                 return
         except OSError:
             pass
@@ -128,6 +136,43 @@ def wait_for_coordinator(host: str, port: int, timeout: float) -> None:
             said = waited
             print(f"waiting for the coordinator {host}:{port}: {waited:.0f} of {timeout:g} s", file=sys.stderr, flush=True)
         time.sleep(0.5)
+
+
+HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])  # + an empty SETTINGS frame
+
+
+def speaks_http2(conn) -> bool:
+    """Whether the server on ``conn`` answers HTTP/2's preface with a SETTINGS frame, as every gRPC server (JAX's
+    coordination service among them) does: a port of another service would make JAX abort with a C++ stack."""
+    try:
+        conn.settimeout(5.0)
+        conn.sendall(HTTP2_PREFACE)
+        head = b""
+        while len(head) < 9:
+            chunk = conn.recv(9 - len(head))
+            if not chunk:
+                return False
+            head += chunk
+    except OSError:
+        return False
+    return head[3] == 4  # the frame type of the server's first frame: SETTINGS
+
+
+def abort_watchdog(timeout: float, n: int):
+    """A timer that ends process 0 with one line shortly before JAX's own initialisation timeout, which aborts the
+    interpreter with a C++ stack (exit 134) when fewer than ``n`` processes joined; cancelled once they have."""
+    import sys
+    import threading
+
+    def expire():
+        print(f"error: JAX_COORDINATOR_ADDRESS: fewer than the {n} processes of JAX_NUM_PROCESSES joined within "
+              f"{timeout:g} s; start the others with the same address (DISTILLPOSE_COORDINATOR_TIMEOUT_S sets the wait)",
+              file=sys.stderr, flush=True)
+        os._exit(2)
+
+    timer = threading.Timer(max(timeout - 2.0, timeout * 0.9), expire)
+    timer.daemon = True
+    return timer
 
 
 # What a fresh process's environment must not inherit from the caller's: the multi-process and device settings.

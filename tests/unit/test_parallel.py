@@ -130,3 +130,44 @@ def test_replicate_lays_a_tree_out_as_its_shardings_with_the_same_values(monkeyp
     for k in tree:
         assert out[k].sharding == shardings[k] and out[k].dtype == tree[k].dtype
         np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(tree[k]))
+
+
+def test_a_port_that_is_not_a_coordinator_is_one_line():
+    """A server that answers but is not JAX's (no HTTP/2 SETTINGS to gRPC's preface): one line, not JAX's abort."""
+    import socket
+    import threading
+
+    server = socket.create_server(("127.0.0.1", 0))
+    port = server.getsockname()[1]
+
+    def serve():
+        try:
+            while True:
+                conn, _ = server.accept()
+                with conn:
+                    conn.sendall(b"SSH-2.0-OpenSSH_9.2\r\n")
+        except OSError:  # the test closed the server
+            pass
+
+    threading.Thread(target=serve, daemon=True).start()
+    with pytest.raises(parallel.DistributedSetupError) as e:
+        parallel.wait_for_coordinator("127.0.0.1", port, 5.0)
+    server.close()
+    assert str(e.value) == (f"127.0.0.1:{port} (JAX_COORDINATOR_ADDRESS) answers, but not as JAX's coordinator (a gRPC "
+                            "server): is the port another service's?")
+
+
+def test_process_0_alone_ends_with_one_line_before_jax_aborts(tmp_path):
+    """JAX_NUM_PROCESSES=2 with only process 0 started: JAX's initialisation times out with a C++ abort (exit 134);
+    the watchdog says what is missing in one line and exits 2 first."""
+    import subprocess
+    import sys
+
+    env = parallel.clean_environment(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{parallel.free_port()}", JAX_NUM_PROCESSES="2",
+                                     JAX_PROCESS_ID="0", DISTILLPOSE_COORDINATOR_TIMEOUT_S="6")
+    r = subprocess.run([sys.executable, "-c", "from distillpose_jax import parallel; parallel.maybe_initialize_distributed()"],
+                       env=env, capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert r.stderr.strip().splitlines()[-1] == ("error: JAX_COORDINATOR_ADDRESS: fewer than the 2 processes of "
+                                                 "JAX_NUM_PROCESSES joined within 6 s; start the others with the same "
+                                                 "address (DISTILLPOSE_COORDINATOR_TIMEOUT_S sets the wait)")
