@@ -50,8 +50,10 @@ def commit(tmp: Path, path: Path) -> None:
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     """Yield a temporary path beside ``path`` (ending in ``suffix``, for writers that pick a format by it);
-    on a clean exit it replaces ``path``, on any error it is removed and ``path`` is untouched."""
-    path = Path(path)
+    on a clean exit it replaces ``path``, on any error it is removed and ``path`` is untouched. A ``path`` that is
+    a symbolic link is written through: the file it names is replaced, the link kept; errors name ``path``."""
+    given = Path(path)
+    path = Path(os.path.realpath(given)) if given.is_symlink() else given
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp_name(path)
     tmp = tmp.with_name(tmp.name + suffix)
@@ -60,9 +62,9 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
         commit(tmp, path)
     except OSError as e:
         _remove(tmp)
-        if e.filename == str(path):
+        if e.filename == str(given):
             raise
-        raise OSError(e.errno, e.strerror or os.strerror(e.errno or errno.EIO), str(path)) from e
+        raise OSError(e.errno, e.strerror or os.strerror(e.errno or errno.EIO), str(given)) from e
     except BaseException:
         _remove(tmp)
         raise

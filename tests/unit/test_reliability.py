@@ -578,3 +578,28 @@ def test_a_path_error_deep_in_a_command_is_one_line(capsys):
         run(main, [])
     assert e.value.code == 2
     assert capsys.readouterr().err == "error: afile/x: Not a directory (a folder on its path is a file; the previous file is unchanged)\n"
+
+
+def test_a_file_output_that_is_a_symbolic_link_is_written_through(tmp_path):
+    """The file a link names is replaced and the link kept (it was replaced by a plain file, the target left stale)."""
+    from distillpose_jax import atomic
+
+    target = tmp_path / "real" / "poses.json"
+    target.parent.mkdir()
+    target.write_text("old")
+    link = tmp_path / "poses.json"
+    link.symlink_to(target)
+    atomic.write_text(link, "new")
+    assert link.is_symlink() and target.read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["poses.json", "real"] and list(target.parent.iterdir()) == [target]
+
+
+def test_onnx_localize_names_a_missing_export_file(tmp_path):
+    pytest.importorskip("onnxruntime")
+    from distillpose_jax.inference.onnx_localize import OnnxLocalizer
+
+    for name in ("model.json", "encoder.onnx", "head.onnx"):
+        (tmp_path / name).write_text("{}")
+    with pytest.raises(ValueError) as e:
+        OnnxLocalizer(tmp_path, tmp_path / "db.npz", "encoder.int8.onnx")
+    assert str(e.value) == f"{tmp_path / 'encoder.int8.onnx'}: not found (bin/export --int8 writes it)"
