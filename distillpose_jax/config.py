@@ -126,7 +126,7 @@ class LocalizeConfig:
     averages the k composed poses (chosen on fold a, docs/results.md, "Unseen frames").
     ``refine``: ``"pnp"`` adds the '<row>, PnP on database depth' row where the scenes have depth, '<row>, PnP on
     triangulated points' where they have none (ORB matches against the frames a bag of words retrieves, then PnP;
-    ``inference.geometric``; chosen on fold a,
+    ``pnp.solve``; chosen on fold a,
     docs/results.md, "The accurate path"); ``""``: no such row.
     """
 

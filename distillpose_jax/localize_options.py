@@ -3,7 +3,7 @@
 ``localize``, ``Localizer``, ``bin/localize``, ``bin/evaluate`` and the config's ``localize`` group all take these
 (the config holds the values of its extra rows). Each checks them with ``LocalizeOptions.check``, naming the
 values as its user wrote them (``head_step``, ``--head-step``, ``localize.head_step``). The PnP path's own
-settings (``inference.geometric.PnPSettings``) ride along as ``pnp``. One object from where a user gives the
+settings (``pnp.solve.PnPSettings``) ride along as ``pnp``. One object from where a user gives the
 values to where they are used: the commands, the evaluation's rows and the study build a ``LocalizeOptions``
 and hand it on (``Localizer(model, db)(query, options)``, ``eval.evaluate.evaluate_model``); only the notebook
 API (``localize``, ``localize_batch``, ``localize_ensemble``) takes the values as keywords and builds it. No
@@ -32,7 +32,7 @@ class LocalizeOptions:
     pose filtering); the extra variants of 'distillpose', not the paper's method: ``head_step`` in [0, 1] applies
     that fraction of the head's relative pose, ``gate`` in [0, 1] keeps the neighbour's pose where the confidence
     is below it, ``top_k`` >= 1 averages the poses the head gives from the k nearest frames, ``refine='pnp'``
-    localizes by PnP on the database's 3-D points, with the PnP settings ``pnp`` (``inference.geometric.PnPSettings``;
+    localizes by PnP on the database's 3-D points, with the PnP settings ``pnp`` (``pnp.solve.PnPSettings``;
     None: their defaults)."""
 
     method: str = "distillpose"

@@ -236,14 +236,15 @@ def pnp_latency(workdir: str, data: str | None = None, queries: int = 60) -> dic
     """``localize(..., refine='pnp')`` against the encoder alone and the paper's ``localize`` on a scene of
     full-resolution colour frames (``data``; default the workdir's own), side by side in one process: per-query
     latency of each, their ratios, what the refinement spends on the query's ORB keypoints alone
-    (``geometric.keypoints``), without its matches by projection (``PnPSettings.guided_rounds`` none: the step's
+    (``solve.keypoints``), without its matches by projection (``PnPSettings.guided_rounds`` none: the step's
     cost as a ratio in the same run) and with OpenCV's classic RANSAC loop (``PnPSettings.ransac``: USAC's gain as a
     ratio in the same run), and the database's geometry build per frame (keypoints, points, vocabulary)."""
     import time
 
     from distillpose_jax.cli.common import scenes_for
     from distillpose_jax.data.sevenscenes import load_color
-    from distillpose_jax.inference import Localizer, build_database, geometric, load_model, preprocess
+    from distillpose_jax.inference import Localizer, build_database, load_model, preprocess
+    from distillpose_jax.pnp import solve
     from distillpose_jax.localize_options import LocalizeOptions
 
     model = load_model(workdir)
@@ -254,7 +255,7 @@ def pnp_latency(workdir: str, data: str | None = None, queries: int = 60) -> dic
             continue
         plain_db = build_database(model, sc.train, progress=False)
         start = time.perf_counter()
-        geo = geometric.build_geometry(sc.train, sc.color_camera, sc.intrinsics, use_depth=not sc.sparse_depth,
+        geo = solve.build_geometry(sc.train, sc.color_camera, sc.intrinsics, use_depth=not sc.sparse_depth,
                                        progress=False)
         build = (time.perf_counter() - start) / len(sc.train)
         plain_db.geometry = geo
@@ -269,9 +270,9 @@ def pnp_latency(workdir: str, data: str | None = None, queries: int = 60) -> dic
         encoder = median_time(lambda: np.asarray(model.embed(small[next(it) % len(small)])), repeats=len(imgs))
         plain = median_time(lambda: one(None), repeats=len(imgs))
         refined = median_time(lambda: one("pnp"), repeats=len(imgs))
-        unguided = median_time(lambda: one("pnp", geometric.PnPSettings(guided_rounds=())), repeats=len(imgs))
-        classic = median_time(lambda: one("pnp", geometric.PnPSettings(ransac="classic")), repeats=len(imgs))
-        orb = median_time(lambda: geometric.keypoints(imgs[next(it) % len(imgs)]), repeats=len(imgs))
+        unguided = median_time(lambda: one("pnp", solve.PnPSettings(guided_rounds=())), repeats=len(imgs))
+        classic = median_time(lambda: one("pnp", solve.PnPSettings(ransac="classic")), repeats=len(imgs))
+        orb = median_time(lambda: solve.keypoints(imgs[next(it) % len(imgs)]), repeats=len(imgs))
         out[name] = {"queries": len(imgs), "image": list(imgs[0].shape[:2]), "database_frames": len(sc.train),
                      "points": geo.point_kind, "encoder_ms": 1000 * encoder, "localize_ms": 1000 * plain,
                      "localize_pnp_ms": 1000 * refined, "pnp_over_encoder": refined / encoder,

@@ -7,8 +7,8 @@
     python tools/geometry_eval.py --data /tmp/folds/a-gap --guided-rounds none                # no matches by projection
 
 Database: the scene's training frames, built as ``bin/build-db --geometry`` builds them (depth where a frame has
-it, triangulated points where not; ``inference.geometric.build_geometry``); queries: its test frames at full
-resolution, localized by ``inference.geometric.refine``. No trained model: where PnP finds fewer than the minimum
+it, triangulated points where not; ``pnp.solve.build_geometry``); queries: its test frames at full
+resolution, localized by ``pnp.solve.refine``. No trained model: where PnP finds fewer than the minimum
 inliers the pose is the thumbnail's nearest frame's (the floor every row must beat), so the figures are the
 geometric path's own. ``--retrieval``: ``bow`` (the database's bag of words, the shipped default), ``thumbnail``
 (a 32x24 thumbnail's nearest frames as the candidates) or ``truth`` (the frames nearest the query's true pose: a
@@ -37,7 +37,7 @@ from distillpose_jax import atomic  # noqa: E402
 from distillpose_jax.data.sevenscenes import list_scenes, load_color, load_scene  # noqa: E402
 from distillpose_jax.data.viewing import subject_distance  # noqa: E402
 from distillpose_jax.eval.evaluate import thumbnail  # noqa: E402
-from distillpose_jax.inference import geometric  # noqa: E402
+from distillpose_jax.pnp import solve  # noqa: E402
 
 
 def errors(t, q, t_true, q_true):
@@ -52,21 +52,21 @@ def summary(e_t, e_r) -> dict:
             "within_25cm_10deg": float(np.mean((e_t < 0.25) & (e_r < 10)))}
 
 
-def evaluate_scene(scene, retrieval: str, settings: geometric.PnPSettings, draws=(None,)) -> dict:
+def evaluate_scene(scene, retrieval: str, settings: solve.PnPSettings, draws=(None,)) -> dict:
     """The figures of one scene; ``draws``: the RANSAC draws (``PnPSettings.ransac_seed``) to run on the one
     database, the first giving the headline figures and each its own entry in ``draws``."""
     db, queries = scene.train, scene.test
     db_t, db_q = np.stack([f.t for f in db]), np.stack([f.q for f in db])
     t_true, q_true = np.stack([f.t for f in queries]), np.stack([f.q for f in queries])
     start = time.perf_counter()
-    geo = geometric.build_geometry(db, scene.color_camera, scene.intrinsics, use_depth=not scene.sparse_depth)
+    geo = solve.build_geometry(db, scene.color_camera, scene.intrinsics, use_depth=not scene.sparse_depth)
     build_s = time.perf_counter() - start
     print(geo.report(), file=sys.stderr)
     images = [load_color(f.color_path) for f in queries]
     th_db = thumbnail([load_color(f.color_path) for f in db])
     th_q = thumbnail(images)
     by_thumb = np.argsort(-(th_q @ th_db.T), axis=1, kind="stable")
-    truth = np.stack([geometric.nearest_by_pose(t, q, db_t, db_q, len(db)) for t, q in zip(t_true, q_true)])
+    truth = np.stack([solve.nearest_by_pose(t, q, db_t, db_q, len(db)) for t, q in zip(t_true, q_true)])
     cand = {"bow": None, "thumbnail": by_thumb, "truth": truth}[retrieval]
     if retrieval != "bow":
         settings = dataclasses.replace(settings, retrieval="descriptor")
@@ -75,7 +75,7 @@ def evaluate_scene(scene, retrieval: str, settings: geometric.PnPSettings, draws
     runs = []
     for seed in draws:
         start = time.perf_counter()
-        t, q, inliers = geometric.refine(images, fallback_t, fallback_q, geo, db_t, db_q, cand,
+        t, q, inliers = solve.refine(images, fallback_t, fallback_q, geo, db_t, db_q, cand,
                                          [f.intrinsics for f in queries], dataclasses.replace(settings, ransac_seed=seed))
         runs.append({"ransac_seed": seed, "pnp": summary(*errors(t, q, t_true, q_true)),
                      "pnp_used": float(np.mean(inliers >= settings.min_inliers)),
@@ -84,7 +84,7 @@ def evaluate_scene(scene, retrieval: str, settings: geometric.PnPSettings, draws
                                       zip(o, errors(db_t[o], db_q[o], tt[None], qq[None])[1])]
                                      for o, tt, qq in zip(order, t_true, q_true)])
     by_bow = np.stack([np.argsort(-geo.bow.scores(geo.vocabulary.words(d if d is not None else np.zeros((0, 32), np.uint8))),
-                                  kind="stable")[:10] for d in (geometric.keypoints(im)[1] for im in images)])
+                                  kind="stable")[:10] for d in (solve.keypoints(im)[1] for im in images)])
     recall = {name: {k: float(usable(order[:, :k]).any(1).mean()) for k in (1, 3, 10)}
               for name, order in (("bow", by_bow), ("thumbnail", by_thumb[:, :10]))}
     scale = subject_distance(np.stack([f.pose for f in db]))
@@ -118,7 +118,7 @@ def main(argv=None) -> None:
     ap.add_argument("--data", required=True, help="a dataset root in the 7-Scenes layout")
     ap.add_argument("--scene", help="default: every scene under --data")
     ap.add_argument("--retrieval", choices=["bow", "thumbnail", "truth"], default="bow")
-    default = geometric.PnPSettings()
+    default = solve.PnPSettings()
     ap.add_argument("--candidates", type=int, default=default.candidates, help="default by the points (BY_POINTS)")
     ap.add_argument("--one-pass", action="store_true")
     ap.add_argument("--second-candidates", type=int, default=default.second_candidates,
@@ -128,22 +128,22 @@ def main(argv=None) -> None:
     ap.add_argument("--min-angle", type=int, default=default.min_angle_deg, help="0: every point at once")
     ap.add_argument("--correction-frames", type=int, default=default.correction_frames,
                     help="the frames whose corrections move a pose to the given poses' frame (0: not moved)")
-    ap.add_argument("--guided-rounds", default=geometric.format_guided_rounds(default.guided_rounds), metavar="R:B,...",
+    ap.add_argument("--guided-rounds", default=solve.format_guided_rounds(default.guided_rounds), metavar="R:B,...",
                     help="matches by projection after the last solve, per round radius px : Hamming bits "
                          "(PnPSettings.guided_rounds; none: not done)")
     ap.add_argument("--guided-frames", type=int, default=default.guided_frames,
                     help="the database frames nearest the solved pose whose points the rounds project")
-    ap.add_argument("--ransac", choices=geometric.RANSAC_METHODS, default=default.ransac,
+    ap.add_argument("--ransac", choices=solve.RANSAC_METHODS, default=default.ransac,
                     help="PnP's RANSAC (PnPSettings.ransac)")
     ap.add_argument("--ransac-draws", default="", metavar="S,S,...",
                     help="also run these RANSAC draws (PnPSettings.ransac_seed) on the same database after the "
                          "matches' own order, and print each one's share within 10 cm / 10 deg")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args(argv)
-    settings = geometric.PnPSettings("bow", args.candidates, not args.one_pass, args.min_inliers, args.query_features,
+    settings = solve.PnPSettings("bow", args.candidates, not args.one_pass, args.min_inliers, args.query_features,
                                      args.min_angle, args.second_candidates,
                                      correction_frames=args.correction_frames,
-                                     guided_rounds=geometric.parse_guided_rounds(args.guided_rounds),
+                                     guided_rounds=solve.parse_guided_rounds(args.guided_rounds),
                                      guided_frames=args.guided_frames, ransac=args.ransac).check()
     try:
         draws = (None, *(int(x) for x in args.ransac_draws.split(",") if x.strip()))

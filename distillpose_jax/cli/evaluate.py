@@ -11,7 +11,7 @@ from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.eval.report import check_plot_folder
 from distillpose_jax.config import ConfigError
 from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
-from distillpose_jax.inference.geometric import (BY_POINTS, RANSAC_METHODS, PnPSettings, format_guided_rounds,
+from distillpose_jax.pnp.solve import (BY_POINTS, RANSAC_METHODS, PnPSettings, format_guided_rounds,
                                                 parse_guided_rounds)
 from distillpose_jax.eval.rows import evaluation_rows, evaluation_sources
 

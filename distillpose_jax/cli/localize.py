@@ -31,7 +31,7 @@ from distillpose_jax.data.sevenscenes import (
     read_camera_file,
 )
 from distillpose_jax.inference.confidence import calibration_note
-from distillpose_jax.inference.geometric import PnPSettings
+from distillpose_jax.pnp.solve import PnPSettings
 from distillpose_jax.inference.pose_files import PoseRow, write_colmap, write_tum
 from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
 from distillpose_jax.inference import (

@@ -130,7 +130,7 @@ class Scene:
 
 def poses_to_quats(poses: np.ndarray) -> np.ndarray:
     """Canonical quaternions of a stack of poses, in one batched call. ``geometry`` (JAX) is imported here, not at
-    the top: the reader and the geometric path (``inference.geometric``) then run where JAX is not installed, as
+    the top: the reader and the geometric path (``pnp.solve``) then run where JAX is not installed, as
     the ONNX Runtime deployment script does."""
     from distillpose_jax import geometry
 

@@ -26,7 +26,7 @@ from distillpose_jax.inference import (
     build_database,
     localize_ensemble,
 )
-from distillpose_jax.inference.geometric import PnPSettings, format_guided_rounds
+from distillpose_jax.pnp.solve import PnPSettings, format_guided_rounds
 from distillpose_jax.inference.search import nearest_neighbours
 from distillpose_jax.localize_options import LocalizeOptions
 
@@ -76,7 +76,7 @@ def evaluate_model(model, scenes: dict[str, Scene], options: LocalizeOptions = L
     again (the same resize, so the same pixels). ``options``: how the row localizes (``LocalizeOptions``: the
     method, the extra variants of ``localize``; the row is then named by ``variant_name``). ``refine='pnp'``: the
     database also keeps its frames' geometry (depth, or points triangulated where there is none), and PnP sees the
-    queries' full-resolution colour images (``inference.geometric``; ``options.pnp`` its settings).
+    queries' full-resolution colour images (``pnp.solve``; ``options.pnp`` its settings).
     """
     options = options.check()
     method, refine = options.method, options.refine

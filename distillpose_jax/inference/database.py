@@ -18,7 +18,7 @@ from distillpose_jax import geometry
 from distillpose_jax.data.images import network_images, pad_rows
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, SEVEN_SCENES_INTRINSICS, Frame, Scene, data_fingerprint
 from distillpose_jax.inference.confidence import DEFAULT_WINDOW, calibrated_entries, calibration_distances, sequence_groups
-from distillpose_jax.inference.geometry_index import GeometryIndex, build_geometry, file_arrays, frames_fingerprint
+from distillpose_jax.pnp.index import GeometryIndex, build_geometry, file_arrays, frames_fingerprint
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, encoder_for, preprocess
 
 DB_FORMAT = "distillpose-db-v1"
@@ -44,7 +44,7 @@ class Pose:
     # In [0, 1], higher is more trustworthy: the fraction of the database's own pseudo-query distances at or
     # above the neighbour's descriptor distance (``inference.confidence``); None where not computed.
     confidence: Any = None
-    # PnP inliers of the returned pose (``refine='pnp'``, ``inference.geometric``); 0 where the pose is not PnP's (the
+    # PnP inliers of the returned pose (``refine='pnp'``, ``pnp.solve``); 0 where the pose is not PnP's (the
     # head's, or on a database without a model the retrieved frame's); None where not refined.
     inliers: Any = None
     # Where the pose comes from: "pnp", "head" (the paper's head; ``refine='pnp'`` kept it) or "retrieved" (a
@@ -78,7 +78,7 @@ class Database:
     # computed from the descriptors and names when absent (databases of older files, or built from arrays).
     calibration: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
     calibration_window: int = DEFAULT_WINDOW
-    # ORB keypoints, their words and world points (``inference.geometric``) for ``refine='pnp'``; None = none.
+    # ORB keypoints, their words and world points (``pnp.solve``) for ``refine='pnp'``; None = none.
     geometry: GeometryIndex | None = dataclasses.field(default=None, repr=False, compare=False)
     # Per entry, the capture's file it was imported from (``Scene.sources``, as the user knows the photo); None.
     sources: list[str] | None = None
@@ -221,10 +221,10 @@ def build_database(model: LoadedModel | None, frames_or_images, poses=None, name
     the int8 encoder too (docs/benchmarks.md measures why).
     ``geometry``: the frames' ``Scene`` (its cameras, whether its depth is sparse); the database then also keeps every
     frame's ORB keypoints, their words and 3-D points, lifted with depth or triangulated where a frame has none
-    (``inference.geometric.build_geometry``), for ``localize(..., refine='pnp')``. Frames only.
+    (``pnp.solve.build_geometry``), for ``localize(..., refine='pnp')``. Frames only.
     ``model`` None: a geometric database (no descriptors, ``NO_MODEL``): ``localize`` solves its queries by PnP
     alone, no training needed; ``geometry`` is then required. ``reuse``: a database whose geometry block was built
-    from the same frames (``geometry_index.frames_fingerprint``) lends it instead of computing it again.
+    from the same frames (``index.frames_fingerprint``) lends it instead of computing it again.
     """
     items = list(frames_or_images) if not isinstance(frames_or_images, np.ndarray) else frames_or_images
     if len(items) == 0:

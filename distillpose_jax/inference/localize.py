@@ -22,7 +22,8 @@ import numpy as np
 
 from distillpose_jax import geometry
 from distillpose_jax.localize_options import LocalizeOptions
-from distillpose_jax.inference import confidence, geometric
+from distillpose_jax.inference import confidence
+from distillpose_jax.pnp import solve
 from distillpose_jax.inference.database import Database, Pose, device_arrays
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, encoder_for, preprocess
 from distillpose_jax.inference.nnnet import localize_nnnet
@@ -100,7 +101,7 @@ class Localizer:
         if refine and db.geometry is None:
             raise LocalizeError("refine='pnp' needs a database with geometry (bin/build-db --geometry, or "
                                 "build_database(..., geometry=scene))")
-        pnp = opts.pnp or geometric.PnPSettings()
+        pnp = opts.pnp or solve.PnPSettings()
         single = np.asarray(query).ndim == 3
         imgs = preprocess(query, model.image_size)
         embed = self.encoder(backend)
@@ -118,11 +119,11 @@ class Localizer:
                 full = [full] if np.ndim(full[0]) == 2 else list(full)  # one (H, W, 3) image, or B of them
                 if len(full) != len(imgs):
                     raise LocalizeError(f"refine_images has {len(full)} images for {len(imgs)} queries")
-                kps = geometric.query_keypoints(full, pnp)
+                kps = solve.query_keypoints(full, pnp)
             t, q, idx, dist, conf, cand = (np.asarray(a) for a in outs)
             source = found = None
             if refine:
-                solved = geometric.solve_queries(full, len(t), db.geometry, db.t, db.q, cand, refine_intrinsics, pnp, kps)
+                solved = solve.solve_queries(full, len(t), db.geometry, db.t, db.q, cand, refine_intrinsics, pnp, kps)
                 t, q = np.array(t, np.float32), np.array(q, np.float32)
                 inliers, found = np.zeros(len(t), np.int64), np.zeros(len(t), np.int64)
                 source = np.array(["head"] * len(t), object)
@@ -135,7 +136,7 @@ class Localizer:
         return _checked(out, single)
 
     def by_points(self, query, opts: LocalizeOptions, intrinsics=None) -> Pose:
-        """The geometric path alone (no model): PnP on the database's points (``geometric.solve_query``); where it
+        """The geometric path alone (no model): PnP on the database's points (``solve.solve_query``); where it
         finds under the minimum inliers the pose is the retrieved frame's, ``source`` 'retrieved' and ``inliers`` 0
         (not localized). ``distance`` and ``confidence`` are None: the inliers are the trust signal."""
         if opts.method != "distillpose" or opts.variants() not in ([], ["refine"]):
@@ -149,8 +150,8 @@ class Localizer:
             if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
                 where = "" if single else f"query {i}: "
                 raise LocalizeError(f"{where}a query is a uint8 (H, W, 3) RGB image, got {img.dtype} {img.shape}")
-        solved = geometric.solve_queries(images, len(images), db.geometry, db.t, db.q, None, intrinsics,
-                                         opts.pnp or geometric.PnPSettings())
+        solved = solve.solve_queries(images, len(images), db.geometry, db.t, db.q, None, intrinsics,
+                                         opts.pnp or solve.PnPSettings())
         idx = np.array([s.retrieved for s in solved])
         out = Pose(np.stack([s.t for s in solved]).astype(np.float32), np.stack([s.q for s in solved]).astype(np.float32),
                    idx, [db.names[i] for i in idx], None, db.t[idx], db.q[idx], None,
@@ -199,10 +200,10 @@ def localize(query, db: Database, method: str = "distillpose", model: LoadedMode
     inliers the pose is the retrieved frame's, ``Pose.source`` 'retrieved' and ``Pose.inliers`` 0.
     ``refine='pnp'`` (a change of method, needs a database with geometry): ORB matches of the full-resolution
     query against the database frames its bag of words retrieves, then RANSAC PnP on their 3-D points, again
-    against the frames nearest that pose (``inference.geometric``); where it finds at least the minimum inliers
-    (30 with database depth, 20 with triangulated points: ``geometric.BY_POINTS``) the pose is PnP's, elsewhere
+    against the frames nearest that pose (``pnp.solve``); where it finds at least the minimum inliers
+    (30 with database depth, 20 with triangulated points: ``solve.BY_POINTS``) the pose is PnP's, elsewhere
     the head's; ``Pose.inliers`` says which and how well. ``refine_settings``: a
-    ``geometric.PnPSettings`` (retrieval, candidates, second pass, minimum inliers).
+    ``solve.PnPSettings`` (retrieval, candidates, second pass, minimum inliers).
     ``refine_intrinsics``: the query's camera (an ``Intrinsics``, or one per query of a stack; default the
     database's scene colour camera), scaled to the image's size; an image of another aspect is refused.
     """

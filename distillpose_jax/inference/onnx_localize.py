@@ -4,7 +4,7 @@
     python onnx_localize.py --int8 EXPORT_DIR DB.npz image.png   # the int8 encoder (bin/export --int8)
     python onnx_localize.py --refine pnp EXPORT_DIR DB.npz image.png  # PnP on a bin/build-db --geometry database
 
-``--refine pnp`` is the library's own refinement (``inference.geometric.refine``: the same bag of words, ORB
+``--refine pnp`` is the library's own refinement (``pnp.solve.refine``: the same bag of words, ORB
 matching, PnP and settings as ``bin/localize --refine pnp``), so it needs the package beside ONNX Runtime and
 OpenCV, without JAX: ``pip install --no-deps distillpose_jax`` (or the source folder on ``PYTHONPATH``). Each
 image is solved with its own ``STEM.intrinsics.json`` where it has one, else ``--intrinsics FILE``, else the
@@ -72,7 +72,7 @@ class OnnxLocalizer:
     def load_geometry(self):
         """The database's geometry block, read and checked by the library (``GeometryIndex.from_arrays``)."""
         try:
-            from distillpose_jax.inference.geometry_index import GeometryIndex, file_arrays
+            from distillpose_jax.pnp.index import GeometryIndex, file_arrays
         except ModuleNotFoundError as e:
             raise ValueError(f"--refine pnp needs the distillpose_jax package (pip install --no-deps distillpose_jax; "
                              f"it runs on OpenCV and numpy, not JAX): {e}") from None
@@ -87,11 +87,11 @@ class OnnxLocalizer:
 
     def refine(self, rgb: np.ndarray, t: np.ndarray, q: np.ndarray, intrinsics=None):
         """(t, q, inliers): PnP against the database's 3-D points from the full-resolution ``rgb``
-        (``inference.geometric.refine``); (t, q) stay where PnP has too few inliers."""
-        from distillpose_jax.inference import geometric
+        (``pnp.solve.refine``); (t, q) stay where PnP has too few inliers."""
+        from distillpose_jax.pnp import solve
 
         geo = self.geometry or self.load_geometry()
-        t2, q2, n = geometric.refine([rgb], np.asarray(t)[None], np.asarray(q)[None], geo, self.t, self.q,
+        t2, q2, n = solve.refine([rgb], np.asarray(t)[None], np.asarray(q)[None], geo, self.t, self.q,
                                      intrinsics=intrinsics)
         return t2[0].astype(np.float64), q2[0].astype(np.float64), int(n[0])
 

@@ -240,7 +240,7 @@ def test_confidence_ranking_and_rejection_curve():
 
 
 def test_variant_names_and_labels_come_from_one_options_object():
-    from distillpose_jax.inference.geometric import PnPSettings
+    from distillpose_jax.pnp.solve import PnPSettings
     from distillpose_jax.localize_options import LocalizeOptions as O
 
     assert variant_name("L1 (PL+PA+H)") == "L1 (PL+PA+H)"

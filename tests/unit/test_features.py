@@ -1,10 +1,10 @@
-"""ORB keypoints and matching (``inference.features``): node-restricted matching and matching by projection against
+"""ORB keypoints and matching (``pnp.features``): node-restricted matching and matching by projection against
 slow references, and images too small for ORB's patch."""
 
 import numpy as np
 import pytest
 
-from distillpose_jax.inference import features
+from distillpose_jax.pnp import features
 
 
 def reference_node_matches(dq, nq, dd, nd, ratio):

@@ -11,7 +11,7 @@ from distillpose_jax.data.cameras import CaptureCamera, Intrinsics, intrinsics_f
 from distillpose_jax.data.sevenscenes import DatasetError, load_color, load_scene
 from distillpose_jax.errors import ConfigError
 from distillpose_jax.inference import Database, Localizer, LocalizeError, build_database, localize
-from distillpose_jax.inference import geometric
+from distillpose_jax.pnp import solve
 from distillpose_jax.inference.database import NO_MODEL
 from distillpose_jax.inference.pose_files import PoseRow, colmap_texts, tum_lines
 
@@ -33,13 +33,13 @@ def errors(pose, frame):
 def test_a_database_without_a_model_localizes_by_pnp_and_says_where_it_cannot(real, geo_db, tmp_path):
     """No descriptors, the geometry alone; saved and loaded without a model. Every test frame: PnP's pose where it
     has the inliers (within 15 cm of the truth), else the retrieved frame's pose marked 'retrieved', inliers 0 and
-    the inliers PnP did find; the same poses as ``geometric.refine`` (the path a model's database takes)."""
+    the inliers PnP did find; the same poses as ``solve.refine`` (the path a model's database takes)."""
     assert geo_db.descriptors.shape == (len(real.train), 0) and geo_db.fingerprint == NO_MODEL and not geo_db.learned
     db = Database.load(geo_db.save(tmp_path / "geo.npz"))
     assert db.geometry.source == geo_db.geometry.source and db.data == geo_db.data and db.model is None
     images = [load_color(f.color_path) for f in real.test]
     poses = [localize(img, db) for img in images]
-    minimum = geometric.PnPSettings().for_points(db.geometry.point_kind).min_inliers
+    minimum = solve.PnPSettings().for_points(db.geometry.point_kind).min_inliers
     assert {p.source for p in poses} <= {"pnp", "retrieved"} and sum(p.source == "pnp" for p in poses) >= 4
     for p, f in zip(poses, real.test):
         if p.source == "pnp":
@@ -50,7 +50,7 @@ def test_a_database_without_a_model_localizes_by_pnp_and_says_where_it_cannot(re
         assert p.confidence is None and p.distance is None and p.name == db.names[p.index]
     stack = Localizer(None, db)(np.stack(images))
     assert list(stack.source) == [p.source for p in poses] and stack.t.shape == (len(images), 3)
-    t, _, n = geometric.refine(images, np.stack([f.t for f in real.test]), np.stack([f.q for f in real.test]),
+    t, _, n = solve.refine(images, np.stack([f.t for f in real.test]), np.stack([f.q for f in real.test]),
                                db.geometry, db.t, db.q)
     solved = stack.source == "pnp"
     np.testing.assert_array_equal(n > 0, solved)
@@ -122,7 +122,7 @@ def test_a_capture_camera_undistorts_as_opencv_projects_and_is_checked():
                                 cam.raw.K, cam.distortion)[0][:, 0]
     np.testing.assert_allclose(back, rounded, atol=0.05)
     assert np.abs(distorted - rounded).max() < 2.0
-    img, used = geometric.query_view(np.zeros((960, 1280, 3), np.uint8), cam)  # a photo at twice the size
+    img, used = solve.query_view(np.zeros((960, 1280, 3), np.uint8), cam)  # a photo at twice the size
     assert img.shape == (960, 1280, 3) and used.width == 1280 and used.fx == pytest.approx(2 * pin.fx, rel=1e-3)
     with pytest.raises(DatasetError, match=r"^OPENCV camera: distortion k1=1e\+06 is not a lens this project can "
                                            r"undistort \(coefficients k1, k2, p1, p2, k3, k4, k5, k6, each within \|1\|\)$"):

@@ -91,6 +91,10 @@ FORBIDDEN = [
     (("distillpose_jax.models", "distillpose_jax.losses"), ("distillpose_jax.train", "distillpose_jax.inference",
                                                               "distillpose_jax.eval", "distillpose_jax.study",
                                                               "distillpose_jax.cli")),
+    (("distillpose_jax.pnp",), ("distillpose_jax.geometry", "distillpose_jax.models", "distillpose_jax.losses",
+                                "distillpose_jax.train", "distillpose_jax.inference", "distillpose_jax.eval",
+                                "distillpose_jax.study", "distillpose_jax.cli", "distillpose_jax.data.pipeline",
+                                "distillpose_jax.data.mining", "distillpose_jax.data.pairs")),
     (("distillpose_jax.inference",), ("distillpose_jax.train", "distillpose_jax.data.pipeline", "distillpose_jax.eval",
                                       "distillpose_jax.study", "distillpose_jax.cli")),
     (("distillpose_jax.train",), ("distillpose_jax.inference", "distillpose_jax.eval", "distillpose_jax.study",
@@ -105,3 +109,17 @@ def test_layers_point_one_way(graph, who, forbidden):
     wrong = sorted(f"{m} imports {n}" for m, deps in graph.items() if _within(m, who) for n in deps
                    if _within(n, forbidden))
     assert not wrong, wrong
+
+
+def test_the_geometric_path_imports_without_jax():
+    """``distillpose_jax.pnp`` (and the reader it needs) with JAX and its libraries unimportable: the ONNX Runtime
+    script and a database without a model run it where JAX is not installed."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "for m in ('jax', 'jaxlib', 'flax', 'optax', 'orbax', 'chex'): sys.modules[m] = None\n"
+            "from distillpose_jax.pnp import features, index, settings, solve, triangulation, vocabulary\n"
+            "print(solve.PnPSettings().check().ransac)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "usac", r.stderr[-2000:]

@@ -1,4 +1,4 @@
-"""3-D points without depth (``inference.triangulation``, ``data.viewing``): exact points from exact views, the
+"""3-D points without depth (``pnp.triangulation``, ``data.viewing``): exact points from exact views, the
 minimum track length, epipolar rejection of a wrong match, and the camera-to-subject distance."""
 
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 
 from distillpose_jax.data.sevenscenes import Intrinsics
 from distillpose_jax.data.viewing import subject_distance
-from distillpose_jax.inference import triangulation
+from distillpose_jax.pnp import triangulation
 
 pytest.importorskip("pycolmap")
 CAM = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)

@@ -1,9 +1,9 @@
-"""The bag of binary words (``inference.vocabulary``): the tree's quantization against a brute-force descent,
+"""The bag of binary words (``pnp.vocabulary``): the tree's quantization against a brute-force descent,
 the inverted file's scores against dense tf-idf vectors, and retrieval of a frame by its own descriptors."""
 
 import numpy as np
 
-from distillpose_jax.inference.vocabulary import BowIndex, Vocabulary
+from distillpose_jax.pnp.vocabulary import BowIndex, Vocabulary
 
 
 def hamming(a, b):

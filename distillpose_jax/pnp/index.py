@@ -1,11 +1,11 @@
-"""The database side of the geometric path (``inference.geometric``): per frame its ORB keypoints, their words in
+"""The database side of the geometric path (``pnp.solve``): per frame its ORB keypoints, their words in
 a vocabulary of the database's own, and a world point where a keypoint has one.
 
-``build_geometry`` keeps every frame's ORB keypoints (``inference.features``), their words
-(``inference.vocabulary``) and, where a keypoint has one, its world point: lifted with the frame's depth,
+``build_geometry`` keeps every frame's ORB keypoints (``pnp.features``), their words
+(``pnp.vocabulary``) and, where a keypoint has one, its world point: lifted with the frame's depth,
 ``X = R d K_c^-1 x + t`` (the depth read where the colour pixel's ray meets the depth image: 7-Scenes' colour and
 depth cameras differ, ``Scene.color_camera``), or triangulated from the frames' poses where a frame has no depth
-(``inference.triangulation``). ``GeometryIndex`` holds them, checks them, and is stored in a database file
+(``pnp.triangulation``). ``GeometryIndex`` holds them, checks them, and is stored in a database file
 (``to_arrays`` / ``from_arrays``).
 """
 
@@ -34,16 +34,16 @@ from distillpose_jax.data.sevenscenes import (
 )
 from distillpose_jax.data.viewing import subject_distance
 from distillpose_jax.errors import LocalizeError
-from distillpose_jax.inference import features, triangulation
-from distillpose_jax.inference.features import keypoints
-from distillpose_jax.inference.vocabulary import BowIndex, Vocabulary
+from distillpose_jax.pnp import features, triangulation
+from distillpose_jax.pnp.features import keypoints
+from distillpose_jax.pnp.settings import SENSOR_ANGLE
+from distillpose_jax.pnp.vocabulary import BowIndex, Vocabulary
 
 # What a database's geometry block holds; recorded in it and checked on load (older blocks: rebuild).
 FORMAT = f"{features.FEATURES}/bow-v3"  # v3: the frames' map corrections
 # Per frame, where its points came from (``GeometryIndex.sources``).
 NONE, DEPTH, TRIANGULATED = 0, 1, 2
 MIN_POINTS = 30  # a frame with fewer points is counted as too few for PnP in the build report
-SENSOR_ANGLE = 180  # the ``angles`` entry of a point lifted with depth: no triangulation angle limits it
 FILE_PREFIX = "geometry_"  # the block's arrays in a database file: geometry_offsets, geometry_points, ...
 
 
@@ -71,7 +71,7 @@ class GeometryIndex:
     corrections: np.ndarray | None = None
     format: str = FORMAT
     # The camera the capture's photos were taken with before the import undistorted them (``Scene.capture_camera``):
-    # a query photo of that camera, as taken, is undistorted alike (``geometric.query_view``); None: pinhole frames.
+    # a query photo of that camera, as taken, is undistorted alike (``solve.query_view``); None: pinhole frames.
     capture: CaptureCamera | None = None
     # What the block was built from (``frames_fingerprint``): a build of the same frames reuses it.
     source: str = ""

@@ -1,4 +1,4 @@
-"""PnP after retrieval (``inference.geometric``): exact on synthetic correspondences, the bag-of-words retrieval and
+"""PnP after retrieval (``pnp.solve``): exact on synthetic correspondences, the bag-of-words retrieval and
 the pose-graph second pass, its fallback to the head, the query's camera, the database's geometry block (round trip
 and one test per bad-input class), and real 7-Scenes frames with and without their depth."""
 
@@ -10,10 +10,10 @@ import pytest
 from distillpose_jax import geometry
 from distillpose_jax.data.sevenscenes import SEVEN_SCENES_COLOR_INTRINSICS, SEVEN_SCENES_INTRINSICS, Intrinsics, load_color, load_scene
 from distillpose_jax.inference import LocalizeError
-from distillpose_jax.inference import geometric
+from distillpose_jax.pnp import solve
 from distillpose_jax.inference.database import Database
-from distillpose_jax.inference.geometric import DEPTH, NONE, GeometryIndex, PnPSettings
-from distillpose_jax.inference.vocabulary import Vocabulary
+from distillpose_jax.pnp.solve import DEPTH, NONE, GeometryIndex, PnPSettings
+from distillpose_jax.pnp.vocabulary import Vocabulary
 
 CAM = SEVEN_SCENES_INTRINSICS
 
@@ -44,32 +44,32 @@ def index_of(world, desc, offsets=None, valid=None, angles=None):
     sources = np.array([DEPTH if valid[a:b].any() else NONE for a, b in zip(offsets[:-1], offsets[1:])], np.uint8)
     return GeometryIndex(offsets, desc, np.where(valid[:, None], world, 0).astype(np.float32), valid, CAM,
                          vocab.words(desc), vocab, sources,
-                         np.where(valid, geometric.SENSOR_ANGLE, 0).astype(np.uint8) if angles is None else angles)
+                         np.where(valid, solve.SENSOR_ANGLE, 0).astype(np.uint8) if angles is None else angles)
 
 
-@pytest.mark.parametrize("ransac", geometric.RANSAC_METHODS)
+@pytest.mark.parametrize("ransac", solve.RANSAC_METHODS)
 def test_pose_from_points_recovers_the_pose_of_exact_correspondences(ransac):
     rng = np.random.default_rng(0)
     t, q, world, uv, desc = correspondences(rng)
-    n, t_hat, q_hat = geometric.pose_from_points(world, uv, CAM.K, ransac=ransac)
+    n, t_hat, q_hat = solve.pose_from_points(world, uv, CAM.K, ransac=ransac)
     assert n == len(world)
     np.testing.assert_allclose(t_hat, t, atol=1e-3)
     assert float(geometry.rotation_error_deg(q_hat, q)) < 0.05
-    assert geometric.pose_from_points(world[:5], uv[:5], CAM.K, ransac=ransac) == (0, None, None)
+    assert solve.pose_from_points(world[:5], uv[:5], CAM.K, ransac=ransac) == (0, None, None)
 
 
-@pytest.mark.parametrize("ransac", geometric.RANSAC_METHODS)
+@pytest.mark.parametrize("ransac", solve.RANSAC_METHODS)
 def test_pose_from_points_finds_the_pose_among_wrong_matches_and_none_in_noise(ransac):
     rng = np.random.default_rng(5)
     t, q, world, uv, _ = correspondences(rng)
     uv = uv.copy()
     wrong = rng.random(len(uv)) < 0.6  # 60 % of the matches wrong
     uv[wrong] = rng.uniform(0, 480, (int(wrong.sum()), 2))
-    n, t_hat, q_hat = geometric.pose_from_points(world, uv, CAM.K, ransac=ransac)
+    n, t_hat, q_hat = solve.pose_from_points(world, uv, CAM.K, ransac=ransac)
     assert (~wrong).sum() - 2 <= n <= (~wrong).sum() + 2
     assert np.linalg.norm(t_hat - t) < 1e-2 and float(geometry.rotation_error_deg(q_hat, q)) < 0.5
     noise = rng.uniform(0, 480, uv.shape)  # no pose explains these
-    assert geometric.pose_from_points(world, noise, CAM.K, ransac=ransac)[0] < 20
+    assert solve.pose_from_points(world, noise, CAM.K, ransac=ransac)[0] < 20
 
 
 def test_a_ransac_seed_is_the_same_solve_on_the_matches_shuffled_by_it():
@@ -78,11 +78,11 @@ def test_a_ransac_seed_is_the_same_solve_on_the_matches_shuffled_by_it():
     uv = uv.copy()
     uv[::3] = rng.uniform(0, 480, (len(uv[::3]), 2))  # a third of the matches wrong: RANSAC's draw matters
     order = np.random.default_rng((7, len(world))).permutation(len(world))
-    n, t7, q7 = geometric.pose_from_points(world, uv, CAM.K, ransac_seed=7)
-    n_ref, t_ref, q_ref = geometric.pose_from_points(world[order], uv[order], CAM.K)
+    n, t7, q7 = solve.pose_from_points(world, uv, CAM.K, ransac_seed=7)
+    n_ref, t_ref, q_ref = solve.pose_from_points(world[order], uv[order], CAM.K)
     assert n == n_ref and np.array_equal(t7, t_ref) and np.array_equal(q7, q_ref)
-    n0, t0, _ = geometric.pose_from_points(world, uv, CAM.K)  # None: the matches' own order, as before
-    assert np.array_equal(geometric.pose_from_points(world, uv, CAM.K, ransac_seed=None)[1], t0)
+    n0, t0, _ = solve.pose_from_points(world, uv, CAM.K)  # None: the matches' own order, as before
+    assert np.array_equal(solve.pose_from_points(world, uv, CAM.K, ransac_seed=None)[1], t0)
     for found in ((n, t7), (n0, t0)):  # any draw finds the pose the inliers give
         assert found[0] >= len(world) - len(world[::3]) - 2 and np.linalg.norm(found[1] - t) < 1e-2
 
@@ -93,7 +93,7 @@ def test_quaternion_of_rotation_vector_matches_the_rotation_matrix_path():
     rng = np.random.default_rng(11)
     for _ in range(20):
         rvec = rng.normal(size=3) * rng.uniform(0, 3)
-        q = geometric.quaternion_of_rotation_vector(rvec)
+        q = solve.quaternion_of_rotation_vector(rvec)
         ref = np.asarray(geometry.quat_canonical(geometry.rotmat_to_quat(cv2.Rodrigues(rvec)[0])))
         np.testing.assert_allclose(q, ref, atol=1e-6)
         assert q[0] >= 0
@@ -105,8 +105,8 @@ def test_solve_pnp_ignores_keypoints_without_points_and_fails_cleanly():
     valid = np.zeros(len(world), bool)
     valid[:5] = True  # fewer than PnP's minimum with points
     index = index_of(world, desc, valid=valid)
-    assert geometric.solve_pnp(uv, desc, index, [0], CAM.K) == (0, None, None)
-    assert geometric.solve_pnp(uv, None, index, [0], CAM.K) == (0, None, None)
+    assert solve.solve_pnp(uv, desc, index, [0], CAM.K) == (0, None, None)
+    assert solve.solve_pnp(uv, None, index, [0], CAM.K) == (0, None, None)
 
 
 def test_solve_pnp_solves_on_the_wide_angle_points_first_and_on_all_where_they_are_too_few():
@@ -119,9 +119,9 @@ def test_solve_pnp_solves_on_the_wide_angle_points_first_and_on_all_where_they_a
     off[narrow] += np.array([0.0, 0.0, 0.3], np.float32) * rng.standard_normal((int(narrow.sum()), 1)).astype(np.float32)
     angles = np.where(narrow, 3, 20).astype(np.uint8)
     index = index_of(off, desc, angles=angles)
-    n, t_hat, _ = geometric.solve_pnp(uv, desc, index, [0], CAM.K, min_angle_deg=12, min_inliers=30)
+    n, t_hat, _ = solve.solve_pnp(uv, desc, index, [0], CAM.K, min_angle_deg=12, min_inliers=30)
     assert n >= 95 and np.linalg.norm(t_hat - t) < 1e-3
-    n_all, _, _ = geometric.solve_pnp(uv, desc, index, [0], CAM.K, min_angle_deg=12, min_inliers=150)
+    n_all, _, _ = solve.solve_pnp(uv, desc, index, [0], CAM.K, min_angle_deg=12, min_inliers=150)
     assert n_all > n  # too few wide inliers for 150: solved on all, the narrow ones' inliers counted too
 
 
@@ -135,26 +135,26 @@ def test_refine_retrieves_by_bag_of_words_and_keeps_the_head_below_min_inliers(m
     all_world = np.concatenate([o[0] for o in others] + [world])
     all_desc = np.concatenate([o[2] for o in others] + [desc])
     index = index_of(all_world, all_desc, offsets=[0, 200, 400, 600, 800])
-    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (uv, desc))  # the image's ORB, replaced by the truth
+    monkeypatch.setattr(solve, "keypoints", lambda img, n=2000: (uv, desc))  # the image's ORB, replaced by the truth
     head_t, head_q = np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0, 0]], np.float32)
     db_t, db_q = np.zeros((4, 3)), np.tile([1.0, 0, 0, 0], (4, 1))
     image = np.zeros((480, 640, 3), np.uint8)
-    t1, q1, n1 = geometric.refine([image], head_t, head_q, index, db_t, db_q)
+    t1, q1, n1 = solve.refine([image], head_t, head_q, index, db_t, db_q)
     np.testing.assert_allclose(t1[0], t, atol=1e-3)
     assert n1[0] > 0.8 * len(world)  # matched within vocabulary nodes: a descriptor alone in its node is not
-    t2, q2, n2 = geometric.refine([image], head_t, head_q, index, db_t, db_q,
+    t2, q2, n2 = solve.refine([image], head_t, head_q, index, db_t, db_q,
                                   settings=PnPSettings(min_inliers=int(n1[0]) + 1))
     np.testing.assert_array_equal(t2, head_t)
     np.testing.assert_array_equal(q2, head_q)
     assert n2[0] == 0
-    solved = geometric.solve_queries([image], 1, index, db_t, db_q, settings=PnPSettings(min_inliers=int(n1[0]) + 1))[0]
+    solved = solve.solve_queries([image], 1, index, db_t, db_q, settings=PnPSettings(min_inliers=int(n1[0]) + 1))[0]
     assert (solved.found, solved.localized, solved.inliers, solved.retrieved) == (n1[0], False, 0, 3)
     # the model's candidates instead: a wrong frame gives nothing, and without candidates it is refused
-    _, _, n3 = geometric.refine([image], head_t, head_q, index, db_t, db_q, candidates=np.array([[0]]),
+    _, _, n3 = solve.refine([image], head_t, head_q, index, db_t, db_q, candidates=np.array([[0]]),
                                 settings=PnPSettings(retrieval="descriptor", candidates=1))
     assert n3[0] < 30
     with pytest.raises(LocalizeError, match="PnP retrieval 'descriptor' needs the model's candidates"):
-        geometric.refine([image], head_t, head_q, index, db_t, db_q, settings=PnPSettings(retrieval="descriptor"))
+        solve.refine([image], head_t, head_q, index, db_t, db_q, settings=PnPSettings(retrieval="descriptor"))
 
 
 def test_a_pose_on_a_moved_map_is_taken_back_to_the_given_frame(monkeypatch):
@@ -168,23 +168,23 @@ def test_a_pose_on_a_moved_map_is_taken_back_to_the_given_frame(monkeypatch):
     d[:3, 3] = [0.05, -0.03, 0.02]
     moved_world = (world.astype(np.float64) @ d[:3, :3].T + d[:3, 3]).astype(np.float32)
     index = dataclasses.replace(index_of(moved_world, desc), corrections=np.linalg.inv(d)[None])
-    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (uv, desc))
+    monkeypatch.setattr(solve, "keypoints", lambda img, n=2000: (uv, desc))
     head = np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0, 0]], np.float32)
     db = (np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
     image = [np.zeros((480, 640, 3), np.uint8)]
-    t1, q1, n1 = geometric.refine(image, *head, index, *db)
+    t1, q1, n1 = solve.refine(image, *head, index, *db)
     assert n1[0] > 150 and np.linalg.norm(t1[0] - t) < 1e-3 and float(geometry.rotation_error_deg(q1[0], q)) < 0.05
-    t0, q0, _ = geometric.refine(image, *head, index, *db, settings=PnPSettings(correction_frames=0))
+    t0, q0, _ = solve.refine(image, *head, index, *db, settings=PnPSettings(correction_frames=0))
     np.testing.assert_allclose(t0[0], d[:3, :3] @ t + d[:3, 3], atol=1e-3)  # the pose in the map's frame
-    plain = geometric.refine(image, *head, dataclasses.replace(index, corrections=np.eye(4)[None]), *db)
+    plain = solve.refine(image, *head, dataclasses.replace(index, corrections=np.eye(4)[None]), *db)
     np.testing.assert_array_equal(plain[0], t0)
-    r = geometric.rotation_of_quaternion(q)
+    r = solve.rotation_of_quaternion(q)
     np.testing.assert_allclose(r, np.asarray(geometry.quat_to_rotmat(q)), atol=1e-6)
     c = np.stack([np.linalg.inv(d), np.linalg.inv(d)])
-    tt, qq = geometric.to_given_frame(t, q, c, np.array([0, 1]))
+    tt, qq = solve.to_given_frame(t, q, c, np.array([0, 1]))
     want = np.linalg.inv(d) @ np.block([[r, t[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
     np.testing.assert_allclose(tt, want[:3, 3], atol=1e-9)
-    np.testing.assert_allclose(geometric.rotation_of_quaternion(qq), want[:3, :3], atol=1e-6)
+    np.testing.assert_allclose(solve.rotation_of_quaternion(qq), want[:3, :3], atol=1e-6)
 
 
 def test_keypoints_computed_apart_give_the_same_poses_and_their_count_is_checked(monkeypatch):
@@ -194,21 +194,21 @@ def test_keypoints_computed_apart_give_the_same_poses_and_their_count_is_checked
     t, q, world, uv, desc = correspondences(rng)
     index = index_of(world, desc)
     calls = []
-    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (calls.append(n), (uv, desc))[1])
+    monkeypatch.setattr(solve, "keypoints", lambda img, n=2000: (calls.append(n), (uv, desc))[1])
     head = np.zeros((2, 3), np.float32), np.tile(np.float32([1, 0, 0, 0]), (2, 1))
     images = [np.zeros((480, 640, 3), np.uint8)] * 2
-    alone = geometric.refine(images, *head, index, np.zeros((1, 3)), head[1][:1])
-    given = geometric.query_keypoints(images)
+    alone = solve.refine(images, *head, index, np.zeros((1, 3)), head[1][:1])
+    given = solve.query_keypoints(images)
     assert len(calls) == 4
-    apart = geometric.refine(images, *head, index, np.zeros((1, 3)), head[1][:1], query_features=given)
-    mixed = geometric.refine(images, *head, index, np.zeros((1, 3)), head[1][:1], query_features=[given[0], None])
+    apart = solve.refine(images, *head, index, np.zeros((1, 3)), head[1][:1], query_features=given)
+    mixed = solve.refine(images, *head, index, np.zeros((1, 3)), head[1][:1], query_features=[given[0], None])
     assert len(calls) == 5  # only the None entry computed again
     for a, b, c in zip(alone, apart, mixed):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
     assert alone[2][0] > 0
     with pytest.raises(LocalizeError, match=r"^1 query keypoint sets for 2 queries$"):
-        geometric.refine(images, *head, index, np.zeros((1, 3)), head[1][:1], query_features=given[:1])
+        solve.refine(images, *head, index, np.zeros((1, 3)), head[1][:1], query_features=given[:1])
 
 
 def test_the_second_pass_matches_the_second_candidates_frames_nearest_the_first_pose(monkeypatch):
@@ -220,10 +220,10 @@ def test_the_second_pass_matches_the_second_candidates_frames_nearest_the_first_
     others = [correspondences(rng)[2:] for _ in range(5)]
     index = index_of(np.concatenate([o[0] for o in others] + [world]), np.concatenate([o[2] for o in others] + [desc]),
                      offsets=np.arange(0, 1201, 200))
-    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (uv, desc))
+    monkeypatch.setattr(solve, "keypoints", lambda img, n=2000: (uv, desc))
     asked = []
-    nearest = geometric.nearest_by_pose
-    monkeypatch.setattr(geometric, "nearest_by_pose", lambda *a: asked.append(a[-1]) or nearest(*a))
+    nearest = solve.nearest_by_pose
+    monkeypatch.setattr(solve, "nearest_by_pose", lambda *a: asked.append(a[-1]) or nearest(*a))
     db_t, db_q = rng.normal(size=(6, 3)), np.tile([1.0, 0, 0, 0], (6, 1))
     head = np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0, 0]], np.float32)
     image = np.zeros((480, 640, 3), np.uint8)
@@ -232,7 +232,7 @@ def test_the_second_pass_matches_the_second_candidates_frames_nearest_the_first_
                         (PnPSettings(candidates=1, guided_frames=5), [3, 5]),
                         (PnPSettings(candidates=1, guided_rounds=()), [3])):
         asked.clear()
-        t1, _, n1 = geometric.refine([image], *head, index, db_t, db_q, settings=settings)
+        t1, _, n1 = solve.refine([image], *head, index, db_t, db_q, settings=settings)
         assert asked == k and n1[0] >= 30
         np.testing.assert_allclose(t1[0], t, atol=1e-3)
 
@@ -249,16 +249,16 @@ def test_candidates_and_min_inliers_follow_the_database_points(monkeypatch):
         PnPSettings(second_candidates=0).check()
     rng = np.random.default_rng(21)
     t, q, world, uv, desc = correspondences(rng, 25)
-    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (uv, desc))
+    monkeypatch.setattr(solve, "keypoints", lambda img, n=2000: (uv, desc))
     head_t, head_q = np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0, 0]], np.float32)
     one = dict(candidates=np.array([[0]]), settings=PnPSettings(retrieval="descriptor", second_pass=False))
     image = np.zeros((480, 640, 3), np.uint8)
     with_depth = index_of(world, desc)
-    t1, _, n1 = geometric.refine([image], head_t, head_q, with_depth, np.zeros((1, 3)), head_q, **one)
+    t1, _, n1 = solve.refine([image], head_t, head_q, with_depth, np.zeros((1, 3)), head_q, **one)
     assert n1[0] == 0 and np.array_equal(t1, head_t)  # 25, under 30: the head's pose, and no inliers claimed
-    triangulated = dataclasses.replace(with_depth, sources=np.array([geometric.TRIANGULATED], np.uint8),
+    triangulated = dataclasses.replace(with_depth, sources=np.array([solve.TRIANGULATED], np.uint8),
                                        angles=np.full(25, 20, np.uint8))
-    t2, _, n2 = geometric.refine([image], head_t, head_q, triangulated, np.zeros((1, 3)), head_q, **one)
+    t2, _, n2 = solve.refine([image], head_t, head_q, triangulated, np.zeros((1, 3)), head_q, **one)
     assert n2[0] == 25 and np.linalg.norm(t2[0] - t) < 1e-3  # at least 20: PnP's pose
 
 
@@ -270,11 +270,11 @@ def test_pose_from_guess_refines_a_nearby_pose_on_the_matches_it_explains():
     bad = uv.copy()
     bad[::4] += rng.uniform(40, 80, (50, 2)).astype(np.float32)
     dq = np.asarray(geometry.quat_normalize(q + np.array([0.0, 0.002, -0.001, 0.001])))
-    n, t_hat, q_hat = geometric.pose_from_guess(world, bad, CAM.K, t + np.array([0.02, 0.0, -0.01]), dq)
+    n, t_hat, q_hat = solve.pose_from_guess(world, bad, CAM.K, t + np.array([0.02, 0.0, -0.01]), dq)
     assert n == 150
     np.testing.assert_allclose(t_hat, t, atol=1e-4)
     assert float(geometry.rotation_error_deg(q_hat, q)) < 0.01
-    assert geometric.pose_from_guess(world, uv + 50.0, CAM.K, t, q) == (0, None, None)
+    assert solve.pose_from_guess(world, uv + 50.0, CAM.K, t, q) == (0, None, None)
 
 
 def test_guided_pose_finds_the_matches_the_ratio_test_refuses():
@@ -288,16 +288,16 @@ def test_guided_pose_finds_the_matches_the_ratio_test_refuses():
     rep = np.arange(len(uv)) >= 50
     index = index_of(np.concatenate([world, np.zeros_like(world[rep])]), np.concatenate([desc, desc[rep]]),
                      valid=np.arange(200 + int(rep.sum())) < 200)
-    found = geometric.solve_pnp(uv, desc, index, [0], CAM.K)
+    found = solve.solve_pnp(uv, desc, index, [0], CAM.K)
     assert found[0] == 50
     noisy = (found[0], found[1] + np.array([0.01, 0.0, 0.0]), found[2])
-    n, t_hat, q_hat = geometric.guided_pose(uv, desc, index, [0], CAM, noisy)
+    n, t_hat, q_hat = solve.guided_pose(uv, desc, index, [0], CAM, noisy)
     seen = (uv[:, 0] >= -0.5) & (uv[:, 0] < 639.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < 479.5)
     assert n == seen.sum() > 100  # every point that projects into the image
     np.testing.assert_allclose(t_hat, t, atol=1e-4)
     assert float(geometry.rotation_error_deg(q_hat, q)) < 0.01
-    assert geometric.guided_pose(uv, desc, index, [0], CAM, noisy, rounds=()) is noisy
-    assert geometric.guided_pose(uv, desc, index, [0], CAM, noisy, min_inliers=51) is noisy
+    assert solve.guided_pose(uv, desc, index, [0], CAM, noisy, rounds=()) is noisy
+    assert solve.guided_pose(uv, desc, index, [0], CAM, noisy, min_inliers=51) is noisy
 
 
 def test_nearest_by_pose_matches_a_slow_reference():
@@ -306,15 +306,15 @@ def test_nearest_by_pose_matches_a_slow_reference():
     db_q = np.stack([random_pose(rng)[1] for _ in range(40)])
     t, q = random_pose(rng)
     score = [float(np.linalg.norm(db_t[i] - t)) / 0.1 + float(geometry.rotation_error_deg(db_q[i], q)) / 10 for i in range(40)]
-    np.testing.assert_array_equal(geometric.nearest_by_pose(t, q, db_t, db_q, 5), np.argsort(score)[:5])
+    np.testing.assert_array_equal(solve.nearest_by_pose(t, q, db_t, db_q, 5), np.argsort(score)[:5])
 
 
 def test_guided_rounds_are_read_from_a_flag_and_written_back():
-    assert geometric.parse_guided_rounds("10:100,3:64") == geometric.GUIDED_ROUNDS == ((10, 100), (3, 64))
-    assert geometric.parse_guided_rounds(" None ") == () and geometric.format_guided_rounds(()) == "none"
-    assert geometric.format_guided_rounds(geometric.parse_guided_rounds("2.5:60")) == "2.5:60"
+    assert solve.parse_guided_rounds("10:100,3:64") == solve.GUIDED_ROUNDS == ((10, 100), (3, 64))
+    assert solve.parse_guided_rounds(" None ") == () and solve.format_guided_rounds(()) == "none"
+    assert solve.format_guided_rounds(solve.parse_guided_rounds("2.5:60")) == "2.5:60"
     with pytest.raises(LocalizeError) as e:
-        geometric.parse_guided_rounds("10")
+        solve.parse_guided_rounds("10")
     assert str(e.value) == "PnP guided rounds must be 'RADIUS:BITS,...' (e.g. '10:100,3:64') or 'none', got '10'"
 
 
@@ -343,18 +343,18 @@ def test_pnp_settings_are_checked(settings, message):
 def test_a_query_of_another_aspect_is_refused_and_a_database_without_points_too(monkeypatch):
     rng = np.random.default_rng(13)
     _, _, world, uv, desc = correspondences(rng)
-    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (uv, desc))
+    monkeypatch.setattr(solve, "keypoints", lambda img, n=2000: (uv, desc))
     index = index_of(world, desc)
     head_t, head_q = np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0, 0]], np.float32)
     db = (np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
     with pytest.raises(LocalizeError) as e:
-        geometric.refine([np.zeros((480, 480, 3), np.uint8)], head_t, head_q, index, *db)
+        solve.refine([np.zeros((480, 480, 3), np.uint8)], head_t, head_q, index, *db)
     assert str(e.value) == ("image 480x480 does not have its camera's aspect (640x480): give the query its "
                             "own intrinsics (a crop or a rotated photo is another camera)")
     empty = index_of(world, desc, valid=np.zeros(len(world), bool))
     assert empty.point_kind == "none" and "PnP cannot localize against this database" in empty.report()
     with pytest.raises(LocalizeError, match="the database's geometry has no 3-D points"):
-        geometric.refine([np.zeros((480, 640, 3), np.uint8)], head_t, head_q, empty, *db)
+        solve.refine([np.zeros((480, 640, 3), np.uint8)], head_t, head_q, empty, *db)
 
 
 def test_refine_uses_each_querys_own_camera(monkeypatch):
@@ -362,17 +362,17 @@ def test_refine_uses_each_querys_own_camera(monkeypatch):
     wrong one gives a wrong pose, and a list of the wrong length is refused."""
     rng = np.random.default_rng(6)
     t, q, world, uv, desc = correspondences(rng)
-    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: (uv, desc))
+    monkeypatch.setattr(solve, "keypoints", lambda img, n=2000: (uv, desc))
     head_t, head_q = np.zeros((2, 3), np.float32), np.tile(np.array([1.0, 0, 0, 0], np.float32), (2, 1))
     images = [np.zeros((480, 640, 3), np.uint8)] * 2
     other = Intrinsics(400.0, 400.0, 320.0, 240.0, 640, 480)
     db = (np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
-    t_hat, _, _ = geometric.refine(images, head_t, head_q, index_of(world, desc), *db, intrinsics=[None, other],
+    t_hat, _, _ = solve.refine(images, head_t, head_q, index_of(world, desc), *db, intrinsics=[None, other],
                                    settings=PnPSettings(min_inliers=1))
     np.testing.assert_allclose(t_hat[0], t, atol=1e-3)
     assert np.linalg.norm(t_hat[1] - t) > 0.05
     with pytest.raises(LocalizeError, match="1 query intrinsics for 2 queries"):
-        geometric.refine(images, head_t, head_q, index_of(world, desc), *db, intrinsics=[None])
+        solve.refine(images, head_t, head_q, index_of(world, desc), *db, intrinsics=[None])
 
 
 def test_refine_leaves_rows_without_an_image_to_the_head(monkeypatch):
@@ -380,9 +380,9 @@ def test_refine_leaves_rows_without_an_image_to_the_head(monkeypatch):
     rng = np.random.default_rng(7)
     _, _, world, uv, desc = correspondences(rng)
     calls = []
-    monkeypatch.setattr(geometric, "keypoints", lambda img, n=2000: calls.append(1) or (uv, desc))
+    monkeypatch.setattr(solve, "keypoints", lambda img, n=2000: calls.append(1) or (uv, desc))
     head_t, head_q = np.ones((2, 3), np.float32), np.tile(np.array([1.0, 0, 0, 0], np.float32), (2, 1))
-    t, q, n = geometric.refine([np.zeros((480, 640, 3), np.uint8), None], head_t, head_q, index_of(world, desc),
+    t, q, n = solve.refine([np.zeros((480, 640, 3), np.uint8), None], head_t, head_q, index_of(world, desc),
                                np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
     assert len(calls) == 1 and n[1] == 0 and n[0] > 0.8 * len(world)
     np.testing.assert_array_equal(t[1], head_t[1])
@@ -395,7 +395,7 @@ def test_lift_reads_depth_along_the_colour_cameras_ray():
     depth = np.full((480, 640), 2.0, np.float32)
     depth[:, :10] = 0.0
     uv = np.array([[320.0, 240.0], [100.0, 50.0], [600.0, 400.0], [2.0, 240.0]], np.float32)
-    ok, world = geometric.lift(uv, depth, SEVEN_SCENES_COLOR_INTRINSICS, SEVEN_SCENES_INTRINSICS, np.eye(4))
+    ok, world = solve.lift(uv, depth, SEVEN_SCENES_COLOR_INTRINSICS, SEVEN_SCENES_INTRINSICS, np.eye(4))
     k = SEVEN_SCENES_COLOR_INTRINSICS
     ray = np.stack([(uv[:, 0] - k.cx) / k.fx, (uv[:, 1] - k.cy) / k.fy, np.ones(4)], 1) * 2.0
     np.testing.assert_array_equal(ok, [True, True, True, False])
@@ -422,7 +422,7 @@ def test_database_geometry_round_trip(tmp_path):
         np.testing.assert_array_equal(getattr(back, field), getattr(geo, field))
     for a, b in zip(back.vocabulary.centers, geo.vocabulary.centers):
         np.testing.assert_array_equal(a, b)
-    assert back.intrinsics == geo.intrinsics and back.format == geometric.FORMAT
+    assert back.intrinsics == geo.intrinsics and back.format == solve.FORMAT
     d, p, v, a = back.frame(1)
     assert d.shape == (0, 32) and p.shape == (0, 3) and v.shape == (0,) and a.shape == (0,)
     np.testing.assert_array_equal(back.bow.scores(geo.words[:20]), geo.bow.scores(geo.words[:20]))
@@ -473,14 +473,14 @@ def test_pnp_on_real_7scenes_frames_beats_the_neighbour(sample_root):
     database). PnP finds the frame's pose far closer than the neighbour's own pose."""
     sc = load_scene(sample_root, "redkitchen")
     frames = sorted([f for f in sc.train + sc.test if f.sequence == "seq-01"], key=lambda f: f.index)
-    geo = geometric.build_geometry(frames, sc.color_camera, sc.intrinsics, progress=False)
+    geo = solve.build_geometry(frames, sc.color_camera, sc.intrinsics, progress=False)
     assert len(geo) == len(frames) and geo.point_kind == "database depth" and geo.valid.mean() > 0.5
     db_t, db_q = np.stack([f.t for f in frames]), np.stack([f.q for f in frames])
     one_pass = PnPSettings(retrieval="descriptor", candidates=2, second_pass=False)
     errs, base = [], []
     for i in range(1, len(frames) - 1):
         ref = frames[i - 1]
-        t, q, n = geometric.refine([load_color(frames[i].color_path)], ref.t[None], ref.q[None], geo, db_t, db_q,
+        t, q, n = solve.refine([load_color(frames[i].color_path)], ref.t[None], ref.q[None], geo, db_t, db_q,
                                    candidates=np.array([[i - 1, i + 1]]), settings=one_pass)
         errs.append(float(np.linalg.norm(t[0] - frames[i].t)))
         base.append(float(np.linalg.norm(ref.t - frames[i].t)))
@@ -494,9 +494,9 @@ def test_a_mixed_database_corrects_only_its_triangulated_frames(sample_root, tmp
     sc = load_scene(sample_root, "redkitchen")
     frames = sorted(sc.train + sc.test, key=lambda f: (f.sequence, f.index))
     frames = [f if i % 2 else dataclasses.replace(f, depth_path=None) for i, f in enumerate(frames)]
-    geo = geometric.build_geometry(frames, sc.color_camera, sc.intrinsics, progress=False)
+    geo = solve.build_geometry(frames, sc.color_camera, sc.intrinsics, progress=False)
     assert geo.point_kind == "depth and triangulated points"
-    depth, tri = geo.sources == DEPTH, geo.sources == geometric.TRIANGULATED
+    depth, tri = geo.sources == DEPTH, geo.sources == solve.TRIANGULATED
     assert depth.any() and tri.any()
     np.testing.assert_array_equal(geo.corrections[depth], np.tile(np.eye(4), (int(depth.sum()), 1, 1)))
     moved = ~np.all(np.isclose(geo.corrections[tri], np.eye(4), atol=1e-9), axis=(1, 2))
@@ -521,10 +521,10 @@ def test_build_db_geometry_refuses_frames_that_do_not_fit_their_cameras(sample_r
     f = sc.train[0]
     cv2.imwrite(f.color_path, cv2.imread(f.color_path)[:, :600])
     with pytest.raises(DatasetError) as e:
-        geometric.build_geometry(sc.train[:2], sc.color_camera, sc.intrinsics, progress=False)
+        solve.build_geometry(sc.train[:2], sc.color_camera, sc.intrinsics, progress=False)
     assert str(e.value) == f"{f.color_path}: colour image is 600x480, the scene's intrinsics say 640x480"
     g = sc.train[1]
     cv2.imwrite(g.depth_path, cv2.imread(g.depth_path, cv2.IMREAD_UNCHANGED)[::2, ::2])
     with pytest.raises(LocalizeError) as e:
-        geometric.build_geometry(sc.train[1:2], sc.color_camera, sc.intrinsics, progress=False)
+        solve.build_geometry(sc.train[1:2], sc.color_camera, sc.intrinsics, progress=False)
     assert str(e.value) == f"{g.depth_path}: depth is 320x240, its camera says 640x480"

@@ -8,10 +8,10 @@ they must be), and pycolmap's ``IncrementalTriangulator`` builds, merges and com
 held fixed. A keypoint gets a point where its track has at least ``MIN_TRACK`` views, a mean reprojection error of
 at most ``MAX_ERROR_PX`` and COLMAP's 1.5 deg triangulation angle; each point also carries its track's widest
 angle between two rays (``angles``), which PnP uses to prefer the well-conditioned points
-(``geometric.PnPSettings.min_angle_deg``). Then a bundle adjustment refines the poses and points together and the
+(``solve.PnPSettings.min_angle_deg``). Then a bundle adjustment refines the poses and points together and the
 points are moved back into the given poses' frame (``refine_and_align``): the given poses' own noise, not the
 keypoints, is what limited the points. Where each camera then sits in the points' frame (the map poses) is returned
-beside them: a query solved on the points is moved from that frame to the given poses' (``geometric.to_given_frame``). Scale-free: distances are fractions of the camera-to-subject distance
+beside them: a query solved on the points is moved from that frame to the given poses' (``solve.to_given_frame``). Scale-free: distances are fractions of the camera-to-subject distance
 (the median depth where some frames have depth, else where the optical axes meet).
 
 Settings chosen on fold a of the development recording without depth (docs/results.md, "How each setting was chosen"): the
@@ -29,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from distillpose_jax.data.sevenscenes import Intrinsics
-from distillpose_jax.inference.features import ratio_matches
+from distillpose_jax.pnp.features import ratio_matches
 from distillpose_jax.errors import LocalizeError
 
 PARTNERS = 10
@@ -161,7 +161,7 @@ def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) ->
     c / d: 69 / 81 / 87 / 84 % of the queries within 10 cm / 10 deg before, 94 / 71 / 90 / 96 % with it
     (docs/results.md, "Triangulated databases"). Returns the map poses (N, 4, 4): the refined cameras moved by the
     same similarity, where the points agree with them (the given pose for a frame whose part was not aligned);
-    the one similarity leaves a slow bend of the walk between them and the given poses, which ``geometric``
+    the one similarity leaves a slow bend of the walk between them and the given poses, which ``solve``
     removes from a query's pose (``PnPSettings.correction_frames``)."""
     n = len(poses)
     map_poses = np.array(poses, np.float64)
