@@ -37,6 +37,7 @@ from distillpose_jax import atomic  # noqa: E402
 from distillpose_jax.data.sevenscenes import list_scenes, load_color, load_scene  # noqa: E402
 from distillpose_jax.data.viewing import subject_distance  # noqa: E402
 from distillpose_jax.eval.evaluate import thumbnail  # noqa: E402
+from distillpose_jax.pnp import settings as pnp_settings  # noqa: E402
 from distillpose_jax.pnp import solve  # noqa: E402
 
 
@@ -118,33 +119,14 @@ def main(argv=None) -> None:
     ap.add_argument("--data", required=True, help="a dataset root in the 7-Scenes layout")
     ap.add_argument("--scene", help="default: every scene under --data")
     ap.add_argument("--retrieval", choices=["bow", "thumbnail", "truth"], default="bow")
-    default = solve.PnPSettings()
-    ap.add_argument("--candidates", type=int, default=default.candidates, help="default by the points (BY_POINTS)")
-    ap.add_argument("--one-pass", action="store_true")
-    ap.add_argument("--second-candidates", type=int, default=default.second_candidates,
-                    help="the second pass's frames nearest the first pose (default by the points, BY_POINTS)")
-    ap.add_argument("--min-inliers", type=int, default=default.min_inliers, help="default by the points (BY_POINTS)")
-    ap.add_argument("--query-features", type=int, default=default.query_features)
-    ap.add_argument("--min-angle", type=int, default=default.min_angle_deg, help="0: every point at once")
-    ap.add_argument("--correction-frames", type=int, default=default.correction_frames,
-                    help="the frames whose corrections move a pose to the given poses' frame (0: not moved)")
-    ap.add_argument("--guided-rounds", default=solve.format_guided_rounds(default.guided_rounds), metavar="R:B,...",
-                    help="matches by projection after the last solve, per round radius px : Hamming bits "
-                         "(PnPSettings.guided_rounds; none: not done)")
-    ap.add_argument("--guided-frames", type=int, default=default.guided_frames,
-                    help="the database frames nearest the solved pose whose points the rounds project")
-    ap.add_argument("--ransac", choices=solve.RANSAC_METHODS, default=default.ransac,
-                    help="PnP's RANSAC (PnPSettings.ransac)")
+    own = ("retrieval", "ransac_seed")  # this tool's --retrieval and --ransac-draws take their place
+    pnp_settings.add_flags(ap, prefix="--", exclude=own)  # --candidates K, ...
     ap.add_argument("--ransac-draws", default="", metavar="S,S,...",
                     help="also run these RANSAC draws (PnPSettings.ransac_seed) on the same database after the "
                          "matches' own order, and print each one's share within 10 cm / 10 deg")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args(argv)
-    settings = solve.PnPSettings("bow", args.candidates, not args.one_pass, args.min_inliers, args.query_features,
-                                     args.min_angle, args.second_candidates,
-                                     correction_frames=args.correction_frames,
-                                     guided_rounds=solve.parse_guided_rounds(args.guided_rounds),
-                                     guided_frames=args.guided_frames, ransac=args.ransac).check()
+    settings = pnp_settings.from_flags(args, prefix="--", exclude=own)
     try:
         draws = (None, *(int(x) for x in args.ransac_draws.split(",") if x.strip()))
     except ValueError:

@@ -11,8 +11,8 @@ from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.eval.report import check_plot_folder
 from distillpose_jax.config import ConfigError
 from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
-from distillpose_jax.pnp.solve import (BY_POINTS, RANSAC_METHODS, PnPSettings, format_guided_rounds,
-                                                parse_guided_rounds)
+from distillpose_jax.pnp import settings as pnp_settings
+from distillpose_jax.pnp.settings import PnPSettings
 from distillpose_jax.eval.rows import evaluation_rows, evaluation_sources
 
 
@@ -45,37 +45,7 @@ def main(argv=None) -> None:
                          "where the frames have no depth): ORB matches against the frames a bag of words retrieves, "
                          "PnP, again against the frames nearest that pose; the head's pose where under the minimum "
                          "inliers (a change of method, not the paper's)")
-    default = PnPSettings()
-    ap.add_argument("--pnp-retrieval", choices=["bow", "descriptor"], default=default.retrieval,
-                    help=f"the PnP row's retrieval: the database's bag of words, or the model's nearest (default {default.retrieval})")
-    def by_points(name: str) -> str:
-        return "default by the database's points: " + ", ".join(f"{v[name]} with {kind}" for kind, v in BY_POINTS.items())
-    ap.add_argument("--pnp-candidates", type=int, default=default.candidates, metavar="K",
-                    help=f"database frames matched at once ({by_points('candidates')})")
-    ap.add_argument("--pnp-one-pass", action="store_true", help="no second pass against the frames nearest the first pose")
-    ap.add_argument("--pnp-second-candidates", type=int, default=default.second_candidates, metavar="K",
-                    help=f"the frames nearest the first pose the second pass matches ({by_points('second_candidates')})")
-    ap.add_argument("--pnp-min-inliers", type=int, default=default.min_inliers, metavar="N",
-                    help=f"under N inliers the head's pose is kept ({by_points('min_inliers')})")
-    ap.add_argument("--pnp-query-features", type=int, default=default.query_features, metavar="N",
-                    help=f"the query's ORB keypoints (default {default.query_features}; 1000 is faster and less accurate)")
-    ap.add_argument("--pnp-min-angle", type=int, default=default.min_angle_deg, metavar="DEG",
-                    help=f"each solve starts with the triangulated points whose rays meet at DEG or wider, all only "
-                         f"where those give too few inliers (default {default.min_angle_deg}; 0: all at once)")
-    ap.add_argument("--pnp-correction-frames", type=int, default=default.correction_frames, metavar="K",
-                    help=f"a pose solved on adjusted, triangulated points is moved to the given poses' frame by its K "
-                         f"nearest database frames (default {default.correction_frames}; 0: not moved)")
-    ap.add_argument("--pnp-guided-rounds", default=format_guided_rounds(default.guided_rounds), metavar="R:B,...",
-                    help="after the last solve, each round matches the points by projection within R px (at 640 px "
-                         "wide) and B Hamming bits and refines the pose on them (default "
-                         f"{format_guided_rounds(default.guided_rounds)}; none: not done)")
-    ap.add_argument("--pnp-guided-frames", type=int, default=default.guided_frames, metavar="K",
-                    help=f"the matches by projection use the K database frames nearest the solved pose (default "
-                         f"{default.guided_frames})")
-    ap.add_argument("--pnp-ransac", choices=RANSAC_METHODS, default=default.ransac,
-                    help=f"PnP's RANSAC: OpenCV's USAC or its classic loop (default {default.ransac})")
-    ap.add_argument("--pnp-ransac-seed", type=int, default=None, metavar="S",
-                    help="shuffle the matches by S before RANSAC: another draw of the same solve (default: their order)")
+    pnp_settings.add_flags(ap)  # --pnp-candidates K, ...: the PnP row's settings (pnp/settings.py)
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
     check_output_file(args.json, "--json")
@@ -99,13 +69,10 @@ def main(argv=None) -> None:
 
     LocalizeOptions(head_step=1.0 if args.head_step is None else args.head_step, gate=args.gate,  # each extra row's
                     top_k=1 if args.top_k is None else args.top_k).check(FLAG_NAMES)
-    pnp = PnPSettings(args.pnp_retrieval, args.pnp_candidates, not args.pnp_one_pass, args.pnp_min_inliers,
-                      args.pnp_query_features, args.pnp_min_angle, args.pnp_second_candidates, args.pnp_ransac_seed,
-                      args.pnp_correction_frames, parse_guided_rounds(args.pnp_guided_rounds),
-                      args.pnp_guided_frames, args.pnp_ransac).check()
+    pnp = pnp_settings.from_flags(args)
     extras = [opts for opts, v in ((LocalizeOptions(head_step=args.head_step), args.head_step),
                                    (LocalizeOptions(gate=args.gate), args.gate), (LocalizeOptions(top_k=args.top_k), args.top_k),
-                                   (LocalizeOptions(refine=args.refine, pnp=pnp if pnp != default else None), args.refine))
+                                   (LocalizeOptions(refine=args.refine, pnp=pnp if pnp != PnPSettings() else None), args.refine))
               if v is not None]
     store = ImageStore(scenes, cfg.data.image_size)  # decoded once, shared by every row
     rows = evaluation_rows(scenes, store, pretrain=args.pretrain, layers=layers,

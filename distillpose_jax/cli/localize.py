@@ -31,7 +31,8 @@ from distillpose_jax.data.sevenscenes import (
     read_camera_file,
 )
 from distillpose_jax.inference.confidence import calibration_note
-from distillpose_jax.pnp.solve import PnPSettings
+from distillpose_jax.pnp import settings as pnp_settings
+from distillpose_jax.pnp.settings import PnPSettings
 from distillpose_jax.inference.pose_files import PoseRow, write_colmap, write_tum
 from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
 from distillpose_jax.inference import (
@@ -74,6 +75,7 @@ def main(argv=None) -> None:
                          "as that camera took it, 'undistorted' takes the photos as undistorted already (the import's "
                          "own frames), 'auto' (default) the first for any file not named as an imported frame "
                          "(frame-XXXXXX.color.*)")
+    pnp_settings.add_flags(ap)  # --pnp-candidates K, --pnp-min-inliers N, ...: the PnP path's settings
     ap.add_argument("--json", help="write all poses to this JSON file")
     ap.add_argument("--tum", metavar="FILE", help="write the localized poses as a TUM trajectory (timestamp tx ty tz qx "
                                                   "qy qz qw; TUM RGB-D's evaluation tools, evo)")
@@ -97,8 +99,12 @@ def main(argv=None) -> None:
                                 "images are localized by PnP alone)")
         if len(args.db) != 1:
             raise LocalizeError(f"{len(args.db)} --db without --workdir: PnP alone localizes against one database")
-    options = LocalizeOptions(args.method, args.head_step, args.gate, args.top_k,
-                              "pnp" if geometric_only else args.refine).check(FLAG_NAMES)
+    pnp = pnp_settings.from_flags(args)
+    refine = "pnp" if geometric_only else args.refine
+    if pnp != PnPSettings() and not refine:
+        raise LocalizeError("--pnp-* settings are the PnP path's: add --refine pnp (or localize without --workdir)")
+    options = LocalizeOptions(args.method, args.head_step, args.gate, args.top_k, refine,
+                              pnp if pnp != PnPSettings() else None).check(FLAG_NAMES)
     if not geometric_only and len(args.workdir) != len(args.db):
         raise LocalizeError(f"{len(args.workdir)} --workdir but {len(args.db)} --db: give one database per workdir, in the same order")
     if args.intrinsics and not options.refine:

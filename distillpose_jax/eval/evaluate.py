@@ -26,7 +26,8 @@ from distillpose_jax.inference import (
     build_database,
     localize_ensemble,
 )
-from distillpose_jax.pnp.solve import PnPSettings, format_guided_rounds
+from distillpose_jax.pnp import settings as pnp_settings
+from distillpose_jax.pnp.settings import PnPSettings
 from distillpose_jax.inference.search import nearest_neighbours
 from distillpose_jax.localize_options import LocalizeOptions
 
@@ -50,20 +51,7 @@ def variant_name(name: str, options: LocalizeOptions = LocalizeOptions(), points
     the PnP settings (``options.pnp``) other than the default in brackets."""
     notes = []
     if options.refine == "pnp":
-        pnp, default = options.pnp or PnPSettings(), PnPSettings()
-        notes = [f"{pnp.retrieval} retrieval" if pnp.retrieval != default.retrieval else "",
-                 f"{pnp.candidates} candidates" if pnp.candidates != default.candidates else "",
-                 "one pass" if pnp.second_pass != default.second_pass else "",
-                 f"{pnp.second_candidates} nearest again" if pnp.second_candidates != default.second_candidates else "",
-                 f"{pnp.min_inliers} inliers" if pnp.min_inliers != default.min_inliers else "",
-                 f"{pnp.query_features} query keypoints" if pnp.query_features != default.query_features else "",
-                 f"{pnp.min_angle_deg} deg first" if pnp.min_angle_deg != default.min_angle_deg else "",
-                 f"RANSAC draw {pnp.ransac_seed}" if pnp.ransac_seed is not None else "",
-                 (f"{pnp.correction_frames} frames' correction" if pnp.correction_frames else "no correction")
-                 if pnp.correction_frames != default.correction_frames else "",
-                 f"guided {format_guided_rounds(pnp.guided_rounds)}" if pnp.guided_rounds != default.guided_rounds else "",
-                 f"guided on {pnp.guided_frames} frames" if pnp.guided_frames != default.guided_frames else "",
-                 f"{pnp.ransac} RANSAC" if pnp.ransac != default.ransac else ""]
+        notes = list(pnp_settings.labels(options.pnp or PnPSettings()))
     return row_names.variant(name, options.head_step, options.gate, options.top_k,
                              points if options.refine == "pnp" else None, tuple(n for n in notes if n))
 

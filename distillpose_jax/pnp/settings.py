@@ -56,44 +56,54 @@ BY_POINTS = {row_names.DEPTH_POINTS: {"candidates": 3, "min_inliers": 30, "secon
              "triangulated": {"candidates": 5, "min_inliers": 20, "second_candidates": 5}}
 
 
+def _option(default, flag: str, help: str, label, metavar: str | None = None, kind=None, choices=None):
+    """A ``PnPSettings`` field with its command-line flag (``FLAG_PREFIX`` + ``flag``), help text, and ``label``
+    (value -> the words a row name adds where the value is not the default): each setting said once, beside it."""
+    return dataclasses.field(default=default, metadata={"flag": flag, "help": help, "label": label, "metavar": metavar,
+                                                        "kind": kind, "choices": choices})
+
+
+def _by_points(name: str) -> str:
+    return "default by the database's points: " + ", ".join(f"{v[name]} with {kind}" for kind, v in BY_POINTS.items())
+
+
 @dataclasses.dataclass(frozen=True)
 class PnPSettings:
-    """The geometric path's settings, in one place (each chosen on fold a, docs/results.md).
+    """The geometric path's settings (``pnp.solve``), each chosen on fold a of the development recording
+    (docs/results.md, "How each setting was chosen"). ``candidates``, ``min_inliers`` and ``second_candidates``
+    left None follow the database's points (``BY_POINTS``, ``for_points``). Each field carries its flag, help and
+    row label (``add_flags``, ``from_flags``, ``labels``)."""
 
-    ``retrieval``: ``"bow"`` (the database's bag of words) or ``"descriptor"`` (the model's nearest neighbours, the
-    row before the bag of words); ``candidates``: frames matched at once; ``second_pass``: match again the
-    ``second_candidates`` frames nearest the first pose; ``min_inliers``: under this the head's pose is kept;
-    ``candidates``, ``min_inliers`` and ``second_candidates`` left None follow the database's points
-    (``BY_POINTS``, ``for_points``); ``query_features``:
-    the query's ORB keypoints (the database keeps 2,000 a frame): on fold a 1,000 took 18 / 16 ms a query against
-    24 / 23 ms for 2,000, at 89 / 97 % within 10 cm / 10 deg against 95 / 97 % (with and without the gap);
-    ``min_angle_deg``: each solve first uses only the points whose rays meet at least this wide (triangulated
-    points from narrow rays are the least certain in depth), all of them where those give under ``min_inliers``
-    (0: all at once); ``ransac_seed``: None solves the matches in their own order (OpenCV's RANSAC draws from a
-    fixed seed, so the order is its draw); an integer shuffles them by that seed first, for measuring how much a
-    figure owes to the draw: on fold a at the gap with depth five draws gave 85-95 % within 10 cm / 10 deg
-    (docs/results.md, "RANSAC's draw"); ``ransac``: which RANSAC solves (``RANSAC_METHODS``); ``correction_frames``:
-    a pose solved on adjusted, triangulated points is in their map's frame, which one similarity leaves a few
-    centimetres and degrees off the given poses along the walk: the pose is moved by the mean correction of this
-    many database frames nearest it (``to_given_frame``; 0: not moved). Without depth at the gap on the development
-    recording, five RANSAC draws each, 20 against none: fold a (tuning) 91.8 against 92.4 % within 10 cm / 10 deg
-    with its medians 0.048 m, 1.73 deg against 0.052 m, 2.02 deg; b / c / d 81.4 / 90.4 / 96.8 against 70.2 / 90.0 /
-    95.8 % (docs/results.md, "The map's frame"); ``guided_rounds``: the rounds of matches by projection after the
-    last solve, (radius px at 640 px wide, most Hamming bits) each (``guided_pose``; () : none), on the points of
-    the ``guided_frames`` database frames nearest the solved pose."""
-
-    retrieval: str = "bow"
-    candidates: int | None = None
-    second_pass: bool = True
-    min_inliers: int | None = None
-    query_features: int = N_FEATURES
-    min_angle_deg: int = 12
-    second_candidates: int | None = None
-    ransac_seed: int | None = None
-    correction_frames: int = 20
-    guided_rounds: tuple = GUIDED_ROUNDS
-    guided_frames: int = GUIDED_FRAMES
-    ransac: str = RANSAC_METHODS[0]
+    retrieval: str = _option("bow", "retrieval", "retrieval: the database's bag of words, or the model's nearest "
+                             "frames (default bow)", lambda v: f"{v} retrieval", choices=("bow", "descriptor"))
+    candidates: int | None = _option(None, "candidates", "database frames matched at once ({by_points})",
+                                     lambda v: f"{v} candidates", "K", int)
+    second_pass: bool = _option(True, "one-pass", "no second pass against the frames nearest the first pose",
+                                lambda v: "one pass", kind=bool)
+    min_inliers: int | None = _option(None, "min-inliers", "under N inliers the pose is not PnP's ({by_points})",
+                                      lambda v: f"{v} inliers", "N", int)
+    query_features: int = _option(N_FEATURES, "query-features", "the query's ORB keypoints (default {default}; 1000 "
+                                  "is faster and less accurate)", lambda v: f"{v} query keypoints", "N", int)
+    min_angle_deg: int = _option(12, "min-angle", "each solve starts with the triangulated points whose rays meet at "
+                                 "DEG or wider, all only where those give too few inliers (default {default}; 0: all "
+                                 "at once)", lambda v: f"{v} deg first", "DEG", int)
+    second_candidates: int | None = _option(None, "second-candidates", "the frames nearest the first pose the second "
+                                            "pass matches ({by_points})", lambda v: f"{v} nearest again", "K", int)
+    ransac_seed: int | None = _option(None, "ransac-seed", "shuffle the matches by S before RANSAC: another draw of "
+                                      "the same solve (default: their order)", lambda v: f"RANSAC draw {v}", "S", int)
+    correction_frames: int = _option(20, "correction-frames", "a pose solved on adjusted, triangulated points is "
+                                     "moved to the given poses' frame by its K nearest database frames (default "
+                                     "{default}; 0: not moved)",
+                                     lambda v: f"{v} frames' correction" if v else "no correction", "K", int)
+    guided_rounds: tuple = _option(GUIDED_ROUNDS, "guided-rounds", "after the last solve, each round matches the "
+                                   "points by projection within R px (at 640 px wide) and B Hamming bits and refines "
+                                   "the pose on them (default {default}; none: not done)",
+                                   lambda v: f"guided {format_guided_rounds(v)}", "R:B,...", parse_guided_rounds)
+    guided_frames: int = _option(GUIDED_FRAMES, "guided-frames", "the matches by projection use the K database frames "
+                                 "nearest the solved pose (default {default})", lambda v: f"guided on {v} frames",
+                                 "K", int)
+    ransac: str = _option(RANSAC_METHODS[0], "ransac", "PnP's RANSAC: OpenCV's USAC or its classic loop (default "
+                          "{default})", lambda v: f"{v} RANSAC", choices=RANSAC_METHODS)
 
     def check(self) -> "PnPSettings":
         if self.retrieval not in ("bow", "descriptor"):
@@ -130,3 +140,54 @@ class PnPSettings:
         (``GeometryIndex.point_kind``): sensor depth, or any triangulated points."""
         chosen = BY_POINTS[row_names.DEPTH_POINTS if point_kind == row_names.DEPTH_POINTS else "triangulated"]
         return dataclasses.replace(self, **{k: v for k, v in chosen.items() if getattr(self, k) is None})
+
+
+FLAG_PREFIX = "--pnp-"  # the commands' flags; a research tool may add them under another prefix
+# The order a row name lists its settings in (as rows have been named since the settings were added).
+LABEL_ORDER = ("retrieval", "candidates", "second_pass", "second_candidates", "min_inliers", "query_features",
+               "min_angle_deg", "ransac_seed", "correction_frames", "guided_rounds", "guided_frames", "ransac")
+
+
+def _dest(prefix: str, f: dataclasses.Field) -> str:
+    return (prefix + f.metadata["flag"]).lstrip("-").replace("-", "_")
+
+
+def _shown(f: dataclasses.Field) -> str:
+    return format_guided_rounds(f.default) if f.name == "guided_rounds" else str(f.default)
+
+
+def add_flags(ap, prefix: str = FLAG_PREFIX, exclude=()) -> None:
+    """Every setting's flag on the parser ``ap`` (``--pnp-candidates K``, ...), its help from the field; a flag not
+    given leaves the setting at its default (``from_flags``)."""
+    for f in dataclasses.fields(PnPSettings):
+        if f.name in exclude:
+            continue
+        m = f.metadata
+        help_text = m["help"].format(default=_shown(f), by_points=_by_points(f.name) if f.name in BY_POINTS["triangulated"] else "")
+        if m["kind"] is bool:
+            ap.add_argument(prefix + m["flag"], dest=_dest(prefix, f), action="store_true", help=help_text)
+        else:
+            ap.add_argument(prefix + m["flag"], dest=_dest(prefix, f), default=None, metavar=m["metavar"],
+                            choices=m["choices"], type=None if m["kind"] is parse_guided_rounds else m["kind"],
+                            help=help_text)
+
+
+def from_flags(args, prefix: str = FLAG_PREFIX, base: PnPSettings | None = None, exclude=()) -> PnPSettings:
+    """The settings the flags of ``add_flags`` gave (by keyword, over ``base``), checked."""
+    given = {}
+    for f in dataclasses.fields(PnPSettings):
+        if f.name in exclude:
+            continue
+        v = getattr(args, _dest(prefix, f), None)
+        if v is None or (f.metadata["kind"] is bool and not v):
+            continue
+        given[f.name] = (not v if f.metadata["kind"] is bool else
+                         parse_guided_rounds(v) if f.metadata["kind"] is parse_guided_rounds else v)
+    return dataclasses.replace(base or PnPSettings(), **given).check()
+
+
+def labels(settings: PnPSettings) -> tuple[str, ...]:
+    """The words a row name adds for the settings other than the defaults, in ``LABEL_ORDER``."""
+    default, fields = PnPSettings(), {f.name: f for f in dataclasses.fields(PnPSettings)}
+    return tuple(fields[name].metadata["label"](getattr(settings, name)) for name in LABEL_ORDER
+                 if getattr(settings, name) != getattr(default, name))
