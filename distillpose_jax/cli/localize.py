@@ -33,7 +33,9 @@ from distillpose_jax.data.sevenscenes import (
 from distillpose_jax.inference.confidence import calibration_note
 from distillpose_jax.pnp import settings as pnp_settings
 from distillpose_jax.pnp.settings import PnPSettings
+from distillpose_jax.eval.pictures import matches_picture, scene_picture
 from distillpose_jax.inference.pose_files import PoseRow, write_colmap, write_tum
+from distillpose_jax.pnp import solve
 from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
 from distillpose_jax.inference import (
     Database,
@@ -81,6 +83,9 @@ def main(argv=None) -> None:
                                                   "qy qz qw; TUM RGB-D's evaluation tools, evo)")
     ap.add_argument("--colmap", metavar="DIR", help="write the localized poses as a COLMAP text model (cameras.txt, "
                                                     "images.txt, points3D.txt; COLMAP's GUI, pycolmap)")
+    ap.add_argument("--pictures", metavar="DIR", help="write per image STEM.matches.png (the query beside the retrieved "
+                    "frame, its matches green where the pose explains them) and STEM.scene.png (the database's cameras "
+                    "and points with the localized camera, from above)")
     ap.add_argument("--pose-dir", help="write one 7-Scenes-style NAME.pose.txt (4x4 camera-to-world) per localized "
                                        "image here")
     ap.add_argument("images", nargs="+")
@@ -89,6 +94,8 @@ def main(argv=None) -> None:
         check_output_file(path, flag)
     if args.colmap:
         check_output_folder(Path(args.colmap), "localize --colmap", args.images)
+    if args.pictures:
+        check_output_folder(Path(args.pictures), "localize --pictures", args.images)
     geometric_only = not args.workdir
     if geometric_only:
         used = [flag for flag, on in (("--layer", args.layer is not None), ("--method", args.method != "distillpose"),
@@ -137,6 +144,9 @@ def main(argv=None) -> None:
         note = calibration_note(len(dbs[0]))
         if note:
             print(note, file=sys.stderr)
+    if args.pictures and (dbs[0].geometry is None or len(dbs) > 1):
+        raise LocalizeError(f"{args.db[0]}: --pictures draws PnP's matches: it needs one database with geometry "
+                            "(bin/build-db --geometry, or without --workdir)")
     if options.refine:  # the database's own problem, said once, before any image
         if dbs[0].geometry is None:
             raise LocalizeError(f"{args.db[0]}: --refine pnp needs a database built with bin/build-db --geometry")
@@ -145,7 +155,7 @@ def main(argv=None) -> None:
     minimum = None
     if options.refine:
         minimum = (options.pnp or PnPSettings()).for_points(dbs[0].geometry.point_kind).min_inliers
-    results, rows, unlocalized, failed = [], [], [], 0
+    results, rows, unlocalized, failed, drawn = [], [], [], 0, []
     members = [Localizer(None if geometric_only else db.model, db) for db in dbs]  # set up once for every image
     for path in args.images:
         try:
@@ -165,6 +175,8 @@ def main(argv=None) -> None:
         entry, line = describe(path, p, dbs, said, minimum)
         results.append(entry)
         print(line)
+        if args.pictures:
+            drawn.append((path, img, camera, p))
         if not entry["localized"]:
             unlocalized.append(path)
             continue
@@ -180,6 +192,11 @@ def main(argv=None) -> None:
     if args.colmap:
         with whole_folder(Path(args.colmap), "localize --colmap", args.images) as partial:
             write_colmap(partial, rows)
+    if args.pictures:
+        with whole_folder(Path(args.pictures), "localize --pictures", args.images) as partial:
+            for path, img, camera, p in drawn:
+                draw_pictures(partial, path, img, camera, p, dbs[0])
+        print(f"wrote {args.pictures}: {2 * len(drawn)} pictures (STEM.matches.png, STEM.scene.png)")
     if options.refine and geometric_only:
         print(f"localized {len(rows)} of {len(args.images)} images by PnP" +
               (f"; not localized: {len(unlocalized)} (too few inliers: no pose is claimed for them)" if unlocalized else ""))
@@ -212,6 +229,22 @@ def image_camera(camera, img: np.ndarray, db: Database):
     h, w = img.shape[:2]
     cam = camera or (db.geometry.intrinsics if db.geometry is not None else None)
     return (cam or SEVEN_SCENES_COLOR_INTRINSICS).scaled(w, h)
+
+
+def draw_pictures(folder: Path, path: str, img: np.ndarray, camera, p, db: Database) -> None:
+    """``eval.pictures``' two pictures of one localized image, named by its stem."""
+    stem = Path(path).name.rsplit(".", 1)[0]
+    seen, pinhole = solve.query_view(img, camera or db.geometry.intrinsics)
+    i = int(p.index)
+    frame = db.frame_path(i)
+    state = f"PnP, {int(p.inliers)} inliers" if p.source == "pnp" else "NOT LOCALIZED" if p.source == "retrieved" else \
+        "the head's pose"
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = solve.rotation_of_quaternion(db.q[i]), db.t[i]
+    matches_picture(folder / f"{stem}.matches.png", seen, pinhole, p.t, p.q, db.geometry, i, pose,
+                    None if frame is None else load_color(frame), f"{Path(path).name} ({state}) and {db.source_name(i)}")
+    scene_picture(folder / f"{stem}.scene.png", db.t, db.q, db.geometry, p.t, p.q, i, db.units,
+                  f"{Path(path).name}: {state}; retrieved {db.source_name(i)}")
 
 
 def describe(path: str, p, dbs: list, camera: str | None, minimum: int | None) -> tuple[dict, str]:

@@ -82,8 +82,12 @@ class Database:
     geometry: GeometryIndex | None = dataclasses.field(default=None, repr=False, compare=False)
     # Per entry, the capture's file it was imported from (``Scene.sources``, as the user knows the photo); None.
     sources: list[str] | None = None
-    # The data it was built from: ``data.sevenscenes.data_fingerprint`` of its frames ("" for image arrays).
+    # The data it was built from: ``data.sevenscenes.data_fingerprint`` of its frames ("" for image arrays), and
+    # the scene folder its names are relative to ("" where unknown): a picture of a localization shows the frame.
     data: str = ""
+    root: str = ""
+    # The poses' unit: "m", or "units" where the capture's scale is unknown (``Scene.units``).
+    units: str = "m"
 
     def __len__(self) -> int:
         return len(self.names)
@@ -92,6 +96,11 @@ class Database:
     def learned(self) -> bool:
         """Whether it holds a model's descriptors (else it is geometric only, ``NO_MODEL``)."""
         return self.fingerprint != NO_MODEL
+
+    def frame_path(self, i: int) -> Path | None:
+        """Entry i's colour image where the database's scene folder still holds it, else None."""
+        p = Path(self.root) / self.names[i].lstrip("/") if self.root else None
+        return p if p is not None and p.is_file() else None
 
     def source_name(self, i: int) -> str:
         """Entry i as the user knows it: its capture's file where the import recorded one, else its frame name."""
@@ -107,7 +116,8 @@ class Database:
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         meta = {"format": DB_FORMAT, "scene": self.scene, "fingerprint": self.fingerprint, "layer": self.layer,
-                "names": list(self.names), "calibration_window": self.calibration_window, "data": self.data}
+                "names": list(self.names), "calibration_window": self.calibration_window, "data": self.data,
+                "root": self.root, "units": self.units}
         if self.sources is not None:
             meta["sources"] = list(self.sources)
         extra = {}
@@ -190,8 +200,14 @@ class Database:
             raise LocalizeError(f"{path}: database meta 'sources' must be {n} strings (one source file a frame)")
         if not isinstance(data, str):
             raise LocalizeError(f"{path}: database meta 'data' must be a fingerprint string, got {data!r}")
+        root, units = meta.get("root", ""), meta.get("units", "m")
+        if not isinstance(root, str):
+            raise LocalizeError(f"{path}: database meta 'root' must be a folder's path, got {root!r}")
+        if units not in ("m", "units"):
+            raise LocalizeError(f"{path}: database meta 'units' must be 'm' or 'units', got {units!r}")
         db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1), model,
-                 calibration=cal, calibration_window=window, geometry=geo_index, sources=sources, data=data)
+                 calibration=cal, calibration_window=window, geometry=geo_index, sources=sources, data=data,
+                 root=root, units=units)
         if model is not None:
             db.check_model(model, where=str(path))
         return db
@@ -230,13 +246,14 @@ def build_database(model: LoadedModel | None, frames_or_images, poses=None, name
     if len(items) == 0:
         raise LocalizeError("cannot build a database from no frames")
     is_frames = isinstance(items[0], Frame)
-    sources, data = None, ""
+    sources, data, root = None, "", ""
     if is_frames:
         t = np.stack([f.t for f in items])
         q = np.stack([f.q for f in items])
         names = [f.name for f in items]
         scene = scene or items[0].scene
         data = frames_data_fingerprint(items)
+        root = str(Path(items[0].color_path).resolve().parents[1])  # SCENE/seq-XX/frame-...: the names' folder
         if geometry is not None and geometry.sources:
             sources = [geometry.sources.get(n, "") for n in names]
     else:
@@ -256,7 +273,8 @@ def build_database(model: LoadedModel | None, frames_or_images, poses=None, name
             items, geometry.color_camera, geometry.intrinsics, use_depth=not geometry.sparse_depth, progress=progress,
             capture=geometry.capture_camera)
     return Database(desc, t, q, list(names), scene, NO_MODEL if model is None else model.fingerprint,
-                    1 if model is None else model.layer, model, geometry=geo, sources=sources, data=data)
+                    1 if model is None else model.layer, model, geometry=geo, sources=sources, data=data, root=root,
+                    units=geometry.units if geometry is not None else "m")
 
 
 def frames_data_fingerprint(frames: Sequence[Frame]) -> str:

@@ -224,3 +224,31 @@ def test_a_database_camera_that_cannot_be_right_is_refused_on_load(geo_db, tmp_p
     with pytest.raises(LocalizeError) as e:
         Database.load(tmp_path / "bad.npz")
     assert str(e.value).startswith(f"{tmp_path / 'bad.npz'}: geometry intrinsics: {message}")
+
+
+def test_pictures_of_each_localized_photo(real, sample_root, tmp_path, capsys):
+    """``--pictures``: per image its matches picture (most matches of a localized photo explained by its pose, the
+    database frame beside it) and its scene picture, as PNGs; the matches a wrong pose explains are few."""
+    from distillpose_jax.cli import build_db as build_db_cli
+    from distillpose_jax.cli import localize as localize_cli
+    from distillpose_jax.eval import pictures
+
+    out = tmp_path / "geo.npz"
+    build_db_cli.main(["--data", str(sample_root), "--scene", "redkitchen", "--out", str(out)])
+    images = [f.color_path for f in real.test[2:4]]
+    localize_cli.main(["--db", str(out), "--pictures", str(tmp_path / "pics"), *images])
+    names = sorted(p.name for p in (tmp_path / "pics").iterdir())
+    assert names == [".distillpose-output", "frame-000002.color.matches.png", "frame-000002.color.scene.png",
+                     "frame-000003.color.matches.png", "frame-000003.color.scene.png"]
+    for name in names[1:]:
+        img = cv2.imread(str(tmp_path / "pics" / name))
+        assert img is not None and img.shape[0] > 300
+    assert cv2.imread(str(tmp_path / "pics" / names[1])).shape[1] > 1000  # the query beside the database frame
+    db = Database.load(out)
+    p = localize(load_color(images[0]), db)
+    assert p.source == "pnp"
+    _, _, ok = pictures.explained_matches(load_color(images[0]), db.geometry.intrinsics, p.t, p.q, db.geometry, p.index)
+    assert ok.mean() > 0.5
+    _, _, wrong = pictures.explained_matches(load_color(images[0]), db.geometry.intrinsics, p.t + [0.5, 0, 0], p.q,
+                                             db.geometry, p.index)
+    assert wrong.sum() < 0.2 * ok.sum()
