@@ -13,7 +13,7 @@ from distillpose_jax import atomic
 from distillpose_jax.events import summary_writer
 from distillpose_jax.data.sevenscenes import SCENES, Scene
 from distillpose_jax.eval.metrics import RowResult
-from distillpose_jax.eval.plots import plot_cdfs, plot_head_scatter, plot_rejection, plot_trajectories
+from distillpose_jax.eval.plots import plot_cdfs, plot_head_scatter, plot_rejection, plot_trajectories, trajectory_rows
 from distillpose_jax.eval.tables import markdown_tables
 from distillpose_jax.inference.confidence import MIN_CALIBRATION, calibration_note
 
@@ -81,11 +81,10 @@ def write_report(rows: list[RowResult], scenes: dict[str, Scene], root: str, jso
             shutil.rmtree(partial, ignore_errors=True)
             partial.mkdir(parents=True)
             (partial / atomic.OUTPUT_MARK).write_text("evaluate --plots\n")
-            plot_cdfs(rows, partial / "error_cdf.png")
+            plot_cdfs(rows, partial / "error_cdf.png", scene_units(scenes))
             plot_head_scatter(rows, partial / "head_scatter.png")
             plot_rejection(rows, partial / "error_vs_rejection.png")
-            learned = [r for r in rows if r.kind == "distilled"] or [r for r in rows if r.kind != "thumbnail"] or rows
-            plot_trajectories(learned[0], scenes, partial)
+            plot_trajectories(trajectory_rows(rows), scenes, partial)
         with atomic.signals_deferred():
             if json_path:
                 doc = {"dataset": str(root), "scenes": list(rows[0].scenes) if rows else [], "rows": [r.to_json() for r in rows]}

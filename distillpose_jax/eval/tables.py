@@ -8,7 +8,10 @@ from distillpose_jax.eval.paper import paper_value
 
 
 def _cell(v: dict, units: str = "m") -> str:
-    return f"{v['t_median_m']:.2f}{'m' if units == 'm' else ' ' + units}, {v['r_median_deg']:.2f}°"
+    """'0.18m, 8.79°' (the paper's two decimals in metres); in a capture's own units three significant digits, so
+    that a PnP row of 0.0105 units is not '0.01 units'."""
+    t = v["t_median_m"]
+    return (f"{t:.2f}m" if units == "m" else f"{t:.3g} {units}") + f", {v['r_median_deg']:.2f}°"
 
 
 def _table(title: str, header: list[str], rows: list[list[str]]) -> list[str]:

@@ -81,6 +81,8 @@ def _pycolmap():
     except ImportError:
         raise LocalizeError("triangulating database frames without depth needs pycolmap "
                             "(pip install 'distillpose_jax[colmap]')") from None
+    # COLMAP's own INFO lines ("I2026... bundle_adjustment.cc") would interleave with the progress; warnings stay
+    pycolmap.logging.minloglevel = int(pycolmap.logging.Level.WARNING.value)
     return pycolmap
 
 
@@ -179,7 +181,7 @@ def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) ->
     options.print_summary = False
     if progress:
         print(f"triangulation: bundle adjustment of {n} poses and {rec.num_points3D()} points", file=sys.stderr)
-    pycolmap.bundle_adjustment(rec, options)  # (COLMAP logs two lines of its own: glog's level is not settable here)
+    pycolmap.bundle_adjustment(rec, options)
     refined = np.zeros((n, 4, 4))
     for i in range(n):
         refined[i] = np.linalg.inv(np.vstack([rec.image(i + 1).cam_from_world().matrix(), [0, 0, 0, 1]]))

@@ -54,7 +54,7 @@ def test_a_capture_of_unknown_scale_is_reported_in_its_units(tmp_path):
     m, raw = scene_metrics(t, q, t + [0.2, 0, 0], q, t + [0.1, 0, 0], q)
     md = markdown_tables([RowResult("L1 (PL+PA+H)", "distilled", "", {"s": m}, {"s": raw})], with_paper=False, units="units")
     assert md.startswith("Translations are in the capture's own units (its scale is unknown), not metres")
-    assert "0.10 units, 0.00°" in md and "-0.100 units" in md and "0.10m" not in md
+    assert "0.1 units, 0.00°" in md and "-0.100 units" in md and "0.10m" not in md
     write_intrinsics(tmp_path, Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480), units="units")
     assert read_units(tmp_path) == "units"
 
@@ -67,3 +67,43 @@ def test_a_capture_of_unknown_scale_is_reported_in_its_units(tmp_path):
     with pytest.raises(DatasetError) as e:
         read_units(tmp_path)
     assert str(e.value) == f'{tmp_path / "intrinsics.json"}: "units" must be "m" or "units" (unknown scale), got \'feet\''
+
+
+def test_the_error_cdfs_show_the_rows_a_reader_compares(tmp_path, monkeypatch):
+    """The paper's row, the PnP row and the thumbnail in colour with their names; every other row thin and grey
+    under one legend entry; a log error axis where the PnP row's errors are 100x smaller; the capture's unit."""
+    from distillpose_jax.eval import plots
+
+    rng = np.random.default_rng(0)
+    t = rng.normal(size=(40, 3))
+    q = np.tile([1.0, 0, 0, 0], (40, 1))
+
+    def row(name, scale):
+        m, raw = scene_metrics(t, q, t + scale, q, t + scale * rng.uniform(0.5, 1.5, (40, 3)), q)
+        return RowResult(name, "distilled", "", {"s": m}, {"s": raw})
+
+    rows = [row("Thumbnail (floor)", 0.3), row("L1 (PL+PA+H)", 0.2), row("L1 (PL+PA+H), PnP on database depth", 0.002),
+            row("L1 (PL+PA)", 0.25), row("L1 (PL+FL)", 0.22)]
+    seen = {}
+    monkeypatch.setattr(plots.atomic, "savefig", lambda fig, path, **k: seen.setdefault("fig", fig))
+    plots.plot_cdfs(rows, tmp_path / "cdf.png", units="units")
+    fig = seen["fig"]
+    ax = fig.axes[0]
+    assert ax.get_xscale() == "log" and ax.get_xlabel() == "translation error (the capture's units)"
+    legend = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert sorted(legend) == sorted(["Thumbnail (floor)", "L1 (PL+PA+H)", "L1 (PL+PA+H), PnP on database depth",
+                                     "the other rows"])
+    grey = [ln for ln in ax.get_lines() if ln.get_color() == "0.7" and len(ln.get_xdata())]
+    assert len(grey) == 2 and all(ln.get_linewidth() < 1 for ln in grey)
+    assert not plots.log_scale([0.2, 0.25, 0.3])
+
+
+def test_a_trajectory_shows_the_papers_row_and_the_pnp_row_and_never_zigzags():
+    from distillpose_jax.eval import plots
+
+    rows = [RowResult(n, k, "", {}, {}) for n, k in (("L1 (PL, fine-tuned)", "distilled"), ("L1 (PL+PA+H)", "distilled"),
+                                                      ("L1 (PL+PA+H), PnP on triangulated points", "distilled"),
+                                                      ("Thumbnail (floor)", "thumbnail"))]
+    assert [r.name for r in plots.trajectory_rows(rows)] == ["L1 (PL+PA+H)", "L1 (PL+PA+H), PnP on triangulated points"]
+    orbit = np.array([[0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [5, 0, 0], [5.1, 0, 0]], float)  # a jump across the arc
+    assert [len(p) for p in plots.walk_segments(orbit)] == [3, 2]

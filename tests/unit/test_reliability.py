@@ -493,9 +493,10 @@ def test_an_evaluation_report_is_all_or_nothing(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.json", "plots"]
     for name in ("head_scatter", "rejection"):
         monkeypatch.setattr(report, f"plot_{name}", lambda rows, path: path.write_bytes(b"new"))
-    monkeypatch.setattr(report, "plot_cdfs", lambda rows, path: path.write_bytes(b"new"))
-    monkeypatch.setattr(report, "plot_trajectories", lambda row, scenes, d: None)
-    report.write_report([type("Row", (), {"kind": "distilled"})()], {}, "root", None, str(plots))  # a folder of its PNGs: replaced
+    monkeypatch.setattr(report, "plot_cdfs", lambda rows, path, units: path.write_bytes(b"new"))
+    monkeypatch.setattr(report, "plot_trajectories", lambda rows, scenes, d: None)
+    monkeypatch.setattr(report, "trajectory_rows", lambda rows: rows)
+    report.write_report([object()], {}, "root", None, str(plots))  # a folder of its PNGs: replaced
     assert (plots / "error_cdf.png").read_bytes() == b"new" and (plots / ".distillpose-output").is_file()
     (tmp_path / "own").mkdir()
     (tmp_path / "own" / "thesis.tex").write_text("mine")
