@@ -123,12 +123,16 @@ def _evaluate_rows(name, kind, workdir, scenes, image_size, localizer, batch_siz
         run = localizer(scene)
         imgs = network_images(scene.test, image_size, store)
         outs = []
-        for start in tqdm(range(0, len(imgs), batch_size), desc=f"{name}: {sname}", unit="batch",
-                          disable=not progress, file=sys.stderr, leave=False):
+        # one bar per row and scene, counted in queries; none where one batch does the whole scene (a bar of 1)
+        bar = tqdm(total=len(imgs), desc=f"{name}: {sname}", unit="query", file=sys.stderr, leave=False,
+                   disable=not progress or len(imgs) <= batch_size)
+        for start in range(0, len(imgs), batch_size):
             chunk = imgs[start : start + batch_size]
             n = len(chunk)
             p = run(pad_rows(chunk, batch_size), scene.test[start : start + n])
             outs.append((p.t[:n], p.q[:n], p.neighbour_t[:n], p.neighbour_q[:n], p.confidence[:n]))
+            bar.update(n)
+        bar.close()
         t_hat, q_hat, t_nn, q_nn, conf = (np.concatenate(x) for x in zip(*outs))
         t_true = np.stack([f.t for f in scene.test])
         q_true = np.stack([f.q for f in scene.test])

@@ -302,14 +302,17 @@ def encode_frames(model: LoadedModel, items, is_frames: bool, scene: str, batch_
     sharding = parallel.batch_sharded(mesh)
     embed = encoder_for(model, encoder, "encoder") or (lambda x: np.asarray(model.embed_many(jax.device_put(x, sharding))))
     out = []
-    for start in tqdm(range(0, len(items), batch_size), desc=f"building database{' ' + scene if scene else ''}",
-                      unit="batch", disable=not progress, file=sys.stderr):
+    bar = tqdm(total=len(items), desc=f"building database{' ' + scene if scene else ''}", unit="frame", file=sys.stderr,
+               disable=not progress or len(items) <= batch_size)  # counted in frames; no bar of one batch
+    for start in range(0, len(items), batch_size):
         chunk = items[start : start + batch_size]
         imgs = network_images(chunk, model.image_size, store) if is_frames else np.asarray(chunk)
         imgs = preprocess(imgs, model.image_size)
         n = len(imgs)
         imgs = pad_rows(imgs, batch_size)
         out.append(np.asarray(embed(imgs))[:n])
+        bar.update(n)
+    bar.close()
     return np.concatenate(out).astype(np.float32)
 
 

@@ -214,8 +214,11 @@ class Trainer:
         ran, val, stopped, timer = 0, None, None, _StepTimer(self._say)
         eval_every = self.cfg.run.eval_every or max(total // 8, 1)
         interactive = sys.stderr.isatty()  # into a file: a bar line every 30 s, not every step
+        # no remaining-time field: tqdm's counts the first step's compilation as a step (an ETA of hours); the
+        # loop prints its own, measured over steps 3-12 (``_StepTimer``)
         bar = tqdm(total=total, initial=step, desc=self.info["stage"], unit="step", disable=not self.progress,
-                   file=sys.stderr, leave=False, mininterval=0.1 if interactive else 30.0)
+                   file=sys.stderr, leave=False, mininterval=0.1 if interactive else 30.0,
+                   bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]")
         try:
             while step < total:
                 epoch, in_epoch = self.sampler.position(step)
