@@ -128,7 +128,6 @@ def scene_picture(path: Path, db_t: np.ndarray, db_q: np.ndarray, index: Geometr
     ax.legend(loc="best", fontsize=8, framealpha=0.9)
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
-    with atomic.atomic_path(path, ".png") as tmp:
-        fig.savefig(tmp, dpi=110)
+    atomic.savefig(fig, path, dpi=110)
     plt.close(fig)
     return Path(path)
