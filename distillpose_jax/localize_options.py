@@ -74,3 +74,32 @@ class LocalizeOptions:
         """'head_step=0.5', 'refine=pnp', ...: the values other than the paper's, as an evaluation's row labels
         (and its results' sources) record them."""
         return [f"{k}={getattr(self, k)}" for k in self.variants()] + ([] if self.pnp is None else [f"refine_settings={self.pnp!r}"])
+
+
+# The extra variants' command-line flags, declared once: (field, flag, argparse keywords, what it does, its row's name).
+VARIANT_FLAGS = (
+    ("head_step", "--head-step", {"type": float, "metavar": "S"},
+     "applies fraction S in [0, 1] of the head's relative pose (0.5: half the step; not the paper's method)", "half step"),
+    ("gate", "--gate", {"type": float, "metavar": "C"},
+     "keeps the neighbour's pose where the confidence is below C in [0, 1] (not the paper's method)", "gated"),
+    ("top_k", "--top-k", {"type": int, "metavar": "K"},
+     "applies the head to the K nearest database frames and averages the K poses (not the paper's method)",
+     "top-K fusion"),
+    ("refine", "--refine", {"choices": ["pnp"]},
+     "PnP on the database's 3-D points (depth, or triangulated where the frames have none): ORB matches against the "
+     "frames its bag of words retrieves, then against those nearest that pose; the head's pose where under the "
+     "minimum inliers (a change of method, not the paper's)", "PnP on database depth"),
+)
+
+
+def add_variant_flags(ap, extra_rows: bool = False) -> None:
+    """``--head-step``, ``--gate``, ``--top-k`` and ``--refine`` on the parser ``ap``: for ``bin/localize`` the
+    variant to localize with (defaults: the paper's method), for ``bin/evaluate`` (``extra_rows``) each an extra
+    row per --finetune workdir (default: none)."""
+    defaults = LocalizeOptions()
+    for field, flag, kw, what, row in VARIANT_FLAGS:
+        if extra_rows:
+            ap.add_argument(flag, default=None, help=f"extra row per --finetune workdir, '<row>, {row}': {what}", **kw)
+        else:
+            default = getattr(defaults, field)
+            ap.add_argument(flag, default=default, help=what + ("" if default is None else f"; default {default}"), **kw)

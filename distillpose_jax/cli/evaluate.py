@@ -10,7 +10,7 @@ from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.eval.report import check_plot_folder
 from distillpose_jax.config import ConfigError
-from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
+from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions, add_variant_flags
 from distillpose_jax.pnp import settings as pnp_settings
 from distillpose_jax.pnp.settings import PnPSettings
 from distillpose_jax.eval.rows import evaluation_rows, evaluation_sources
@@ -31,20 +31,7 @@ def main(argv=None) -> None:
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--plots", help="folder for error CDFs and top-down trajectories (PNG)")
     ap.add_argument("--tensorboard", metavar="DIR", help="also write the figures (and the plots, with --plots) as TensorBoard events here")
-    ap.add_argument("--head-step", type=float, metavar="S",
-                    help="extra row per --finetune workdir: '<row>, half step' (S = 0.5) applies fraction S of the head's "
-                         "relative pose (not the paper's method)")
-    ap.add_argument("--gate", type=float, metavar="C",
-                    help="extra row per --finetune workdir: '<row>, gated' keeps the neighbour's pose where the "
-                         "confidence is below C (not the paper's method)")
-    ap.add_argument("--top-k", type=int, metavar="K",
-                    help="extra row per --finetune workdir: '<row>, top-K fusion' applies the head to the K nearest "
-                         "database frames and averages the K poses (not the paper's method)")
-    ap.add_argument("--refine", choices=["pnp"],
-                    help="extra row per --finetune workdir: '<row>, PnP on database depth' (or 'on triangulated points' "
-                         "where the frames have no depth): ORB matches against the frames a bag of words retrieves, "
-                         "PnP, again against the frames nearest that pose; the head's pose where under the minimum "
-                         "inliers (a change of method, not the paper's)")
+    add_variant_flags(ap, extra_rows=True)  # --head-step, --gate, --top-k, --refine (localize_options)
     pnp_settings.add_flags(ap)  # --pnp-candidates K, ...: the PnP row's settings (pnp/settings.py)
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)

@@ -36,7 +36,7 @@ from distillpose_jax.pnp.settings import PnPSettings
 from distillpose_jax.eval.pictures import matches_picture, scene_picture
 from distillpose_jax.inference.pose_files import PoseRow, write_colmap, write_tum
 from distillpose_jax.pnp import solve
-from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions
+from distillpose_jax.localize_options import FLAG_NAMES, LocalizeOptions, add_variant_flags
 from distillpose_jax.inference import (
     Database,
     Localizer,
@@ -56,18 +56,7 @@ def main(argv=None) -> None:
     ap.add_argument("--db", required=True, action="append", help="database built with bin/build-db (by the same model)")
     ap.add_argument("--layer", type=int)
     ap.add_argument("--method", default="distillpose", choices=("distillpose", "nnnet"))
-    ap.add_argument("--head-step", type=float, default=1.0, metavar="S",
-                    help="apply fraction S in [0, 1] of the head's relative pose (0.5: the 'half step' variant, not the "
-                         "paper's method; default 1)")
-    ap.add_argument("--gate", type=float, metavar="C",
-                    help="keep the neighbour's pose where the confidence is below C in [0, 1] (the 'gated' variant)")
-    ap.add_argument("--top-k", type=int, default=1, metavar="K",
-                    help="apply the head to the K nearest database frames and average the K poses (the 'top-K fusion' "
-                         "variant, not the paper's method; default 1)")
-    ap.add_argument("--refine", choices=["pnp"],
-                    help="PnP on the database's 3-D points (a database built with bin/build-db --geometry): ORB matches "
-                         "against the frames its bag of words retrieves, then against those nearest that pose; the "
-                         "head's pose where under the minimum inliers; 'inliers' in the JSON (always on without --workdir)")
+    add_variant_flags(ap)  # --head-step, --gate, --top-k, --refine (localize_options; --refine pnp is always on without --workdir)
     ap.add_argument("--intrinsics", metavar="JSON",
                     help="the queries' camera for PnP (fx, fy, cx, cy, width, height, scaled to each image; with "
                          "\"model\": \"OPENCV\" and \"coeffs\": {\"k1\": ...} a distorted photo, undistorted first); "
