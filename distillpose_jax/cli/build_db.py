@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from distillpose_jax.cli.common import check_output_file, command, scenes_for
+from distillpose_jax.cli.common import check_not_an_input, check_output_file, command, scenes_for
 from distillpose_jax.config import ConfigError
 from distillpose_jax.data.resolve import load_scenes_from
 from distillpose_jax.inference import Database, build_database, load_model
@@ -62,6 +62,7 @@ def main(argv=None) -> None:
     reuse = reusable(args.geometry_from or args.out, explicit=bool(args.geometry_from)) if geometry else None
     model = load_model(args.workdir, args.layer) if args.workdir else None
     sc = scenes[args.scene]
+    check_not_an_input({"--out": args.out}, [p for f in sc.train + sc.test for p in (f.color_path, f.depth_path)])
     start = time.perf_counter()
     db = build_database(model, sc.frames(args.split), scene=args.scene, batch_size=args.batch_size or 64,
                         encoder=args.encoder or "jax", geometry=sc if geometry else None, reuse=reuse)

@@ -153,6 +153,15 @@ def check_output_file(path: str | None, flag: str) -> None:
     _check_parents(p, flag)
 
 
+def check_not_an_input(outputs: dict, inputs) -> None:
+    """Refuse, before any work, an output file that is one of the command's inputs (``--json photo.jpg`` would
+    replace the photo): ``outputs`` flag -> path (None: not given)."""
+    given = {Path(p).resolve(): str(p) for p in inputs if p}
+    for flag, path in outputs.items():
+        if path and Path(path).resolve() in given:
+            raise ConfigError(f"{path}: {flag} names one of the command's inputs; give a file of its own")
+
+
 def check_output_dir(path: str | None, flag: str) -> None:
     """Refuse, before any work, an output folder that is a file or lies under a file."""
     if not path:

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-from distillpose_jax.cli.common import check_output_dir, check_output_file, command, scenes_for
+from distillpose_jax.cli.common import check_not_an_input, check_output_dir, check_output_file, command, scenes_for
 from distillpose_jax.data.pipeline import ImageStore
 from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.eval.report import check_plot_folder
@@ -49,6 +50,7 @@ def main(argv=None) -> None:
     if args.batch_size < 1:
         raise ConfigError(f"--batch-size must be >= 1, got {args.batch_size}")
     named = args.finetune + ([args.pretrain] if args.pretrain else []) + [wd for group in args.ensemble for wd in group]
+    check_not_an_input({"--json": args.json}, [Path(wd) / name for wd in named for name in ("run.json", "metrics.jsonl")])
     first = named[0] if named else None
     if first is None:
         raise ConfigError("nothing to evaluate: give --finetune WORKDIR ..., --pretrain WORKDIR and/or --ensemble WORKDIR ...")

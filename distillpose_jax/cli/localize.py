@@ -20,7 +20,14 @@ from pathlib import Path
 import numpy as np
 
 from distillpose_jax import atomic
-from distillpose_jax.cli.common import check_output_dir, check_output_file, check_output_folder, command, whole_folder
+from distillpose_jax.cli.common import (
+    check_not_an_input,
+    check_output_dir,
+    check_output_file,
+    check_output_folder,
+    command,
+    whole_folder,
+)
 from distillpose_jax.data.sevenscenes import (
     SEVEN_SCENES_COLOR_INTRINSICS,
     CaptureCamera,
@@ -81,6 +88,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     for flag, path in (("--json", args.json), ("--tum", args.tum)):
         check_output_file(path, flag)
+    check_not_an_input({"--json": args.json, "--tum": args.tum}, [*args.images, *args.db, *args.workdir])
     if args.colmap:
         check_output_folder(Path(args.colmap), "localize --colmap", args.images)
     if args.pictures:

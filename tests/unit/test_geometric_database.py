@@ -252,3 +252,22 @@ def test_pictures_of_each_localized_photo(real, sample_root, tmp_path, capsys):
     _, _, wrong = pictures.explained_matches(load_color(images[0]), db.geometry.intrinsics, p.t + [0.5, 0, 0], p.q,
                                              db.geometry, p.index)
     assert wrong.sum() < 0.2 * ok.sum()
+
+
+def test_an_output_that_is_an_input_is_refused(real, sample_root, geo_db, tmp_path):
+    """``--json photo.png`` would have replaced the photo with JSON; ``build-db --out`` a frame of the data too."""
+    from distillpose_jax.cli import build_db as build_db_cli
+    from distillpose_jax.cli import localize as localize_cli
+
+    photo = tmp_path / "photo.png"
+    cv2.imwrite(str(photo), cv2.imread(real.test[2].color_path))
+    before = photo.read_bytes()
+    db = geo_db.save(tmp_path / "db.npz")
+    with pytest.raises(ConfigError, match=r"photo.png: --json names one of the command's inputs; give a file of its own$"):
+        localize_cli.main(["--db", str(db), "--json", str(photo), str(photo)])
+    with pytest.raises(ConfigError, match=r"db.npz: --tum names one of the command's inputs"):
+        localize_cli.main(["--db", str(db), "--tum", str(db), str(photo)])
+    assert photo.read_bytes() == before
+    frame = real.train[0].color_path
+    with pytest.raises(ConfigError, match=r"--out names one of the command's inputs"):
+        build_db_cli.main(["--data", str(sample_root), "--scene", "redkitchen", "--out", frame])

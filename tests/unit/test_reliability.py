@@ -604,3 +604,14 @@ def test_onnx_localize_names_a_missing_export_file(tmp_path):
     with pytest.raises(ValueError) as e:
         OnnxLocalizer(tmp_path, tmp_path / "db.npz", "encoder.int8.onnx")
     assert str(e.value) == f"{tmp_path / 'encoder.int8.onnx'}: not found (bin/export --int8 writes it)"
+
+
+def test_bin_evaluate_never_writes_over_a_workdirs_own_files(tmp_path):
+    from distillpose_jax.cli import evaluate
+
+    (tmp_path / "wd").mkdir()
+    (tmp_path / "wd" / "run.json").write_text("{}")
+    with pytest.raises(ConfigError) as e:
+        evaluate.main(["--finetune", str(tmp_path / "wd"), "--json", str(tmp_path / "wd" / "run.json")])
+    assert str(e.value) == f"{tmp_path / 'wd' / 'run.json'}: --json names one of the command's inputs; give a file of its own"
+    assert (tmp_path / "wd" / "run.json").read_text() == "{}"
