@@ -141,6 +141,9 @@ def main(argv=None) -> None:
         note = calibration_note(len(dbs[0]))
         if note:
             print(note, file=sys.stderr)
+    if args.query_camera == "capture" and (dbs[0].geometry is None or dbs[0].geometry.capture is None):
+        raise LocalizeError(f"{args.db[0]}: --query-camera capture: the database records no lens (its frames were "
+                            "pinhole, or imported before lenses were recorded); give the photos' camera with --intrinsics")
     if args.pictures and (dbs[0].geometry is None or len(dbs) > 1):
         raise LocalizeError(f"{args.db[0]}: --pictures draws PnP's matches: it needs one database with geometry "
                             "(bin/build-db --geometry, or without --workdir)")

@@ -271,3 +271,11 @@ def test_an_output_that_is_an_input_is_refused(real, sample_root, geo_db, tmp_pa
     frame = real.train[0].color_path
     with pytest.raises(ConfigError, match=r"--out names one of the command's inputs"):
         build_db_cli.main(["--data", str(sample_root), "--scene", "redkitchen", "--out", frame])
+
+
+def test_the_capture_camera_asked_of_a_database_without_a_lens_is_refused(geo_db, tmp_path):
+    from distillpose_jax.cli import localize as localize_cli
+
+    db = geo_db.save(tmp_path / "db.npz")
+    with pytest.raises(LocalizeError, match=r"db.npz: --query-camera capture: the database records no lens"):
+        localize_cli.main(["--db", str(db), "--query-camera", "capture", "q.png"])
