@@ -11,6 +11,7 @@ depth cameras differ, ``Scene.color_camera``), or triangulated from the frames' 
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import hashlib
 import os
@@ -267,6 +268,14 @@ def frames_fingerprint(frames: Sequence[Frame], color_camera: Intrinsics, depth_
     return h.hexdigest()[:16]
 
 
+def build_workers() -> int:
+    """Threads for the frames' keypoints: the cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_camera: Intrinsics | None = None,
                    use_depth: bool = True, progress: bool = True, capture: CaptureCamera | None = None) -> GeometryIndex:
     """The database side: ORB keypoints of every frame's colour image at full resolution; points lifted with its
@@ -278,7 +287,8 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
     depth_camera = depth_camera or color_camera
     uvs, descs, cams, pts, valid, sources, angles = [], [], [], [], [], [], []
     sizes = {f.scene: (color_camera.height, color_camera.width) for f in frames}
-    for f in tqdm(frames, desc="database geometry: ORB keypoints", unit="frame", disable=not progress, file=sys.stderr):
+
+    def one(f: Frame):  # a frame's keypoints and lifted points; OpenCV and the decoders release the GIL
         img = checked_color(f, sizes)  # a colour image of another size than its camera: refused, naming the file
         uv, desc = keypoints(img)
         desc = desc if desc is not None else np.zeros((0, 32), np.uint8)
@@ -292,9 +302,16 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
                                     f"{dcam.width}x{dcam.height}")
             ok, world = lift(uv, depth, cam, dcam, f.pose)
             full[ok] = world
-        uvs.append(uv), descs.append(desc), cams.append(cam), pts.append(full), valid.append(ok)
-        angles.append(np.where(ok, SENSOR_ANGLE, 0).astype(np.uint8))
-        sources.append(DEPTH if ok.any() else NONE)
+        return uv, desc, cam, full, ok
+
+    # the frames in order, on every core (threads: the work is OpenCV's and the image decoders', outside the GIL)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=build_workers()) as pool:
+        done = pool.map(one, frames)
+        for uv, desc, cam, full, ok in tqdm(done, total=len(frames), desc="database geometry: ORB keypoints",
+                                             unit="frame", disable=not progress, file=sys.stderr):
+            uvs.append(uv), descs.append(desc), cams.append(cam), pts.append(full), valid.append(ok)
+            angles.append(np.where(ok, SENSOR_ANGLE, 0).astype(np.uint8))
+            sources.append(DEPTH if ok.any() else NONE)
     missing = [i for i, f in enumerate(frames) if not (use_depth and f.depth_path is not None)]
     corrections = np.tile(np.eye(4), (len(frames), 1, 1))
     if missing and len(frames) >= 2:
