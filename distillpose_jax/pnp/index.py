@@ -268,14 +268,6 @@ def frames_fingerprint(frames: Sequence[Frame], color_camera: Intrinsics, depth_
     return h.hexdigest()[:16]
 
 
-def build_workers() -> int:
-    """Threads for the frames' keypoints: the cores this process may use."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
-
-
 def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_camera: Intrinsics | None = None,
                    use_depth: bool = True, progress: bool = True, capture: CaptureCamera | None = None) -> GeometryIndex:
     """The database side: ORB keypoints of every frame's colour image at full resolution; points lifted with its
@@ -305,7 +297,7 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
         return uv, desc, cam, full, ok
 
     # the frames in order, on every core (threads: the work is OpenCV's and the image decoders', outside the GIL)
-    with concurrent.futures.ThreadPoolExecutor(max_workers=build_workers()) as pool:
+    with concurrent.futures.ThreadPoolExecutor(max_workers=triangulation.workers()) as pool:
         done = pool.map(one, frames)
         for uv, desc, cam, full, ok in tqdm(done, total=len(frames), desc="database geometry: ORB keypoints",
                                              unit="frame", disable=not progress, file=sys.stderr):

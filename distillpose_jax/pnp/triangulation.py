@@ -23,7 +23,12 @@ out; one of the poses too gained 25 points at the gap on fold a (``refine_and_al
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
+import os
+import re
 import sys
+import tempfile
 
 import numpy as np
 from tqdm import tqdm
@@ -41,6 +46,14 @@ MIN_TRACK = 3
 MIN_MATCHES = 8
 REFINE_POSES = True  # refine_and_align after triangulating
 MIN_ALIGNED = 10  # frames a part of the database needs to be aligned after the adjustment
+
+
+def workers() -> int:
+    """Threads for matching frame pairs: the cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def partners(poses: np.ndarray, scale: float, n: int = PARTNERS) -> list[np.ndarray]:
@@ -81,9 +94,32 @@ def _pycolmap():
     except ImportError:
         raise LocalizeError("triangulating database frames without depth needs pycolmap "
                             "(pip install 'distillpose_jax[colmap]')") from None
-    # COLMAP's own INFO lines ("I2026... bundle_adjustment.cc") would interleave with the progress; warnings stay
-    pycolmap.logging.minloglevel = int(pycolmap.logging.Level.WARNING.value)
     return pycolmap
+
+
+@contextlib.contextmanager
+def without_colmap_info():
+    """COLMAP's own INFO lines ("I20261224 ... bundle_adjustment.cc:46] ===") held back from the command's output:
+    glog writes them to the process's stderr whatever pycolmap's logging settings say (tried: minloglevel,
+    alsologtostderr), so the descriptor is pointed at a file for the call and every other line is passed on."""
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # no descriptor (a test's capture): nothing to hold back
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(fd)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), fd)
+        try:
+            yield
+        finally:
+            os.dup2(saved, fd)
+            os.close(saved)
+            held.seek(0)
+            for line in held.read().decode(errors="replace").splitlines():
+                if not re.match(r"^I\d{8} ", line):
+                    print(line, file=sys.stderr)
 
 
 def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], poses: np.ndarray,
@@ -111,20 +147,24 @@ def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], pose
     for i in range(n):
         graph.add_image(i + 1, len(uv[i]))
     pairs = sorted({(min(a, int(b)), max(a, int(b))) for a, bs in enumerate(partners(poses, scale)) for b in bs})
-    for a, b in tqdm(pairs, desc="triangulation: matching frame pairs", unit="pair", disable=not progress,
-                     file=sys.stderr):
+    def verified(pair):  # a pair's ratio-test matches within the epipolar limit (OpenCV's matcher releases the GIL)
+        a, b = pair
         m = ratio_matches(descriptors[a], descriptors[b])
         if len(m) < MIN_MATCHES:
-            continue
-        ka, kb = cameras[a].K, cameras[b].K
+            return m[:0]
         px = EPIPOLAR_PX * cameras[a].width / 640.0
-        m = m[_sampson(_fundamental(poses[a], poses[b], ka, kb), uv[a][m[:, 0]], uv[b][m[:, 1]]) < px ** 2]
-        if len(m) < MIN_MATCHES:
-            continue
-        tvg = pycolmap.TwoViewGeometry()
-        tvg.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
-        tvg.inlier_matches = m.astype(np.uint32)
-        graph.add_two_view_geometry(a + 1, b + 1, tvg)
+        return m[_sampson(_fundamental(poses[a], poses[b], cameras[a].K, cameras[b].K), uv[a][m[:, 0]],
+                          uv[b][m[:, 1]]) < px ** 2]
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=workers()) as pool:  # in pair order: the same graph
+        for (a, b), m in tqdm(zip(pairs, pool.map(verified, pairs)), total=len(pairs), unit="pair",
+                              desc="triangulation: matching frame pairs", disable=not progress, file=sys.stderr):
+            if len(m) < MIN_MATCHES:
+                continue
+            tvg = pycolmap.TwoViewGeometry()
+            tvg.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+            tvg.inlier_matches = m.astype(np.uint32)
+            graph.add_two_view_geometry(a + 1, b + 1, tvg)
     graph.finalize()
     options = pycolmap.IncrementalTriangulatorOptions()
     options.random_seed = 0
@@ -181,7 +221,8 @@ def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) ->
     options.print_summary = False
     if progress:
         print(f"triangulation: bundle adjustment of {n} poses and {rec.num_points3D()} points", file=sys.stderr)
-    pycolmap.bundle_adjustment(rec, options)
+    with without_colmap_info():
+        pycolmap.bundle_adjustment(rec, options)
     refined = np.zeros((n, 4, 4))
     for i in range(n):
         refined[i] = np.linalg.inv(np.vstack([rec.image(i + 1).cam_from_world().matrix(), [0, 0, 0, 1]]))
