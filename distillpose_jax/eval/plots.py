@@ -49,6 +49,7 @@ def plot_cdfs(rows: list[RowResult], path: Path, units: str = "m") -> Path:
             ax.plot(s, np.arange(1, len(s) + 1) / len(s), **style)
     for ax, acc, med in zip(axes, pooled, medians):  # a few huge outliers (NN-Net) would squash every curve
         top = float(np.quantile(np.concatenate(acc), 0.98)) * 1.05 if acc else 1.0
+        top = top if top > 0 else 1.0  # every error zero (a panel of exact rotations)
         if log_scale(med):
             low = max(min(np.quantile(a, 0.02) for a in acc if len(a)), 1e-4 * top)
             ax.set_xscale("log")
