@@ -279,3 +279,22 @@ def test_the_capture_camera_asked_of_a_database_without_a_lens_is_refused(geo_db
     db = geo_db.save(tmp_path / "db.npz")
     with pytest.raises(LocalizeError, match=r"db.npz: --query-camera capture: the database records no lens"):
         localize_cli.main(["--db", str(db), "--query-camera", "capture", "q.png"])
+
+
+def test_one_progress_bar_per_long_piece_of_work_counted_in_frames(capsys):
+    """Encoding a database: a bar counted in frames where there are several batches, none for a single batch
+    (the study once showed 21 bars of total 1)."""
+    from distillpose_jax.inference.database import encode_frames
+
+    class Model:  # the encoder's contract only: a size and a batch -> descriptors
+        image_size = 8
+
+        def embed_many(self, x):
+            return np.zeros((len(x), 4), np.float32)
+
+    images = np.zeros((5, 8, 8, 3), np.uint8)
+    assert encode_frames(Model(), images, False, "s", 64, True, None, "jax").shape == (5, 4)
+    assert "building database" not in capsys.readouterr().err
+    encode_frames(Model(), images, False, "s", 2, True, None, "jax")
+    err = capsys.readouterr().err
+    assert "building database s" in err and "5/5" in err and "frame" in err
