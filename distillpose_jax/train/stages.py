@@ -178,6 +178,8 @@ def _training_data(cfg: Config, workdir: Path, info: dict, progress: bool):
     """Load the data, record it in ``info`` and check the workdir against it; the image cache of every frame
     and the scenes as training sees them (``_training_scenes``)."""
     info["data"], every, scenes = _training_scenes(cfg, progress)
+    # the poses' unit, for the validation lines ("units": a capture of unknown scale); not part of the resume identity
+    info["units"] = "m" if all(getattr(sc, "units", "m") == "m" for sc in scenes.values()) else "units"
     check_workdir(workdir, info)
     parallel.barrier("workdir checked")  # run.json is written (by process 0) before any process trains
     return ImageStore(every, cfg.data.image_size, progress=progress), scenes

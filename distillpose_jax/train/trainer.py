@@ -149,7 +149,9 @@ class Trainer:
         epoch = self.sampler.position(step)[0]
         self._log({"step": step, "epoch": epoch + 1, "val": val}, tb)
         heads = sorted({k.split("_")[0] for k in val})
-        summary = "  ".join(f"{h} {val[h + '_t']:.3f} m {val[h + '_r']:.2f} deg" for h in heads)
+        unit = "m" if self.info.get("units", "m") == "m" else "units"
+        summary = "  ".join(f"{h} {val[h + '_t']:.3g} {unit} {val[h + '_r']:.2f} deg" if unit != "m" else
+                            f"{h} {val[h + '_t']:.3f} m {val[h + '_r']:.2f} deg" for h in heads)
         self._say(f"step {step}/{total}  val median: {summary}  elapsed {elapsed:.0f} s  ETA {eta:.0f} s")
         return val
 

@@ -32,6 +32,8 @@ def test_imported_scene_pretrains_and_finetunes(fmt, tiny_synthetic, tiny_cfg, t
     cfg = apply_overrides(tiny_cfg, [f"data.root={tmp_path / 'root'}", "pretrain.steps=4", "finetune.steps=2",
                                      "nnnet.candidates=20", "camnet.candidates=20"])
     assert run_pretrain(cfg, tmp_path / "pre", progress=False)["step"] == 4
+    import json  # the workdir knows its poses' unit, which its validation lines print (a capture of unknown scale: 'units')
+    assert json.loads((tmp_path / "pre" / "run.json").read_text())["units"] == ("m" if fmt == "tum" else "units")
     if fmt != "nerfstudio":  # nerfstudio carries no depth here; COLMAP's sparse depth gives CamNet its overlaps
         ft = run_finetune(apply_overrides(cfg, ["aux.name=PA"]), tmp_path / "ft", tmp_path / "pre", progress=False)
         assert ft["step"] == 2
