@@ -43,7 +43,7 @@ def rescale_sequence(scene_dir, sequence, factor):
     per image gives): colour, depth and frame-XXXXXX.intrinsics.json."""
     import cv2
 
-    from distillpose_jax.data.sevenscenes import read_intrinsics, write_frame_intrinsics
+    from distillpose_jax.data.cameras import read_intrinsics, write_frame_intrinsics
 
     intr = read_intrinsics(scene_dir)
     w, h = intr.width // factor, intr.height // factor
@@ -61,7 +61,7 @@ def crop_sequence(scene_dir, sequence, x0, y0, width, height):
     length) with its own camera file: what a per-image camera that is not a rescaling of the scene's looks like."""
     import cv2
 
-    from distillpose_jax.data.sevenscenes import Intrinsics, read_intrinsics, write_frame_intrinsics
+    from distillpose_jax.data.cameras import Intrinsics, read_intrinsics, write_frame_intrinsics
 
     intr = read_intrinsics(scene_dir)
     for color in sorted((scene_dir / sequence).glob("*.color.png")):

@@ -14,7 +14,7 @@ from distillpose_jax import parallel
 from distillpose_jax.config import OptimConfig, load_config
 from distillpose_jax.data.mining import bilateral_overlaps
 from distillpose_jax.data.pipeline import EpochSampler, PairSource
-from distillpose_jax.data.sevenscenes import SEVEN_SCENES_INTRINSICS
+from distillpose_jax.data.cameras import SEVEN_SCENES_INTRINSICS
 from distillpose_jax.inference import localize
 from distillpose_jax.inference.model import random_model
 from distillpose_jax.models import DistilledModel, LayerwiseModel

@@ -28,15 +28,13 @@ from distillpose_jax.cli.common import (
     command,
     whole_folder,
 )
-from distillpose_jax.data.sevenscenes import (
+from distillpose_jax.data.cameras import (
     SEVEN_SCENES_COLOR_INTRINSICS,
     CaptureCamera,
-    DatasetError,
     image_intrinsics,
-    is_layout_frame,
-    load_color,
     read_camera_file,
 )
+from distillpose_jax.data.sevenscenes import DatasetError, is_layout_frame, load_color
 from distillpose_jax.inference.confidence import calibration_note
 from distillpose_jax.pnp import settings as pnp_settings
 from distillpose_jax.pnp.settings import PnPSettings

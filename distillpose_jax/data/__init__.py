@@ -1,10 +1,10 @@
 """Datasets: the 7-Scenes reader, the synthetic generator, pair lists and the input pipeline."""
 
+from distillpose_jax.data.cameras import Intrinsics  # noqa: F401
 from distillpose_jax.data.sevenscenes import (  # noqa: F401
     SCENES,
     DatasetError,
     Frame,
-    Intrinsics,
     Scene,
     list_scenes,
     load_color,

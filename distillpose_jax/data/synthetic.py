@@ -33,11 +33,7 @@ from tqdm import tqdm
 
 from distillpose_jax import atomic
 from distillpose_jax.errors import ConfigError, check_range
-from distillpose_jax.data.sevenscenes import (
-    SEVEN_SCENES_INTRINSICS,
-    Intrinsics,
-    write_intrinsics,
-)
+from distillpose_jax.data.cameras import SEVEN_SCENES_INTRINSICS, Intrinsics, write_intrinsics
 
 # Face ids: room faces 0..5 = (-x, +x, -y, +y, floor, ceiling); object faces follow.
 _AXIS_NORMALS = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]], np.float64)

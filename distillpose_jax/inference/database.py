@@ -16,7 +16,8 @@ from tqdm import tqdm
 from distillpose_jax import atomic, parallel
 from distillpose_jax import geometry
 from distillpose_jax.data.images import network_images, pad_rows
-from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, SEVEN_SCENES_INTRINSICS, Frame, Scene, data_fingerprint
+from distillpose_jax.data.cameras import SEVEN_SCENES_INTRINSICS
+from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, Frame, Scene, data_fingerprint
 from distillpose_jax.inference.confidence import DEFAULT_WINDOW, calibrated_entries, calibration_distances, sequence_groups
 from distillpose_jax.pnp.index import GeometryIndex, build_geometry, file_arrays, frames_fingerprint
 from distillpose_jax.inference.model import LoadedModel, LocalizeError, encoder_for, preprocess

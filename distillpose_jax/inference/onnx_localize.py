@@ -127,7 +127,7 @@ def main(argv: list[str]) -> int:
         given = None
         if args.refine:
             loc.load_geometry()
-            from distillpose_jax.data.sevenscenes import image_intrinsics, read_intrinsics_file
+            from distillpose_jax.data.cameras import image_intrinsics, read_intrinsics_file
 
             if args.intrinsics:
                 given = read_intrinsics_file(args.intrinsics)

@@ -23,16 +23,8 @@ import numpy as np
 from tqdm import tqdm
 
 from distillpose_jax import row_names
-from distillpose_jax.data.sevenscenes import (
-    MAX_TRANSLATION_M,
-    CaptureCamera,
-    DatasetError,
-    Frame,
-    Intrinsics,
-    checked_color,
-    intrinsics_from_dict,
-    load_depth,
-)
+from distillpose_jax.data.cameras import CaptureCamera, Intrinsics, intrinsics_from_dict
+from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, DatasetError, Frame, checked_color, load_depth
 from distillpose_jax.data.viewing import subject_distance
 from distillpose_jax.errors import LocalizeError
 from distillpose_jax.pnp import features, triangulation

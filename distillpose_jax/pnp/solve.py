@@ -30,7 +30,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from distillpose_jax.data.sevenscenes import CaptureCamera, Intrinsics
+from distillpose_jax.data.cameras import CaptureCamera, Intrinsics
 from distillpose_jax.errors import LocalizeError
 from distillpose_jax.pnp import features, triangulation
 from distillpose_jax.pnp.features import keypoints, ratio_matches

@@ -33,7 +33,7 @@ import tempfile
 import numpy as np
 from tqdm import tqdm
 
-from distillpose_jax.data.sevenscenes import Intrinsics
+from distillpose_jax.data.cameras import Intrinsics
 from distillpose_jax.pnp.features import ratio_matches
 from distillpose_jax.errors import LocalizeError
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from distillpose_jax import geometry
-from distillpose_jax.data.sevenscenes import SEVEN_SCENES_COLOR_INTRINSICS, SEVEN_SCENES_INTRINSICS, Intrinsics, load_color, load_scene
+from distillpose_jax.data.cameras import SEVEN_SCENES_COLOR_INTRINSICS, SEVEN_SCENES_INTRINSICS, Intrinsics
+from distillpose_jax.data.sevenscenes import load_color, load_scene
 from distillpose_jax.inference import LocalizeError
 from distillpose_jax.pnp import solve
 from distillpose_jax.inference.database import Database

@@ -109,7 +109,8 @@ def test_empty_folder_is_a_clear_error(tmp_path):
     ("height", None, "height must be a number, got None"),
 ])
 def test_intrinsics_fields_are_checked_by_type(tmp_path, field, value, message):
-    from distillpose_jax.data.sevenscenes import DatasetError, read_intrinsics
+    from distillpose_jax.data.cameras import read_intrinsics
+    from distillpose_jax.data.sevenscenes import DatasetError
 
     d = {"fx": 585.0, "fy": 585.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480, field: value}
     (tmp_path / "intrinsics.json").write_text(json.dumps(d))
@@ -183,7 +184,7 @@ def test_the_7scenes_layout_has_a_colour_camera_and_intrinsics_json_its_own(samp
     """Without intrinsics.json: depth 585 px, colour 525 px (7-Scenes does not register them); with one, one camera
     unless it names "color"."""
     from distillpose_jax import atomic
-    from distillpose_jax.data.sevenscenes import SEVEN_SCENES_COLOR_INTRINSICS, SEVEN_SCENES_INTRINSICS, read_color_intrinsics
+    from distillpose_jax.data.cameras import SEVEN_SCENES_COLOR_INTRINSICS, SEVEN_SCENES_INTRINSICS, read_color_intrinsics
 
     sc = load_scene(sample_root, "redkitchen")
     assert sc.intrinsics == SEVEN_SCENES_INTRINSICS and sc.color_camera == SEVEN_SCENES_COLOR_INTRINSICS

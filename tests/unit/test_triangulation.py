@@ -4,7 +4,7 @@ minimum track length, epipolar rejection of a wrong match, and the camera-to-sub
 import numpy as np
 import pytest
 
-from distillpose_jax.data.sevenscenes import Intrinsics
+from distillpose_jax.data.cameras import Intrinsics
 from distillpose_jax.data.viewing import subject_distance
 from distillpose_jax.pnp import triangulation
 

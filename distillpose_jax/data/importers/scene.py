@@ -18,7 +18,8 @@ import numpy as np
 
 from distillpose_jax import atomic
 from distillpose_jax.data.cameras import CaptureCamera
-from distillpose_jax.data.sevenscenes import DatasetError, Intrinsics, write_frame_intrinsics, write_intrinsics, write_sources
+from distillpose_jax.data.cameras import Intrinsics, write_frame_intrinsics, write_intrinsics
+from distillpose_jax.data.sevenscenes import DatasetError, write_sources
 
 # The option of every format whose capture's scale is unknown (nerfstudio, COLMAP): (flag, argparse keywords).
 SCALE_ARGUMENT = ("--scale", {"type": float, "help": "metres per unit of the capture's translations (default: unknown, "

@@ -18,7 +18,8 @@ import numpy as np
 
 from distillpose_jax import geometry
 from distillpose_jax.data.importers.scene import decodable, write_scene
-from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, DatasetError, Intrinsics
+from distillpose_jax.data.cameras import Intrinsics
+from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, DatasetError
 from distillpose_jax.errors import ConfigError, read_text_file
 
 TUM_DEPTH_PER_METRE = 5000.0
