@@ -155,6 +155,41 @@ def check_output_folder(out: Path, command: str, inputs=(), owned=None) -> Path:
     return out
 
 
+@contextlib.contextmanager
+def whole_folder(out: Path, command: str = "", inputs=(), owned=None, commit_with=None) -> Iterator[Path]:
+    """A folder to build a command's several-file output in (``atomic.partial_dir``), put at ``out`` whole when the
+    block ends cleanly (``atomic.replace_dir``); on an error, or a SIGTERM whose KeyboardInterrupt was swallowed
+    during the work, ``out`` is left as it was and the partial folder removed. Never destroys what it did not
+    write: an ``out`` that holds anything but a previous output of ``command`` (its ``OUTPUT_MARK``), or that is
+    one of ``inputs``, lies inside one or holds one, is refused before any work (``check_output_folder``, with
+    ``owned``); a symbolic link is followed (the folder it names is replaced, the link kept). ``commit_with``: a
+    write that belongs with the folder (a report's JSON beside its plots), made with the rename, SIGINT and
+    SIGTERM deferred between them."""
+    out = check_output_folder(out, command, inputs, owned)
+    restore_dir(out)
+    remove_dead_partials(out)
+    partial = partial_dir(out)
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        partial.mkdir(parents=True)
+        (partial / OUTPUT_MARK).write_text(f"{command}\n")
+        yield partial
+        if interrupt.stop_requested():
+            raise KeyboardInterrupt
+        with signals_deferred():
+            if commit_with is not None:
+                commit_with()
+            replace_dir(partial, out)
+    except OSError as e:  # named as the user knows it: the output, not the folder it was built in
+        for attr in ("filename", "filename2"):
+            name = getattr(e, attr, None)
+            if isinstance(name, str) and name.startswith(str(partial)):
+                setattr(e, attr, str(out) + name[len(str(partial)):])
+        raise
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)

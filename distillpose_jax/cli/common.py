@@ -3,18 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import errno
 import os
-import shutil
 import signal
 import sys
 from pathlib import Path
-from typing import Iterator
 
-from distillpose_jax import atomic
-from distillpose_jax.atomic import check_output_folder  # noqa: F401 (the commands' check, named here too)
+from distillpose_jax.atomic import check_output_folder, whole_folder  # noqa: F401 (the commands' folder outputs, named here too)
 from distillpose_jax.workdir import read_run
 from distillpose_jax.config import (
     Config,
@@ -111,36 +107,6 @@ def _stop(signum, frame):
 def command(main):
     """The console-script entry point of a ``main(argv)``: ``[project.scripts]`` and ``bin/*`` call it."""
     return lambda argv=None: run(main, argv)
-
-
-@contextlib.contextmanager
-def whole_folder(out: Path, command: str = "", inputs=()) -> Iterator[Path]:
-    """A folder to build a command's several-file output in (``atomic.partial_dir``), put at ``out`` whole when the
-    block ends cleanly (``atomic.replace_dir``); on an error, or a SIGTERM whose KeyboardInterrupt was swallowed
-    during the work, ``out`` is left as it was and the partial folder removed. Never destroys what it did not
-    write: an ``out`` that holds anything but a previous output of ``command`` (its ``OUTPUT_MARK``), or that is
-    one of ``inputs``, lies inside one or holds one, is refused before any work; a symbolic link is followed (the
-    folder it names is replaced, the link kept)."""
-    out = atomic.check_output_folder(out, command, inputs)
-    atomic.restore_dir(out)
-    atomic.remove_dead_partials(out)
-    partial = atomic.partial_dir(out)
-    shutil.rmtree(partial, ignore_errors=True)
-    try:
-        partial.mkdir(parents=True)
-        (partial / atomic.OUTPUT_MARK).write_text(f"{command}\n")
-        yield partial
-        if stop_requested():
-            raise KeyboardInterrupt
-        atomic.replace_dir(partial, out)
-    except OSError as e:  # named as the user knows it: the output, not the folder it was built in
-        for attr in ("filename", "filename2"):
-            name = getattr(e, attr, None)
-            if isinstance(name, str) and name.startswith(str(partial)):
-                setattr(e, attr, str(out) + name[len(str(partial)):])
-        raise
-    finally:
-        shutil.rmtree(partial, ignore_errors=True)
 
 
 def check_output_file(path: str | None, flag: str) -> None:

@@ -160,7 +160,7 @@ def main(argv=None) -> None:
             img = load_color(path)
             camera, said = None, None
             if options.refine:
-                camera, said = query_camera(path, img, given, args.intrinsics, dbs[0], args.query_camera)
+                camera, said = query_camera(path, given, args.intrinsics, dbs[0], args.query_camera)
             if len(dbs) == 1:
                 p = members[0](img, options, refine_intrinsics=camera)
             else:
@@ -203,7 +203,7 @@ def main(argv=None) -> None:
                             "the others' poses were written")
 
 
-def query_camera(path: str, img: np.ndarray, given, given_path: str | None, db: Database, mode: str):
+def query_camera(path: str, given, given_path: str | None, db: Database, mode: str):
     """(camera PnP solves the image with, a few words saying which): ``--intrinsics``, the image's own
     ``STEM.intrinsics.json``, the capture's distorted camera (``--query-camera``) or the database's pinhole one."""
     if given is not None:
@@ -213,11 +213,7 @@ def query_camera(path: str, img: np.ndarray, given, given_path: str | None, db: 
         return own, "its own intrinsics.json"
     capture = db.geometry.capture if db.geometry is not None else None
     if capture is not None and (mode == "capture" or (mode == "auto" and not is_layout_frame(path))):
-        h, w = img.shape[:2]
-        if abs((w / h) / (capture.raw.width / capture.raw.height) - 1) > 0.01:
-            raise LocalizeError(f"image {w}x{h} does not have the capture camera's aspect ({capture.raw.width}x"
-                                f"{capture.raw.height}): give its own camera with --intrinsics")
-        return capture, f"the capture's {capture.model} camera, undistorted"
+        return capture, f"the capture's {capture.model} camera, undistorted"  # its aspect: checked where PnP solves
     cam = db.geometry.intrinsics if db.geometry is not None else None
     return None, (f"the database's pinhole camera (fx={cam.fx:.1f})" if cam else None)
 
@@ -237,9 +233,7 @@ def draw_pictures(folder: Path, path: str, img: np.ndarray, camera, p, db: Datab
     frame = db.frame_path(i)
     state = f"PnP, {int(p.inliers)} inliers" if p.source == "pnp" else "NOT LOCALIZED" if p.source == "retrieved" else \
         "the head's pose"
-    pose = np.eye(4)
-    pose[:3, :3], pose[:3, 3] = solve.rotation_of_quaternion(db.q[i]), db.t[i]
-    matches_picture(folder / f"{stem}.matches.png", seen, pinhole, p.t, p.q, db.geometry, i, pose,
+    matches_picture(folder / f"{stem}.matches.png", seen, pinhole, p.t, p.q, db.geometry, i, db.t[i], db.q[i],
                     None if frame is None else load_color(frame), f"{Path(path).name} ({state}) and {db.source_name(i)}")
     scene_picture(folder / f"{stem}.scene.png", db.t, db.q, db.geometry, p.t, p.q, i, db.units,
                   f"{Path(path).name}: {state}; retrieved {db.source_name(i)}")

@@ -32,23 +32,13 @@ def explained_matches(image: np.ndarray, camera, t, q, index: GeometryIndex, fra
     m = features.ratio_matches(desc, d_db)
     m = m[v_db[m[:, 1]]] if len(m) else m
     world = p_db[m[:, 1]].astype(np.float64)
-    r_wc = solve.rotation_of_quaternion(q).T
-    cam = world @ r_wc.T - r_wc @ np.asarray(t, np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        proj = cam[:, :2] / cam[:, 2:3] * [camera.fx, camera.fy] + [camera.cx, camera.cy]
+    proj, depth = solve.project(world, t, q, camera)
     err = np.linalg.norm(proj - uv[m[:, 0]], axis=1)
-    ok = (cam[:, 2] > 0) & (err < EXPLAINED_PX * camera.width / 640.0)
+    ok = (depth > 0) & (err < EXPLAINED_PX * camera.width / 640.0)
     return uv[m[:, 0]], world, ok
 
 
-def project(world: np.ndarray, pose: np.ndarray, camera) -> np.ndarray:
-    """Pixels of world points in a camera of camera-to-world ``pose``."""
-    cam = (world - pose[:3, 3]) @ pose[:3, :3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return cam[:, :2] / cam[:, 2:3] * [camera.fx, camera.fy] + [camera.cx, camera.cy]
-
-
-def matches_picture(path: Path, image: np.ndarray, camera, t, q, index: GeometryIndex, frame: int, frame_pose: np.ndarray,
+def matches_picture(path: Path, image: np.ndarray, camera, t, q, index: GeometryIndex, frame: int, frame_t, frame_q,
                     frame_image: np.ndarray | None, title: str) -> Path:
     """The query beside database ``frame`` with the matches (module docstring), written as a PNG at ``path``."""
     uv, world, ok = explained_matches(image, camera, t, q, index, frame)
@@ -66,7 +56,7 @@ def matches_picture(path: Path, image: np.ndarray, camera, t, q, index: Geometry
         cv2.circle(canvas, (int(x), int(y)), 3, (40, 200, 40) if good else (220, 40, 40), -1, cv2.LINE_AA)
     if right_scale is not None and ok.any():
         db_cam = index.intrinsics.scaled(frame_image.shape[1], frame_image.shape[0])
-        where = project(world[ok], frame_pose, db_cam) * right_scale
+        where = solve.project(world[ok], frame_t, frame_q, db_cam)[0] * right_scale
         chosen = np.unique(np.linspace(0, ok.sum() - 1, min(MAX_LINES, int(ok.sum()))).astype(int))
         for a, b in zip((uv[ok] * scale)[chosen], where[chosen]):
             if np.all(np.isfinite(b)):

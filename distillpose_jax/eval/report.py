@@ -4,7 +4,6 @@ TensorBoard events."""
 from __future__ import annotations
 
 import re
-import shutil
 from pathlib import Path
 
 import cv2
@@ -51,13 +50,19 @@ def write_tensorboard(rows: list[RowResult], tb_dir: str | Path, plot_dir: str |
             w.add_image(f"plots/{png.stem}", img[..., ::-1].copy(), step, dataformats="HWC")
 
 
+PLOTS = "evaluate --plots"  # the command a plots folder's mark names
 PLOT_FILES = re.compile(r"^(error_cdf|head_scatter|error_vs_rejection|trajectory_.+)\.png$")
+
+
+def report_file(name: str) -> bool:
+    """Whether a file name is one a report writes into its plots folder (``PLOT_FILES``)."""
+    return bool(PLOT_FILES.match(name))
 
 
 def check_plot_folder(plot_dir: str) -> Path:
     """The plots' folder where a report may replace it (``atomic.check_output_folder``: a previous report's, or
     a folder of only its PNGs), else one line naming it; the command checks it before evaluating."""
-    return atomic.check_output_folder(Path(plot_dir), "evaluate --plots", owned=lambda name: bool(PLOT_FILES.match(name)))
+    return atomic.check_output_folder(Path(plot_dir), PLOTS, owned=report_file)
 
 
 def write_report(rows: list[RowResult], scenes: dict[str, Scene], root: str, json_path: str | None = None,
@@ -71,31 +76,22 @@ def write_report(rows: list[RowResult], scenes: dict[str, Scene], root: str, jso
         md += (f"\nThe confidence of {', '.join(small)} is calibrated on fewer than {MIN_CALIBRATION} database frames: "
                "its ranking still holds, its values say little.\n")
     # The JSON and the plots are one report, all or nothing: the plots are drawn in a folder beside --plots, and
-    # the JSON's commit and the folder's rename happen together with SIGINT and SIGTERM deferred.
-    plots = check_plot_folder(plot_dir) if plot_dir else None
-    partial = None
-    try:
-        if plots is not None:
-            atomic.restore_dir(plots)
-            partial = atomic.partial_dir(plots)
-            shutil.rmtree(partial, ignore_errors=True)
-            partial.mkdir(parents=True)
-            (partial / atomic.OUTPUT_MARK).write_text("evaluate --plots\n")
+    # the JSON's commit and the folder's rename happen together (``atomic.whole_folder``'s ``commit_with``).
+    def write_json():
+        doc = {"dataset": str(root), "scenes": list(rows[0].scenes) if rows else [], "rows": [r.to_json() for r in rows]}
+        if sources is not None:
+            doc["sources"] = sources
+        atomic.write_json(json_path, doc, indent=1)
+
+    if plot_dir:
+        with atomic.whole_folder(Path(plot_dir), PLOTS, owned=report_file,
+                                 commit_with=write_json if json_path else None) as partial:
             plot_cdfs(rows, partial / "error_cdf.png", scene_units(scenes))
             plot_head_scatter(rows, partial / "head_scatter.png")
             plot_rejection(rows, partial / "error_vs_rejection.png")
             plot_trajectories(trajectory_rows(rows), scenes, partial)
-        with atomic.signals_deferred():
-            if json_path:
-                doc = {"dataset": str(root), "scenes": list(rows[0].scenes) if rows else [], "rows": [r.to_json() for r in rows]}
-                if sources is not None:
-                    doc["sources"] = sources
-                atomic.write_json(json_path, doc, indent=1)
-            if partial is not None:
-                atomic.replace_dir(partial, plots)
-    finally:
-        if partial is not None:
-            shutil.rmtree(partial, ignore_errors=True)
+    elif json_path:
+        write_json()
     if tb_dir:
         write_tensorboard(rows, tb_dir, plot_dir)
     return md

@@ -61,6 +61,7 @@ ITERATIONS = 1000
 CONFIDENCE = 0.99  # RANSAC stops once it has this probability of an all-inlier sample (OpenCV's default)
 ASPECT_TOLERANCE = 0.01  # a query's width / height against its camera's
 
+
 def quaternion_of_rotation_vector(rvec: np.ndarray) -> np.ndarray:
     """(w, x, y, z), w >= 0, of the rotation by |rvec| about rvec (numpy: one query at a time, no device call)."""
     theta = float(np.linalg.norm(rvec))
@@ -134,11 +135,20 @@ def _camera_to_world(inliers: int, rvec: np.ndarray, tvec: np.ndarray) -> tuple[
     return inliers, t, q
 
 
-def _world_to_camera(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def world_to_camera(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(R, t) (3, 3), (3,) of the world-to-camera map x_cam = R x_world + t of the camera-to-world pose (t, q):
     ``_camera_to_world``'s inverse, for projecting with a pose."""
     r_wc = rotation_of_quaternion(q).T
     return r_wc, -r_wc @ np.asarray(t, np.float64)
+
+
+def project(world: np.ndarray, t: np.ndarray, q: np.ndarray, camera: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """(pixels (M, 2), depth (M,)) of world points (M, 3) in the pinhole ``camera`` at the camera-to-world pose
+    (t, q); pixels of points behind the camera are not meaningful (their depth says so)."""
+    r_wc, t_wc = world_to_camera(t, q)
+    cam = np.asarray(world, np.float64) @ r_wc.T + t_wc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return cam[:, :2] / cam[:, 2:3] * [camera.fx, camera.fy] + [camera.cx, camera.cy], cam[:, 2]
 
 
 def pose_from_guess(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, t: np.ndarray, q: np.ndarray,
@@ -148,7 +158,7 @@ def pose_from_guess(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, t: np.
     them; the inliers counted under the final pose. No RANSAC: the pose is the hypothesis (0, None, None where
     fewer than 6 matches are within the threshold)."""
     obj, img = np.asarray(world, np.float64).reshape(-1, 3), np.asarray(pixels, np.float64).reshape(-1, 2)
-    r_wc, t_wc = _world_to_camera(t, q)
+    r_wc, t_wc = world_to_camera(t, q)
     rvec, tvec = cv2.Rodrigues(r_wc)[0], t_wc.reshape(3, 1)
 
     def explained(rvec, tvec):
@@ -184,11 +194,9 @@ def guided_pose(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence
     scale = camera.width / 640.0
     best = found
     for radius, max_hamming in rounds:
-        r_wc, t_wc = _world_to_camera(best[1], best[2])
-        cam = world @ r_wc.T + t_wc
-        z = cam[:, 2]
+        uv, z = project(world, best[1], best[2], camera)
         front = z > 1e-9
-        uv = cam[front, :2] / z[front, None] * [camera.fx, camera.fy] + [camera.cx, camera.cy]
+        uv = uv[front]
         inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < camera.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < camera.height - 0.5)
         seen, uv = np.flatnonzero(front)[inside], uv[inside]
         m = features.projection_matches(uv_q, desc_q, uv, desc[seen], radius * scale, max_hamming)
