@@ -18,7 +18,9 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from distillpose_jax import atomic, parallel, row_names
+from distillpose_jax import row_names
+
+from distillpose_jax.infra import atomic, parallel
 
 
 class _OrbaxNoise(logging.Filter):
@@ -37,7 +39,7 @@ class _OrbaxNoise(logging.Filter):
 
 logging.getLogger("absl").addFilter(_OrbaxNoise())
 from distillpose_jax.config import Config, to_dict
-from distillpose_jax.errors import WorkdirError
+from distillpose_jax.infra.errors import WorkdirError
 
 def checkpoint_manager(workdir: Path, keep: int = 3, read_only: bool = False) -> ocp.CheckpointManager:
     """Synchronous saves (a checkpoint is complete when save returns); ``read_only`` only opens existing ones."""

@@ -22,7 +22,7 @@ from pathlib import Path
 from distillpose_jax.auxiliary import AUX_NAMES
 from distillpose_jax.data.mining import CamNetConfig, NNNetPairConfig
 from distillpose_jax.data.synthetic import SyntheticConfig
-from distillpose_jax.errors import ConfigError, check_range
+from distillpose_jax.infra.errors import ConfigError, check_range
 from distillpose_jax.localize_options import CONFIG_NAMES, LocalizeOptions
 
 OPTIMIZERS = ("adam", "sgd")

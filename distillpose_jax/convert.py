@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from distillpose_jax.errors import UserError
+from distillpose_jax.infra.errors import UserError
 from distillpose_jax.models import StageEncoder
 
 _BN_PARAM = {"scale": "weight", "bias": "bias"}

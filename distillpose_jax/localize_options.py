@@ -16,7 +16,7 @@ import dataclasses
 import math
 import numbers
 
-from distillpose_jax.errors import LocalizeError
+from distillpose_jax.infra.errors import LocalizeError
 
 FIELDS = ("method", "head_step", "gate", "top_k", "refine", "pnp")
 API_NAMES = {k: k for k in FIELDS} | {"pnp": "refine_settings"}

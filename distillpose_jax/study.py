@@ -14,8 +14,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from distillpose_jax import atomic
-from distillpose_jax.errors import note
+from distillpose_jax.infra import atomic
+from distillpose_jax.infra.errors import note
 from distillpose_jax.workdir import default_workdir, run_name, variant
 from distillpose_jax.config import AuxConfig, Config, ConfigError
 from distillpose_jax.data.camnet import camnet_report

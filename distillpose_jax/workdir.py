@@ -22,10 +22,12 @@ import os
 import sys
 from pathlib import Path
 
-from distillpose_jax import atomic, parallel, row_names
+from distillpose_jax import row_names
+
+from distillpose_jax.infra import atomic, parallel
 from distillpose_jax.checkpoint import latest_step
 from distillpose_jax.config import STAGE_KEYS, Config, from_dict, to_dict
-from distillpose_jax.errors import WorkdirError  # noqa: F401 (workdir.WorkdirError)
+from distillpose_jax.infra.errors import WorkdirError  # noqa: F401 (workdir.WorkdirError)
 
 # May change between resumes: logging and checkpoint intervals, and the schedule's length (to train longer).
 RESUME_TOLERANT = {"run.log_every", "run.checkpoint_every", "run.keep_checkpoints", "run.eval_every",

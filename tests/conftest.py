@@ -38,7 +38,7 @@ NNNET_SAMPLE = SHARED_DATA / "nnnet_pairs_sample.txt"
 @pytest.fixture(autouse=True)
 def _notes_said_afresh():
     """``errors.note`` prints a line once per process; each test sees its own notes."""
-    from distillpose_jax.errors import forget_notes
+    from distillpose_jax.infra.errors import forget_notes
 
     forget_notes()
 
@@ -46,7 +46,7 @@ def _notes_said_afresh():
 @pytest.fixture(autouse=True)
 def _no_stop_request_outlives_its_test():
     """A test that requests a stop (a simulated SIGTERM) leaves none for the next: a stop request refuses writes."""
-    from distillpose_jax import interrupt
+    from distillpose_jax.infra import interrupt
 
     yield
     interrupt.clear()

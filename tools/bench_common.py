@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from distillpose_jax.inference import Database
-from distillpose_jax.inference.onnx import ort_session
+from distillpose_jax.deploy.onnx import ort_session
 from distillpose_jax.models import DistilledModel, LayerwiseModel, count_params
 
 

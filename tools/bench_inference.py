@@ -12,7 +12,7 @@ import numpy as np
 
 from distillpose_jax.inference import localize
 from distillpose_jax.inference.model import embed_map_fn, random_model
-from distillpose_jax.inference.onnx import ort_session
+from distillpose_jax.deploy.onnx import ort_session
 from distillpose_jax.inference.search import (
     nearest_neighbours_chunked,
     squared_distances,
@@ -156,7 +156,7 @@ def int8_study(workdir: str, data: str | None = None, calibration: int = 200) ->
     from distillpose_jax.data.images import network_images
     from distillpose_jax.data.pipeline import ImageStore
     from distillpose_jax.inference import build_database, load_model, localize
-    from distillpose_jax.inference.export import evenly_spaced, export, quantize_encoder
+    from distillpose_jax.deploy.export import evenly_spaced, export, quantize_encoder
 
     model = load_model(workdir)
     _, scenes, _ = scenes_for(workdir, data)

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from distillpose_jax import parallel
+from distillpose_jax.infra import parallel
 from distillpose_jax.config import OptimConfig, load_config
 from distillpose_jax.data.mining import bilateral_overlaps
 from distillpose_jax.data.pipeline import EpochSampler, PairSource

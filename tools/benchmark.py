@@ -14,7 +14,7 @@ import time
 
 import jax
 
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax.cli.common import check_output_file, command
 from distillpose_jax.config import ConfigError, load_config
 from tools.bench_common import cpu_info, device_name, gemm_peaks, param_counts

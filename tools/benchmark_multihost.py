@@ -16,7 +16,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from distillpose_jax.parallel import clean_environment, launch_local_hosts
+from distillpose_jax.infra.parallel import clean_environment, launch_local_hosts
 
 ROOT = Path(__file__).resolve().parents[1]
 

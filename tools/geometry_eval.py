@@ -33,7 +33,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from distillpose_jax import atomic  # noqa: E402
+from distillpose_jax.infra import atomic  # noqa: E402
 from distillpose_jax.data.sevenscenes import list_scenes, load_color, load_scene  # noqa: E402
 from distillpose_jax.data.viewing import subject_distance  # noqa: E402
 from distillpose_jax.eval.evaluate import thumbnail  # noqa: E402

@@ -22,7 +22,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from distillpose_jax import atomic, geometry  # noqa: E402
+from distillpose_jax import geometry
+
+from distillpose_jax.infra import atomic  # noqa: E402
 from distillpose_jax.cli.common import scenes_for  # noqa: E402
 from distillpose_jax.data.sevenscenes import load_color  # noqa: E402
 from distillpose_jax.inference import build_database, load_model, localize  # noqa: E402

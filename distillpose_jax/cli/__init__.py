@@ -13,7 +13,7 @@ import signal
 import sys
 import threading
 
-from distillpose_jax.interrupt import request_stop
+from distillpose_jax.infra.interrupt import request_stop
 
 
 def _early_sigterm(signum, frame):

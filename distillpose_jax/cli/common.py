@@ -10,7 +10,7 @@ import signal
 import sys
 from pathlib import Path
 
-from distillpose_jax.atomic import check_output_folder, whole_folder  # noqa: F401 (the commands' folder outputs, named here too)
+from distillpose_jax.infra.atomic import check_output_folder, whole_folder  # noqa: F401 (the commands' folder outputs, named here too)
 from distillpose_jax.workdir import read_run
 from distillpose_jax.config import (
     Config,
@@ -21,8 +21,8 @@ from distillpose_jax.config import (
 )
 from distillpose_jax.data.resolve import load_scenes
 from distillpose_jax.data.sevenscenes import data_fingerprint
-from distillpose_jax.errors import UserError
-from distillpose_jax.interrupt import deferring, request_stop, stop_requested
+from distillpose_jax.infra.errors import UserError
+from distillpose_jax.infra.interrupt import deferring, request_stop, stop_requested
 
 # Optional dependencies (pyproject extras): a command that needs one says how to install it, in one line.
 OPTIONAL_MODULES = {"pycolmap": "pip install -e '.[colmap]'", "onnxruntime": "pip install -e '.[export]'",
@@ -44,7 +44,7 @@ def run(main, argv=None) -> None:
         main(argv)
         if stop_requested():  # a SIGTERM whose KeyboardInterrupt Python swallowed (in a __del__ or a GC callback)
             raise KeyboardInterrupt
-    except UserError as e:  # every error a user can fix (distillpose_jax.errors)
+    except UserError as e:  # every error a user can fix (distillpose_jax.infra.errors)
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
     except ModuleNotFoundError as e:

@@ -6,7 +6,7 @@ import argparse
 
 import numpy as np
 
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax.cli.common import command
 from distillpose_jax.convert import convert_resnet34, read_state_dict
 from distillpose_jax.models import count_params

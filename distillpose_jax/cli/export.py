@@ -13,8 +13,8 @@ from distillpose_jax.config import ConfigError
 from distillpose_jax.data.pipeline import network_images, resize_for_network
 from distillpose_jax.data.sevenscenes import load_color
 from distillpose_jax.inference import load_model
-from distillpose_jax.inference.export import __doc__ as export_doc
-from distillpose_jax.inference.export import evenly_spaced, export, quantize_encoder
+from distillpose_jax.deploy.export import __doc__ as export_doc
+from distillpose_jax.deploy.export import evenly_spaced, export, quantize_encoder
 
 
 def main(argv=None) -> None:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax.cli.common import (
     check_not_an_input,
     check_output_dir,

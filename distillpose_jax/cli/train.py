@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from distillpose_jax import parallel
+from distillpose_jax.infra import parallel
 from distillpose_jax.auxiliary import AUX_NAMES
 from distillpose_jax.checkpoint import save_variables
 from distillpose_jax.workdir import default_workdir, find_latest_pretrain

@@ -15,8 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from distillpose_jax import atomic
-from distillpose_jax.errors import DatasetError
+from distillpose_jax.infra import atomic
+from distillpose_jax.infra.errors import DatasetError
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,7 +16,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax.data.synthetic import SyntheticConfig, generate_dataset
 
 COMPLETE_MARKER = "COMPLETE"

@@ -26,7 +26,7 @@ from distillpose_jax import geometry
 from distillpose_jax.data.images import pad_rows
 from distillpose_jax.data.pairs import MIN_TRAIN_FRAMES, PairList, pair_labels
 from distillpose_jax.data.viewing import subject_distance
-from distillpose_jax.errors import ConfigError, check_range, note
+from distillpose_jax.infra.errors import ConfigError, check_range, note
 from distillpose_jax.data.sevenscenes import DatasetError, Scene, load_depth
 
 

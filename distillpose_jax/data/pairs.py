@@ -23,7 +23,7 @@ from urllib.parse import quote, unquote
 
 import numpy as np
 
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax.data.sevenscenes import SCENES, DatasetError, Scene
 from distillpose_jax.geometry import relative_pose, rotation_error_deg
 

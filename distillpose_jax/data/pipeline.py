@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax import geometry
 from distillpose_jax.data.defaults import cache_root
 from distillpose_jax.data.images import network_images, pad_rows, resize_for_network  # noqa: F401 (also from here)

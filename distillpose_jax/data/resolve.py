@@ -8,7 +8,7 @@ from pathlib import Path
 
 from distillpose_jax.data.defaults import ensure_synthetic
 from distillpose_jax.data.sevenscenes import Scene, list_scenes, load_dataset
-from distillpose_jax.errors import DatasetError
+from distillpose_jax.infra.errors import DatasetError
 
 
 def resolve_data_root(data_cfg, verbose: bool = True) -> Path:

@@ -37,7 +37,7 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax.data.cameras import (  # noqa: F401 (the layout's cameras, named here too)
     SEVEN_SCENES_COLOR_INTRINSICS,
     SEVEN_SCENES_INTRINSICS,
@@ -55,7 +55,7 @@ from distillpose_jax.data.cameras import (  # noqa: F401 (the layout's cameras, 
     write_frame_intrinsics,
     write_intrinsics,
 )
-from distillpose_jax.errors import DatasetError, read_text_file  # noqa: F401 (data.DatasetError)
+from distillpose_jax.infra.errors import DatasetError, read_text_file  # noqa: F401 (data.DatasetError)
 
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 DEPTH_INVALID = (0, 65535)

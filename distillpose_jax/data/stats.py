@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax import geometry
 from distillpose_jax.data.pairs import KINDS, PairList, Quadruplets
 from distillpose_jax.data.sevenscenes import Scene, load_depth

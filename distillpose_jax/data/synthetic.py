@@ -31,8 +31,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from distillpose_jax import atomic
-from distillpose_jax.errors import ConfigError, check_range
+from distillpose_jax.infra import atomic
+from distillpose_jax.infra.errors import ConfigError, check_range
 from distillpose_jax.data.cameras import SEVEN_SCENES_INTRINSICS, Intrinsics, write_intrinsics
 
 # Face ids: room faces 0..5 = (-x, +x, -y, +y, floor, ceiling); object faces follow.

@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax.pnp import features, solve
 from distillpose_jax.pnp.index import GeometryIndex
 

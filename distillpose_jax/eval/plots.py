@@ -6,7 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from distillpose_jax import atomic, row_names
+from distillpose_jax import row_names
+
+from distillpose_jax.infra import atomic
 from distillpose_jax.data.sevenscenes import Scene
 from distillpose_jax.eval.metrics import RowResult
 

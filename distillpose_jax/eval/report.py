@@ -8,8 +8,8 @@ from pathlib import Path
 
 import cv2
 
-from distillpose_jax import atomic
-from distillpose_jax.events import summary_writer
+from distillpose_jax.infra import atomic
+from distillpose_jax.infra.events import summary_writer
 from distillpose_jax.data.sevenscenes import SCENES, Scene
 from distillpose_jax.eval.metrics import RowResult
 from distillpose_jax.eval.plots import plot_cdfs, plot_head_scatter, plot_rejection, plot_trajectories, trajectory_rows

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from distillpose_jax import atomic, parallel
+from distillpose_jax.infra import atomic, parallel
 from distillpose_jax import geometry
 from distillpose_jax.data.images import network_images, pad_rows
 from distillpose_jax.data.cameras import SEVEN_SCENES_INTRINSICS

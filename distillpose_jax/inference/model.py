@@ -21,8 +21,8 @@ import numpy as np
 from distillpose_jax import checkpoint, row_names
 from distillpose_jax.workdir import read_run
 from distillpose_jax.data.images import resize_for_network
-from distillpose_jax.errors import LocalizeError  # noqa: F401 (inference.LocalizeError)
-from distillpose_jax.inference.onnx import cached_encoder_file, onnx_file_encoder, ort_session
+from distillpose_jax.infra.errors import LocalizeError  # noqa: F401 (inference.LocalizeError)
+from distillpose_jax.deploy.onnx import cached_encoder_file, onnx_file_encoder, ort_session
 from distillpose_jax.models import DistilledModel, LayerwiseModel, distilled_model, init_variables, layerwise_model
 
 

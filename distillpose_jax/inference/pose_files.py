@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax.data.cameras import CaptureCamera, Intrinsics
 from distillpose_jax.pnp.solve import quaternion_of_rotation_vector, rotation_of_quaternion
 

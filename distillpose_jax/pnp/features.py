@@ -14,7 +14,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from distillpose_jax.errors import LocalizeError
+from distillpose_jax.infra.errors import LocalizeError
 
 FEATURES = "orb-2000-w640"
 N_FEATURES = 2000

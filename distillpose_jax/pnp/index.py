@@ -26,7 +26,7 @@ from distillpose_jax import row_names
 from distillpose_jax.data.cameras import CaptureCamera, Intrinsics, intrinsics_from_dict
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, DatasetError, Frame, checked_color, load_depth
 from distillpose_jax.data.viewing import subject_distance
-from distillpose_jax.errors import LocalizeError
+from distillpose_jax.infra.errors import LocalizeError
 from distillpose_jax.pnp import features, triangulation
 from distillpose_jax.pnp.features import keypoints
 from distillpose_jax.pnp.settings import SENSOR_ANGLE

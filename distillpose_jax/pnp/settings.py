@@ -10,7 +10,7 @@ import dataclasses
 import numpy as np
 
 from distillpose_jax import row_names
-from distillpose_jax.errors import LocalizeError
+from distillpose_jax.infra.errors import LocalizeError
 from distillpose_jax.pnp.features import N_FEATURES
 
 SENSOR_ANGLE = 180  # the ``angles`` entry of a point lifted with depth: no triangulation angle limits it

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from distillpose_jax.data.cameras import CaptureCamera, Intrinsics
-from distillpose_jax.errors import LocalizeError
+from distillpose_jax.infra.errors import LocalizeError
 from distillpose_jax.pnp import features, triangulation
 from distillpose_jax.pnp.features import keypoints, ratio_matches
 from distillpose_jax.pnp.settings import (  # noqa: F401 (the settings, named here too)

@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from distillpose_jax.data.cameras import Intrinsics
 from distillpose_jax.pnp.features import ratio_matches
-from distillpose_jax.errors import LocalizeError
+from distillpose_jax.infra.errors import LocalizeError
 
 PARTNERS = 10
 MAX_ANGLE_DEG = 35.0

@@ -19,7 +19,7 @@ import dataclasses
 
 import numpy as np
 
-from distillpose_jax.errors import LocalizeError
+from distillpose_jax.infra.errors import LocalizeError
 
 BRANCHING = 64
 LEVELS = 2

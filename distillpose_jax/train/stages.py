@@ -16,8 +16,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from distillpose_jax import atomic, parallel
-from distillpose_jax.errors import note
+from distillpose_jax.infra import atomic, parallel
+from distillpose_jax.infra.errors import note
 from distillpose_jax import geometry
 from distillpose_jax.checkpoint import latest_step, restore_raw
 from distillpose_jax.workdir import WorkdirError, WorkdirLock, check_workdir, find_latest_pretrain, read_run, run_name

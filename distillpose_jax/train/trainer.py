@@ -18,13 +18,13 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from distillpose_jax import atomic, parallel
-from distillpose_jax.events import summary_writer
+from distillpose_jax.infra import atomic, parallel
+from distillpose_jax.infra.events import summary_writer
 from distillpose_jax.checkpoint import checkpoint_manager, restore_intact, save_checkpoint
 from distillpose_jax.workdir import WorkdirError, flat_dict
 from distillpose_jax.config import Config
 from distillpose_jax.data.pipeline import EpochSampler, PairSource, padded_batches
-from distillpose_jax.interrupt import deferred, final_writes, stop_requested
+from distillpose_jax.infra.interrupt import deferred, final_writes, stop_requested
 from distillpose_jax.train import steps
 
 
@@ -231,7 +231,7 @@ class Trainer:
                     step += 1
                     ran += 1
                 bar.update(1)
-                if stop_requested():  # a stop signal during the step, or a swallowed one (distillpose_jax.interrupt)
+                if stop_requested():  # a stop signal during the step, or a swallowed one (distillpose_jax.infra.interrupt)
                     raise KeyboardInterrupt
                 timer.after(ran, state, total - step)
                 at_log = step % self.cfg.run.log_every == 0 or step == total

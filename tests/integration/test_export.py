@@ -21,9 +21,9 @@ pytestmark = pytest.mark.slow
 
 
 def test_export_round_trip_random_and_real_images(finetuned, tmp_path, sample_root):
-    from distillpose_jax.inference import onnx_localize
-    from distillpose_jax.inference.export import export
-    from distillpose_jax.inference.onnx_localize import OnnxLocalizer
+    from distillpose_jax.deploy import onnx_localize
+    from distillpose_jax.deploy.export import export
+    from distillpose_jax.deploy.onnx_localize import OnnxLocalizer
 
     model = load_model(finetuned)
     real = load_scene(sample_root, "redkitchen").train[:3]
@@ -120,7 +120,7 @@ def test_int8_export_calibrates_on_the_scene_and_serves_both_paths(finetuned, tm
     import sys
     from pathlib import Path
 
-    from distillpose_jax.inference.onnx_localize import OnnxLocalizer
+    from distillpose_jax.deploy.onnx_localize import OnnxLocalizer
 
     root = Path(__file__).resolve().parents[2]
     out = tmp_path / "onnx"
@@ -155,7 +155,7 @@ def test_int8_export_calibrates_on_the_scene_and_serves_both_paths(finetuned, tm
     # provenance: the files record their model; another model's encoder is refused; a re-export without --int8
     # removes the previous model's int8 encoder
     from distillpose_jax.inference.model import random_model
-    from distillpose_jax.inference.onnx import onnx_fingerprint
+    from distillpose_jax.deploy.onnx import onnx_fingerprint
 
     assert onnx_fingerprint(out / "encoder.int8.onnx") == onnx_fingerprint(out / "head.onnx") == model.fingerprint
     other = random_model("distilled", model.image_size, seed=7)
@@ -203,7 +203,7 @@ def test_bin_export_is_all_or_nothing(finetuned, tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match=r"mine: exists and holds files bin/export did not write"):
         export_cli.main(["--workdir", str(finetuned), "--out", str(tmp_path / "mine")])
     assert (tmp_path / "mine" / "thesis.tex").read_text() == "x"
-    from distillpose_jax.inference.onnx import onnx_file_encoder
+    from distillpose_jax.deploy.onnx import onnx_file_encoder
 
     with pytest.raises(LocalizeError, match=r"head.onnx: not an encoder \(one image input \(B, S, S, 3\)\); its inputs are f_db"):
         onnx_file_encoder(out / "head.onnx", load_model(finetuned).fingerprint)

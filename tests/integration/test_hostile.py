@@ -193,7 +193,7 @@ def test_sigterm_checkpoints_and_a_second_run_is_locked_out(tiny_cfg, pretrained
 def test_a_swallowed_sigterm_still_stops_training_with_a_checkpoint(tiny_cfg, pretrained, tmp_path, monkeypatch):
     """The stop request outlives a KeyboardInterrupt lost in an ignored callback: the loop raises it itself, and the
     stopped run's checkpoint is written although writes are refused after a stop (``interrupt.final_writes``)."""
-    from distillpose_jax import interrupt
+    from distillpose_jax.infra import interrupt
     from distillpose_jax.train import trainer
 
     real = trainer._jitted
@@ -217,7 +217,7 @@ def test_a_swallowed_sigterm_still_stops_training_with_a_checkpoint(tiny_cfg, pr
 def interrupted_finetune_steps(tiny_cfg, pretrained, tmp_path) -> list[int]:
     """A long fine-tuning run that must end by ``KeyboardInterrupt``; the steps it checkpointed. The stop request
     is cleared whatever happens, so that no later test inherits it."""
-    from distillpose_jax import interrupt
+    from distillpose_jax.infra import interrupt
 
     try:
         with pytest.raises(KeyboardInterrupt):
@@ -236,7 +236,7 @@ def test_a_stop_signal_inside_a_step_is_raised_after_it_with_the_new_state(tiny_
     checkpoint ("Array has been deleted", exit 1; seen once under load). Inside the step it only records; the loop
     raises after the step, and the checkpoint holds the state after step 1. The command line installs it for
     both signals, and puts back the previous handlers after the command."""
-    from distillpose_jax import interrupt
+    from distillpose_jax.infra import interrupt
     from distillpose_jax.cli import common
     from distillpose_jax.train import trainer
 

@@ -10,7 +10,7 @@ import pytest
 from reference import assert_localize_matches_reference
 
 from distillpose_jax import Database, build_database, load_model, localize
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax.data import load_color
 from distillpose_jax.data.sevenscenes import load_scene
 from distillpose_jax.inference import LocalizeError, Localizer, localize_ensemble

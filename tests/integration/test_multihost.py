@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from distillpose_jax.parallel import clean_environment, launch_local_hosts
+from distillpose_jax.infra.parallel import clean_environment, launch_local_hosts
 
 ROOT = Path(__file__).resolve().parents[2]
 STEPS = 6

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from distillpose_jax.errors import LocalizeError
+from distillpose_jax.infra.errors import LocalizeError
 from tools import geometry_eval, in_sample_gap
 
 

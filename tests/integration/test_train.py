@@ -167,7 +167,7 @@ def test_a_depth_free_scene_fine_tunes(pretrained, tiny_cfg, tiny_synthetic, tmp
 
 def test_extra_scenes_join_training_only_and_a_changed_set_is_not_resumed(tiny_cfg, tiny_synthetic, tmp_path):
     from distillpose_jax.data import pairs
-    from distillpose_jax.errors import DatasetError
+    from distillpose_jax.infra.errors import DatasetError
 
     extra_root = tmp_path / "extra"
     shutil.copytree(tiny_synthetic, extra_root)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax.cli.common import os_error_line
 
 PACKAGE = Path(atomic.__file__).parent

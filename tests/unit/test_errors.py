@@ -7,9 +7,9 @@ from distillpose_jax.cli.common import run
 from distillpose_jax.config import ConfigError
 from distillpose_jax.convert import WeightImportError
 from distillpose_jax.data.sevenscenes import DatasetError
-from distillpose_jax.errors import UserError
+from distillpose_jax.infra.errors import UserError
 from distillpose_jax.inference import LocalizeError
-from distillpose_jax.parallel import DistributedSetupError
+from distillpose_jax.infra.parallel import DistributedSetupError
 
 
 @pytest.mark.parametrize("cls", [ConfigError, WorkdirError, DatasetError, LocalizeError, WeightImportError,

@@ -45,7 +45,7 @@ def test_a_capture_of_unknown_scale_is_reported_in_its_units(tmp_path):
     refused in one line."""
     import pytest
 
-    from distillpose_jax import atomic
+    from distillpose_jax.infra import atomic
     from distillpose_jax.data.cameras import Intrinsics, read_units, write_intrinsics
     from distillpose_jax.data.sevenscenes import DatasetError
     from distillpose_jax.eval.report import is_seven_scenes, scene_units

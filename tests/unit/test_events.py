@@ -1,4 +1,4 @@
-"""TensorBoard events written through tensorboardX without importing PyTorch (``distillpose_jax.events``)."""
+"""TensorBoard events written through tensorboardX without importing PyTorch (``distillpose_jax.infra.events``)."""
 
 import subprocess
 import sys
@@ -14,7 +14,7 @@ def test_summary_writer_writes_events_without_importing_torch_and_leaves_torch_i
     pytest.importorskip("tensorboardX")
     code = textwrap.dedent(f"""
         import importlib.util, sys
-        from distillpose_jax.events import summary_writer
+        from distillpose_jax.infra.events import summary_writer
         with summary_writer({str(tmp_path)!r}) as w:
             w.add_scalar("loss", 0.5, 3)
         print("torch imported:", "torch" in sys.modules)

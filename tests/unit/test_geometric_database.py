@@ -9,7 +9,7 @@ import pytest
 
 from distillpose_jax.data.cameras import CaptureCamera, Intrinsics, intrinsics_from_dict, read_camera_file
 from distillpose_jax.data.sevenscenes import DatasetError, load_color, load_scene
-from distillpose_jax.errors import ConfigError
+from distillpose_jax.infra.errors import ConfigError
 from distillpose_jax.inference import Database, Localizer, LocalizeError, build_database, localize
 from distillpose_jax.pnp import solve
 from distillpose_jax.inference.database import NO_MODEL

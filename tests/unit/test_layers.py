@@ -1,5 +1,5 @@
 """The package's import structure: no cycle, and layers that point one way (data -> models/losses ->
-train | inference -> eval -> study -> cli). Imports under ``if TYPE_CHECKING:`` are typing only and skipped."""
+train | inference -> eval -> study -> cli; infra below all, pnp and deploy below inference). Imports under ``if TYPE_CHECKING:`` are typing only and skipped."""
 
 import ast
 from pathlib import Path
@@ -85,6 +85,9 @@ def _within(module: str, prefixes) -> bool:
 
 # (who, what it must never import)
 FORBIDDEN = [
+    (("distillpose_jax.infra",), tuple(f"distillpose_jax.{m}" for m in (
+        "data", "models", "losses", "geometry", "pnp", "train", "inference", "deploy", "eval", "study", "cli",
+        "config", "workdir", "checkpoint"))),
     (("distillpose_jax.data",), ("distillpose_jax.models", "distillpose_jax.losses", "distillpose_jax.train",
                                  "distillpose_jax.inference", "distillpose_jax.eval", "distillpose_jax.study",
                                  "distillpose_jax.cli")),
@@ -95,6 +98,8 @@ FORBIDDEN = [
                                 "distillpose_jax.train", "distillpose_jax.inference", "distillpose_jax.eval",
                                 "distillpose_jax.study", "distillpose_jax.cli", "distillpose_jax.data.pipeline",
                                 "distillpose_jax.data.mining", "distillpose_jax.data.pairs")),
+    (("distillpose_jax.deploy",), ("distillpose_jax.inference", "distillpose_jax.train", "distillpose_jax.data.pipeline",
+                                   "distillpose_jax.eval", "distillpose_jax.study", "distillpose_jax.cli")),
     (("distillpose_jax.inference",), ("distillpose_jax.train", "distillpose_jax.data.pipeline", "distillpose_jax.eval",
                                       "distillpose_jax.study", "distillpose_jax.cli")),
     (("distillpose_jax.train",), ("distillpose_jax.inference", "distillpose_jax.eval", "distillpose_jax.study",

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from distillpose_jax.errors import ConfigError, LocalizeError
+from distillpose_jax.infra.errors import ConfigError, LocalizeError
 from distillpose_jax.localize_options import API_NAMES, CONFIG_NAMES, FLAG_NAMES, LocalizeOptions
 
 

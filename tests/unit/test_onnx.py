@@ -7,7 +7,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from distillpose_jax.inference import onnx as onnx_mod
+from distillpose_jax.deploy import onnx as onnx_mod
 
 jax2onnx = pytest.importorskip("jax2onnx", reason="ONNX export needs jax2onnx (in the test extra)")
 

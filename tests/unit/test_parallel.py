@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from distillpose_jax import parallel
+from distillpose_jax.infra import parallel
 
 
 @pytest.mark.parametrize("processes", [1, 2, 4])
@@ -109,7 +109,7 @@ def test_host_get_reads_plain_and_replicated_arrays():
 
 
 def test_clean_environment_drops_the_callers_process_settings_and_keeps_the_rest():
-    from distillpose_jax.parallel import clean_environment
+    from distillpose_jax.infra.parallel import clean_environment
 
     base = {"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "3", "XLA_FLAGS": "--x",
             "JAX_PLATFORMS": "cuda", "JAX_COMPILATION_CACHE_DIR": "/tmp/c", "PATH": "/bin"}
@@ -165,7 +165,7 @@ def test_process_0_alone_ends_with_one_line_before_jax_aborts(tmp_path):
 
     env = parallel.clean_environment(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{parallel.free_port()}", JAX_NUM_PROCESSES="2",
                                      JAX_PROCESS_ID="0", DISTILLPOSE_COORDINATOR_TIMEOUT_S="6")
-    r = subprocess.run([sys.executable, "-c", "from distillpose_jax import parallel; parallel.maybe_initialize_distributed()"],
+    r = subprocess.run([sys.executable, "-c", "from distillpose_jax.infra import parallel; parallel.maybe_initialize_distributed()"],
                        env=env, capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert r.returncode == 2, r.stderr[-2000:]
     assert r.stderr.strip().splitlines()[-1] == ("error: JAX_COORDINATOR_ADDRESS: fewer than the 2 processes of "

@@ -5,7 +5,7 @@ import dataclasses
 
 import pytest
 
-from distillpose_jax.errors import LocalizeError
+from distillpose_jax.infra.errors import LocalizeError
 from distillpose_jax.pnp import settings
 from distillpose_jax.pnp.settings import PnPSettings
 

@@ -360,7 +360,7 @@ print(sorted(os.listdir(wd / "checkpoints")))
 
 
 def test_a_note_is_printed_once_per_process(capsys):
-    from distillpose_jax.errors import note
+    from distillpose_jax.infra.errors import note
 
     for _ in range(3):
         note("note: room: thresholds adapted")
@@ -456,7 +456,7 @@ def test_an_image_cut_short_by_a_file_size_limit_is_an_error_not_a_success(tmp_p
     child = """
 import resource, sys
 import numpy as np
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
 noise = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)  # about 900 KB as PNG
 try:
@@ -521,7 +521,7 @@ def test_a_stop_swallowed_in_a_garbage_collection_callback_still_ends_the_comman
     import os
     import signal
 
-    from distillpose_jax import atomic, interrupt
+    from distillpose_jax.infra import atomic, interrupt
     from distillpose_jax.cli.common import run
 
     out = tmp_path / "out.txt"
@@ -583,7 +583,7 @@ def test_a_path_error_deep_in_a_command_is_one_line(capsys):
 
 def test_a_file_output_that_is_a_symbolic_link_is_written_through(tmp_path):
     """The file a link names is replaced and the link kept (it was replaced by a plain file, the target left stale)."""
-    from distillpose_jax import atomic
+    from distillpose_jax.infra import atomic
 
     target = tmp_path / "real" / "poses.json"
     target.parent.mkdir()
@@ -597,7 +597,7 @@ def test_a_file_output_that_is_a_symbolic_link_is_written_through(tmp_path):
 
 def test_onnx_localize_names_a_missing_export_file(tmp_path):
     pytest.importorskip("onnxruntime")
-    from distillpose_jax.inference.onnx_localize import OnnxLocalizer
+    from distillpose_jax.deploy.onnx_localize import OnnxLocalizer
 
     for name in ("model.json", "encoder.onnx", "head.onnx"):
         (tmp_path / name).write_text("{}")

@@ -183,7 +183,7 @@ def test_per_frame_intrinsics_are_read_checked_and_fingerprinted(tiny_synthetic,
 def test_the_7scenes_layout_has_a_colour_camera_and_intrinsics_json_its_own(sample_root, tmp_path):
     """Without intrinsics.json: depth 585 px, colour 525 px (7-Scenes does not register them); with one, one camera
     unless it names "color"."""
-    from distillpose_jax import atomic
+    from distillpose_jax.infra import atomic
     from distillpose_jax.data.cameras import SEVEN_SCENES_COLOR_INTRINSICS, SEVEN_SCENES_INTRINSICS, read_color_intrinsics
 
     sc = load_scene(sample_root, "redkitchen")

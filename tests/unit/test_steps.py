@@ -120,7 +120,7 @@ FOUR_DEVICES = textwrap.dedent("""
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
     import functools, json, sys
     import jax, jax.numpy as jnp, numpy as np
-    from distillpose_jax import parallel
+    from distillpose_jax.infra import parallel
     from distillpose_jax.config import OptimConfig
     from distillpose_jax.models import LayerwiseModel
     from distillpose_jax.train import steps
@@ -189,7 +189,7 @@ def test_equal_settings_share_one_jitted_step_and_others_do_not():
     """A second run of one configuration in a process (a study's seeds, a resumed run) reuses the traced, compiled
     step: equal settings bind equal steps, the same optimizer and the same module (a TrainState holds
     ``model.apply``, whose equality is its module's identity)."""
-    from distillpose_jax import parallel
+    from distillpose_jax.infra import parallel
     from distillpose_jax.models import distilled_model, layerwise_model
     from distillpose_jax.config import apply_overrides, load_config
     from distillpose_jax.train import trainer

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from distillpose_jax.data.cameras import MAX_DISTORTION
-from distillpose_jax.errors import read_text_file
+from distillpose_jax.infra.errors import read_text_file
 from distillpose_jax.data.importers.scene import SCALE_ARGUMENT, Undistorter, checked_scale, decodable, write_scene
 from distillpose_jax.data.cameras import Intrinsics
 from distillpose_jax.data.sevenscenes import DatasetError

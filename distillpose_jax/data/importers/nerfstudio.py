@@ -17,7 +17,7 @@ import numpy as np
 from distillpose_jax.data.importers.scene import SCALE_ARGUMENT, Undistorter, checked_scale, decodable, write_scene
 from distillpose_jax.data.cameras import Intrinsics
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, DatasetError
-from distillpose_jax.errors import read_text_file
+from distillpose_jax.infra.errors import read_text_file
 
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 ARGUMENTS = [SCALE_ARGUMENT]

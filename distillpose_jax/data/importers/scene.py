@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax.data.cameras import CaptureCamera
 from distillpose_jax.data.cameras import Intrinsics, write_frame_intrinsics, write_intrinsics
 from distillpose_jax.data.sevenscenes import DatasetError, write_sources

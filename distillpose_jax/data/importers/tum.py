@@ -20,7 +20,7 @@ from distillpose_jax import geometry
 from distillpose_jax.data.importers.scene import decodable, write_scene
 from distillpose_jax.data.cameras import Intrinsics
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, DatasetError
-from distillpose_jax.errors import ConfigError, read_text_file
+from distillpose_jax.infra.errors import ConfigError, read_text_file
 
 TUM_DEPTH_PER_METRE = 5000.0
 TUM_DEFAULT_INTRINSICS = (525.0, 525.0, 319.5, 239.5)  # the TUM benchmark's ROS default; fr1/2/3 differ slightly

@@ -27,8 +27,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from distillpose_jax import interrupt
-from distillpose_jax.errors import ConfigError
+from distillpose_jax.infra import interrupt
+from distillpose_jax.infra.errors import ConfigError
 
 
 def _tmp_name(path: Path) -> Path:

@@ -21,7 +21,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from distillpose_jax.errors import UserError
+from distillpose_jax.infra.errors import UserError
 
 DATA_AXIS = "data"
 

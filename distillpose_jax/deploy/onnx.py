@@ -1,8 +1,8 @@
 """ONNX in one place: Runtime sessions, encoders from exported files, cleaning and fingerprinting exported
 files, and the cached encoder export that ``backend='onnx'`` uses.
 
-Nothing here imports the rest of ``inference`` (``export`` and ``model`` import this module), so the package
-has no import cycle.
+Nothing here imports ``inference`` (``deploy.export`` and ``inference.model`` import this module): deployment
+sits below the learned path, with no import cycle.
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from distillpose_jax import atomic
+from distillpose_jax.infra import atomic
 from distillpose_jax.data.defaults import cache_root
-from distillpose_jax.errors import LocalizeError
+from distillpose_jax.infra.errors import LocalizeError
 
 FINGERPRINT_KEY = "distillpose_fingerprint"  # ONNX metadata_props: the model an exported file came from
 

@@ -4,7 +4,7 @@
 is a bug and keeps its traceback. Each layer raises its own subclass (``DatasetError``, ``ConfigError``,
 ``WorkdirError``, ``LocalizeError``, ``WeightImportError``, ``DistributedSetupError``), so library callers can
 catch one kind or all of them. ``LocalizeError`` lives here because every inference module raises it (and
-``inference.onnx`` must not import ``inference.model``); ``distillpose_jax.inference`` exports it.
+``deploy.onnx`` must not import ``inference.model``); ``distillpose_jax.inference`` exports it.
 ``DatasetError`` lives here because the reader and its cameras (``data.sevenscenes``, ``data.cameras``) both
 raise it; ``distillpose_jax.data`` exports it.
 """

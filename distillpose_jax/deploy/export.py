@@ -10,7 +10,7 @@ Writes into ``--out``:
   per-channel weights, uint8 activations) with ranges calibrated on the scene's own database images, and
   its measured descriptor error against float32 in ``model.json``.
 
-On a device with only onnxruntime and numpy, ``distillpose_jax/inference/onnx_localize.py`` (stdlib + numpy +
+On a device with only onnxruntime and numpy, ``distillpose_jax/deploy/onnx_localize.py`` (stdlib + numpy +
 onnxruntime, copy it next to the models) localizes a query against a database ``.npz`` from
 ``bin/build-db``.
 
@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from distillpose_jax import atomic
-from distillpose_jax.inference.model import LocalizeError
-from distillpose_jax.inference.onnx import (
+from distillpose_jax.infra import atomic
+from distillpose_jax.infra.errors import LocalizeError
+from distillpose_jax.deploy.onnx import (
     clean_onnx,
     onnx_file_encoder,
     onnx_fingerprint,
