@@ -20,10 +20,13 @@ import typing
 from pathlib import Path
 
 from distillpose_jax.auxiliary import AUX_NAMES
-from distillpose_jax.data.mining import CamNetConfig, NNNetPairConfig
+from distillpose_jax.data.camnet import CamNetConfig
+from distillpose_jax.data.mining import NNNetPairConfig
 from distillpose_jax.data.synthetic import SyntheticConfig
 from distillpose_jax.infra.errors import ConfigError, check_range
+from distillpose_jax.infra.errors import LocalizeError
 from distillpose_jax.localize_options import CONFIG_NAMES, LocalizeOptions
+from distillpose_jax.pnp.settings import PnPSettings
 
 OPTIMIZERS = ("adam", "sgd")
 PACKAGE_CONFIGS = Path(__file__).resolve().parent / "configs"
@@ -119,21 +122,23 @@ class LocalizeConfig:
 
     ``head_step``: the '<row>, half step' row applies this fraction of the head's relative pose
     (``t = t_db + s t_rel``, ``q = q_db q_rel^s``): on frames the head has not seen its error is about the
-    neighbour's, and the two estimates are averaged (docs/results.md, "Unseen frames").
+    neighbour's, and the two estimates are averaged (docs/history.md, "Chosen on fold a (seed 0)").
     ``gate``: the '<row>, gated' row keeps the neighbour's pose where the confidence is below this (the query
     lies farther from the database than that fraction of the database's own frames do from each other).
     ``top_k``: the '<row>, top-10 fusion' row applies the head to the query's k nearest database frames and
-    averages the k composed poses (chosen on fold a, docs/results.md, "Unseen frames").
+    averages the k composed poses (docs/history.md, "Top-10 fusion").
     ``refine``: ``"pnp"`` adds the '<row>, PnP on database depth' row where the scenes have depth, '<row>, PnP on
     triangulated points' where they have none (ORB matches against the frames a bag of words retrieves, then PnP;
-    ``pnp.solve``; chosen on fold a,
-    docs/results.md, "The accurate path"); ``""``: no such row.
+    ``pnp.solve``; docs/results.md, "The accurate path"); ``""``: no such row. ``pnp``: that row's PnP settings
+    (``pnp.settings.PnPSettings``, each field's flag ``--pnp-*`` in ``bin/localize`` and ``bin/evaluate``), set by
+    ``--set localize.pnp.candidates=5`` ('none' for a setting left to the database's points).
     """
 
     head_step: float = 0.5
     gate: float = 0.05
     top_k: int = 10
     refine: str = "pnp"
+    pnp: PnPSettings = PnPSettings()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,6 +211,20 @@ def override(cfg, key: str, raw: str, _prefix: str = ""):
         return dataclasses.replace(cfg, **{head: override(current, rest, raw, _prefix + head + ".")})
     if dataclasses.is_dataclass(current):
         raise ConfigError(f"{key} is a group; set one of its fields: {', '.join(head + '.' + n for n in _field_names(current))}")
+    field = next(f for f in dataclasses.fields(cfg) if f.name == head)
+    kind = field.metadata.get("kind")
+    if kind is not None and kind is not bool:  # a field that says how its text reads (PnPSettings' flags)
+        if raw.lower() == "none" and field.default is None:
+            return dataclasses.replace(cfg, **{head: None})
+        try:
+            return dataclasses.replace(cfg, **{head: kind(raw)})
+        except LocalizeError as e:
+            raise ConfigError(f"{_prefix + key}: {e}") from None
+        except ValueError:
+            raise ConfigError(f"{_prefix + key}: expected {kind.__name__}{' or none' if field.default is None else ''}, "
+                              f"got {raw!r}") from None
+    if current is None:
+        raise ConfigError(f"{_prefix + key}: cannot set a field of type NoneType from the command line")
     hints = typing.get_type_hints(type(cfg))
     return dataclasses.replace(cfg, **{head: _parse_value(raw, current, key, hints.get(head))})
 
@@ -285,6 +304,10 @@ def validate(cfg: Config) -> Config:
     LocalizeOptions(head_step=loc.head_step, gate=loc.gate, top_k=loc.top_k).check(CONFIG_NAMES, ConfigError)
     if loc.refine not in ("", "pnp"):
         raise ConfigError(f"localize.refine must be '' or 'pnp', got {loc.refine!r}")
+    try:
+        loc.pnp.check()
+    except LocalizeError as e:
+        raise ConfigError(f"localize.pnp: {e}") from None
     return cfg
 
 
@@ -339,6 +362,11 @@ def to_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
 
 
+def _tuples(v):
+    """A JSON list (of lists) as the tuple (of tuples) a frozen config holds."""
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
+
+
 def from_dict(cls, d: dict):
     """Inverse of ``to_dict`` (for configs saved in a workdir)."""
     kwargs = {}
@@ -351,7 +379,7 @@ def from_dict(cls, d: dict):
         if dataclasses.is_dataclass(typ):
             v = from_dict(typ, v)
         elif isinstance(v, list):
-            v = tuple(v)
+            v = _tuples(v)
         kwargs[f.name] = v
     return cls(**kwargs)
 

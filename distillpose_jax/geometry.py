@@ -197,12 +197,6 @@ def rotation_error_deg(q_hat, q):
     return jnp.degrees(2.0 * jnp.arccos(_abs_dot(q_hat, q)))
 
 
-def pose_score(t_err_m, r_err_deg):
-    """One number for 'closer' (lower is better): ``t / 0.1 m + r / 10 deg``, as the dev scene's reference
-    figures weigh the two errors; used by the head gain and by seed selection."""
-    return t_err_m / 0.1 + r_err_deg / 10.0
-
-
 def angular_distance(q_a, q_b):
     """The paper's angular distance ``alpha = 2 acos(|q_a^T q_b|) / pi`` in [0, 1]."""
     return 2.0 * jnp.arccos(_abs_dot(q_a, q_b)) / jnp.pi

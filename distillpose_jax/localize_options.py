@@ -15,8 +15,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+import typing
 
 from distillpose_jax.infra.errors import LocalizeError
+
+if typing.TYPE_CHECKING:
+    from distillpose_jax.pnp.settings import PnPSettings
 
 FIELDS = ("method", "head_step", "gate", "top_k", "refine", "pnp")
 API_NAMES = {k: k for k in FIELDS} | {"pnp": "refine_settings"}
@@ -40,7 +44,7 @@ class LocalizeOptions:
     gate: float | None = None
     top_k: int = 1
     refine: str | None = None
-    pnp: object | None = None
+    pnp: "PnPSettings | None" = None
 
     def check(self, names: dict[str, str] = API_NAMES, error: type[Exception] = LocalizeError) -> "LocalizeOptions":
         """These options, or ``error`` naming the first bad value by ``names``; ``head_step`` and ``gate`` as floats."""

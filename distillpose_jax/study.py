@@ -25,6 +25,7 @@ from distillpose_jax.data.resolve import holdout_view, load_scenes
 from distillpose_jax.eval.evaluate import run_evaluation
 from distillpose_jax.eval.rows import evaluation_rows, evaluation_sources, finished_evaluation
 from distillpose_jax.localize_options import LocalizeOptions
+from distillpose_jax.pnp.settings import PnPSettings
 from distillpose_jax.train import TrainingLists, mine_training_lists, run_finetune, run_pretrain, select_pretrain
 
 # The paper's fine-tuned rows: plain PL, then every auxiliary loss with and without H (ATL, FTL without).
@@ -150,7 +151,8 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
         # gate, the top-k fusion and PnP on the database's 3-D points (depth, or triangulated where there is none).
         extras = [(wd, opts) for wd, v in zip(ft_dirs, variants) if v == EXTRA_ROWS_FOR
                   for opts in (LocalizeOptions(head_step=loc.head_step), LocalizeOptions(gate=loc.gate),
-                               LocalizeOptions(top_k=loc.top_k)) + ((LocalizeOptions(refine=loc.refine),) if loc.refine else ())]
+                               LocalizeOptions(top_k=loc.top_k)) + ((LocalizeOptions(refine=loc.refine, pnp=None if loc.pnp == PnPSettings() else loc.pnp),)
+                                                                 if loc.refine else ())]
         return evaluation_rows(scenes, store, pretrain=pre, nnnet=cfg.data.frame == "world",  # NN-Net: world directions
                                finetune=[(wd, LocalizeOptions()) for wd in ft_dirs] + extras, ensembles=ensembles)
 

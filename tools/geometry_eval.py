@@ -18,7 +18,7 @@ and the build's per frame, the recall at 1 / 3 / 10 of a usable frame (one withi
 query) by the bag of words and by the thumbnail, and the median error as a share of the camera-to-subject distance
 (``data.viewing``: the scale a capture of unknown units can be judged by). ``--ransac-draws``: the same queries
 solved again with RANSAC's draw changed (``PnPSettings.ransac_seed``): a fold's share within 10 cm / 10 deg moves
-by several points between draws (docs/results.md, "RANSAC's draw"), so a setting is judged by the mean of draws.
+by several points between draws (docs/history.md, "RANSAC's draw"), so a setting is judged by the mean of draws.
 """
 
 from __future__ import annotations

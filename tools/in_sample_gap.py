@@ -8,7 +8,7 @@ descriptor (the nearest); the scene's test frames are queries against all traini
 them. For both: the medians of the neighbour's error and of the head's (the paper's composition, in the model's
 label frame), and the head's translation over its neighbour's (below 1: the head improves its neighbour). A head
 that learnt relative pose has about the same ratio on both; one that learnt the training frames' poses is far
-better on them (docs/results.md, "Why the head hurts on unseen frames: it memorises"). Nothing here is part of the
+better on them (docs/history.md, "Why the head hurts on unseen frames: it memorises"). Nothing here is part of the
 package.
 """
 

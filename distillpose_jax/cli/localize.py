@@ -53,7 +53,7 @@ from distillpose_jax.inference import (
 QUERY_CAMERAS = ("auto", "capture", "undistorted")
 
 
-def main(argv=None) -> None:
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="localize", description="Absolute camera poses of RGB images.")
     ap.add_argument("--workdir", action="append", default=[],
                     help="trained workdir (the paper's localizer); repeat with --db for an ensemble (the n-th --db "
@@ -83,7 +83,26 @@ def main(argv=None) -> None:
     ap.add_argument("--pose-dir", help="write one 7-Scenes-style NAME.pose.txt (4x4 camera-to-world) per localized "
                                        "image here")
     ap.add_argument("images", nargs="+")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> None:
+    args = parser().parse_args(argv)
+    options, given, geometric_only = check_arguments(args)
+    dbs = load_databases(args, options, geometric_only)
+    results, rows, unlocalized, failed, drawn = localize_images(args, options, given, dbs, geometric_only)
+    write_outputs(args, results, rows, unlocalized, drawn, dbs[0])
+    if options.refine and geometric_only:
+        print(f"localized {len(rows)} of {len(args.images)} images by PnP" +
+              (f"; not localized: {len(unlocalized)} (too few inliers: no pose is claimed for them)" if unlocalized else ""))
+    if failed:
+        raise LocalizeError(f"{failed} of {len(args.images)} images could not be localized (see above); "
+                            "the others' poses were written")
+
+
+def check_arguments(args) -> tuple[LocalizeOptions, object, bool]:
+    """(options, the --intrinsics camera or None, PnP alone?) from the flags, each bad combination refused by name
+    before anything is loaded; the outputs checked writable and not inputs."""
     for flag, path in (("--json", args.json), ("--tum", args.tum)):
         check_output_file(path, flag)
     check_not_an_input({"--json": args.json, "--tum": args.tum}, [*args.images, *args.db, *args.workdir])
@@ -125,6 +144,11 @@ def main(argv=None) -> None:
                 raise LocalizeError(f"{pose_names[name]} and {path} would both write {name} in --pose-dir; "
                                     "localize them in separate runs (or with separate --pose-dir)")
             pose_names[name] = path
+    return options, given, geometric_only
+
+
+def load_databases(args, options: LocalizeOptions, geometric_only: bool) -> list[Database]:
+    """The databases (with their models, or one with geometry alone), refused where they cannot serve the flags."""
     if geometric_only:
         dbs = [Database.load(args.db[0])]
         if dbs[0].geometry is None:
@@ -150,6 +174,12 @@ def main(argv=None) -> None:
             raise LocalizeError(f"{args.db[0]}: --refine pnp needs a database built with bin/build-db --geometry")
         if dbs[0].geometry.point_kind == "none":
             raise LocalizeError(f"{args.db[0]}: {dbs[0].geometry.report()}")
+    return dbs
+
+
+def localize_images(args, options: LocalizeOptions, given, dbs: list[Database], geometric_only: bool):
+    """(JSON entries, localized PoseRows, not-localized paths, failed count, pictures to draw): each image in turn,
+    its line printed as it is solved; a bad image is reported and the others go on. Pose files written here."""
     minimum = None
     if options.refine:
         minimum = (options.pnp or PnPSettings()).for_points(dbs[0].geometry.point_kind).min_inliers
@@ -183,6 +213,11 @@ def main(argv=None) -> None:
             out = Path(args.pose_dir)
             out.mkdir(parents=True, exist_ok=True)
             atomic.savetxt(out / pose_file_name(path), p.matrix(), fmt="%.18e")
+    return results, rows, unlocalized, failed, drawn
+
+
+def write_outputs(args, results, rows, unlocalized, drawn, db: Database) -> None:
+    """--json, --tum, --colmap and --pictures, each written whole (a temporary beside it, renamed into place)."""
     if args.json:
         atomic.write_json(args.json, results, indent=1)
     if args.tum:
@@ -193,14 +228,8 @@ def main(argv=None) -> None:
     if args.pictures:
         with whole_folder(Path(args.pictures), "localize --pictures", args.images) as partial:
             for path, img, camera, p in drawn:
-                draw_pictures(partial, path, img, camera, p, dbs[0])
+                draw_pictures(partial, path, img, camera, p, db)
         print(f"wrote {args.pictures}: {2 * len(drawn)} pictures (STEM.matches.png, STEM.scene.png)")
-    if options.refine and geometric_only:
-        print(f"localized {len(rows)} of {len(args.images)} images by PnP" +
-              (f"; not localized: {len(unlocalized)} (too few inliers: no pose is claimed for them)" if unlocalized else ""))
-    if failed:
-        raise LocalizeError(f"{failed} of {len(args.images)} images could not be localized (see above); "
-                            "the others' poses were written")
 
 
 def query_camera(path: str, given, given_path: str | None, db: Database, mode: str):

@@ -12,7 +12,8 @@ Schedules count optimizer steps, so a small scene trains as long as a large one.
 import dataclasses
 
 from distillpose_jax.config import Config, DataConfig, OptimConfig, RunConfig
-from distillpose_jax.data.mining import CamNetConfig, NNNetPairConfig
+from distillpose_jax.data.camnet import CamNetConfig
+from distillpose_jax.data.mining import NNNetPairConfig
 
 
 def get_config() -> Config:

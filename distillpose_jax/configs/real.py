@@ -6,9 +6,8 @@ Run: bin/reproduce --quick --data DIR            (--quick with --data picks this
      bin/train --config real --data DIR --stage pretrain
      bin/train --config real --data DIR --stage finetune --aux PA --homoscedastic
 
-Found by measurement on the real RedKitchen development scene (fold a: 600 database frames, 100 queries) and
-reported on folds b, c and d; the ablation with its commands, step counts, times and medians is in
-docs/results.md. Every field that differs from the synthetic default (``configs/default.py``), and why:
+Chosen on fold a of the real RedKitchen development scene and reported on folds b, c and d (docs/results.md,
+"Unseen frames"; the ablation with its commands: docs/history.md). Every field that differs from the synthetic default (``configs/default.py``), and why:
 * ``nnnet.pairs_per_frame = 8`` (default 2): a small scene otherwise repeats the same pairs dozens of times;
 * ``nnnet.stride = 8``, ``camnet.stride = 8`` (default 4): 640x480 frames, so the same sampling density as
   the default's stride 4 at 160x120;
@@ -19,10 +18,7 @@ docs/results.md. Every field that differs from the synthetic default (``configs/
   more from one validation to the next, so the final weights depend on where the schedule happens to stop;
 * ``finetune.lr = 1e-4`` (default 1e-3; the paper's): at 1e-3 the head lost most of its gain.
 Everything else is the default's, including the extra rows' settings ``localize.head_step = 0.5``,
-``localize.gate = 0.05``, ``localize.top_k = 10`` and ``localize.refine = "pnp"``, all chosen on fold a. On
-folds b, c and d neither the half step nor the gate beats the paper's full step on average; the top-10 fusion
-does, in translation; PnP on the database's depth (a change of method) meets every target of the unseen folds
-(docs/results.md, "Unseen frames").
+``localize.gate = 0.05``, ``localize.top_k = 10`` and ``localize.refine = "pnp"``, all chosen on fold a.
 """
 
 import dataclasses

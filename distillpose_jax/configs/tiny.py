@@ -7,7 +7,8 @@ import dataclasses
 
 from distillpose_jax.config import DataConfig, OptimConfig, RunConfig
 from distillpose_jax.configs.default import get_config as default_config
-from distillpose_jax.data.mining import CamNetConfig, NNNetPairConfig
+from distillpose_jax.data.camnet import CamNetConfig
+from distillpose_jax.data.mining import NNNetPairConfig
 from distillpose_jax.data.synthetic import SyntheticConfig
 
 
@@ -22,8 +23,7 @@ def get_config():
                             hard_min_overlap=0.01, hard_max_overlap=0.3, stride=4),
         pretrain=OptimConfig(optimizer="adam", lr=1e-3, batch_size=4, steps=24),
         finetune=OptimConfig(optimizer="sgd", lr=1e-3, batch_size=4, steps=8),
-        # one checkpoint, at the end (step 24): each holds the full ResNet34 and its Adam moments (150 MB, about
-        # 2.5 s to write here), and saving every 3 steps took 40 % of a tiny pretraining; tests that need another
-        # cadence set run.checkpoint_every
+        # one checkpoint, at the end (step 24): each holds the full ResNet34 and its Adam moments (150 MB), so
+        # saving often dominated a tiny pretraining; tests that need another cadence set run.checkpoint_every
         run=RunConfig(log_every=2, checkpoint_every=24, keep_checkpoints=2, eval_pairs=8),
     )

@@ -44,8 +44,7 @@ class Intrinsics:
 # The 7-Scenes depth camera: fx = fy = 585, cx = 320, cy = 240 at 640x480 (the one place these numbers live).
 SEVEN_SCENES_INTRINSICS = Intrinsics(585.0, 585.0, 320.0, 240.0, 640, 480)
 # The 7-Scenes colour camera, which 7-Scenes does not ship (its colour and depth images are not registered): the
-# Kinect's usual 525 px, chosen on fold a of the development recording among 525 / 540 / 555 / 585 px by the share of
-# queries PnP puts within 10 cm / 10 deg (93 / 92 / 91 / 81 %, docs/results.md, "How each setting was chosen"). Used where
+# Kinect's usual 525 px, chosen among 525-585 px by PnP's accuracy (docs/history.md, "How each setting was chosen"). Used where
 # colour pixels are rays (the geometric path: lifting, triangulation, the query's PnP); the frustum overlap and
 # everything trained reads depth with the depth camera.
 SEVEN_SCENES_COLOR_INTRINSICS = Intrinsics(525.0, 525.0, 320.0, 240.0, 640, 480)

@@ -64,36 +64,6 @@ class NNNetPairConfig:
             raise ConfigError(f"nnnet.min_overlap ({self.min_overlap}) must not exceed nnnet.max_overlap ({self.max_overlap})")
 
 
-@dataclasses.dataclass(frozen=True)
-class CamNetConfig:
-    candidates: int = 100
-    easy_min_overlap: float = 0.4
-    easy_max_rotation_deg: float = 30.0
-    medium_min_overlap: float = 0.3
-    medium_min_rotation_deg: float = 60.0
-    hard_min_overlap: float = 0.05
-    hard_max_overlap: float = 0.25
-    stride: int = 8
-    seed: int = 0
-    assumed_depth_m: float = 0.0  # only for frames without depth (as NNNetPairConfig.assumed_depth_m; 0: derived)
-    # Handheld footage rarely holds pairs that overlap by > 30 % and are rotated by > 60 deg. With ``adapt``,
-    # a scene where fewer than ``min_anchor_fraction`` of the anchors have a medium partner gets the medium
-    # rotation threshold lowered (never below ``min_medium_rotation_deg``) to the value where that fraction
-    # does, and the easy rotation ceiling lowered with it so that easy stays less rotated than medium.
-    adapt: bool = True
-    min_anchor_fraction: float = 0.5
-    min_medium_rotation_deg: float = 10.0
-
-    def check(self) -> None:
-        check_range("camnet", self, ints={"candidates": (1, None), "stride": (1, None)},
-                    floats={"easy_min_overlap": (0, 1), "easy_max_rotation_deg": (0, 180), "medium_min_overlap": (0, 1),
-                            "medium_min_rotation_deg": (0, 180), "hard_min_overlap": (0, 1), "hard_max_overlap": (0, 1),
-                            "assumed_depth_m": (0, None), "min_anchor_fraction": (0, 1), "min_medium_rotation_deg": (0, 180)})
-        if self.hard_min_overlap > self.hard_max_overlap:
-            raise ConfigError(f"camnet.hard_min_overlap ({self.hard_min_overlap}) must not exceed camnet.hard_max_overlap "
-                              f"({self.hard_max_overlap})")
-
-
 FALLBACK_DEPTH_M = 2.0  # where nothing else says: every camera looks the same way and no frame has depth
 
 

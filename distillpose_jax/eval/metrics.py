@@ -27,7 +27,7 @@ import dataclasses
 
 import numpy as np
 
-from distillpose_jax import geometry
+from distillpose_jax import geometry, poses
 
 THRESHOLDS = {"5cm_5deg": (0.05, 5.0), "10cm_10deg": (0.10, 10.0), "25cm_10deg": (0.25, 10.0)}
 HEAD_GAIN_KEYS = ("better_fraction", "t_better_fraction", "r_better_fraction", "median_delta_t_m", "median_delta_r_deg")
@@ -41,7 +41,7 @@ def head_gain(e_rt, e_rr, e_t, e_r) -> dict:
     (regression error - retrieval error), negative when the head helps.
     """
     e_rt, e_rr, e_t, e_r = (np.asarray(x, np.float64) for x in (e_rt, e_rr, e_t, e_r))
-    return {"better_fraction": float(np.mean(geometry.pose_score(e_t, e_r) < geometry.pose_score(e_rt, e_rr))),
+    return {"better_fraction": float(np.mean(poses.pose_score(e_t, e_r) < poses.pose_score(e_rt, e_rr))),
             "t_better_fraction": float(np.mean(e_t < e_rt)), "r_better_fraction": float(np.mean(e_r < e_rr)),
             "median_delta_t_m": float(np.median(e_t - e_rt)), "median_delta_r_deg": float(np.median(e_r - e_rr))}
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from distillpose_jax import poses
 from distillpose_jax.infra import atomic
 from distillpose_jax.pnp import features, solve
 from distillpose_jax.pnp.index import GeometryIndex
@@ -91,7 +92,7 @@ def scene_picture(path: Path, db_t: np.ndarray, db_q: np.ndarray, index: Geometr
     arrow = 0.08 * spread
 
     def view(tt, qq):
-        return np.asarray(tt) @ axes.T, (solve.rotation_of_quaternion(qq)[:, 2] @ axes.T) * arrow
+        return np.asarray(tt) @ axes.T, (poses.rotation_of_quaternion(qq)[:, 2] @ axes.T) * arrow
 
     fig, ax = plt.subplots(figsize=(7, 6))
     if index is not None and index.valid.any():

@@ -147,65 +147,18 @@ class Database:
         except Exception as e:  # noqa: BLE001 - zip, pickle and JSON errors all mean: not a database
             first = (str(e).splitlines() or [type(e).__name__])[0][:120]
             raise LocalizeError(f"{path}: not a distillpose database ({type(e).__name__}: {first})") from None
-        if not isinstance(meta, dict) or meta.get("format") != DB_FORMAT:
-            raise LocalizeError(f"{path}: unknown database format {meta.get('format') if isinstance(meta, dict) else meta!r}")
-        missing = [k for k in ("names", "scene", "fingerprint") if k not in meta]
-        if missing:
-            raise LocalizeError(f"{path}: database meta lacks {', '.join(missing)}")
-        if not isinstance(meta["names"], list) or not all(isinstance(x, str) for x in meta["names"]):
-            raise LocalizeError(f"{path}: database meta 'names' must be a list of strings")
+        _check_meta(meta, path)
         n = len(meta["names"])
-        for member, arr in (("descriptors", desc), ("t", t), ("q", q)) + ((("calibration", cal),) if cal is not None else ()):
-            if not isinstance(arr, np.ndarray) or arr.dtype.kind != "f":
-                kind = arr.dtype if isinstance(arr, np.ndarray) else type(arr).__name__
-                raise LocalizeError(f"{path}: {member} must be floating point, got {kind}")
-        if desc.ndim != 2 or desc.shape[0] != n or t.shape != (n, 3) or q.shape != (n, 4):
-            raise LocalizeError(f"{path}: inconsistent shapes: descriptors {desc.shape}, t {t.shape}, q {q.shape}, {n} names")
-        if not (np.all(np.isfinite(desc)) and np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
-            raise LocalizeError(f"{path}: database has non-finite descriptors or poses")
-        for member, arr, bound, unit in (("descriptors", desc, MAX_DESCRIPTOR, ""), ("t", t, MAX_TRANSLATION_M, " m")):
-            if arr.size and np.max(np.abs(arr)) > bound:
-                raise LocalizeError(f"{path}: {member} reach {np.max(np.abs(arr)):.3g}{unit}, beyond {bound:g}{unit}: "
-                                    "not a database of this project (rebuild it with bin/build-db)")
-        norms = np.linalg.norm(q, axis=1)
-        if n and np.max(np.abs(norms - 1.0)) > 1e-3:
-            bad = int(np.argmax(np.abs(norms - 1.0)))
-            raise LocalizeError(f"{path}: quaternion of entry {bad} ({meta['names'][bad]}) has norm {norms[bad]:.4g}, not 1")
+        _check_arrays(path, meta["names"], desc, t, q, cal)
         window = meta.get("calibration_window", DEFAULT_WINDOW)
-        if not isinstance(window, int) or isinstance(window, bool) or window < 0:
-            raise LocalizeError(f"{path}: calibration_window must be a non-negative integer, got {window!r}")
-        if cal is not None:
-            want = calibrated_entries(sequence_groups(meta["names"]), window)
-            if (cal.ndim != 1 or len(cal) != want or not np.all(np.isfinite(cal)) or np.any(np.diff(cal) < 0)
-                    or (len(cal) and cal[0] < 0)
-                    or (len(cal) and cal[-1] > 2 * MAX_DESCRIPTOR * np.sqrt(max(desc.shape[1], 1)))):
-                raise LocalizeError(f"{path}: calibration must be {want} sorted, finite, non-negative distances (one per "
-                                    "entry with a neighbour outside its window) no longer than two descriptors can be apart")
-        if len(set(meta["names"])) != n:
-            dup = next(x for x in meta["names"] if meta["names"].count(x) > 1)
-            raise LocalizeError(f"{path}: frame name {dup!r} appears more than once")
-        layer = meta.get("layer", 1)
-        if isinstance(layer, bool) or not isinstance(layer, int) or not 1 <= layer <= 4:
-            raise LocalizeError(f"{path}: layer must be an integer 1..4, got {layer!r}")
-        if not isinstance(meta["scene"], str) or not isinstance(meta["fingerprint"], str):
-            raise LocalizeError(f"{path}: scene and fingerprint must be strings, got {meta['scene']!r}, {meta['fingerprint']!r}")
+        _check_calibration(path, meta["names"], cal, window, desc.shape[1])
         geo_index = None
         if geo is not None or "geometry" in meta:
             geo_index = GeometryIndex.from_arrays(geo, meta.get("geometry"), n, str(path))
         if meta["fingerprint"] == NO_MODEL and (geo_index is None or desc.shape[1] != 0):
             raise LocalizeError(f"{path}: a database without a model holds geometry and no descriptors, this one has "
                                 f"{desc.shape[1]}-d descriptors{'' if geo_index is not None else ' and no geometry'}")
-        sources, data = meta.get("sources"), meta.get("data", "")
-        if sources is not None and (not isinstance(sources, list) or len(sources) != n
-                                    or not all(isinstance(x, str) for x in sources)):
-            raise LocalizeError(f"{path}: database meta 'sources' must be {n} strings (one source file a frame)")
-        if not isinstance(data, str):
-            raise LocalizeError(f"{path}: database meta 'data' must be a fingerprint string, got {data!r}")
-        root, units = meta.get("root", ""), meta.get("units", "m")
-        if not isinstance(root, str):
-            raise LocalizeError(f"{path}: database meta 'root' must be a folder's path, got {root!r}")
-        if units not in ("m", "units"):
-            raise LocalizeError(f"{path}: database meta 'units' must be 'm' or 'units', got {units!r}")
+        sources, data, root, units = _provenance(meta, n, path)
         db = cls(desc, t, q, meta["names"], meta["scene"], meta["fingerprint"], meta.get("layer", 1), model,
                  calibration=cal, calibration_window=window, geometry=geo_index, sources=sources, data=data,
                  root=root, units=units)
@@ -332,3 +285,72 @@ def device_arrays(db: Database) -> DeviceArrays:
     desc = jnp.asarray(db.descriptors, jnp.float32)
     return DeviceArrays(desc, jnp.sum(desc * desc, -1), jnp.asarray(db.t, jnp.float32), jnp.asarray(db.q, jnp.float32),
                         jnp.asarray(db.confidence_calibration(), jnp.float32))
+
+
+def _check_meta(meta, path: Path) -> None:
+    """A database's meta: its format, names (unique strings), scene, fingerprint and layer."""
+    if not isinstance(meta, dict) or meta.get("format") != DB_FORMAT:
+        raise LocalizeError(f"{path}: unknown database format {meta.get('format') if isinstance(meta, dict) else meta!r}")
+    missing = [k for k in ("names", "scene", "fingerprint") if k not in meta]
+    if missing:
+        raise LocalizeError(f"{path}: database meta lacks {', '.join(missing)}")
+    if not isinstance(meta["names"], list) or not all(isinstance(x, str) for x in meta["names"]):
+        raise LocalizeError(f"{path}: database meta 'names' must be a list of strings")
+    if len(set(meta["names"])) != len(meta["names"]):
+        dup = next(x for x in meta["names"] if meta["names"].count(x) > 1)
+        raise LocalizeError(f"{path}: frame name {dup!r} appears more than once")
+    layer = meta.get("layer", 1)
+    if isinstance(layer, bool) or not isinstance(layer, int) or not 1 <= layer <= 4:
+        raise LocalizeError(f"{path}: layer must be an integer 1..4, got {layer!r}")
+    if not isinstance(meta["scene"], str) or not isinstance(meta["fingerprint"], str):
+        raise LocalizeError(f"{path}: scene and fingerprint must be strings, got {meta['scene']!r}, {meta['fingerprint']!r}")
+
+
+def _check_arrays(path: Path, names: list, desc, t, q, cal) -> None:
+    """The descriptors, poses and calibration: floating point, one row a name, finite, within range, unit quaternions."""
+    n = len(names)
+    for member, arr in (("descriptors", desc), ("t", t), ("q", q)) + ((("calibration", cal),) if cal is not None else ()):
+        if not isinstance(arr, np.ndarray) or arr.dtype.kind != "f":
+            kind = arr.dtype if isinstance(arr, np.ndarray) else type(arr).__name__
+            raise LocalizeError(f"{path}: {member} must be floating point, got {kind}")
+    if desc.ndim != 2 or desc.shape[0] != n or t.shape != (n, 3) or q.shape != (n, 4):
+        raise LocalizeError(f"{path}: inconsistent shapes: descriptors {desc.shape}, t {t.shape}, q {q.shape}, {n} names")
+    if not (np.all(np.isfinite(desc)) and np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
+        raise LocalizeError(f"{path}: database has non-finite descriptors or poses")
+    for member, arr, bound, unit in (("descriptors", desc, MAX_DESCRIPTOR, ""), ("t", t, MAX_TRANSLATION_M, " m")):
+        if arr.size and np.max(np.abs(arr)) > bound:
+            raise LocalizeError(f"{path}: {member} reach {np.max(np.abs(arr)):.3g}{unit}, beyond {bound:g}{unit}: "
+                                "not a database of this project (rebuild it with bin/build-db)")
+    norms = np.linalg.norm(q, axis=1)
+    if n and np.max(np.abs(norms - 1.0)) > 1e-3:
+        bad = int(np.argmax(np.abs(norms - 1.0)))
+        raise LocalizeError(f"{path}: quaternion of entry {bad} ({names[bad]}) has norm {norms[bad]:.4g}, not 1")
+
+
+def _check_calibration(path: Path, names: list, cal, window, dims: int) -> None:
+    """The confidence's calibration distances: as many as the entries with a neighbour outside their window, sorted."""
+    if not isinstance(window, int) or isinstance(window, bool) or window < 0:
+        raise LocalizeError(f"{path}: calibration_window must be a non-negative integer, got {window!r}")
+    if cal is not None:
+        want = calibrated_entries(sequence_groups(names), window)
+        if (cal.ndim != 1 or len(cal) != want or not np.all(np.isfinite(cal)) or np.any(np.diff(cal) < 0)
+                or (len(cal) and cal[0] < 0)
+                or (len(cal) and cal[-1] > 2 * MAX_DESCRIPTOR * np.sqrt(max(dims, 1)))):
+            raise LocalizeError(f"{path}: calibration must be {want} sorted, finite, non-negative distances (one per "
+                                "entry with a neighbour outside its window) no longer than two descriptors can be apart")
+
+
+def _provenance(meta: dict, n: int, path: Path) -> tuple:
+    """(sources, data fingerprint, scene folder, units) a database records of what it was built from."""
+    sources, data = meta.get("sources"), meta.get("data", "")
+    if sources is not None and (not isinstance(sources, list) or len(sources) != n
+                                or not all(isinstance(x, str) for x in sources)):
+        raise LocalizeError(f"{path}: database meta 'sources' must be {n} strings (one source file a frame)")
+    if not isinstance(data, str):
+        raise LocalizeError(f"{path}: database meta 'data' must be a fingerprint string, got {data!r}")
+    root, units = meta.get("root", ""), meta.get("units", "m")
+    if not isinstance(root, str):
+        raise LocalizeError(f"{path}: database meta 'root' must be a folder's path, got {root!r}")
+    if units not in ("m", "units"):
+        raise LocalizeError(f"{path}: database meta 'units' must be 'm' or 'units', got {units!r}")
+    return sources, data, root, units

@@ -9,7 +9,7 @@ neighbour's absolute pose (paper: t = t_db + t_rel, q = q_db q_rel).
 method): K independently trained models, each with its own database, localize the query and their final
 poses are averaged (``geometry.mean_pose``). On a small real scene the runs of one recipe with different
 seeds make large and largely independent errors, so the mean is more reliable than any one of them
-(docs/results.md, "The 3-seed ensemble").
+(docs/history.md, "The 3-seed ensemble").
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ class Localizer:
             x = imgs if embed is None else np.asarray(embed(imgs), np.float32)
             outs = fn(model.variables, x, *self.arrays)  # dispatched: JAX returns before the device has finished
             inliers = None
-            if refine:  # the query's ORB meanwhile (fold b at the gap, 2 cores: 24.3 -> 22.0 ms a query)
+            if refine:  # the query's ORB meanwhile (docs/history.md, "Speed")
                 full = query if refine_images is None else refine_images
                 full = [full] if np.ndim(full[0]) == 2 else list(full)  # one (H, W, 3) image, or B of them
                 if len(full) != len(imgs):

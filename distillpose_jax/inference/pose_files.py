@@ -17,7 +17,7 @@ import numpy as np
 
 from distillpose_jax.infra import atomic
 from distillpose_jax.data.cameras import CaptureCamera, Intrinsics
-from distillpose_jax.pnp.solve import quaternion_of_rotation_vector, rotation_of_quaternion
+from distillpose_jax.poses import quaternion_of_rotation_vector, rotation_of_quaternion
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,9 +1,8 @@
 """TensorBoard event files through tensorboardX, imported without PyTorch.
 
 tensorboardX imports ``torch`` at its own import whenever PyTorch is installed, only so that it can accept torch
-tensors, which this project never logs; that import cost every command that trains or evaluates 2.8 s of its
-start on 2 cores (``python -X importtime``, 2026-12-18: 4.7 s for ``distillpose_jax.cli.train``, 2.8 of them
-torch's through tensorboardX). ``summary_writer`` imports tensorboardX with ``torch`` hidden from it, then
+tensors, which this project never logs; that import cost every command that trains or evaluates seconds of its
+start (``python -X importtime``; docs/history.md, Part 3). ``summary_writer`` imports tensorboardX with ``torch`` hidden from it, then
 unhides it: a later ``import torch`` in the same process works as before. Where torch is imported already, it
 is used as it is. No package imports, so training and evaluation both write events through it.
 """

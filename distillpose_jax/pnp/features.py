@@ -1,9 +1,9 @@
 """Local features of the geometric path: OpenCV ORB keypoints and Hamming matching with Lowe's ratio test.
 
 One feature set for the database and the queries (``FEATURES``, recorded in a database and checked on load):
-ORB, 2,000 keypoints of the grey image at its full resolution (upsampled to ``MIN_WIDTH`` where narrower). ORB, not SIFT: the query's keypoints are the
-floor of a query's time (about 6.6 ms at 640x480 on 2 cores against about 110 ms for SIFT), and on fold a of the
-development recording SIFT gave no better PnP (docs/history.md, "Geometry after retrieval").
+ORB, 2,000 keypoints of the grey image at its full resolution (upsampled to ``MIN_WIDTH`` where narrower). ORB, not
+SIFT: the query's keypoints are the floor of a query's time, SIFT's many times ORB's, and SIFT gave no better PnP
+(docs/history.md, "Geometry after retrieval").
 """
 
 from __future__ import annotations

@@ -16,13 +16,12 @@ from distillpose_jax.pnp.features import N_FEATURES
 SENSOR_ANGLE = 180  # the ``angles`` entry of a point lifted with depth: no triangulation angle limits it
 
 # The RANSAC of ``pose_from_points``: "usac" (OpenCV's USAC framework: uniform samples, MSAC score, no local
-# optimisation) or "classic" (``cv2.solvePnPRansac``'s own loop, the default before 2026-12-24). On fold a at the gap,
-# ten draws, USAC 95.3 / 91.5 % within 10 cm / 10 deg with / without depth against 94.9 / 92.8 %, in 3.5 against
-# 5.3 / 8.9 ms of RANSAC a query; USAC's local optimisation took 14 ms (docs/results.md, "USAC").
+# optimisation) or "classic" (``cv2.solvePnPRansac``'s own loop with AP3P). Why USAC: as accurate, in less time
+# (docs/history.md, "USAC").
 RANSAC_METHODS = ("usac", "classic")
 # Matches by projection after the last solve (``guided_pose``): (radius px at 640 px wide, most Hamming bits) per
-# round, ORB-SLAM's relocalization values, on the points of the database frames nearest the solved pose; chosen on
-# fold a among three rounds and 1 / 2 / the solve's frames (docs/results.md, "Matches by projection").
+# round, ORB-SLAM's relocalization values, on the points of the ``GUIDED_FRAMES`` database frames nearest the solved
+# pose (docs/history.md, "Matches by projection").
 GUIDED_ROUNDS = ((10, 100), (3, 64))
 GUIDED_FRAMES = 2
 MAX_COUNT = 100_000  # any count setting (features, frames, inliers): beyond it OpenCV's C ints overflow
@@ -44,14 +43,8 @@ def format_guided_rounds(rounds) -> str:
     return ",".join(f"{r:g}:{b}" for r, b in rounds) or "none"
 
 
-# The settings left None, by the database's points. Triangulated frames hold about half the points, and less
-# certain ones (a median 806 a frame on fold a against 1,496 with depth): more frames at once and a lower bar. Chosen on
-# fold a without depth at --gap 30 (within 10 cm / 10 deg): (candidates, min_inliers) (3, 30) 61 %, (4, 20) 68 %,
-# (5, 20) 69 %, (6, 20) 71 %, (5, 30) 65 %; without the gap 84 % for (3, 30) and (5, 20); the fewest candidates
-# within 2 points of the best, as each costs about 4 ms a query. The second pass's frames as many as the first's:
-# 10 won on fold a without depth (72 / 89 % at the gap / plain against 69 / 84 for 5; 8: 67 / 90, 15: 62 / 90) and
-# did not hold on b, c, d (74 / 94 / 83 % at the gap against 81 / 87 / 84; b without the gap 81 against 86 %), so
-# it stays an option (docs/results.md, "How each setting was chosen").
+# The settings left None, by the database's points. Triangulated frames hold fewer points, and less certain ones,
+# than frames lifted with depth: more frames at once and a lower bar (docs/history.md, "Triangulated databases").
 BY_POINTS = {row_names.DEPTH_POINTS: {"candidates": 3, "min_inliers": 30, "second_candidates": 3},
              "triangulated": {"candidates": 5, "min_inliers": 20, "second_candidates": 5}}
 
@@ -70,7 +63,7 @@ def _by_points(name: str) -> str:
 @dataclasses.dataclass(frozen=True)
 class PnPSettings:
     """The geometric path's settings (``pnp.solve``), each chosen on fold a of the development recording
-    (docs/results.md, "How each setting was chosen"). ``candidates``, ``min_inliers`` and ``second_candidates``
+    (docs/history.md, "How each setting was chosen"). ``candidates``, ``min_inliers`` and ``second_candidates``
     left None follow the database's points (``BY_POINTS``, ``for_points``). Each field carries its flag, help and
     row label (``add_flags``, ``from_flags``, ``labels``)."""
 

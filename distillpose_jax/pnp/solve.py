@@ -9,7 +9,7 @@ triangulated points"). The paper regresses the relative pose with its head; here
    match with a point enters one RANSAC PnP (``cv2.solvePnPRansac`` with OpenCV's USAC, P3P minimal sets,
    Levenberg-Marquardt on the inliers);
 3. with that pose, the ``second_candidates`` database frames nearest to it by pose (the ground-truth neighbour score
-   t / 0.1 m + r / 10 deg) are matched and solved again (the pose graph widens retrieval to the frames that see
+   ``poses.pose_score``) are matched and solved again (the pose graph widens retrieval to the frames that see
    what the query sees), and the second pose is kept where it has the inliers;
 4. the points of the ``guided_frames`` database frames nearest the last pose are projected with it and matched
    where they land (``guided_pose``, ORB-SLAM's search by projection), and the pose refined on those matches;
@@ -18,8 +18,8 @@ triangulated points"). The paper regresses the relative pose with its head; here
 
 Why: on frames the recipe was not tuned on the head's relative pose does not improve its neighbour, while the
 frames that see the same surfaces put the query within centimetres; the paper's descriptor does not find those
-frames where the database lacks the query's own viewpoint, a bag of binary words does (docs/results.md,
-"Retrieval for geometry"; every setting there chosen on fold a of the development recording).
+frames where the database lacks the query's own viewpoint, a bag of binary words does (the figures:
+docs/results.md, "The accurate path"; how each setting was chosen: docs/history.md, "How each setting was chosen").
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from distillpose_jax.data.cameras import CaptureCamera, Intrinsics
+from distillpose_jax.poses import pose_score, quaternion_of_rotation_vector, rotation_of_quaternion
 from distillpose_jax.infra.errors import LocalizeError
 from distillpose_jax.pnp import features, triangulation
 from distillpose_jax.pnp.features import keypoints, ratio_matches
@@ -62,30 +63,13 @@ CONFIDENCE = 0.99  # RANSAC stops once it has this probability of an all-inlier 
 ASPECT_TOLERANCE = 0.01  # a query's width / height against its camera's
 
 
-def quaternion_of_rotation_vector(rvec: np.ndarray) -> np.ndarray:
-    """(w, x, y, z), w >= 0, of the rotation by |rvec| about rvec (numpy: one query at a time, no device call)."""
-    theta = float(np.linalg.norm(rvec))
-    axis = rvec / theta if theta > 0 else np.zeros(3)
-    q = np.concatenate([[np.cos(theta / 2)], np.sin(theta / 2) * axis])
-    return q if q[0] >= 0 else -q
-
-
-def rotation_of_quaternion(q: np.ndarray) -> np.ndarray:
-    """The 3x3 rotation of a unit quaternion (w, x, y, z): ``geometry.quat_to_rotmat`` in numpy, one pose, as this
-    path runs where JAX is not installed (the ONNX Runtime deployment script)."""
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
 def to_given_frame(t: np.ndarray, q: np.ndarray, corrections: np.ndarray, near: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
     """The camera-to-world pose (t, q), solved in the frame of the database's points, in the given poses' frame:
     each of the database frames ``near`` has ``C = T_given T_map^-1`` (``GeometryIndex.corrections``), and the
     pose becomes ``C T``, averaged: the centres' mean and the chordal mean of the rotations ``C_R``. Why: the one
-    similarity that puts an adjusted map back onto the given poses leaves it bent against them along the walk
-    (4-5 cm over about 120 frames on fold b), and the queries are judged by poses of the given kind."""
+    similarity that puts an adjusted map back onto the given poses leaves it bent against them along the walk,
+    and the queries are judged by poses of the given kind (docs/history.md, "The map's frame")."""
     c = corrections[np.asarray(near)]
     centres = np.einsum("kij,j->ki", c[:, :3, :3], np.asarray(t, np.float64)) + c[:, :3, 3]
     mean = triangulation.nearest_rotation(np.sum(c[:, :3, :3], 0))
@@ -99,8 +83,7 @@ def pose_from_points(world: np.ndarray, pixels: np.ndarray, K: np.ndarray, repro
     """(inliers, t, q): the camera-to-world pose of a camera seeing the world points (M, 3) at ``pixels`` (M, 2)
     by RANSAC PnP (P3P minimal sets, then Levenberg-Marquardt on the inliers), or (0, None, None). ``ransac``
     ("usac" or "classic", ``RANSAC_METHODS``): OpenCV's USAC (uniform samples scored by MSAC, no local
-    optimisation) or its classic loop with AP3P; AP3P, not EPnP, there: on fold a the same share within 10 cm / 10
-    deg (95 / 97 % against 94 / 100 % with and without the gap) in 75 % of the time. Both at most ``ITERATIONS``
+    optimisation) or its classic loop with AP3P (as accurate as EPnP there, and faster). Both at most ``ITERATIONS``
     samples, stopping at ``CONFIDENCE``. ``ransac_seed``: ``PnPSettings.ransac_seed``."""
     if len(world) < 6:
         return 0, None, None
@@ -183,9 +166,8 @@ def guided_pose(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence
     ``min_inliers`` and at least ``found``'s inliers, else ``found``. Why: the solve's matches passed Lowe's ratio
     test against whole frames, which refuses a keypoint whose second-best match is near (repeated texture, a
     viewpoint the database lacks); where the pose says a point must be, its keypoint is found without that test,
-    and the pose rests on more of the image: on fold a at the gap, ten RANSAC draws, the 2 frames nearest the
-    pose, 89.7 -> 94.9 % within 10 cm / 10 deg with depth and 91.9 -> 92.8 % without (ORB-SLAM's relocalization,
-    ``SearchByProjection``; docs/results.md, "Matches by projection")."""
+    and the pose rests on more of the image (ORB-SLAM's relocalization, ``SearchByProjection``; docs/history.md,
+    "Matches by projection")."""
     if found[0] < min_inliers or not rounds or not len(frames):
         return found
     idx = np.concatenate([np.arange(index.offsets[j], index.offsets[j + 1]) for j in dict.fromkeys(int(f) for f in frames)])
@@ -214,12 +196,10 @@ def solve_pnp(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[i
     """(inliers, t, q) of the query's camera-to-world pose from its matches to the given database frames'
     keypoints with points, all in one PnP; (0, None, None) where PnP finds no pose. With the query's vocabulary
     ``words_q`` a query descriptor meets only the frame's descriptors of its own first-level node
-    (``features.node_matches``): on fold a 95 / 97 % within 10 cm / 10 deg (with and without the gap) against
-    90 / 98 % for all against all (``ratio_matches``), in a third of the time; finer nodes lost matches (88 / 95 %
-    at 256). ``cache``: a dict of frames already matched with this query. With ``min_angle_deg`` the points whose
-    rays meet at least that wide are solved first, and all of them only where those give under ``min_inliers``:
-    on fold a without depth 58 / 66 % within 10 cm / 10 deg (with and without the gap) for 12 deg alone, 45 / 78 %
-    for all points, and for the two in turn the figures in docs/results.md."""
+    (``features.node_matches``): more accurate than all against all (``ratio_matches``) in a third of the time.
+    ``cache``: a dict of frames already matched with this query. With ``min_angle_deg`` the points whose rays meet
+    at least that wide are solved first, and all of them only where those give under ``min_inliers``: wide rays
+    alone miss poses, all points at once let uncertain ones in (docs/history.md, "How each setting was chosen")."""
     frames = [int(j) for j in frames]
     todo = [j for j in dict.fromkeys(frames) if cache is None or j not in cache]
     if words_q is None:
@@ -243,9 +223,9 @@ def solve_pnp(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[i
 
 
 def nearest_by_pose(t: np.ndarray, q: np.ndarray, db_t: np.ndarray, db_q: np.ndarray, k: int) -> np.ndarray:
-    """The k database entries nearest to the pose (t, q) by t / 0.1 m + r / 10 deg."""
+    """The k database entries nearest to the pose (t, q) by ``poses.pose_score``."""
     cos = np.clip(np.abs(np.asarray(db_q, np.float64) @ np.asarray(q, np.float64)), 0.0, 1.0)
-    score = np.linalg.norm(db_t - t, axis=1) / 0.1 + np.degrees(2.0 * np.arccos(cos)) / 10.0
+    score = pose_score(np.linalg.norm(db_t - t, axis=1), np.degrees(2.0 * np.arccos(cos)))
     return np.argsort(score, kind="stable")[:k]
 
 

@@ -14,11 +14,10 @@ keypoints, is what limited the points. Where each camera then sits in the points
 beside them: a query solved on the points is moved from that frame to the given poses' (``solve.to_given_frame``). Scale-free: distances are fractions of the camera-to-subject distance
 (the median depth where some frames have depth, else where the optical axes meet).
 
-Settings chosen on fold a of the development recording without depth (docs/results.md, "How each setting was chosen"): the
-epipolar and reprojection limits at 4 px rather than 2 (7-Scenes' poses leave true matches a median 0.9 px off
-their epipolar lines, many beyond 2 px), three views rather than two; a bundle adjustment of the points alone
-(poses fixed), 20 partners and a 4 deg minimum angle changed the PnP figures by at most 2 points and were left
-out; one of the poses too gained 25 points at the gap on fold a (``refine_and_align``).
+The epipolar and reprojection limits are 4 px, not 2: given poses (7-Scenes') leave true matches off their
+epipolar lines by about a pixel, many beyond 2 px; a point needs three views. The poses are adjusted with the points
+(``refine_and_align``) because the given poses' own noise bends the tracks. How each was chosen, and what was left
+out: docs/history.md, "How each setting was chosen" and "Triangulated databases".
 """
 
 from __future__ import annotations
@@ -199,9 +198,7 @@ def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) ->
     similarity that puts the refined cameras back onto the given ones (``similarity``: their orientations and
     centres) applied to the points: they keep the given poses' frame and units, and the given poses' per-frame
     noise (7-Scenes' are a median 2 cm off the refined ones) no longer bends the tracks. The poses a database
-    stores stay the given ones. Without depth at ``--gap 30`` on the development recording's folds a (tuning) / b /
-    c / d: 69 / 81 / 87 / 84 % of the queries within 10 cm / 10 deg before, 94 / 71 / 90 / 96 % with it
-    (docs/results.md, "Triangulated databases"). Returns the map poses (N, 4, 4): the refined cameras moved by the
+    stores stay the given ones (docs/history.md, "Triangulated databases"). Returns the map poses (N, 4, 4): the refined cameras moved by the
     same similarity, where the points agree with them (the given pose for a frame whose part was not aligned);
     the one similarity leaves a slow bend of the walk between them and the given poses, which ``solve``
     removes from a query's pose (``PnPSettings.correction_frames``)."""
@@ -276,8 +273,8 @@ def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.
     """(s, R, t) taking camera-to-world poses ``src`` (N, 4, 4) onto ``dst``: R the chordal mean of the N
     rotations R_dst R_src^T (from every frame's orientation, so that a straight or planar walk still fixes it),
     then s and t by least squares on the camera centres, sum ||s R c_src + t - c_dst||^2. The centres alone
-    (Umeyama) leave R to the walk's shape: on fold b of the development recording the cameras so aligned were
-    turned a median 2.6 deg from the given ones (docs/results.md, "Triangulated databases")."""
+    (Umeyama) leave R to the walk's shape, badly fixed by a straight walk (docs/history.md, "Triangulated
+    databases")."""
     rot = nearest_rotation(np.einsum("nij,nkj->ik", dst[:, :3, :3], src[:, :3, :3]))
     c_src, c_dst = src[:, :3, 3], dst[:, :3, 3]
     a, b = (c_src - c_src.mean(0)) @ rot.T, c_dst - c_dst.mean(0)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from distillpose_jax.infra import atomic, parallel
 from distillpose_jax.infra.errors import note
-from distillpose_jax import geometry
+from distillpose_jax import poses
 from distillpose_jax.checkpoint import latest_step, restore_raw
 from distillpose_jax.workdir import WorkdirError, WorkdirLock, check_workdir, find_latest_pretrain, read_run, run_name
 from distillpose_jax.config import Config, ConfigError, to_dict
@@ -294,13 +294,13 @@ def _finetune(cfg: Config, workdir: Path, from_dir: str | Path | None, progress:
 
 
 def validation_score(workdir: str | Path, head: str = "P1") -> dict:
-    """The last validation line of a workdir (``metrics.jsonl``) for one head, with its ``geometry.pose_score``."""
+    """The last validation line of a workdir (``metrics.jsonl``) for one head, with its ``poses.pose_score``."""
     path = Path(workdir) / "metrics.jsonl"
     vals = [r["val"] for r in map(json.loads, path.read_text().splitlines()) if "val" in r] if path.is_file() else []
     if not vals or f"{head}_t" not in vals[-1]:
         raise WorkdirError(f"{workdir}: no validation line for {head} in metrics.jsonl (has it finished training?)")
     t, r = vals[-1][f"{head}_t"], vals[-1][f"{head}_r"]
-    return {"workdir": str(workdir), "t_median_m": t, "r_median_deg": r, "score": float(geometry.pose_score(t, r))}
+    return {"workdir": str(workdir), "t_median_m": t, "r_median_deg": r, "score": float(poses.pose_score(t, r))}
 
 
 def select_pretrain(workdirs: list[str | Path]) -> tuple[Path, list[dict]]:

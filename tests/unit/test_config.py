@@ -160,3 +160,26 @@ def test_every_config_group_checks_its_ranges(override, message):
     with pytest.raises(ConfigError) as e:
         apply_overrides(load_config("tiny"), [override])
     assert str(e.value) == message
+
+
+def test_the_pnp_settings_live_in_the_config_and_read_back():
+    """``localize.pnp`` is ``PnPSettings``: set by ``--set`` (each field read as its flag reads it, 'none' for one
+    left to the database's points), checked by ``validate``, and through a workdir's JSON unchanged."""
+    import json
+
+    from distillpose_jax.config import Config, apply_overrides, from_dict, to_dict
+    from distillpose_jax.pnp.settings import PnPSettings
+
+    cfg = apply_overrides(Config(), ["localize.pnp.candidates=4", "localize.pnp.guided_rounds=10:100",
+                                     "localize.pnp.ransac=classic"])
+    assert cfg.localize.pnp == PnPSettings(candidates=4, guided_rounds=((10, 100),), ransac="classic")
+    assert from_dict(Config, json.loads(json.dumps(to_dict(cfg)))) == cfg
+    assert apply_overrides(cfg, ["localize.pnp.candidates=none"]).localize.pnp.candidates is None
+    for item, message in [("localize.pnp.candidates=0", "localize.pnp: PnP candidates must be an integer >= 1, got 0"),
+                          ("localize.pnp.candidates=x", "localize.pnp.candidates: expected int or none, got 'x'"),
+                          ("localize.pnp.ransac=foo", "localize.pnp: PnP ransac must be one of usac, classic, got 'foo'"),
+                          ("localize.pnp.guided_rounds=3", "localize.pnp.guided_rounds: PnP guided rounds must be "
+                                                           "'RADIUS:BITS,...' (e.g. '10:100,3:64') or 'none', got '3'")]:
+        with pytest.raises(ConfigError) as e:
+            apply_overrides(Config(), [item])
+        assert str(e.value) == message

@@ -85,9 +85,9 @@ def _within(module: str, prefixes) -> bool:
 
 # (who, what it must never import)
 FORBIDDEN = [
-    (("distillpose_jax.infra",), tuple(f"distillpose_jax.{m}" for m in (
+    (("distillpose_jax.infra", "distillpose_jax.poses"), tuple(f"distillpose_jax.{m}" for m in (
         "data", "models", "losses", "geometry", "pnp", "train", "inference", "deploy", "eval", "study", "cli",
-        "config", "workdir", "checkpoint"))),
+        "config", "workdir", "checkpoint", "poses"))),
     (("distillpose_jax.data",), ("distillpose_jax.models", "distillpose_jax.losses", "distillpose_jax.train",
                                  "distillpose_jax.inference", "distillpose_jax.eval", "distillpose_jax.study",
                                  "distillpose_jax.cli")),

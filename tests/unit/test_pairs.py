@@ -17,7 +17,7 @@ from distillpose_jax.data.pipeline import (
     padded_batches,
 )
 
-TINY_CAMNET = mining.CamNetConfig(candidates=31, easy_min_overlap=0.3, medium_min_overlap=0.15,
+TINY_CAMNET = camnet.CamNetConfig(candidates=31, easy_min_overlap=0.3, medium_min_overlap=0.15,
                                   medium_min_rotation_deg=15.0, hard_min_overlap=0.01, hard_max_overlap=0.3, stride=4)
 
 
@@ -280,7 +280,7 @@ def test_sampler_refuses_fewer_examples_than_one_batch():
 
 def test_camnet_thresholds_adapt_to_a_scene_without_medium_partners():
     from distillpose_jax.data.camnet import adapted_thresholds
-    from distillpose_jax.data.mining import CamNetConfig
+    from distillpose_jax.data.camnet import CamNetConfig
 
     rng = np.random.default_rng(0)
     lo = rng.uniform(0.3, 0.9, (200, 50))
@@ -317,7 +317,7 @@ def test_pair_list_labels_are_checked_against_the_poses(tiny_synthetic):
 
 def test_quadruplet_list_naming_a_missing_frame(tiny_synthetic, tmp_path):
     scenes = load_dataset(tiny_synthetic)
-    quads, _ = camnet.mine_camnet_quadruplets({"synth00": scenes["synth00"]}, mining.CamNetConfig(
+    quads, _ = camnet.mine_camnet_quadruplets({"synth00": scenes["synth00"]}, camnet.CamNetConfig(
         candidates=20, easy_min_overlap=0.1, medium_min_overlap=0.05, medium_min_rotation_deg=1.0, hard_min_overlap=0.0,
         hard_max_overlap=0.9, stride=4), progress=False)
     assert len(quads)

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from distillpose_jax import geometry
+from distillpose_jax import geometry, poses
 from distillpose_jax.data.cameras import SEVEN_SCENES_COLOR_INTRINSICS, SEVEN_SCENES_INTRINSICS, Intrinsics
 from distillpose_jax.data.sevenscenes import load_color, load_scene
 from distillpose_jax.inference import LocalizeError
@@ -94,7 +94,7 @@ def test_quaternion_of_rotation_vector_matches_the_rotation_matrix_path():
     rng = np.random.default_rng(11)
     for _ in range(20):
         rvec = rng.normal(size=3) * rng.uniform(0, 3)
-        q = solve.quaternion_of_rotation_vector(rvec)
+        q = poses.quaternion_of_rotation_vector(rvec)
         ref = np.asarray(geometry.quat_canonical(geometry.rotmat_to_quat(cv2.Rodrigues(rvec)[0])))
         np.testing.assert_allclose(q, ref, atol=1e-6)
         assert q[0] >= 0
@@ -179,13 +179,13 @@ def test_a_pose_on_a_moved_map_is_taken_back_to_the_given_frame(monkeypatch):
     np.testing.assert_allclose(t0[0], d[:3, :3] @ t + d[:3, 3], atol=1e-3)  # the pose in the map's frame
     plain = solve.refine(image, *head, dataclasses.replace(index, corrections=np.eye(4)[None]), *db)
     np.testing.assert_array_equal(plain[0], t0)
-    r = solve.rotation_of_quaternion(q)
+    r = poses.rotation_of_quaternion(q)
     np.testing.assert_allclose(r, np.asarray(geometry.quat_to_rotmat(q)), atol=1e-6)
     c = np.stack([np.linalg.inv(d), np.linalg.inv(d)])
     tt, qq = solve.to_given_frame(t, q, c, np.array([0, 1]))
     want = np.linalg.inv(d) @ np.block([[r, t[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
     np.testing.assert_allclose(tt, want[:3, 3], atol=1e-9)
-    np.testing.assert_allclose(solve.rotation_of_quaternion(qq), want[:3, :3], atol=1e-6)
+    np.testing.assert_allclose(poses.rotation_of_quaternion(qq), want[:3, :3], atol=1e-6)
 
 
 def test_keypoints_computed_apart_give_the_same_poses_and_their_count_is_checked(monkeypatch):

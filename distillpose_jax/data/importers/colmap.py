@@ -111,32 +111,17 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int | None = Non
     import pycolmap  # the maintained reader of both model formats; only this importer needs it
 
     src, out = Path(src), Path(out)
-    if not src.is_dir():
-        raise DatasetError(f"{src}: not a folder (a COLMAP model folder has cameras, images and points3D .txt or .bin)")
-    found = [n for n in ("cameras", "images", "points3D") if (src / f"{n}.bin").is_file() or (src / f"{n}.txt").is_file()]
-    if len(found) < 3:
-        missing = sorted({"cameras", "images", "points3D"} - set(found))
-        raise DatasetError(f"{src}: {', '.join(m + '.bin/.txt' for m in missing)} not found (a COLMAP sparse model)")
     scale, known_scale = checked_scale(scale)  # an SfM model's scale is arbitrary unless the user gives it
-    if (src / "images.txt").is_file():
-        check_text_quaternions(src / "images.txt")
-    try:
-        rec = pycolmap.Reconstruction(str(src))
-    except Exception as e:  # pycolmap raises plain RuntimeError / ValueError on malformed files
-        raise DatasetError(f"{src}: pycolmap could not read the model ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+    rec = _read_model(src, pycolmap)
     img_dir = Path(images) if images else default_colmap_images(src)
     if not img_dir.is_dir():
         raise DatasetError(f"{img_dir}: image folder not found (pass --images DIR)")
     cams = {cid: cam for cid, cam in rec.cameras.items()}
     if not cams:
         raise DatasetError(f"{src}: the model has no camera")
-    cameras = {}  # camera id -> (pinhole Intrinsics, Undistorter or None): COLMAP often has one camera per image
-    distorted = []
-    for cid, cam in cams.items():
-        cameras[cid] = _colmap_camera(cid, cam, src)
-        if cameras[cid][1] is not None:
-            distorted.append(f"camera {cid} {cam.model_name} ({', '.join(f'{v:.4g}' for v in cam.params[3:])}) "
-                             f"-> pinhole fx={cameras[cid][0].fx:.2f} fy={cameras[cid][0].fy:.2f}")
+    # camera id -> (pinhole Intrinsics, Undistorter or None): COLMAP often has one camera per image
+    cameras = {cid: _colmap_camera(cid, cam, src) for cid, cam in cams.items()}
+    distorted = _model_note(cams, cameras)
     points = {pid: np.asarray(p.xyz, np.float64) for pid, p in rec.points3D.items()}
     frames, skipped, n_obs = [], [], []
     for img in sorted(rec.images.values(), key=lambda im: im.name):
@@ -148,27 +133,7 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int | None = Non
             skipped.append(f"{img.name}: not found in {img_dir}")
             continue
         intr = cameras[img.camera_id][0]  # the output (pinhole, undistorted) camera: depth is written in its pixels
-        cw = np.asarray(img.cam_from_world().matrix(), np.float64)  # 3x4 world -> camera
-        if not np.all(np.isfinite(cw)) or abs(np.linalg.det(cw[:, :3]) - 1.0) > 1e-3:
-            raise DatasetError(f"{src}: image {img.name}'s rotation is not a rotation (det {np.linalg.det(cw[:, :3]):.4g}; "
-                               "a quaternion that is not unit?)")
-        r_cw, t_cw = cw[:, :3], cw[:, 3]
-        pose = np.eye(4)
-        pose[:3, :3] = r_cw.T
-        pose[:3, 3] = -r_cw.T @ t_cw * scale
-        depth = np.zeros((intr.height, intr.width), np.float64)
-        obs = [points[p2.point3D_id] for p2 in img.points2D if p2.has_point3D() and p2.point3D_id in points]
-        for xyz in obs:  # projected by the output camera: exact for undistorted and distorted models alike
-            x_cam = r_cw @ xyz + t_cw
-            z = x_cam[2] * scale
-            if x_cam[2] <= 0:
-                continue
-            u = int(np.floor(intr.fx * x_cam[0] / x_cam[2] + intr.cx + 0.5))  # OpenCV pixel u covers [u - 0.5, u + 0.5)
-            v = int(np.floor(intr.fy * x_cam[1] / x_cam[2] + intr.cy + 0.5))
-            if 0 <= u < intr.width and 0 <= v < intr.height:
-                mm = z * 1000.0
-                if mm < 65535 and (depth[v, u] == 0 or mm < depth[v, u]):
-                    depth[v, u] = mm
+        pose, depth = _frame_pose_and_depth(img, points, intr, scale, src)
         n_obs.append(int(np.count_nonzero(depth)))
         frames.append((color, pose, np.round(depth).astype(np.uint16), img.camera_id))
     if not frames:
@@ -186,3 +151,52 @@ def import_colmap(src: str | Path, out: str | Path, test_every: int | None = Non
                           + (f"; and {len(distorted) - 3} more distorted cameras" if len(distorted) > 3 else "")
                           + (f"; {counts['cameras']} cameras: {counts['frames_with_own_camera']} frames carry their "
                              "own (frame-XXXXXX.intrinsics.json)" if counts["frames_with_own_camera"] else "")}
+
+
+def _frame_pose_and_depth(img, points: dict, intr, scale: float, src: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(camera-to-world 4x4 in metres or units, sparse depth in mm (H, W) float): the image's pose inverted and its
+    observed points projected by the output camera (exact for undistorted and distorted models alike), the nearest
+    point kept where two land on one pixel."""
+    cw = np.asarray(img.cam_from_world().matrix(), np.float64)  # 3x4 world -> camera
+    if not np.all(np.isfinite(cw)) or abs(np.linalg.det(cw[:, :3]) - 1.0) > 1e-3:
+        raise DatasetError(f"{src}: image {img.name}'s rotation is not a rotation (det {np.linalg.det(cw[:, :3]):.4g}; "
+                           "a quaternion that is not unit?)")
+    r_cw, t_cw = cw[:, :3], cw[:, 3]
+    pose = np.eye(4)
+    pose[:3, :3] = r_cw.T
+    pose[:3, 3] = -r_cw.T @ t_cw * scale
+    depth = np.zeros((intr.height, intr.width), np.float64)
+    for xyz in (points[p2.point3D_id] for p2 in img.points2D if p2.has_point3D() and p2.point3D_id in points):
+        x_cam = r_cw @ xyz + t_cw
+        if x_cam[2] <= 0:
+            continue
+        u = int(np.floor(intr.fx * x_cam[0] / x_cam[2] + intr.cx + 0.5))  # OpenCV pixel u covers [u - 0.5, u + 0.5)
+        v = int(np.floor(intr.fy * x_cam[1] / x_cam[2] + intr.cy + 0.5))
+        if 0 <= u < intr.width and 0 <= v < intr.height:
+            mm = x_cam[2] * scale * 1000.0
+            if mm < 65535 and (depth[v, u] == 0 or mm < depth[v, u]):
+                depth[v, u] = mm
+    return pose, depth
+
+
+def _model_note(cams: dict, cameras: dict) -> list[str]:
+    """The report's words on each distorted camera and the pinhole it became."""
+    return [f"camera {cid} {cam.model_name} ({', '.join(f'{v:.4g}' for v in cam.params[3:])}) "
+            f"-> pinhole fx={cameras[cid][0].fx:.2f} fy={cameras[cid][0].fy:.2f}"
+            for cid, cam in cams.items() if cameras[cid][1] is not None]
+
+
+def _read_model(src: Path, pycolmap):
+    """The model folder read by pycolmap, after the checks that name what is wrong with it."""
+    if not src.is_dir():
+        raise DatasetError(f"{src}: not a folder (a COLMAP model folder has cameras, images and points3D .txt or .bin)")
+    found = [n for n in ("cameras", "images", "points3D") if (src / f"{n}.bin").is_file() or (src / f"{n}.txt").is_file()]
+    if len(found) < 3:
+        missing = sorted({"cameras", "images", "points3D"} - set(found))
+        raise DatasetError(f"{src}: {', '.join(m + '.bin/.txt' for m in missing)} not found (a COLMAP sparse model)")
+    if (src / "images.txt").is_file():
+        check_text_quaternions(src / "images.txt")
+    try:
+        return pycolmap.Reconstruction(str(src))
+    except Exception as e:  # pycolmap raises plain RuntimeError / ValueError on malformed files
+        raise DatasetError(f"{src}: pycolmap could not read the model ({type(e).__name__}: {str(e).splitlines()[0]})") from None

@@ -48,19 +48,8 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int | None =
     src, out = Path(src), Path(out)
     tf = src / "transforms.json" if src.is_dir() else src
     root = tf.parent
-    if not tf.is_file():
-        raise DatasetError(f"{tf}: not found (a nerfstudio dataset has transforms.json)")
-    try:
-        meta = json.loads(read_text_file(tf))
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{tf}: not JSON ({e})") from None
-    if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list):
-        raise DatasetError(f"{tf}: expected a JSON object with a 'frames' list")
+    meta, depth_scale = _read_transforms(tf)
     entries = meta["frames"]
-    depth_scale = _json_number(meta.get("depth_unit_scale_factor", 1e-3), f"{tf}: depth_unit_scale_factor")
-    if not MIN_DEPTH_UNIT <= depth_scale <= MAX_DEPTH_UNIT:
-        raise DatasetError(f"{tf}: depth_unit_scale_factor must be metres per depth unit in [{MIN_DEPTH_UNIT:g}, "
-                           f"{MAX_DEPTH_UNIT:g}] (nerfstudio's default 0.001: millimetres), got {depth_scale:g}")
     frames, skipped, cameras = [], [], {}
     for k, fr in enumerate(entries):
         if not isinstance(fr, dict):
@@ -76,51 +65,14 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int | None =
         except _Unreadable as e:
             skipped.append(f"{fr['file_path']} (frame {k}): {e}")
             continue
-        model = fr.get("camera_model", meta.get("camera_model", "OPENCV"))
-        if model not in CAMERA_MODELS:
-            raise DatasetError(f"{tf}: frame {k} camera_model {model!r} is not one of {', '.join(CAMERA_MODELS)}")
-        coeffs = {}
-        for key in DISTORTION_KEYS:
-            v = fr.get(key, meta.get(key))
-            if v is not None:
-                coeffs[key] = _json_number(v, f"{tf}: frame {k}: {key}")
-        try:
-            c2w = np.asarray(fr.get("transform_matrix"), np.float64)
-        except (TypeError, ValueError):
-            c2w = np.zeros(0)
-        if c2w.shape != (4, 4) or not np.isfinite(c2w).all():
-            raise DatasetError(f"{tf}: frame {k} transform_matrix must be a finite 4x4 matrix")
-        r = c2w[:3, :3]
-        if np.abs(r.T @ r - np.eye(3)).max() > 1e-3 or abs(np.linalg.det(r) - 1) > 1e-3:
-            raise DatasetError(f"{tf}: frame {k} transform_matrix's rotation is not orthonormal (scale "
-                               f"{np.cbrt(abs(np.linalg.det(r))):.4g}, det {np.linalg.det(r):.4g}): a scaled or "
-                               "mirrored pose; export camera-to-world poses with a pure rotation")
+        model, coeffs = _frame_lens(fr, meta, f"{tf}: frame {k}")
+        c2w = _frame_pose(fr, f"{tf}: frame {k}")
         key = (this, model, tuple(sorted((c, v) for c, v in coeffs.items() if v != 0)))
         if key not in cameras:  # one undistortion map per distinct camera, not per frame
-            if key[2]:
-                try:
-                    und = Undistorter(model, this.K, dict(key[2]), (this.width, this.height))
-                    K = und.K
-                except DatasetError as e:
-                    raise DatasetError(f"{tf}: frame {k}: {e}") from None
-                pinhole = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), this.width, this.height)
-            else:
-                und, pinhole = None, this
-            cameras[key] = (pinhole, und)
+            cameras[key] = _pinhole(key, f"{tf}: frame {k}")
         depth = None
         if fr.get("depth_file_path"):
-            dpath = root / fr["depth_file_path"]
-            raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
-            if raw is None or raw.dtype != np.uint16:
-                raise DatasetError(f"{dpath}: depth must be a 16-bit PNG")
-            if raw.shape != (this.height, this.width):
-                raise DatasetError(f"{dpath}: depth is {raw.shape[1]}x{raw.shape[0]}, frame {k}'s camera is "
-                                   f"{this.width}x{this.height}")
-            mm = np.where(raw > 0, raw.astype(np.float64) * depth_scale * 1000.0, 0.0)
-            if mm.max() >= 65535:  # the layout's uint16 millimetres end at 65.5 m: wrapping would write other depths
-                raise DatasetError(f"{dpath}: depth reaches {mm.max() / 1000:.4g} m (depth_unit_scale_factor "
-                                   f"{depth_scale:g}), beyond the 65.5 m that uint16 millimetres hold")
-            depth = np.round(mm).astype(np.uint16)
+            depth = _frame_depth(root / fr["depth_file_path"], this, depth_scale, k)
         pose = c2w @ OPENGL_TO_OPENCV
         pose[:3, 3] *= scale
         if np.abs(pose[:3, 3]).max() > MAX_TRANSLATION_M:
@@ -131,6 +83,34 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int | None =
     frames = decodable(frames, skipped, tf, {key: key[0].image_size for key in cameras})
     metric = known_scale or any(d is not None for _, _, d, _ in frames)
     counts = write_scene(out, frames, cameras, test_every, units="m" if metric else "units", source_root=root)
+    has_depth = any(d is not None for _, _, d, _ in frames)
+    convention = ("camera-to-world OpenGL axes -> OpenCV (c2w @ diag(1, -1, -1, 1))"
+                  + ("; depth to millimetres" if has_depth else "; no depth")
+                  + (f"; translations x {scale:g} m per unit" if known_scale else
+                     "" if metric else "; scale unknown (no --scale, no depth): errors in the capture's units")
+                  + _camera_note(cameras, counts))
+    return {"format": "nerfstudio", "frames": len(frames), **counts, "skipped": skipped, "convention": convention}
+
+
+def _read_transforms(tf: Path) -> tuple[dict, float]:
+    """(transforms.json's object, its metres per depth unit), checked."""
+    if not tf.is_file():
+        raise DatasetError(f"{tf}: not found (a nerfstudio dataset has transforms.json)")
+    try:
+        meta = json.loads(read_text_file(tf))
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{tf}: not JSON ({e})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list):
+        raise DatasetError(f"{tf}: expected a JSON object with a 'frames' list")
+    depth_scale = _json_number(meta.get("depth_unit_scale_factor", 1e-3), f"{tf}: depth_unit_scale_factor")
+    if not MIN_DEPTH_UNIT <= depth_scale <= MAX_DEPTH_UNIT:
+        raise DatasetError(f"{tf}: depth_unit_scale_factor must be metres per depth unit in [{MIN_DEPTH_UNIT:g}, "
+                           f"{MAX_DEPTH_UNIT:g}] (nerfstudio's default 0.001: millimetres), got {depth_scale:g}")
+    return meta, depth_scale
+
+
+def _camera_note(cameras: dict, counts: dict) -> str:
+    """The report's words on the lenses removed and the cameras written."""
     distorted = [(model, co, pinhole) for (_, model, co), (pinhole, und) in cameras.items() if und is not None]
     note = "".join(f"; {model} distortion ({', '.join(f'{c}={v:g}' for c, v in co)}) removed by OpenCV: pinhole "
                    f"fx={p.fx:.2f} fy={p.fy:.2f} cx={p.cx:.2f} cy={p.cy:.2f}" for model, co, p in distorted[:3])
@@ -139,12 +119,64 @@ def import_nerfstudio(src: str | Path, out: str | Path, test_every: int | None =
     if counts["frames_with_own_camera"]:
         note += (f"; {counts['cameras']} cameras: {counts['frames_with_own_camera']} frames carry their own "
                  "(frame-XXXXXX.intrinsics.json)")
-    has_depth = any(d is not None for _, _, d, _ in frames)
-    convention = ("camera-to-world OpenGL axes -> OpenCV (c2w @ diag(1, -1, -1, 1))"
-                  + ("; depth to millimetres" if has_depth else "; no depth")
-                  + (f"; translations x {scale:g} m per unit" if known_scale else
-                     "" if metric else "; scale unknown (no --scale, no depth): errors in the capture's units") + note)
-    return {"format": "nerfstudio", "frames": len(frames), **counts, "skipped": skipped, "convention": convention}
+    return note
+
+
+def _frame_lens(fr: dict, meta: dict, where: str) -> tuple[str, dict]:
+    """(camera model, distortion coefficients) of one frame, its own or the file's."""
+    model = fr.get("camera_model", meta.get("camera_model", "OPENCV"))
+    if model not in CAMERA_MODELS:
+        raise DatasetError(f"{where} camera_model {model!r} is not one of {', '.join(CAMERA_MODELS)}")
+    coeffs = {}
+    for key in DISTORTION_KEYS:
+        v = fr.get(key, meta.get(key))
+        if v is not None:
+            coeffs[key] = _json_number(v, f"{where}: {key}")
+    return model, coeffs
+
+
+def _frame_pose(fr: dict, where: str) -> np.ndarray:
+    """The frame's ``transform_matrix``: a finite 4x4 with a pure rotation (camera-to-world, OpenGL axes)."""
+    try:
+        c2w = np.asarray(fr.get("transform_matrix"), np.float64)
+    except (TypeError, ValueError):
+        c2w = np.zeros(0)
+    if c2w.shape != (4, 4) or not np.isfinite(c2w).all():
+        raise DatasetError(f"{where} transform_matrix must be a finite 4x4 matrix")
+    r = c2w[:3, :3]
+    if np.abs(r.T @ r - np.eye(3)).max() > 1e-3 or abs(np.linalg.det(r) - 1) > 1e-3:
+        raise DatasetError(f"{where} transform_matrix's rotation is not orthonormal (scale "
+                           f"{np.cbrt(abs(np.linalg.det(r))):.4g}, det {np.linalg.det(r):.4g}): a scaled or "
+                           "mirrored pose; export camera-to-world poses with a pure rotation")
+    return c2w
+
+
+def _pinhole(key: tuple, where: str) -> tuple[Intrinsics, Undistorter | None]:
+    """(the pinhole camera the frames are written with, the undistortion to it or None) of one distinct camera."""
+    this, model, coeffs = key
+    if not coeffs:
+        return this, None
+    try:
+        und = Undistorter(model, this.K, dict(coeffs), (this.width, this.height))
+    except DatasetError as e:
+        raise DatasetError(f"{where}: {e}") from None
+    K = und.K
+    return Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), this.width, this.height), und
+
+
+def _frame_depth(dpath: Path, this: Intrinsics, depth_scale: float, k: int) -> np.ndarray:
+    """A frame's depth PNG as the layout's uint16 millimetres, checked against its camera's size and range."""
+    raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.dtype != np.uint16:
+        raise DatasetError(f"{dpath}: depth must be a 16-bit PNG")
+    if raw.shape != (this.height, this.width):
+        raise DatasetError(f"{dpath}: depth is {raw.shape[1]}x{raw.shape[0]}, frame {k}'s camera is "
+                           f"{this.width}x{this.height}")
+    mm = np.where(raw > 0, raw.astype(np.float64) * depth_scale * 1000.0, 0.0)
+    if mm.max() >= 65535:  # the layout's uint16 millimetres end at 65.5 m: wrapping would write other depths
+        raise DatasetError(f"{dpath}: depth reaches {mm.max() / 1000:.4g} m (depth_unit_scale_factor "
+                           f"{depth_scale:g}), beyond the 65.5 m that uint16 millimetres hold")
+    return np.round(mm).astype(np.uint16)
 
 
 class _Unreadable(Exception):

@@ -170,26 +170,33 @@ def import_tum(src: str | Path, out: str | Path, test_every: int | None = None, 
         if not dpath.is_file():
             skipped.append(f"{name}: its depth {depth[j][1][0]} is named in depth.txt but not found")
             continue
-        raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
-        if raw is None or raw.dtype != np.uint16:
-            raise DatasetError(f"{dpath}: depth must be a 16-bit PNG (TUM: 5000 per metre)")
-        mm = np.round(raw.astype(np.float64) * (1000.0 / TUM_DEPTH_PER_METRE)).astype(np.uint16)
-        frames.append((color, pose, mm, None))
+        frames.append((color, pose, _depth_mm(dpath), None))
     if not frames:
         raise DatasetError(f"{src}: no frame has colour, depth and a ground-truth pose; skipped: {skipped[:3]}")
     h, w = _first_size(frames, skipped, src)
     frames = decodable(frames, skipped, src, {None: (w, h)})
-    fx, fy, cx, cy = intrinsics
-    if tuple(intrinsics) == TUM_DEFAULT_INTRINSICS:  # the benchmark's camera is at 640x480: scaled to the images
-        camera = Intrinsics(fx, fy, cx, cy, 640, 480).scaled(w, h)
-    else:
-        camera = Intrinsics(fx, fy, cx, cy, w, h)
-        if not (0 <= cx <= w and 0 <= cy <= h):
-            raise DatasetError(f"--intrinsics: the principal point ({cx:g}, {cy:g}) lies outside the {w}x{h} images of "
-                               f"{src}")
+    camera = _camera(intrinsics, w, h, src)
     counts = write_scene(out, frames, {None: (camera, None)}, test_every, source_root=src)
     convention = ("TUM ground truth is camera-to-world in OpenCV axes already; quaternion reordered "
                   "(qx qy qz qw -> w x y z), " + ("depth rescaled from 5000/m to millimetres" if has_depth else
                                                   "no depth.txt: a depth-free scene (pairs and quadruplets from poses "
                                                   "with an assumed depth)"))
     return {"format": "tum", "frames": len(frames), **counts, "skipped": skipped, "convention": convention}
+
+
+def _depth_mm(dpath: Path) -> np.ndarray:
+    """A TUM depth PNG (5000 per metre) as the layout's uint16 millimetres."""
+    raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.dtype != np.uint16:
+        raise DatasetError(f"{dpath}: depth must be a 16-bit PNG (TUM: 5000 per metre)")
+    return np.round(raw.astype(np.float64) * (1000.0 / TUM_DEPTH_PER_METRE)).astype(np.uint16)
+
+
+def _camera(intrinsics, w: int, h: int, src: Path) -> Intrinsics:
+    """The sequence's camera at its images' size: the benchmark's (given at 640x480) scaled, or ``--intrinsics``."""
+    fx, fy, cx, cy = intrinsics
+    if tuple(intrinsics) == TUM_DEFAULT_INTRINSICS:
+        return Intrinsics(fx, fy, cx, cy, 640, 480).scaled(w, h)
+    if not (0 <= cx <= w and 0 <= cy <= h):
+        raise DatasetError(f"--intrinsics: the principal point ({cx:g}, {cy:g}) lies outside the {w}x{h} images of {src}")
+    return Intrinsics(fx, fy, cx, cy, w, h)
