@@ -238,6 +238,27 @@ def apply_overrides(cfg: Config, sets: list[str]) -> Config:
     return validate(cfg)
 
 
+def _check_optim(name: str, o: OptimConfig) -> None:
+    """One stage's optimizer settings (``pretrain`` or ``finetune``)."""
+    if o.optimizer not in OPTIMIZERS:
+        raise ConfigError(f"{name}.optimizer must be one of {OPTIMIZERS}, got {o.optimizer!r}")
+    if o.batch_size < 1 or o.steps < 1:
+        raise ConfigError(f"{name}.batch_size and {name}.steps must be >= 1, got {o.batch_size} and {o.steps}")
+    for field in ("lr", "momentum", "weight_decay", "grad_clip", "time_budget_s", "final_lr_fraction"):
+        v = getattr(o, field)
+        if not math.isfinite(v) or v < 0 or (field == "lr" and v == 0):
+            raise ConfigError(f"{name}.{field} must be a finite number {'> 0' if field == 'lr' else '>= 0'}, got {v}")
+    if o.warmup_steps < 0:
+        raise ConfigError(f"{name}.warmup_steps must be >= 0, got {o.warmup_steps}")
+    if o.schedule not in ("constant", "cosine"):
+        raise ConfigError(f"{name}.schedule must be 'constant' or 'cosine', got {o.schedule!r}")
+    if o.schedule == "cosine" and o.warmup_steps >= o.steps:
+        raise ConfigError(f"{name}.warmup_steps ({o.warmup_steps}) must be fewer than {name}.steps ({o.steps}): the "
+                          f"cosine decay needs steps after the warm-up (--set {name}.warmup_steps=N, N < {o.steps})")
+    if o.precision not in PRECISIONS:
+        raise ConfigError(f"{name}.precision must be one of {', '.join(PRECISIONS)}, got {o.precision!r}")
+
+
 def validate(cfg: Config) -> Config:
     cfg.nnnet.check()
     cfg.camnet.check()
@@ -250,24 +271,7 @@ def validate(cfg: Config) -> Config:
         if not extra or (cfg.data.root and extra.rstrip("/") == cfg.data.root.rstrip("/")):
             raise ConfigError(f"data.extra_roots names dataset folders other than data.root, got {extra!r}")
     for name in ("pretrain", "finetune"):
-        o = getattr(cfg, name)
-        if o.optimizer not in OPTIMIZERS:
-            raise ConfigError(f"{name}.optimizer must be one of {OPTIMIZERS}, got {o.optimizer!r}")
-        if o.batch_size < 1 or o.steps < 1:
-            raise ConfigError(f"{name}.batch_size and {name}.steps must be >= 1, got {o.batch_size} and {o.steps}")
-        for field in ("lr", "momentum", "weight_decay", "grad_clip", "time_budget_s", "final_lr_fraction"):
-            v = getattr(o, field)
-            if not math.isfinite(v) or v < 0 or (field == "lr" and v == 0):
-                raise ConfigError(f"{name}.{field} must be a finite number {'> 0' if field == 'lr' else '>= 0'}, got {v}")
-        if o.warmup_steps < 0:
-            raise ConfigError(f"{name}.warmup_steps must be >= 0, got {o.warmup_steps}")
-        if o.schedule not in ("constant", "cosine"):
-            raise ConfigError(f"{name}.schedule must be 'constant' or 'cosine', got {o.schedule!r}")
-        if o.schedule == "cosine" and o.warmup_steps >= o.steps:
-            raise ConfigError(f"{name}.warmup_steps ({o.warmup_steps}) must be fewer than {name}.steps ({o.steps}): the "
-                              f"cosine decay needs steps after the warm-up (--set {name}.warmup_steps=N, N < {o.steps})")
-        if o.precision not in PRECISIONS:
-            raise ConfigError(f"{name}.precision must be one of {', '.join(PRECISIONS)}, got {o.precision!r}")
+        _check_optim(name, getattr(cfg, name))
     if cfg.pretrain.freeze_batchnorm:
         raise ConfigError("pretrain.freeze_batchnorm: BatchNorm can only be frozen when fine-tuning (finetune.freeze_batchnorm)")
     if cfg.aux.name and cfg.aux.name not in AUX_NAMES:

@@ -164,6 +164,22 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
     if dry_run:
         return {"config": config_name, "data": str(root), "timings_s": timings, "dry_run": True, "markdown": ""}
     pre, pre_dirs = pretrain_stage(cfg, out, timed, lists)
+    ft_dirs, ensembles = finetune_stage(cfg, out, timed, variants, pre, pre_dirs, lists)
+    store = ImageStore(scenes, cfg.data.image_size, progress=False)  # the training's image cache, shared by every row
+    rows = study_rows(store, pre, ft_dirs, list(ensembles.values()))
+    sources = evaluation_sources(scenes, rows, [pre, *ft_dirs, *(m for group in ensembles.values() for m in group)])
+    md = evaluate_stage(cfg, out, timed, rows, scenes, root, sources, config_name)
+    summary = {"config": config_name, "data": str(root), "timings_s": timings, "tables": str(out / "tables.md"),
+               "json": str(out / "results.json"), "plots": str(out / "plots"), "workdirs": [str(pre)] + [str(w) for w in ft_dirs],
+               "pretrain_selection": str(out / "pretrain_selection.json") if n_seeds > 1 and cfg.data.holdout_fraction > 0 else None,
+               "ensembles": ensembles}
+    atomic.write_json(out / "summary.json", summary, indent=1)
+    return {**summary, "markdown": md}
+
+
+def finetune_stage(cfg: Config, out: Path, timed, variants, pre: Path, pre_dirs, lists):
+    """(fine-tuning workdirs, ensembles by run name): each variant fine-tuned from the chosen pretraining, and with
+    ``run.ensemble`` from every other seed's too (the paper's row is the first member, the others in seed order)."""
     ft_dirs, ensembles = [], {}
     for v in variants:
         vcfg = dataclasses.replace(cfg, aux=v)
@@ -177,9 +193,12 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
                 timed(f"finetune {run_name(vcfg)} ({d.name})",
                       lambda d=d, m=members[-1], vcfg=vcfg: run_finetune(vcfg, m, d, lists=lists))
             ensembles[run_name(vcfg)] = [str(m) for m in members]
-    store = ImageStore(scenes, cfg.data.image_size, progress=False)  # the training's image cache, shared by every row
-    rows = study_rows(store, pre, ft_dirs, list(ensembles.values()))
-    sources = evaluation_sources(scenes, rows, [pre, *ft_dirs, *(m for group in ensembles.values() for m in group)])
+    return ft_dirs, ensembles
+
+
+def evaluate_stage(cfg: Config, out: Path, timed, rows, scenes, root, sources, config_name: str) -> str:
+    """The tables' Markdown: the finished evaluation where ``results.json`` records these models, data and rows,
+    else every row evaluated and ``tables.md`` written last."""
     md = finished_evaluation(out, sources)
     if md is not None:
         print("== evaluate: finished already (results.json records these models, data and rows)", file=sys.stderr)
@@ -189,9 +208,4 @@ def run_study(cfg: Config, out: str | Path, variants: Sequence[AuxConfig] = VARI
                                                         str(out / "plots"), str(out / "tb"), sources))
         label = "synthetic data" if not cfg.data.root else f"data: {root}"
         atomic.write_text(out / "tables.md", f"Results on {label} (config {config_name}).\n\n{md}")
-    summary = {"config": config_name, "data": str(root), "timings_s": timings, "tables": str(out / "tables.md"),
-               "json": str(out / "results.json"), "plots": str(out / "plots"), "workdirs": [str(pre)] + [str(w) for w in ft_dirs],
-               "pretrain_selection": str(out / "pretrain_selection.json") if n_seeds > 1 and cfg.data.holdout_fraction > 0 else None,
-               "ensembles": ensembles}
-    atomic.write_json(out / "summary.json", summary, indent=1)
-    return {**summary, "markdown": md}
+    return md

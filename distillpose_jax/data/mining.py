@@ -318,13 +318,7 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
                  f"{at} of {len(anchors)} frames had a partner; nnnet.adapt=false keeps them)")
         valid = (lo >= min_overlap) & (hi <= max_overlap) & ~dup
         if not valid.any():  # said if no scene has any (validation pairs may lack one scene's)
-            why.append(f"{scene.root}: no valid NN-Net pairs among {len(anchors)} frames x {cand.shape[1]} candidates: "
-                       f"{int(np.sum(lo >= min_overlap))} overlap by at least nnnet.min_overlap={min_overlap:g} both ways, "
-                       f"{int(np.sum((lo >= min_overlap) & (hi <= max_overlap)))} of those not both above nnnet.max_overlap="
-                       f"{max_overlap:g}, {int(np.sum(valid))} not near-duplicates (nnnet.min_translation_m="
-                       f"{cfg.min_translation_m:g}, nnnet.min_rotation_deg={cfg.min_rotation_deg:g})"
-                       + (f"; {len(scene.train)} training frames are too few to train on: a capture needs at least "
-                          f"{MIN_TRAIN_FRAMES}" if len(scene.train) < MIN_TRAIN_FRAMES else ""))
+            why.append(_no_pairs(scene, len(anchors), cand.shape[1], lo, hi, valid, min_overlap, max_overlap, cfg))
         near = valid & (trans <= cfg.near_max_translation_m)
         # Inverse-density weights over a 2D histogram of (|t|, rotation) among valid candidates.
         t_bins = np.quantile(trans[valid], np.linspace(0, 1, 6)[1:-1]) if valid.any() else np.zeros(4)
@@ -332,18 +326,7 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
         cell = np.digitize(trans, t_bins) * 5 + np.digitize(rot, r_bins)
         counts = np.bincount(cell[valid], minlength=25).astype(np.float64)
         for i, f in enumerate(anchors):
-            ok = np.nonzero(valid[i])[0]
-            if len(ok) == 0:
-                continue
-            w = 1.0 / counts[cell[i, ok]]
-            pick = rng.choice(ok, min(cfg.pairs_per_frame, len(ok)), replace=False, p=w / w.sum())
-            if cfg.near_pairs_per_frame:
-                close = np.setdiff1d(np.nonzero(near[i])[0], pick)
-                if len(close):
-                    wc = 1.0 / counts[cell[i, close]]
-                    pick = np.concatenate([pick, rng.choice(close, min(cfg.near_pairs_per_frame, len(close)),
-                                                            replace=False, p=wc / wc.sum())])
-            for j in pick:
+            for j in _partners(rng, valid[i], near[i], counts[cell[i]], cfg):
                 partner = scene.train[cand[i, j]]
                 db.append(partner.name)
                 query.append(f.name)
@@ -355,3 +338,33 @@ def make_nnnet_pairs(scenes: dict[str, Scene], cfg: NNNetPairConfig = NNNetPairC
         raise DatasetError("; ".join(why) or "no valid NN-Net pairs: there are no frames to pair")
     t, q = pair_labels(db_frames, q_frames)
     return PairList(db, query, names, t, q, np.asarray(overlaps, np.float64))
+
+
+def _partners(rng: np.random.Generator, valid: np.ndarray, near: np.ndarray, weight_of: np.ndarray,
+              cfg: NNNetPairConfig) -> np.ndarray:
+    """One anchor's partners (candidate columns): ``pairs_per_frame`` valid ones drawn with inverse-density weights
+    (``weight_of``: each candidate's bin count), then ``near_pairs_per_frame`` more among the near ones not drawn."""
+    ok = np.nonzero(valid)[0]
+    if len(ok) == 0:
+        return ok
+    w = 1.0 / weight_of[ok]
+    pick = rng.choice(ok, min(cfg.pairs_per_frame, len(ok)), replace=False, p=w / w.sum())
+    if cfg.near_pairs_per_frame:
+        close = np.setdiff1d(np.nonzero(near)[0], pick)
+        if len(close):
+            wc = 1.0 / weight_of[close]
+            pick = np.concatenate([pick, rng.choice(close, min(cfg.near_pairs_per_frame, len(close)),
+                                                    replace=False, p=wc / wc.sum())])
+    return pick
+
+
+def _no_pairs(scene: Scene, n_anchors: int, n_candidates: int, lo, hi, valid, min_overlap: float, max_overlap: float,
+              cfg: NNNetPairConfig) -> str:
+    """Why a scene gave no NN-Net pair: how many candidates passed each threshold in turn."""
+    return (f"{scene.root}: no valid NN-Net pairs among {n_anchors} frames x {n_candidates} candidates: "
+            f"{int(np.sum(lo >= min_overlap))} overlap by at least nnnet.min_overlap={min_overlap:g} both ways, "
+            f"{int(np.sum((lo >= min_overlap) & (hi <= max_overlap)))} of those not both above nnnet.max_overlap="
+            f"{max_overlap:g}, {int(np.sum(valid))} not near-duplicates (nnnet.min_translation_m="
+            f"{cfg.min_translation_m:g}, nnnet.min_rotation_deg={cfg.min_rotation_deg:g})"
+            + (f"; {len(scene.train)} training frames are too few to train on: a capture needs at least "
+               f"{MIN_TRAIN_FRAMES}" if len(scene.train) < MIN_TRAIN_FRAMES else ""))

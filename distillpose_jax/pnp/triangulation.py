@@ -131,6 +131,21 @@ def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], pose
     poses where nothing was adjusted)."""
     pycolmap = _pycolmap()
     n = len(uv)
+    rec = _posed_reconstruction(pycolmap, uv, poses, cameras)
+    graph = _match_graph(pycolmap, uv, descriptors, poses, cameras, scale, progress)
+    options = pycolmap.IncrementalTriangulatorOptions()
+    options.random_seed = 0
+    tri = pycolmap.IncrementalTriangulator(graph, rec)
+    for i in range(n):
+        tri.triangulate_image(options, i + 1)
+    tri.complete_all_tracks(options)
+    tri.merge_all_tracks(options)
+    map_poses = refine_and_align(pycolmap, rec, poses, progress) if REFINE_POSES else np.array(poses, np.float64)
+    return _frame_points(rec, uv, cameras, poses[:, :3, 3]), map_poses
+
+
+def _posed_reconstruction(pycolmap, uv: list[np.ndarray], poses: np.ndarray, cameras: list[Intrinsics]):
+    """A pycolmap reconstruction of the frames at their given poses (image i + 1), one camera per distinct one."""
     rec = pycolmap.Reconstruction()
     cam_ids: dict[Intrinsics, int] = {}
     for cam in cameras:
@@ -138,15 +153,23 @@ def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], pose
             cam_ids[cam] = len(cam_ids) + 1
             rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=cam.width, height=cam.height,
                                                             params=[cam.fx, cam.fy, cam.cx, cam.cy], camera_id=cam_ids[cam]))
-    for i in range(n):
+    for i in range(len(uv)):
         img = pycolmap.Image(name=str(i), keypoints=np.asarray(uv[i], np.float64).reshape(-1, 2),
                              camera_id=cam_ids[cameras[i]], image_id=i + 1)
         rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(np.linalg.inv(poses[i])[:3]))
+    return rec
+
+
+def _match_graph(pycolmap, uv, descriptors, poses: np.ndarray, cameras: list[Intrinsics], scale: float,
+                 progress: bool):
+    """The correspondence graph: each partner pair's ratio-test matches within the epipolar limit of the given poses,
+    matched on ``workers()`` threads (OpenCV's matcher releases the GIL) and added in pair order (the same graph)."""
     graph = pycolmap.CorrespondenceGraph()
-    for i in range(n):
+    for i in range(len(uv)):
         graph.add_image(i + 1, len(uv[i]))
     pairs = sorted({(min(a, int(b)), max(a, int(b))) for a, bs in enumerate(partners(poses, scale)) for b in bs})
-    def verified(pair):  # a pair's ratio-test matches within the epipolar limit (OpenCV's matcher releases the GIL)
+
+    def verified(pair):
         a, b = pair
         m = ratio_matches(descriptors[a], descriptors[b])
         if len(m) < MIN_MATCHES:
@@ -155,7 +178,7 @@ def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], pose
         return m[_sampson(_fundamental(poses[a], poses[b], cameras[a].K, cameras[b].K), uv[a][m[:, 0]],
                           uv[b][m[:, 1]]) < px ** 2]
 
-    with concurrent.futures.ThreadPoolExecutor(max_workers=workers()) as pool:  # in pair order: the same graph
+    with concurrent.futures.ThreadPoolExecutor(max_workers=workers()) as pool:
         for (a, b), m in tqdm(zip(pairs, pool.map(verified, pairs)), total=len(pairs), unit="pair",
                               desc="triangulation: matching frame pairs", disable=not progress, file=sys.stderr):
             if len(m) < MIN_MATCHES:
@@ -165,18 +188,15 @@ def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], pose
             tvg.inlier_matches = m.astype(np.uint32)
             graph.add_two_view_geometry(a + 1, b + 1, tvg)
     graph.finalize()
-    options = pycolmap.IncrementalTriangulatorOptions()
-    options.random_seed = 0
-    tri = pycolmap.IncrementalTriangulator(graph, rec)
-    for i in range(n):
-        tri.triangulate_image(options, i + 1)
-    tri.complete_all_tracks(options)
-    tri.merge_all_tracks(options)
-    map_poses = refine_and_align(pycolmap, rec, poses, progress) if REFINE_POSES else np.array(poses, np.float64)
-    centres = poses[:, :3, 3]
+    return graph
+
+
+def _frame_points(rec, uv, cameras: list[Intrinsics], centres: np.ndarray) -> list:
+    """Per frame (valid, points, angles) of its keypoints: the triangulated points seen by ``MIN_TRACK`` frames
+    within ``MAX_ERROR_PX``, each with the widest angle between two of its rays."""
     widest: dict[int, int] = {}
     out = []
-    for i in range(n):
+    for i in range(len(uv)):
         image = rec.image(i + 1)
         valid, pts = np.zeros(len(uv[i]), bool), np.zeros((len(uv[i]), 3), np.float32)
         angles = np.zeros(len(uv[i]), np.uint8)
@@ -190,7 +210,7 @@ def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], pose
                         widest[p2.point3D_id] = widest_angle(centres[[e.image_id - 1 for e in p3.track.elements]], p3.xyz)
                     angles[k] = widest[p2.point3D_id]
         out.append((valid, pts, angles))
-    return out, map_poses
+    return out
 
 
 def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) -> np.ndarray:

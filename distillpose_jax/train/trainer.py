@@ -198,6 +198,14 @@ class Trainer:
             return "time_budget"
         return None
 
+    def _bar(self, step: int, total: int):
+        """The run's one progress bar, in steps. No remaining-time field: tqdm's counts the first step's compilation
+        as a step (an ETA of hours); the loop prints its own, measured over steps 3-12 (``_StepTimer``). Into a file:
+        a bar line every 30 s, not every step."""
+        return tqdm(total=total, initial=step, desc=self.info["stage"], unit="step", disable=not self.progress,
+                    file=sys.stderr, leave=False, mininterval=0.1 if sys.stderr.isatty() else 30.0,
+                    bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]")
+
     def run(self, stop_after: int | None = None) -> dict:
         """Train to ``opt_cfg.steps`` (or until ``opt_cfg.time_budget_s``), resuming from the latest checkpoint.
 
@@ -215,12 +223,7 @@ class Trainer:
         start_t, start_step = time.perf_counter(), step
         ran, val, stopped, timer = 0, None, None, _StepTimer(self._say)
         eval_every = self.cfg.run.eval_every or max(total // 8, 1)
-        interactive = sys.stderr.isatty()  # into a file: a bar line every 30 s, not every step
-        # no remaining-time field: tqdm's counts the first step's compilation as a step (an ETA of hours); the
-        # loop prints its own, measured over steps 3-12 (``_StepTimer``)
-        bar = tqdm(total=total, initial=step, desc=self.info["stage"], unit="step", disable=not self.progress,
-                   file=sys.stderr, leave=False, mininterval=0.1 if interactive else 30.0,
-                   bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]")
+        bar = self._bar(step, total)
         try:
             while step < total:
                 epoch, in_epoch = self.sampler.position(step)
