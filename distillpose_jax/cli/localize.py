@@ -38,6 +38,7 @@ from distillpose_jax.data.sevenscenes import DatasetError, is_layout_frame, load
 from distillpose_jax.inference.confidence import calibration_note
 from distillpose_jax.pnp import settings as pnp_settings
 from distillpose_jax.pnp.settings import PnPSettings
+from distillpose_jax.eval import scene3d
 from distillpose_jax.eval.pictures import matches_picture, scene_picture
 from distillpose_jax.inference.pose_files import PoseRow, write_colmap, write_tum
 from distillpose_jax.pnp import solve
@@ -226,10 +227,17 @@ def write_outputs(args, results, rows, unlocalized, drawn, db: Database) -> None
         with whole_folder(Path(args.colmap), "localize --colmap", args.images) as partial:
             write_colmap(partial, rows)
     if args.pictures:
+        interactive = scene3d.available()
         with whole_folder(Path(args.pictures), "localize --pictures", args.images) as partial:
             for path, img, camera, p in drawn:
                 draw_pictures(partial, path, img, camera, p, db)
-        print(f"wrote {args.pictures}: {2 * len(drawn)} pictures (STEM.matches.png, STEM.scene.png)")
+            if interactive:
+                scene3d.scene_html(partial / "scene.html", db.t, db.q, db.geometry.points[db.geometry.valid],
+                                   [(Path(path).name, p.t, p.q, int(p.index), picture_state(p)) for path, _, _, p in drawn],
+                                   db.units, f"{db.scene}: {len(drawn)} photos against {len(db)} database frames")
+        print(f"wrote {args.pictures}: {2 * len(drawn)} pictures (STEM.matches.png, STEM.scene.png)" +
+              (" and scene.html (interactive 3-D, opens offline)" if interactive else
+               "; scene.html (interactive 3-D) needs plotly: pip install 'distillpose-jax[viz]'"))
 
 
 def query_camera(path: str, given, given_path: str | None, db: Database, mode: str):
@@ -254,14 +262,19 @@ def image_camera(camera, img: np.ndarray, db: Database):
     return (cam or SEVEN_SCENES_COLOR_INTRINSICS).scaled(w, h)
 
 
+def picture_state(p) -> str:
+    """How a picture names a pose: PnP's with its inliers, NOT LOCALIZED, or the head's."""
+    return (f"PnP, {int(p.inliers)} inliers" if p.source == "pnp" else "NOT LOCALIZED" if p.source == "retrieved" else
+            "the head's pose")
+
+
 def draw_pictures(folder: Path, path: str, img: np.ndarray, camera, p, db: Database) -> None:
     """``eval.pictures``' two pictures of one localized image, named by its stem."""
     stem = Path(path).name.rsplit(".", 1)[0]
     seen, pinhole = solve.query_view(img, camera or db.geometry.intrinsics)
     i = int(p.index)
     frame = db.frame_path(i)
-    state = f"PnP, {int(p.inliers)} inliers" if p.source == "pnp" else "NOT LOCALIZED" if p.source == "retrieved" else \
-        "the head's pose"
+    state = picture_state(p)
     matches_picture(folder / f"{stem}.matches.png", seen, pinhole, p.t, p.q, db.geometry, i, db.t[i], db.q[i],
                     None if frame is None else load_color(frame), f"{Path(path).name} ({state}) and {db.source_name(i)}")
     scene_picture(folder / f"{stem}.scene.png", db.t, db.q, db.geometry, p.t, p.q, i, db.units,

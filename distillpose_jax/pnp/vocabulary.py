@@ -24,6 +24,20 @@ from distillpose_jax.infra.errors import LocalizeError
 BRANCHING = 64
 LEVELS = 2
 SAMPLE = 100_000  # descriptors the vocabulary learns from (a random sample of the database's)
+
+
+CHUNK = 65_536  # descriptors quantized at once: the (CHUNK, branching) uint64 distances stay near 32 MB
+SAMPLE_PER_WORD = 4  # a deeper tree learns from this many descriptors a word, so that every leaf's parent splits
+
+
+def sample_size(branching: int, levels: int) -> int:
+    """Descriptors a tree of ``branching`` ^ ``levels`` words learns from: ``SAMPLE``, or more for a deep tree."""
+    return max(SAMPLE, SAMPLE_PER_WORD * branching ** levels)
+
+
+def levels_for(n_frames: int) -> int:
+    """The tree's depth for a database of ``n_frames``: ``LEVELS``."""
+    return LEVELS
 ITERATIONS = 5  # k-majority rounds per node
 SEED = 0
 
@@ -74,7 +88,7 @@ class Vocabulary:
         d = np.asarray(descriptors, np.uint8)
         if len(d) == 0:
             raise ValueError("a vocabulary needs descriptors")
-        bits = _bits(d[rng.choice(len(d), min(SAMPLE, len(d)), replace=False)])
+        bits = _bits(d[rng.choice(len(d), min(sample_size(branching, levels), len(d)), replace=False)])
         nodes, centers = [np.arange(len(bits))], []
         for _ in range(levels):
             level, children = np.zeros((len(nodes) * branching, 256), np.float32), []
@@ -96,7 +110,10 @@ class Vocabulary:
         Hamming-nearest of the node's children (exact popcounts of 64-bit columns; ties to the first child). Each
         level's centres are held as (4, nodes, k) columns, so a descriptor's children are one row gather: about 4x
         faster at 2,000 descriptors than gathering (M, k) indices (docs/benchmarks.md, 2026-12-18)."""
-        d = np.ascontiguousarray(np.asarray(descriptors, np.uint8).reshape(-1, 32))
+        d = np.asarray(descriptors, np.uint8).reshape(-1, 32)
+        if len(d) > CHUNK:  # a whole database at once: (M, branching) distances a chunk at a time, not all at once
+            return np.concatenate([self.words(d[i:i + CHUNK]) for i in range(0, len(d), CHUNK)])
+        d = np.ascontiguousarray(d)
         cols = np.ascontiguousarray(d.view(np.uint64).T)  # (4, M)
         k = self.branching
         if self._unpacked is None:  # per level: the centres' 64-bit columns, (4, nodes of the level above, k)

@@ -231,16 +231,18 @@ def test_pictures_of_each_localized_photo(real, sample_root, tmp_path, capsys):
     database frame beside it) and its scene picture, as PNGs; the matches a wrong pose explains are few."""
     from distillpose_jax.cli import build_db as build_db_cli
     from distillpose_jax.cli import localize as localize_cli
-    from distillpose_jax.eval import pictures
+    from distillpose_jax.eval import pictures, scene3d
 
     out = tmp_path / "geo.npz"
     build_db_cli.main(["--data", str(sample_root), "--scene", "redkitchen", "--out", str(out)])
     images = [f.color_path for f in real.test[2:4]]
     localize_cli.main(["--db", str(out), "--pictures", str(tmp_path / "pics"), *images])
     names = sorted(p.name for p in (tmp_path / "pics").iterdir())
+    interactive = ["scene.html"] if scene3d.available() else []  # plotly: the test and viz extras
     assert names == [".distillpose-output", "frame-000002.color.matches.png", "frame-000002.color.scene.png",
-                     "frame-000003.color.matches.png", "frame-000003.color.scene.png"]
-    for name in names[1:]:
+                     "frame-000003.color.matches.png", "frame-000003.color.scene.png", *interactive]
+    assert ("and scene.html (interactive 3-D, opens offline)" in capsys.readouterr().out) == bool(interactive)
+    for name in names[1:5]:
         img = cv2.imread(str(tmp_path / "pics" / name))
         assert img is not None and img.shape[0] > 300
     assert cv2.imread(str(tmp_path / "pics" / names[1])).shape[1] > 1000  # the query beside the database frame
