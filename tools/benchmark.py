@@ -26,6 +26,8 @@ from tools.bench_inference import (
     nn_search,
     pnp_latency,
 )
+from tools.bench_scale import SIZES as SCALE_SIZES
+from tools.bench_scale import scale_section
 from tools.bench_train import gpu_section, mining_throughput, pipeline_throughput, training_throughput
 
 
@@ -35,7 +37,8 @@ def _multihost() -> dict:
     return multihost_overhead()
 
 
-SECTIONS = ("latency", "encoder", "search", "restore", "train", "pipeline", "mining", "gpu", "int8", "pnp", "multihost")
+SECTIONS = ("latency", "encoder", "search", "restore", "train", "pipeline", "mining", "gpu", "int8", "pnp", "multihost",
+            "scale")
 PEAK_SECTIONS = {"encoder"}  # the sections that report a fraction of the machine's measured GEMM peak
 
 
@@ -46,7 +49,10 @@ def main(argv=None) -> None:
     ap.add_argument("--section", default="", help="run only these comma-separated sections (gpu: the paper-scale "
                     "figures; runs by itself whenever a GPU is the default backend)")
     ap.add_argument("--workdir", help="sections int8 and pnp: a fine-tuned workdir whose scene they are measured on")
-    ap.add_argument("--data", help="sections int8 and pnp: the dataset (default: the one the workdir was trained on)")
+    ap.add_argument("--data", help="sections int8 and pnp: the dataset (default: the one the workdir was trained on); "
+                    "scale: the scene with depth whose queries it measures (the room of a growing database)")
+    ap.add_argument("--scale-sizes", default=",".join(str(n) for n in SCALE_SIZES),
+                    help="section scale: the database sizes in frames (default %(default)s)")
     ap.add_argument("--xla-flags", action="store_true",
                     help="also time the L1 encoder under alternative XLA:CPU flag sets (a fresh process each, ~2 min)")
     args = ap.parse_args(argv)
@@ -58,10 +64,13 @@ def main(argv=None) -> None:
         raise ConfigError(f"unknown section(s) {', '.join(sorted(unknown))}; the sections are {', '.join(SECTIONS)}")
     if not only:
         only = (set(SECTIONS) - ({"gpu"} if jax.default_backend() == "cpu" else set())
-                - ({"int8", "pnp"} if not args.workdir else set()) - {"multihost"})  # multihost: on request (~3 min)
+                - ({"int8", "pnp"} if not args.workdir else set()) - {"multihost", "scale"})  # on request (minutes)
     for name in ("int8", "pnp"):
         if name in only and not args.workdir:
             raise ConfigError(f"section {name} needs --workdir (a fine-tuned workdir and its scene)")
+    if "scale" in only and not args.data:
+        raise ConfigError("section scale needs --data (a scene with depth: the room its growing databases hold)")
+    sizes = _sizes(args.scale_sizes) if "scale" in only else ()
     cfg = load_config()
     cpu = cpu_info()
     res = {"device": device_name(), "cpu": cpu, "jax": jax.__version__}
@@ -78,7 +87,7 @@ def main(argv=None) -> None:
                 ("search", nn_search), ("restore", checkpoint_restore), ("train", lambda: training_throughput(cfg, cpu)), ("pipeline", lambda: pipeline_throughput(cfg)),
                 ("mining", mining_throughput), ("gpu", gpu_section),
                 ("int8", lambda: int8_study(args.workdir, args.data)), ("pnp", lambda: pnp_latency(args.workdir, args.data)),
-                ("multihost", _multihost)]
+                ("multihost", _multihost), ("scale", lambda: scale_section(args.data, sizes))]
     took = res.setdefault("section_seconds", {})
     for name, fn in sections:
         if name in only and name not in skip:
@@ -95,6 +104,16 @@ def main(argv=None) -> None:
     print(json.dumps(res, indent=1))
     if args.json:
         atomic.write_json(args.json, res, indent=1)
+
+
+def _sizes(text: str) -> tuple[int, ...]:
+    try:
+        sizes = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--scale-sizes must be comma-separated frame counts, got {text!r}") from None
+    if not sizes or min(sizes) < 1:
+        raise ConfigError(f"--scale-sizes must be frame counts >= 1, got {text!r}")
+    return sizes
 
 
 cli = command(main)

@@ -143,7 +143,7 @@ class Database:
                 meta = json.loads(z["meta"].tobytes().decode())
                 desc, t, q = z["descriptors"], z["t"], z["q"]
                 cal = z["calibration"] if "calibration" in z.files else None
-                geo = file_arrays(z)
+                geo = file_arrays(z, path)
         except Exception as e:  # noqa: BLE001 - zip, pickle and JSON errors all mean: not a database
             first = (str(e).splitlines() or [type(e).__name__])[0][:120]
             raise LocalizeError(f"{path}: not a distillpose database ({type(e).__name__}: {first})") from None

@@ -58,18 +58,20 @@ def ratio_matches(desc_q: np.ndarray | None, desc_db: np.ndarray | None, ratio: 
 
 @dataclasses.dataclass
 class NodeTable:
-    """A database's descriptors grouped by (frame, vocabulary node), once per database, for ``node_matches``:
+    """A database's keypoints grouped by (frame, vocabulary node), once per database, for ``node_matches``:
     ``order`` lists every keypoint by (frame, node), stably (within a node in the frame's own order), ``count`` /
-    ``start`` give each (frame, node) group's size and first position in it (index ``frame * n_nodes + node``),
-    and ``cols`` the descriptors in that order as four contiguous 64-bit columns. Built once, it spares every
-    query's match the per-frame sort and repacking (docs/benchmarks.md, "Matching by node")."""
+    ``start`` give each (frame, node) group's size and first position in it (index ``frame * n_nodes + node``).
+    Frame i's keypoints hold positions ``offsets[i]:offsets[i+1]`` of ``order``. The descriptors stay where they
+    are (``descriptors``, possibly memory-mapped from the database file): a match gathers only its frames' ones,
+    in this order, as contiguous 64-bit columns (``columns``), so the table costs 4 bytes a keypoint, not a
+    second copy of every descriptor (docs/benchmarks.md, "Matching by node" and "The geometric path at scale")."""
 
     n_nodes: int
     offsets: np.ndarray
     order: np.ndarray
     count: np.ndarray
     start: np.ndarray
-    cols: np.ndarray
+    descriptors: np.ndarray
 
     @classmethod
     def build(cls, descriptors: np.ndarray, nodes: np.ndarray, offsets: np.ndarray, n_nodes: int) -> "NodeTable":
@@ -78,11 +80,21 @@ class NodeTable:
         offsets = np.asarray(offsets, np.int64)
         frame_of = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
         key = frame_of * n_nodes + np.asarray(nodes, np.int64)
-        order = np.argsort(key, kind="stable")
-        count = np.bincount(key, minlength=(len(offsets) - 1) * n_nodes)
-        start = np.concatenate([[0], np.cumsum(count)[:-1]])
-        d = np.ascontiguousarray(np.asarray(descriptors, np.uint8).reshape(-1, 32))
-        return cls(n_nodes, offsets, order, count, start, np.ascontiguousarray(d.view(np.uint64).T[:, order]))
+        index_type = np.int32 if len(key) < 2 ** 31 else np.int64
+        order = np.argsort(key, kind="stable").astype(index_type)
+        count = np.bincount(key, minlength=(len(offsets) - 1) * n_nodes).astype(index_type)
+        start = np.concatenate([[0], np.cumsum(count, dtype=np.int64)[:-1]])
+        return cls(n_nodes, offsets, order, count, start, np.asarray(descriptors, np.uint8).reshape(-1, 32))
+
+    def columns(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(cols (4, m) uint64, base (len(frames),)): the descriptors of ``frames`` (distinct) in table order, as
+        four contiguous 64-bit columns; frame ``frames[k]``'s table position p is column position
+        ``p - offsets[frames[k]] + base[k]``."""
+        sizes = self.offsets[frames + 1] - self.offsets[frames]
+        base = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        where = np.repeat(self.offsets[frames] - base, sizes) + np.arange(int(sizes.sum()))
+        rows = np.ascontiguousarray(self.descriptors[self.order[where]])
+        return np.ascontiguousarray(rows.view(np.uint64).T), base
 
 
 def node_matches(desc_q: np.ndarray | None, node_q: np.ndarray, table: NodeTable, frames: Sequence[int],
@@ -110,11 +122,15 @@ def node_matches(desc_q: np.ndarray | None, node_q: np.ndarray, table: NodeTable
     total = int(per_q.sum())
     qi = np.repeat(keep % nq, per_q)
     pos = np.repeat(table.start[keys[keep]] - seg, per_q) + np.arange(total)  # the pairs' places in the table
+    distinct, which = np.unique(frames, return_inverse=True)
+    cols, base = table.columns(distinct)  # only these frames' descriptors, gathered once
+    k = which[keep // nq]
+    local = pos + np.repeat(base[k] - table.offsets[distinct[k]], per_q)
     # 64-bit words as contiguous columns: four 1-D gathers are several times faster than one of rows
     a = np.ascontiguousarray(np.ascontiguousarray(desc_q).view(np.uint64).T)
-    dist = np.bitwise_count(a[0][qi] ^ table.cols[0][pos]).astype(np.int32)
+    dist = np.bitwise_count(a[0][qi] ^ cols[0][local]).astype(np.int32)
     for w in range(1, 4):
-        dist += np.bitwise_count(a[w][qi] ^ table.cols[w][pos])
+        dist += np.bitwise_count(a[w][qi] ^ cols[w][local])
     best = np.minimum.reduceat(dist, seg)
     first = np.flatnonzero(dist == np.repeat(best, per_q))
     group = np.searchsorted(seg, first, side="right")

@@ -27,10 +27,11 @@ from distillpose_jax.data.cameras import CaptureCamera, Intrinsics, intrinsics_f
 from distillpose_jax.data.sevenscenes import MAX_TRANSLATION_M, DatasetError, Frame, checked_color, load_depth
 from distillpose_jax.data.viewing import subject_distance
 from distillpose_jax.infra.errors import LocalizeError
+from distillpose_jax.infra.npz import memory_mapped
 from distillpose_jax.pnp import features, triangulation
 from distillpose_jax.pnp.features import keypoints
 from distillpose_jax.pnp.settings import SENSOR_ANGLE
-from distillpose_jax.pnp.vocabulary import BowIndex, Vocabulary
+from distillpose_jax.pnp.vocabulary import BowIndex, Vocabulary, levels_for
 
 # What a database's geometry block holds; recorded in it and checked on load (older blocks: rebuild).
 FORMAT = f"{features.FEATURES}/bow-v3"  # v3: the frames' map corrections
@@ -223,12 +224,19 @@ class GeometryIndex:
                                 f"{c.dtype} {c.shape}")
 
 
-def file_arrays(npz) -> dict | None:
+# the block's per-keypoint arrays, memory-mapped from the file where it is given: read as the queries touch them
+MAPPED = ("descriptors", "points", "words", "valid", "angles")
+
+
+def file_arrays(npz, path=None) -> dict | None:
     """The geometry block's arrays of an open database file (``np.load``) by their names in it, or None where it
-    has no block (no ``geometry_offsets``)."""
+    has no block (no ``geometry_offsets``). With the file's ``path`` the per-keypoint arrays are memory-mapped
+    (``infra.npz``): a query reads only its frames' of them, so a large database's memory is its inverted file and
+    match table, not its keypoints (docs/benchmarks.md, "The geometric path at scale")."""
     if FILE_PREFIX + "offsets" not in npz.files:
         return None
-    return {k: npz[k] for k in npz.files if k.startswith(FILE_PREFIX)}
+    mapped = memory_mapped(path, [FILE_PREFIX + m for m in MAPPED]) if path is not None else {}
+    return {k: mapped[k] if k in mapped else npz[k] for k in npz.files if k.startswith(FILE_PREFIX)}
 
 
 def lift(uv: np.ndarray, depth: np.ndarray, color: Intrinsics, depth_camera: Intrinsics, pose: np.ndarray
@@ -310,7 +318,7 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
             corrections[i, :3, :3] = triangulation.nearest_rotation(corrections[i, :3, :3])
     offsets = np.concatenate([[0], np.cumsum([len(u) for u in uvs])]).astype(np.int64)
     all_desc = np.concatenate(descs)
-    vocab = Vocabulary.train(all_desc) if len(all_desc) else Vocabulary.empty()  # no keypoints: an index of nothing
+    vocab = Vocabulary.train(all_desc, levels=levels_for(len(all_desc))) if len(all_desc) else Vocabulary.empty()
     return GeometryIndex(offsets, all_desc, np.concatenate(pts), np.concatenate(valid), color_camera,
                          vocab.words(all_desc), vocab, np.asarray(sources, np.uint8), np.concatenate(angles), corrections,
                          capture=capture, source=source)

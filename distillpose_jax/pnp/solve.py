@@ -222,11 +222,24 @@ def solve_pnp(uv_q: np.ndarray, desc_q, index: GeometryIndex, frames: Sequence[i
     return pose_from_points(world, pixels, K, reprojection_px, ransac_seed, ransac)
 
 
+def smallest(values: np.ndarray, k: int) -> np.ndarray:
+    """The indices of the k smallest ``values``, exactly as ``np.argsort(values, kind="stable")[:k]`` gives them
+    (ties by index), without sorting all of them: a partition finds the k-th value, and only the values up to it
+    (its ties included) are sorted. Why: on a database of tens of thousands of frames a full sort of every frame's
+    score, several times a query, costs more than the scores (docs/benchmarks.md, "The geometric path at scale")."""
+    values = np.asarray(values)
+    if k >= len(values) or 4 * k >= len(values):
+        return np.argsort(values, kind="stable")[:k]
+    kth = values[np.argpartition(values, k - 1)[:k]].max()
+    upto = np.flatnonzero(values <= kth)
+    return upto[np.argsort(values[upto], kind="stable")][:k]
+
+
 def nearest_by_pose(t: np.ndarray, q: np.ndarray, db_t: np.ndarray, db_q: np.ndarray, k: int) -> np.ndarray:
     """The k database entries nearest to the pose (t, q) by ``poses.pose_score``."""
     cos = np.clip(np.abs(np.asarray(db_q, np.float64) @ np.asarray(q, np.float64)), 0.0, 1.0)
     score = pose_score(np.linalg.norm(db_t - t, axis=1), np.degrees(2.0 * np.arccos(cos)))
-    return np.argsort(score, kind="stable")[:k]
+    return smallest(score, k)
 
 
 def query_camera(image_shape, camera, where: str = ""):
@@ -335,7 +348,7 @@ def solve_query(img, index: GeometryIndex, db_t: np.ndarray, db_q: np.ndarray, c
         desc = np.zeros((0, 32), np.uint8) if desc is None else desc
     words = index.vocabulary.words(desc)
     if settings.retrieval == "bow":
-        first = np.argsort(-index.bow.scores(words), kind="stable")[:k]
+        first = smallest(-index.bow.scores(words), k)
     else:
         first = np.asarray(candidates).reshape(-1)[:k]
     retrieved = int(first[0])

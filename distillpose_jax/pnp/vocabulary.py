@@ -8,9 +8,9 @@ the database's descriptors (a capture has no generic vocabulary to download), ea
 its words, and the score DBoW2's L1 score ``s(a, b) = 1 - |a - b|_1 / 2`` of L1-normalised histograms, which for
 non-negative vectors is ``sum_w min(a_w, b_w)`` over the words both hold (an inverted file).
 
-64 x 2 (4,096 words) was chosen on fold a of the development recording at ``--gap 30`` against 16 x 3, 10 x 4 and
-32 x 2: 91 % of the queries within 10 cm / 10 deg by PnP on its 3 best frames, against 86 / 86 / 82 %, and the
-fastest to quantize (two levels).
+64 x 2 (4,096 words) for a room, 64 x 3 (262,144) from about a thousand frames on (``levels_for``): the choice
+of fold a of the development recording (docs/history.md, "How each setting was chosen") and its measurement as the
+database grows (docs/benchmarks.md, "The geometric path at scale").
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ from distillpose_jax.infra.errors import LocalizeError
 BRANCHING = 64
 LEVELS = 2
 SAMPLE = 100_000  # descriptors the vocabulary learns from (a random sample of the database's)
-
-
+ITERATIONS = 5  # k-majority rounds per node
+SEED = 0
 CHUNK = 65_536  # descriptors quantized at once: the (CHUNK, branching) uint64 distances stay near 32 MB
 SAMPLE_PER_WORD = 4  # a deeper tree learns from this many descriptors a word, so that every leaf's parent splits
 
@@ -35,11 +35,12 @@ def sample_size(branching: int, levels: int) -> int:
     return max(SAMPLE, SAMPLE_PER_WORD * branching ** levels)
 
 
-def levels_for(n_frames: int) -> int:
-    """The tree's depth for a database of ``n_frames``: ``LEVELS``."""
-    return LEVELS
-ITERATIONS = 5  # k-majority rounds per node
-SEED = 0
+def levels_for(n_descriptors: int) -> int:
+    """The tree's depth for a database of ``n_descriptors``: ``LEVELS``, and one more where there are enough
+    descriptors to learn it (``SAMPLE_PER_WORD`` a word). Why: each query word's inverted list holds a share of
+    all frames, so with a fixed vocabulary a query's scoring grows with the database; ``BRANCHING`` times the words
+    keeps that share small (docs/benchmarks.md, "The geometric path at scale")."""
+    return LEVELS + (n_descriptors >= SAMPLE_PER_WORD * BRANCHING ** (LEVELS + 1))
 
 
 def _bits(descriptors: np.ndarray) -> np.ndarray:

@@ -1,6 +1,7 @@
 """The command-line tools as a user runs them (subprocesses, tiny sizes)."""
 
 import json
+import re
 import os
 import subprocess
 import sys
@@ -86,6 +87,11 @@ def test_reproduce_reduced_end_to_end(tmp_path):
     ft_run = json.loads((tmp_path / "rep" / "finetune-PL+PA+H" / "run.json").read_text())
     assert ft_run["source"] == best and other["source"] != best and "pretrain-seed" in other["source"]
     assert list((tmp_path / "rep" / "tb").glob("events.out.tfevents.*"))
+    # one progress bar per long piece of work, each with its true total: none of a single item
+    bars = {}
+    for desc, total in re.findall(r"([^\r\n|:]+): +\d+%\|[^|\r\n]*\| *\d+/(\d+) \[", r.stderr):
+        bars.setdefault(desc.strip(), set()).add(int(total))
+    assert bars and all(min(t) > 1 for t in bars.values()), bars
     assert set(doc["sources"]["models"]) == {*summary["workdirs"], *members} and all(doc["sources"]["models"].values())
     # A second run reuses every finished stage, the evaluation included.
     tables = (tmp_path / "rep" / "tables.md").read_text()

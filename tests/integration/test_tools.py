@@ -50,3 +50,37 @@ def test_in_sample_gap_on_a_tiny_run(finetuned, tmp_path, capsys):
         for v in r.values():
             assert np.all(np.isfinite(v["neighbour"] + v["head"])) and v["t_ratio"] == v["head"][0] / v["neighbour"][0]
     assert "training frames: neighbour" in capsys.readouterr().out
+
+
+def test_the_scale_section_grows_a_real_room_with_distractors(sample_root, capsys):
+    """``bin/benchmark --section scale``: the room's 14 real frames, then 40 and 60 with distractors that are never
+    usable (placed far away); every figure of each size present and in range; a size below the room refused."""
+    from distillpose_jax.config import ConfigError
+    from tools import bench_scale
+
+    r = bench_scale.scale_section(str(sample_root), sizes=(14, 40, 60), progress=False)
+    assert r["room_frames"] == 14 and r["queries"] == 6 and list(r["sizes"]) == ["14", "40", "60"]
+    for n, s in r["sizes"].items():
+        assert s["frames"] == int(n) and s["words"] == 64 ** 2
+        assert 0 < s["orb_ms"] and 0 < s["total_ms"] <= s["total_p90_ms"] * 1.0001
+        assert 0 <= s["within_10cm_10deg"] <= 1 and all(0 <= v <= 1 for v in s["usable_recall"].values())
+        assert 0 < s["memory_bytes_per_frame"] and 0 < s["disk_bytes_per_frame"]
+    # distractors are far from every query: the recall at 10 can only fall as they are added, never rise
+    assert r["sizes"]["60"]["usable_recall"][10] <= r["sizes"]["14"]["usable_recall"][10]
+    with pytest.raises(ConfigError, match="fewer than the room's own 14"):
+        bench_scale.scale_section(str(sample_root), sizes=(10,), progress=False)
+
+
+def test_distractors_are_other_places():
+    """A distractor is the source mirrored and / or inverted, cropped and zoomed: its pixels map back to the source."""
+    from tools import bench_scale
+
+    img = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    for family in bench_scale.FAMILIES:
+        out, back = bench_scale.transform(img, family, 1.0, np.random.default_rng(1))
+        uv = np.array([[3.0, 5.0], [60.0, 40.0]])
+        src = back(uv)
+        for (u, v), (x, y) in zip(uv.astype(int), np.round(src).astype(int)):
+            want = img[y, x]
+            want = 255 - want if "invert" in family else want
+            np.testing.assert_array_equal(out[v, u], want)

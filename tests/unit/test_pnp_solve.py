@@ -529,3 +529,12 @@ def test_build_db_geometry_refuses_frames_that_do_not_fit_their_cameras(sample_r
     with pytest.raises(LocalizeError) as e:
         solve.build_geometry(sc.train[1:2], sc.color_camera, sc.intrinsics, progress=False)
     assert str(e.value) == f"{g.depth_path}: depth is 320x240, its camera says 640x480"
+
+
+def test_smallest_is_a_stable_argsort_prefix():
+    """``solve.smallest`` against ``np.argsort(kind="stable")[:k]`` (its slow reference), ties and NaN-free
+    repeats included, for every k."""
+    rng = np.random.default_rng(0)
+    for values in (rng.normal(size=500), rng.integers(0, 5, 500).astype(float), np.zeros(300), -rng.random(1000)):
+        for k in (1, 2, 3, 10, 74, 75, 76, 299, 1000):
+            np.testing.assert_array_equal(solve.smallest(values, k), np.argsort(values, kind="stable")[:k])

@@ -57,3 +57,26 @@ def test_a_frame_retrieves_itself_among_others():
         flip = rng.random(noisy.shape) < 0.02  # a few bits differ, as between two views
         noisy[flip] ^= 1
         assert int(np.argmax(index.scores(v.words(noisy[:200])))) == i
+
+
+def test_a_deeper_tree_for_a_large_database_and_words_a_chunk_at_a_time(monkeypatch):
+    """``levels_for``: two levels for a room, three from ``SAMPLE_PER_WORD`` descriptors a word of the deeper tree
+    on; a three-level tree (small branching here) descends like the brute force, and quantizing in chunks gives the
+    words of quantizing at once."""
+    from distillpose_jax.pnp import vocabulary
+
+    limit = vocabulary.SAMPLE_PER_WORD * vocabulary.BRANCHING ** 3
+    assert [vocabulary.levels_for(n) for n in (0, 900_000, limit - 1, limit, 40_000_000)] == [2, 2, 2, 3, 3]
+    assert vocabulary.sample_size(64, 2) == vocabulary.SAMPLE and vocabulary.sample_size(64, 3) == limit
+    rng = np.random.default_rng(1)
+    d = rng.integers(0, 256, (5000, 32), dtype=np.uint8)
+    v = Vocabulary.train(d, branching=6, levels=3)
+    assert [c.shape for c in v.centers] == [(6, 32), (36, 32), (216, 32)] and v.n_words == 216
+    words = v.words(d[:200])
+    for i in range(200):
+        node = 0
+        for level in v.centers:
+            node = node * 6 + int(np.argmin(hamming(d[i:i + 1], level[node * 6:(node + 1) * 6])[0]))
+        assert words[i] == node
+    monkeypatch.setattr(vocabulary, "CHUNK", 37)
+    np.testing.assert_array_equal(v.words(d[:200]), words)
