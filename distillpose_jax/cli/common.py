@@ -24,8 +24,10 @@ from distillpose_jax.data.sevenscenes import data_fingerprint
 from distillpose_jax.infra.errors import UserError
 from distillpose_jax.infra.interrupt import deferring, request_stop, stop_requested
 
-# Optional dependencies (pyproject extras): a command that needs one says how to install it, in one line.
-OPTIONAL_MODULES = {"pycolmap": "pip install -e '.[colmap]'", "onnxruntime": "pip install -e '.[export]'",
+# Modules a command may find missing (the pyproject extras, and pycolmap where an install left it out): a command
+# that needs one says how to install it, in one line.
+OPTIONAL_MODULES = {"pycolmap": "pip install -e . (pycolmap is a dependency of the project)",
+                    "onnxruntime": "pip install -e '.[export]'",
                     "jax2onnx": "pip install -e '.[export]'", "onnx": "pip install -e '.[export]'",
                     "torch": "pip install torch (only bin/convert-weights reads .pth files with it)"}
 

@@ -268,7 +268,7 @@ def test_a_missing_optional_dependency_is_one_line_naming_its_extra(capsys):
     with pytest.raises(SystemExit) as e:
         run(needs_pycolmap)
     assert e.value.code == 2
-    assert capsys.readouterr().err == "error: pycolmap: not installed; this command needs it: pip install -e '.[colmap]'\n"
+    assert capsys.readouterr().err == "error: pycolmap: not installed; this command needs it: pip install -e . (pycolmap is a dependency of the project)\n"
 
     def needs_other(argv):
         raise ModuleNotFoundError("No module named 'nothing_optional'", name="nothing_optional")
