@@ -233,14 +233,18 @@ def candidate_stats(scene: Scene, depths: np.ndarray, rng: np.random.Generator, 
     Ks, a_Ks = (frame_K(scene, train), frame_K(scene, anchors)) if per_frame else (None, None)
     th1 = np.empty((n, c), np.float32)
     th2 = np.empty((n, c), np.float32)
-    for start in tqdm(range(0, n, chunk), desc=f"{scene.name}: frustum overlaps", unit="chunk",
-                      disable=not progress, file=sys.stderr):
+    # counted in frames, and no bar for one chunk: a bar of one item says nothing
+    bar = tqdm(total=n, desc=f"{scene.name}: frustum overlaps", unit="frame", disable=not progress or n <= chunk,
+               file=sys.stderr)
+    for start in range(0, n, chunk):
         idx = np.arange(start, min(start + chunk, n))
         pad = pad_rows(idx, chunk)  # fixed shape: one compilation
         own_K = (a_Ks[pad], Ks[cand[pad]]) if per_frame else (None, None)  # None: the scene's K for every frame
         a, b = bilateral_overlaps(anchor_depths[pad], a_poses[pad], depths[cand[pad]], poses[cand[pad]], K, size, stride,
                                   *own_K)
         th1[idx], th2[idx] = np.asarray(a)[: len(idx)], np.asarray(b)[: len(idx)]
+        bar.update(len(idx))
+    bar.close()
     rot = np.asarray(geometry.rotation_error_deg(a_quats[:, None], quats[cand]))
     trans = np.linalg.norm(a_poses[:, None, :3, 3] - poses[cand][..., :3, 3], axis=-1)
     return cand, th1, th2, rot, trans
