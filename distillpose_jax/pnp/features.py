@@ -48,12 +48,14 @@ def keypoints(image_rgb: np.ndarray, n_features: int = N_FEATURES) -> tuple[np.n
 
 def ratio_matches(desc_q: np.ndarray | None, desc_db: np.ndarray | None, ratio: float = RATIO) -> np.ndarray:
     """(M, 2) (query, database) keypoint indices whose nearest database descriptor is nearer than ``ratio``
-    times the second nearest (Lowe's test), brute-force Hamming."""
+    times the second nearest (Lowe's test), brute-force Hamming, in query order. OpenCV's ``batchDistance``
+    returns the two nearest as arrays, where ``BFMatcher.knnMatch`` builds a Python object per match (a third of
+    a frame pair's matching time; the same matches: a match that passes the test has a unique nearest)."""
     if desc_q is None or desc_db is None or len(desc_q) < 2 or len(desc_db) < 2:
         return np.zeros((0, 2), np.int64)
-    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(desc_q, desc_db, k=2)
-    out = [(m.queryIdx, m.trainIdx) for m, n in (p for p in pairs if len(p) == 2) if m.distance < ratio * n.distance]
-    return np.array(out, np.int64).reshape(-1, 2)
+    dist, nearest = cv2.batchDistance(desc_q, desc_db, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+    q = np.flatnonzero(dist[:, 0] < ratio * dist[:, 1])
+    return np.stack([q, nearest[q, 0]], axis=1).astype(np.int64)
 
 
 @dataclasses.dataclass

@@ -304,6 +304,10 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
             uvs.append(uv), descs.append(desc), cams.append(cam), pts.append(full), valid.append(ok)
             angles.append(np.where(ok, SENSOR_ANGLE, 0).astype(np.uint8))
             sources.append(DEPTH if ok.any() else NONE)
+    offsets = np.concatenate([[0], np.cumsum([len(u) for u in uvs])]).astype(np.int64)
+    all_desc = np.concatenate(descs)
+    vocab = Vocabulary.train(all_desc, levels=levels_for(len(all_desc))) if len(all_desc) else Vocabulary.empty()
+    words = vocab.words(all_desc, threads=triangulation.workers())
     missing = [i for i, f in enumerate(frames) if not (use_depth and f.depth_path is not None)]
     corrections = np.tile(np.eye(4), (len(frames), 1, 1))
     if missing and len(frames) >= 2:
@@ -316,11 +320,8 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
             corrections[i] = poses[i] @ np.linalg.inv(map_poses[i])
             # rigid by definition: 7-Scenes' given rotations are orthonormal only to ~3e-4
             corrections[i, :3, :3] = triangulation.nearest_rotation(corrections[i, :3, :3])
-    offsets = np.concatenate([[0], np.cumsum([len(u) for u in uvs])]).astype(np.int64)
-    all_desc = np.concatenate(descs)
-    vocab = Vocabulary.train(all_desc, levels=levels_for(len(all_desc))) if len(all_desc) else Vocabulary.empty()
     return GeometryIndex(offsets, all_desc, np.concatenate(pts), np.concatenate(valid), color_camera,
-                         vocab.words(all_desc), vocab, np.asarray(sources, np.uint8), np.concatenate(angles), corrections,
+                         words, vocab, np.asarray(sources, np.uint8), np.concatenate(angles), corrections,
                          capture=capture, source=source)
 
 

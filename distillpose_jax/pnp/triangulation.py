@@ -45,6 +45,7 @@ MIN_TRACK = 3
 MIN_MATCHES = 8
 REFINE_POSES = True  # refine_and_align after triangulating
 MIN_ALIGNED = 10  # frames a part of the database needs to be aligned after the adjustment
+BA_FUNCTION_TOLERANCE = 1e-6  # relative cost change that ends the bundle adjustment (Ceres's default)
 
 
 def workers() -> int:
@@ -193,23 +194,22 @@ def _match_graph(pycolmap, uv, descriptors, poses: np.ndarray, cameras: list[Int
 
 def _frame_points(rec, uv, cameras: list[Intrinsics], centres: np.ndarray) -> list:
     """Per frame (valid, points, angles) of its keypoints: the triangulated points seen by ``MIN_TRACK`` frames
-    within ``MAX_ERROR_PX``, each with the widest angle between two of its rays."""
-    widest: dict[int, int] = {}
-    out = []
-    for i in range(len(uv)):
-        image = rec.image(i + 1)
-        valid, pts = np.zeros(len(uv[i]), bool), np.zeros((len(uv[i]), 3), np.float32)
-        angles = np.zeros(len(uv[i]), np.uint8)
-        max_err = MAX_ERROR_PX * cameras[i].width / 640.0
-        for k, p2 in enumerate(image.points2D):
-            if p2.has_point3D():
-                p3 = rec.points3D[p2.point3D_id]
-                if p3.track.length() >= MIN_TRACK and p3.error <= max_err:
-                    valid[k], pts[k] = True, p3.xyz
-                    if p2.point3D_id not in widest:
-                        widest[p2.point3D_id] = widest_angle(centres[[e.image_id - 1 for e in p3.track.elements]], p3.xyz)
-                    angles[k] = widest[p2.point3D_id]
-        out.append((valid, pts, angles))
+    within ``MAX_ERROR_PX``, each with the widest angle between two of its rays. One pass over the points and
+    their tracks, not over every keypoint of every frame (most have no point)."""
+    out = [(np.zeros(len(u), bool), np.zeros((len(u), 3), np.float32), np.zeros(len(u), np.uint8)) for u in uv]
+    max_err = np.array([MAX_ERROR_PX * c.width / 640.0 for c in cameras])
+    for p3 in rec.points3D.values():
+        elements = p3.track.elements
+        if len(elements) < MIN_TRACK:
+            continue
+        seen = [(e.image_id - 1, e.point2D_idx) for e in elements]
+        angle = None
+        for i, k in seen:
+            if p3.error <= max_err[i]:
+                if angle is None:
+                    angle = widest_angle(centres[[j for j, _ in seen]], p3.xyz)
+                valid, pts, angles = out[i]
+                valid[k], pts[k], angles[k] = True, p3.xyz, angle
     return out
 
 
@@ -236,6 +236,9 @@ def refine_and_align(pycolmap, rec, poses: np.ndarray, progress: bool = True) ->
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
     options.print_summary = False
+    # Ceres's own stopping rule (COLMAP sets 0): the cost stops falling within a few dozen iterations and the
+    # rest are steps rejected along the free gauge of poses and points
+    options.ceres.solver_options.function_tolerance = BA_FUNCTION_TOLERANCE
     if progress:
         print(f"triangulation: bundle adjustment of {n} poses and {rec.num_points3D()} points", file=sys.stderr)
     with without_colmap_info():

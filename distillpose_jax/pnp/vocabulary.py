@@ -15,6 +15,7 @@ database grows (docs/benchmarks.md, "The geometric path at scale").
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 
 import numpy as np
@@ -27,6 +28,7 @@ SAMPLE = 100_000  # descriptors the vocabulary learns from (a random sample of t
 ITERATIONS = 5  # k-majority rounds per node
 SEED = 0
 CHUNK = 65_536  # descriptors quantized at once: the (CHUNK, branching) uint64 distances stay near 32 MB
+NEAREST_ROWS = 16_384  # descriptors compared with a node's centres at once while learning
 SAMPLE_PER_WORD = 4  # a deeper tree learns from this many descriptors a word, so that every leaf's parent splits
 
 
@@ -48,8 +50,11 @@ def _bits(descriptors: np.ndarray) -> np.ndarray:
 
 
 def _nearest(bits: np.ndarray, centers: np.ndarray) -> np.ndarray:
-    """Index of the Hamming-nearest centre (bits, 0/1 floats) of each row: |c| - 2 b.c (|b| is the row's own)."""
-    return np.argmin(centers.sum(1)[None] - 2.0 * bits @ centers.T, axis=1)
+    """Index of the Hamming-nearest centre (bits, 0/1 floats) of each row: |c| - 2 b.c (|b| is the row's own), a
+    chunk of rows at a time (the (rows, k) products of a whole sample at once are 2-3x slower: memory)."""
+    norm = centers.sum(1)[None]
+    return np.concatenate([np.argmin(norm - 2.0 * bits[a:a + NEAREST_ROWS] @ centers.T, axis=1)
+                           for a in range(0, len(bits), NEAREST_ROWS)] or [np.zeros(0, np.int64)])
 
 
 def _k_majority(bits: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
@@ -57,9 +62,13 @@ def _k_majority(bits: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarra
     centers = bits[rng.choice(len(bits), k, replace=False)].copy()
     for _ in range(ITERATIONS):
         a = _nearest(bits, centers)
+        # every centre's bit counts in one (k, n) @ (n, 256) product, exact in float32 (integers below 2^24), not k
+        # masked means: as fast for a large node, 4-8x faster for a deep tree's thousands of small ones
+        one_hot = (a[None, :] == np.arange(k)[:, None]).astype(np.float32)
+        count = one_hot.sum(1)
+        majority = 2 * (one_hot @ bits) > count[:, None]  # a mean above 0.5 is a count above half
         for j in range(k):
-            members = bits[a == j]
-            centers[j] = members.mean(0) > 0.5 if len(members) else bits[rng.integers(len(bits))]
+            centers[j] = majority[j] if count[j] else bits[rng.integers(len(bits))]
     return centers
 
 
@@ -106,20 +115,23 @@ class Vocabulary:
             nodes = children
         return cls(centers, branching)
 
-    def words(self, descriptors: np.ndarray) -> np.ndarray:
+    def words(self, descriptors: np.ndarray, threads: int = 1) -> np.ndarray:
         """The word (leaf) of each descriptor (M,) int32, descending the tree level by level: at each level the
         Hamming-nearest of the node's children (exact popcounts of 64-bit columns; ties to the first child). Each
         level's centres are held as (4, nodes, k) columns, so a descriptor's children are one row gather: about 4x
-        faster at 2,000 descriptors than gathering (M, k) indices (docs/benchmarks.md, 2026-12-18)."""
+        faster at 2,000 descriptors than gathering (M, k) indices (docs/benchmarks.md, 2026-12-18). ``threads``: a
+        whole database's chunks quantized side by side (numpy's popcounts release the GIL)."""
         d = np.asarray(descriptors, np.uint8).reshape(-1, 32)
-        if len(d) > CHUNK:  # a whole database at once: (M, branching) distances a chunk at a time, not all at once
-            return np.concatenate([self.words(d[i:i + CHUNK]) for i in range(0, len(d), CHUNK)])
-        d = np.ascontiguousarray(d)
-        cols = np.ascontiguousarray(d.view(np.uint64).T)  # (4, M)
         k = self.branching
         if self._unpacked is None:  # per level: the centres' 64-bit columns, (4, nodes of the level above, k)
             self._unpacked = [np.ascontiguousarray(np.ascontiguousarray(c).view(np.uint64).T).reshape(4, -1, k)
                               for c in self.centers]
+        if len(d) > CHUNK:  # a whole database at once: (M, branching) distances a chunk at a time, not all at once
+            chunks = [d[i:i + CHUNK] for i in range(0, len(d), CHUNK)]
+            with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
+                return np.concatenate(list(pool.map(self.words, chunks)))
+        d = np.ascontiguousarray(d)
+        cols = np.ascontiguousarray(d.view(np.uint64).T)  # (4, M)
         node = np.zeros(len(d), np.intp)
         for level in self._unpacked:
             kids = node if len(level[0]) > 1 else slice(0, 1)  # the root's children: one row for all

@@ -47,6 +47,20 @@ def test_node_matches_equal_a_slow_reference_frame_by_frame():
     assert set(map(tuple, one)) == set(map(tuple, features.ratio_matches(dq, dd[:400], 0.8)))
 
 
+def test_ratio_matches_equal_a_slow_reference():
+    """Brute force with Lowe's test, in query order: near copies of database descriptors pass, random ones and
+    exact ties (two equal database descriptors) do not."""
+    rng = np.random.default_rng(1)
+    dd = rng.integers(0, 256, (300, 32), dtype=np.uint8)
+    dd[1] = dd[0]  # a tie for the nearest: the test refuses it
+    src = rng.integers(0, 300, 120)
+    dq = dd[src] ^ (rng.random((120, 32)) < 0.03).astype(np.uint8) * rng.integers(1, 256, (120, 32), dtype=np.uint8)
+    dq = np.concatenate([dq, rng.integers(0, 256, (40, 32), dtype=np.uint8), dd[:1]])
+    got = features.ratio_matches(dq, dd, 0.8)
+    np.testing.assert_array_equal(got, reference_node_matches(dq, np.zeros(len(dq), int), dd, np.zeros(len(dd), int), 0.8))
+    assert got.dtype == np.int64 and 60 < len(got) < 161 and len(dq) - 1 not in got[:, 0]
+
+
 def test_node_matches_refuses_nodes_outside_the_table():
     dd = np.zeros((4, 32), np.uint8)
     table = features.NodeTable.build(dd, np.zeros(4, int), [0, 4], 2)

@@ -80,3 +80,39 @@ def test_a_deeper_tree_for_a_large_database_and_words_a_chunk_at_a_time(monkeypa
         assert words[i] == node
     monkeypatch.setattr(vocabulary, "CHUNK", 37)
     np.testing.assert_array_equal(v.words(d[:200]), words)
+
+
+def test_k_majority_and_nearest_equal_a_slow_reference(monkeypatch):
+    """The learning's counts by matrix product and its chunked nearest centre against masked means and one product
+    of all rows: the same centres to the bit, empty centres (duplicate rows) redrawn from the same generator."""
+    from distillpose_jax.pnp import vocabulary
+
+    def reference(bits, k, rng):
+        centers = bits[rng.choice(len(bits), k, replace=False)].copy()
+        for _ in range(vocabulary.ITERATIONS):
+            a = np.argmin(centers.sum(1)[None] - 2.0 * bits @ centers.T, axis=1)
+            for j in range(k):
+                members = bits[a == j]
+                centers[j] = members.mean(0) > 0.5 if len(members) else bits[rng.integers(len(bits))]
+        return centers
+
+    rng = np.random.default_rng(3)
+    for n, k in [(700, 16), (90, 64)]:
+        d = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+        d[: n // 3] = d[0]  # a third identical: several centres start on the same row and empty
+        bits = np.unpackbits(d, axis=1).astype(np.float32)
+        monkeypatch.setattr(vocabulary, "NEAREST_ROWS", 37)
+        got = vocabulary._k_majority(bits, k, np.random.default_rng(5))
+        np.testing.assert_array_equal(got, reference(bits, k, np.random.default_rng(5)))
+        np.testing.assert_array_equal(vocabulary._nearest(bits, got), np.argmin(hamming(d, np.packbits(got.astype(np.uint8), axis=1)), axis=1))
+
+
+def test_words_on_threads_equal_words_on_one(monkeypatch):
+    from distillpose_jax.pnp import vocabulary
+
+    rng = np.random.default_rng(4)
+    d = rng.integers(0, 256, (3000, 32), dtype=np.uint8)
+    v = Vocabulary.train(d)
+    one = v.words(d)
+    monkeypatch.setattr(vocabulary, "CHUNK", 101)
+    np.testing.assert_array_equal(v.words(d, threads=3), one)
