@@ -102,28 +102,37 @@ class NodeTable:
 def node_matches(desc_q: np.ndarray | None, node_q: np.ndarray, table: NodeTable, frames: Sequence[int],
                  ratio: float = RATIO) -> list[np.ndarray]:
     """Per database frame of ``frames``, its (M, 2) (query, frame keypoint) matches: ``ratio_matches`` with each
-    query descriptor compared only with the frame's descriptors of its own node of the vocabulary (``node_q``; the
-    table's nodes: DBoW2's direct index, as ORB-SLAM matches), all frames in one vectorised pass of exact Hamming
-    distances. A query descriptor whose node holds fewer than two of a frame's descriptors is not matched with that
-    frame: Lowe's test has nothing to compare it with. One pass over a solve's frames, not one per frame: about a
-    third less time for 6 frames, the same matches (docs/benchmarks.md, "Matching by node")."""
+    query descriptor compared only with the frame's descriptors of its own node of the vocabulary (``node_q``
+    (M,); the table's nodes: DBoW2's direct index, as ORB-SLAM matches), all frames in one vectorised pass of
+    exact Hamming distances. ``node_q`` (M, r): each query descriptor searches r distinct nodes (its nearest
+    ones: fewer matches lost across a node's border). A query descriptor whose nodes hold fewer than two of a
+    frame's descriptors is not matched with that frame: Lowe's test has nothing to compare it with. One pass
+    over a solve's frames, not one per frame: about a third less time for 6 frames, the same matches
+    (docs/benchmarks.md, "Matching by node")."""
     frames = np.asarray(frames, np.int64).reshape(-1)
     empty = [np.zeros((0, 2), np.int64) for _ in frames]
     if desc_q is None or len(desc_q) == 0 or not len(frames):
         return empty
     nq = len(desc_q)
+    node_q = np.asarray(node_q, np.int64)
+    node_q = node_q[:, None] if node_q.ndim == 1 else node_q
     if len(node_q) != nq or (nq and not 0 <= int(np.min(node_q)) <= int(np.max(node_q)) < table.n_nodes):
         raise ValueError(f"node_matches: {nq} query descriptors need as many nodes in [0, {table.n_nodes})")
-    keys = (frames[:, None] * table.n_nodes + np.asarray(node_q, np.int64)[None, :]).ravel()  # (frame, query)
-    per_q = table.count[keys]
+    r = node_q.shape[1]
+    keys = (frames[:, None, None] * table.n_nodes + node_q[None]).ravel()  # (frame, query, searched node)
+    sub_count = table.count[keys]
+    per_q = sub_count.reshape(-1, r).sum(1)  # candidates of each (frame, query)
     keep = np.flatnonzero(per_q >= 2)
     if not len(keep):
         return empty
     per_q = per_q[keep]
     seg = np.concatenate([[0], np.cumsum(per_q)[:-1]])  # each (frame, query)'s first pair
+    sub = (keep[:, None] * r + np.arange(r)).ravel()  # its searched nodes' blocks, one after the other
+    sub_count = sub_count[sub]
+    sub_seg = np.concatenate([[0], np.cumsum(sub_count)[:-1]])
     total = int(per_q.sum())
     qi = np.repeat(keep % nq, per_q)
-    pos = np.repeat(table.start[keys[keep]] - seg, per_q) + np.arange(total)  # the pairs' places in the table
+    pos = np.repeat(table.start[keys[sub]] - sub_seg, sub_count) + np.arange(total)  # the pairs' places in the table
     distinct, which = np.unique(frames, return_inverse=True)
     cols, base = table.columns(distinct)  # only these frames' descriptors, gathered once
     k = which[keep // nq]

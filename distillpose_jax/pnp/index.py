@@ -313,7 +313,10 @@ def build_geometry(frames: Sequence[Frame], color_camera: Intrinsics, depth_came
     if missing and len(frames) >= 2:
         poses = np.stack([f.pose for f in frames]).astype(np.float64)
         scale = _scene_scale(poses, pts, valid, [frames[i] for i in missing] if not use_depth else (), uvs, descs, cams)
-        triangulated, map_poses = triangulation.triangulate(uvs, descs, poses, cams, scale, progress)
+        nodes = vocab.top_nodes(all_desc, triangulation.MATCH_NODES)
+        triangulated, map_poses = triangulation.triangulate(
+            uvs, descs, poses, cams, scale, progress, [nodes[a:b] for a, b in zip(offsets[:-1], offsets[1:])],
+            vocab.branching)
         for i in missing:
             valid[i], pts[i], angles[i] = triangulated[i]
             sources[i] = TRIANGULATED if valid[i].any() else NONE

@@ -33,7 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from distillpose_jax.data.cameras import Intrinsics
-from distillpose_jax.pnp.features import ratio_matches
+from distillpose_jax.pnp.features import NodeTable, node_matches, ratio_matches
 from distillpose_jax.infra.errors import LocalizeError
 
 PARTNERS = 10
@@ -45,6 +45,7 @@ MIN_TRACK = 3
 MIN_MATCHES = 8
 REFINE_POSES = True  # refine_and_align after triangulating
 MIN_ALIGNED = 10  # frames a part of the database needs to be aligned after the adjustment
+MATCH_NODES = 3  # first-level vocabulary nodes a descriptor searches in a partner frame when matching pairs
 BA_FUNCTION_TOLERANCE = 1e-6  # relative cost change that ends the bundle adjustment (Ceres's default)
 
 
@@ -123,17 +124,19 @@ def without_colmap_info():
 
 
 def triangulate(uv: list[np.ndarray], descriptors: list[np.ndarray | None], poses: np.ndarray,
-                cameras: list[Intrinsics], scale: float, progress: bool = True
-                ) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], np.ndarray]:
+                cameras: list[Intrinsics], scale: float, progress: bool = True, nodes: list[np.ndarray] | None = None,
+                n_nodes: int = 0) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], np.ndarray]:
     """(per frame, map poses). Per frame (keypoints ``uv[i]`` (M_i, 2) in pixels of its camera ``cameras[i]`` at
     the image's size, ``descriptors[i]``, camera-to-world ``poses[i]``): (valid (M_i,) bool, points (M_i, 3)
     float32 world, angles (M_i,) uint8: the widest angle in whole degrees between two of the point's rays, 0 where
     no point). Map poses (N, 4, 4): where each camera sits in the points' frame (``refine_and_align``; the given
-    poses where nothing was adjusted)."""
+    poses where nothing was adjusted). ``nodes[i]`` (M_i, r) in [0, ``n_nodes``): each keypoint's nearest
+    first-level vocabulary nodes, nearest first, to match frame pairs within them (``_match_graph``); None:
+    every descriptor with every one."""
     pycolmap = _pycolmap()
     n = len(uv)
     rec = _posed_reconstruction(pycolmap, uv, poses, cameras)
-    graph = _match_graph(pycolmap, uv, descriptors, poses, cameras, scale, progress)
+    graph = _match_graph(pycolmap, uv, descriptors, poses, cameras, scale, progress, nodes, n_nodes)
     options = pycolmap.IncrementalTriangulatorOptions()
     options.random_seed = 0
     tri = pycolmap.IncrementalTriangulator(graph, rec)
@@ -162,32 +165,59 @@ def _posed_reconstruction(pycolmap, uv: list[np.ndarray], poses: np.ndarray, cam
 
 
 def _match_graph(pycolmap, uv, descriptors, poses: np.ndarray, cameras: list[Intrinsics], scale: float,
-                 progress: bool):
+                 progress: bool, nodes: list[np.ndarray] | None = None, n_nodes: int = 0):
     """The correspondence graph: each partner pair's ratio-test matches within the epipolar limit of the given poses,
-    matched on ``workers()`` threads (OpenCV's matcher releases the GIL) and added in pair order (the same graph)."""
+    matched on ``workers()`` threads (OpenCV's matcher and numpy's popcounts release the GIL) and added in pair
+    order (the same graph). With ``nodes``, a frame is matched with all its later partners in one pass of
+    ``features.node_matches``: each of its descriptors against the partners' descriptors of its ``r`` nearest
+    first-level nodes (the partners' grouped by their nearest), as ORB-SLAM matches for triangulation but over
+    ``MATCH_NODES`` nodes: on real frames three keep 99.7 % of brute force's verified matches, one 90 % (and cost
+    fold a 11 points within 10 cm / 10 deg; docs/benchmarks.md, "The geometric database's build, and the PnP
+    query, on the AVX2 EPYC")."""
     graph = pycolmap.CorrespondenceGraph()
     for i in range(len(uv)):
         graph.add_image(i + 1, len(uv[i]))
     pairs = sorted({(min(a, int(b)), max(a, int(b))) for a, bs in enumerate(partners(poses, scale)) for b in bs})
+    later: dict[int, list[int]] = {}
+    for a, b in pairs:
+        later.setdefault(a, []).append(b)
+    table = None
+    if nodes is not None:
+        offsets = np.concatenate([[0], np.cumsum([len(u) for u in uv])]).astype(np.int64)
+        flat = [d if d is not None else np.zeros((0, 32), np.uint8) for d in descriptors]
+        table = NodeTable.build(np.concatenate(flat), np.concatenate([n[:, 0] for n in nodes]), offsets, n_nodes)
 
-    def verified(pair):
-        a, b = pair
-        m = ratio_matches(descriptors[a], descriptors[b])
+    def epipolar(a, b, m):
         if len(m) < MIN_MATCHES:
             return m[:0]
         px = EPIPOLAR_PX * cameras[a].width / 640.0
         return m[_sampson(_fundamental(poses[a], poses[b], cameras[a].K, cameras[b].K), uv[a][m[:, 0]],
                           uv[b][m[:, 1]]) < px ** 2]
 
-    with concurrent.futures.ThreadPoolExecutor(max_workers=workers()) as pool:
-        for (a, b), m in tqdm(zip(pairs, pool.map(verified, pairs)), total=len(pairs), unit="pair",
-                              desc="triangulation: matching frame pairs", disable=not progress, file=sys.stderr):
-            if len(m) < MIN_MATCHES:
-                continue
-            tvg = pycolmap.TwoViewGeometry()
-            tvg.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
-            tvg.inlier_matches = m.astype(np.uint32)
-            graph.add_two_view_geometry(a + 1, b + 1, tvg)
+    def verified(a):  # frame a's matches with each of its later partners
+        bs = later[a]
+        if table is None:
+            found = [ratio_matches(descriptors[a], descriptors[b]) for b in bs]
+        else:
+            found = node_matches(descriptors[a], nodes[a], table, bs)
+        return [epipolar(a, b, m) for b, m in zip(bs, found)]
+
+    firsts = sorted(later)
+    matched = {}
+    with concurrent.futures.ThreadPoolExecutor(max_workers=workers()) as pool, \
+            tqdm(total=len(pairs), unit="pair", desc="triangulation: matching frame pairs", disable=not progress,
+                 file=sys.stderr) as bar:
+        for a, ms in zip(firsts, pool.map(verified, firsts)):
+            matched.update({(a, b): m for b, m in zip(later[a], ms)})
+            bar.update(len(ms))
+    for a, b in pairs:
+        m = matched[(a, b)]
+        if len(m) < MIN_MATCHES:
+            continue
+        tvg = pycolmap.TwoViewGeometry()
+        tvg.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+        tvg.inlier_matches = m.astype(np.uint32)
+        graph.add_two_view_geometry(a + 1, b + 1, tvg)
     graph.finalize()
     return graph
 

@@ -141,6 +141,20 @@ class Vocabulary:
             node = node * k + np.argmin(dist, axis=1)
         return node.astype(np.int32)
 
+    def top_nodes(self, descriptors: np.ndarray, r: int = 2) -> np.ndarray:
+        """(M, r) int64: each descriptor's ``r`` Hamming-nearest first-level nodes, nearest first (ties to the
+        lower node: the first is the node ``words`` descends into)."""
+        d = np.ascontiguousarray(np.asarray(descriptors, np.uint8).reshape(-1, 32))
+        cols = np.ascontiguousarray(d.view(np.uint64).T)
+        top = np.ascontiguousarray(np.ascontiguousarray(self.centers[0]).view(np.uint64).T)  # (4, k)
+        out = np.empty((len(d), r), np.int64)
+        for a in range(0, len(d), CHUNK):
+            dist = np.bitwise_count(cols[0][a:a + CHUNK, None] ^ top[0][None]).astype(np.uint16)
+            for w in range(1, 4):
+                dist += np.bitwise_count(cols[w][a:a + CHUNK, None] ^ top[w][None])
+            out[a:a + CHUNK] = np.argsort(dist, axis=1, kind="stable")[:, :r]
+        return out
+
     def check(self, where: str) -> None:
         k = self.branching
         for level, c in enumerate(self.centers):

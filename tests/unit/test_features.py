@@ -10,7 +10,7 @@ from distillpose_jax.pnp import features
 def reference_node_matches(dq, nq, dd, nd, ratio):
     out = []
     for i in range(len(dq)):
-        cand = np.flatnonzero(nd == nq[i])
+        cand = np.flatnonzero(np.isin(nd, nq[i]))  # nq[i]: one node, or several searched together
         if len(cand) < 2:
             continue
         dist = np.unpackbits(dq[i][None] ^ dd[cand], axis=1).sum(1)
@@ -45,6 +45,27 @@ def test_node_matches_equal_a_slow_reference_frame_by_frame():
     one = features.node_matches(dq, np.zeros(len(dq), int), features.NodeTable.build(dd[:400], np.zeros(400, int),
                                                                                       [0, 400], 1), [0], 0.8)[0]
     assert set(map(tuple, one)) == set(map(tuple, features.ratio_matches(dq, dd[:400], 0.8)))
+
+
+def test_node_matches_over_two_nodes_equal_a_slow_reference():
+    """Each query descriptor searching its two nodes (as the triangulation's pair matching does): Lowe's test over
+    the union of both nodes' descriptors, the same pairs as the slow reference, and more than one node finds."""
+    rng = np.random.default_rng(5)
+    dd = rng.integers(0, 256, (500, 32), dtype=np.uint8)
+    src = rng.permutation(300)[:200]
+    dq = dd[src].copy()
+    dq[rng.random(dq.shape) < 0.05] ^= 0xFF
+    nd = rng.integers(0, 8, 500)
+    other = (nd[src] + rng.integers(1, 8, 200)) % 8  # a second node, never the first
+    nq = np.where(rng.random(200) < 0.5, nd[src], other)  # half the copies' own node is only the second
+    two = np.stack([nq, np.where(nq == nd[src], other, nd[src])], 1)
+    table = features.NodeTable.build(dd, nd, [0, 300, 500], 8)
+    got = features.node_matches(dq, two, table, [0, 1], 0.8)
+    for j, m in zip([0, 1], got):
+        a, b = [0, 300, 500][j], [0, 300, 500][j + 1]
+        np.testing.assert_array_equal(m, reference_node_matches(dq, two, dd[a:b], nd[a:b], 0.8))
+    one = features.node_matches(dq, two[:, 0], table, [0], 0.8)[0]
+    assert len(got[0]) > len(one) + 50
 
 
 def test_ratio_matches_equal_a_slow_reference():

@@ -60,6 +60,34 @@ def test_exact_views_triangulate_to_the_points_and_short_tracks_get_none():
     assert not out[0][0][:10].any()  # unmatched in frame 0: no point for its keypoints there
 
 
+def test_matching_within_vocabulary_nodes_keeps_the_matches_inside_the_nodes_searched():
+    """One node for every descriptor: the same points as brute force. Two nodes per descriptor, frame 0's first
+    100 keypoints listed with their true node second: still matched; with it absent: no point in frame 0."""
+    rng = np.random.default_rng(2)
+    points = rng.uniform(-0.5, 0.5, (200, 3))
+    poses = ring(6)
+    desc = rng.integers(0, 256, (200, 32), dtype=np.uint8)
+    uv = [project(points, p).astype(np.float32) for p in poses]
+    brute, _ = triangulation.triangulate(uv, [desc] * 6, poses, [CAM] * 6, scale=2.0, progress=False)
+    one = [np.zeros((200, 1), np.int64)] * 6
+    by_node, _ = triangulation.triangulate(uv, [desc] * 6, poses, [CAM] * 6, scale=2.0, progress=False,
+                                           nodes=one, n_nodes=1)
+    for (v1, p1, _), (v2, p2, _) in zip(brute, by_node):
+        np.testing.assert_array_equal(v1, v2)
+        np.testing.assert_allclose(p1[v1], p2[v2], atol=1e-5)
+    own = np.arange(200) % 3
+    searched = [np.stack([own, (own + 1) % 3], 1) for _ in range(6)]
+    searched[0] = searched[0].copy()
+    searched[0][:100] = np.stack([(own[:100] + 1) % 3, own[:100]], 1)  # the own node second: still searched
+    out, _ = triangulation.triangulate(uv, [desc] * 6, poses, [CAM] * 6, scale=2.0, progress=False,
+                                       nodes=searched, n_nodes=3)
+    assert out[0][0].mean() > 0.95
+    searched[0][:100] = np.stack([(own[:100] + 1) % 3, (own[:100] + 2) % 3], 1)  # the own node not searched
+    out, _ = triangulation.triangulate(uv, [desc] * 6, poses, [CAM] * 6, scale=2.0, progress=False,
+                                       nodes=searched, n_nodes=3)
+    assert not out[0][0][:100].any() and out[0][0][100:].mean() > 0.95 and out[1][0].mean() > 0.95
+
+
 def test_a_match_off_its_epipolar_line_gets_no_point():
     rng = np.random.default_rng(1)
     points = rng.uniform(-0.5, 0.5, (200, 3))

@@ -116,3 +116,13 @@ def test_words_on_threads_equal_words_on_one(monkeypatch):
     one = v.words(d)
     monkeypatch.setattr(vocabulary, "CHUNK", 101)
     np.testing.assert_array_equal(v.words(d, threads=3), one)
+
+
+def test_top_nodes_are_the_nearest_first_level_nodes_and_the_first_is_the_words_own():
+    rng = np.random.default_rng(6)
+    d = rng.integers(0, 256, (3000, 32), dtype=np.uint8)
+    v = Vocabulary.train(d)
+    top = v.top_nodes(d[:400], 2)
+    np.testing.assert_array_equal(top[:, 0], v.words(d[:400]) // (v.n_words // v.branching))
+    dist = hamming(d[:400], v.centers[0])
+    np.testing.assert_array_equal(top, np.argsort(dist, axis=1, kind="stable")[:, :2])
