@@ -202,22 +202,18 @@ def _match_graph(pycolmap, uv, descriptors, poses: np.ndarray, cameras: list[Int
             found = node_matches(descriptors[a], nodes[a], table, bs)
         return [epipolar(a, b, m) for b, m in zip(bs, found)]
 
-    firsts = sorted(later)
-    matched = {}
+    firsts = list(later)  # in order: frame by frame, each frame's partners in order, is the pairs' sorted order
     with concurrent.futures.ThreadPoolExecutor(max_workers=workers()) as pool, \
             tqdm(total=len(pairs), unit="pair", desc="triangulation: matching frame pairs", disable=not progress,
                  file=sys.stderr) as bar:
         for a, ms in zip(firsts, pool.map(verified, firsts)):
-            matched.update({(a, b): m for b, m in zip(later[a], ms)})
             bar.update(len(ms))
-    for a, b in pairs:
-        m = matched[(a, b)]
-        if len(m) < MIN_MATCHES:
-            continue
-        tvg = pycolmap.TwoViewGeometry()
-        tvg.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
-        tvg.inlier_matches = m.astype(np.uint32)
-        graph.add_two_view_geometry(a + 1, b + 1, tvg)
+            for b, m in zip(later[a], ms):
+                if len(m) >= MIN_MATCHES:
+                    tvg = pycolmap.TwoViewGeometry()
+                    tvg.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+                    tvg.inlier_matches = m.astype(np.uint32)
+                    graph.add_two_view_geometry(a + 1, b + 1, tvg)
     graph.finalize()
     return graph
 

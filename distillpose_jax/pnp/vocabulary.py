@@ -57,6 +57,20 @@ def _nearest(bits: np.ndarray, centers: np.ndarray) -> np.ndarray:
                            for a in range(0, len(bits), NEAREST_ROWS)] or [np.zeros(0, np.int64)])
 
 
+def _columns(packed: np.ndarray) -> np.ndarray:
+    """(4, M) uint64: packed descriptors (M, 32) uint8 as four contiguous 64-bit columns."""
+    return np.ascontiguousarray(np.ascontiguousarray(packed, np.uint8).view(np.uint64).T)
+
+
+def _children_distances(cols: np.ndarray, level: np.ndarray, kids) -> np.ndarray:
+    """(M, k) uint16 exact Hamming distances of descriptors (``cols``, (4, M)) to the children ``level[:, kids]``
+    of their nodes (``kids`` (M,) node indices, or ``slice(0, 1)``: the root's, one row for all)."""
+    dist = np.bitwise_count(cols[0][:, None] ^ level[0][kids]).astype(np.uint16)
+    for w in range(1, 4):  # one column at a time: gathering all four first was 2x slower (cache)
+        dist += np.bitwise_count(cols[w][:, None] ^ level[w][kids])
+    return dist
+
+
 def _k_majority(bits: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
     """k binary centres of ``bits`` (n >= k rows): k-means with the bitwise majority as the centre."""
     centers = bits[rng.choice(len(bits), k, replace=False)].copy()
@@ -122,38 +136,34 @@ class Vocabulary:
         faster at 2,000 descriptors than gathering (M, k) indices (docs/benchmarks.md, 2026-12-18). ``threads``: a
         whole database's chunks quantized side by side (numpy's popcounts release the GIL)."""
         d = np.asarray(descriptors, np.uint8).reshape(-1, 32)
-        k = self.branching
-        if self._unpacked is None:  # per level: the centres' 64-bit columns, (4, nodes of the level above, k)
-            self._unpacked = [np.ascontiguousarray(np.ascontiguousarray(c).view(np.uint64).T).reshape(4, -1, k)
-                              for c in self.centers]
+        levels = self._level_columns()
         if len(d) > CHUNK:  # a whole database at once: (M, branching) distances a chunk at a time, not all at once
             chunks = [d[i:i + CHUNK] for i in range(0, len(d), CHUNK)]
             with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
                 return np.concatenate(list(pool.map(self.words, chunks)))
-        d = np.ascontiguousarray(d)
-        cols = np.ascontiguousarray(d.view(np.uint64).T)  # (4, M)
+        cols = _columns(d)
         node = np.zeros(len(d), np.intp)
-        for level in self._unpacked:
+        for level in levels:
             kids = node if len(level[0]) > 1 else slice(0, 1)  # the root's children: one row for all
-            dist = np.bitwise_count(cols[0][:, None] ^ level[0][kids]).astype(np.uint16)
-            for w in range(1, 4):  # one column at a time: gathering all four first was 2x slower (cache)
-                dist += np.bitwise_count(cols[w][:, None] ^ level[w][kids])
-            node = node * k + np.argmin(dist, axis=1)
+            node = node * self.branching + np.argmin(_children_distances(cols, level, kids), axis=1)
         return node.astype(np.int32)
 
     def top_nodes(self, descriptors: np.ndarray, r: int = 2) -> np.ndarray:
         """(M, r) int64: each descriptor's ``r`` Hamming-nearest first-level nodes, nearest first (ties to the
         lower node: the first is the node ``words`` descends into)."""
-        d = np.ascontiguousarray(np.asarray(descriptors, np.uint8).reshape(-1, 32))
-        cols = np.ascontiguousarray(d.view(np.uint64).T)
-        top = np.ascontiguousarray(np.ascontiguousarray(self.centers[0]).view(np.uint64).T)  # (4, k)
+        d = np.asarray(descriptors, np.uint8).reshape(-1, 32)
+        root = self._level_columns()[0]
         out = np.empty((len(d), r), np.int64)
         for a in range(0, len(d), CHUNK):
-            dist = np.bitwise_count(cols[0][a:a + CHUNK, None] ^ top[0][None]).astype(np.uint16)
-            for w in range(1, 4):
-                dist += np.bitwise_count(cols[w][a:a + CHUNK, None] ^ top[w][None])
+            dist = _children_distances(_columns(d[a:a + CHUNK]), root, slice(0, 1))
             out[a:a + CHUNK] = np.argsort(dist, axis=1, kind="stable")[:, :r]
         return out
+
+    def _level_columns(self) -> list[np.ndarray]:
+        """Per level the centres' 64-bit columns, (4, nodes of the level above, k), computed once."""
+        if self._unpacked is None:
+            self._unpacked = [_columns(c).reshape(4, -1, self.branching) for c in self.centers]
+        return self._unpacked
 
     def check(self, where: str) -> None:
         k = self.branching
