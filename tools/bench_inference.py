@@ -232,13 +232,18 @@ def checkpoint_restore(repeats: int = 5) -> dict:
     return {"weights_only_s": w, "whole_state_s": f, "whole_over_weights": f / w}
 
 
+# The settings offered for speed on a database with depth (docs/usage.md, "Your own scene"): one pass, one round
+# of matches by projection, 1,500 query keypoints (fold a's lever table: docs/benchmarks.md, "The PnP query's levers").
+FASTER = {"second_pass": False, "guided_rounds": ((3, 64),), "query_features": 1500}
+
+
 def pnp_latency(workdir: str, data: str | None = None, queries: int = 60) -> dict:
     """``localize(..., refine='pnp')`` against the encoder alone and the paper's ``localize`` on a scene of
     full-resolution colour frames (``data``; default the workdir's own), side by side in one process: per-query
     latency of each, their ratios, what the refinement spends on the query's ORB keypoints alone
     (``solve.keypoints``), without its matches by projection (``PnPSettings.guided_rounds`` none: the step's
     cost as a ratio in the same run) and with OpenCV's classic RANSAC loop (``PnPSettings.ransac``: USAC's gain as a
-    ratio in the same run), and the database's geometry build per frame (keypoints, points, vocabulary)."""
+    ratio in the same run), with the settings offered for speed (``FASTER``), and the database's geometry build per frame (keypoints, points, vocabulary)."""
     import time
 
     from distillpose_jax.cli.common import scenes_for
@@ -272,12 +277,15 @@ def pnp_latency(workdir: str, data: str | None = None, queries: int = 60) -> dic
         refined = median_time(lambda: one("pnp"), repeats=len(imgs))
         unguided = median_time(lambda: one("pnp", solve.PnPSettings(guided_rounds=())), repeats=len(imgs))
         classic = median_time(lambda: one("pnp", solve.PnPSettings(ransac="classic")), repeats=len(imgs))
+        faster = median_time(lambda: one("pnp", solve.PnPSettings(**FASTER)), repeats=len(imgs))
         orb = median_time(lambda: solve.keypoints(imgs[next(it) % len(imgs)]), repeats=len(imgs))
         out[name] = {"queries": len(imgs), "image": list(imgs[0].shape[:2]), "database_frames": len(sc.train),
                      "points": geo.point_kind, "encoder_ms": 1000 * encoder, "localize_ms": 1000 * plain,
                      "localize_pnp_ms": 1000 * refined, "pnp_over_encoder": refined / encoder,
                      "pnp_over_localize": refined / plain, "localize_pnp_unguided_ms": 1000 * unguided,
                      "pnp_over_unguided": refined / unguided, "localize_pnp_classic_ransac_ms": 1000 * classic,
-                     "pnp_over_classic_ransac": refined / classic, "query_orb_ms": 1000 * orb,
+                     "pnp_over_classic_ransac": refined / classic, "localize_pnp_faster_ms": 1000 * faster,
+                     "faster_over_encoder": faster / encoder, "faster_over_orb": faster / orb,
+                     "pnp_over_orb": refined / orb, "query_orb_ms": 1000 * orb,
                      "geometry_build_ms_per_frame": 1000 * build}
     return out

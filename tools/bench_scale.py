@@ -4,8 +4,10 @@ The real frames of one scene (``--data``, with depth) are the room the queries a
 that room plus N - room distractor frames: the room's own training frames mirrored, colour-inverted, or both, each
 at several crops and zooms. ORB is not invariant to a mirror (its binary tests are not symmetric) nor to an
 inversion (every test flips), so each family is a new set of descriptors with a real image's statistics: other
-places, as a building holds, with their own 3-D points (the source frame's depth, lifted) placed ``SPACING`` apart,
-never within reach of a query. Per size: the query's time by stage (ORB, words, scores, matching, the rest: RANSAC,
+places, as a building holds, with their own 3-D points (the source frame's depth, lifted). Each transformed copy
+of the room keeps the room's walk (its frames' poses moved together) and is placed ``SPACING`` from the others and
+the room, never within reach of a query: another room that several frames see, as a building's are (frames placed
+one by one, each alone, would favour any ranking that trusts a place several frames see). Per size: the query's time by stage (ORB, words, scores, matching, the rest: RANSAC,
 the second pass, matches by projection), the recall at 1 / 3 / 10 of a usable frame (within 0.5 m and 30 deg), the
 share of queries PnP puts within 10 cm / 10 deg, the geometry's size on disk and in memory (the arrays it holds;
 its per-keypoint arrays are memory-mapped from the file and counted apart), and the build time per frame. No figure here depends on a model.
@@ -24,7 +26,7 @@ import numpy as np
 
 FAMILIES = ("mirror", "invert", "mirror+invert")
 ZOOMS = (1.0, 1.15, 1.3, 1.5, 1.75, 2.0)
-SPACING = 100.0  # metres between two distractors' places
+SPACING = 100.0  # metres between two distractor rooms' places
 SIZES = (1_000, 7_000, 30_000)
 
 
@@ -67,7 +69,8 @@ def distractors(scene, count: int, seed: int = 0, progress: bool = True):
         h, w = img.shape[:2]
         cam = (f.intrinsics or scene.color_camera).scaled(w, h)
         ok, world = geo_index.lift(back(uv), load_depth(f.depth_path), cam, f.intrinsics or scene.intrinsics, f.pose)
-        place = SPACING * (1 + np.array([i % 30, (i // 30) % 30, i // 900], np.float64))
+        block = i // len(frames)  # one transformed copy of the room: one place
+        place = SPACING * (1 + np.array([block % 30, (block // 30) % 30, block // 900], np.float64))
         pts = np.zeros((len(uv), 3), np.float32)
         pts[ok] = world + place.astype(np.float32)
         pose = f.pose.copy()
@@ -147,7 +150,7 @@ def query_stages(index, scene, db_t, db_q, settings, imgs) -> dict:
     from distillpose_jax.pnp import features, solve
 
     stages = {k: [] for k in ("orb", "words", "scores", "matching", "rest", "total")}
-    rec = {1: [], 3: [], 10: []}
+    rec, rec_score = {1: [], 3: [], 10: []}, {1: [], 3: [], 10: []}
     within = []
     for f, img in zip(scene.test, imgs):
         cam = scene.color_camera.scaled(img.shape[1], img.shape[0])
@@ -156,8 +159,10 @@ def query_stages(index, scene, db_t, db_q, settings, imgs) -> dict:
         t1 = time.perf_counter()
         words = index.vocabulary.words(desc)
         t2 = time.perf_counter()
-        order = np.argsort(-index.bow.scores(words), kind="stable")[:10]
+        scores = index.bow.scores(words)
+        order = solve.ranked_by_bow(scores, 10, db_t, db_q, settings.group_frames)
         t3 = time.perf_counter()
+        by_score = solve.smallest(-scores, 10)
         features.node_matches(desc, words // index.node_size, index.nodes, order[:settings.candidates])
         t4 = time.perf_counter()
         got = solve.solve_query(img, index, db_t, db_q, cam, settings, features_q=(uv, desc))
@@ -171,12 +176,14 @@ def query_stages(index, scene, db_t, db_q, settings, imgs) -> dict:
         usable = (np.linalg.norm(db_t - f.t, axis=1) < 0.5) & (np.degrees(2 * np.arccos(cos)) < 30)
         for k in rec:
             rec[k].append(bool(usable[order[:k]].any()))
+            rec_score[k].append(bool(usable[by_score[:k]].any()))
         err_t = float(np.linalg.norm(got.t - f.t))
         err_r = float(geometry.rotation_error_deg(got.q, f.q)) if got.localized else 180.0
         within.append(got.localized and err_t < 0.1 and err_r < 10)
     out = {f"{k}_ms": float(1000 * np.median(v)) for k, v in stages.items()}
     out["total_p90_ms"] = float(1000 * np.percentile(stages["total"], 90))
-    out["usable_recall"] = {k: float(np.mean(v)) for k, v in rec.items()}
+    out["usable_recall"] = {k: float(np.mean(v)) for k, v in rec.items()}  # the ranking PnP uses
+    out["usable_recall_by_score"] = {k: float(np.mean(v)) for k, v in rec_score.items()}  # each frame's own score
     out["within_10cm_10deg"] = float(np.mean(within))
     return out
 

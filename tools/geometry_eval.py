@@ -84,10 +84,12 @@ def evaluate_scene(scene, retrieval: str, settings: solve.PnPSettings, draws=(No
     usable = lambda order: np.array([[np.linalg.norm(db_t[j] - tt) < 0.5 and e < 30 for j, e in  # noqa: E731
                                       zip(o, errors(db_t[o], db_q[o], tt[None], qq[None])[1])]
                                      for o, tt, qq in zip(order, t_true, q_true)])
-    by_bow = np.stack([np.argsort(-geo.bow.scores(geo.vocabulary.words(d if d is not None else np.zeros((0, 32), np.uint8))),
-                                  kind="stable")[:10] for d in (solve.keypoints(im)[1] for im in images)])
+    bow_scores = [geo.bow.scores(geo.vocabulary.words(d if d is not None else np.zeros((0, 32), np.uint8)))
+                  for d in (solve.keypoints(im, settings.query_features)[1] for im in images)]
+    by_bow = np.stack([solve.ranked_by_bow(s, 10, db_t, db_q, settings.group_frames) for s in bow_scores])
+    by_score = np.stack([solve.smallest(-s, 10) for s in bow_scores])
     recall = {name: {k: float(usable(order[:, :k]).any(1).mean()) for k in (1, 3, 10)}
-              for name, order in (("bow", by_bow), ("thumbnail", by_thumb[:, :10]))}
+              for name, order in (("bow", by_bow), ("bow_by_score", by_score), ("thumbnail", by_thumb[:, :10]))}
     scale = subject_distance(np.stack([f.pose for f in db]))
     e_t = errors(runs[0]["t"], runs[0]["q"], t_true, q_true)[0]
     return {"scene": scene.name, "units": scene.units, "subject_distance": scale,

@@ -40,7 +40,8 @@ def keypoints(image_rgb: np.ndarray, n_features: int = N_FEATURES) -> tuple[np.n
     if w < MIN_WIDTH:
         grey = cv2.resize(grey, (MIN_WIDTH, round(h * MIN_WIDTH / w)), interpolation=cv2.INTER_CUBIC)
     kps, desc = cv2.ORB_create(n_features).detectAndCompute(grey, None)
-    uv = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+    # OpenCV's own conversion: the same float32 coordinates as reading each KeyPoint.pt, without a Python loop
+    uv = np.asarray(cv2.KeyPoint_convert(kps) if len(kps) else (), np.float32).reshape(-1, 2)
     if w < MIN_WIDTH:  # pixel centres: x_small = (x_big + 0.5) * w / W - 0.5
         uv = (uv + 0.5) * np.array([w / grey.shape[1], h / grey.shape[0]], np.float32) - 0.5
     return uv, desc

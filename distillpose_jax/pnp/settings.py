@@ -95,6 +95,9 @@ class PnPSettings:
     guided_frames: int = _option(GUIDED_FRAMES, "guided-frames", "the matches by projection use the K database frames "
                                  "nearest the solved pose (default {default})", lambda v: f"guided on {v} frames",
                                  "K", int)
+    group_frames: int = _option(0, "group-frames", "the bag of words' best K frames ranked by their scores summed "
+                                "over those of them near each by pose (ORB-SLAM's covisibility groups; default "
+                                "{default}: by their own score)", lambda v: f"{v} frames grouped", "K", int)
     ransac: str = _option(RANSAC_METHODS[0], "ransac", "PnP's RANSAC: OpenCV's USAC or its classic loop (default "
                           "{default})", lambda v: f"{v} RANSAC", choices=RANSAC_METHODS)
 
@@ -106,6 +109,9 @@ class PnPSettings:
         v = self.ransac_seed
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0):
             raise LocalizeError(f"PnP ransac_seed must be None or an integer >= 0, got {v!r}")
+        v = self.group_frames
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= MAX_COUNT:
+            raise LocalizeError(f"PnP group_frames must be an integer in [0, {MAX_COUNT}], got {v!r}")
         v = self.correction_frames
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= MAX_COUNT:
             raise LocalizeError(f"PnP correction_frames must be an integer in [0, {MAX_COUNT}], got {v!r}")
@@ -138,7 +144,7 @@ class PnPSettings:
 FLAG_PREFIX = "--pnp-"  # the commands' flags; a research tool may add them under another prefix
 # The order a row name lists its settings in (as rows have been named since the settings were added).
 LABEL_ORDER = ("retrieval", "candidates", "second_pass", "second_candidates", "min_inliers", "query_features",
-               "min_angle_deg", "ransac_seed", "correction_frames", "guided_rounds", "guided_frames", "ransac")
+               "min_angle_deg", "ransac_seed", "correction_frames", "guided_rounds", "guided_frames", "ransac", "group_frames")
 
 
 def _dest(prefix: str, f: dataclasses.Field) -> str:

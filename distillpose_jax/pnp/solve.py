@@ -235,6 +235,28 @@ def smallest(values: np.ndarray, k: int) -> np.ndarray:
     return upto[np.argsort(values[upto], kind="stable")][:k]
 
 
+# Database frames this near each other by pose see the same surfaces (room scale, in the poses' units as
+# ``poses.pose_score`` is): a group of ``ranked_by_bow``.
+GROUP_M, GROUP_DEG = 0.5, 30.0
+
+
+def ranked_by_bow(scores: np.ndarray, k: int, db_t: np.ndarray, db_q: np.ndarray, group_frames: int = 0) -> np.ndarray:
+    """The k database frames the bag of words ranks first, from every frame's ``scores`` (N,): by their own score,
+    or with ``group_frames`` M > 0 the best M by score ranked by their group's score, the sum of the scores of those
+    of the M within ``GROUP_M`` and ``GROUP_DEG`` of each by pose (itself included; ties by own score). Why:
+    ORB-SLAM's relocalization ranks keyframes by their covisibility group's accumulated score, so that one frame
+    elsewhere that happens to share many words does not outrank a place that several frames see alike
+    (docs/benchmarks.md, "Ranking by pose groups")."""
+    if not group_frames:
+        return smallest(-scores, k)
+    top = smallest(-scores, max(group_frames, k))
+    t, q = np.asarray(db_t, np.float64)[top], np.asarray(db_q, np.float64)[top]
+    near = ((np.linalg.norm(t[:, None] - t[None], axis=2) < GROUP_M) &
+            (np.abs(q @ q.T) > np.cos(np.radians(GROUP_DEG / 2))))  # 2 acos |q_a . q_b| < GROUP_DEG
+    group = near.astype(np.float64) @ np.asarray(scores, np.float64)[top]
+    return top[np.argsort(-group, kind="stable")[:k]]
+
+
 def nearest_by_pose(t: np.ndarray, q: np.ndarray, db_t: np.ndarray, db_q: np.ndarray, k: int) -> np.ndarray:
     """The k database entries nearest to the pose (t, q) by ``poses.pose_score``."""
     cos = np.clip(np.abs(np.asarray(db_q, np.float64) @ np.asarray(q, np.float64)), 0.0, 1.0)
@@ -348,7 +370,7 @@ def solve_query(img, index: GeometryIndex, db_t: np.ndarray, db_q: np.ndarray, c
         desc = np.zeros((0, 32), np.uint8) if desc is None else desc
     words = index.vocabulary.words(desc)
     if settings.retrieval == "bow":
-        first = smallest(-index.bow.scores(words), k)
+        first = ranked_by_bow(index.bow.scores(words), k, db_t, db_q, settings.group_frames)
     else:
         first = np.asarray(candidates).reshape(-1)[:k]
     retrieved = int(first[0])

@@ -108,3 +108,5 @@ def test_pnp_section_times_the_paths_on_real_frames(finetuned, sample_root):
     assert r["pnp_over_encoder"] == pytest.approx(r["localize_pnp_ms"] / r["encoder_ms"])
     assert r["pnp_over_unguided"] == pytest.approx(r["localize_pnp_ms"] / r["localize_pnp_unguided_ms"])
     assert r["pnp_over_classic_ransac"] == pytest.approx(r["localize_pnp_ms"] / r["localize_pnp_classic_ransac_ms"])
+    assert r["faster_over_orb"] == pytest.approx(r["localize_pnp_faster_ms"] / r["query_orb_ms"])
+    assert r["pnp_over_orb"] == pytest.approx(r["localize_pnp_ms"] / r["query_orb_ms"])

@@ -20,7 +20,8 @@ def test_geometry_eval_on_the_real_sample(sample_root, tmp_path, capsys):
     assert (r["database_frames"], r["queries"], r["points"]) == (14, 6, "database depth")
     assert r["settings"]["candidates"] == 3 and r["settings"]["retrieval"] == "bow"
     assert r["pnp"]["t_median"] < r["thumbnail"]["t_median"]  # geometry beats its own fallback on real frames
-    assert 0 < r["pnp_used"] <= 1 and set(r["usable_frame_recall"]) == {"bow", "thumbnail"}
+    assert 0 < r["pnp_used"] <= 1 and set(r["usable_frame_recall"]) == {"bow", "bow_by_score", "thumbnail"}
+    assert r["usable_frame_recall"]["bow"] == r["usable_frame_recall"]["bow_by_score"]  # not grouped by default
     assert [d["ransac_seed"] for d in r["draws"]] == [None] and r["draws"][0]["pnp"] == r["pnp"]
     geometry_eval.main(["--data", str(sample_root), "--ransac-draws", "3,5", "--json", str(out)])
     (d,) = json.loads(out.read_text())
@@ -84,3 +85,21 @@ def test_distractors_are_other_places():
             want = img[y, x]
             want = 255 - want if "invert" in family else want
             np.testing.assert_array_equal(out[v, u], want)
+
+
+def test_distractor_rooms_keep_the_rooms_walk_one_place_each(sample_root):
+    """Each transformed copy of the room (a block of the room's frame count) is the room's walk moved as one to its
+    own place, ``SPACING`` or more from the room and from every other copy."""
+    from distillpose_jax.data.sevenscenes import load_dataset
+    from tools import bench_scale
+
+    sc = next(s for s in load_dataset(str(sample_root)).values() if s.test)
+    n = len(sc.train)
+    extra = bench_scale.distractors(sc, 2 * n + 1, progress=False)
+    moved = np.stack([e[4][:3, 3] - sc.train[i % n].pose[:3, 3] for i, e in enumerate(extra)])
+    for block in range(3):
+        offsets = moved[block * n:(block + 1) * n]
+        np.testing.assert_allclose(offsets, np.broadcast_to(offsets[0], offsets.shape), atol=1e-9)
+    ends = moved[[0, n, 2 * n]]
+    gaps = [np.linalg.norm(ends[a] - ends[b]) for a in range(3) for b in range(a)] + list(np.linalg.norm(ends, axis=1))
+    assert min(gaps) >= bench_scale.SPACING

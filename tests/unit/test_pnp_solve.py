@@ -538,3 +538,42 @@ def test_smallest_is_a_stable_argsort_prefix():
     for values in (rng.normal(size=500), rng.integers(0, 5, 500).astype(float), np.zeros(300), -rng.random(1000)):
         for k in (1, 2, 3, 10, 74, 75, 76, 299, 1000):
             np.testing.assert_array_equal(solve.smallest(values, k), np.argsort(values, kind="stable")[:k])
+
+
+def _ranked_by_bow_slow(scores, k, db_t, db_q, m):
+    """``solve.ranked_by_bow``'s slow reference: per candidate of the best m by score, a loop over the others."""
+    top = list(np.argsort(-scores, kind="stable")[:max(m, k)])
+    group = []
+    for a in top:
+        total = 0.0
+        for b in top:
+            angle = np.degrees(2 * np.arccos(min(1.0, abs(float(db_q[a] @ db_q[b])))))
+            if np.linalg.norm(db_t[a] - db_t[b]) < solve.GROUP_M and angle < solve.GROUP_DEG:
+                total += float(scores[b])
+        group.append(total)
+    return np.array(top)[np.argsort(-np.array(group), kind="stable")[:k]]
+
+
+def test_ranked_by_bow_against_a_slow_reference_and_by_score_without_groups():
+    rng = np.random.default_rng(3)
+    n = 400
+    db_t = rng.uniform(0, 3, (n, 3))
+    db_q = rng.normal(size=(n, 4)) * [4, 1, 1, 1]
+    db_q /= np.linalg.norm(db_q, axis=1, keepdims=True)
+    for scores in (rng.random(n), rng.integers(0, 4, n).astype(float)):
+        for k, m in ((1, 30), (3, 30), (10, 5), (3, 400)):
+            np.testing.assert_array_equal(solve.ranked_by_bow(scores, k, db_t, db_q, m),
+                                          _ranked_by_bow_slow(scores, k, db_t, db_q, m))
+        np.testing.assert_array_equal(solve.ranked_by_bow(scores, 3, db_t, db_q, 0), solve.smallest(-scores, 3))
+
+
+def test_ranked_by_bow_puts_a_place_several_frames_see_before_one_frame_elsewhere():
+    """Three frames 10 cm apart scoring 0.3 each outrank one frame 100 m away scoring 0.5 (and by score alone it is
+    first); a fourth frame near the three but turned 90 degrees is not in their group."""
+    db_t = np.array([[100.0, 0, 0], [0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0.05, 0, 0]])
+    turned = np.array([np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0])
+    db_q = np.array([[1.0, 0, 0, 0]] * 4 + [turned])
+    scores = np.array([0.5, 0.3, 0.3, 0.3, 0.45])
+    assert solve.ranked_by_bow(scores, 1, db_t, db_q, 0)[0] == 0
+    ranked = solve.ranked_by_bow(scores, 5, db_t, db_q, 30)
+    assert ranked.tolist()[:3] == [1, 2, 3] and set(ranked.tolist()[3:]) == {0, 4}
