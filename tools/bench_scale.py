@@ -189,8 +189,9 @@ def query_stages(index, scene, db_t, db_q, settings, imgs) -> dict:
 
 
 def scale_section(data: str, sizes=SIZES, scene_name: str | None = None, progress: bool = True,
-                  levels: int | None = None) -> dict:
-    """The figures per database size (module docstring), one process, one scene's queries."""
+                  levels: int | None = None, settings=None) -> dict:
+    """The figures per database size (module docstring), one process, one scene's queries; ``settings``: the
+    ``PnPSettings`` the queries are solved with (default the defaults; ``bin/benchmark``'s ``--pnp-*`` flags)."""
     from distillpose_jax.data.sevenscenes import load_color, load_dataset
     from distillpose_jax.infra.errors import ConfigError
     from distillpose_jax.pnp import solve
@@ -222,9 +223,9 @@ def scale_section(data: str, sizes=SIZES, scene_name: str | None = None, progres
                               [[quaternion_of_rotation_vector(cv2.Rodrigues(e[4][:3, :3])[0][:, 0])] for e in part])
         with tempfile.TemporaryDirectory() as folder:
             disk, index = saved_and_loaded(index, folder)
-            settings = solve.PnPSettings().check().for_points(index.point_kind)
+            chosen = (settings or solve.PnPSettings()).check().for_points(index.point_kind)
             index.bow, index.nodes  # built on first use: not part of the first query's time
-            r = query_stages(index, sc, db_t, db_q, settings, imgs)
+            r = query_stages(index, sc, db_t, db_q, chosen, imgs)
             r |= {"frames": n, "words": index.vocabulary.n_words,
                   "keypoints_per_frame": float(len(index.descriptors) / n), "disk_bytes_per_frame": disk / n,
                   "vocabulary_and_assembly_s": vocab_s}

@@ -17,6 +17,7 @@ import jax
 from distillpose_jax.infra import atomic
 from distillpose_jax.cli.common import check_output_file, command
 from distillpose_jax.config import ConfigError, load_config
+from distillpose_jax.pnp import settings as pnp_settings
 from tools.bench_common import cpu_info, device_name, gemm_peaks, param_counts
 from tools.bench_inference import (
     checkpoint_restore,
@@ -53,6 +54,7 @@ def main(argv=None) -> None:
                     "scale: the scene with depth whose queries it measures (the room of a growing database)")
     ap.add_argument("--scale-sizes", default=",".join(str(n) for n in SCALE_SIZES),
                     help="section scale: the database sizes in frames (default %(default)s)")
+    pnp_settings.add_flags(ap)  # section scale: the settings its queries are solved with
     ap.add_argument("--xla-flags", action="store_true",
                     help="also time the L1 encoder under alternative XLA:CPU flag sets (a fresh process each, ~2 min)")
     args = ap.parse_args(argv)
@@ -87,7 +89,7 @@ def main(argv=None) -> None:
                 ("search", nn_search), ("restore", checkpoint_restore), ("train", lambda: training_throughput(cfg, cpu)), ("pipeline", lambda: pipeline_throughput(cfg)),
                 ("mining", mining_throughput), ("gpu", gpu_section),
                 ("int8", lambda: int8_study(args.workdir, args.data)), ("pnp", lambda: pnp_latency(args.workdir, args.data)),
-                ("multihost", _multihost), ("scale", lambda: scale_section(args.data, sizes))]
+                ("multihost", _multihost), ("scale", lambda: scale_section(args.data, sizes, settings=pnp_settings.from_flags(args)))]
     took = res.setdefault("section_seconds", {})
     for name, fn in sections:
         if name in only and name not in skip:

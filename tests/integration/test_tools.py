@@ -55,16 +55,21 @@ def test_in_sample_gap_on_a_tiny_run(finetuned, tmp_path, capsys):
 
 def test_the_scale_section_grows_a_real_room_with_distractors(sample_root, capsys):
     """``bin/benchmark --section scale``: the room's 14 real frames, then 40 and 60 with distractors that are never
-    usable (placed far away); every figure of each size present and in range; a size below the room refused."""
+    usable (placed far away), solved with pose-group ranking; every figure of each size present and in range (the
+    recall of both rankings); a size below the room refused."""
     from distillpose_jax.config import ConfigError
     from tools import bench_scale
 
-    r = bench_scale.scale_section(str(sample_root), sizes=(14, 40, 60), progress=False)
+    from distillpose_jax.pnp.settings import PnPSettings
+
+    r = bench_scale.scale_section(str(sample_root), sizes=(14, 40, 60), progress=False,
+                                  settings=PnPSettings(group_frames=30))
     assert r["room_frames"] == 14 and r["queries"] == 6 and list(r["sizes"]) == ["14", "40", "60"]
     for n, s in r["sizes"].items():
         assert s["frames"] == int(n) and s["words"] == 64 ** 2
         assert 0 < s["orb_ms"] and 0 < s["total_ms"] <= s["total_p90_ms"] * 1.0001
         assert 0 <= s["within_10cm_10deg"] <= 1 and all(0 <= v <= 1 for v in s["usable_recall"].values())
+        assert all(0 <= v <= 1 for v in s["usable_recall_by_score"].values())  # beside the grouped ranking
         assert 0 < s["memory_bytes_per_frame"] and 0 < s["disk_bytes_per_frame"]
     # distractors are far from every query: the recall at 10 can only fall as they are added, never rise
     assert r["sizes"]["60"]["usable_recall"][10] <= r["sizes"]["14"]["usable_recall"][10]
@@ -103,3 +108,19 @@ def test_distractor_rooms_keep_the_rooms_walk_one_place_each(sample_root):
     ends = moved[[0, n, 2 * n]]
     gaps = [np.linalg.norm(ends[a] - ends[b]) for a in range(3) for b in range(a)] + list(np.linalg.norm(ends, axis=1))
     assert min(gaps) >= bench_scale.SPACING
+
+
+def test_benchmark_scale_takes_the_pnp_flags(monkeypatch, tmp_path):
+    """``bin/benchmark --section scale --pnp-group-frames 30``: the section's queries get those settings."""
+    from tools import benchmark
+
+    seen = {}
+
+    def fake(data, sizes, settings=None):
+        seen.update(data=data, sizes=sizes, settings=settings)
+        return {}
+
+    monkeypatch.setattr(benchmark, "scale_section", fake)
+    benchmark.main(["--section", "scale", "--data", str(tmp_path), "--scale-sizes", "1000", "--pnp-group-frames", "30",
+                    "--pnp-one-pass"])
+    assert seen["sizes"] == (1000,) and seen["settings"].group_frames == 30 and not seen["settings"].second_pass
