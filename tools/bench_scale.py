@@ -162,7 +162,6 @@ def query_stages(index, scene, db_t, db_q, settings, imgs) -> dict:
         scores = index.bow.scores(words)
         order = solve.ranked_by_bow(scores, 10, db_t, db_q, settings.group_frames)
         t3 = time.perf_counter()
-        by_score = solve.smallest(-scores, 10)
         features.node_matches(desc, words // index.node_size, index.nodes, order[:settings.candidates])
         t4 = time.perf_counter()
         got = solve.solve_query(img, index, db_t, db_q, cam, settings, features_q=(uv, desc))
@@ -172,6 +171,7 @@ def query_stages(index, scene, db_t, db_q, settings, imgs) -> dict:
         stages["matching"].append(t4 - t3)
         stages["rest"].append(max((t5 - t4) - (t4 - t1), 0.0))
         stages["total"].append((t1 - t0) + (t5 - t4))
+        by_score = solve.smallest(-scores, 10)  # outside the timed stages: the recall by each frame's own score
         cos = np.clip(np.abs(db_q @ f.q), 0, 1)
         usable = (np.linalg.norm(db_t - f.t, axis=1) < 0.5) & (np.degrees(2 * np.arccos(cos)) < 30)
         for k in rec:

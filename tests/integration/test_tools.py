@@ -58,9 +58,8 @@ def test_the_scale_section_grows_a_real_room_with_distractors(sample_root, capsy
     usable (placed far away), solved with pose-group ranking; every figure of each size present and in range (the
     recall of both rankings); a size below the room refused."""
     from distillpose_jax.config import ConfigError
-    from tools import bench_scale
-
     from distillpose_jax.pnp.settings import PnPSettings
+    from tools import bench_scale
 
     r = bench_scale.scale_section(str(sample_root), sizes=(14, 40, 60), progress=False,
                                   settings=PnPSettings(group_frames=30))
