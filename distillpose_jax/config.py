@@ -57,11 +57,15 @@ class AugmentConfig:
     color_jitter: float = 0.4  # brightness, contrast and saturation factors in [1 - j, 1 + j]
 
 
+RESNET34_BLOCKS = (3, 4, 6, 3)  # residual blocks per stage of torchvision's resnet34: the paper's encoder
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     head_hidden: int = 128  # width of the hidden layer of every pose head P_i
     aux_hidden: int = 128  # width of the hidden layer of the PA / PF heads
     init: str = ""  # pretraining encoder initialisation: "" (random) or "imagenet=PATH" (torchvision resnet34 weights)
+    stage_blocks: tuple[int, ...] = RESNET34_BLOCKS  # fewer only in configs/tiny.py (tests check plumbing)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -278,10 +282,15 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"aux.name (--aux) must be one of {', '.join(AUX_NAMES)} (or empty for plain PL), got {cfg.aux.name!r}")
     if cfg.aux.homoscedastic and not cfg.aux.name:
         raise ConfigError("aux.homoscedastic (--homoscedastic) weighs the pose loss against an auxiliary loss: it needs --aux")
+    blocks = cfg.model.stage_blocks
+    if len(blocks) != 4 or not all(isinstance(b, int) and b >= 1 for b in blocks):
+        raise ConfigError(f"model.stage_blocks must be 4 block counts >= 1 (ResNet34: {RESNET34_BLOCKS}), got {blocks!r}")
     if cfg.model.init:
         kind, eq, path = cfg.model.init.partition("=")
         if kind != "imagenet" or not eq or not path:
             raise ConfigError(f"model.init (--init) expects imagenet=PATH, got {cfg.model.init!r}")
+        if tuple(blocks) != RESNET34_BLOCKS:
+            raise ConfigError(f"model.init (--init) loads resnet34 weights: model.stage_blocks must be {RESNET34_BLOCKS}, got {blocks!r}")
     r = cfg.run
     for field in ("log_every", "checkpoint_every", "keep_checkpoints", "eval_pairs"):
         if getattr(r, field) < 1:

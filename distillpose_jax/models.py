@@ -8,7 +8,9 @@ float). The first operation is the ImageNet normalisation
 The encoder has exactly torchvision's ``resnet34`` structure (conv1 7x7/2 with
 explicit (3, 3) padding, BN, ReLU, 3x3/2 max-pool with padding 1, layer1..layer4
 of 3/4/6/3 BasicBlocks with 1x1 downsample + BN), so ImageNet weights map one to
-one (``distillpose_jax.convert``). ``num_stages`` builds only the stages needed
+one (``distillpose_jax.convert``). ``blocks`` (``ModelConfig.stage_blocks``) may
+shorten the stages for tests, which check plumbing rather than what ResNet34
+learns; ImageNet weights need the full 3/4/6/3. ``num_stages`` builds only the stages needed
 and returns the global-average-pooled feature of each built stage:
 L1..L4 = 64, 128, 256, 512-d.
 
@@ -33,6 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from distillpose_jax.auxiliary import get as get_aux
+from distillpose_jax.config import RESNET34_BLOCKS
 from distillpose_jax.geometry import quat_normalize
 
 if TYPE_CHECKING:
@@ -40,7 +43,7 @@ if TYPE_CHECKING:
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-STAGE_BLOCKS = (3, 4, 6, 3)
+STAGE_BLOCKS = RESNET34_BLOCKS
 STAGE_WIDTHS = (64, 128, 256, 512)
 # torchvision BatchNorm: momentum 0.1 on the new value (= Flax momentum 0.9), eps 1e-5.
 _BN = dict(momentum=0.9, epsilon=1e-5)
@@ -136,6 +139,7 @@ class StageEncoder(nn.Module):
 
     num_stages: int = 4
     dtype: Any = jnp.float32
+    blocks: Sequence[int] = STAGE_BLOCKS  # residual blocks per stage
 
     def setup(self):
         if not 1 <= self.num_stages <= 4:
@@ -145,11 +149,11 @@ class StageEncoder(nn.Module):
         blocks = {}
         for stage in range(self.num_stages):
             width = STAGE_WIDTHS[stage]
-            for b in range(STAGE_BLOCKS[stage]):
+            for b in range(self.blocks[stage]):
                 first = b == 0 and stage > 0
                 blocks[f"layer{stage + 1}_{b}"] = BasicBlock(width, 2 if first else 1, first, self.dtype,
                                                              name=f"layer{stage + 1}_{b}")
-        self.blocks = blocks
+        self.layers = blocks
 
     def __call__(self, images, train: bool = False) -> list[jax.Array]:
         x = normalize_images(images).astype(self.dtype)
@@ -157,8 +161,8 @@ class StageEncoder(nn.Module):
         x = max_pool_3x3_s2(x)
         feats = []
         for stage in range(self.num_stages):
-            for b in range(STAGE_BLOCKS[stage]):
-                x = self.blocks[f"layer{stage + 1}_{b}"](x, train)
+            for b in range(self.blocks[stage]):
+                x = self.layers[f"layer{stage + 1}_{b}"](x, train)
             feats.append(jnp.mean(x.astype(jnp.float32), axis=(1, 2)))
         return feats
 
@@ -185,9 +189,10 @@ class LayerwiseModel(nn.Module):
 
     head_hidden: Sequence[int] = (128, 128, 128, 128)
     dtype: Any = jnp.float32
+    stage_blocks: Sequence[int] = STAGE_BLOCKS
 
     def setup(self):
-        self.encoder = StageEncoder(4, self.dtype)
+        self.encoder = StageEncoder(4, self.dtype, tuple(self.stage_blocks))
         self.heads = [MLPHead(h, 7, name=f"P{i + 1}") for i, h in enumerate(self.head_hidden)]
 
     def embed(self, images, train: bool = False):
@@ -217,12 +222,13 @@ class DistilledModel(nn.Module):
     aux: str | None = None
     aux_hidden: int = 128
     dtype: Any = jnp.float32
+    stage_blocks: Sequence[int] = STAGE_BLOCKS
 
     def setup(self):
         outputs = get_aux(self.aux).head_outputs if self.aux is not None else 0
         if self.aux is not None and not outputs:
             raise ValueError(f"auxiliary loss {self.aux!r} has no head; build the model with aux=None")
-        self.encoder = StageEncoder(1, self.dtype)
+        self.encoder = StageEncoder(1, self.dtype, tuple(self.stage_blocks))
         self.P1 = MLPHead(self.head_hidden, 7)
         if self.aux is not None:
             self.aux_head = MLPHead(self.aux_hidden, outputs, name=self.aux)
@@ -295,14 +301,15 @@ def count_params(tree) -> int:
 
 def layerwise_model(cfg: "Config", precision: str = "float32") -> LayerwiseModel:
     """The pretraining model; ``precision`` (an ``OptimConfig.precision``) is its encoder's compute dtype."""
-    return _module(LayerwiseModel, head_hidden=(cfg.model.head_hidden,) * 4, dtype=jnp.dtype(precision))
+    return _module(LayerwiseModel, head_hidden=(cfg.model.head_hidden,) * 4, dtype=jnp.dtype(precision),
+                   stage_blocks=tuple(cfg.model.stage_blocks))
 
 
 def distilled_model(cfg: "Config", precision: str = "float32") -> DistilledModel:
     """Stage 1 + P1, plus the auxiliary head when ``cfg.aux.name`` is a loss with one (PA, PF)."""
     head = cfg.aux.name if cfg.aux.name and get_aux(cfg.aux.name).head_outputs else None
     return _module(DistilledModel, head_hidden=cfg.model.head_hidden, aux=head, aux_hidden=cfg.model.aux_hidden,
-                   dtype=jnp.dtype(precision))
+                   dtype=jnp.dtype(precision), stage_blocks=tuple(cfg.model.stage_blocks))
 
 
 @functools.lru_cache(maxsize=64)

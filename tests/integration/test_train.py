@@ -65,8 +65,9 @@ def test_distilled_start_equals_pretrained_stage1(pretrained, tiny_cfg):
     raw, meta = checkpoint.restore_raw(pretrained)
     v = distill(pretrained, apply_overrides(tiny_cfg, ["aux.name=PA"]))
     np.testing.assert_array_equal(v["params"]["P1"]["out"]["kernel"], raw["params"]["model"]["P1"]["out"]["kernel"])
-    np.testing.assert_array_equal(v["batch_stats"]["encoder"]["layer1_2"]["bn2"]["var"],
-                                  raw["batch_stats"]["encoder"]["layer1_2"]["bn2"]["var"])
+    last = f"layer1_{tiny_cfg.model.stage_blocks[0] - 1}"  # stage 1's last block
+    np.testing.assert_array_equal(v["batch_stats"]["encoder"][last]["bn2"]["var"],
+                                  raw["batch_stats"]["encoder"][last]["bn2"]["var"])
     assert "layer2_0" not in v["params"]["encoder"] and "PA" in v["params"]
 
 

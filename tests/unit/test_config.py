@@ -40,6 +40,11 @@ def test_overrides_and_validation():
         apply_overrides(cfg, ["aux.homoscedastic=true"])
     with pytest.raises(ConfigError, match=r"model.init \(--init\) expects imagenet=PATH"):
         apply_overrides(cfg, ["model.init=resnet.pth"])
+    with pytest.raises(ConfigError, match=r"model.stage_blocks must be 4 block counts >= 1 \(ResNet34: \(3, 4, 6, 3\)\), got \(1, 0, 1, 1\)"):
+        apply_overrides(cfg, ["model.stage_blocks=1,0,1,1"])
+    with pytest.raises(ConfigError, match=r"model.init \(--init\) loads resnet34 weights: model.stage_blocks must be \(3, 4, 6, 3\), got \(1, 1, 1, 1\)"):
+        apply_overrides(cfg, ["model.init=imagenet=r.npz"])
+    assert apply_overrides(cfg, ["model.stage_blocks=3,4,6,3", "model.init=imagenet=r.npz"]).model.stage_blocks == (3, 4, 6, 3)
     assert apply_overrides(cfg, ["aux.name=PA", "aux.homoscedastic=yes"]).aux.homoscedastic is True
     with pytest.raises(ConfigError, match=r"localize.head_step must be in \[0, 1\], got 1.5"):
         apply_overrides(cfg, ["localize.head_step=1.5"])

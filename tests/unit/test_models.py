@@ -56,11 +56,14 @@ def test_stem_spatial_sizes_match_torchvision():
 
 def test_layerwise_and_distilled_outputs():
     x, y = images(2, 32, 1), images(2, 32, 2)
-    m = LayerwiseModel()
-    # jitted: ResNet34 op by op compiles each of its ops for each shape, which takes longer than one program;
-    # on one pair, as test_steps.py's init: the same program, compiled once for both (the variables' shapes do not
-    # depend on the batch)
+    # Shortened stages (configs/tiny.py's setting; the parameter count test above is ResNet34's): two blocks in
+    # stage 1, so distilling keeps every block of it. Jitted: op by op compiles each op for each shape, which
+    # takes longer than one program; on one pair, as test_steps.py's init (the variables' shapes do not depend on
+    # the batch)
+    m, d = LayerwiseModel(stage_blocks=(2, 1, 1, 1)), DistilledModel(aux="PF", stage_blocks=(2, 1, 1, 1))
     v = jax.jit(m.init)(jax.random.key(0), x[:1], y[:1])
+    assert sorted(k for k in v["params"]["encoder"] if k.startswith("layer")) == ["layer1_0", "layer1_1", "layer2_0",
+                                                                                "layer3_0", "layer4_0"]
     out, upd = jax.jit(functools.partial(m.apply, train=True, mutable=["batch_stats"]))(v, x, y)
     assert len(out["poses"]) == 4
     for t, q in out["poses"]:
@@ -69,10 +72,9 @@ def test_layerwise_and_distilled_outputs():
     # Training mode changed the running statistics.
     assert not np.allclose(upd["batch_stats"]["encoder"]["bn1"]["mean"], v["batch_stats"]["encoder"]["bn1"]["mean"])
 
-    d = DistilledModel(aux="PF")
     dv = distill_variables(v, jax.jit(d.init)(jax.random.key(1), x, y))
     np.testing.assert_array_equal(dv["params"]["P1"]["hidden"]["kernel"], v["params"]["P1"]["hidden"]["kernel"])
-    assert "PF" in dv["params"] and "layer2_0" not in dv["params"]["encoder"]
+    assert "PF" in dv["params"] and "layer2_0" not in dv["params"]["encoder"] and "layer1_1" in dv["params"]["encoder"]
     dout = jax.jit(d.apply)(dv, x, y)
     chex.assert_shape(dout["aux"], (2, 2))
     # The distilled model computes exactly the layerwise model's stage-1 path in eval mode.
