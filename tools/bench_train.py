@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from distillpose_jax.infra import parallel
-from distillpose_jax.config import OptimConfig, load_config
+from distillpose_jax.config import RESNET34_BLOCKS, OptimConfig, load_config
 from distillpose_jax.data.mining import bilateral_overlaps
 from distillpose_jax.data.pipeline import EpochSampler, PairSource
 from distillpose_jax.data.cameras import SEVEN_SCENES_INTRINSICS
@@ -23,13 +23,15 @@ from distillpose_jax.train import steps
 from tools.bench_common import device_name, median_time, peak_memory_gb, random_db
 
 
-def train_step_rates(pre_batch: int, ft_batch: int, size: int, precision: str = "float32", augment_cfg=None) -> dict:
-    """Pretraining pairs/s (full ResNet34 + 4 heads) and fine-tuning quadruplets/s (L1 + P1 + PA, homoscedastic)."""
+def train_step_rates(pre_batch: int, ft_batch: int, size: int, precision: str = "float32", augment_cfg=None,
+                     blocks: tuple[int, ...] = RESNET34_BLOCKS) -> dict:
+    """Pretraining pairs/s (full ResNet34 + 4 heads) and fine-tuning quadruplets/s (L1 + P1 + PA, homoscedastic);
+    ``blocks`` shortens the stages for the test only (``ModelConfig.stage_blocks``)."""
     rng = np.random.default_rng(0)
     dtype = jnp.dtype(precision)
     out = {}
     b, s = pre_batch, size
-    model = LayerwiseModel(dtype=dtype)
+    model = LayerwiseModel(dtype=dtype, stage_blocks=blocks)
     batch = {"img_db": jnp.asarray(rng.integers(0, 256, (b, s, s, 3)), jnp.uint8),
              "img_q": jnp.asarray(rng.integers(0, 256, (b, s, s, 3)), jnp.uint8),
              "t": jnp.zeros((b, 3)), "q": jnp.tile(jnp.array([[1.0, 0, 0, 0]]), (b, 1)),
@@ -47,7 +49,7 @@ def train_step_rates(pre_batch: int, ft_batch: int, size: int, precision: str = 
 
     out[f"pretrain_pairs_per_s (batch {b}, {s}x{s}, {precision})"] = b / median_time(run_pre, repeats=3, warmup=1)
     b = ft_batch
-    dm = DistilledModel(aux="PA", dtype=dtype)
+    dm = DistilledModel(aux="PA", dtype=dtype, stage_blocks=blocks)
     qb = {"images": jnp.asarray(rng.integers(0, 256, (b, 4, s, s, 3)), jnp.uint8), "t": jnp.zeros((b, 3, 3)),
           "q": jnp.tile(jnp.array([1.0, 0, 0, 0]), (b, 3, 1)), "alpha": jnp.zeros((b, 3)), "d1": jnp.zeros((b, 3)),
           "d2": jnp.zeros((b, 3)), "swap": jnp.zeros(b, bool), "seed": jnp.arange(b, dtype=jnp.uint32), "mask": jnp.ones(b)}
@@ -94,11 +96,11 @@ def training_throughput(cfg, cpu: dict | None = None) -> dict:
 
 def gpu_section(force: bool = False, size: int | None = None, pre_batch: int | None = None,
                 ft_batch: int | None = None, n_db: int = 10_000, encoder_batch: int = 256,
-                precisions: tuple[str, ...] = ("float32", "bfloat16")) -> dict:
+                precisions: tuple[str, ...] = ("float32", "bfloat16"), blocks: tuple[int, ...] = RESNET34_BLOCKS) -> dict:
     """The paper-scale figures on an accelerator: localize at batch 1, encoder throughput, training at the
     paper's batch (128) and size (224x224) in float32 and bfloat16, peak device memory.
 
-    ``force`` and the sizes exist for the test, which runs the same code small on CPU.
+    ``force``, the sizes and ``blocks`` exist for the test, which runs the same code small on CPU.
     """
     if jax.default_backend() == "cpu" and not force:
         return {"skipped": "no GPU: jax.default_backend() is 'cpu' (install the [cuda] extra on a GPU machine)"}
@@ -117,7 +119,7 @@ def gpu_section(force: bool = False, size: int | None = None, pre_batch: int | N
     out[f"encoder_images_per_s (batch {encoder_batch})"] = encoder_batch / median_time(lambda: m.embed_many(xb), repeats=5)
     for precision in precisions:
         try:
-            out.update(train_step_rates(pre_batch, ft_batch, size, precision, paper.augment))
+            out.update(train_step_rates(pre_batch, ft_batch, size, precision, paper.augment, blocks))
         except Exception as e:  # out of memory on a small card: report it, keep the other figures
             out[f"train {precision}"] = f"failed: {type(e).__name__}: {str(e).splitlines()[0]}"
         out[f"peak_memory_gb after {precision} training"] = peak_memory_gb()

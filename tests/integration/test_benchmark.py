@@ -26,8 +26,10 @@ def test_gpu_section_skips_on_cpu_and_runs_small_when_forced():
 
     if jax.default_backend() == "cpu":
         assert gpu_section()["skipped"].startswith("no GPU")
-    # bfloat16 only: the float32 step rates are the CPU train section's code path
-    res = gpu_section(force=True, size=32, pre_batch=4, ft_batch=2, n_db=64, encoder_batch=8, precisions=("bfloat16",))
+    # bfloat16 only: the float32 step rates are the CPU train section's code path; one block a stage (the tiny
+    # config's): the section's code, not ResNet34's compile time
+    res = gpu_section(force=True, size=32, pre_batch=4, ft_batch=2, n_db=64, encoder_batch=8, precisions=("bfloat16",),
+                      blocks=(1, 1, 1, 1))
     assert res["localize_distillpose_ms_batch1"] > 0 and res["localize_nnnet_ms_batch1"] > 0
     for precision in ("bfloat16",):
         assert res[f"pretrain_pairs_per_s (batch 4, 32x32, {precision})"] > 0

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from distillpose_jax.config import OptimConfig
+from distillpose_jax.config import OptimConfig, load_config
 from distillpose_jax.models import DistilledModel, LayerwiseModel
 from distillpose_jax.train import steps
 
@@ -41,11 +41,17 @@ def _quad_batch(b=2, size=32, seed=0):
             "mask": jnp.ones(b)}
 
 
+# The tiny config's shortened stages (one block each): these tests check the steps' mechanics, which do not depend
+# on how many blocks a stage has, and the full ResNet34 compiles several times longer (test_models.py counts its
+# parameters; test_convert.py loads torchvision's weights into it).
+BLOCKS = load_config("tiny").model.stage_blocks
+
+
 def test_loss_decreases_on_a_fixed_batch():
-    model = LayerwiseModel()
+    model = LayerwiseModel(stage_blocks=BLOCKS)
     batch = _pair_batch()
     x = batch["img_db"][:1]
-    v = jax.jit(model.init)(jax.random.key(0), x, x)  # jitted: ResNet34's init op by op takes longer than compiling it
+    v = jax.jit(model.init)(jax.random.key(0), x, x)  # jitted: the init op by op takes longer than compiling it
     state = steps.TrainState.create(apply_fn=model.apply, params={"model": v["params"]}, batch_stats=v["batch_stats"],
                                 tx=steps.make_optimizer(OptimConfig(lr=1e-3)))
     step = jax.jit(lambda s, b: steps.pretrain_step(s, b, model=model, beta=1.0, augment_cfg=None))
@@ -66,7 +72,7 @@ def test_bfloat16_mixed_precision_keeps_float32_weights_and_finite_losses():
     b = 2
     batch = _quad_batch(b, seed=5)
     x = batch["images"][:1, 0]
-    f32, bf16 = DistilledModel(aux="PA"), DistilledModel(aux="PA", dtype=jnp.bfloat16)
+    f32, bf16 = DistilledModel(aux="PA", stage_blocks=BLOCKS), DistilledModel(aux="PA", dtype=jnp.bfloat16, stage_blocks=BLOCKS)
     v = f32.init(jax.random.key(0), x, x)
     chex.assert_trees_all_equal_shapes_and_dtypes(v, bf16.init(jax.random.key(0), x, x))
     out = bf16.apply(v, batch["images"][:, 0], batch["images"][:, 1])
@@ -101,7 +107,7 @@ class FinetuneStepJit(chex.TestCase):
 
         batch = _quad_batch(2, seed=2)
         for aux in AUX_NAMES:
-            model = DistilledModel(aux=aux if get(aux).head_outputs else None)
+            model = DistilledModel(aux=aux if get(aux).head_outputs else None, stage_blocks=BLOCKS)
             x = jnp.zeros((1, 32, 32, 3), jnp.uint8)
             v = model.init(jax.random.key(0), x, x)
             params = {"model": v["params"]}
@@ -121,11 +127,11 @@ FOUR_DEVICES = textwrap.dedent("""
     import functools, json, sys
     import jax, jax.numpy as jnp, numpy as np
     from distillpose_jax.infra import parallel
-    from distillpose_jax.config import OptimConfig
+    from distillpose_jax.config import OptimConfig, load_config
     from distillpose_jax.models import LayerwiseModel
     from distillpose_jax.train import steps
     assert jax.device_count() == 4, jax.devices()
-    model = LayerwiseModel()
+    model = LayerwiseModel(stage_blocks=load_config("tiny").model.stage_blocks)  # as BLOCKS above
     rng = np.random.default_rng(0)
     batch = {"img_db": rng.integers(0, 256, (8, 32, 32, 3)).astype(np.uint8),
              "img_q": rng.integers(0, 256, (8, 32, 32, 3)).astype(np.uint8),
