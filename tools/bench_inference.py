@@ -243,7 +243,9 @@ def pnp_latency(workdir: str, data: str | None = None, queries: int = 60) -> dic
     latency of each, their ratios, what the refinement spends on the query's ORB keypoints alone
     (``solve.keypoints``), without its matches by projection (``PnPSettings.guided_rounds`` none: the step's
     cost as a ratio in the same run) and with OpenCV's classic RANSAC loop (``PnPSettings.ransac``: USAC's gain as a
-    ratio in the same run), with the settings offered for speed (``FASTER``), and the database's geometry build per frame (keypoints, points, vocabulary)."""
+    ratio in the same run), with the settings offered for speed (``FASTER``), and the database's geometry build per frame (keypoints, points, vocabulary).
+    The encoder is the workdir's: the paper's has 3 blocks in stage 1 (``encoder_blocks``); a ``configs/tiny.py``
+    workdir has 1 unless trained with ``--set model.stage_blocks=3,4,6,3``."""
     import time
 
     from distillpose_jax.cli.common import scenes_for
@@ -280,7 +282,8 @@ def pnp_latency(workdir: str, data: str | None = None, queries: int = 60) -> dic
         faster = median_time(lambda: one("pnp", solve.PnPSettings(**FASTER)), repeats=len(imgs))
         orb = median_time(lambda: solve.keypoints(imgs[next(it) % len(imgs)]), repeats=len(imgs))
         out[name] = {"queries": len(imgs), "image": list(imgs[0].shape[:2]), "database_frames": len(sc.train),
-                     "points": geo.point_kind, "encoder_ms": 1000 * encoder, "localize_ms": 1000 * plain,
+                     "points": geo.point_kind, "encoder_ms": 1000 * encoder,
+                     "encoder_blocks": list(model.model.stage_blocks[:model.layer]), "localize_ms": 1000 * plain,
                      "localize_pnp_ms": 1000 * refined, "pnp_over_encoder": refined / encoder,
                      "pnp_over_localize": refined / plain, "localize_pnp_unguided_ms": 1000 * unguided,
                      "pnp_over_unguided": refined / unguided, "localize_pnp_classic_ransac_ms": 1000 * classic,
