@@ -18,7 +18,8 @@ from distillpose_jax.models import DistilledModel, LayerwiseModel, count_params
 L1_GFLOP_224 = (112 * 112 * 64 * 7 * 7 * 3 * 2 + 6 * 56 * 56 * 64 * 64 * 9 * 2) / 1e9
 
 
-def median_time(fn, repeats: int = 10, warmup: int = 2) -> float:
+def times_of(fn, repeats: int = 10, warmup: int = 2) -> np.ndarray:
+    """Seconds of each of ``repeats`` calls of ``fn`` (its result made ready) after ``warmup`` untimed ones."""
     for _ in range(warmup):
         jax.block_until_ready(fn())
     times = []
@@ -26,7 +27,11 @@ def median_time(fn, repeats: int = 10, warmup: int = 2) -> float:
         t = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t)
-    return float(np.median(times))
+    return np.asarray(times)
+
+
+def median_time(fn, repeats: int = 10, warmup: int = 2) -> float:
+    return float(np.median(times_of(fn, repeats, warmup)))
 
 
 # The vector extensions a figure here depends on (lscpu / /proc/cpuinfo names): fp32 GEMM (avx2, fma, avx512f),

@@ -18,7 +18,7 @@ from distillpose_jax.inference.search import (
     squared_distances,
 )
 
-from tools.bench_common import L1_GFLOP_224, median_time, random_db
+from tools.bench_common import L1_GFLOP_224, median_time, random_db, times_of
 
 
 def localize_latency(size: int = 224, n_db: int = 10_000) -> dict:
@@ -240,7 +240,8 @@ FASTER = {"second_pass": False, "guided_rounds": ((3, 64),), "query_features": 1
 def pnp_latency(workdir: str, data: str | None = None, queries: int = 60) -> dict:
     """``localize(..., refine='pnp')`` against the encoder alone and the paper's ``localize`` on a scene of
     full-resolution colour frames (``data``; default the workdir's own), side by side in one process: per-query
-    latency of each, their ratios, what the refinement spends on the query's ORB keypoints alone
+    latency of each (the median; the refinement's 90th percentile too: the slow queries are the solves with few
+    inliers), their ratios, what the refinement spends on the query's ORB keypoints alone
     (``solve.keypoints``), without its matches by projection (``PnPSettings.guided_rounds`` none: the step's
     cost as a ratio in the same run) and with OpenCV's classic RANSAC loop (``PnPSettings.ransac``: USAC's gain as a
     ratio in the same run), with the settings offered for speed (``FASTER``), and the database's geometry build per frame (keypoints, points, vocabulary).
@@ -276,18 +277,22 @@ def pnp_latency(workdir: str, data: str | None = None, queries: int = 60) -> dic
 
         encoder = median_time(lambda: np.asarray(model.embed(small[next(it) % len(small)])), repeats=len(imgs))
         plain = median_time(lambda: one(None), repeats=len(imgs))
-        refined = median_time(lambda: one("pnp"), repeats=len(imgs))
+        refined_times = times_of(lambda: one("pnp"), repeats=len(imgs))  # the median and the slow queries' tail
+        refined = float(np.median(refined_times))
         unguided = median_time(lambda: one("pnp", solve.PnPSettings(guided_rounds=())), repeats=len(imgs))
         classic = median_time(lambda: one("pnp", solve.PnPSettings(ransac="classic")), repeats=len(imgs))
-        faster = median_time(lambda: one("pnp", solve.PnPSettings(**FASTER)), repeats=len(imgs))
+        faster_times = times_of(lambda: one("pnp", solve.PnPSettings(**FASTER)), repeats=len(imgs))
+        faster = float(np.median(faster_times))
         orb = median_time(lambda: solve.keypoints(imgs[next(it) % len(imgs)]), repeats=len(imgs))
         out[name] = {"queries": len(imgs), "image": list(imgs[0].shape[:2]), "database_frames": len(sc.train),
                      "points": geo.point_kind, "encoder_ms": 1000 * encoder,
                      "encoder_blocks": list(model.model.stage_blocks[:model.layer]), "localize_ms": 1000 * plain,
-                     "localize_pnp_ms": 1000 * refined, "pnp_over_encoder": refined / encoder,
+                     "localize_pnp_ms": 1000 * refined, "localize_pnp_p90_ms": 1000 * float(np.percentile(refined_times, 90)),
+                     "pnp_over_encoder": refined / encoder,
                      "pnp_over_localize": refined / plain, "localize_pnp_unguided_ms": 1000 * unguided,
                      "pnp_over_unguided": refined / unguided, "localize_pnp_classic_ransac_ms": 1000 * classic,
                      "pnp_over_classic_ransac": refined / classic, "localize_pnp_faster_ms": 1000 * faster,
+                     "localize_pnp_faster_p90_ms": 1000 * float(np.percentile(faster_times, 90)),
                      "faster_over_encoder": faster / encoder, "faster_over_orb": faster / orb,
                      "pnp_over_orb": refined / orb, "query_orb_ms": 1000 * orb,
                      "geometry_build_ms_per_frame": 1000 * build}

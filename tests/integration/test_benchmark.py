@@ -106,6 +106,7 @@ def test_pnp_section_times_the_paths_on_real_frames(finetuned, sample_root):
     r = res["redkitchen"]
     assert r["queries"] == 3 and r["image"] == [480, 640] and r["points"] == "database depth"
     assert r["encoder_blocks"] == [1]  # the tiny config's stage 1 (the paper's has 3)
+    assert r["localize_pnp_p90_ms"] >= r["localize_pnp_ms"] and r["localize_pnp_faster_p90_ms"] >= r["localize_pnp_faster_ms"]
     assert min(r["encoder_ms"], r["localize_ms"], r["localize_pnp_ms"], r["query_orb_ms"], r["geometry_build_ms_per_frame"]) > 0
     assert r["pnp_over_localize"] == pytest.approx(r["localize_pnp_ms"] / r["localize_ms"])
     assert r["pnp_over_encoder"] == pytest.approx(r["localize_pnp_ms"] / r["encoder_ms"])
