@@ -17,7 +17,7 @@ def get_config():
     return dataclasses.replace(
         cfg,
         # one residual block per stage (ResNet34 has 3/4/6/3): the tests check the pipeline's plumbing, and the
-        # paper's encoder took 2.7x the time to compile and train (docs/benchmarks.md, "Test suite")
+        # paper's encoder takes several times longer to compile and train (docs/history.md, "Test suite (history)")
         model=ModelConfig(stage_blocks=(1, 1, 1, 1)),
         data=DataConfig(image_size=32, synthetic=SyntheticConfig(num_scenes=2, sequences_per_scene=3, n_train=2,
                                                                   frames_per_sequence=12, width=80, height=60, seed=1)),
