@@ -142,8 +142,8 @@ def test_localize_keeps_good_images_and_refuses_colliding_pose_files(finetuned, 
 
 
 # The loop's mechanics (checkpoints, resume, stop requests, a removed workdir) are the stages' shared Trainer;
-# the tests below fine-tune from the session's pretraining, whose distilled state is 1 % of a pretraining's
-# (ResNet34 and its Adam moments: 150 MB, about 2.5 s a save here). Pretraining's own resume is
+# the tests below fine-tune from the session's pretraining, whose distilled state (the stem and stage 1) is a
+# small part of a pretraining's (all four stages and their Adam moments). Pretraining's own resume is
 # tests/integration/test_train.py::test_resume_equals_uninterrupted.
 FINETUNE = ["aux.name=PA", "aux.homoscedastic=true"]  # the session fixture's variant: its programs are cached
 
