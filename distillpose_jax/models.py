@@ -43,7 +43,6 @@ if TYPE_CHECKING:
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-STAGE_BLOCKS = RESNET34_BLOCKS
 STAGE_WIDTHS = (64, 128, 256, 512)
 # torchvision BatchNorm: momentum 0.1 on the new value (= Flax momentum 0.9), eps 1e-5.
 _BN = dict(momentum=0.9, epsilon=1e-5)
@@ -139,7 +138,7 @@ class StageEncoder(nn.Module):
 
     num_stages: int = 4
     dtype: Any = jnp.float32
-    blocks: Sequence[int] = STAGE_BLOCKS  # residual blocks per stage
+    blocks: Sequence[int] = RESNET34_BLOCKS  # residual blocks per stage
 
     def setup(self):
         if not 1 <= self.num_stages <= 4:
@@ -189,7 +188,7 @@ class LayerwiseModel(nn.Module):
 
     head_hidden: Sequence[int] = (128, 128, 128, 128)
     dtype: Any = jnp.float32
-    stage_blocks: Sequence[int] = STAGE_BLOCKS
+    stage_blocks: Sequence[int] = RESNET34_BLOCKS
 
     def setup(self):
         self.encoder = StageEncoder(4, self.dtype, tuple(self.stage_blocks))
@@ -222,7 +221,7 @@ class DistilledModel(nn.Module):
     aux: str | None = None
     aux_hidden: int = 128
     dtype: Any = jnp.float32
-    stage_blocks: Sequence[int] = STAGE_BLOCKS
+    stage_blocks: Sequence[int] = RESNET34_BLOCKS
 
     def setup(self):
         outputs = get_aux(self.aux).head_outputs if self.aux is not None else 0

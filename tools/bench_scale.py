@@ -28,6 +28,15 @@ FAMILIES = ("mirror", "invert", "mirror+invert")
 ZOOMS = (1.0, 1.15, 1.3, 1.5, 1.75, 2.0)
 SPACING = 100.0  # metres between two distractor rooms' places
 SIZES = (1_000, 7_000, 30_000)
+USABLE_M, USABLE_DEG = 0.5, 30.0  # a database frame this near a query's true pose is usable (the recall's test)
+
+
+def usable_frames(db_t: np.ndarray, db_q: np.ndarray, t: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Which database frames (N,) are usable for the query whose true pose is (t, q): within ``USABLE_M`` and
+    ``USABLE_DEG`` (the angle ``2 acos |q_db . q|``)."""
+    cos = np.clip(np.abs(np.asarray(db_q, np.float64) @ np.asarray(q, np.float64)), 0, 1)
+    return ((np.linalg.norm(np.asarray(db_t, np.float64) - t, axis=1) < USABLE_M)
+            & (np.degrees(2 * np.arccos(cos)) < USABLE_DEG))
 
 
 def transform(img: np.ndarray, family: str, zoom: float, rng: np.random.Generator):
@@ -172,8 +181,7 @@ def query_stages(index, scene, db_t, db_q, settings, imgs) -> dict:
         stages["rest"].append(max((t5 - t4) - (t4 - t1), 0.0))
         stages["total"].append((t1 - t0) + (t5 - t4))
         by_score = solve.smallest(-scores, 10)  # outside the timed stages: the recall by each frame's own score
-        cos = np.clip(np.abs(db_q @ f.q), 0, 1)
-        usable = (np.linalg.norm(db_t - f.t, axis=1) < 0.5) & (np.degrees(2 * np.arccos(cos)) < 30)
+        usable = usable_frames(db_t, db_q, f.t, f.q)
         for k in rec:
             rec[k].append(bool(usable[order[:k]].any()))
             rec_score[k].append(bool(usable[by_score[:k]].any()))

@@ -39,6 +39,7 @@ from distillpose_jax.data.viewing import subject_distance  # noqa: E402
 from distillpose_jax.eval.evaluate import thumbnail  # noqa: E402
 from distillpose_jax.pnp import settings as pnp_settings  # noqa: E402
 from distillpose_jax.pnp import solve  # noqa: E402
+from tools.bench_scale import usable_frames  # noqa: E402
 
 
 def errors(t, q, t_true, q_true):
@@ -81,8 +82,7 @@ def evaluate_scene(scene, retrieval: str, settings: solve.PnPSettings, draws=(No
         runs.append({"ransac_seed": seed, "pnp": summary(*errors(t, q, t_true, q_true)),
                      "pnp_used": float(np.mean(inliers >= settings.min_inliers)),
                      "query_ms": (time.perf_counter() - start) / len(queries) * 1e3, "t": t, "q": q})
-    usable = lambda order: np.array([[np.linalg.norm(db_t[j] - tt) < 0.5 and e < 30 for j, e in  # noqa: E731
-                                      zip(o, errors(db_t[o], db_q[o], tt[None], qq[None])[1])]
+    usable = lambda order: np.array([usable_frames(db_t[o], db_q[o], tt, qq)  # noqa: E731
                                      for o, tt, qq in zip(order, t_true, q_true)])
     bow_scores = [geo.bow.scores(geo.vocabulary.words(d if d is not None else np.zeros((0, 32), np.uint8)))
                   for d in (solve.keypoints(im, settings.query_features)[1] for im in images)]
