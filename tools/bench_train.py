@@ -110,11 +110,11 @@ def gpu_section(force: bool = False, size: int | None = None, pre_batch: int | N
     out = {"device": device_name()}
     img = np.random.default_rng(0).integers(0, 256, (size, size, 3)).astype(np.uint8)
     for name, kind, method in (("distillpose", "distilled", "distillpose"), ("nnnet", "layerwise", "nnnet")):
-        m = random_model(kind, size)
+        m = random_model(kind, size, blocks=blocks)
         db = random_db(m, n_db)
         out[f"localize_{name}_ms_batch1"] = 1000 * median_time(lambda: localize(img, db, method=method).t, repeats=20)
     out["localize_speedup"] = out["localize_nnnet_ms_batch1"] / out["localize_distillpose_ms_batch1"]
-    m = random_model("distilled", size)
+    m = random_model("distilled", size, blocks=blocks)
     xb = jnp.asarray(np.random.default_rng(0).integers(0, 256, (encoder_batch, size, size, 3)), jnp.uint8)
     out[f"encoder_images_per_s (batch {encoder_batch})"] = encoder_batch / median_time(lambda: m.embed_many(xb), repeats=5)
     for precision in precisions:

@@ -23,6 +23,7 @@ from distillpose_jax.workdir import read_run
 from distillpose_jax.data.images import resize_for_network
 from distillpose_jax.infra.errors import LocalizeError  # noqa: F401 (inference.LocalizeError)
 from distillpose_jax.deploy.onnx import cached_encoder_file, onnx_file_encoder, ort_session
+from distillpose_jax.config import RESNET34_BLOCKS
 from distillpose_jax.models import DistilledModel, LayerwiseModel, distilled_model, init_variables, layerwise_model
 
 
@@ -133,9 +134,12 @@ def load_model(workdir: str | Path, layer: int | None = None) -> LoadedModel:
     return LoadedModel(model, variables, cfg.data.image_size, cfg.data.frame, layer, kind, name, str(workdir))
 
 
-def random_model(kind: str, image_size: int, seed: int = 0) -> LoadedModel:
-    """A ``LoadedModel`` with random weights ('distilled' at layer 1, 'layerwise' at layer 4): benchmarks, tests."""
-    model = DistilledModel() if kind == "distilled" else LayerwiseModel()
+def random_model(kind: str, image_size: int, seed: int = 0, blocks: tuple[int, ...] = RESNET34_BLOCKS) -> LoadedModel:
+    """A ``LoadedModel`` with random weights ('distilled' at layer 1, 'layerwise' at layer 4): benchmarks, tests.
+
+    ``blocks``: the residual blocks per stage (``ModelConfig.stage_blocks``); a test that checks what the model
+    is fed and returns, not ResNet34 itself, passes fewer (the full encoder's init compiles for about 20 s)."""
+    model = DistilledModel(stage_blocks=blocks) if kind == "distilled" else LayerwiseModel(stage_blocks=blocks)
     v = init_variables(model, jax.random.key(seed), image_size)
     return LoadedModel(model, v, image_size, "world", 1 if kind == "distilled" else 4, kind, kind)
 

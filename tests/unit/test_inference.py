@@ -12,11 +12,14 @@ from scipy.spatial.transform import Rotation
 
 from distillpose_jax import Database, build_database, localize
 from distillpose_jax import geometry
+from distillpose_jax.config import load_config
 from distillpose_jax.inference import LocalizeError, Localizer
 from distillpose_jax.inference.model import random_model
 from distillpose_jax.inference.nnnet import filter_poses, filter_poses_batch, filter_rotation, filter_translation
 from distillpose_jax.inference.search import nearest_neighbours, nearest_neighbours_chunked
 from distillpose_jax.localize_options import LocalizeOptions
+
+TINY_BLOCKS = load_config("tiny").model.stage_blocks  # a layerwise model's shapes and refusals, not ResNet34's compile
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +66,7 @@ def test_database_round_trip_and_mismatches(model, db, tmp_path):
     np.testing.assert_array_equal(back.descriptors, db.descriptors)
     assert back.names == db.names and back.fingerprint == model.fingerprint
     with pytest.raises(LocalizeError, match="descriptors are 64-d, the model's layer 4 gives 512-d"):
-        Database.load(path, random_model("layerwise", 32))
+        Database.load(path, random_model("layerwise", 32, blocks=TINY_BLOCKS))
     with pytest.raises(LocalizeError, match="built by model .* rebuild it"):
         Database.load(path, random_model("distilled", 32, seed=1))
     bad = Database(db.descriptors.copy(), db.t, db.q, db.names, db.scene, db.fingerprint)
@@ -216,7 +219,7 @@ def test_chunked_search_equals_the_plain_one():
 
 
 def test_embed_many_maps_only_the_stage1_encoder_on_large_inputs_with_equal_results():
-    big, small, deep = random_model("distilled", 128), random_model("distilled", 32), random_model("layerwise", 32)
+    big, small, deep = random_model("distilled", 128), random_model("distilled", 32), random_model("layerwise", 32, blocks=TINY_BLOCKS)
     assert big.maps_single_images and not small.maps_single_images and not deep.maps_single_images
     x = jnp.asarray(np.random.default_rng(0).integers(0, 256, (3, 128, 128, 3)), jnp.uint8)
     np.testing.assert_allclose(np.asarray(big.embed_many(x)), np.asarray(big.embed(x)), rtol=1e-5, atol=1e-6)
