@@ -17,6 +17,13 @@ def pose_score(t_err_m, r_err_deg):
     return np.asarray(t_err_m) / SCORE_M + np.asarray(r_err_deg) / SCORE_DEG
 
 
+def pose_errors(t, q, t_true, q_true):
+    """The error of each pose (rows of ``t`` (N, 3), ``q`` (N, 4)) against the true ones (rows, or one pose
+    broadcast): ``||t - t_true||`` in metres and ``2 acos |q . q_true|`` in degrees, in float64."""
+    cos = np.clip(np.abs(np.sum(np.asarray(q, np.float64) * q_true, -1)), 0, 1)
+    return np.linalg.norm(np.asarray(t, np.float64) - t_true, axis=-1), np.degrees(2 * np.arccos(cos))
+
+
 def quaternion_of_rotation_vector(rvec: np.ndarray) -> np.ndarray:
     """(w, x, y, z), w >= 0, of the rotation by |rvec| about rvec."""
     theta = float(np.linalg.norm(rvec))

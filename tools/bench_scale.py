@@ -34,9 +34,10 @@ USABLE_M, USABLE_DEG = 0.5, 30.0  # a database frame this near a query's true po
 def usable_frames(db_t: np.ndarray, db_q: np.ndarray, t: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Which database frames (N,) are usable for the query whose true pose is (t, q): within ``USABLE_M`` and
     ``USABLE_DEG`` (the angle ``2 acos |q_db . q|``)."""
-    cos = np.clip(np.abs(np.asarray(db_q, np.float64) @ np.asarray(q, np.float64)), 0, 1)
-    return ((np.linalg.norm(np.asarray(db_t, np.float64) - t, axis=1) < USABLE_M)
-            & (np.degrees(2 * np.arccos(cos)) < USABLE_DEG))
+    from distillpose_jax.poses import pose_errors
+
+    e_t, e_r = pose_errors(db_t, db_q, t, q)
+    return (e_t < USABLE_M) & (e_r < USABLE_DEG)
 
 
 def transform(img: np.ndarray, family: str, zoom: float, rng: np.random.Generator):

@@ -39,12 +39,8 @@ from distillpose_jax.data.viewing import subject_distance  # noqa: E402
 from distillpose_jax.eval.evaluate import thumbnail  # noqa: E402
 from distillpose_jax.pnp import settings as pnp_settings  # noqa: E402
 from distillpose_jax.pnp import solve  # noqa: E402
+from distillpose_jax.poses import pose_errors  # noqa: E402
 from tools.bench_scale import usable_frames  # noqa: E402
-
-
-def errors(t, q, t_true, q_true):
-    cos = np.clip(np.abs(np.sum(np.asarray(q, np.float64) * q_true, 1)), 0, 1)
-    return np.linalg.norm(np.asarray(t, np.float64) - t_true, axis=1), np.degrees(2 * np.arccos(cos))
 
 
 def summary(e_t, e_r) -> dict:
@@ -79,7 +75,7 @@ def evaluate_scene(scene, retrieval: str, settings: solve.PnPSettings, draws=(No
         start = time.perf_counter()
         t, q, inliers = solve.refine(images, fallback_t, fallback_q, geo, db_t, db_q, cand,
                                          [f.intrinsics for f in queries], dataclasses.replace(settings, ransac_seed=seed))
-        runs.append({"ransac_seed": seed, "pnp": summary(*errors(t, q, t_true, q_true)),
+        runs.append({"ransac_seed": seed, "pnp": summary(*pose_errors(t, q, t_true, q_true)),
                      "pnp_used": float(np.mean(inliers >= settings.min_inliers)),
                      "query_ms": (time.perf_counter() - start) / len(queries) * 1e3, "t": t, "q": q})
     usable = lambda order: np.array([usable_frames(db_t[o], db_q[o], tt, qq)  # noqa: E731
@@ -91,14 +87,14 @@ def evaluate_scene(scene, retrieval: str, settings: solve.PnPSettings, draws=(No
     recall = {name: {k: float(usable(order[:, :k]).any(1).mean()) for k in (1, 3, 10)}
               for name, order in (("bow", by_bow), ("bow_by_score", by_score), ("thumbnail", by_thumb[:, :10]))}
     scale = subject_distance(np.stack([f.pose for f in db]))
-    e_t = errors(runs[0]["t"], runs[0]["q"], t_true, q_true)[0]
+    e_t = pose_errors(runs[0]["t"], runs[0]["q"], t_true, q_true)[0]
     return {"scene": scene.name, "units": scene.units, "subject_distance": scale,
             "pnp_t_median_over_subject_distance": float(np.median(e_t) / scale) if scale else None, "database_frames": len(db), "queries": len(queries),
             "points": geo.point_kind, "retrieval": retrieval, "settings": dataclasses.asdict(settings),
             "pnp": runs[0]["pnp"], "pnp_used": runs[0]["pnp_used"],
             "draws": [{k: v for k, v in r.items() if k not in ("t", "q")} for r in runs],
-            "thumbnail": summary(*errors(fallback_t, fallback_q, t_true, q_true)),
-            "truth_nearest": summary(*errors(db_t[truth[:, 0]], db_q[truth[:, 0]], t_true, q_true)),
+            "thumbnail": summary(*pose_errors(fallback_t, fallback_q, t_true, q_true)),
+            "truth_nearest": summary(*pose_errors(db_t[truth[:, 0]], db_q[truth[:, 0]], t_true, q_true)),
             "usable_frame_recall": recall, "query_ms": float(np.mean([r["query_ms"] for r in runs])),
             "build_ms_per_frame": build_s / len(db) * 1e3}
 

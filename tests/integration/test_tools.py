@@ -127,16 +127,21 @@ def test_benchmark_scale_takes_the_pnp_flags(monkeypatch, tmp_path):
 
 def test_usable_frames_is_the_recalls_test_of_both_tools():
     """``bench_scale.usable_frames`` (also tools/geometry_eval.py's recall): under 0.5 m and under 30 deg, both strict,
-    against the errors geometry_eval reports."""
-    from tools import bench_scale, geometry_eval
+    against a plain loop over the frames with scipy's rotation angle."""
+    from scipy.spatial.transform import Rotation
+
+    from tools import bench_scale
 
     rng = np.random.default_rng(0)
     db_t = rng.uniform(-1, 1, (500, 3))
     db_q = rng.normal(size=(500, 4)) * [6, 1, 1, 1]
     db_q /= np.linalg.norm(db_q, axis=1, keepdims=True)
     t, q = np.zeros(3), np.array([1.0, 0, 0, 0])
-    e_t, e_r = geometry_eval.errors(db_t, db_q, t[None], q[None])
-    np.testing.assert_array_equal(bench_scale.usable_frames(db_t, db_q, t, q), (e_t < 0.5) & (e_r < 30))
+    slow = [np.linalg.norm(tt - t) < 0.5 and np.degrees((Rotation.from_quat(qq[[1, 2, 3, 0]]).inv()
+                                                         * Rotation.from_quat(q[[1, 2, 3, 0]])).magnitude()) < 30
+            for tt, qq in zip(db_t, db_q)]
+    assert 0 < sum(slow) < len(slow)
+    np.testing.assert_array_equal(bench_scale.usable_frames(db_t, db_q, t, q), slow)
     half = np.array([np.cos(np.radians(7.5)), 0, np.sin(np.radians(7.5)), 0])  # 15 deg from q
     assert bench_scale.usable_frames(np.array([[0.49, 0, 0], [0.5, 0, 0], [0.1, 0, 0]]),
                                      np.array([q, q, half]), t, q).tolist() == [True, False, True]
